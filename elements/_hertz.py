@@ -1,0 +1,56 @@
+"""The Hertz law shared by the sphere-sphere and sphere-wall elements.
+
+Force ``F = A [delta]_+^{3/2}``, stiffness ``k = 3/2 A [delta]_+^{1/2}``,
+potential ``phi = 2/5 A [delta]_+^{5/2}`` with
+
+    A = 4/3 sqrt(R_eff) E*,   1/E* = (1 - nu_i^2)/E_i + (1 - nu_j^2)/E_j,
+
+which is MODEL.md's ``A_ij`` rewritten (``R_eff = R_i R_j/(R_i + R_j)``, or
+``R_i`` against a wall).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, inline="always")
+def hertz_force(A, delta):
+    return A * delta * np.sqrt(delta) if delta > 0.0 else 0.0
+
+
+@njit(cache=True, inline="always")
+def hertz_stiffness(A, delta):
+    return 1.5 * A * np.sqrt(delta) if delta > 0.0 else 0.0
+
+
+@njit(cache=True, inline="always")
+def hertz_energy(A, delta):
+    return 0.4 * A * delta * delta * np.sqrt(delta) if delta > 0.0 else 0.0
+
+
+def prefactor_and_grad(Ei, nui, Ri, Ej, nuj, Rj):
+    """``A`` and its derivatives w.r.t. (E, nu, R) of both bodies.
+
+    ``Rj = inf`` describes a wall (then ``R_eff = R_i``). Returns ``A`` and a
+    dict ``prop -> (dA/dprop_i, dA/dprop_j)``.
+    """
+    ci = (1.0 - nui**2) / Ei
+    cj = (1.0 - nuj**2) / Ej
+    Estar = 1.0 / (ci + cj)
+    wall = np.isinf(Rj)
+    Rj_safe = np.where(wall, 1.0, Rj)
+    Reff = np.where(wall, Ri, Ri * Rj_safe / (Ri + Rj_safe))
+    sq = np.sqrt(Reff)
+    A = 4.0 / 3.0 * sq * Estar
+    # dE*/dE_i = E*^2 (1 - nu_i^2)/E_i^2 ; dE*/dnu_i = E*^2 2 nu_i / E_i
+    dA_dEstar = 4.0 / 3.0 * sq
+    dA_dReff = A / (2.0 * Reff)
+    dReff_dRi = np.where(wall, 1.0, Rj_safe**2 / (Ri + Rj_safe) ** 2)
+    dReff_dRj = np.where(wall, 0.0, Ri**2 / (Ri + Rj_safe) ** 2)
+    grad = {
+        "E": (dA_dEstar * Estar**2 * ci / Ei, dA_dEstar * Estar**2 * cj / Ej),
+        "nu": (dA_dEstar * Estar**2 * 2.0 * nui / Ei, dA_dEstar * Estar**2 * 2.0 * nuj / Ej),
+        "R": (dA_dReff * dReff_dRi, dA_dReff * dReff_dRj),
+    }
+    return A, grad

@@ -1,0 +1,234 @@
+"""Hertz sphere-sphere contact (MODEL.md section 2), two geometric variants.
+
+``hertz_sphere`` (linearised, the reference model): compression
+``delta = delta0 + (u_i - u_j) . e_ij`` with the fixed reference direction
+``e_ij``; ``S_i = F e``, ``S_j = -F e``; ``K_e = k [[e e^T, -e e^T], [-e e^T, e e^T]]``.
+
+``hertz_sphere_exact``: ``delta = delta0 + R_i + R_j - |x_j - x_i|`` with
+``x = X + u``; the direction ``n = (x_j - x_i)/L`` follows the motion, and the
+tangent carries the geometric term ``-F/L (I - n n^T)`` in each block.
+
+Static data per element: ``e`` (reference unit vector i -> j), ``delta0``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from topopt_gran.element import ElementType, register
+
+from ._hertz import hertz_energy, hertz_force, hertz_stiffness, prefactor_and_grad
+
+
+# ---------------------------------------------------------------------------
+# kernels: linearised geometry
+@njit(cache=True)
+def _lin_delta(u, nodes, e, delta0):
+    n_el, d = e.shape
+    out = np.empty(n_el)
+    for k in range(n_el):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s = delta0[k]
+        for c in range(d):
+            s += (u[i, c] - u[j, c]) * e[k, c]
+        out[k] = s
+    return out
+
+
+@njit(cache=True)
+def _lin_add_force(u, nodes, e, delta0, A, out):
+    n_el, d = e.shape
+    for k in range(n_el):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s = delta0[k]
+        for c in range(d):
+            s += (u[i, c] - u[j, c]) * e[k, c]
+        if s > 0.0:
+            F = A[k] * s * np.sqrt(s)
+            for c in range(d):
+                out[i, c] += F * e[k, c]
+                out[j, c] -= F * e[k, c]
+
+
+@njit(cache=True)
+def _lin_stiffness(u, nodes, e, delta0, A):
+    n_el, d = e.shape
+    K = np.zeros((n_el, 2 * d, 2 * d))
+    for k in range(n_el):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s = delta0[k]
+        for c in range(d):
+            s += (u[i, c] - u[j, c]) * e[k, c]
+        kk = hertz_stiffness(A[k], s)
+        if kk == 0.0:
+            continue
+        for a in range(d):
+            for b in range(d):
+                v = kk * e[k, a] * e[k, b]
+                K[k, a, b] = v
+                K[k, d + a, d + b] = v
+                K[k, a, d + b] = -v
+                K[k, d + a, b] = -v
+    return K
+
+
+class HertzSphere(ElementType):
+    """Linearised Hertz sphere-sphere contact."""
+
+    name = "hertz_sphere"
+    n_nodes = 2
+    param_names = ("A",)
+    energy_share = 0.5
+
+    # parameters -----------------------------------------------------------
+    def parameters(self, group, props):
+        i, j = group.nodes[:, 0], group.nodes[:, 1]
+        A, _ = prefactor_and_grad(props.E[i], props.nu[i], props.R[i], props.E[j], props.nu[j], props.R[j])
+        return A[:, None]
+
+    def param_prop_grad(self, group, props):
+        i, j = group.nodes[:, 0], group.nodes[:, 1]
+        _, g = prefactor_and_grad(props.E[i], props.nu[i], props.R[i], props.E[j], props.nu[j], props.R[j])
+        out = {p: np.stack(g[p], axis=1)[:, None, :] for p in g}
+        out["rho"] = np.zeros((len(group), 1, 2))
+        return out
+
+    # kinematics -----------------------------------------------------------
+    def delta(self, u, X, group):
+        return _lin_delta(u, group.nodes, group.data["e"], group.data["delta0"])
+
+    def gap_gradient(self, u, X, group):
+        """``d delta / d u_e``, ``(n_el, 2d)``."""
+        e = group.data["e"]
+        return np.concatenate([e, -e], axis=1)
+
+    # kernels --------------------------------------------------------------
+    def add_force(self, u, X, group, params, out):
+        _lin_add_force(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], out)
+
+    def force_magnitude(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return params[:, 0] * dl * np.sqrt(dl)
+
+    def force_magnitude_grad(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        k = 1.5 * params[:, 0] * np.sqrt(dl)
+        return k[:, None] * self.gap_gradient(u, X, group)
+
+    def local_force(self, u, X, group, params):
+        return self.force_magnitude(u, X, group, params)[:, None] * self.gap_gradient(u, X, group)
+
+    def local_stiffness(self, u, X, group, params):
+        return _lin_stiffness(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
+
+    def energy(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return 0.4 * params[:, 0] * dl * dl * np.sqrt(dl)
+
+    def force_param_grad(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return ((dl * np.sqrt(dl))[:, None] * self.gap_gradient(u, X, group))[:, None, :]
+
+    def energy_param_grad(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return (0.4 * dl * dl * np.sqrt(dl))[:, None]
+
+    def max_stiffness(self, delta_max, group, params):
+        return 1.5 * params[:, 0] * np.sqrt(np.maximum(delta_max, 0.0))
+
+
+# ---------------------------------------------------------------------------
+# kernels: exact geometry
+@njit(cache=True)
+def _exact_geometry(u, X, nodes, Rsum, delta0):
+    """Compression, current unit normal (i -> j) and length of every element."""
+    n_el = nodes.shape[0]
+    d = u.shape[1]
+    delta = np.empty(n_el)
+    n = np.empty((n_el, d))
+    L = np.empty(n_el)
+    for k in range(n_el):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s2 = 0.0
+        for c in range(d):
+            r = X[j, c] + u[j, c] - X[i, c] - u[i, c]
+            n[k, c] = r
+            s2 += r * r
+        ln = np.sqrt(s2)
+        L[k] = ln
+        for c in range(d):
+            n[k, c] /= ln
+        delta[k] = delta0[k] + Rsum[k] - ln
+    return delta, n, L
+
+
+@njit(cache=True)
+def _exact_add_force(u, X, nodes, Rsum, delta0, A, out):
+    n_el = nodes.shape[0]
+    d = u.shape[1]
+    r = np.empty(d)
+    for k in range(n_el):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s2 = 0.0
+        for c in range(d):
+            r[c] = X[j, c] + u[j, c] - X[i, c] - u[i, c]
+            s2 += r[c] * r[c]
+        ln = np.sqrt(s2)
+        s = delta0[k] + Rsum[k] - ln
+        if s > 0.0:
+            F = hertz_force(A[k], s) / ln
+            for c in range(d):
+                out[i, c] += F * r[c]
+                out[j, c] -= F * r[c]
+
+
+@njit(cache=True)
+def _exact_stiffness(u, X, nodes, Rsum, delta0, A):
+    delta, n, L = _exact_geometry(u, X, nodes, Rsum, delta0)
+    n_el, d = n.shape
+    K = np.zeros((n_el, 2 * d, 2 * d))
+    for k in range(n_el):
+        s = delta[k]
+        if s <= 0.0:
+            continue
+        kk = hertz_stiffness(A[k], s)
+        FL = hertz_force(A[k], s) / L[k]
+        for a in range(d):
+            for b in range(d):
+                nn = n[k, a] * n[k, b]
+                v = kk * nn - FL * ((1.0 if a == b else 0.0) - nn)
+                K[k, a, b] = v
+                K[k, d + a, d + b] = v
+                K[k, a, d + b] = -v
+                K[k, d + a, b] = -v
+    return K
+
+
+class HertzSphereExact(HertzSphere):
+    """Hertz sphere-sphere contact with exact (finite-motion) geometry."""
+
+    name = "hertz_sphere_exact"
+
+    def _static(self, group):
+        return group.data["Rsum"], group.data["delta0"]
+
+    def delta(self, u, X, group):
+        Rsum, d0 = self._static(group)
+        return _exact_geometry(u, X, group.nodes, Rsum, d0)[0]
+
+    def gap_gradient(self, u, X, group):
+        Rsum, d0 = self._static(group)
+        n = _exact_geometry(u, X, group.nodes, Rsum, d0)[1]
+        return np.concatenate([n, -n], axis=1)
+
+    def add_force(self, u, X, group, params, out):
+        Rsum, d0 = self._static(group)
+        _exact_add_force(u, X, group.nodes, Rsum, d0, params[:, 0], out)
+
+    def local_stiffness(self, u, X, group, params):
+        Rsum, d0 = self._static(group)
+        return _exact_stiffness(u, X, group.nodes, Rsum, d0, params[:, 0])
+
+
+register(HertzSphere())
+register(HertzSphereExact())

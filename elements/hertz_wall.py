@@ -1,0 +1,98 @@
+"""Hertz sphere-wall contact (MODEL.md section 2), one node.
+
+A wall is a sphere of infinite radius that does not move:
+``delta = delta0 + u_i . n`` with ``n`` the wall's outward normal seen from
+the particle (pointing into the wall); ``S_i = F n``, ``K_e = k n n^T``. The
+reaction force on the wall is the element's force ``F``.
+
+Static data per element: ``n`` (unit normal), ``delta0``, ``E_w``, ``nu_w``
+(the wall material).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from topopt_gran.element import ElementType, register
+
+from ._hertz import prefactor_and_grad
+
+
+@njit(cache=True)
+def _wall_add_force(u, nodes, n, delta0, A, out):
+    n_el, d = n.shape
+    for k in range(n_el):
+        i = nodes[k, 0]
+        s = delta0[k]
+        for c in range(d):
+            s += u[i, c] * n[k, c]
+        if s > 0.0:
+            F = A[k] * s * np.sqrt(s)
+            for c in range(d):
+                out[i, c] += F * n[k, c]
+
+
+class HertzWall(ElementType):
+    name = "hertz_wall"
+    n_nodes = 1
+    param_names = ("A",)
+    energy_share = 1.0
+
+    def _prefactor(self, group, props):
+        i = group.nodes[:, 0]
+        Ew, nuw = group.data["E_w"], group.data["nu_w"]
+        return prefactor_and_grad(props.E[i], props.nu[i], props.R[i], Ew, nuw, np.full(len(i), np.inf))
+
+    def parameters(self, group, props):
+        return self._prefactor(group, props)[0][:, None]
+
+    def param_prop_grad(self, group, props):
+        _, g = self._prefactor(group, props)
+        out = {p: g[p][0][:, None, None] for p in g}
+        out["rho"] = np.zeros((len(group), 1, 1))
+        return out
+
+    def delta(self, u, X, group):
+        i = group.nodes[:, 0]
+        return group.data["delta0"] + np.einsum("kc,kc->k", u[i], group.data["n"])
+
+    def gap_gradient(self, u, X, group):
+        return group.data["n"]
+
+    def add_force(self, u, X, group, params, out):
+        _wall_add_force(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
+
+    def force_magnitude(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return params[:, 0] * dl * np.sqrt(dl)
+
+    def force_magnitude_grad(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return (1.5 * params[:, 0] * np.sqrt(dl))[:, None] * group.data["n"]
+
+    def local_force(self, u, X, group, params):
+        return self.force_magnitude(u, X, group, params)[:, None] * group.data["n"]
+
+    def local_stiffness(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        k = 1.5 * params[:, 0] * np.sqrt(dl)
+        n = group.data["n"]
+        return k[:, None, None] * n[:, :, None] * n[:, None, :]
+
+    def energy(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return 0.4 * params[:, 0] * dl * dl * np.sqrt(dl)
+
+    def force_param_grad(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return ((dl * np.sqrt(dl))[:, None] * group.data["n"])[:, None, :]
+
+    def energy_param_grad(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return (0.4 * dl * dl * np.sqrt(dl))[:, None]
+
+    def max_stiffness(self, delta_max, group, params):
+        return 1.5 * params[:, 0] * np.sqrt(np.maximum(delta_max, 0.0))
+
+
+register(HertzWall())

@@ -1,0 +1,1 @@
+"""topopt_gran: stress waves in granular crystals and their optimisation."""

@@ -1,0 +1,167 @@
+"""Generic finite-element assembly: lumped mass, internal force, tangent.
+
+The assembly loops over element groups and calls their kernels; it knows no
+physics. The tangent's sparsity pattern (CSC, all dofs, diagonal included so
+that ``M + c K`` shares it) and the scatter map from element entries to the
+CSC data array are computed once per system, on first use.
+
+Dofs are numbered ``particle * d + component``; vectors are flat ``(n d,)``.
+Constrained dofs (``scene.free == False``) get zero force, and their rows and
+columns of ``K`` are dropped, so ``M + c K`` stays SPD and they never move.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numba import njit
+
+from .element import ElementGroup, ElementType, get_element_type
+from .scene import ParticleProps, Scene
+
+
+@dataclass
+class BoundGroup:
+    """An element group bound to its type and its current parameters."""
+
+    name: str
+    etype: ElementType
+    group: ElementGroup
+    params: np.ndarray  # (n_el, n_par)
+
+    def local_dofs(self, dim: int) -> np.ndarray:
+        nodes = self.group.nodes
+        return (nodes[:, :, None] * dim + np.arange(dim)).reshape(len(nodes), -1)
+
+
+@njit(cache=True)
+def _scatter_add(data, index, values):
+    for k in range(index.shape[0]):
+        data[index[k]] += values[k]
+
+
+class TangentPattern:
+    """CSC pattern of ``K`` over all dofs, plus the element-entry scatter map."""
+
+    def __init__(self, groups: list[BoundGroup], ndof: int, free: np.ndarray, dim: int):
+        rows, cols = [np.arange(ndof)], [np.arange(ndof)]
+        self.offsets = []  # start of each group's entries in the flat entry list
+        start = ndof
+        for bg in groups:
+            ld = bg.local_dofs(dim)
+            nd = ld.shape[1]
+            rows.append(np.repeat(ld, nd, axis=1).ravel())
+            cols.append(np.tile(ld, (1, nd)).ravel())
+            self.offsets.append(start)
+            start += ld.shape[0] * nd * nd
+        r, c = np.concatenate(rows), np.concatenate(cols)
+        keep = free[r] & free[c]
+        key = c.astype(np.int64) * ndof + r
+        ukey, inv = np.unique(key[keep], return_inverse=True)
+        self.nnz = len(ukey)
+        self.indices = (ukey % ndof).astype(np.int32)
+        counts = np.bincount(ukey // ndof, minlength=ndof)
+        self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        # entries of constrained rows/columns go to a trash slot at index nnz
+        index = np.full(len(key), self.nnz, dtype=np.int64)
+        index[keep] = inv
+        self.diag = index[:ndof].copy()
+        self.group_index = [index[o:o + len(bg.group) * bg.local_dofs(dim).shape[1] ** 2]
+                            for o, bg in zip(self.offsets, groups)]
+        self.ndof = ndof
+
+    def matrix(self, data: np.ndarray) -> sp.csc_matrix:
+        return sp.csc_matrix((data[: self.nnz], self.indices, self.indptr), shape=(self.ndof, self.ndof))
+
+
+class System:
+    """A scene with particle properties, ready to evaluate."""
+
+    def __init__(self, scene: Scene, props: ParticleProps | None = None):
+        self.scene = scene
+        self.props = props if props is not None else scene.props
+        self.n, self.dim = scene.X.shape
+        self.ndof = self.n * self.dim
+        self.X = scene.X
+        self.mass = self.props.mass
+        self.M = np.repeat(self.mass, self.dim)
+        self.free = scene.free.ravel().copy()
+        self.all_free = bool(self.free.all())
+        self.groups = []
+        for name, g in scene.elements.items():
+            if len(g) == 0:
+                continue
+            et = get_element_type(g.kind)
+            self.groups.append(BoundGroup(name, et, g, et.parameters(g, self.props)))
+        self._pattern = None
+
+    # --- helpers -----------------------------------------------------------
+    def as_points(self, x: np.ndarray) -> np.ndarray:
+        return x.reshape(self.n, self.dim)
+
+    def group(self, name: str) -> BoundGroup:
+        for bg in self.groups:
+            if bg.name == name:
+                return bg
+        raise KeyError(name)
+
+    @property
+    def pattern(self) -> TangentPattern:
+        if self._pattern is None:
+            self._pattern = TangentPattern(self.groups, self.ndof, self.free, self.dim)
+        return self._pattern
+
+    # --- global quantities ---------------------------------------------------
+    def internal_force(self, u: np.ndarray) -> np.ndarray:
+        """``S(u)``, flat, zero on constrained dofs."""
+        out = np.zeros((self.n, self.dim))
+        U = self.as_points(u)
+        for bg in self.groups:
+            bg.etype.add_force(U, self.X, bg.group, bg.params, out)
+        f = out.ravel()
+        if not self.all_free:
+            f *= self.free
+        return f
+
+    def tangent_data(self, u: np.ndarray, c: float = 1.0, diag: np.ndarray | None = None) -> np.ndarray:
+        """CSC data of ``c K(u) + diag(diag)`` on the fixed pattern (plus a trash slot)."""
+        pat = self.pattern
+        data = np.zeros(pat.nnz + 1)
+        U = self.as_points(u)
+        for bg, idx in zip(self.groups, pat.group_index):
+            Ke = bg.etype.local_stiffness(U, self.X, bg.group, bg.params)
+            _scatter_add(data, idx, c * Ke.ravel())
+        if diag is not None:
+            data[pat.diag] += diag
+        return data
+
+    def tangent(self, u: np.ndarray) -> sp.csc_matrix:
+        return self.pattern.matrix(self.tangent_data(u))
+
+    def element_energies(self, u: np.ndarray) -> list[np.ndarray]:
+        U = self.as_points(u)
+        return [bg.etype.energy(U, self.X, bg.group, bg.params) for bg in self.groups]
+
+    def potential_energy(self, u: np.ndarray) -> float:
+        return float(sum(e.sum() for e in self.element_energies(u)))
+
+    def kinetic_energy(self, v: np.ndarray) -> float:
+        return float(0.5 * np.dot(self.M, v * v))
+
+    def total_energy(self, u: np.ndarray, v: np.ndarray) -> float:
+        return self.kinetic_energy(v) + self.potential_energy(u)
+
+    def particle_energy(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Particle total energy ``e_j`` (MODEL.md section 4), ``(n,)``."""
+        e = 0.5 * self.mass * np.sum(self.as_points(v) ** 2, axis=1)
+        for bg, en in zip(self.groups, self.element_energies(u)):
+            share = bg.etype.energy_share * en
+            for a in range(bg.group.nodes.shape[1]):
+                e += np.bincount(bg.group.nodes[:, a], weights=share, minlength=self.n)
+        return e
+
+    def contact_forces(self, u: np.ndarray) -> list[np.ndarray]:
+        """Scalar force of every element, per group (in ``self.groups`` order)."""
+        U = self.as_points(u)
+        return [bg.etype.force_magnitude(U, self.X, bg.group, bg.params) for bg in self.groups]

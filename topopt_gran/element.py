@@ -1,0 +1,134 @@
+"""The element contract and the element-type registry.
+
+An element type is a family of small nonlinear elements (a Hertz contact, a
+wall contact, a dashpot ...) evaluated *vectorised over a whole group*. The
+assembly only ever talks to this interface; it knows no physics. An element
+knows nothing of time integration.
+
+Shapes (``n_el`` elements of ``k`` nodes each, space dimension ``d``, local
+dof count ``nd = k d``, ``n`` particles):
+
+- ``u``: displacements, ``(n, d)``;
+- ``local_force``: the element's contribution to the internal force
+  ``S(u) = dPhi/du`` at its nodes, ``(n_el, nd)``;
+- ``local_stiffness``: ``dS_e/du_e``, ``(n_el, nd, nd)``;
+- ``energy``: the potential of each element, ``(n_el,)``;
+- ``force_magnitude``: the scalar contact force (e.g. the reaction on a wall),
+  ``(n_el,)``, and ``force_magnitude_grad`` its derivative, ``(n_el, nd)``;
+- parameters: ``(n_el, n_par)`` values of the element's own parameters
+  (``param_names``), computed from the properties of its nodes;
+- ``force_param_grad``: ``d local_force / d param``, ``(n_el, n_par, nd)``;
+- ``energy_param_grad``: ``d energy / d param``, ``(n_el, n_par)``;
+- ``param_prop_grad``: ``d param / d prop`` of each node for each particle
+  property in ``PROPS``, a dict ``prop -> (n_el, n_par, k)``.
+
+A new element type is one file in ``elements/`` plus one line in
+``elements/__init__.py``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+
+#: Per-particle properties an element parameter may depend on.
+PROPS = ("E", "nu", "rho", "R")
+
+
+@dataclass
+class ElementGroup:
+    """A group of elements of one type: connectivity plus static data.
+
+    ``data`` holds per-element arrays fixed for the scene (directions,
+    initial overlaps, wall properties ...). ``tags`` names subsets of the
+    group's elements (e.g. the contacts with the ``top`` wall).
+    """
+
+    kind: str
+    nodes: np.ndarray  # (n_el, k) particle indices
+    data: dict[str, np.ndarray] = field(default_factory=dict)
+    tags: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.nodes = np.ascontiguousarray(self.nodes, dtype=np.int64)
+        if self.nodes.ndim != 2:
+            raise InputError(f"element group {self.kind!r}: nodes must be a 2-D array (n_el, k)")
+
+    def __len__(self) -> int:
+        return self.nodes.shape[0]
+
+
+class ElementType:
+    """Base class documenting the contract (see the module docstring)."""
+
+    name: str = ""
+    n_nodes: int = 2
+    param_names: tuple[str, ...] = ()
+    #: fraction of an element's energy attributed to each of its nodes
+    #: (particle total energy, MODEL.md section 4)
+    energy_share: float = 0.5
+
+    # --- parameters from node properties ---------------------------------
+    def parameters(self, group: ElementGroup, props) -> np.ndarray:
+        raise NotImplementedError
+
+    def param_prop_grad(self, group: ElementGroup, props) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    # --- state-dependent kernels ------------------------------------------
+    def local_force(self, u, X, group, params) -> np.ndarray:
+        raise NotImplementedError
+
+    def add_force(self, u, X, group, params, out) -> None:
+        """Accumulate the internal force into ``out`` ``(n, d)``.
+
+        Default: scatter ``local_force``; fast element types override it with
+        a fused kernel.
+        """
+        f = self.local_force(u, X, group, params)
+        d = u.shape[1]
+        for a in range(group.nodes.shape[1]):
+            np.add.at(out, group.nodes[:, a], f[:, a * d:(a + 1) * d])
+
+    def local_stiffness(self, u, X, group, params) -> np.ndarray:
+        raise NotImplementedError
+
+    def energy(self, u, X, group, params) -> np.ndarray:
+        raise NotImplementedError
+
+    def force_magnitude(self, u, X, group, params) -> np.ndarray:
+        raise NotImplementedError
+
+    def force_magnitude_grad(self, u, X, group, params) -> np.ndarray:
+        raise NotImplementedError
+
+    def force_param_grad(self, u, X, group, params) -> np.ndarray:
+        raise NotImplementedError
+
+    def energy_param_grad(self, u, X, group, params) -> np.ndarray:
+        raise NotImplementedError
+
+    def max_stiffness(self, delta_max, group, params) -> np.ndarray:
+        """Tangent stiffness at a compression ``delta_max`` (stability estimates)."""
+        raise NotImplementedError
+
+
+_REGISTRY: dict[str, ElementType] = {}
+
+
+def register(etype: ElementType) -> ElementType:
+    """Make an element type known under ``etype.name``."""
+    _REGISTRY[etype.name] = etype
+    return etype
+
+
+def get_element_type(name: str) -> ElementType:
+    from . import elements  # noqa: F401  (populates the registry)
+
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        known = ", ".join(sorted(_REGISTRY))
+        raise InputError(f"unknown element type {name!r}; known: {known}") from None

@@ -1,0 +1,17 @@
+"""Errors that carry a message meant for the user (the CLI prints them without a traceback)."""
+
+
+class TopoptGranError(Exception):
+    """Base class of the errors the CLI reports as plain messages."""
+
+
+class InputError(TopoptGranError, ValueError):
+    """Bad input: the message names the offending item and the fix."""
+
+
+class ConvergenceError(TopoptGranError, RuntimeError):
+    """A solver did not converge; the message says when, where and what to try."""
+
+
+class InstabilityError(TopoptGranError, RuntimeError):
+    """A run became unstable (NaN/inf, or a time step above the stability limit)."""

@@ -1,0 +1,212 @@
+"""Lattice builders: chains, square and hexagonal packings, two-row channels,
+walls with an opening for the striker, and striker placement.
+
+All builders work in the x-y plane (particles carry ``d = 2`` coordinates);
+nothing downstream assumes ``d = 2``.
+
+Conventions: the striker travels along +x and hits the packing's left face;
+square packings index beads row-major with row 0 at the top
+(``y = -2 R r``, ``x = 2 R c``); interstitial site ``(r, c)`` lies between
+beads ``(r, c)`` and ``(r + 1, c + 1)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .element import ElementGroup
+from .errors import InputError
+from .materials import BEAD_RADIUS, INTRUDER_RADIUS, get_material
+from .scene import Scene, scene_from_layout
+
+GEOMETRIES = {"linearised": "hertz_sphere", "exact": "hertz_sphere_exact"}
+
+
+@dataclass
+class Layout:
+    """Particles being laid out: centres, radii, materials and kinds."""
+
+    X: list = field(default_factory=list)
+    R: list = field(default_factory=list)
+    material: list = field(default_factory=list)
+    kind: list = field(default_factory=list)
+
+    def add(self, x, R, material, kind="bead") -> int:
+        get_material(material)
+        self.X.append(np.asarray(x, dtype=float))
+        self.R.append(float(R))
+        self.material.append(material)
+        self.kind.append(kind)
+        return len(self.X) - 1
+
+    @property
+    def n(self) -> int:
+        return len(self.X)
+
+
+def chain_layout(n: int, R: float = BEAD_RADIUS, material: str = "steel") -> Layout:
+    lay = Layout()
+    for i in range(n):
+        lay.add((2.0 * R * i, 0.0), R, material)
+    return lay
+
+
+def square_layout(rows: int, cols: int, R: float = BEAD_RADIUS, material: str = "steel") -> Layout:
+    """``rows x cols`` touching beads; bead ``(r, c)`` has index ``r * cols + c``."""
+    lay = Layout()
+    for r in range(rows):
+        for c in range(cols):
+            lay.add((2.0 * R * c, -2.0 * R * r), R, material)
+    return lay
+
+
+def square_site_centre(r: int, c: int, R: float = BEAD_RADIUS) -> np.ndarray:
+    """Centre of interstitial site ``(r, c)`` of a square packing."""
+    return np.array([2.0 * R * c + R, -2.0 * R * r - R])
+
+
+def add_intruders(lay: Layout, sites, R: float = BEAD_RADIUS, r: float = INTRUDER_RADIUS,
+                  material: str = "tc") -> list[int]:
+    """Intruders of radius ``r`` at square-packing sites ``[(row, col), ...]``."""
+    return [lay.add(square_site_centre(sr, sc, R), r, material, kind="intruder") for sr, sc in sites]
+
+
+def hex_layout(k: int = 5, R: float = BEAD_RADIUS, material: str = "steel") -> Layout:
+    """Hexagonal packing with ``k`` beads per side in vertical columns.
+
+    Columns hold ``k, k+1, ..., 2k-1, ..., k`` beads (61 beads for ``k = 5``),
+    spaced ``sqrt(3) R`` apart, beads ``2 R`` apart within a column, centred
+    on ``y = 0``. The left and right faces are vertical.
+    """
+    if k < 2:
+        raise InputError(f"hexagonal packing needs k >= 2 beads per side, got {k}")
+    lay = Layout()
+    counts = [k + i for i in range(k)] + [2 * k - 2 - i for i in range(k - 1)]
+    for ci, m in enumerate(counts):
+        x = np.sqrt(3.0) * R * ci
+        for j in range(m):
+            lay.add((x, R * (m - 1) - 2.0 * R * j), R, material)
+    return lay
+
+
+def channel_layout(n: int, R: float = BEAD_RADIUS, material: str = "steel") -> Layout:
+    """Two rows of ``n`` touching beads (row 0 on top)."""
+    return square_layout(2, n, R, material)
+
+
+def place_striker(lay: Layout, targets, R: float = BEAD_RADIUS, material: str = "steel") -> int:
+    """A striker on the -x side touching every bead in ``targets`` (one or two beads).
+
+    With one target it sits on the target's row; with two it is centred
+    between them, touching both.
+    """
+    T = np.array([lay.X[t] for t in targets])
+    Rt = np.array([lay.R[t] for t in targets])
+    if len(targets) == 1:
+        x = T[0] - np.array([Rt[0] + R, 0.0])
+    elif len(targets) == 2:
+        y = T[:, 1].mean()
+        dy = abs(T[0, 1] - y)
+        dist = Rt[0] + R
+        if not np.isclose(T[0, 0], T[1, 0]) or dy >= dist:
+            raise InputError("a centred striker needs two targets in one column, closer than R_t + R")
+        x = np.array([T[0, 0] - np.sqrt(dist**2 - dy**2), y])
+    else:
+        raise InputError(f"a striker touches one or two beads, got {len(targets)}")
+    return lay.add(x, R, material, kind="striker")
+
+
+@dataclass
+class Wall:
+    """A flat wall: a point on its surface and its outward normal (pointing into the wall)."""
+
+    point: np.ndarray
+    normal: np.ndarray
+
+
+def bounding_walls_square(lay: Layout, idx) -> dict[str, Wall]:
+    """Left, right, top and bottom walls touching the beads ``idx``."""
+    X = np.array([lay.X[i] for i in idx])
+    R = np.array([lay.R[i] for i in idx])
+    return {
+        "left": Wall(np.array([np.min(X[:, 0] - R), 0.0]), np.array([-1.0, 0.0])),
+        "right": Wall(np.array([np.max(X[:, 0] + R), 0.0]), np.array([1.0, 0.0])),
+        "top": Wall(np.array([0.0, np.max(X[:, 1] + R)]), np.array([0.0, 1.0])),
+        "bottom": Wall(np.array([0.0, np.min(X[:, 1] - R)]), np.array([0.0, -1.0])),
+    }
+
+
+def bounding_walls_hex(lay: Layout, idx) -> dict[str, Wall]:
+    """The six faces of a hexagonal packing (vertical left/right faces)."""
+    X = np.array([lay.X[i] for i in idx])
+    R = np.array([lay.R[i] for i in idx])
+    walls = {}
+    s, c = 0.5, np.sqrt(3.0) / 2.0
+    normals = {
+        "left": (-1.0, 0.0), "right": (1.0, 0.0),
+        "upper_left": (-s, c), "lower_left": (-s, -c),
+        "upper_right": (s, c), "lower_right": (s, -c),
+    }
+    for name, nrm in normals.items():
+        nrm = np.array(nrm)
+        reach = X @ nrm + R  # support function of the packing along nrm
+        walls[name] = Wall(nrm * np.max(reach), nrm)
+    return walls
+
+
+def build_scene(lay: Layout, walls: dict[str, Wall] | None = None, wall_material: str = "delrin",
+                no_wall_contact=(), geometry: str = "linearised", touch_tol: float = 1e-9) -> Scene:
+    """Turn a layout into a scene: every touching pair becomes a Hertz contact,
+    every particle touching a wall a wall contact (except ``no_wall_contact``,
+    e.g. the bead behind the striker's opening)."""
+    if geometry not in GEOMETRIES:
+        raise InputError(f"geometry={geometry!r}: use one of {', '.join(GEOMETRIES)}")
+    scene = scene_from_layout(np.array(lay.X), lay.R, lay.material, kind=np.array(lay.kind, dtype=object))
+    R = scene.props.R
+    pairs = touching_pairs(scene.X, R, touch_tol)
+    e = scene.X[pairs[:, 1]] - scene.X[pairs[:, 0]]
+    e /= np.linalg.norm(e, axis=1)[:, None]
+    scene.elements["contacts"] = ElementGroup(
+        GEOMETRIES[geometry], pairs,
+        data={"e": e, "delta0": np.zeros(len(pairs)), "Rsum": R[pairs[:, 0]] + R[pairs[:, 1]]},
+    )
+    if walls:
+        scene.elements["walls"] = wall_group(scene, walls, wall_material, set(no_wall_contact), touch_tol)
+    striker = [i for i, k in enumerate(lay.kind) if k == "striker"]
+    scene.striker = striker[0] if striker else None
+    return scene
+
+
+def touching_pairs(X: np.ndarray, R: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """All pairs ``(i, j)``, ``i < j``, whose gap is within ``tol * (R_i + R_j)`` of zero."""
+    tree = cKDTree(X)
+    cand = tree.query_pairs(2.0 * R.max() * (1.0 + tol), output_type="ndarray")
+    if len(cand) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    i, j = cand[:, 0], cand[:, 1]
+    gap = np.linalg.norm(X[j] - X[i], axis=1) - R[i] - R[j]
+    keep = np.abs(gap) <= tol * (R[i] + R[j])
+    pairs = np.sort(cand[keep], axis=1)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))].astype(np.int64)
+
+
+def wall_group(scene: Scene, walls: dict[str, Wall], material: str, exclude: set, tol: float) -> ElementGroup:
+    mat = get_material(material)
+    nodes, normals, tags = [], [], {}
+    for name, w in walls.items():
+        nrm = w.normal / np.linalg.norm(w.normal)
+        dist = (w.point - scene.X) @ nrm  # centre-to-wall distance
+        touch = np.flatnonzero(np.abs(dist - scene.props.R) <= tol * scene.props.R)
+        touch = [int(i) for i in touch if i not in exclude]
+        tags[name] = np.arange(len(nodes), len(nodes) + len(touch))
+        nodes += touch
+        normals += [nrm] * len(touch)
+    m = len(nodes)
+    return ElementGroup(
+        "hertz_wall", np.array(nodes, dtype=np.int64).reshape(m, 1),
+        data={"n": np.array(normals).reshape(m, scene.dim), "delta0": np.zeros(m),
+              "E_w": np.full(m, mat.E), "nu_w": np.full(m, mat.nu)},
+        tags=tags,
+    )
