@@ -1,0 +1,8 @@
+"""Problem-definition modules. Register a new one with one line below
+(name -> module file name, without ``.py``); or pass a path to any module
+that defines ``build(**params) -> Problem``."""
+
+PROBLEMS = {
+    "chain_1d": "chain_1d",
+    "single_intruder": "single_intruder",
+}

@@ -210,3 +210,47 @@ def wall_group(scene: Scene, walls: dict[str, Wall], material: str, exclude: set
               "E_w": np.full(m, mat.E), "nu_w": np.full(m, mat.nu)},
         tags=tags,
     )
+
+
+# --- ready-made scenes ---------------------------------------------------------
+@dataclass
+class SquarePacking:
+    """A square packing scene plus its index helpers."""
+
+    scene: Scene
+    rows: int
+    cols: int
+    site_particle: dict  # (r, c) -> particle index of the intruder at that site
+
+    def bead(self, r: int, c: int) -> int:
+        return r * self.cols + c
+
+
+def square_packing(rows: int = 20, cols: int = 20, intruders=(), intruder_material: str = "tc",
+                   bead_material: str = "steel", striker: str | tuple = "centre", v0: float = 0.1,
+                   walls: bool = True, wall_material: str = "delrin", geometry: str = "linearised",
+                   R: float = BEAD_RADIUS) -> SquarePacking:
+    """Square packing with intruders at ``intruders`` sites, a striker and walls.
+
+    ``striker``: ``"centre"`` (between the two central rows; needs an even
+    number of rows), or ``("row", r)`` (hitting the first bead of row ``r``).
+    The left wall has an opening where the striker enters.
+    """
+    if rows < 2 or cols < 2:
+        raise InputError(f"a square packing needs at least 2 x 2 beads, got {rows} x {cols}")
+    lay = square_layout(rows, cols, R, bead_material)
+    for (sr, sc) in intruders:
+        if not (0 <= sr < rows - 1 and 0 <= sc < cols - 1):
+            raise InputError(f"intruder site ({sr}, {sc}) is outside the {rows - 1} x {cols - 1} sites")
+    ids = add_intruders(lay, intruders, R, INTRUDER_RADIUS, intruder_material)
+    if striker == "centre":
+        if rows % 2:
+            raise InputError("a centred striker needs an even number of rows")
+        targets = [(rows // 2 - 1) * cols, (rows // 2) * cols]
+    else:
+        targets = [striker[1] * cols]
+    s = place_striker(lay, targets, R, bead_material)
+    wall_set = bounding_walls_square(lay, range(rows * cols)) if walls else None
+    scene = build_scene(lay, wall_set, wall_material, no_wall_contact=targets, geometry=geometry)
+    scene.velocity0[s, 0] = v0
+    return SquarePacking(scene, rows, cols, dict(zip(map(tuple, intruders), ids)))

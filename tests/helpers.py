@@ -1,0 +1,29 @@
+"""Small scenes shared by the tests."""
+import numpy as np
+
+from topopt_gran import lattice
+from topopt_gran.materials import BEAD_RADIUS
+
+
+def two_spheres(v=0.2, material="steel", geometry="linearised"):
+    lay = lattice.chain_layout(2, BEAD_RADIUS, material)
+    sc = lattice.build_scene(lay, geometry=geometry)
+    sc.velocity0[0, 0] = v
+    return sc
+
+
+def small_packing(rows=3, cols=3, sites=((0, 0),), intruder="tc", v0=0.1, walls=True,
+                  striker=("row", 0), geometry="linearised"):
+    return lattice.square_packing(rows, cols, list(sites), intruder, striker=striker, v0=v0,
+                                  walls=walls, geometry=geometry)
+
+
+def mirror_pairs(X, y0=None, tol=1e-9):
+    """Index of each point's mirror image about y = y0."""
+    y0 = X[:, 1].mean() if y0 is None else y0
+    Xm = X.copy()
+    Xm[:, 1] = 2 * y0 - X[:, 1]
+    d = np.linalg.norm(X[:, None, :] - Xm[None, :, :], axis=2)
+    j = d.argmin(axis=1)
+    assert np.all(d[np.arange(len(X)), j] < tol * np.abs(X).max())
+    return j

@@ -1,0 +1,7 @@
+"""Registration point for further CLI sub-commands.
+
+Each entry is a function ``register(subparsers)`` that adds one sub-command
+whose handler is set with ``set_defaults(func=...)``. A new command is one
+function (in its own module) plus one line here.
+"""
+REGISTERED = []

@@ -1,0 +1,212 @@
+"""ParaView-ready VTK files of a scene: one design, or a time series.
+
+A scene becomes an unstructured grid (``.vtu``, written with meshio) whose
+points are the particle centres, padded to 3-D with ``z = 0``:
+
+- one **vertex** cell per particle, in particle order;
+- one **line** cell per two-node element (the bead-bead contacts), in the
+  order of :func:`contact_cells` (``scene.elements`` order, then element
+  order). Wall contacts are one-node elements; they appear as the
+  ``is_wall_contact`` point flag.
+
+Point data (per particle): ``radius`` (m), ``mass`` (kg), ``material``
+(integer code; the legend is field data ``material_code_<name>``, see
+:data:`MATERIAL_CODES`), ``design`` (interpolated design value, default 1),
+flags (``uint8``) ``is_target``, ``is_probe``, ``is_striker``,
+``is_wall_contact``, ``is_intruder`` and ``group_<name>`` for every particle
+group. Cell data: ``A`` (Hertz prefactor, N/m^1.5) and ``peak_force`` (N);
+both are zero on the vertex cells.
+
+A time series is one ``.vtu`` per written step (points displaced to
+``X + u``; point data ``displacement``, ``velocity``, ``energy``; cell data
+``contact_force``) plus a ``.pvd`` index that ParaView and
+``pyvista.PVDReader`` open as one dataset. meshio writes no ``.pvd`` (and its
+XDMF writer puts the ``.h5`` in the working directory), so the index is
+written here. See ``docs/paraview.md``.
+"""
+from __future__ import annotations
+
+import os
+from xml.sax.saxutils import quoteattr
+
+import meshio
+import numpy as np
+
+from ..element import get_element_type
+from ..materials import MATERIALS
+
+#: Integer code of each material in the ``material`` point array.
+MATERIAL_CODES: dict[str, int] = {name: k for k, name in enumerate(MATERIALS)}
+
+
+def pad3(a: np.ndarray) -> np.ndarray:
+    """``(..., d)`` vectors as ``(..., 3)``, zero-padded (VTK points are 3-D)."""
+    a = np.asarray(a, dtype=float)
+    pad = [(0, 0)] * (a.ndim - 1) + [(0, 3 - a.shape[-1])]
+    return np.pad(a, pad)
+
+
+def contact_cells(scene) -> tuple[np.ndarray, list[str]]:
+    """The two-node elements written as line cells: ``(m, 2)`` node pairs and
+    the element-group name of each line."""
+    pairs, names = [np.zeros((0, 2), dtype=np.int64)], []
+    for name, g in scene.elements.items():
+        if g.nodes.shape[1] == 2:
+            pairs.append(g.nodes)
+            names += [name] * len(g)
+    return np.concatenate(pairs), names
+
+
+def contact_prefactors(scene, props=None) -> np.ndarray:
+    """Hertz prefactor ``A`` of each line cell, from the element types (``(m,)``)."""
+    props = scene.props if props is None else props
+    out = []
+    for g in scene.elements.values():
+        if g.nodes.shape[1] != 2:
+            continue
+        et = get_element_type(g.kind)
+        if "A" in et.param_names and len(g):
+            out.append(et.parameters(g, props)[:, et.param_names.index("A")])
+        else:
+            out.append(np.zeros(len(g)))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def particle_design(scene, design=None) -> np.ndarray:
+    """Design value of every particle ``(n,)``: ``design`` given per particle,
+    or per design site (``scene.sites``; particles off the sites get 1)."""
+    if design is None:
+        return np.ones(scene.n)
+    design = np.asarray(design, dtype=float)
+    if design.shape == (scene.n,):
+        return design
+    sites = scene.sites
+    if sites is not None and design.shape == (len(sites),):
+        out = np.ones(scene.n)
+        on = sites >= 0
+        out[sites[on]] = design[on]
+        return out
+    raise ValueError(f"design has shape {design.shape}; expected ({scene.n},) per particle"
+                     + (f" or ({len(sites)},) per site" if sites is not None else ""))
+
+
+def target_mask(scene, targets=()) -> np.ndarray:
+    """``(n,)`` bool: particle is in one of the groups ``targets`` (names) or
+    among the particle indices given instead of a name."""
+    mask = np.zeros(scene.n, dtype=bool)
+    for t in targets:
+        mask[scene.group(t) if isinstance(t, str) else np.asarray(t, dtype=np.int64)] = True
+    return mask
+
+
+def point_data(scene, design=None, targets=()) -> dict[str, np.ndarray]:
+    """The static per-particle arrays (see the module docstring)."""
+    flag = lambda m: np.asarray(m, dtype=np.uint8)  # noqa: E731
+    is_striker = np.zeros(scene.n, dtype=bool)
+    if scene.striker is not None:
+        is_striker[scene.striker] = True
+    is_probe = np.zeros(scene.n, dtype=bool)
+    is_probe[scene.probes] = True
+    is_wall = np.zeros(scene.n, dtype=bool)
+    for g in scene.elements.values():
+        if g.kind == "hertz_wall":
+            is_wall[g.nodes[:, 0]] = True
+    data = {
+        "radius": np.asarray(scene.props.R, dtype=float),
+        "mass": np.asarray(scene.props.mass, dtype=float),
+        "material": np.array([MATERIAL_CODES.get(m, -1) for m in scene.material], dtype=np.int32),
+        "design": particle_design(scene, design),
+        "is_target": flag(target_mask(scene, targets)),
+        "is_probe": flag(is_probe),
+        "is_striker": flag(is_striker),
+        "is_wall_contact": flag(is_wall),
+        "is_intruder": flag(np.asarray(scene.kind) == "intruder"),
+    }
+    for name, idx in scene.groups.items():
+        m = np.zeros(scene.n, dtype=bool)
+        m[idx] = True
+        data[f"group_{name}"] = flag(m)
+    return data
+
+
+def _mesh(scene, points, pdata, cdata) -> meshio.Mesh:
+    """Vertex cells for the particles, line cells for the contacts."""
+    lines, _ = contact_cells(scene)
+    cells = [("vertex", np.arange(scene.n, dtype=np.int64)[:, None])]
+    if len(lines):
+        cells.append(("line", lines))
+    cell_data = {}
+    for name, v in cdata.items():
+        v = np.asarray(v, dtype=float)
+        if v.shape != (len(lines),):
+            raise ValueError(f"{name} has shape {v.shape}; expected ({len(lines)},), one per contact line")
+        cell_data[name] = [np.zeros(scene.n), v][:len(cells)]
+    legend = {f"material_code_{m}": np.array([c], dtype=np.int32) for m, c in MATERIAL_CODES.items()}
+    return meshio.Mesh(pad3(points), cells, point_data=pdata, cell_data=cell_data, field_data=legend)
+
+
+def write_design(path, scene, design=None, contact_A=None, peak_force=None,
+                 extra_point_data=None, targets=()) -> str:
+    """Write one design as a ``.vtu`` file; return its path.
+
+    ``design``: ``(n,)`` per particle or ``(n_sites,)`` per design site
+    (default 1). ``contact_A``, ``peak_force``: ``(m,)`` per line cell
+    (:func:`contact_cells` order); ``contact_A`` defaults to the prefactors of
+    ``scene.props`` and ``peak_force`` to zero. ``extra_point_data``: more
+    ``(n,)`` or ``(n, k)`` arrays. ``targets``: group names (or index arrays)
+    flagged ``is_target``.
+    """
+    pdata = point_data(scene, design, targets)
+    for name, v in (extra_point_data or {}).items():
+        pdata[name] = np.asarray(v)
+    m = len(contact_cells(scene)[0])
+    cdata = {
+        "A": contact_prefactors(scene) if contact_A is None else contact_A,
+        "peak_force": np.zeros(m) if peak_force is None else peak_force,
+    }
+    path = os.fspath(path)
+    meshio.write(path, _mesh(scene, scene.X, pdata, cdata), file_format="vtu")
+    return path
+
+
+def write_pvd(path, files, times) -> str:
+    """A ParaView ``.pvd`` collection indexing ``files`` (paths relative to the
+    ``.pvd``) at ``times``."""
+    rows = "\n".join(f'    <DataSet timestep="{float(t)!r}" group="" part="0" file={quoteattr(f)}/>'
+                     for t, f in zip(times, files))
+    with open(path, "w") as fh:
+        fh.write('<?xml version="1.0"?>\n'
+                 '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">\n'
+                 f"  <Collection>\n{rows}\n  </Collection>\n</VTKFile>\n")
+    return os.fspath(path)
+
+
+def write_series(directory, scene, times, U, V=None, energy=None, contact_force=None,
+                 every=1, name="series", design=None, targets=()) -> str:
+    """Write every ``every``-th frame as ``directory/name_NNNNN.vtu`` plus the
+    index ``directory/name.pvd``; return the ``.pvd`` path.
+
+    Shapes (``F`` frames): ``times (F,)``, ``U`` and ``V`` ``(F, n, d)``,
+    ``energy`` (particle total energy) ``(F, n)``, ``contact_force`` ``(F, m)``
+    per line cell. Points are displaced to ``X + U``; the static arrays of
+    :func:`point_data` are written in every frame too.
+    """
+    times, U = np.asarray(times, dtype=float), np.asarray(U, dtype=float)
+    if U.shape != (len(times), scene.n, scene.dim):
+        raise ValueError(f"U has shape {U.shape}; expected ({len(times)}, {scene.n}, {scene.dim})")
+    os.makedirs(directory, exist_ok=True)
+    static = point_data(scene, design, targets)
+    frames = range(0, len(times), every)
+    files = []
+    for k, f in enumerate(frames):
+        pdata = dict(static, displacement=pad3(U[f]))
+        if V is not None:
+            pdata["velocity"] = pad3(V[f])
+        if energy is not None:
+            pdata["energy"] = np.asarray(energy[f], dtype=float)
+        cdata = {} if contact_force is None else {"contact_force": contact_force[f]}
+        fname = f"{name}_{k:05d}.vtu"
+        meshio.write(os.path.join(directory, fname), _mesh(scene, scene.X + U[f], pdata, cdata),
+                     file_format="vtu")
+        files.append(fname)
+    return write_pvd(os.path.join(directory, f"{name}.pvd"), files, times[list(frames)])

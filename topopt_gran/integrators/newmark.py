@@ -1,0 +1,92 @@
+"""The Newmark family: implicit average acceleration and velocity Verlet in one.
+
+    u_{n+1} = u_n + dt v_n + dt^2/2 ((1 - 2 beta) a_n + 2 beta a_{n+1})
+    v_{n+1} = v_n + dt ((1 - gamma) a_n + gamma a_{n+1})
+    R(a_{n+1}) = M a_{n+1} + S(u_{n+1}(a_{n+1})) = 0
+
+With ``beta > 0`` the residual is solved by Newton on ``a_{n+1}`` with
+``K2 = M + beta dt^2 K`` (sparse Cholesky). With ``beta = 0`` (velocity
+Verlet / central difference, ``gamma = 1/2``) ``u_{n+1}`` does not depend on
+``a_{n+1}`` and ``a_{n+1} = -M^{-1} S(u_{n+1})`` directly.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ConvergenceError
+from .base import State, acceleration
+from .linear import CholeskySolver
+
+
+class NewmarkFamily:
+    """Newmark integrator with parameters ``beta``, ``gamma``.
+
+    Newton options: ``rtol`` on ``|R| <= rtol |M a| + atol``, where
+    ``atol = atol_factor * m_max v_max / dt`` is a floor in force units;
+    ``max_iter`` Newton iterations per step; ``newton`` = ``"full"``
+    (refactorise ``K2`` every iteration) or ``"modified"`` (factorise once per
+    step and reuse it; converges linearly since ``beta dt^2 K << M`` here).
+    """
+
+    def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
+                 max_iter=30, newton="full"):
+        self.beta, self.gamma, self.name = float(beta), float(gamma), name
+        self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
+        if newton not in ("full", "modified"):
+            raise ValueError(f"newton={newton!r}: use 'full' or 'modified'")
+        self.newton = newton
+        self.implicit = self.beta > 0.0
+        self.newton_iterations = 0
+        self._solver = None
+        self._atol = None
+
+    def init(self, system, u0, v0) -> State:
+        self.newton_iterations = 0
+        self._atol = None
+        if self.implicit and self._solver is None:
+            self._solver = CholeskySolver(system)
+        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0))
+
+    def predictor(self, s: State, dt: float):
+        """The parts of ``u_{n+1}``, ``v_{n+1}`` known before ``a_{n+1}``."""
+        u_p = s.u + dt * s.v + (0.5 - self.beta) * dt * dt * s.a
+        v_p = s.v + (1.0 - self.gamma) * dt * s.a
+        return u_p, v_p
+
+    def step(self, system, s: State, dt: float) -> State:
+        u_p, v_p = self.predictor(s, dt)
+        if not self.implicit:
+            a = acceleration(system, u_p)
+            return State(s.t + dt, u_p, v_p + self.gamma * dt * a, a)
+        a = self._newton(system, u_p, s, dt)
+        c = self.beta * dt * dt
+        return State(s.t + dt, u_p + c * a, v_p + self.gamma * dt * a, a)
+
+    def _newton(self, system, u_p, s: State, dt: float) -> np.ndarray:
+        c = self.beta * dt * dt
+        M = system.M
+        if self._atol is None:
+            vmax = max(np.abs(s.v).max(), 1e-30)
+            self._atol = self.atol_factor * system.mass.max() * vmax / dt
+        a = s.a.copy()
+        factored = False
+        for it in range(self.max_iter + 1):
+            u = u_p + c * a
+            R = M * a + system.internal_force(u)
+            rnorm = np.linalg.norm(R)
+            if rnorm <= self.rtol * np.linalg.norm(M * a) + self._atol:
+                self.newton_iterations += it
+                return a
+            if it == self.max_iter:
+                break
+            if self.newton == "full" or not factored:
+                self._solver.refactor(system.tangent_data(u, c, diag=M))
+                factored = True
+            a -= self._solver.solve(R)
+        worst = int(np.argmax(np.abs(R)))
+        raise ConvergenceError(
+            f"{self.name}: Newton did not converge at t = {s.t + dt:.6e} s (step of dt = {dt:.3e} s) "
+            f"after {self.max_iter} iterations: |R| = {rnorm:.3e} N, largest at particle "
+            f"{worst // system.dim} (dof {worst % system.dim}). Try a smaller dt, a looser rtol "
+            f"(now {self.rtol:g}), or check for near-void particles with huge stiffness-to-mass ratio."
+        )

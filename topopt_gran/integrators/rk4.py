@@ -1,0 +1,25 @@
+"""Classical explicit Runge-Kutta of order 4 on ``u' = v, v' = -M^{-1} S(u)``."""
+from __future__ import annotations
+
+from .base import State, acceleration
+
+
+class RK4:
+    name = "rk4"
+    implicit = False
+
+    def __init__(self):
+        self.newton_iterations = 0
+
+    def init(self, system, u0, v0) -> State:
+        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0))
+
+    def step(self, system, s: State, dt: float) -> State:
+        h = 0.5 * dt
+        k1u, k1v = s.v, s.a
+        k2u, k2v = s.v + h * k1v, acceleration(system, s.u + h * k1u)
+        k3u, k3v = s.v + h * k2v, acceleration(system, s.u + h * k2u)
+        k4u, k4v = s.v + dt * k3v, acceleration(system, s.u + dt * k3u)
+        u = s.u + dt / 6.0 * (k1u + 2.0 * k2u + 2.0 * k3u + k4u)
+        v = s.v + dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+        return State(s.t + dt, u, v, acceleration(system, u))

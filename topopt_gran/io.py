@@ -1,0 +1,27 @@
+"""Small I/O helpers: atomic writes so that an interrupted run never leaves a torn file."""
+from __future__ import annotations
+
+import os
+import tempfile
+
+from .errors import InputError
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same directory, then rename."""
+    d = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(d, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=os.path.basename(path))
+    except OSError as exc:
+        raise InputError(f"cannot write to {d!r} ({exc.strerror}); choose a writable output location") from None
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

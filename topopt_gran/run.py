@@ -1,0 +1,26 @@
+"""Run a problem forward: observers from its analyses, the transient, the outputs."""
+from __future__ import annotations
+
+from .observers import Snapshots
+from .simulate import simulate
+
+
+def run_problem(problem, integrator: str = "newmark", dt: float | None = None, t_end: float | None = None,
+                progress: bool = False, vtk_dir: str | None = None, vtk_every: int = 10,
+                integrator_options: dict | None = None) -> dict:
+    """Simulate ``problem`` and return the run summary merged with the analyses' outputs."""
+    per_analysis = problem.observers()
+    flat = [o for group in per_analysis for o in group]
+    snaps = Snapshots(vtk_every) if vtk_dir else None
+    run = simulate(problem.scene, t_end or problem.t_end, integrator, dt,
+                   observers=flat + ([snaps] if snaps else []), progress=progress,
+                   integrator_options=integrator_options)
+    out = {"problem": problem.name, "params": problem.params, **run.summary()}
+    out.update(problem.analyse(run, per_analysis))
+    if snaps is not None:
+        from .export.vtk import write_series
+
+        frames = snaps.result()
+        out["vtk"] = write_series(vtk_dir, problem.scene, frames["t"], frames["u"], frames["v"],
+                                  frames["energy"], frames["contact_force"])
+    return out

@@ -1,0 +1,115 @@
+"""Run a transient: build the system, step it, feed the observers, report."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .assembly import System
+from .errors import InputError, InstabilityError
+from .integrators import make_integrator
+from .observers import EnergyDrift
+
+#: Default time step of each integrator (see docs/accuracy.md for the study behind them).
+DEFAULT_DT = {"newmark": 1e-6, "verlet": 5e-8, "rk4": 5e-8}
+
+
+@dataclass
+class RunResult:
+    steps: int
+    dt: float
+    t_end: float
+    integrator: str
+    wall_time_s: float
+    newton_iterations: int | None
+    energy_drift: float | None
+    outputs: list = field(default_factory=list)  # observer results, in the order given
+    final_state: object = None
+
+    def summary(self) -> dict:
+        d = {"integrator": self.integrator, "dt": self.dt, "t_end": self.t_end, "steps": self.steps,
+             "wall_time_s": self.wall_time_s}
+        if self.newton_iterations is not None:
+            d["newton_iterations"] = self.newton_iterations
+        if self.energy_drift is not None:
+            d["energy_drift"] = self.energy_drift
+        return d
+
+
+def step_count(t_end: float, dt: float) -> int:
+    if not (np.isfinite(t_end) and t_end > 0):
+        raise InputError(f"t_end={t_end} must be a positive time in seconds")
+    if not (np.isfinite(dt) and dt > 0):
+        raise InputError(f"dt={dt} must be a positive time step in seconds")
+    if dt > t_end:
+        raise InputError(f"dt={dt} is larger than t_end={t_end}; use dt <= t_end")
+    return int(round(t_end / dt))
+
+
+def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None = None,
+             observers=(), props=None, energy_drift: bool = True, progress: bool = False,
+             system: System | None = None, integrator_options: dict | None = None,
+             step_hook=None) -> RunResult:
+    """Integrate ``scene`` from rest (striker at ``scene.velocity0``) up to ``t_end``.
+
+    ``observers`` record what the run needs; the energy drift is tracked unless
+    ``energy_drift=False``. ``step_hook(n, state)`` (optional) sees every state:
+    the adjoint's history recorder uses it.
+    """
+    dt = DEFAULT_DT.get(integrator, 1e-6) if dt is None else float(dt)
+    n_steps = step_count(t_end, dt)
+    if system is None:
+        scene.validate()
+        system = System(scene, props)
+    integ = make_integrator(integrator, **(integrator_options or {}))
+    obs = list(observers)
+    drift = EnergyDrift() if energy_drift else None
+    if drift is not None:
+        obs.append(drift)
+    for o in obs:
+        o.start(system, n_steps, dt)
+
+    t0 = time.perf_counter()
+    state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
+    _feed(obs, step_hook, 0, state)
+    bar = _progress(n_steps, progress, integrator)
+    chunk = max(1, n_steps // 100)
+    for n in range(1, n_steps + 1):
+        state = integ.step(system, state, dt)
+        if not math.isfinite(float(state.u @ state.u + state.v @ state.v)):
+            raise InstabilityError(
+                f"{integrator}: the state became NaN/inf at step {n} (t = {state.t:.6e} s, dt = {dt:.3e} s). "
+                f"For an explicit integrator dt is likely above its stability limit: reduce dt "
+                f"(see topopt_gran.stability.explicit_dt_limit)."
+            )
+        _feed(obs, step_hook, n, state)
+        if bar is not None and n % chunk == 0:
+            bar.update(chunk)
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t0
+
+    results = [o.result() for o in obs]
+    return RunResult(
+        steps=n_steps, dt=dt, t_end=t_end, integrator=integrator, wall_time_s=wall,
+        newton_iterations=integ.newton_iterations if getattr(integ, "implicit", False) else None,
+        energy_drift=results[-1]["energy_drift"] if drift is not None else None,
+        outputs=results[: len(observers)], final_state=state,
+    )
+
+
+def _feed(observers, hook, n, state):
+    for o in observers:
+        o.record(n, state)
+    if hook is not None:
+        hook(n, state)
+
+
+def _progress(n_steps, enabled, label):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=n_steps, desc=label, unit="step", leave=False)
