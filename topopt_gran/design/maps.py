@@ -259,7 +259,7 @@ class Parametrisation:
         if bad.size:
             i = int(bad[0])
             raise InputError(
-                f"design variable {i} = {x[i]!r} is outside [{self.x_min}, 1] ({bad.size} out of bounds); "
+                f"design variable {i} = {float(x[i])!r} is outside [{self.x_min}, 1] ({bad.size} out of bounds); "
                 f"clip it to the bounds"
             )
         return x
