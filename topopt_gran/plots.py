@@ -81,7 +81,8 @@ def plot_convergence(path, histories, y="objective", x=None, benchmarks=None, be
     ``objective``, ...) or ``{optimiser name: history}``; ``x``: the row key of
     the analysis count (see :func:`analysis_counts`); ``benchmarks``:
     ``{name: objective}`` drawn as horizontal lines; ``best_so_far``: plot the
-    running minimum (for a genetic algorithm's noisy generations).
+    running best, ``"min"`` (or True) or ``"max"`` (for a genetic algorithm's
+    noisy generations).
     """
     if not isinstance(histories, dict):
         histories = {"": histories}
@@ -91,11 +92,13 @@ def plot_convergence(path, histories, y="objective", x=None, benchmarks=None, be
             continue
         f = np.array([r[y] for r in rows], float)
         if best_so_far:
-            f = np.minimum.accumulate(f)
+            f = (np.maximum if best_so_far == "max" else np.minimum).accumulate(f)
         ax.plot(analysis_counts(rows, x), f, marker="o", ms=3, label=name or None)
     for k, (name, v) in enumerate((benchmarks or {}).items()):
         ax.axhline(v, color=f"C{k + len(histories)}", ls=":", lw=1.2, label=name)
-    ax.set_xlabel("transient analyses (cumulative)" if x is None or x in ANALYSIS_KEYS else x)
+    first = next((rows[0] for rows in histories.values() if rows), {})
+    counted = x in ANALYSIS_KEYS or (x is None and any(k in first for k in ANALYSIS_KEYS))
+    ax.set_xlabel("transient analyses (cumulative)" if counted else x or "iteration")
     ax.set_ylabel(ylabel or y)
     if logy:
         ax.set_yscale("log")

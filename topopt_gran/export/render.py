@@ -96,7 +96,7 @@ def wall_segments(scene) -> list[tuple[np.ndarray, np.ndarray]]:
         for j, m in walls:  # corner with another wall touching the same particle
             if j == i and abs(t @ m) > 1e-9:
                 c = r * (1 - n @ m) / (t @ m)  # (x + r n + c t - x) . m = r
-                ends[c > 0] = c
+                ends[int(c > 0)] = c
         segs.append((x + r * n + ends[0] * t, x + r * n + ends[1] * t))
     return segs
 
@@ -104,7 +104,8 @@ def wall_segments(scene) -> list[tuple[np.ndarray, np.ndarray]]:
 def picture(scene, design_values=None, targets=(), size=(800, 800), margin=0.06) -> Picture:
     """Lay out the picture and fit the view to it."""
     X, R = scene.X[:, :2], np.asarray(scene.props.R, dtype=float)
-    value = material_value(scene) if design_values is None else np.clip(np.asarray(design_values, float), 0, 1)
+    value = (material_value(scene) if design_values is None
+             else np.clip(np.asarray(design_values, dtype=float), 0.0, 1.0))
     if value.shape != (scene.n,):
         raise ValueError(f"design_values has shape {value.shape}; expected ({scene.n},)")
     walls = wall_segments(scene)
@@ -179,11 +180,19 @@ def _circles(X, R, z, closed_faces: bool):
 
 def _render_pyvista(path, pic: Picture) -> str:
     import pyvista as pv
+    from vtkmodules.vtkCommonCore import vtkLogger
 
     view, (w, h) = pic.view, pic.view.size
     lw = max(1.0, h / 500)
     eps = 1e-3 * view.scale
-    p = pv.Plotter(off_screen=True, window_size=(w, h))
+    cutoff = vtkLogger.GetCurrentVerbosityCutoff()
+    if not os.environ.get("DISPLAY"):  # silence VTK's "bad X server connection" before EGL takes over
+        vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
+    try:
+        p = pv.Plotter(off_screen=True, window_size=(w, h))
+        p.ren_win.Render()
+    finally:
+        vtkLogger.SetStderrVerbosity(cutoff)
     p.set_background(BACKGROUND)
     P, faces = _circles(pic.X, pic.R, 0.0, True)
     discs = pv.PolyData(P, faces=faces)

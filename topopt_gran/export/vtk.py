@@ -141,8 +141,20 @@ def _mesh(scene, points, pdata, cdata) -> meshio.Mesh:
         if v.shape != (len(lines),):
             raise ValueError(f"{name} has shape {v.shape}; expected ({len(lines)},), one per contact line")
         cell_data[name] = [np.zeros(scene.n), v][:len(cells)]
-    legend = {f"material_code_{m}": np.array([c], dtype=np.int32) for m, c in MATERIAL_CODES.items()}
-    return meshio.Mesh(pad3(points), cells, point_data=pdata, cell_data=cell_data, field_data=legend)
+    return meshio.Mesh(pad3(points), cells, point_data=pdata, cell_data=cell_data)
+
+
+def _write_vtu(path, mesh) -> None:
+    """meshio's ``.vtu`` writer drops field data, so the material legend is
+    inserted as an ASCII ``<FieldData>`` block (which meshio and VTK read)."""
+    meshio.write(path, mesh, file_format="vtu")
+    arrays = "".join(f'<DataArray type="Int32" Name="material_code_{m}" NumberOfTuples="1" '
+                     f'format="ascii">{c}</DataArray>\n' for m, c in MATERIAL_CODES.items())
+    with open(path) as fh:
+        text = fh.read()
+    text = text.replace("<UnstructuredGrid>\n", f"<UnstructuredGrid>\n<FieldData>\n{arrays}</FieldData>\n", 1)
+    with open(path, "w") as fh:
+        fh.write(text)
 
 
 def write_design(path, scene, design=None, contact_A=None, peak_force=None,
@@ -165,7 +177,7 @@ def write_design(path, scene, design=None, contact_A=None, peak_force=None,
         "peak_force": np.zeros(m) if peak_force is None else peak_force,
     }
     path = os.fspath(path)
-    meshio.write(path, _mesh(scene, scene.X, pdata, cdata), file_format="vtu")
+    _write_vtu(path, _mesh(scene, scene.X, pdata, cdata))
     return path
 
 
@@ -181,6 +193,38 @@ def write_pvd(path, files, times) -> str:
     return os.fspath(path)
 
 
+def split_forces(scene, contact_force, n_frames):
+    """Contact forces as ``(F, m)`` per line cell and ``(F, n)`` wall force per
+    particle (``None`` if not given).
+
+    ``contact_force``: ``(F, m)`` per line cell, or one ``(F, n_el)`` entry per
+    non-empty element group in ``scene.elements`` order (``System.contact_forces``
+    stacked over frames); then the wall contacts' forces are summed per
+    particle into the second result.
+    """
+    m = len(contact_cells(scene)[0])
+    try:
+        a = np.asarray(contact_force, dtype=float)
+        if a.shape == (n_frames, m):
+            return a, None
+    except ValueError:
+        pass
+    groups = [g for g in scene.elements.values() if len(g)]
+    if len(contact_force) != len(groups):
+        raise ValueError(f"contact_force: expected ({n_frames}, {m}) per line cell or one "
+                         f"(F, n_el) array per element group ({len(groups)} groups)")
+    lines, wall = [np.zeros((n_frames, 0))], np.zeros((n_frames, scene.n))
+    for g, f in zip(groups, contact_force):
+        f = np.asarray(f, dtype=float).reshape(n_frames, len(g))
+        if g.nodes.shape[1] == 2:
+            lines.append(f)
+        elif g.kind == "hertz_wall":
+            for k in range(n_frames):
+                wall[k] += np.bincount(g.nodes[:, 0], weights=f[k], minlength=scene.n)
+    has_walls = any(g.kind == "hertz_wall" for g in groups)
+    return np.concatenate(lines, axis=1), (wall if has_walls else None)
+
+
 def write_series(directory, scene, times, U, V=None, energy=None, contact_force=None,
                  every=1, name="series", design=None, targets=()) -> str:
     """Write every ``every``-th frame as ``directory/name_NNNNN.vtu`` plus the
@@ -188,14 +232,17 @@ def write_series(directory, scene, times, U, V=None, energy=None, contact_force=
 
     Shapes (``F`` frames): ``times (F,)``, ``U`` and ``V`` ``(F, n, d)``,
     ``energy`` (particle total energy) ``(F, n)``, ``contact_force`` ``(F, m)``
-    per line cell. Points are displaced to ``X + U``; the static arrays of
-    :func:`point_data` are written in every frame too.
+    per line cell or per element group (see :func:`split_forces`; then the
+    point data ``wall_force`` is written too). Points are displaced to
+    ``X + U``; the static arrays of :func:`point_data` are written in every
+    frame too.
     """
     times, U = np.asarray(times, dtype=float), np.asarray(U, dtype=float)
     if U.shape != (len(times), scene.n, scene.dim):
         raise ValueError(f"U has shape {U.shape}; expected ({len(times)}, {scene.n}, {scene.dim})")
     os.makedirs(directory, exist_ok=True)
     static = point_data(scene, design, targets)
+    lines, wall = (None, None) if contact_force is None else split_forces(scene, contact_force, len(times))
     frames = range(0, len(times), every)
     files = []
     for k, f in enumerate(frames):
@@ -204,9 +251,10 @@ def write_series(directory, scene, times, U, V=None, energy=None, contact_force=
             pdata["velocity"] = pad3(V[f])
         if energy is not None:
             pdata["energy"] = np.asarray(energy[f], dtype=float)
-        cdata = {} if contact_force is None else {"contact_force": contact_force[f]}
+        if wall is not None:
+            pdata["wall_force"] = wall[f]
+        cdata = {} if lines is None else {"contact_force": lines[f]}
         fname = f"{name}_{k:05d}.vtu"
-        meshio.write(os.path.join(directory, fname), _mesh(scene, scene.X + U[f], pdata, cdata),
-                     file_format="vtu")
+        _write_vtu(os.path.join(directory, fname), _mesh(scene, scene.X + U[f], pdata, cdata))
         files.append(fname)
     return write_pvd(os.path.join(directory, f"{name}.pvd"), files, times[list(frames)])
