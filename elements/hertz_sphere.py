@@ -129,6 +129,10 @@ class HertzSphere(ElementType):
         dl = np.maximum(self.delta(u, X, group), 0.0)
         return ((dl * np.sqrt(dl))[:, None] * self.gap_gradient(u, X, group))[:, None, :]
 
+    def force_magnitude_param_grad(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return (dl * np.sqrt(dl))[:, None]
+
     def energy_param_grad(self, u, X, group, params):
         dl = np.maximum(self.delta(u, X, group), 0.0)
         return (0.4 * dl * dl * np.sqrt(dl))[:, None]

@@ -87,6 +87,10 @@ class HertzWall(ElementType):
         dl = np.maximum(self.delta(u, X, group), 0.0)
         return ((dl * np.sqrt(dl))[:, None] * group.data["n"])[:, None, :]
 
+    def force_magnitude_param_grad(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return (dl * np.sqrt(dl))[:, None]
+
     def energy_param_grad(self, u, X, group, params):
         dl = np.maximum(self.delta(u, X, group), 0.0)
         return (0.4 * dl * dl * np.sqrt(dl))[:, None]

@@ -165,3 +165,39 @@ class System:
         """Scalar force of every element, per group (in ``self.groups`` order)."""
         U = self.as_points(u)
         return [bg.etype.force_magnitude(U, self.X, bg.group, bg.params) for bg in self.groups]
+
+    # --- products and sensitivities for the adjoint -------------------------------
+    def stiffness_product(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """``K(u) w``, flat, zero on constrained dofs."""
+        out = np.zeros((self.n, self.dim))
+        U, W = self.as_points(u), self.as_points(w * self.free if not self.all_free else w)
+        for bg in self.groups:
+            bg.etype.stiffness_product(U, self.X, bg.group, bg.params, W, out)
+        f = out.ravel()
+        if not self.all_free:
+            f *= self.free
+        return f
+
+    def local(self, bg: BoundGroup, w: np.ndarray) -> np.ndarray:
+        """Gather a flat field at a group's local dofs: ``(n_el, nd)``."""
+        return self.as_points(w)[bg.group.nodes].reshape(len(bg.group), -1)
+
+    def force_param_vjp(self, u: np.ndarray, lam: np.ndarray) -> list[np.ndarray]:
+        """``lam . dS/dp_e`` for every element parameter, per group ``(n_el, n_par)``."""
+        U = self.as_points(u)
+        lam = lam * self.free if not self.all_free else lam
+        return [np.einsum("kpa,ka->kp", bg.etype.force_param_grad(U, self.X, bg.group, bg.params),
+                          self.local(bg, lam)) for bg in self.groups]
+
+    def props_gradient(self, g_mass: np.ndarray, g_params: list[np.ndarray]) -> dict[str, np.ndarray]:
+        """Chain ``d/d mass`` and ``d/d param`` to the particle properties E, nu, rho, R."""
+        p = self.props
+        g = {"E": np.zeros(self.n), "nu": np.zeros(self.n),
+             "rho": g_mass * p.volume, "R": g_mass * 3.0 * p.mass / p.R}
+        for bg, gp in zip(self.groups, g_params):
+            dpp = bg.etype.param_prop_grad(bg.group, p)  # prop -> (n_el, n_par, k)
+            for prop, d in dpp.items():
+                contrib = np.einsum("kp,kpa->ka", gp, d)
+                for a in range(bg.group.nodes.shape[1]):
+                    g[prop] += np.bincount(bg.group.nodes[:, a], weights=contrib[:, a], minlength=self.n)
+        return g

@@ -17,6 +17,7 @@ dof count ``nd = k d``, ``n`` particles):
   ``(n_el,)``, and ``force_magnitude_grad`` its derivative, ``(n_el, nd)``;
 - parameters: ``(n_el, n_par)`` values of the element's own parameters
   (``param_names``), computed from the properties of its nodes;
+- ``force_magnitude_param_grad``: ``d force_magnitude / d param``, ``(n_el, n_par)``;
 - ``force_param_grad``: ``d local_force / d param``, ``(n_el, n_par, nd)``;
 - ``energy_param_grad``: ``d energy / d param``, ``(n_el, n_par)``;
 - ``param_prop_grad``: ``d param / d prop`` of each node for each particle
@@ -58,6 +59,10 @@ class ElementGroup:
 
     def __len__(self) -> int:
         return self.nodes.shape[0]
+
+    def subset(self, sel: np.ndarray) -> "ElementGroup":
+        """The elements ``sel`` of this group (data sliced along the element axis)."""
+        return ElementGroup(self.kind, self.nodes[sel], {k: v[sel] for k, v in self.data.items()})
 
 
 class ElementType:
@@ -109,6 +114,20 @@ class ElementType:
 
     def energy_param_grad(self, u, X, group, params) -> np.ndarray:
         raise NotImplementedError
+
+    def force_magnitude_param_grad(self, u, X, group, params) -> np.ndarray:
+        raise NotImplementedError
+
+    def stiffness_product(self, u, X, group, params, w, out) -> None:
+        """Accumulate ``K_e(u) w_e`` into ``out`` ``(n, d)`` for a field ``w`` ``(n, d)``.
+
+        Default: through ``local_stiffness``; used by the adjoint (``K_n lam_n``).
+        """
+        d = u.shape[1]
+        wl = w[group.nodes].reshape(len(group), -1)
+        f = np.einsum("kab,kb->ka", self.local_stiffness(u, X, group, params), wl)
+        for a in range(group.nodes.shape[1]):
+            np.add.at(out, group.nodes[:, a], f[:, a * d:(a + 1) * d])
 
     def max_stiffness(self, delta_max, group, params) -> np.ndarray:
         """Tangent stiffness at a compression ``delta_max`` (stability estimates)."""

@@ -51,7 +51,7 @@ def step_count(t_end: float, dt: float) -> int:
 def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None = None,
              observers=(), props=None, energy_drift: bool = True, progress: bool = False,
              system: System | None = None, integrator_options: dict | None = None,
-             step_hook=None) -> RunResult:
+             step_hook=None, integrator_instance=None) -> RunResult:
     """Integrate ``scene`` from rest (striker at ``scene.velocity0``) up to ``t_end``.
 
     ``observers`` record what the run needs; the energy drift is tracked unless
@@ -63,7 +63,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     if system is None:
         scene.validate()
         system = System(scene, props)
-    integ = make_integrator(integrator, **(integrator_options or {}))
+    integ = integrator_instance or make_integrator(integrator, **(integrator_options or {}))
     obs = list(observers)
     drift = EnergyDrift() if energy_drift else None
     if drift is not None:

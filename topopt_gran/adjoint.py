@@ -1,0 +1,188 @@
+"""Transient discrete adjoint of the integrators exactly as they run (MODEL.md section 7).
+
+For the Newmark family (Newmark, velocity Verlet), going n = N .. 1 from
+``mu_{N+1} = nu_{N+1} = 0``:
+
+    nu_n  = dF/dv_n + dt mu_{n+1} + nu_{n+1}
+    K2_n lam_n = dF/da_n + beta dt^2 (dF/du_n + mu_{n+1}) + gamma dt nu_n
+                 + (1 - 2 beta) dt^2/2 mu_{n+1} + (1 - gamma) dt nu_{n+1}
+    mu_n  = dF/du_n - K_n lam_n + mu_{n+1}
+    df/dx = dF/dx - sum_n lam_n . (dM/dx a_n + dS/dx (u_n))
+
+and at n = 0 (u_0, v_0 given, ``M a_0 + S(u_0) = 0``):
+``M lam_0 = dF/da_0 + (1 - 2 beta) dt^2/2 mu_1 + (1 - gamma) dt nu_1``.
+For RK4 the adjoint is the exact reverse of its four stages.
+
+The design enters through the lumped masses and the element parameters;
+the result is the gradient with respect to the particle properties
+(E, nu, rho, R), which a design parametrisation maps on to ``x``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .assembly import System
+from .history import make_history
+from .responses import Partials
+from .simulate import simulate
+
+
+@dataclass
+class Sensitivity:
+    """Gradient of a response with respect to masses and element parameters."""
+
+    g_mass: np.ndarray
+    g_params: list
+
+    @classmethod
+    def zeros(cls, system):
+        return cls(np.zeros(system.n), [np.zeros_like(bg.params) for bg in system.groups])
+
+    def add_partials(self, p: Partials):
+        if p.g_mass is not None:
+            self.g_mass += p.g_mass
+        if p.g_params is not None:
+            for a, b in zip(self.g_params, p.g_params):
+                a += b
+
+    def add_residual_term(self, system, lam, state):
+        """``- lam . (dM/dx a + dS/dx(u))``: the design's entry through the residual."""
+        self.g_mass -= np.sum(system.as_points(lam * state.a), axis=1)
+        for a, b in zip(self.g_params, system.force_param_vjp(state.u, lam)):
+            a -= b
+
+
+def _z(x, like):
+    return np.zeros_like(like) if x is None else x
+
+
+def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
+    beta, gamma = integ.beta, integ.gamma
+    c = beta * dt * dt
+    M = system.M
+    sens = Sensitivity.zeros(system)
+    zero = np.zeros(system.ndof)
+    mu_next, nu_next = zero, zero
+    solver = integ._solver if integ.implicit else None
+    for n, s in history.backward():
+        P = response.step_partials(n, s)
+        sens.add_partials(P)
+        gu, gv, ga = _z(P.gu, zero), _z(P.gv, zero), _z(P.ga, zero)
+        carry = (0.5 - beta) * dt * dt * mu_next + (1.0 - gamma) * dt * nu_next
+        if n == 0:
+            lam = (ga + carry) / M
+            sens.add_residual_term(system, lam, s)
+            break
+        nu = gv + dt * mu_next + nu_next
+        rhs = ga + c * (gu + mu_next) + gamma * dt * nu + carry
+        if integ.implicit:
+            solver.refactor(system.tangent_data(s.u, c, diag=M))
+            lam = solver.solve(rhs)
+        else:
+            lam = rhs / M
+        mu = gu - system.stiffness_product(s.u, lam) + mu_next
+        sens.add_residual_term(system, lam, s)
+        mu_next, nu_next = mu, nu
+    return sens
+
+
+def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
+    """Reverse of ``y_{n+1} = y_n + dt/6 (k1 + 2 k2 + 2 k3 + k4)``, ``y = (u, v)``."""
+    M = system.M
+    h = dt
+    sens = Sensitivity.zeros(system)
+    zero = np.zeros(system.ndof)
+    pu_next = pv_next = None
+
+    def acc(u):
+        return -system.internal_force(u) / M
+
+    def stage_reverse(U, kbar_u, kbar_v):
+        """Adjoint of ``k = g(U, V)`` (``g = (V, acc(U))``) and its design term."""
+        w = kbar_v / M
+        # design: d acc/dx = -M^{-1} (dS/dx + dM/dx acc)
+        from .integrators.base import State
+
+        sens.add_residual_term(system, w, State(0.0, U, None, acc(U)))
+        return -system.stiffness_product(U, w), kbar_u  # (Ubar, Vbar)
+
+    from .integrators.base import State
+
+    for n, s in history.backward():
+        P = response.step_partials(n, s)
+        sens.add_partials(P)
+        gu, gv, ga = _z(P.gu, zero), _z(P.gv, zero), _z(P.ga, zero)
+        # a_n = acc(u_n) is derived from u_n: fold dF/da into u and the design
+        if P.ga is not None:
+            lam = ga / M
+            sens.add_residual_term(system, lam, s)
+            gu = gu - system.stiffness_product(s.u, lam)
+        if pu_next is None:  # n = N
+            pu_next, pv_next = gu, gv
+            continue
+        # recompute the stages of step n -> n+1
+        U1, V1 = s.u, s.v
+        k1u, k1v = V1, s.a
+        U2, V2 = s.u + 0.5 * h * k1u, s.v + 0.5 * h * k1v
+        k2u, k2v = V2, acc(U2)
+        U3, V3 = s.u + 0.5 * h * k2u, s.v + 0.5 * h * k2v
+        k3u, k3v = V3, acc(U3)
+        U4 = s.u + h * k3u
+        # reverse
+        yu, yv = pu_next.copy(), pv_next.copy()
+        k4bu, k4bv = h / 6 * pu_next, h / 6 * pv_next
+        k3bu, k3bv = h / 3 * pu_next, h / 3 * pv_next
+        k2bu, k2bv = h / 3 * pu_next, h / 3 * pv_next
+        k1bu, k1bv = h / 6 * pu_next, h / 6 * pv_next
+        Ub, Vb = stage_reverse(U4, k4bu, k4bv)
+        yu += Ub; yv += Vb; k3bu = k3bu + h * Ub; k3bv = k3bv + h * Vb
+        Ub, Vb = stage_reverse(U3, k3bu, k3bv)
+        yu += Ub; yv += Vb; k2bu = k2bu + 0.5 * h * Ub; k2bv = k2bv + 0.5 * h * Vb
+        Ub, Vb = stage_reverse(U2, k2bu, k2bv)
+        yu += Ub; yv += Vb; k1bu = k1bu + 0.5 * h * Ub; k1bv = k1bv + 0.5 * h * Vb
+        Ub, Vb = stage_reverse(U1, k1bu, k1bv)
+        yu += Ub; yv += Vb
+        if n == 0:
+            break
+        pu_next, pv_next = gu + yu, gv + yv
+    return sens
+
+
+ADJOINTS = {"newmark": newmark_adjoint, "verlet": newmark_adjoint, "rk4": rk4_adjoint}
+
+
+@dataclass
+class GradientResult:
+    value: float
+    grad_props: dict  # prop -> (n,)
+    sensitivity: Sensitivity
+    forward_time_s: float
+    adjoint_time_s: float
+    run: object
+    n_stored_states: int
+
+
+def transient_gradient(scene, response, t_end, integrator="newmark", dt=None, props=None,
+                       history="store", checkpoint_every=None, extra_observers=(),
+                       integrator_options=None) -> GradientResult:
+    """Forward run recording the response and a history, then the adjoint sweep."""
+    from .integrators import make_integrator
+    from .simulate import DEFAULT_DT, step_count
+
+    dt = DEFAULT_DT.get(integrator, 1e-6) if dt is None else dt
+    system = System(scene, props)
+    hist = make_history(history, checkpoint_every)
+    integ = make_integrator(integrator, **(integrator_options or {}))
+    hist.bind(system, integ, dt, step_count(t_end, dt))
+    t0 = time.perf_counter()
+    run = simulate(scene, t_end, integrator, dt, observers=[response, *extra_observers], system=system,
+                   step_hook=hist.record, energy_drift=False, integrator_instance=integ)
+    t1 = time.perf_counter()
+    response.prepare_adjoint()
+    sens = ADJOINTS[integrator](system, integ, hist, response, dt)
+    t2 = time.perf_counter()
+    return GradientResult(response.value(), system.props_gradient(sens.g_mass, sens.g_params), sens,
+                          t1 - t0, t2 - t1, run, hist.n_stored)

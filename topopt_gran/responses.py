@@ -1,0 +1,279 @@
+"""Response functions of the transient: nested p-norm objectives (MODEL.md section 5).
+
+    f(x) = sum_k alpha_k [ sum_{j in target k} ( sum_n w_n fhat_{j,n}^T )^{S/T} ]^{1/S}
+
+with ``w_n = 1`` (``time="sum"``, the reference definition; its value depends
+on dt) or ``w_n = dt`` (``time="integral"``, comparable across time steps and
+solvers), steps ``n = 1..N``. ``mode="average"`` is ``S = T = 1`` divided by
+the number of terms (targets x steps, or targets x t_end for the integral).
+
+A *quantity* gives ``fhat`` for its target items at a state and the
+vector-Jacobian product of a weighting of those items with respect to the
+state (u, v, a) and to the design (particle masses and element parameters).
+The response accumulates ``fhat`` during the forward run (no history) and
+hands the backward sweep the per-step partials.
+
+Values are scaled by ``ref`` (default: the input energy, or the peak Hertz
+force scale for forces) and accumulated with the running maximum factored
+out, so exponents up to 32 neither under- nor overflow.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass
+class Partials:
+    """Partial derivatives of one step's contribution (flat dof vectors; None = zero)."""
+
+    gu: np.ndarray | None = None
+    gv: np.ndarray | None = None
+    ga: np.ndarray | None = None
+    g_mass: np.ndarray | None = None  # (n,)
+    g_params: list | None = None  # per element group, (n_el, n_par)
+
+
+def _add(a, b):
+    if b is None:
+        return a
+    return b.copy() if a is None else a + b
+
+
+def merge(p: Partials, q: Partials) -> Partials:
+    gp = q.g_params if p.g_params is None else (
+        p.g_params if q.g_params is None else [x + y for x, y in zip(p.g_params, q.g_params)])
+    return Partials(_add(p.gu, q.gu), _add(p.gv, q.gv), _add(p.ga, q.ga), _add(p.g_mass, q.g_mass), gp)
+
+
+# --- quantities ------------------------------------------------------------------
+class ParticleEnergy:
+    """Particle total energy ``e_j`` of the particles ``idx`` (MODEL.md section 4).
+
+    Only the elements incident to the targets are evaluated.
+    """
+
+    kind = "energy"
+
+    def __init__(self, idx):
+        self.idx = np.asarray(idx, dtype=np.int64)
+        if len(self.idx) == 0:
+            raise InputError("an energy target needs at least one particle")
+
+    def bind(self, system):
+        self.system = system
+        self.pos = np.full(system.n, -1)
+        self.pos[self.idx] = np.arange(len(self.idx))
+        self.sub = []  # (group index, element selection, subgroup)
+        for gi, bg in enumerate(system.groups):
+            sel = np.flatnonzero((self.pos[bg.group.nodes] >= 0).any(axis=1))
+            if len(sel):
+                self.sub.append((gi, sel, bg.group.subset(sel)))
+        return self
+
+    def __len__(self):
+        return len(self.idx)
+
+    def values(self, state) -> np.ndarray:
+        s = self.system
+        V = s.as_points(state.v)[self.idx]
+        e = 0.5 * s.mass[self.idx] * np.sum(V * V, axis=1)
+        U = s.as_points(state.u)
+        for gi, sel, sub in self.sub:
+            bg = s.groups[gi]
+            en = bg.etype.energy_share * bg.etype.energy(U, s.X, sub, bg.params[sel])
+            for a in range(sub.nodes.shape[1]):
+                p = self.pos[sub.nodes[:, a]]
+                ok = p >= 0
+                e += np.bincount(p[ok], weights=en[ok], minlength=len(self.idx))
+        return e
+
+    def vjp(self, state, c: np.ndarray) -> Partials:
+        s = self.system
+        cp = np.zeros(s.n)
+        cp[self.idx] = c
+        V = s.as_points(state.v)
+        gv = (cp[:, None] * s.mass[:, None] * V).ravel()
+        g_mass = 0.5 * cp * np.sum(V * V, axis=1)
+        gu = np.zeros((s.n, s.dim))
+        g_params = [np.zeros_like(bg.params) for bg in s.groups]
+        U = s.as_points(state.u)
+        for gi, sel, sub in self.sub:
+            bg = s.groups[gi]
+            w = bg.etype.energy_share * cp[sub.nodes].sum(axis=1)
+            f = w[:, None] * bg.etype.local_force(U, s.X, sub, bg.params[sel])
+            for a in range(sub.nodes.shape[1]):
+                np.add.at(gu, sub.nodes[:, a], f[:, a * s.dim:(a + 1) * s.dim])
+            g_params[gi][sel] = w[:, None] * bg.etype.energy_param_grad(U, s.X, sub, bg.params[sel])
+        gu = gu.ravel()
+        if not s.all_free:
+            gu *= s.free
+        return Partials(gu=gu, gv=gv, g_mass=g_mass, g_params=g_params)
+
+
+class ReactionForce:
+    """Scalar force of the elements ``idx`` of element group ``group`` (e.g. a wall's contacts)."""
+
+    kind = "force"
+
+    def __init__(self, group: str, idx):
+        self.group_name, self.idx = group, np.asarray(idx, dtype=np.int64)
+        if len(self.idx) == 0:
+            raise InputError(f"a reaction-force target on {group!r} needs at least one element")
+
+    def bind(self, system):
+        self.system = system
+        names = [bg.name for bg in system.groups]
+        if self.group_name not in names:
+            raise InputError(f"reaction-force target: the scene has no element group {self.group_name!r}")
+        self.gi = names.index(self.group_name)
+        bg = system.groups[self.gi]
+        self.sub = bg.group.subset(self.idx)
+        self.params = bg.params[self.idx]
+        return self
+
+    def __len__(self):
+        return len(self.idx)
+
+    def values(self, state) -> np.ndarray:
+        s, bg = self.system, self.system.groups[self.gi]
+        return bg.etype.force_magnitude(s.as_points(state.u), s.X, self.sub, self.params)
+
+    def vjp(self, state, c: np.ndarray) -> Partials:
+        s, bg = self.system, self.system.groups[self.gi]
+        U = s.as_points(state.u)
+        f = c[:, None] * bg.etype.force_magnitude_grad(U, s.X, self.sub, self.params)
+        gu = np.zeros((s.n, s.dim))
+        for a in range(self.sub.nodes.shape[1]):
+            np.add.at(gu, self.sub.nodes[:, a], f[:, a * s.dim:(a + 1) * s.dim])
+        g_params = [np.zeros_like(b.params) for b in s.groups]
+        g_params[self.gi][self.idx] = c[:, None] * bg.etype.force_magnitude_param_grad(U, s.X, self.sub, self.params)
+        gu = gu.ravel()
+        if not s.all_free:
+            gu *= s.free
+        return Partials(gu=gu, g_params=g_params)
+
+
+# --- the nested p-norm -----------------------------------------------------------------
+@dataclass
+class Target:
+    quantity: object  # ParticleEnergy | ReactionForce
+    alpha: float = 1.0  # +1 minimise, -1 maximise
+    name: str = ""
+
+
+@dataclass
+class NestedPNorm:
+    targets: list
+    S: float = 8.0
+    T: float = 8.0
+    mode: str = "pnorm"  # or "average"
+    time: str = "sum"  # or "integral"
+    ref: float | None = None
+    _acc: list = field(default_factory=list, repr=False)
+
+    def __post_init__(self):
+        if self.mode not in ("pnorm", "average"):
+            raise InputError(f"objective mode {self.mode!r}: use 'pnorm' or 'average'")
+        if self.time not in ("sum", "integral"):
+            raise InputError(f"objective time measure {self.time!r}: use 'sum' or 'integral'")
+        if not self.targets:
+            raise InputError("an objective needs at least one target")
+        if self.mode == "pnorm" and not (self.S >= 1 and self.T >= 1):
+            raise InputError(f"p-norm exponents S={self.S}, T={self.T} must be >= 1")
+
+    # forward --------------------------------------------------------------------
+    def start(self, system, n_steps: int, dt: float):
+        for t in self.targets:
+            t.quantity.bind(system)
+        if self.ref is None:
+            self.ref = system.scene.input_energy() if self.targets[0].quantity.kind == "energy" else 1.0
+        self.dt, self.n_steps = dt, n_steps
+        self.w = dt if self.time == "integral" else 1.0
+        self.M = [np.zeros(len(t.quantity)) for t in self.targets]  # running max of s
+        self.acc = [np.zeros(len(t.quantity)) for t in self.targets]  # sum w (s/M)^T
+
+    def record(self, n: int, state):
+        if n == 0:
+            return
+        for k, t in enumerate(self.targets):
+            s = t.quantity.values(state) / self.ref
+            if self.mode == "average":
+                self.acc[k] += self.w * s
+                continue
+            M_old = self.M[k]
+            M_new = np.maximum(M_old, s)
+            safe = np.where(M_new > 0, M_new, 1.0)
+            self.acc[k] = self.acc[k] * (M_old / safe) ** self.T + self.w * (s / safe) ** self.T
+            self.M[k] = M_new
+
+    def result(self):
+        return {"objective": self.value(), "parts": self.parts()}
+
+    def _q(self, k):
+        """Per-item time norm ``q_j = (sum_n w s^T)^{1/T}``."""
+        return self.M[k] * self.acc[k] ** (1.0 / self.T)
+
+    def _f(self, k):
+        if self.mode == "average":
+            W = self.w * self.n_steps
+            return float(self.acc[k].sum() / (len(self.acc[k]) * W))
+        q = self._q(k)
+        qm = q.max()
+        return 0.0 if qm == 0 else float(qm * np.sum((q / qm) ** self.S) ** (1.0 / self.S))
+
+    def parts(self) -> dict:
+        return {t.name or f"target{k}": self._f(k) * self.ref for k, t in enumerate(self.targets)}
+
+    def value(self) -> float:
+        return float(sum(t.alpha * self._f(k) for k, t in enumerate(self.targets)) * self.ref)
+
+    # backward --------------------------------------------------------------------
+    def prepare_adjoint(self):
+        """Per-item factors fixed by the forward run."""
+        self._fac = []
+        for k in range(len(self.targets)):
+            if self.mode == "average":
+                self._fac.append(None)
+                continue
+            q, f = self._q(k), self._f(k)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                fac = np.where(q > 0, (q / f) ** (self.S - 1.0), 0.0) if f > 0 else np.zeros_like(q)
+            self._fac.append((q, fac))
+
+    def step_partials(self, n: int, state) -> Partials:
+        out = Partials()
+        if n == 0:
+            return out
+        for k, t in enumerate(self.targets):
+            qty = t.quantity
+            if self.mode == "average":
+                c = np.full(len(qty), t.alpha * self.w / (len(qty) * self.w * self.n_steps))
+            else:
+                q, fac = self._fac[k]
+                s = qty.values(state) / self.ref
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ratio = np.where(q > 0, s / np.where(q > 0, q, 1.0), 0.0)
+                c = t.alpha * self.w * fac * ratio ** (self.T - 1.0)
+            out = merge(out, qty.vjp(state, c))
+        return out
+
+
+class PeakValue:
+    """Plain peak (max over time and items) of a quantity; for reporting, not differentiated."""
+
+    def __init__(self, quantity):
+        self.quantity = quantity
+
+    def start(self, system, n_steps, dt):
+        self.quantity.bind(system)
+        self.peak = 0.0
+
+    def record(self, n, state):
+        self.peak = max(self.peak, float(self.quantity.values(state).max()))
+
+    def result(self):
+        return {"peak": self.peak}
