@@ -1,0 +1,208 @@
+"""The optimiser interface: what an optimiser sees of a problem, and the run loop.
+
+An optimiser sees only :class:`OptimizationProblem` (``f``, ``grad``, the
+constraints with their Jacobians, bounds and ``x0``); it never sees scenes,
+transients or adjoints.  :class:`Optimizer` is the template every adapter
+fills in: :meth:`Optimizer.run` validates the problem, prepares the run
+directory, restores a saved state, calls the adapter's :meth:`Optimizer._solve`
+and turns what happened (convergence, budget, failed evaluation, Ctrl-C) into
+an :class:`OptimResult`.  Adapters talk to the problem only through a
+:class:`RunContext`, which counts, caches, records history, shows progress and
+saves the state after every iteration.
+
+Re-exports the problem-side names (:mod:`.problem`) and the run context
+(:mod:`.context`) so adapters import from one place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, ClassVar
+
+import numpy as np
+
+from ..errors import InputError
+from . import state as st
+from .context import EvaluationFailed, RunContext
+from .problem import (FEAS_TOL, GREY_TOL, Constraint, ConstraintLike, CountingProblem,
+                      OptimizationProblem, default_fingerprint, greyness, max_violation,
+                      validate_problem, violations)
+
+__all__ = ["FEAS_TOL", "GREY_TOL", "Constraint", "ConstraintLike", "CountingProblem",
+           "EvaluationFailed", "OptimResult", "OptimizationProblem", "Optimizer", "Outcome",
+           "RunContext", "default_fingerprint", "greyness", "max_violation",
+           "validate_problem", "violations"]
+
+
+# ---------------------------------------------------------------- result
+@dataclass
+class OptimResult:
+    """Outcome of :meth:`Optimizer.run`.
+
+    ``x`` is the optimiser's answer (the last good design after a failure);
+    ``x_best`` the best recorded design (feasible first, then lowest
+    objective).  Counts are those used by this run, including resumed parts.
+    """
+
+    optimizer: str
+    x: np.ndarray
+    objective: float
+    constraint_violation: float
+    greyness: float
+    n_forward: int
+    n_adjoint: int
+    wall_time_s: float
+    n_iter: int
+    status: str
+    message: str = ""
+    x_best: np.ndarray | None = None
+    objective_best: float | None = None
+    history: list[dict] = field(default_factory=list)
+
+    @property
+    def success(self) -> bool:
+        """True unless the run failed (budget exhaustion counts as success)."""
+        return not self.status.startswith("failed")
+
+    def to_dict(self) -> dict:
+        """JSON-ready dictionary (for ``result.json``)."""
+        return st.to_jsonable(dataclasses.asdict(self))
+
+
+# ---------------------------------------------------------------- optimiser
+@dataclass(frozen=True)
+class Outcome:
+    """What an adapter's ``_solve`` returns: its answer and why it stopped."""
+
+    x: np.ndarray
+    objective: float
+    status: str
+    message: str = ""
+
+
+class Optimizer:
+    """Base of every optimiser adapter.
+
+    Subclasses set ``name``, ``default_max_iter``, an ``Options`` dataclass
+    (constructor keywords, validated) and implement :meth:`_solve`.  Options
+    listed in ``resume_free_options`` may change between a run and its resume;
+    any other change is refused (it would not continue the same run).
+    """
+
+    name: ClassVar[str] = "base"
+    default_max_iter: ClassVar[int] = 100
+    resume_free_options: ClassVar[tuple[str, ...]] = ("verbose",)
+
+    @dataclass(frozen=True)
+    class Options:
+        """No options."""
+
+    def __init__(self, **options: Any):
+        known = [f.name for f in dataclasses.fields(self.Options)]
+        unknown = sorted(set(options) - set(known))
+        if unknown:
+            raise InputError(f"optimiser {self.name!r} has no option(s) {', '.join(unknown)}; "
+                             f"known options: {', '.join(known) or '(none)'}")
+        self.options = self.Options(**options)
+
+    def resume_options(self) -> dict:
+        """Options that must match between a run and its resume."""
+        opts = dataclasses.asdict(self.options)
+        return {k: v for k, v in opts.items() if k not in self.resume_free_options}
+
+    # -- hooks -----------------------------------------------------------------
+    def check_problem(self, problem: Any) -> None:
+        """Refuse problems this algorithm cannot take (override; default accepts)."""
+
+    def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed: int | None) -> Outcome:
+        """Run the algorithm until ``max_iter`` total iterations; record via ``ctx``."""
+        raise NotImplementedError
+
+    # -- template --------------------------------------------------------------
+    def run(self, problem: Any, max_iter: int | None = None, out_dir: str | Path | None = None,
+            resume: bool = False, progress: bool = True, seed: int | None = None, *,
+            fingerprint: str | None = None, callback: Callable[[dict], None] | None = None,
+            overwrite: bool = False) -> OptimResult:
+        """Optimise ``problem`` and return an :class:`OptimResult`.
+
+        ``max_iter`` is the total iteration budget of the run, resumed parts
+        included (default ``default_max_iter``).  With ``out_dir`` the state is
+        saved after every iteration; ``resume=True`` continues the run saved
+        there.  ``fingerprint`` overrides ``problem.fingerprint``.
+        ``callback(row)`` is called after each iteration's state is on disk.
+        A failed evaluation ends the run cleanly (status ``failed: ...``); a
+        KeyboardInterrupt is re-raised after the state has been written.
+        """
+        max_iter = self._check_max_iter(max_iter)
+        validate_problem(problem)
+        self.check_problem(problem)
+        fp = fingerprint or getattr(problem, "fingerprint", None) or default_fingerprint(problem)
+        out, saved = self._open_run_dir(out_dir, resume, overwrite, fp)
+        ctx = RunContext(optimizer=self, problem=problem, fingerprint=fp, out_dir=out,
+                         max_iter=max_iter, progress=progress, callback=callback, saved=saved)
+        try:
+            if saved is not None and self._saved_run_is_done(saved, max_iter):
+                return self._result(ctx, self._outcome_from_saved(ctx, saved))
+            outcome = self._solve_safely(problem, ctx, max_iter, seed)
+        except KeyboardInterrupt:
+            # The last iteration is already on disk; only mark the state as interrupted.
+            ctx.save("interrupted", at_last_iteration=True)
+            raise
+        finally:
+            ctx.close()
+        ctx.save(outcome.status)
+        return self._result(ctx, outcome)
+
+    def _check_max_iter(self, max_iter: int | None) -> int:
+        max_iter = self.default_max_iter if max_iter is None else max_iter
+        if not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
+            raise InputError(f"max_iter = {max_iter!r}; give a non-negative integer (--max-iter N)")
+        return int(max_iter)
+
+    def _open_run_dir(self, out_dir, resume: bool, overwrite: bool, fp: str):
+        if out_dir is None:
+            if resume:
+                raise InputError("resume=True needs the run directory; pass out_dir (--out DIR)")
+            return None, None
+        out = st.prepare_out_dir(out_dir, resume, overwrite)
+        if not resume:
+            (out / st.FAILED_FILE).unlink(missing_ok=True)  # from an overwritten run
+            return out, None
+        saved = st.load_state(out)
+        st.check_resumable(saved, self.name, fp, self.resume_options(), out / st.STATE_FILE)
+        return out, saved
+
+    @staticmethod
+    def _saved_run_is_done(saved: dict, max_iter: int) -> bool:
+        return int(saved["iteration"]) >= max_iter or saved["status"] == "converged"
+
+    def _outcome_from_saved(self, ctx: RunContext, saved: dict) -> Outcome:
+        last = ctx.history[-1] if ctx.history else {"objective": np.nan}
+        return Outcome(ctx.x_current, float(last["objective"]), saved["status"],
+                       "nothing left to do: the saved run already used its budget or converged")
+
+    def _solve_safely(self, problem, ctx: RunContext, max_iter: int, seed) -> Outcome:
+        """Run ``_solve``; a failed evaluation ends the run with the last good design."""
+        try:
+            return self._solve(problem, ctx, max_iter, seed)
+        except EvaluationFailed as exc:
+            last = ctx.history[-1]["objective"] if ctx.history else np.nan
+            return Outcome(ctx.x_current, float(last), f"failed: {exc}",
+                           f"evaluation failed after iteration {exc.record['last_completed_iteration']}; "
+                           "design saved to failed_design.json; x is the last good design")
+
+    def _result(self, ctx: RunContext, outcome: Outcome) -> OptimResult:
+        x = np.asarray(outcome.x, dtype=float)
+        try:
+            viol = ctx.violation(x)
+        except EvaluationFailed:
+            viol = np.nan
+        return OptimResult(
+            optimizer=self.name, x=x, objective=float(outcome.objective),
+            constraint_violation=viol, greyness=greyness(x, ctx.lower, ctx.upper),
+            n_forward=ctx.counters.forward, n_adjoint=ctx.counters.adjoint,
+            wall_time_s=ctx.wall_time_s, n_iter=ctx.iteration, status=outcome.status,
+            message=outcome.message, x_best=ctx.x_best, objective_best=ctx.f_best,
+            history=list(ctx.history))

@@ -1,0 +1,288 @@
+"""Run context: the one door through which an adapter evaluates and records.
+
+Evaluations are cached for the last few ``x``, failures are saved to
+``failed_design.json`` and raised as :class:`EvaluationFailed`, analyses are
+counted, and every recorded iteration is written to the run directory
+atomically before the next one starts.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from collections import OrderedDict
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Mapping
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from . import state as st
+from .problem import FEAS_TOL, greyness, max_violation
+
+if TYPE_CHECKING:
+    from .base import Optimizer
+
+
+# ---------------------------------------------------------------- failures
+class EvaluationFailed(Exception):
+    """An evaluation of the problem raised or returned a non-finite value.
+
+    ``record`` is what was saved to ``failed_design.json``.
+    """
+
+    def __init__(self, record: dict):
+        super().__init__(record["error"])
+        self.record = record
+
+
+# ---------------------------------------------------------------- counters
+class _Counters:
+    """Analyses used by this run: the problem's counters if it has them."""
+
+    def __init__(self, problem: Any, offset: tuple[int, int]):
+        self.problem = problem
+        self.native = hasattr(problem, "n_forward") and hasattr(problem, "n_adjoint")
+        self.start = (problem.n_forward, problem.n_adjoint) if self.native else (0, 0)
+        self.offset = offset
+        self.own_forward = 0  # used only when the problem does not count
+        self.own_adjoint = 0
+
+    @property
+    def forward(self) -> int:
+        used = self.problem.n_forward - self.start[0] if self.native else self.own_forward
+        return int(self.offset[0] + used)
+
+    @property
+    def adjoint(self) -> int:
+        used = self.problem.n_adjoint - self.start[1] if self.native else self.own_adjoint
+        return int(self.offset[1] + used)
+
+
+# ---------------------------------------------------------------- context
+class RunContext:
+    """Everything an adapter needs besides its algorithm.
+
+    Evaluations (``f``, ``grad``, ``cons``, ``jac``, ``f_many``) go through
+    here: results are cached for the last few ``x`` (so an adapter may ask
+    twice), a raised exception or a non-finite value is saved to
+    ``failed_design.json`` and turned into :class:`EvaluationFailed`.
+    :meth:`record` appends a history row, updates the best design, saves the
+    state atomically, moves the progress bar and calls the user callback.
+    """
+
+    CACHE_SIZE = 8
+
+    def __init__(self, *, optimizer: "Optimizer", problem: Any, fingerprint: str,
+                 out_dir: Path | None, max_iter: int, progress: bool,
+                 callback: Callable[[dict], None] | None, saved: dict | None):
+        self.optimizer = optimizer
+        self.problem = problem
+        self.fingerprint = fingerprint
+        self.out_dir = out_dir
+        self.callback = callback
+        self.lower = np.asarray(problem.lower, dtype=float) * np.ones(problem.n)
+        self.upper = np.asarray(problem.upper, dtype=float) * np.ones(problem.n)
+        cons = list(problem.constraints)
+        self.constraints = cons
+        self.c_lower = np.array([float(c.lower) for c in cons])
+        self.c_upper = np.array([float(c.upper) for c in cons])
+        self._cache: OrderedDict[bytes, dict] = OrderedDict()
+        self._t0 = time.perf_counter()
+        self._restore(saved)
+        self.counters = _Counters(problem, self._count_offset)
+        self.pbar = tqdm(total=max_iter, initial=self.iteration, disable=not progress,
+                         desc=optimizer.name, unit="it", leave=False)
+
+    # -- state restore -----------------------------------------------------
+    def _restore(self, saved: dict | None) -> None:
+        """Start fresh, or continue history, best design, counts and clock of ``saved``."""
+        self.saved = saved
+        if saved is None:
+            self.history: list[dict] = []
+            self.iteration = 0
+            self.x_current = np.asarray(self.problem.x0, dtype=float).copy()
+            self.x_best, self.f_best, self.v_best = None, None, None
+            self.optimizer_state: dict = {}
+            self._count_offset, self._wall_offset = (0, 0), 0.0
+            return
+        self.history = list(saved["history"])
+        self.iteration = int(saved["iteration"])
+        self.x_current = st.as_float_array(saved["x_current"])
+        self.x_best = None if saved["x_best"] is None else st.as_float_array(saved["x_best"])
+        self.f_best = None if saved["objective_best"] is None else float(saved["objective_best"])
+        self.v_best = None if saved["violation_best"] is None else float(saved["violation_best"])
+        self.optimizer_state = dict(saved["optimizer_state"])
+        self._count_offset = (int(saved["n_forward"]), int(saved["n_adjoint"]))
+        self._wall_offset = float(saved["wall_time_s"])
+
+    @property
+    def wall_time_s(self) -> float:
+        return self._wall_offset + (time.perf_counter() - self._t0)
+
+    # -- evaluations ---------------------------------------------------------
+    def _entry(self, x: np.ndarray) -> dict:
+        key = np.asarray(x, dtype=float).tobytes()
+        if key not in self._cache:
+            self._cache[key] = {}
+            while len(self._cache) > self.CACHE_SIZE:
+                self._cache.popitem(last=False)
+        self._cache.move_to_end(key)
+        return self._cache[key]
+
+    def _call(self, what: str, func: Callable, x: np.ndarray):
+        """Call ``func(x)``; on an exception or non-finite value save the design and raise."""
+        x = np.array(x, dtype=float)
+        try:
+            value = func(x)
+            arr = np.asarray(value, dtype=float)
+        except Exception as exc:  # any failure of the simulation at this design
+            self._fail(x, what, f"{type(exc).__name__}: {exc}", traceback.format_exc())
+        if not np.isfinite(arr).all():
+            self._fail(x, what, f"non-finite {what} value")
+        return value
+
+    def _save_failure(self, x: np.ndarray, what: str, error: str, tb: str = "") -> dict:
+        """Write ``failed_design.json`` (the latest failure) and return its record."""
+        record = {"optimizer": self.optimizer.name, "fingerprint": self.fingerprint,
+                  "last_completed_iteration": self.iteration, "during": what, "error": error,
+                  "x": np.array(x, dtype=float), "traceback": tb}
+        st.write_failed_design(self.out_dir, record)
+        return record
+
+    def _fail(self, x: np.ndarray, what: str, error: str, tb: str = "") -> None:
+        raise EvaluationFailed(self._save_failure(x, what, error, tb))
+
+    def _solved(self, entry: dict) -> None:
+        """Count one forward analysis per new ``x`` if the problem does not count itself."""
+        if not self.counters.native and not entry.get("solved"):
+            self.counters.own_forward += 1
+        entry["solved"] = True
+
+    def f(self, x: np.ndarray) -> float:
+        """Objective at ``x``."""
+        entry = self._entry(x)
+        if "f" not in entry:
+            self._solved(entry)
+            entry["f"] = float(self._call("objective", self.problem.f, x))
+        return entry["f"]
+
+    def grad(self, x: np.ndarray) -> np.ndarray:
+        """Objective gradient at ``x``, shape ``(n,)``."""
+        entry = self._entry(x)
+        if "grad" not in entry:
+            self._solved(entry)
+            g = np.asarray(self._call("gradient", self.problem.grad, x), dtype=float)
+            if g.shape != (self.problem.n,):
+                self._fail(x, "gradient",
+                           f"gradient has shape {g.shape}, expected ({self.problem.n},)")
+            entry["grad"] = g
+            if not self.counters.native:
+                self.counters.own_adjoint += 1
+        return entry["grad"].copy()
+
+    def cons(self, x: np.ndarray) -> np.ndarray:
+        """Constraint values at ``x``, shape ``(m,)``."""
+        entry = self._entry(x)
+        if "cons" not in entry:
+            entry["cons"] = np.array([float(self._call(f"constraint {c.name}", c.value, x))
+                                      for c in self.constraints])
+        return entry["cons"].copy()
+
+    def jac(self, x: np.ndarray) -> np.ndarray:
+        """Constraint Jacobian at ``x``, shape ``(m, n)``."""
+        entry = self._entry(x)
+        if "jac" not in entry:
+            rows = [np.asarray(self._call(f"jacobian of {c.name}", c.jacobian, x), dtype=float)
+                    for c in self.constraints]
+            entry["jac"] = np.array(rows).reshape(len(self.constraints), self.problem.n)
+        return entry["jac"].copy()
+
+    def violation(self, x: np.ndarray) -> float:
+        """Largest constraint violation at ``x``."""
+        return max_violation(self.cons(x), self.c_lower, self.c_upper) if self.constraints else 0.0
+
+    def f_many(self, X: np.ndarray) -> np.ndarray:
+        """Objectives of the rows of ``X``; ``inf`` where an evaluation failed.
+
+        Uses ``problem.f_many`` when present (one call, may run in parallel);
+        if it raises, falls back to one ``f`` per row so that only the failing
+        designs are lost.  Each failure is saved to ``failed_design.json``.
+        """
+        X = np.asarray(X, dtype=float)
+        many = getattr(self.problem, "f_many", None)
+        if many is not None:
+            try:
+                values = np.asarray(many(X), dtype=float).reshape(len(X))
+            except Exception:
+                # One bad design (or the parallel machinery) broke the batch: evaluate
+                # the rows one by one so that only the failing designs are lost.
+                values = None
+            if values is not None:
+                for i in np.flatnonzero(~np.isfinite(values)):
+                    self._save_failure(X[i], "objective", "non-finite objective from f_many")
+                if not self.counters.native:
+                    self.counters.own_forward += len(X)
+                return np.where(np.isfinite(values), values, np.inf)
+        return np.array([self._f_or_inf(x) for x in X])
+
+    def _f_or_inf(self, x: np.ndarray) -> float:
+        try:
+            return self.f(x)
+        except EvaluationFailed:
+            return np.inf
+
+    # -- recording -----------------------------------------------------------
+    def _is_better(self, f: float, v: float) -> bool:
+        if self.f_best is None:
+            return True
+        feasible, best_feasible = v <= FEAS_TOL, self.v_best <= FEAS_TOL
+        if feasible != best_feasible:
+            return feasible
+        return f < self.f_best if feasible else v < self.v_best
+
+    def record(self, iteration: int, x: np.ndarray, objective: float, violation: float,
+               status: str = "ok", optimizer_state: Mapping[str, Any] | None = None) -> dict:
+        """Append one history row for ``x``, save the state, update progress; return the row."""
+        x = np.array(x, dtype=float)
+        self.iteration, self.x_current = int(iteration), x
+        if self._is_better(objective, violation):
+            self.x_best, self.f_best, self.v_best = x.copy(), float(objective), float(violation)
+        row = {"iter": int(iteration), "objective": float(objective),
+               "max_violation": float(violation),
+               "greyness": greyness(x, self.lower, self.upper),
+               "n_forward": self.counters.forward, "n_adjoint": self.counters.adjoint,
+               "wall_time_s": round(self.wall_time_s, 6), "status": status}
+        self.history.append(row)
+        if optimizer_state is not None:
+            self.optimizer_state = dict(optimizer_state)
+        self.save("running")
+        self.pbar.update(max(0, self.iteration - self.pbar.n))
+        self.pbar.set_postfix(f=f"{objective:.6g}", viol=f"{violation:.2g}", refresh=False)
+        if self.callback is not None:
+            self.callback(row)
+        return row
+
+    def save(self, status: str, at_last_iteration: bool = False) -> None:
+        """Write ``state.json`` and ``history.csv`` atomically (no-op without ``out_dir``).
+
+        ``at_last_iteration``: keep the counts and clock of the last recorded
+        iteration (used on Ctrl-C: work after it is redone on resume, and must
+        not be counted twice).
+        """
+        if self.out_dir is None:
+            return
+        last = self.history[-1] if (at_last_iteration and self.history) else None
+        counts = ((last["n_forward"], last["n_adjoint"], last["wall_time_s"]) if last else
+                  (self.counters.forward, self.counters.adjoint, self.wall_time_s))
+        state = st.make_state(
+            optimizer=self.optimizer.name, fingerprint=self.fingerprint,
+            options=self.optimizer.resume_options(), iteration=self.iteration,
+            x_current=self.x_current, x_best=self.x_best, objective_best=self.f_best,
+            violation_best=self.v_best, history=self.history, n_forward=counts[0],
+            n_adjoint=counts[1], wall_time_s=counts[2], status=status,
+            optimizer_state=self.optimizer_state)
+        st.save_run(self.out_dir, state)
+
+    def close(self) -> None:
+        self.pbar.close()

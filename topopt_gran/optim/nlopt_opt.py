@@ -1,0 +1,192 @@
+"""NLopt gradient algorithms: MMA, CCSAQ and SLSQP.
+
+Constraint mapping (NLopt wants ``c(x) <= 0``): a constraint
+``lower <= g(x) <= upper`` becomes ``g(x) - upper <= 0`` if ``upper`` is
+finite and ``lower - g(x) <= 0`` if ``lower`` is finite (a two-sided
+constraint gives two rows).  An equality (``lower == upper``) becomes
+``g(x) - lower = 0`` for SLSQP.  MMA and CCSAQ do not take equalities; a
+problem with one is refused with an InputError (a two-inequality band was
+tried and stalls MMA/CCSAQ at wrong points; use slsqp or ipopt, or state the
+constraint as an inequality).
+
+One iteration = one objective evaluation (NLopt's ``maxeval``); history is
+recorded at every evaluation, including CCSA inner iterations and line-search
+points.  Resume restarts the algorithm from the last evaluated point with the
+remaining evaluations; the MMA asymptotes / SLSQP quasi-Newton matrix are not
+restored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import nlopt
+import numpy as np
+
+from ..errors import InputError
+from .base import EvaluationFailed, Optimizer, Outcome, RunContext
+
+_STATUS = {nlopt.SUCCESS: "converged", nlopt.STOPVAL_REACHED: "converged (stopval)",
+           nlopt.FTOL_REACHED: "converged (ftol)", nlopt.XTOL_REACHED: "converged (xtol)",
+           nlopt.MAXEVAL_REACHED: "max_iter", nlopt.MAXTIME_REACHED: "max_time"}
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Constraint rows as NLopt sees them: ``sign * (g[index] - bound)``."""
+
+    index: np.ndarray
+    sign: np.ndarray
+    bound: np.ndarray
+
+    def values(self, g: np.ndarray) -> np.ndarray:
+        return self.sign * (g[self.index] - self.bound)
+
+    def jacobian(self, jac: np.ndarray) -> np.ndarray:
+        return self.sign[:, None] * jac[self.index]
+
+
+def _constraint_rows(c_lower: np.ndarray, c_upper: np.ndarray) -> tuple[_Rows, _Rows]:
+    """Split the constraints into NLopt inequality rows and equality rows."""
+    ineq, eq = [], []
+    for i, (lo, hi) in enumerate(zip(c_lower, c_upper)):
+        if lo == hi:
+            eq.append((i, 1.0, lo))
+            continue
+        if np.isfinite(hi):
+            ineq.append((i, 1.0, hi))
+        if np.isfinite(lo):
+            ineq.append((i, -1.0, lo))
+
+    def pack(rows):
+        idx, sign, bound = (np.array(v) for v in zip(*rows)) if rows else ([], [], [])
+        return _Rows(np.asarray(idx, dtype=int), np.asarray(sign, float), np.asarray(bound, float))
+
+    return pack(ineq), pack(eq)
+
+
+class _NloptOptimizer(Optimizer):
+    """Common adapter; subclasses name the NLopt algorithm."""
+
+    algorithm: ClassVar[int]
+    supports_equality: ClassVar[bool] = False
+    default_max_iter = 200
+
+    @dataclass(frozen=True)
+    class Options:
+        """NLopt stopping and feasibility tolerances.
+
+        xtol_rel, ftol_rel: NLopt relative tolerances on x and f.
+        constraint_tol: NLopt tolerance of every constraint row.
+        """
+
+        xtol_rel: float = 1e-8
+        ftol_rel: float = 1e-12
+        constraint_tol: float = 1e-8
+
+    def check_problem(self, problem: Any) -> None:
+        if self.supports_equality:
+            return
+        for con in problem.constraints:
+            if float(con.lower) == float(con.upper):
+                raise InputError(
+                    f"optimiser {self.name!r} does not take equality constraints, but "
+                    f"constraint {getattr(con, 'name', '?')!r} is an equality "
+                    f"(= {float(con.lower)}); use --optimizer slsqp or ipopt, or make it an "
+                    "inequality")
+
+    def _build(self, problem: Any, ctx: RunContext, budget: int, cb: "_Callbacks") -> "nlopt.opt":
+        opt = nlopt.opt(self.algorithm, problem.n)
+        opt.set_lower_bounds(ctx.lower)
+        opt.set_upper_bounds(ctx.upper)
+        opt.set_min_objective(cb.objective)
+        ineq, eq = _constraint_rows(ctx.c_lower, ctx.c_upper)
+        tol = self.options.constraint_tol
+        if ineq.index.size:
+            opt.add_inequality_mconstraint(cb.rows(ineq), [tol] * ineq.index.size)
+        if eq.index.size:
+            opt.add_equality_mconstraint(cb.rows(eq), [tol] * eq.index.size)
+        opt.set_xtol_rel(self.options.xtol_rel)
+        opt.set_ftol_rel(self.options.ftol_rel)
+        opt.set_maxeval(budget)
+        return opt
+
+    def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
+        cb = _Callbacks(ctx, max_iter)
+        opt = self._build(problem, ctx, max_iter - ctx.iteration, cb)
+        try:
+            x = opt.optimize(ctx.x_current.copy())
+        except nlopt.ForcedStop:
+            if cb.failure is not None:
+                raise cb.failure from None  # base class: clean stop, last good design
+            return Outcome(ctx.x_current, cb.last_f, "max_iter", "forced stop at the budget")
+        except nlopt.RoundoffLimited:
+            return Outcome(ctx.x_best, ctx.f_best, "stopped: roundoff limited",
+                           "NLopt stopped: roundoff errors limited progress; x is the best design")
+        result = opt.last_optimize_result()
+        status = _STATUS.get(result, f"stopped: nlopt result {result}")
+        return Outcome(np.asarray(x, float), float(opt.last_optimum_value()), status,
+                       f"nlopt result {result}")
+
+
+class _Callbacks:
+    """Objective and constraint functions in NLopt's in-place form."""
+
+    def __init__(self, ctx: RunContext, max_iter: int):
+        self.ctx = ctx
+        self.max_iter = max_iter
+        self.failure: EvaluationFailed | None = None
+        self.last_f = np.nan
+
+    def objective(self, x: np.ndarray, grad: np.ndarray) -> float:
+        """f(x), gradient written into ``grad``; one history row per call."""
+        if self.ctx.iteration >= self.max_iter:
+            raise nlopt.ForcedStop("iteration budget used")
+        try:
+            f = self.ctx.f(x)
+            if grad.size:
+                grad[:] = self.ctx.grad(x)
+            violation = self.ctx.violation(x)
+        except EvaluationFailed as exc:
+            self.failure = exc
+            raise nlopt.ForcedStop(str(exc)) from None
+        self.last_f = f
+        self.ctx.record(self.ctx.iteration + 1, x, f, violation)
+        return f
+
+    def rows(self, rows: _Rows):
+        """An NLopt mconstraint ``(result, x, grad)`` for the given rows."""
+
+        def mconstraint(result: np.ndarray, x: np.ndarray, grad: np.ndarray) -> None:
+            try:
+                result[:] = rows.values(self.ctx.cons(x))
+                if grad.size:
+                    grad[:] = rows.jacobian(self.ctx.jac(x))
+            except EvaluationFailed as exc:
+                self.failure = exc
+                raise nlopt.ForcedStop(str(exc)) from None
+
+        return mconstraint
+
+
+class MMA(_NloptOptimizer):
+    """Method of moving asymptotes (Svanberg 2002, CCSA form), NLopt LD_MMA."""
+
+    name = "mma"
+    algorithm = nlopt.LD_MMA
+
+
+class CCSAQ(_NloptOptimizer):
+    """CCSA with quadratic approximations, NLopt LD_CCSAQ."""
+
+    name = "ccsaq"
+    algorithm = nlopt.LD_CCSAQ
+
+
+class SLSQP(_NloptOptimizer):
+    """Sequential least-squares quadratic programming (Kraft 1988), NLopt LD_SLSQP."""
+
+    name = "slsqp"
+    algorithm = nlopt.LD_SLSQP
+    supports_equality = True
