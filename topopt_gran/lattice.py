@@ -253,4 +253,43 @@ def square_packing(rows: int = 20, cols: int = 20, intruders=(), intruder_materi
     wall_set = bounding_walls_square(lay, range(rows * cols)) if walls else None
     scene = build_scene(lay, wall_set, wall_material, no_wall_contact=targets, geometry=geometry)
     scene.velocity0[s, 0] = v0
-    return SquarePacking(scene, rows, cols, dict(zip(map(tuple, intruders), ids)))
+    site_particle = dict(zip(map(tuple, intruders), ids))
+    scene.sites = np.array([site_particle.get((r, c), -1) for r in range(rows - 1) for c in range(cols - 1)])
+    return SquarePacking(scene, rows, cols, site_particle)
+
+
+@dataclass
+class HexPacking:
+    """A hexagonal packing scene plus its faces (particle index arrays)."""
+
+    scene: Scene
+    columns: list  # particle indices per column, top to bottom
+    faces: dict  # face name -> particle indices
+
+
+def hex_packing(k: int = 5, material: str = "steel", v0: float = 0.155, wall_material: str = "delrin",
+                geometry: str = "linearised", R: float = BEAD_RADIUS) -> HexPacking:
+    """Hexagonal packing with ``k`` beads per side inside six walls; the striker
+    hits the middle bead of the left face along +x through an opening."""
+    lay = hex_layout(k, R, material)
+    counts = [k + i for i in range(k)] + [2 * k - 2 - i for i in range(k - 1)]
+    columns, start = [], 0
+    for m in counts:
+        columns.append(np.arange(start, start + m))
+        start += m
+    n_beads = start
+    target = int(columns[0][k // 2])
+    s = place_striker(lay, [target], R, material)
+    walls = bounding_walls_hex(lay, range(n_beads))
+    scene = build_scene(lay, walls, wall_material, no_wall_contact=[target], geometry=geometry)
+    scene.velocity0[s, 0] = v0
+    mid = len(columns) // 2
+    faces = {
+        "left": columns[0], "right": columns[-1],
+        "upper_right": np.array([c[0] for c in columns[mid:]]),
+        "lower_right": np.array([c[-1] for c in columns[mid:]]),
+        "upper_left": np.array([c[0] for c in columns[:mid + 1]]),
+        "lower_left": np.array([c[-1] for c in columns[:mid + 1]]),
+        "centre": np.array([columns[mid][len(columns[mid]) // 2]]),
+    }
+    return HexPacking(scene, columns, faces)

@@ -125,7 +125,8 @@ class Scene:
         sph = [g for g in self.elements.values() if g.kind.startswith("hertz_sphere")]
         for g in sph:
             i, j = g.nodes[:, 0], g.nodes[:, 1]
-            gap = np.linalg.norm(self.X[j] - self.X[i], axis=1) - p.R[i] - p.R[j] - g.data["delta0"]
+            # reference centres touch; a precompression is the separate delta0
+            gap = np.linalg.norm(self.X[j] - self.X[i], axis=1) - p.R[i] - p.R[j]
             scale = p.R[i] + p.R[j]
             bad = np.abs(gap) > touch_tol * scale
             if np.any(bad):
@@ -133,8 +134,8 @@ class Scene:
                 what = "overlap" if gap[k] < 0 else "are detached"
                 raise InputError(
                     f"particles {i[k]} and {j[k]} are declared in contact but {what} by "
-                    f"{abs(gap[k]):.3e} m; place them touching (centre distance R_i + R_j) "
-                    f"or set an explicit initial overlap delta0"
+                    f"{abs(gap[k]):.3e} m; place them touching (centre distance R_i + R_j); "
+                    f"a precompression goes in the contact's delta0, not in the geometry"
                 )
 
 

@@ -1,0 +1,63 @@
+"""Shared builder of the hexagonal material-optimisation problems (PROBLEMS.md).
+
+Every lattice bead is steel, PTFE or in between (``MaterialLaw``, field phi:
+1 = steel, x_min -> exactly PTFE), mirror-symmetric about the horizontal axis
+(33 variables for k = 5). Objective: a nested p-norm of particle total
+energy over the problem's target beads, scaled by the input energy.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from topopt_gran import lattice
+from topopt_gran.design import MaterialLaw, Penalty, parametrise
+from topopt_gran.problem import Problem
+from topopt_gran.reduced import OptimizationSpec
+from topopt_gran.responses import NestedPNorm, ParticleEnergy, PeakValue, Target
+
+
+def phi_for_modulus(law: MaterialLaw, E_target: float) -> float:
+    """The phase value whose interpolated Young's modulus is ``E_target`` (bisection)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        E = law({"phi": np.array([mid])})["E"][0]
+        lo, hi = (mid, hi) if E < E_target else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def hex_problem(name: str, targets: list[tuple[str, float]], k: int, v0: float, t_end: float,
+                w: float, E0_ratio: float, p: float, S: float, T: float, mode: str,
+                integrator: str, dt: float, time: str) -> Problem:
+    """``targets``: ``[(face name or "centre", alpha), ...]``; several faces of one
+    sign are one target (their beads are pooled)."""
+    hx = lattice.hex_packing(k, v0=v0)
+    sc = hx.scene
+    for face, idx in hx.faces.items():
+        sc.groups[face] = idx
+    law = MaterialLaw("steel", "ptfe", p=p)
+    param = parametrise(sc, law, mirror_y=0.0, ranges={"phi": (0.0, 1.0)})
+    pooled = {}
+    for face, alpha in targets:
+        pooled.setdefault(alpha, []).append(hx.faces[face])
+    tgt = {alpha: np.unique(np.concatenate(parts)) for alpha, parts in pooled.items()}
+    sc.groups["targets"] = np.unique(np.concatenate(list(tgt.values())))
+
+    def objective():
+        return NestedPNorm([Target(ParticleEnergy(idx), alpha, name=f"alpha={alpha:+g}")
+                            for alpha, idx in tgt.items()], S=S, T=T, mode=mode, time=time)
+
+    def peak():
+        return PeakValue(ParticleEnergy(sc.groups["targets"]))
+
+    # x0: the phase whose modulus is E0_ratio * E_steel (the thesis's E = 1/4 E_steel)
+    phi0 = phi_for_modulus(law, E0_ratio * law({"phi": np.array([1.0])})["E"][0])
+    x0 = param.map.x_for({"phi": phi0})
+    spec = OptimizationSpec(
+        parametrisation=param, objective=objective, peak=peak,
+        penalty=Penalty(w) if w > 0 else None, x0=x0,
+        benchmarks={"uniform steel": np.ones(param.n_var), "uniform PTFE": param.lower.copy()},
+        integrator=integrator, dt=dt, objective_scale=1.0 / sc.input_energy(),
+    )
+    return Problem(name, sc, t_end, optimization=spec,
+                   description=f"hexagonal packing (k = {k}), steel/PTFE material design")

@@ -1,0 +1,170 @@
+"""The reduced problem ``x -> f, grad f, g, jac g`` that optimisers see.
+
+A problem module declares an :class:`OptimizationSpec` (parametrisation,
+objective factory, constraints, penalty, start and benchmark designs); the
+:class:`ReducedProblem` turns it into the plain interface of
+``topopt_gran.optim``. The transient and its adjoint are cached for the last
+``x``: an optimiser asking for ``f`` then ``grad f`` at the same point runs one
+forward transient (recording the adjoint history) and one backward sweep.
+Forward-only evaluations (``evaluate``, ``f_many``) keep no history.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .adjoint import ADJOINTS, transient_gradient
+from .assembly import System
+from .errors import InputError
+from .simulate import DEFAULT_DT, simulate
+
+
+@dataclass
+class OptimizationSpec:
+    """What a problem module declares for optimisation.
+
+    ``objective()`` returns a fresh response (e.g. ``NestedPNorm``) each call;
+    ``peak()`` (optional) a fresh ``PeakValue`` of the plain quantity behind it.
+    ``objective_scale`` multiplies the response value (keeps f ~ O(1) for the
+    optimiser); the penalty is added after scaling.
+    """
+
+    parametrisation: object
+    objective: object  # () -> response
+    constraints: list = field(default_factory=list)
+    penalty: object = None
+    x0: np.ndarray | None = None
+    benchmarks: dict = field(default_factory=dict)  # name -> x
+    peak: object = None  # () -> PeakValue
+    integrator: str = "newmark"
+    dt: float | None = None
+    history: str = "store"
+    objective_scale: float = 1.0
+    discrete_values: tuple = (None, 1.0)  # GA: (x_min, 1) unless given
+
+
+class ReducedProblem:
+    """``OptimizationProblem`` for ``topopt_gran.optim`` built from a Problem."""
+
+    def __init__(self, problem, integrator: str | None = None, dt: float | None = None,
+                 history: str | None = None, t_end: float | None = None):
+        spec = problem.optimization
+        if spec is None:
+            raise InputError(f"problem {problem.name!r} declares no optimisation (no design or objective)")
+        self.problem, self.spec = problem, spec
+        self.scene = problem.scene
+        self.param = spec.parametrisation
+        self.integrator = integrator or spec.integrator
+        if self.integrator not in ADJOINTS:
+            raise InputError(f"integrator {self.integrator!r} has no adjoint; use one of {', '.join(ADJOINTS)}")
+        self.dt = dt or spec.dt or DEFAULT_DT[self.integrator]
+        self.history = history or spec.history
+        self.t_end = t_end or problem.t_end
+        self.n = self.param.n_var
+        self.lower, self.upper = self.param.lower, self.param.upper
+        self.x0 = np.clip(spec.x0 if spec.x0 is not None else np.full(self.n, 0.5), self.lower, self.upper)
+        self.constraints = list(spec.constraints)
+        lo = self.lower[0]
+        self.discrete_values = (spec.discrete_values[0] if spec.discrete_values[0] is not None else lo,
+                                spec.discrete_values[1])
+        self.n_forward = 0
+        self.n_adjoint = 0
+        self._x = None
+        self._fwd = None  # (value, GradientResult-in-waiting)
+        self._grad = None
+        self.scene.validate()
+        self.fingerprint = self._fingerprint()
+
+    def _fingerprint(self) -> str:
+        d = {"problem": self.problem.name, "params": {k: repr(v) for k, v in self.problem.params.items()},
+             "integrator": self.integrator, "dt": self.dt, "t_end": self.t_end, "n": self.n}
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+    # --- evaluation ------------------------------------------------------------------
+    def props(self, x):
+        return self.param.props(x, self.scene.props)
+
+    def _run_with_history(self, x):
+        x = self.param.check(x)
+        if self._x is not None and np.array_equal(x, self._x):
+            return
+        self._x, self._grad = x.copy(), None
+        self._pending = _PendingGradient(self, x)
+        self.n_forward += 1
+
+    def f(self, x) -> float:
+        self._run_with_history(x)
+        return self._pending.value * self.spec.objective_scale + self._penalty(self._x)
+
+    def grad(self, x) -> np.ndarray:
+        self._run_with_history(x)
+        if self._grad is None:
+            g_props = self._pending.gradient()
+            self.n_adjoint += 1
+            g = self.param.props_grad_to_x(self._x, g_props) * self.spec.objective_scale
+            if self.spec.penalty is not None:
+                g = g + self.spec.penalty.gradient(self._x)
+            self._grad = g
+        return self._grad.copy()
+
+    def _penalty(self, x):
+        return self.spec.penalty.value(x) if self.spec.penalty is not None else 0.0
+
+    def evaluate(self, x, t_end: float | None = None, peak: bool = False) -> dict:
+        """Forward only (no history): objective, and the plain peak if asked."""
+        x = self.param.check(x)
+        resp = self.spec.objective()
+        obs = [resp]
+        pk = self.spec.peak() if (peak and self.spec.peak is not None) else None
+        if pk is not None:
+            obs.append(pk)
+        run = simulate(self.scene, t_end or self.t_end, self.integrator, self.dt, observers=obs,
+                       props=self.props(x), energy_drift=False)
+        self.n_forward += 1
+        out = {"objective": resp.value() * self.spec.objective_scale + self._penalty(x),
+               "response": resp.value(), "wall_time_s": run.wall_time_s}
+        if pk is not None:
+            out["peak"] = pk.result()["peak"]
+        return out
+
+    def f_many(self, X) -> np.ndarray:
+        return np.array([self.evaluate(x)["objective"] for x in X])
+
+    def greyness(self, x) -> float:
+        return self.param.greyness(x)
+
+
+class _PendingGradient:
+    """A forward run with history, whose adjoint is run on demand."""
+
+    def __init__(self, rp: ReducedProblem, x):
+        from .history import make_history
+        from .integrators import make_integrator
+        from .simulate import step_count
+
+        self.rp = rp
+        self.system = System(rp.scene, rp.props(x))
+        self.response = rp.spec.objective()
+        self.hist = make_history(rp.history)
+        self.integ = make_integrator(rp.integrator)
+        self.hist.bind(self.system, self.integ, rp.dt, step_count(rp.t_end, rp.dt))
+        t0 = time.perf_counter()
+        simulate(rp.scene, rp.t_end, rp.integrator, rp.dt, observers=[self.response], system=self.system,
+                 step_hook=self.hist.record, energy_drift=False, integrator_instance=self.integ)
+        self.forward_time_s = time.perf_counter() - t0
+        self.value = self.response.value()
+
+    def gradient(self) -> dict:
+        t0 = time.perf_counter()
+        self.response.prepare_adjoint()
+        sens = ADJOINTS[self.rp.integrator](self.system, self.integ, self.hist, self.response, self.rp.dt)
+        self.adjoint_time_s = time.perf_counter() - t0
+        self.hist = None  # free the history
+        return self.system.props_gradient(sens.g_mass, sens.g_params)
+
+
+__all__ = ["OptimizationSpec", "ReducedProblem", "transient_gradient"]
