@@ -37,7 +37,9 @@ def _lin_delta(u, nodes, e, delta0):
 
 @njit(cache=True)
 def _lin_add_force(u, nodes, e, delta0, A, out):
+    """Accumulate S(u) into out; return the group's potential energy (phi = 2/5 F delta)."""
     n_el, d = e.shape
+    energy = 0.0
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
         s = delta0[k]
@@ -45,9 +47,11 @@ def _lin_add_force(u, nodes, e, delta0, A, out):
             s += (u[i, c] - u[j, c]) * e[k, c]
         if s > 0.0:
             F = A[k] * s * np.sqrt(s)
+            energy += 0.4 * F * s
             for c in range(d):
                 out[i, c] += F * e[k, c]
                 out[j, c] -= F * e[k, c]
+    return energy
 
 
 @njit(cache=True)
@@ -70,6 +74,40 @@ def _lin_stiffness(u, nodes, e, delta0, A):
                 K[k, a, d + b] = -v
                 K[k, d + a, b] = -v
     return K
+
+
+@njit(cache=True)
+def _lin_energy(u, nodes, e, delta0, A):
+    n_el, d = e.shape
+    out = np.empty(n_el)
+    for k in range(n_el):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s = delta0[k]
+        for c in range(d):
+            s += (u[i, c] - u[j, c]) * e[k, c]
+        out[k] = hertz_energy(A[k], s)
+    return out
+
+
+@njit(cache=True)
+def _lin_stiffness_product(u, nodes, e, delta0, A, w, out):
+    """out += K(u) w, element by element: k e (e . (w_i - w_j)) on i, minus on j."""
+    n_el, d = e.shape
+    for k in range(n_el):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s = delta0[k]
+        for c in range(d):
+            s += (u[i, c] - u[j, c]) * e[k, c]
+        if s <= 0.0:
+            continue
+        kk = hertz_stiffness(A[k], s)
+        proj = 0.0
+        for c in range(d):
+            proj += (w[i, c] - w[j, c]) * e[k, c]
+        proj *= kk
+        for c in range(d):
+            out[i, c] += proj * e[k, c]
+            out[j, c] -= proj * e[k, c]
 
 
 class HertzSphere(ElementType):
@@ -104,7 +142,7 @@ class HertzSphere(ElementType):
 
     # kernels --------------------------------------------------------------
     def add_force(self, u, X, group, params, out):
-        _lin_add_force(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], out)
+        return _lin_add_force(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], out)
 
     def force_magnitude(self, u, X, group, params):
         dl = np.maximum(self.delta(u, X, group), 0.0)
@@ -122,8 +160,10 @@ class HertzSphere(ElementType):
         return _lin_stiffness(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
 
     def energy(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return 0.4 * params[:, 0] * dl * dl * np.sqrt(dl)
+        return _lin_energy(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
+
+    def stiffness_product(self, u, X, group, params, w, out):
+        _lin_stiffness_product(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, out)
 
     def force_param_grad(self, u, X, group, params):
         dl = np.maximum(self.delta(u, X, group), 0.0)
@@ -171,6 +211,7 @@ def _exact_add_force(u, X, nodes, Rsum, delta0, A, out):
     n_el = nodes.shape[0]
     d = u.shape[1]
     r = np.empty(d)
+    energy = 0.0
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
         s2 = 0.0
@@ -180,10 +221,13 @@ def _exact_add_force(u, X, nodes, Rsum, delta0, A, out):
         ln = np.sqrt(s2)
         s = delta0[k] + Rsum[k] - ln
         if s > 0.0:
-            F = hertz_force(A[k], s) / ln
+            Fk = hertz_force(A[k], s)
+            energy += 0.4 * Fk * s
+            F = Fk / ln
             for c in range(d):
                 out[i, c] += F * r[c]
                 out[j, c] -= F * r[c]
+    return energy
 
 
 @njit(cache=True)
@@ -227,11 +271,18 @@ class HertzSphereExact(HertzSphere):
 
     def add_force(self, u, X, group, params, out):
         Rsum, d0 = self._static(group)
-        _exact_add_force(u, X, group.nodes, Rsum, d0, params[:, 0], out)
+        return _exact_add_force(u, X, group.nodes, Rsum, d0, params[:, 0], out)
 
     def local_stiffness(self, u, X, group, params):
         Rsum, d0 = self._static(group)
         return _exact_stiffness(u, X, group.nodes, Rsum, d0, params[:, 0])
+
+    def energy(self, u, X, group, params):
+        dl = np.maximum(self.delta(u, X, group), 0.0)
+        return 0.4 * params[:, 0] * dl * dl * np.sqrt(dl)
+
+    def stiffness_product(self, u, X, group, params, w, out):
+        ElementType.stiffness_product(self, u, X, group, params, w, out)
 
 
 register(HertzSphere())

@@ -15,12 +15,13 @@ from numba import njit
 
 from topopt_gran.element import ElementType, register
 
-from ._hertz import prefactor_and_grad
+from ._hertz import hertz_energy, hertz_stiffness, prefactor_and_grad
 
 
 @njit(cache=True)
 def _wall_add_force(u, nodes, n, delta0, A, out):
     n_el, d = n.shape
+    energy = 0.0
     for k in range(n_el):
         i = nodes[k, 0]
         s = delta0[k]
@@ -28,8 +29,39 @@ def _wall_add_force(u, nodes, n, delta0, A, out):
             s += u[i, c] * n[k, c]
         if s > 0.0:
             F = A[k] * s * np.sqrt(s)
+            energy += 0.4 * F * s
             for c in range(d):
                 out[i, c] += F * n[k, c]
+    return energy
+
+
+@njit(cache=True)
+def _wall_energy(u, nodes, n, delta0, A):
+    n_el, d = n.shape
+    out = np.empty(n_el)
+    for k in range(n_el):
+        i = nodes[k, 0]
+        s = delta0[k]
+        for c in range(d):
+            s += u[i, c] * n[k, c]
+        out[k] = hertz_energy(A[k], s)
+    return out
+
+
+@njit(cache=True)
+def _wall_stiffness_product(u, nodes, n, delta0, A, w, out):
+    n_el, d = n.shape
+    for k in range(n_el):
+        i = nodes[k, 0]
+        s = delta0[k]
+        proj = 0.0
+        for c in range(d):
+            s += u[i, c] * n[k, c]
+            proj += w[i, c] * n[k, c]
+        if s > 0.0:
+            proj *= hertz_stiffness(A[k], s)
+            for c in range(d):
+                out[i, c] += proj * n[k, c]
 
 
 class HertzWall(ElementType):
@@ -60,7 +92,7 @@ class HertzWall(ElementType):
         return group.data["n"]
 
     def add_force(self, u, X, group, params, out):
-        _wall_add_force(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
+        return _wall_add_force(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
 
     def force_magnitude(self, u, X, group, params):
         dl = np.maximum(self.delta(u, X, group), 0.0)
@@ -80,8 +112,10 @@ class HertzWall(ElementType):
         return k[:, None, None] * n[:, :, None] * n[:, None, :]
 
     def energy(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return 0.4 * params[:, 0] * dl * dl * np.sqrt(dl)
+        return _wall_energy(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0])
+
+    def stiffness_product(self, u, X, group, params, w, out):
+        _wall_stiffness_product(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], w, out)
 
     def force_param_grad(self, u, X, group, params):
         dl = np.maximum(self.delta(u, X, group), 0.0)

@@ -66,7 +66,6 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
     sens = Sensitivity.zeros(system)
     zero = np.zeros(system.ndof)
     mu_next, nu_next = zero, zero
-    solver = integ._solver if integ.implicit else None
     for n, s in history.backward():
         P = response.step_partials(n, s)
         sens.add_partials(P)
@@ -78,11 +77,7 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
             break
         nu = gv + dt * mu_next + nu_next
         rhs = ga + c * (gu + mu_next) + gamma * dt * nu + carry
-        if integ.implicit:
-            solver.refactor(system.tangent_data(s.u, c, diag=M))
-            lam = solver.solve(rhs)
-        else:
-            lam = rhs / M
+        lam = integ.solve_K2(system, s.u, dt, rhs)
         mu = gu - system.stiffness_product(s.u, lam) + mu_next
         sens.add_residual_term(system, lam, s)
         mu_next, nu_next = mu, nu

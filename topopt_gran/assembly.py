@@ -95,6 +95,7 @@ class System:
             et = get_element_type(g.kind)
             self.groups.append(BoundGroup(name, et, g, et.parameters(g, self.props)))
         self._pattern = None
+        self._energy_cache = None
 
     # --- helpers -----------------------------------------------------------
     def as_points(self, x: np.ndarray) -> np.ndarray:
@@ -117,8 +118,11 @@ class System:
         """``S(u)``, flat, zero on constrained dofs."""
         out = np.zeros((self.n, self.dim))
         U = self.as_points(u)
+        pe = 0.0
         for bg in self.groups:
-            bg.etype.add_force(U, self.X, bg.group, bg.params, out)
+            pe += bg.etype.add_force(U, self.X, bg.group, bg.params, out)
+        # the potential energy comes with the force; keep it for the same array
+        self._energy_cache = (u, pe)
         f = out.ravel()
         if not self.all_free:
             f *= self.free
@@ -144,6 +148,11 @@ class System:
         return [bg.etype.energy(U, self.X, bg.group, bg.params) for bg in self.groups]
 
     def potential_energy(self, u: np.ndarray) -> float:
+        """Total potential energy; free if ``internal_force`` was last called with
+        this very array (the integrators never modify a state in place)."""
+        cached = self._energy_cache
+        if cached is not None and cached[0] is u:
+            return cached[1]
         return float(sum(e.sum() for e in self.element_energies(u)))
 
     def kinetic_energy(self, v: np.ndarray) -> float:

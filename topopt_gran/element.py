@@ -86,8 +86,10 @@ class ElementType:
     def local_force(self, u, X, group, params) -> np.ndarray:
         raise NotImplementedError
 
-    def add_force(self, u, X, group, params, out) -> None:
-        """Accumulate the internal force into ``out`` ``(n, d)``.
+    def add_force(self, u, X, group, params, out) -> float:
+        """Accumulate the internal force into ``out`` ``(n, d)`` and return the
+        group's potential energy (computed alongside: explicit runs track the
+        energy drift at no extra pass).
 
         Default: scatter ``local_force``; fast element types override it with
         a fused kernel.
@@ -96,6 +98,7 @@ class ElementType:
         d = u.shape[1]
         for a in range(group.nodes.shape[1]):
             np.add.at(out, group.nodes[:, a], f[:, a * d:(a + 1) * d])
+        return float(self.energy(u, X, group, params).sum())
 
     def local_stiffness(self, u, X, group, params) -> np.ndarray:
         raise NotImplementedError

@@ -43,3 +43,28 @@ class CholeskySolver:
         if self._lu is not None:
             return self._lu.solve(b)
         return self.factor(b)
+
+
+def pcg(apply, b: np.ndarray, Minv: np.ndarray, rtol: float = 1e-15, max_iter: int = 40):
+    """Preconditioned conjugate gradients for an SPD operator; ``None`` if not
+    converged to ``|r| <= rtol |b|`` within ``max_iter`` iterations."""
+    bnorm = np.linalg.norm(b)
+    if bnorm == 0.0:
+        return np.zeros_like(b)
+    x = Minv * b
+    r = b - apply(x)
+    z = Minv * r
+    p = z.copy()
+    rz = r @ z
+    for _ in range(max_iter):
+        if np.linalg.norm(r) <= rtol * bnorm:
+            return x
+        Ap = apply(p)
+        alpha = rz / (p @ Ap)
+        x += alpha * p
+        r -= alpha * Ap
+        z = Minv * r
+        rz_new = r @ z
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x if np.linalg.norm(r) <= 10 * rtol * bnorm else None

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..errors import ConvergenceError
 from .base import State, acceleration
-from .linear import CholeskySolver
+from .linear import CholeskySolver, pcg
 
 
 class NewmarkFamily:
@@ -23,29 +23,46 @@ class NewmarkFamily:
 
     Newton options: ``rtol`` on ``|R| <= rtol |M a| + atol``, where
     ``atol = atol_factor * m_max v_max / dt`` is a floor in force units;
-    ``max_iter`` Newton iterations per step; ``newton`` = ``"full"``
-    (refactorise ``K2`` every iteration) or ``"modified"`` (factorise once per
-    step and reuse it; converges linearly since ``beta dt^2 K << M`` here).
+    ``max_iter`` iterations per step; ``newton`` picks the Jacobian used:
+
+    - ``"diagonal"`` (default): ``da = -R / M``. Since ``beta dt^2 K`` is
+      ~1e-3 of ``M`` in these scenes, this converges linearly at that rate and
+      costs one force evaluation per iteration; if the residual falls by less
+      than a factor 10 in an iteration (stiff contacts, large dt), the step
+      switches to full Newton.
+    - ``"full"``: ``K2 = M + beta dt^2 K`` refactorised (sparse Cholesky) every
+      iteration: quadratic convergence, one factorisation per iteration.
+    - ``"modified"``: ``K2`` factorised once per step and reused.
+
+    All three converge to the same tolerance, so they give the same solution
+    to within it; benchmarks/solvers.py measures their cost.
     """
 
+    NEWTON_MODES = ("diagonal", "full", "modified")
+
     def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
-                 max_iter=30, newton="full"):
+                 max_iter=30, newton="diagonal"):
         self.beta, self.gamma, self.name = float(beta), float(gamma), name
         self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
-        if newton not in ("full", "modified"):
-            raise ValueError(f"newton={newton!r}: use 'full' or 'modified'")
+        if newton not in self.NEWTON_MODES:
+            raise ValueError(f"newton={newton!r}: use one of {', '.join(self.NEWTON_MODES)}")
         self.newton = newton
         self.implicit = self.beta > 0.0
         self.newton_iterations = 0
+        self.fallbacks = 0  # steps where the diagonal iteration handed over to full Newton
         self._solver = None
         self._atol = None
 
     def init(self, system, u0, v0) -> State:
         self.newton_iterations = 0
+        self.fallbacks = 0
         self._atol = None
-        if self.implicit and self._solver is None:
-            self._solver = CholeskySolver(system)
         return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0))
+
+    def cholesky(self, system) -> CholeskySolver:
+        if self._solver is None:
+            self._solver = CholeskySolver(system)
+        return self._solver
 
     def predictor(self, s: State, dt: float):
         """The parts of ``u_{n+1}``, ``v_{n+1}`` known before ``a_{n+1}``."""
@@ -58,29 +75,38 @@ class NewmarkFamily:
         if not self.implicit:
             a = acceleration(system, u_p)
             return State(s.t + dt, u_p, v_p + self.gamma * dt * a, a)
-        a = self._newton(system, u_p, s, dt)
-        c = self.beta * dt * dt
-        return State(s.t + dt, u_p + c * a, v_p + self.gamma * dt * a, a)
+        a, u = self._newton(system, u_p, s, dt)
+        return State(s.t + dt, u, v_p + self.gamma * dt * a, a)
 
-    def _newton(self, system, u_p, s: State, dt: float) -> np.ndarray:
+    def _newton(self, system, u_p, s: State, dt: float):
+        """Converged ``a_{n+1}`` and the ``u_{n+1}`` its residual was evaluated at."""
         c = self.beta * dt * dt
         M = system.M
         if self._atol is None:
             vmax = max(np.abs(s.v).max(), 1e-30)
             self._atol = self.atol_factor * system.mass.max() * vmax / dt
         a = s.a.copy()
+        diagonal = self.newton == "diagonal"
         factored = False
+        previous = np.inf
         for it in range(self.max_iter + 1):
             u = u_p + c * a
             R = M * a + system.internal_force(u)
             rnorm = np.linalg.norm(R)
             if rnorm <= self.rtol * np.linalg.norm(M * a) + self._atol:
                 self.newton_iterations += it
-                return a
+                return a, u
             if it == self.max_iter:
                 break
-            if self.newton == "full" or not factored:
-                self._solver.refactor(system.tangent_data(u, c, diag=M))
+            if diagonal and rnorm > 0.1 * previous:
+                diagonal = False  # contraction too slow for the diagonal Jacobian
+                self.fallbacks += 1
+            previous = rnorm
+            if diagonal:
+                a -= R / M
+                continue
+            if self.newton != "modified" or not factored:
+                self.cholesky(system).refactor(system.tangent_data(u, c, diag=M))
                 factored = True
             a -= self._solver.solve(R)
         worst = int(np.argmax(np.abs(R)))
@@ -90,3 +116,22 @@ class NewmarkFamily:
             f"{worst // system.dim} (dof {worst % system.dim}). Try a smaller dt, a looser rtol "
             f"(now {self.rtol:g}), or check for near-void particles with huge stiffness-to-mass ratio."
         )
+
+    def solve_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray) -> np.ndarray:
+        """``(M + beta dt^2 K(u))^{-1} rhs`` exactly (to round-off), for the adjoint.
+
+        Preconditioned CG with ``M`` (K2 is SPD and within ~1e-3 of M here);
+        sparse Cholesky if CG does not reach round-off quickly (stiff cases,
+        or an indefinite exact-geometry tangent).
+        """
+        c = self.beta * dt * dt
+        if not self.implicit:
+            return rhs / system.M
+        if self.newton == "diagonal":
+            x = pcg(lambda w: system.M * w + c * system.stiffness_product(u, w), rhs, 1.0 / system.M)
+            if x is not None:
+                return x
+            self.fallbacks += 1
+        solver = self.cholesky(system)
+        solver.refactor(system.tangent_data(u, c, diag=system.M))
+        return solver.solve(rhs)
