@@ -6,15 +6,17 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${TOPOPT_GRAN_VENV:-$ROOT/.venv}"
 
+# Ipopt and SuiteSparse to build cyipopt and scikit-sparse; EGL/Mesa so that
+# pyvista renders off-screen with no display.
+APT_PKGS="coinor-libipopt-dev libsuitesparse-dev pkg-config libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
 need_apt=0
-for pkg in coinor-libipopt-dev libsuitesparse-dev pkg-config; do
+for pkg in $APT_PKGS; do
     dpkg -s "$pkg" >/dev/null 2>&1 || need_apt=1
 done
 if [ "$need_apt" = 1 ]; then
     SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
     $SUDO apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq \
-        coinor-libipopt-dev libsuitesparse-dev pkg-config >/dev/null
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $APT_PKGS >/dev/null
 fi
 
 if [ ! -x "$VENV/bin/python" ]; then
