@@ -51,12 +51,14 @@ def step_count(t_end: float, dt: float) -> int:
 def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None = None,
              observers=(), props=None, energy_drift: bool = True, progress: bool = False,
              system: System | None = None, integrator_options: dict | None = None,
-             step_hook=None, integrator_instance=None) -> RunResult:
+             step_hook=None, integrator_instance=None, stability_check: str = "error") -> RunResult:
     """Integrate ``scene`` from rest (striker at ``scene.velocity0``) up to ``t_end``.
 
     ``observers`` record what the run needs; the energy drift is tracked unless
     ``energy_drift=False``. ``step_hook(n, state)`` (optional) sees every state:
-    the adjoint's history recorder uses it.
+    the adjoint's history recorder uses it. ``stability_check`` (``"error"``,
+    ``"warn"`` or ``"off"``): for an explicit integrator, compare ``dt`` with the
+    estimated stability limit before stepping (``topopt_gran.stability``).
     """
     dt = DEFAULT_DT.get(integrator, 1e-6) if dt is None else float(dt)
     n_steps = step_count(t_end, dt)
@@ -64,6 +66,10 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
         scene.validate()
         system = System(scene, props)
     integ = integrator_instance or make_integrator(integrator, **(integrator_options or {}))
+    if not getattr(integ, "implicit", False) and stability_check != "off":
+        from .stability import check_explicit_dt
+
+        check_explicit_dt(system, getattr(integ, "name", integrator), dt, policy=stability_check)
     obs = list(observers)
     drift = EnergyDrift() if energy_drift else None
     if drift is not None:
