@@ -110,6 +110,24 @@ def _lin_stiffness_product(u, nodes, e, delta0, A, w, out):
             out[j, c] -= proj * e[k, c]
 
 
+@njit(cache=True)
+def _lin_force_A_vjp(u, nodes, e, delta0, lam):
+    """lam_e . dS_e/dA = delta^{3/2} e . (lam_i - lam_j)."""
+    n_el, d = e.shape
+    out = np.zeros((n_el, 1))
+    for k in range(n_el):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s = delta0[k]
+        for c in range(d):
+            s += (u[i, c] - u[j, c]) * e[k, c]
+        if s > 0.0:
+            proj = 0.0
+            for c in range(d):
+                proj += (lam[i, c] - lam[j, c]) * e[k, c]
+            out[k, 0] = s * np.sqrt(s) * proj
+    return out
+
+
 class HertzSphere(ElementType):
     """Linearised Hertz sphere-sphere contact."""
 
@@ -161,6 +179,9 @@ class HertzSphere(ElementType):
 
     def energy(self, u, X, group, params):
         return _lin_energy(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
+
+    def force_param_vjp(self, u, X, group, params, lam):
+        return _lin_force_A_vjp(u, group.nodes, group.data["e"], group.data["delta0"], lam)
 
     def stiffness_product(self, u, X, group, params, w, out):
         _lin_stiffness_product(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, out)
@@ -283,6 +304,9 @@ class HertzSphereExact(HertzSphere):
 
     def stiffness_product(self, u, X, group, params, w, out):
         ElementType.stiffness_product(self, u, X, group, params, w, out)
+
+    def force_param_vjp(self, u, X, group, params, lam):
+        return ElementType.force_param_vjp(self, u, X, group, params, lam)
 
 
 register(HertzSphere())

@@ -64,6 +64,22 @@ def _wall_stiffness_product(u, nodes, n, delta0, A, w, out):
                 out[i, c] += proj * n[k, c]
 
 
+@njit(cache=True)
+def _wall_force_A_vjp(u, nodes, n, delta0, lam):
+    n_el, d = n.shape
+    out = np.zeros((n_el, 1))
+    for k in range(n_el):
+        i = nodes[k, 0]
+        s = delta0[k]
+        proj = 0.0
+        for c in range(d):
+            s += u[i, c] * n[k, c]
+            proj += lam[i, c] * n[k, c]
+        if s > 0.0:
+            out[k, 0] = s * np.sqrt(s) * proj
+    return out
+
+
 class HertzWall(ElementType):
     name = "hertz_wall"
     n_nodes = 1
@@ -113,6 +129,9 @@ class HertzWall(ElementType):
 
     def energy(self, u, X, group, params):
         return _wall_energy(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0])
+
+    def force_param_vjp(self, u, X, group, params, lam):
+        return _wall_force_A_vjp(u, group.nodes, group.data["n"], group.data["delta0"], lam)
 
     def stiffness_product(self, u, X, group, params, w, out):
         _wall_stiffness_product(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], w, out)

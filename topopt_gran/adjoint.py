@@ -44,9 +44,8 @@ class Sensitivity:
     def add_partials(self, p: Partials):
         if p.g_mass is not None:
             self.g_mass += p.g_mass
-        if p.g_params is not None:
-            for a, b in zip(self.g_params, p.g_params):
-                a += b
+        for gi, idx, vals in p.g_params:
+            self.g_params[gi][idx] += vals
 
     def add_residual_term(self, system, lam, state):
         """``- lam . (dM/dx a + dS/dx(u))``: the design's entry through the residual."""

@@ -194,9 +194,8 @@ class System:
     def force_param_vjp(self, u: np.ndarray, lam: np.ndarray) -> list[np.ndarray]:
         """``lam . dS/dp_e`` for every element parameter, per group ``(n_el, n_par)``."""
         U = self.as_points(u)
-        lam = lam * self.free if not self.all_free else lam
-        return [np.einsum("kpa,ka->kp", bg.etype.force_param_grad(U, self.X, bg.group, bg.params),
-                          self.local(bg, lam)) for bg in self.groups]
+        L = self.as_points(lam * self.free if not self.all_free else lam)
+        return [bg.etype.force_param_vjp(U, self.X, bg.group, bg.params, L) for bg in self.groups]
 
     def props_gradient(self, g_mass: np.ndarray, g_params: list[np.ndarray]) -> dict[str, np.ndarray]:
         """Chain ``d/d mass`` and ``d/d param`` to the particle properties E, nu, rho, R."""

@@ -121,6 +121,14 @@ class ElementType:
     def force_magnitude_param_grad(self, u, X, group, params) -> np.ndarray:
         raise NotImplementedError
 
+    def force_param_vjp(self, u, X, group, params, lam) -> np.ndarray:
+        """``lam_e . dS_e/dp`` for a field ``lam`` ``(n, d)``: ``(n_el, n_par)``.
+
+        Default: through ``force_param_grad``; the adjoint calls it every step.
+        """
+        lam_local = lam[group.nodes].reshape(len(group), -1)
+        return np.einsum("kpa,ka->kp", self.force_param_grad(u, X, group, params), lam_local)
+
     def stiffness_product(self, u, X, group, params, w, out) -> None:
         """Accumulate ``K_e(u) w_e`` into ``out`` ``(n, d)`` for a field ``w`` ``(n, d)``.
 

@@ -28,25 +28,43 @@ from .errors import InputError
 
 @dataclass
 class Partials:
-    """Partial derivatives of one step's contribution (flat dof vectors; None = zero)."""
+    """Partial derivatives of one step's contribution (flat dof vectors; None = zero).
+
+    ``g_params`` is sparse: a list of ``(group index, element indices, values
+    (len(idx), n_par))``, since a target touches only a few elements.
+    """
 
     gu: np.ndarray | None = None
     gv: np.ndarray | None = None
     ga: np.ndarray | None = None
     g_mass: np.ndarray | None = None  # (n,)
-    g_params: list | None = None  # per element group, (n_el, n_par)
+    g_params: list = field(default_factory=list)
 
 
 def _add(a, b):
     if b is None:
         return a
-    return b.copy() if a is None else a + b
+    return b if a is None else a + b
 
 
 def merge(p: Partials, q: Partials) -> Partials:
-    gp = q.g_params if p.g_params is None else (
-        p.g_params if q.g_params is None else [x + y for x, y in zip(p.g_params, q.g_params)])
-    return Partials(_add(p.gu, q.gu), _add(p.gv, q.gv), _add(p.ga, q.ga), _add(p.g_mass, q.g_mass), gp)
+    return Partials(_add(p.gu, q.gu), _add(p.gv, q.gv), _add(p.ga, q.ga), _add(p.g_mass, q.g_mass),
+                    p.g_params + q.g_params)
+
+
+def _local_dofs(system, nodes) -> np.ndarray:
+    return (nodes[:, :, None] * system.dim + np.arange(system.dim)).reshape(len(nodes), -1).ravel()
+
+
+def _scatter_local(system, ldofs, f) -> np.ndarray:
+    """Sum local element vectors ``f`` ``(n_el, k d)`` into a flat dof vector."""
+    from .assembly import _scatter_add
+
+    out = np.zeros(system.ndof)
+    _scatter_add(out, ldofs, f.ravel())
+    if not system.all_free:
+        out *= system.free
+    return out
 
 
 # --- quantities ------------------------------------------------------------------
@@ -65,13 +83,16 @@ class ParticleEnergy:
 
     def bind(self, system):
         self.system = system
-        self.pos = np.full(system.n, -1)
-        self.pos[self.idx] = np.arange(len(self.idx))
-        self.sub = []  # (group index, element selection, subgroup)
+        pos = np.full(system.n, -1)
+        pos[self.idx] = np.arange(len(self.idx))
+        self.mass = system.mass[self.idx]
+        self.dofs = (self.idx[:, None] * system.dim + np.arange(system.dim)).ravel()
+        self.sub = []  # (group index, element selection, subgroup, node positions among targets)
         for gi, bg in enumerate(system.groups):
-            sel = np.flatnonzero((self.pos[bg.group.nodes] >= 0).any(axis=1))
+            sel = np.flatnonzero((pos[bg.group.nodes] >= 0).any(axis=1))
             if len(sel):
-                self.sub.append((gi, sel, bg.group.subset(sel)))
+                sub = bg.group.subset(sel)
+                self.sub.append((gi, sel, sub, pos[sub.nodes], _local_dofs(system, sub.nodes)))
         return self
 
     def __len__(self):
@@ -79,38 +100,35 @@ class ParticleEnergy:
 
     def values(self, state) -> np.ndarray:
         s = self.system
-        V = s.as_points(state.v)[self.idx]
-        e = 0.5 * s.mass[self.idx] * np.sum(V * V, axis=1)
+        V = state.v[self.dofs].reshape(len(self.idx), s.dim)
+        e = 0.5 * self.mass * np.sum(V * V, axis=1)
         U = s.as_points(state.u)
-        for gi, sel, sub in self.sub:
+        m = len(self.idx)
+        for gi, sel, sub, pos, _ in self.sub:
             bg = s.groups[gi]
             en = bg.etype.energy_share * bg.etype.energy(U, s.X, sub, bg.params[sel])
-            for a in range(sub.nodes.shape[1]):
-                p = self.pos[sub.nodes[:, a]]
-                ok = p >= 0
-                e += np.bincount(p[ok], weights=en[ok], minlength=len(self.idx))
+            for a in range(pos.shape[1]):
+                ok = pos[:, a] >= 0
+                e += np.bincount(pos[ok, a], weights=en[ok], minlength=m)
         return e
 
     def vjp(self, state, c: np.ndarray) -> Partials:
         s = self.system
-        cp = np.zeros(s.n)
-        cp[self.idx] = c
-        V = s.as_points(state.v)
-        gv = (cp[:, None] * s.mass[:, None] * V).ravel()
-        g_mass = 0.5 * cp * np.sum(V * V, axis=1)
-        gu = np.zeros((s.n, s.dim))
-        g_params = [np.zeros_like(bg.params) for bg in s.groups]
+        gv = np.zeros(s.ndof)
+        V = state.v[self.dofs].reshape(len(self.idx), s.dim)
+        gv[self.dofs] = ((c * self.mass)[:, None] * V).ravel()
+        g_mass = np.zeros(s.n)
+        g_mass[self.idx] = 0.5 * c * np.sum(V * V, axis=1)
+        gu = None
+        g_params = []
         U = s.as_points(state.u)
-        for gi, sel, sub in self.sub:
+        cpad = np.append(c, 0.0)  # position -1 (not a target) reads 0
+        for gi, sel, sub, pos, ldofs in self.sub:
             bg = s.groups[gi]
-            w = bg.etype.energy_share * cp[sub.nodes].sum(axis=1)
+            w = bg.etype.energy_share * cpad[pos].sum(axis=1)
             f = w[:, None] * bg.etype.local_force(U, s.X, sub, bg.params[sel])
-            for a in range(sub.nodes.shape[1]):
-                np.add.at(gu, sub.nodes[:, a], f[:, a * s.dim:(a + 1) * s.dim])
-            g_params[gi][sel] = w[:, None] * bg.etype.energy_param_grad(U, s.X, sub, bg.params[sel])
-        gu = gu.ravel()
-        if not s.all_free:
-            gu *= s.free
+            gu = _add(gu, _scatter_local(s, ldofs, f))
+            g_params.append((gi, sel, w[:, None] * bg.etype.energy_param_grad(U, s.X, sub, bg.params[sel])))
         return Partials(gu=gu, gv=gv, g_mass=g_mass, g_params=g_params)
 
 
@@ -133,6 +151,7 @@ class ReactionForce:
         bg = system.groups[self.gi]
         self.sub = bg.group.subset(self.idx)
         self.params = bg.params[self.idx]
+        self.ldofs = _local_dofs(system, self.sub.nodes)
         return self
 
     def __len__(self):
@@ -146,15 +165,8 @@ class ReactionForce:
         s, bg = self.system, self.system.groups[self.gi]
         U = s.as_points(state.u)
         f = c[:, None] * bg.etype.force_magnitude_grad(U, s.X, self.sub, self.params)
-        gu = np.zeros((s.n, s.dim))
-        for a in range(self.sub.nodes.shape[1]):
-            np.add.at(gu, self.sub.nodes[:, a], f[:, a * s.dim:(a + 1) * s.dim])
-        g_params = [np.zeros_like(b.params) for b in s.groups]
-        g_params[self.gi][self.idx] = c[:, None] * bg.etype.force_magnitude_param_grad(U, s.X, self.sub, self.params)
-        gu = gu.ravel()
-        if not s.all_free:
-            gu *= s.free
-        return Partials(gu=gu, g_params=g_params)
+        gp = c[:, None] * bg.etype.force_magnitude_param_grad(U, s.X, self.sub, self.params)
+        return Partials(gu=_scatter_local(s, self.ldofs, f), g_params=[(self.gi, self.idx, gp)])
 
 
 # --- the nested p-norm -----------------------------------------------------------------
@@ -193,6 +205,7 @@ class NestedPNorm:
             self.ref = system.scene.input_energy() if self.targets[0].quantity.kind == "energy" else 1.0
         self.dt, self.n_steps = dt, n_steps
         self.w = dt if self.time == "integral" else 1.0
+        self._s = [[] for _ in self.targets]  # s per step, for the backward sweep (small)
         self.M = [np.zeros(len(t.quantity)) for t in self.targets]  # running max of s
         self.acc = [np.zeros(len(t.quantity)) for t in self.targets]  # sum w (s/M)^T
 
@@ -201,6 +214,7 @@ class NestedPNorm:
             return
         for k, t in enumerate(self.targets):
             s = t.quantity.values(state) / self.ref
+            self._s[k].append(s)
             if self.mode == "average":
                 self.acc[k] += self.w * s
                 continue
@@ -254,10 +268,12 @@ class NestedPNorm:
                 c = np.full(len(qty), t.alpha * self.w / (len(qty) * self.w * self.n_steps))
             else:
                 q, fac = self._fac[k]
-                s = qty.values(state) / self.ref
+                s = self._s[k][n - 1]
                 with np.errstate(divide="ignore", invalid="ignore"):
                     ratio = np.where(q > 0, s / np.where(q > 0, q, 1.0), 0.0)
                 c = t.alpha * self.w * fac * ratio ** (self.T - 1.0)
+                if not c.any():
+                    continue  # e.g. before the wave reaches the targets: exactly no contribution
             out = merge(out, qty.vjp(state, c))
         return out
 
