@@ -37,6 +37,9 @@ import platform
 import sys
 import time
 
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # one core per solver: CPU time then measures the solver alone
+
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -115,12 +118,14 @@ def forward(sc, t_end, probes, target, integ, opts, dt):
     resp = objective(target)
     run = simulate(sc, t_end, integ, dt, observers=[probe, peak, resp],
                    integrator_options=opts, stability_check="warn")
+    c0 = time.process_time()
     timing = simulate(sc, t_end, integ, dt, integrator_options=opts, energy_drift=False,
                       stability_check="off")
+    cpu = time.process_time() - c0
     return {
         "t": run.outputs[0]["t"], "a": run.outputs[0]["a"], "peak": run.outputs[1]["contacts"],
         "objective": run.outputs[2]["objective"], "drift": run.energy_drift,
-        "wall": timing.wall_time_s, "steps": run.steps,
+        "wall": cpu, "elapsed": timing.wall_time_s, "steps": run.steps,
         "newton_per_step": (run.newton_iterations / run.steps) if run.newton_iterations is not None else None,
     }
 
@@ -138,11 +143,13 @@ def errors(res, ref):
 
 
 def gradient(sc, t_end, target, integ, opts, dt, history="store", every=None):
+    c0 = time.process_time()
     g = transient_gradient(sc, objective(target), t_end, integ, dt, history=history,
                            checkpoint_every=every, integrator_options=opts)
+    cpu = time.process_time() - c0
     p = sc.props
     vec = np.concatenate([g.grad_props["E"] * p.E, g.grad_props["rho"] * p.rho])
-    return {"value": g.value, "vec": vec, "time": g.forward_time_s + g.adjoint_time_s,
+    return {"value": g.value, "vec": vec, "time": cpu,
             "forward": g.forward_time_s, "adjoint": g.adjoint_time_s}
 
 
@@ -284,11 +291,13 @@ def report(data, quick, path, fig_rel, total_time):
          "chain; TC scene: right-hand column).",
          "- Peak force: largest error of any contact's peak force over the run, relative to the largest peak.",
          "- Energy drift: largest relative deviation of the total energy from its initial value.",
-         "- Wall time: a second run of the same solver and dt with no observers (stepping only). "
-         "Relative numbers: the kernels are being optimised.",
+         "- Cost (\"wall\" in the tables and the plot): CPU time of a second run of the same solver and dt "
+         "with no observers, one thread (the machine was shared with other jobs, so CPU time, not elapsed "
+         "time, is what is comparable). Relative numbers: the kernels are being optimised.",
          "- Gradient: the discrete adjoint of the same scheme; error is the relative 2-norm error of "
          "`(E df/dE, rho df/drho)` over all particles against the RK4 adjoint at `grad_ref_dt`; time is "
-         "forward + adjoint.", ""]
+         "forward + adjoint (the gradient's cost is its CPU time in total; the forward and adjoint columns "
+         "are the elapsed times of the two parts).", ""]
     for name, d in data.items():
         L += [f"## {name}", "",
               f"{d['n']} particles, t_end = {d['t_end'] * 1e3:g} ms, reference RK4 dt_ref = {d['dt_ref']:g} s "
@@ -330,12 +339,79 @@ def report(data, quick, path, fig_rel, total_time):
         wa = f"{wall_of(data, label, a):.1f}" if a else "-"
         wb = f"{wall_of(data, label, b):.1f}" if b else "-"
         L.append(f"| {label} | {fa} | {wa} | {fb} | {wb} |")
-    L += ["", RECOMMENDATION_TEXT, ""]
+    L += ["", *recommendation(data), ""]
     with open(path, "w") as fh:
         fh.write("\n".join(L))
 
 
-RECOMMENDATION_TEXT = ""
+def grad_cheapest(data, solver, tol):
+    dts = sorted({r["dt"] for d in data.values() for r in d["grad_rows"] if r["solver"] == solver}, reverse=True)
+    for dt in dts:
+        rr = [next((r for r in d["grad_rows"] if r["solver"] == solver and r["dt"] == dt), None) for d in data.values()]
+        if all(r is not None and "failed" not in r and r["grad"] <= tol for r in rr):
+            return dt, sum(r["time"] for r in rr)
+    return None, None
+
+
+def recommendation(data):
+    """The defaults the tables support, with the reasons, computed from the data."""
+    L = ["## Findings and defaults", ""]
+    tol = (1e-2, 1e-3)
+    best = {}
+    for label in SOLVERS:
+        dt = cheapest(data, label, *tol)
+        if dt:
+            best[label] = (dt, wall_of(data, label, dt))
+    nm = [lab for lab in SOLVERS if lab.startswith("newmark")]
+    # Newton tolerance: does rtol change the answer?
+    diffs, its = [], {}
+    for d in data.values():
+        for dt in DTS["newmark"]:
+            rr = {r["solver"]: r for r in d["rows"] if r["dt"] == dt and r["solver"] in nm and "failed" not in r}
+            if "newmark rtol=1e-4" in rr and "newmark rtol=1e-10" in rr:
+                a, b = rr["newmark rtol=1e-4"], rr["newmark rtol=1e-10"]
+                diffs.append(abs(a["probe_l2"] - b["probe_l2"]) / max(b["probe_l2"], 1e-300))
+            for lab, r in rr.items():
+                its.setdefault(lab, []).append(r["newton_per_step"])
+    if diffs:
+        L.append(f"- **Newton tolerance does not matter for accuracy**: the probe error of Newmark with "
+                 f"rtol = 1e-4 and 1e-10 differs by at most {max(diffs):.1e} (relative) over all scenes and steps; "
+                 "Newton converges quadratically, so the iterate that passes 1e-4 is already at round-off. "
+                 "Newton iterations per step: " +
+                 ", ".join(f"{lab.replace('newmark ', '')} {np.mean(v):.2f}" for lab, v in its.items()) +
+                 ". Modified Newton (one factorisation per step) is the cheapest Newmark variant at the same accuracy.")
+    if best:
+        order = sorted(best, key=lambda k: best[k][1])
+        L.append(f"- Cheapest way to probe error <= {tol[0]:g} and objective error <= {tol[1]:g} on every scene: " +
+                 "; ".join(f"{lab} at dt = {best[lab][0]:.0e} s ({best[lab][1]:.1f} s summed)" for lab in order) + ".")
+    rk = {n: [r for r in d["rows"] if r["solver"] == "rk4" and "failed" not in r] for n, d in data.items()}
+    if all(rk.values()):
+        worst = max(max(r["probe_l2"] for r in v if r["dt"] == max(x["dt"] for x in v)) for v in rk.values())
+        L.append(f"- RK4 is fourth order on the probe signals (probe error {worst:.1e} at the largest step tried, "
+                 f"{max(DTS['rk4']):.0e} s) while its stability limit is 1e-5 s or more on these scenes "
+                 "(docs/stability.md): the thesis's 5e-8 s is far smaller than accuracy needs.")
+    L.append("- The **objective and gradient errors are first order in dt for every solver**, including RK4 whose "
+             "trajectory error is 1e-8 and below: the time-integral p-norm is a rectangle sum "
+             "`sum_{n=1}^N dt s_n^T`, whose quadrature error is O(dt) wherever the integrand is not zero at "
+             "t_end (waves still in the target when the run stops). This floor is a property of the "
+             "objective's discretisation, not of the integrator; a trapezoidal weighting of the first and last "
+             "steps would make it second order.")
+    gb = {lab: grad_cheapest(data, lab, 1e-2) for lab in GRAD_SOLVERS}
+    gb = {k: v for k, v in gb.items() if v[0]}
+    if gb:
+        L.append("- Gradient error <= 1e-2 on every scene: " +
+                 "; ".join(f"{lab} at dt = {v[0]:.0e} s ({v[1]:.1f} s forward + adjoint, summed)" for lab, v in
+                           sorted(gb.items(), key=lambda kv: kv[1][1])) + ".")
+    L += ["", "**Defaults.** Kept as they are in `topopt_gran.simulate.DEFAULT_DT` until the owners of "
+          "`simulate.py` adopt these: implicit Newmark at 1e-6 s (the thesis's step; probe error a few 1e-3, "
+          "unconditionally stable, so it is the safe choice for designs with near-void particles where the "
+          "explicit limit collapses, see docs/stability.md), Verlet and RK4 at 5e-8 s. The study supports, "
+          "for impact scenes with solid designs, RK4 at 1e-6 s (about 20x fewer steps than 5e-8 s at a probe "
+          "error of ~1e-5 and within the explicit limit by a factor >= 10) as the accuracy-per-second "
+          "choice, and Newmark with `newton='modified'` and rtol 1e-6 when an implicit solver is needed. "
+          "The explicit stability check in `simulate` refuses any explicit step above the estimated limit, "
+          "so a larger explicit default cannot fail silently.", ""]
+    return L
 
 
 def main(argv=None):

@@ -90,7 +90,10 @@ def compare(name, sc, probes, t_end, dt, every, log):
     pos_err = float(np.abs(x_o - x_l).max() / np.abs(res["u"]).max())
     # timing: stepping only, same scene and dt
     lt = run_lammps(sc, t_end, dt, dump=False)
+    lt0 = run_lammps(sc, dt, dt, dump=False)  # one step: LAMMPS's start-up cost
+    c0 = time.process_time()
     ot = simulate(sc, t_end, "verlet", dt, energy_drift=False)
+    ocpu = time.process_time() - c0
     out = {
         "scene": name, "n": sc.n, "contacts": len(sc.elements["contacts"]), "dt": dt, "t_end": t_end,
         "every": every, "frames": nf, "mass_rel_err": float(np.abs(lr.mass / sc.props.mass - 1).max()),
@@ -98,7 +101,9 @@ def compare(name, sc, probes, t_end, dt, every, log):
         "pos_err": pos_err, "drift_lammps": drift_l, "drift_ours": ours.energy_drift,
         "probes": probes.tolist(), "arrival_ours": ta_o.tolist(), "arrival_lammps": ta_l.tolist(),
         "lammps_loop_s": lt.loop_time_s, "lammps_process_s": lt.wall_time_s, "ours_s": ot.wall_time_s,
-        "ratio": ot.wall_time_s / lt.loop_time_s,
+        "ratio": ot.wall_time_s / lt.loop_time_s, "ours_cpu_s": ocpu, "lammps_cpu_s": lt.cpu_time_s,
+        "lammps_startup_cpu_s": lt0.cpu_time_s,
+        "cpu_ratio": (ocpu / (lt.cpu_time_s - lt0.cpu_time_s)) if lt.cpu_time_s - lt0.cpu_time_s > 0.05 else None,
     }
     log(f"[{name}] probe err {probe_err:.1e}, peak-force err {peak_err:.1e}, position err {pos_err:.1e}, "
         f"arrival max diff {np.nanmax(np.abs(ta_o - ta_l)):.2e} s, LAMMPS drift {drift_l:.1e} (ours "
@@ -156,16 +161,18 @@ def report(results, path, version, total):
         for p, a, b in zip(r["probes"], r["arrival_ours"], r["arrival_lammps"]):
             L.append(f"| {r['scene']} | {p} | {a:.6e} | {b:.6e} | {a - b:.1e} |")
     L += ["", "## Wall time (same scene, same dt, stepping only, one core)", "",
-          "| scene | steps | ours (s) | LAMMPS loop (s) | LAMMPS process (s) | ours / LAMMPS loop |",
-          "|---|---|---|---|---|---|"]
+          "| scene | steps | ours (s) | LAMMPS loop (s) | LAMMPS process (s) | ours / LAMMPS loop | CPU: ours / (LAMMPS process - start-up) |",
+          "|---|---|---|---|---|---|---|"]
     for r in results:
         L.append(f"| {r['scene']} | {int(round(r['t_end'] / r['dt']))} | {r['ours_s']:.2f} | {r['lammps_loop_s']:.2f} | "
-                 f"{r['lammps_process_s']:.2f} | {r['ratio']:.1f} |")
+                 f"{r['lammps_process_s']:.2f} | {r['ratio']:.1f} | {r['ours_cpu_s']:.2f} / ({r['lammps_cpu_s']:.2f} - {r['lammps_startup_cpu_s']:.2f}) = "
+                 + (f"{r['cpu_ratio']:.1f} |" if r["cpu_ratio"] else "below resolution |"))
     L += ["", "Ours: `simulate(..., 'verlet', dt, energy_drift=False)` with no observers (Python loop over "
           "numba kernels; a kernel performance pass is pending, so this ratio is the state at the date "
           "above). LAMMPS: `Loop time` from its log (one MPI rank; on this 2-core machine one rank is faster "
           "than two below a few thousand particles); process time includes start-up and reading the data "
-          "file. Agreement is at round-off level: the two codes integrate the same equations with the same "
+          "file; the CPU column (user + system time; LAMMPS's start-up measured by a one-step run and subtracted) is the robust one when the "
+          "machine is shared with other jobs, as it was for this run. Agreement is at round-off level: the two codes integrate the same equations with the same "
           "scheme, and differ only in summation order.", ""]
     with open(path, "w") as fh:
         fh.write("\n".join(L))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import re
+import resource
 import shutil
 import subprocess
 import tempfile
@@ -50,6 +51,7 @@ class LammpsRun:
     mass: np.ndarray  # (n,) masses as LAMMPS computed them
     loop_time_s: float  # LAMMPS "Loop time" (time stepping only)
     wall_time_s: float  # whole process
+    cpu_time_s: float  # CPU time of the whole LAMMPS process (user + system)
     steps: int
     input: str  # the input script
 
@@ -141,10 +143,13 @@ def run_lammps(scene, t_end: float, dt: float, every: int = 1, props=None, dump:
     wd = tempfile.mkdtemp(prefix="topopt_gran_lmp_") if own else workdir
     try:
         text = write_input(scene, t_end, dt, every, wd, props, dump)
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         proc = subprocess.run([lmp, "-in", "in.gran", "-log", "log.gran", "-screen", "none", "-nocite"],
                               cwd=wd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
         log = open(os.path.join(wd, "log.gran")).read() if os.path.exists(os.path.join(wd, "log.gran")) else ""
         if proc.returncode != 0 or "ERROR" in log:
             err = [ln for ln in (log + proc.stdout + proc.stderr).splitlines() if "ERROR" in ln]
@@ -161,7 +166,7 @@ def run_lammps(scene, t_end: float, dt: float, every: int = 1, props=None, dump:
             t = np.zeros(0)
             mass = np.zeros(scene.n)
             x = v = f = np.zeros((0, scene.n, 2))
-        return LammpsRun(t, x, v, f, mass, loop, wall, steps, text)
+        return LammpsRun(t, x, v, f, mass, loop, wall, cpu, steps, text)
     finally:
         if own:
             shutil.rmtree(wd, ignore_errors=True)
