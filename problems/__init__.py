@@ -8,4 +8,7 @@ PROBLEMS = {
     "hex_min_end": "hex_min_end",
     "hex_min_center": "hex_min_center",
     "hex_max_sides": "hex_max_sides",
+    "dispersion": "dispersion",
+    "deflection": "deflection",
+    "layered": "layered",
 }

@@ -5,3 +5,7 @@ whose handler is set with ``set_defaults(func=...)``. A new command is one
 function (in its own module) plus one line here.
 """
 REGISTERED = []
+
+from .cli_optimize import register as _register_optimize  # noqa: E402  (optimize, compare, gradcheck)
+
+REGISTERED.append(_register_optimize)

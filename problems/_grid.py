@@ -1,0 +1,197 @@
+"""Shared builder of the intruder (topology) problems on the square packing (PROBLEMS.md).
+
+A ``rows x cols`` steel square packing (20 x 20 by default) inside four Delrin
+walls; every one of the ``(rows - 1) x (cols - 1)`` interstitial sites holds a
+designed intruder particle (361 sites for 20 x 20). The striker is centred
+on the horizontal symmetry axis, touching the first beads of the two central
+rows, and the design is mirror-symmetric about that axis (190 variables for
+20 x 20: 171 mirrored pairs plus the 19 sites on the axis).
+
+Conventions fixed here (documented in docs/problems/):
+
+- **Objective scale.** Energies are divided by the striker's kinetic energy
+  (input energy); average objectives are additionally multiplied by the
+  number of target beads, so ``mode="average"`` reads "time-averaged fraction
+  of the input energy carried by the whole target group". Reaction forces are
+  divided by ``F_ref``, the peak Hertz force of the striker hitting one free
+  lattice bead head-on (closed form below).
+- **Start design.** Unconstrained: uniform ``x0`` (default 0.5). With
+  ``n_max > 0``: the uniform design on the volume equality
+  (``xi = (n_max + (N - n_max) x_min) / N``), unless ``x0`` is given > 0.
+- **Educated guess.** ``4 K`` intruders forming the outline of a triangle
+  whose apex points at the striker: apex on the axis at site column ``c0``,
+  two 45-degree arms ``(a -+ k, c0 + k)``, ``k = 1..K``, and the vertical back
+  side at column ``c0 + K`` between the arm ends. ``K = 5`` (20 intruders,
+  the ``n_max = 20`` budget), ``c0 = 2``; smaller packings use the largest
+  ``K`` and ``c0`` that fit.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from topopt_gran import lattice
+from topopt_gran.design import X_MIN, Penalty, ThreePhase, TwoPhase, parametrise, srv_constraints
+from topopt_gran.errors import InputError
+from topopt_gran.problem import Problem
+from topopt_gran.reduced import OptimizationSpec
+from topopt_gran.responses import NestedPNorm, ParticleEnergy, PeakValue, ReactionForce, Target
+
+
+def packing(rows: int, cols: int, v0: float, geometry: str = "linearised"):
+    """The square packing with an intruder particle at every site (``scene.sites`` set)."""
+    if rows % 2 or rows < 4 or cols < 3:
+        raise InputError(f"rows={rows}, cols={cols}: need an even rows >= 4 (centred striker) and cols >= 3")
+    sites = [(r, c) for r in range(rows - 1) for c in range(cols - 1)]
+    pk = lattice.square_packing(rows, cols, sites, "tc", striker="centre", v0=v0, geometry=geometry)
+    return pk, sites
+
+
+def axis_y(pk) -> float:
+    """y of the horizontal symmetry axis (between the two central bead rows)."""
+    beads = [pk.bead(r, 0) for r in range(pk.rows)]
+    return float(pk.scene.X[beads, 1].mean())
+
+
+def triangle_sites(rows: int, cols: int, K: int = 5, c0: int = 2) -> list[tuple[int, int]]:
+    """The educated guess: outline of a triangle of ``4 K`` sites pointing at the striker."""
+    a = (rows - 2) // 2  # site row on the axis
+    K = max(1, min(K, a, cols - 2))
+    c0 = max(0, min(c0, cols - 2 - K))
+    out = [(a, c0)]
+    for k in range(1, K + 1):
+        out += [(a - k, c0 + k), (a + k, c0 + k)]
+    out += [(r, c0 + K) for r in range(a - K + 1, a + K)]
+    return sorted(set(out))
+
+
+def site_design(param, pk, sites, chosen, on: float = 1.0, off: float = X_MIN, field_block: int = 0) -> np.ndarray:
+    """``x`` with the sites ``chosen`` at ``on`` and the others at ``off`` (existence block)."""
+    chosen = set(map(tuple, chosen))
+    ent = np.array([1.0 if s in chosen else 0.0 for s in sites])
+    G = param.map.n_groups
+    x = np.full(param.n_var, off)
+    P = param.map.P[param.law.fields[field_block]]
+    hit = P.T @ ent  # > 0 for variables reading a chosen site
+    x[field_block * G:(field_block + 1) * G] = np.where(hit[field_block * G:(field_block + 1) * G] > 0, on, off)
+    return x
+
+
+def hertz_peak_force(scene, i: int, j: int) -> float:
+    """Peak force of particle ``i`` hitting a free particle ``j`` head-on at the striker speed:
+    ``delta_max = (5 m* v^2 / (4 A))^(2/5)``, ``F = A delta_max^(3/2)``, ``m* = m_i m_j / (m_i + m_j)``."""
+    p = scene.props
+    E, nu, R, m = p.E, p.nu, p.R, p.mass
+    A = 4 * E[i] * E[j] * np.sqrt(R[i] * R[j] / (R[i] + R[j])) / (3 * (E[i] * (1 - nu[j]**2) + E[j] * (1 - nu[i]**2)))
+    v = float(np.linalg.norm(scene.velocity0[i]))
+    ms = m[i] * m[j] / (m[i] + m[j])
+    dmax = (5 * ms * v**2 / (4 * A)) ** 0.4
+    return float(A * dmax**1.5)
+
+
+def energy_problem(name: str, targets: dict, alpha: float, *, rows: int, cols: int, v0: float, t_end: float,
+                   n_max: int, S: float, T: float, mode: str, p: float, q: float, x0: float, w: float,
+                   guess_k: int, integrator: str, dt: float, time: str, description: str) -> Problem:
+    """``dispersion`` / ``deflection``: TwoPhase('tc') at every site, an energy objective.
+
+    ``targets``: ``{group name: bead indices}`` (pooled into one target of sign ``alpha``).
+    """
+    pk, sites = packing(rows, cols, v0)
+    sc = pk.scene
+    law = TwoPhase("tc", p=p, q=q)
+    param = parametrise(sc, law, mirror_y=axis_y(pk))
+    for g, idx in targets.items():
+        sc.groups[g] = np.asarray(idx, dtype=np.int64)
+    tgt = np.unique(np.concatenate([np.asarray(v) for v in targets.values()]))
+    sc.groups["targets"] = tgt
+    constraints = srv_constraints(n_max, param.map) if n_max > 0 else []
+    N = int(param.map.designed("xi").sum())
+    if x0 <= 0:  # automatic start
+        x0 = (n_max + (N - n_max) * X_MIN) / N if n_max > 0 else 0.5
+    x_start = np.full(param.n_var, float(x0))
+
+    def objective():
+        return NestedPNorm([Target(ParticleEnergy(tgt), alpha, name=name)], S=S, T=T, mode=mode, time=time)
+
+    def peak():
+        return PeakValue(ParticleEnergy(tgt))
+
+    scale = (len(tgt) if mode == "average" else 1.0) / sc.input_energy()
+    guess = triangle_sites(rows, cols, K=guess_k)
+    spec = OptimizationSpec(
+        parametrisation=param, objective=objective, peak=peak, constraints=constraints,
+        penalty=Penalty(w) if w > 0 else None, x0=x_start,
+        benchmarks={"no intruders": param.lower.copy(), "all sites": np.ones(param.n_var),
+                    f"educated guess ({len(guess)})": site_design(param, pk, sites, guess)},
+        integrator=integrator, dt=dt, objective_scale=scale,
+    )
+    sc.groups["educated_guess"] = np.array([pk.site_particle[s] for s in guess], dtype=np.int64)
+    prob = Problem(name, sc, t_end, optimization=spec, description=description)
+    prob.packing, prob.sites = pk, sites
+    return prob
+
+
+def layered_problem(name: str, *, rows: int, cols: int, v0: float, t_end: float, variant: str, S: float, T: float,
+                    mode: str, p: float, q: float, x0: float, w: float, integrator: str, dt: float,
+                    time: str) -> Problem:
+    """``layered``: reaction forces on the walls; three-phase (empty/steel/brass) or two-phase
+    (left-half sites TC, right-half brass)."""
+    pk, sites = packing(rows, cols, v0)
+    sc = pk.scene
+    walls = sc.elements["walls"]
+    ya = axis_y(pk)
+    if variant == "three_phase":
+        law = ThreePhase("steel", "brass", p=p, q=q)
+        param = parametrise(sc, law, mirror_y=ya, ranges={"phi": (0.0, 1.0)})
+        G = param.map.n_groups
+        bench = {"no intruders": param.lower.copy(),
+                 "all steel": np.ones(param.n_var),
+                 "all brass": np.concatenate([np.ones(G), np.full(G, X_MIN)])}
+    elif variant == "two_phase":
+        xs = sc.X[sc.sites, 0]
+        x_mid = 0.5 * (xs.min() + xs.max())
+        left = xs < x_mid - 1e-9 * abs(x_mid)
+        law = TwoPhase(np.where(left, "tc", "brass").tolist(), p=p, q=q)
+        param = parametrise(sc, law, mirror_y=ya)
+        bench = {"no intruders": param.lower.copy(), "all sites": np.ones(param.n_var)}
+        sc.groups["tc_sites"] = sc.sites[left]
+        sc.groups["brass_sites"] = sc.sites[~left]
+    else:
+        raise InputError(f"variant={variant!r}: use 'three_phase' or 'two_phase'")
+    nodes = walls.nodes[:, 0]
+    tb = np.concatenate([walls.tags["top"], walls.tags["bottom"]])
+    end = np.asarray(walls.tags["right"])
+    sc.groups["top_bottom"] = np.unique(nodes[tb])
+    sc.groups["end"] = np.unique(nodes[end])
+    sc.groups["targets"] = np.unique(nodes[np.concatenate([tb, end])])
+    sc.groups["energy"] = sc.groups["end"]  # the energy curve shown for this problem: end-wall beads
+    f_ref = hertz_peak_force(sc, sc.striker, pk.bead(rows // 2, 0))
+
+    def objective():
+        return NestedPNorm([Target(ReactionForce("walls", tb), -1.0, name="top+bottom"),
+                            Target(ReactionForce("walls", end), 1.0, name="end")],
+                           S=S, T=T, mode=mode, time=time)
+
+    def peak():  # the plain peak reported: the end-wall reaction force (N)
+        return PeakValue(ReactionForce("walls", end))
+
+    x_start = np.full(param.n_var, float(x0))
+    spec = OptimizationSpec(
+        parametrisation=param, objective=objective, peak=peak, penalty=Penalty(w) if w > 0 else None,
+        x0=x_start, benchmarks=bench, integrator=integrator, dt=dt, objective_scale=1.0 / f_ref,
+    )
+    desc = ("square packing, wall reaction forces: max top+bottom, min end; "
+            + ("each site empty/steel/brass" if variant == "three_phase" else "left sites TC, right sites brass"))
+    prob = Problem(name, sc, t_end, optimization=spec, description=desc)
+    prob.packing, prob.sites, prob.force_ref = pk, sites, f_ref
+    return prob
+
+
+def central(n: int, k: int = 8) -> np.ndarray:
+    """The ``min(k, n)`` central indices of ``0..n-1``."""
+    k = min(k, n)
+    s = (n - k) // 2
+    return np.arange(s, s + k)
+
+
+__all__ = ["axis_y", "central", "energy_problem", "hertz_peak_force", "layered_problem",
+           "packing", "site_design", "triangle_sites"]

@@ -1,0 +1,448 @@
+"""``topopt-gran optimize | compare | gradcheck``: optimisation from the command line.
+
+``optimize`` runs one optimiser on a problem's reduced problem and writes, in
+the run directory ``DIR`` (the optimiser's own ``state.json`` and
+``history.csv`` live there too, so ``--resume`` continues in place):
+
+- ``result.json``: objective, x, greyness, analyses, wall time, the benchmark
+  designs' objectives, the plain peak of the design and of the design
+  re-simulated over twice ``t_end`` (``peak``, ``peak_2x``), the benchmarks'
+  plain peaks, status;
+- ``design.vtu`` (ParaView), ``design.png`` (targets outlined),
+  ``energy.png`` (energy of the target group against time, design vs
+  benchmarks), ``convergence.png``.
+
+``compare`` runs several optimisers on the same problem (each in
+``DIR/<name>``) and writes ``DIR/compare.md`` and ``DIR/convergence.png``.
+``gradcheck`` compares the adjoint gradient with central differences and runs
+a Taylor test.
+
+The functions :func:`optimize`, :func:`compare` and :func:`gradcheck` do the
+work and return dictionaries; the study script and the tests call them.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+#: Design variables farther than this from the nearer discrete value count as grey.
+DISCRETE_TOL = 0.01
+
+
+# ----------------------------------------------------------------------------- set-up
+def reduced_problem(problem: str, overrides: dict | None = None, integrator: str | None = None):
+    """Build a registered problem (or module path) and its reduced problem."""
+    from .problem import build_problem
+    from .reduced import ReducedProblem
+
+    prob = build_problem(problem, overrides or {})
+    if prob.optimization is None:
+        raise InputError(f"problem {problem!r} declares no optimisation; choose one of the optimisation "
+                         "problems (see `topopt-gran list`)")
+    return prob, ReducedProblem(prob, integrator=integrator)
+
+
+def parse_options(items) -> dict:
+    """``--option key=value``: values parsed as JSON (numbers, true/false, lists), else kept as text."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise InputError(f"--option {item!r}: use key=value")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v.strip()
+    return out
+
+
+def ipopt_defaults(optimizer: str, options: dict | None) -> dict:
+    """Options with, for Ipopt, ``bound_relax_factor = 0`` unless given.
+
+    Ipopt relaxes the variable bounds by 1e-8 (relative) by default, so an
+    iterate can land at ``1 + 1e-8``, which the design parametrisation rejects
+    as out of bounds; with the factor 0 iterates stay within ``[x_min, 1]``.
+    """
+    opts = dict(options or {})
+    if optimizer == "ipopt":
+        raw = dict(opts.get("ipopt_options") or {})
+        raw.setdefault("bound_relax_factor", 0.0)
+        opts["ipopt_options"] = raw
+    return opts
+
+
+def rounded(rp, x) -> np.ndarray:
+    """``x`` rounded to the nearer of the problem's two discrete values (ties low, as the GA)."""
+    lo, hi = (np.broadcast_to(np.asarray(v, float), (rp.n,)) for v in rp.discrete_values)
+    x = np.asarray(x, float)
+    return np.where(np.abs(x - lo) > np.abs(x - hi), hi, lo)
+
+
+def design_values(rp, x) -> np.ndarray:
+    """Grey value in [0, 1] of every particle for the picture and the VTK file.
+
+    Designed particles: ``xi`` (two-phase), ``phi`` (material problems: 1 =
+    material A), ``e`` (modulus law), ``xi (1 + phi) / 2`` (three-phase: empty
+    0, material B 1/2, material A 1). Other particles: 1 (striker, lattice
+    beads of fixed material).
+    """
+    f = rp.param.fields(x)
+    if "xi" in f and "phi" in f:
+        v = f["xi"] * (1.0 + f["phi"]) / 2.0
+    else:
+        v = f[next(k for k in ("xi", "phi", "e") if k in f)]
+    out = np.ones(rp.scene.n)
+    on = rp.param.particles >= 0
+    out[rp.param.particles[on]] = np.clip(v[on], 0.0, 1.0)
+    return out
+
+
+def n_intruders(rp, x) -> int | None:
+    """Designed sites holding an intruder (``xi > 1/2``), mirrored sites counted twice."""
+    f = rp.param.fields(x)
+    if "xi" not in f:
+        return None
+    return int(np.sum(f["xi"][rp.param.map.designed("xi")] > 0.5))
+
+
+def energy_group(scene) -> np.ndarray:
+    """The particles whose energy ``energy.png`` shows: group ``energy`` if the problem sets one, else ``targets``."""
+    return scene.groups.get("energy", scene.groups.get("targets"))
+
+
+def energy_curve(rp, x, t_end=None, n_samples: int = 1000):
+    """``(t, E(t))``: total energy of :func:`energy_group` for design ``x`` (one forward run)."""
+    from .observers import GroupEnergy
+    from .simulate import simulate, step_count
+
+    t_end = t_end or rp.t_end
+    every = max(1, step_count(t_end, rp.dt) // n_samples)
+    obs = GroupEnergy({"g": energy_group(rp.scene)}, every=every)
+    simulate(rp.scene, t_end, rp.integrator, rp.dt, observers=[obs], props=rp.props(x), energy_drift=False)
+    r = obs.result()
+    return r["t"], r["g"]
+
+
+def evaluate_designs(rp, designs: dict) -> dict:
+    """``name -> {"objective", "peak", "max_violation"}`` (forward runs only)."""
+    out = {}
+    for name, x in designs.items():
+        e = rp.evaluate(x, peak=True)
+        viol = max([c.violation(x) if hasattr(c, "violation") else 0.0 for c in rp.constraints] or [0.0])
+        out[name] = {"objective": float(e["objective"]), "peak": float(e.get("peak", np.nan)),
+                     "max_violation": float(viol)}
+    return out
+
+
+# ----------------------------------------------------------------------------- optimize
+def optimize(problem: str, optimizer: str, overrides: dict | None = None, max_iter: int | None = None,
+             seed: int | None = None, out: str | os.PathLike = "out/optimize", resume: bool = False,
+             integrator: str | None = None, options: dict | None = None, progress: bool = True,
+             overwrite: bool = False, pictures: bool = True, _cache: dict | None = None) -> dict:
+    """Run ``optimizer`` on ``problem``, write the run directory, return ``result.json``'s content.
+
+    ``_cache``: a dict shared between runs on the same problem (``compare``) so that
+    the benchmark designs are simulated once.
+    """
+    from .optim import get_optimizer
+    from .optim.state import to_jsonable, write_json_atomic
+
+    prob, rp = reduced_problem(problem, overrides, integrator)
+    opt = get_optimizer(optimizer, **ipopt_defaults(optimizer, options))
+    out = Path(out)
+    res = opt.run(rp, max_iter=max_iter, out_dir=out, resume=resume, progress=progress, seed=seed,
+                  overwrite=overwrite)
+    counts = (res.n_forward, res.n_adjoint)  # the run's own analyses (post-processing below not counted)
+    t0 = time.perf_counter()
+    x = np.asarray(res.x, float)
+    cache = _cache if _cache is not None else {}
+    if "bench" not in cache:
+        cache["bench"] = evaluate_designs(rp, prob.optimization.benchmarks)
+        cache["bench_2x"] = {k: float(rp.evaluate(xb, t_end=2.0 * rp.t_end, peak=True).get("peak", np.nan))
+                             for k, xb in prob.optimization.benchmarks.items()}
+        cache["start"] = rp.evaluate(rp.x0, peak=True)
+    bench = cache["bench"]
+    own = rp.evaluate(x, peak=True)
+    own_2x = rp.evaluate(x, t_end=2.0 * rp.t_end, peak=True)
+    start = cache["start"]
+    xr = rounded(rp, x)
+    own_r = rp.evaluate(xr, peak=True)
+    cons = {c.name: {"value": float(c.value(x)), "lower": float(c.lower), "upper": float(c.upper)}
+            for c in rp.constraints}
+    result = {
+        "problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
+        "optimizer": opt.name, "options": opt.resume_options(), "seed": seed,
+        "integrator": rp.integrator, "dt": rp.dt, "t_end": rp.t_end, "n": rp.n,
+        "objective": float(res.objective), "objective_resimulated": float(own["objective"]),
+        "x": x, "greyness": float(res.greyness), "constraint_violation": float(res.constraint_violation),
+        "constraints": cons, "n_intruders": n_intruders(rp, x),
+        "objective_rounded": float(own_r["objective"]), "peak_rounded": float(own_r.get("peak", np.nan)),
+        "n_forward": int(counts[0]), "n_adjoint": int(counts[1]), "n_iter": int(res.n_iter),
+        "wall_time_s": float(res.wall_time_s),
+        "start": {"objective": float(start["objective"]), "peak": float(start.get("peak", np.nan))},
+        "benchmarks": {k: v["objective"] for k, v in bench.items()},
+        "benchmarks_peak": {k: v["peak"] for k, v in bench.items()},
+        "benchmarks_violation": {k: v["max_violation"] for k, v in bench.items()},
+        "peak": float(own.get("peak", np.nan)), "peak_2x": float(own_2x.get("peak", np.nan)),
+        "benchmarks_peak_2x": dict(cache["bench_2x"]),
+        "beats_benchmarks": bool(all(res.objective < v["objective"] for v in bench.values())),
+        "status": res.status, "message": res.message,
+        "x_best": res.x_best, "objective_best": res.objective_best,
+    }
+    files = {"result": str(out / "result.json"), "history": str(out / "history.csv")}
+    if pictures:
+        files.update(write_pictures(out, rp, x, res.history, prob.optimization.benchmarks,
+                                    result["benchmarks"], cache))
+    result["files"] = files
+    result["postprocess_time_s"] = time.perf_counter() - t0
+    result = to_jsonable(result)
+    write_json_atomic(out / "result.json", result)
+    return result
+
+
+def _plain(v):
+    return v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)
+
+
+def write_pictures(out: Path, rp, x, history, benchmarks: dict, bench_obj: dict, cache: dict | None = None) -> dict:
+    """``design.vtu``, ``design.png``, ``energy.png``, ``convergence.png``; returns their paths."""
+    import warnings
+
+    from .export.render import render_design
+    from .export.vtk import write_design
+    from .plots import plot_convergence, plot_energy
+
+    sc = rp.scene.with_props(rp.props(x))
+    dv = design_values(rp, x)
+    targets = ["targets"] if "targets" in rp.scene.groups else []
+    files = {"vtu": write_design(out / "design.vtu", sc, design=dv, targets=targets)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "pyvista cannot render off-screen": matplotlib is fine
+        files["png"] = render_design(out / "design.png", sc, design_values=dv, targets=targets)
+    t, e = energy_curve(rp, x)
+    cache = {} if cache is None else cache
+    if "curves" not in cache:
+        cache["curves"] = {name: energy_curve(rp, xb) for name, xb in benchmarks.items()}
+    curves = cache["curves"]
+    files["energy"] = plot_energy(out / "energy.png", t, e, benchmarks=curves, scale=rp.scene.input_energy(),
+                                  ylabel="energy of the target beads / input energy",
+                                  title=f"{rp.problem.name}: design vs benchmarks")
+    files["convergence"] = plot_convergence(out / "convergence.png", history, benchmarks=bench_obj,
+                                            title=f"{rp.problem.name}")
+    return files
+
+
+# ----------------------------------------------------------------------------- compare
+def compare(problem: str, optimizers, overrides: dict | None = None, max_iter: int | None = None,
+            seed: int | None = 0, out: str | os.PathLike = "out/compare", integrator: str | None = None,
+            options: dict | None = None, progress: bool = True, resume: bool = False,
+            overwrite: bool = False, pictures: bool = False) -> dict:
+    """Run each optimiser on the same problem (``DIR/<name>``); write ``compare.md`` and ``convergence.png``.
+
+    ``options``: ``{optimiser name: {option: value}}``.
+    """
+    from .plots import plot_convergence
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results, cache = {}, {}
+    for name in optimizers:
+        results[name] = optimize(problem, name, overrides, max_iter=max_iter, seed=seed, out=out / name,
+                                 resume=resume, integrator=integrator, options=(options or {}).get(name),
+                                 progress=progress, overwrite=overwrite, pictures=pictures, _cache=cache)
+    histories = {}
+    for name in optimizers:
+        from .optim.state import load_state
+
+        histories[name] = load_state(out / name)["history"]
+    first = next(iter(results.values()))
+    plot_convergence(out / "convergence.png", histories, benchmarks=first["benchmarks"], best_so_far=True,
+                     title=f"{first['problem']}: optimisers compared")
+    text = compare_markdown(results)
+    (out / "compare.md").write_text(text)
+    return {"results": results, "markdown": text, "files": {"md": str(out / "compare.md"),
+                                                            "convergence": str(out / "convergence.png")}}
+
+
+def compare_markdown(results: dict) -> str:
+    """The side-by-side table of a comparison (one row per method, then the benchmarks)."""
+    first = next(iter(results.values()))
+    params = ", ".join(f"{k}={v}" for k, v in first["params"].items())
+    lines = [f"# {first['problem']}: optimisers compared", "",
+             f"Problem parameters: {params}; integrator {first['integrator']}, dt = {first['dt']:g} s, "
+             f"t_end = {first['t_end']:g} s, {first['n']} design variables.", "",
+             "Fitness = objective of the returned design (minimised). Transient / adjoint analyses and wall "
+             "time are those of the optimisation run (benchmarks and post-processing not counted). "
+             "`rounded` = objective of the design rounded to 0/1 (the GA's designs already are).", "",
+             "| method | fitness | rounded | greyness | peak | peak (2 t_end) | transient analyses | "
+             "adjoint analyses | wall time (s) | iterations | status |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | {r['objective']:.6g} | {r['objective_rounded']:.6g} | {r['greyness']:.3f} | "
+                     f"{r['peak']:.4g} | {r['peak_2x']:.4g} | {r['n_forward']} | {r['n_adjoint']} | "
+                     f"{r['wall_time_s']:.1f} | {r['n_iter']} | {r['status']} |")
+    lines += ["", "Benchmark designs (same objective):", "", "| design | fitness | peak | peak (2 t_end) |",
+              "|---|---|---|---|"]
+    for k, v in first["benchmarks"].items():
+        lines.append(f"| {k} | {v:.6g} | {first['benchmarks_peak'][k]:.4g} | "
+                     f"{first['benchmarks_peak_2x'].get(k, float('nan')):.4g} |")
+    lines.append(f"| start design | {first['start']['objective']:.6g} | {first['start']['peak']:.4g} | |")
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- gradcheck
+def gradcheck(problem: str, overrides: dict | None = None, integrator: str | None = None, n_check: int = 3,
+              h: float = 1e-5, taylor_eps: float = 1e-2, taylor_halvings: int = 4, seed: int = 0,
+              x: np.ndarray | None = None) -> dict:
+    """Adjoint gradient vs central differences on the ``n_check`` largest-|g| components, and a Taylor test.
+
+    FD: ``(f(x + h e_i) - f(x - h e_i)) / 2h``; components where ``x_i +- h``
+    leaves the bounds are skipped. Relative error
+    ``|g - fd| / max(|g|, |fd|)``. Taylor test along a random direction
+    ``d`` (scaled to stay in the bounds): ``r(eps) = |f(x + eps d) - f(x) - eps g.d|``
+    for ``eps = taylor_eps / 2^k``, ``k = 0..taylor_halvings``; the rates
+    ``log2(r(eps) / r(eps/2))`` are ~2 where ``f`` is smooth (contacts
+    opening and closing make it only C^1: see tests/test_adjoint.py).
+    """
+    prob, rp = reduced_problem(problem, overrides, integrator)
+    x = rp.x0.copy() if x is None else np.asarray(x, float)
+    t0 = time.perf_counter()
+    f0 = rp.f(x)
+    t_fwd = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    g = rp.grad(x)
+    t_adj = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    steps = []
+    for i in np.argsort(-np.abs(g)):
+        if len(steps) >= n_check:
+            break
+        if x[i] - h < rp.lower[i] or x[i] + h > rp.upper[i]:
+            continue
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        fd = (rp.evaluate(xp)["objective"] - rp.evaluate(xm)["objective"]) / (2 * h)
+        den = max(abs(g[i]), abs(fd))
+        steps.append({"index": int(i), "adjoint": float(g[i]), "fd": float(fd),
+                      "rel_error": float(abs(g[i] - fd) / den) if den > 0 else 0.0})
+    t_fd = time.perf_counter() - t0
+    rng = np.random.default_rng(seed)
+    d = rng.standard_normal(rp.n)
+    room = np.where(d > 0, rp.upper - x, x - rp.lower)
+    scale = min(1.0, float(np.min(room / (np.abs(d) * taylor_eps + 1e-300))))
+    d *= scale
+    gd = float(g @ d)
+    eps_list = [taylor_eps / 2**k for k in range(taylor_halvings + 1)]
+    rem = []
+    for eps in eps_list:
+        rem.append(abs(rp.evaluate(np.clip(x + eps * d, rp.lower, rp.upper))["objective"] - f0 - eps * gd))
+    rates = [float(np.log2(a / b)) if a > 0 and b > 0 else float("nan") for a, b in zip(rem[:-1], rem[1:])]
+    return {"problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
+            "integrator": rp.integrator, "dt": rp.dt, "n": rp.n, "f": float(f0), "h": h,
+            "max_rel_error": max([s["rel_error"] for s in steps] or [float("nan")]), "fd_steps": steps,
+            "taylor": {"eps": eps_list, "remainder": [float(r) for r in rem], "g_dot_d": gd},
+            "rates": rates, "timings": {"forward": t_fwd, "adjoint": t_adj, "fd": t_fd}}
+
+
+# ----------------------------------------------------------------------------- CLI
+def _common(p, integrator=True):
+    p.add_argument("problem", help="an optimisation problem (see `list`) or a path to a problem module")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a problem parameter")
+    if integrator:
+        p.add_argument("--integrator", default=None, choices=["newmark", "verlet", "rk4"],
+                       help="time integrator (default: the problem's)")
+
+
+def _options(args) -> dict:
+    opts = parse_options(args.option)
+    if getattr(args, "population", None) is not None:
+        opts["population"] = args.population
+    return opts
+
+
+def cmd_optimize(args):
+    from .problem import parse_set
+
+    opts = _options(args)
+    if "population" in opts and args.optimizer != "bga":
+        raise InputError("--population is an option of the genetic algorithm (--optimizer bga)")
+    r = optimize(args.problem, args.optimizer, parse_set(args.set), max_iter=args.max_iter, seed=args.seed,
+                 out=args.out, resume=args.resume, integrator=args.integrator, options=opts,
+                 progress=not args.quiet, overwrite=args.overwrite)
+    print(f"{r['problem']} with {r['optimizer']}: objective {r['objective']:.6g} ({r['status']}), "
+          f"greyness {r['greyness']:.3f}, {r['n_forward']} transient + {r['n_adjoint']} adjoint analyses, "
+          f"{r['wall_time_s']:.1f} s")
+    for k, v in r["benchmarks"].items():
+        print(f"  benchmark {k}: {v:.6g}")
+    print(f"  peak {r['peak']:.4g}, over 2 t_end {r['peak_2x']:.4g}")
+    print(f"  written: {', '.join(r['files'].values())}")
+
+
+def cmd_compare(args):
+    from .problem import parse_set
+
+    names = [s.strip() for s in args.optimizers.split(",") if s.strip()]
+    if not names:
+        raise InputError("--optimizers: give a comma-separated list, e.g. ipopt,mma,bga")
+    options = {}
+    if args.population is not None and "bga" in names:
+        options["bga"] = {"population": args.population}
+    c = compare(args.problem, names, parse_set(args.set), max_iter=args.max_iter, seed=args.seed, out=args.out,
+                integrator=args.integrator, options=options, progress=not args.quiet, resume=args.resume,
+                overwrite=args.overwrite)
+    print(c["markdown"])
+    print(f"written: {c['files']['md']}, {c['files']['convergence']}")
+
+
+def cmd_gradcheck(args):
+    from .cli import write_json
+    from .problem import parse_set
+
+    r = gradcheck(args.problem, parse_set(args.set), integrator=args.integrator, n_check=args.n_check,
+                  h=args.h)
+    print(json.dumps({k: r[k] for k in ("problem", "max_rel_error", "fd_steps", "rates", "timings")}, indent=2))
+    if args.json:
+        write_json(args.json, r)
+
+
+def register(sub):
+    from .optim import optimizer_names
+
+    p = sub.add_parser("optimize", help="optimise a problem's design; writes result.json, history, pictures, VTK")
+    _common(p)
+    p.add_argument("--optimizer", required=True, choices=optimizer_names())
+    p.add_argument("--max-iter", type=int, default=None, help="total iteration budget (resumed parts included)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (genetic algorithm)")
+    p.add_argument("--out", default="out/optimize", help="run directory (default out/optimize)")
+    p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    p.add_argument("--overwrite", action="store_true", help="start again in an --out that holds a run")
+    p.add_argument("--population", type=int, default=None, help="GA population (default 50)")
+    p.add_argument("--option", action="append", metavar="KEY=VALUE", help="an optimiser option (repeatable)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_optimize)
+
+    p = sub.add_parser("compare", help="run several optimisers on one problem; writes compare.md and a plot")
+    _common(p)
+    p.add_argument("--optimizers", default="ipopt,mma,bga", help="comma-separated (default ipopt,mma,bga)")
+    p.add_argument("--max-iter", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--population", type=int, default=None, help="GA population (default 50)")
+    p.add_argument("--out", default="out/compare")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("gradcheck", help="adjoint gradient vs central finite differences, plus a Taylor test")
+    _common(p)
+    p.add_argument("--n-check", type=int, default=3, help="check the K largest-|g| components")
+    p.add_argument("--h", type=float, default=1e-5, help="finite-difference step")
+    p.add_argument("--json", metavar="FILE", help="write the full report to FILE")
+    p.set_defaults(func=cmd_gradcheck)
