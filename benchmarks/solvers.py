@@ -24,9 +24,8 @@ def scene():
     return lattice.square_packing(20, 20, sites, "tc", striker="centre", v0=0.095).scene
 
 
-def bare_kernel_rate(system, n=2000):
-    """Contact updates per second of the fused force kernels alone (no integrator)."""
-    u = np.zeros(system.ndof)
+def bare_kernel_rate(system, u, n=2000):
+    """Contact updates per second of the fused force kernels alone (no integrator), at state ``u``."""
     system.internal_force(u)  # compile
     t0 = time.perf_counter()
     for _ in range(n):
@@ -43,7 +42,10 @@ def main():
     system = System(sc)
     n_el = sum(len(bg.group) for bg in system.groups)
     print(f"scene: {sc.n} bodies, {n_el} contact elements, t_end = {args.t_end:g} s")
-    print(f"force kernel alone: {bare_kernel_rate(system):.3g} contact updates/s")
+    mid = simulate(sc, 0.5e-3, "verlet", 5e-8, energy_drift=False).final_state.u  # wave inside the packing
+    dl = np.concatenate([bg.etype.delta(system.as_points(mid), system.X, bg.group) for bg in system.groups])
+    print(f"force kernel alone, at t = 0.5 ms ({np.mean(dl > 0):.0%} of contacts compressed): "
+          f"{bare_kernel_rate(system, mid):.3g} contact updates/s")
     rows = []
     for integ, dt in [("verlet", 5e-8), ("rk4", 5e-8), ("newmark", 1e-6)]:
         simulate(sc, 20 * dt, integ, dt, energy_drift=False)  # warm-up (numba compile)

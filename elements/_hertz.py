@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from topopt_gran.element import ElementType
+
 
 @njit(cache=True, inline="always")
 def hertz_force(A, delta):
@@ -54,3 +56,61 @@ def prefactor_and_grad(Ei, nui, Ri, Ej, nuj, Rj):
         "R": (dA_dReff * dReff_dRi, dA_dReff * dReff_dRj),
     }
     return A, grad
+
+
+class HertzContact(ElementType):
+    """A contact whose force follows the Hertz law of one compression ``delta(u)``.
+
+    Subclasses give the kinematics (``delta`` and its gradient
+    ``gap_gradient``, ``(n_el, k d)``), the prefactor ``A`` from the node
+    properties, and fused kernels where speed matters; everything that only
+    needs ``delta`` and ``d delta/du`` is here, once. Parameter: ``A`` only.
+    """
+
+    param_names = ("A",)
+
+    def delta(self, u, X, group) -> np.ndarray:
+        raise NotImplementedError
+
+    def gap_gradient(self, u, X, group) -> np.ndarray:
+        raise NotImplementedError
+
+    def _compression(self, u, X, group):
+        return np.maximum(self.delta(u, X, group), 0.0)
+
+    def force_magnitude(self, u, X, group, params):
+        dl = self._compression(u, X, group)
+        return params[:, 0] * dl * np.sqrt(dl)
+
+    def force_magnitude_grad(self, u, X, group, params):
+        dl = self._compression(u, X, group)
+        return (1.5 * params[:, 0] * np.sqrt(dl))[:, None] * self.gap_gradient(u, X, group)
+
+    def local_force(self, u, X, group, params):
+        return self.force_magnitude(u, X, group, params)[:, None] * self.gap_gradient(u, X, group)
+
+    def local_stiffness(self, u, X, group, params):
+        """``k g g^T``: exact for a gap linear in ``u``; curved gaps add their term."""
+        dl = self._compression(u, X, group)
+        g = self.gap_gradient(u, X, group)
+        return (1.5 * params[:, 0] * np.sqrt(dl))[:, None, None] * g[:, :, None] * g[:, None, :]
+
+    def energy(self, u, X, group, params):
+        dl = self._compression(u, X, group)
+        return 0.4 * params[:, 0] * dl * dl * np.sqrt(dl)
+
+    # F, S and phi are linear in A: their A-derivatives are the values at A = 1
+    def force_param_grad(self, u, X, group, params):
+        dl = self._compression(u, X, group)
+        return ((dl * np.sqrt(dl))[:, None] * self.gap_gradient(u, X, group))[:, None, :]
+
+    def force_magnitude_param_grad(self, u, X, group, params):
+        dl = self._compression(u, X, group)
+        return (dl * np.sqrt(dl))[:, None]
+
+    def energy_param_grad(self, u, X, group, params):
+        dl = self._compression(u, X, group)
+        return (0.4 * dl * dl * np.sqrt(dl))[:, None]
+
+    def max_stiffness(self, delta_max, group, params):
+        return 1.5 * params[:, 0] * np.sqrt(np.maximum(delta_max, 0.0))

@@ -17,20 +17,27 @@ from numba import njit
 
 from topopt_gran.element import ElementType, register
 
-from ._hertz import hertz_energy, hertz_force, hertz_stiffness, prefactor_and_grad
+from ._hertz import HertzContact, hertz_energy, hertz_force, hertz_stiffness, prefactor_and_grad
 
 
 # ---------------------------------------------------------------------------
 # kernels: linearised geometry
+@njit(cache=True, inline="always")
+def _gap(u, i, j, e, k, delta0_k):
+    """Compression of element k: ``delta0 + (u_i - u_j) . e_k``."""
+    s = delta0_k
+    for c in range(e.shape[1]):
+        s += (u[i, c] - u[j, c]) * e[k, c]
+    return s
+
+
 @njit(cache=True)
 def _lin_delta(u, nodes, e, delta0):
     n_el, d = e.shape
     out = np.empty(n_el)
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = delta0[k]
-        for c in range(d):
-            s += (u[i, c] - u[j, c]) * e[k, c]
+        s = _gap(u, i, j, e, k, delta0[k])
         out[k] = s
     return out
 
@@ -42,9 +49,7 @@ def _lin_add_force(u, nodes, e, delta0, A, out):
     energy = 0.0
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = delta0[k]
-        for c in range(d):
-            s += (u[i, c] - u[j, c]) * e[k, c]
+        s = _gap(u, i, j, e, k, delta0[k])
         if s > 0.0:
             F = A[k] * s * np.sqrt(s)
             energy += 0.4 * F * s
@@ -60,9 +65,7 @@ def _lin_stiffness(u, nodes, e, delta0, A):
     K = np.zeros((n_el, 2 * d, 2 * d))
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = delta0[k]
-        for c in range(d):
-            s += (u[i, c] - u[j, c]) * e[k, c]
+        s = _gap(u, i, j, e, k, delta0[k])
         kk = hertz_stiffness(A[k], s)
         if kk == 0.0:
             continue
@@ -82,9 +85,7 @@ def _lin_energy(u, nodes, e, delta0, A):
     out = np.empty(n_el)
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = delta0[k]
-        for c in range(d):
-            s += (u[i, c] - u[j, c]) * e[k, c]
+        s = _gap(u, i, j, e, k, delta0[k])
         out[k] = hertz_energy(A[k], s)
     return out
 
@@ -95,9 +96,7 @@ def _lin_stiffness_product(u, nodes, e, delta0, A, w, out):
     n_el, d = e.shape
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = delta0[k]
-        for c in range(d):
-            s += (u[i, c] - u[j, c]) * e[k, c]
+        s = _gap(u, i, j, e, k, delta0[k])
         if s <= 0.0:
             continue
         kk = hertz_stiffness(A[k], s)
@@ -117,9 +116,7 @@ def _lin_force_A_vjp(u, nodes, e, delta0, lam):
     out = np.zeros((n_el, 1))
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = delta0[k]
-        for c in range(d):
-            s += (u[i, c] - u[j, c]) * e[k, c]
+        s = _gap(u, i, j, e, k, delta0[k])
         if s > 0.0:
             proj = 0.0
             for c in range(d):
@@ -128,12 +125,11 @@ def _lin_force_A_vjp(u, nodes, e, delta0, lam):
     return out
 
 
-class HertzSphere(ElementType):
+class HertzSphere(HertzContact):
     """Linearised Hertz sphere-sphere contact."""
 
     name = "hertz_sphere"
     n_nodes = 2
-    param_names = ("A",)
     energy_share = 0.5
 
     # parameters -----------------------------------------------------------
@@ -158,21 +154,9 @@ class HertzSphere(ElementType):
         e = group.data["e"]
         return np.concatenate([e, -e], axis=1)
 
-    # kernels --------------------------------------------------------------
+    # fused kernels --------------------------------------------------------
     def add_force(self, u, X, group, params, out):
         return _lin_add_force(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], out)
-
-    def force_magnitude(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return params[:, 0] * dl * np.sqrt(dl)
-
-    def force_magnitude_grad(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        k = 1.5 * params[:, 0] * np.sqrt(dl)
-        return k[:, None] * self.gap_gradient(u, X, group)
-
-    def local_force(self, u, X, group, params):
-        return self.force_magnitude(u, X, group, params)[:, None] * self.gap_gradient(u, X, group)
 
     def local_stiffness(self, u, X, group, params):
         return _lin_stiffness(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
@@ -185,21 +169,6 @@ class HertzSphere(ElementType):
 
     def stiffness_product(self, u, X, group, params, w, out):
         _lin_stiffness_product(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, out)
-
-    def force_param_grad(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return ((dl * np.sqrt(dl))[:, None] * self.gap_gradient(u, X, group))[:, None, :]
-
-    def force_magnitude_param_grad(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return (dl * np.sqrt(dl))[:, None]
-
-    def energy_param_grad(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return (0.4 * dl * dl * np.sqrt(dl))[:, None]
-
-    def max_stiffness(self, delta_max, group, params):
-        return 1.5 * params[:, 0] * np.sqrt(np.maximum(delta_max, 0.0))
 
 
 # ---------------------------------------------------------------------------
@@ -298,15 +267,10 @@ class HertzSphereExact(HertzSphere):
         Rsum, d0 = self._static(group)
         return _exact_stiffness(u, X, group.nodes, Rsum, d0, params[:, 0])
 
-    def energy(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return 0.4 * params[:, 0] * dl * dl * np.sqrt(dl)
-
-    def stiffness_product(self, u, X, group, params, w, out):
-        ElementType.stiffness_product(self, u, X, group, params, w, out)
-
-    def force_param_vjp(self, u, X, group, params, lam):
-        return ElementType.force_param_vjp(self, u, X, group, params, lam)
+    # the linearised fused kernels do not apply to the curved gap: use the generic ones
+    energy = HertzContact.energy
+    stiffness_product = ElementType.stiffness_product
+    force_param_vjp = ElementType.force_param_vjp
 
 
 register(HertzSphere())

@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from topopt_gran.element import ElementType, register
+from topopt_gran.element import register
 
-from ._hertz import hertz_energy, hertz_stiffness, prefactor_and_grad
+from ._hertz import HertzContact, hertz_energy, hertz_stiffness, prefactor_and_grad
 
 
 @njit(cache=True)
@@ -80,10 +80,9 @@ def _wall_force_A_vjp(u, nodes, n, delta0, lam):
     return out
 
 
-class HertzWall(ElementType):
+class HertzWall(HertzContact):
     name = "hertz_wall"
     n_nodes = 1
-    param_names = ("A",)
     energy_share = 1.0
 
     def _prefactor(self, group, props):
@@ -110,23 +109,6 @@ class HertzWall(ElementType):
     def add_force(self, u, X, group, params, out):
         return _wall_add_force(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
 
-    def force_magnitude(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return params[:, 0] * dl * np.sqrt(dl)
-
-    def force_magnitude_grad(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return (1.5 * params[:, 0] * np.sqrt(dl))[:, None] * group.data["n"]
-
-    def local_force(self, u, X, group, params):
-        return self.force_magnitude(u, X, group, params)[:, None] * group.data["n"]
-
-    def local_stiffness(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        k = 1.5 * params[:, 0] * np.sqrt(dl)
-        n = group.data["n"]
-        return k[:, None, None] * n[:, :, None] * n[:, None, :]
-
     def energy(self, u, X, group, params):
         return _wall_energy(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0])
 
@@ -135,21 +117,6 @@ class HertzWall(ElementType):
 
     def stiffness_product(self, u, X, group, params, w, out):
         _wall_stiffness_product(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], w, out)
-
-    def force_param_grad(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return ((dl * np.sqrt(dl))[:, None] * group.data["n"])[:, None, :]
-
-    def force_magnitude_param_grad(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return (dl * np.sqrt(dl))[:, None]
-
-    def energy_param_grad(self, u, X, group, params):
-        dl = np.maximum(self.delta(u, X, group), 0.0)
-        return (0.4 * dl * dl * np.sqrt(dl))[:, None]
-
-    def max_stiffness(self, delta_max, group, params):
-        return 1.5 * params[:, 0] * np.sqrt(np.maximum(delta_max, 0.0))
 
 
 register(HertzWall())
