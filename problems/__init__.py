@@ -5,6 +5,8 @@ that defines ``build(**params) -> Problem``."""
 PROBLEMS = {
     "chain_1d": "chain_1d",
     "single_intruder": "single_intruder",
+    "two_intruders": "two_intruders",
+    "equipartition": "equipartition",
     "hex_min_end": "hex_min_end",
     "hex_min_center": "hex_min_center",
     "hex_max_sides": "hex_max_sides",

@@ -6,6 +6,10 @@ function (in its own module) plus one line here.
 """
 REGISTERED = []
 
+from .cli_physics import register as _register_physics  # noqa: E402
+
+REGISTERED.append(_register_physics)
+
 from .cli_optimize import register as _register_optimize  # noqa: E402  (optimize, compare, gradcheck)
 
 REGISTERED.append(_register_optimize)

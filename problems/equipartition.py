@@ -1,0 +1,58 @@
+"""``equipartition``: two rows of beads coupled by TC intruders (PROBLEMS.md).
+
+Two rows of ``n`` steel beads (row 0 on top); TC intruders in every site
+between the rows (``layout = monomer``, default ``v0 = 0.147``) or every
+other site, starting with the first (``layout = dimer``, default
+``v0 = 0.161``; the parameter ``v0 = 0`` means "the layout's default"). The striker hits the first bead of row 0 (the excited chain,
+group ``excited``; row 1 is ``other``).
+
+Walls (a choice, PROBLEMS.md leaves it open): Delrin side walls along both
+rows -- one touching row 0 from above, one touching row 1 from below -- so
+that the intruders' push apart of the rows is resisted, as in a channel; no
+walls at the ends (the far end is free, so nothing is reflected back into
+the rows). The striker does not touch the side wall.
+
+``dofs = x`` is the 1.5-D model: every particle moves along x only. The
+linear damping of that model is not a problem parameter (the core
+integrators are conservative): use
+``topopt_gran.analysis.equipartition.run_equipartition(..., damping=lambda)``.
+
+Output: see ``topopt_gran.analysis.equipartition``.
+"""
+import numpy as np
+
+from topopt_gran import lattice
+from topopt_gran.analysis.equipartition import Equipartition
+from topopt_gran.errors import InputError
+from topopt_gran.materials import BEAD_RADIUS, INTRUDER_RADIUS
+from topopt_gran.problem import Problem
+
+V0 = {"monomer": 0.147, "dimer": 0.161}
+
+
+def build(layout: str = "monomer", n: int = 40, v0: float = 0.0, dofs: str = "xy", intruder: str = "tc",
+          walls: bool = True, t_end: float = 0.0, geometry: str = "linearised") -> Problem:
+    if layout not in V0:
+        raise InputError(f"layout={layout!r}: use one of {', '.join(V0)}")
+    if n < 6:
+        raise InputError(f"n={n}: use at least 6 beads per row")
+    v0 = v0 or V0[layout]
+    lay = lattice.channel_layout(n, BEAD_RADIUS, "steel")
+    step = 1 if layout == "monomer" else 2
+    sites = [(0, c) for c in range(0, n - 1, step)]
+    ids = lattice.add_intruders(lay, sites, BEAD_RADIUS, INTRUDER_RADIUS, intruder)
+    s = lattice.place_striker(lay, [0], BEAD_RADIUS, "steel")
+    wall_set = None
+    if walls:
+        w = lattice.bounding_walls_square(lay, range(2 * n))
+        wall_set = {"top": w["top"], "bottom": w["bottom"]}
+    sc = lattice.build_scene(lay, wall_set, no_wall_contact=[s], geometry=geometry)
+    sc.velocity0[s, 0] = v0
+    sc.groups.update({"excited": np.arange(n), "other": np.arange(n, 2 * n),
+                      "intruders": np.array(ids, dtype=np.int64)})
+    sc.probes = np.array([0, n, n - 1, 2 * n - 1])
+    if dofs != "xy":
+        sc = sc.restrict_dofs(dofs)
+    t_end = t_end or 6.5e-5 * (n + 2)
+    return Problem("equipartition", sc, t_end, analyses=[Equipartition()],
+                   description=f"two rows of {n} steel beads, {layout} TC intruders, dofs={dofs}")
