@@ -393,9 +393,13 @@ def summary(data):
              (" -- the refusal was right." if len(nan_unchecked) == len(stopped) else ".") +
              " They are the near-void intruders with q > p (E = x^p E_A, rho = x^q rho_A): a void particle "
              "squeezed between solid neighbours has a compression set by their motion, so its stiffness-to-mass "
-             "ratio grows like x^(p - q) (x^(0.8 p - q) under the energy bound); with q <= p the explicit limit "
-             "stays near that of the solid design, with q > p it falls like x^((p - q)/2) (here ~1000x at "
-             "x = 1e-3, p = 1, q = 3), and only implicit Newmark remains practical.")
+             "ratio grows like x^(p - q) (x^(0.8 p - q) under the energy bound). With p = 3, q = 1 the limit is "
+             "that of the solid design; with p = q = 1 the estimate is a few times lower (the bound's "
+             "x^(-0.2)), harmless at the default steps; with q > p the limit falls like x^((p - q)/2) (observed "
+             "~1000x at x = 1e-3, p = 1, q = 3: 1.3e-8 s), explicit runs need ~1e-9 s steps, and implicit "
+             "Newmark is the practical solver -- though its Newton iteration then needs many iterations per "
+             "step and can stall at the round-off floor of its residual test (the failure above, |R| ~ 1e-8 N, "
+             "is reported with time and particle).")
     L.append(f"- Implicit Newmark ran every case (Newton failures: {len(newton_fail)}); the most Newton iterations "
              f"per step were {worst_it['newton_per_step']:.1f} ({worst_it['case']}, dt = {worst_it['dt']:.0e} s). "
              f"It is unconditionally stable but not accurate at large steps: see the energy drift at 5e-6 and "
