@@ -1,17 +1,20 @@
 """Command-line interface: ``topopt-gran list | simulate | ...``.
 
 Errors meant for the user (``TopoptGranError``) are printed as one message
-with a non-zero exit, never as a traceback.
+with a non-zero exit, never as a traceback (``TOPOPT_GRAN_DEBUG=1`` prints the
+traceback too, e.g. to debug a problem module).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import traceback
 
 import numpy as np
 
-from .errors import TopoptGranError
+from .errors import InputError, TopoptGranError
 
 
 def _jsonable(obj):
@@ -46,8 +49,17 @@ def cmd_list(args):
 def cmd_simulate(args):
     from .problem import build_problem, parse_set
     from .run import run_problem
+    from .validation import check_output_dir, check_output_file
 
-    prob = build_problem(args.problem, parse_set(args.set))
+    overrides = parse_set(args.set)
+    # outputs are checked before the run, not found unwritable after it
+    if args.json:
+        check_output_file(args.json, "--json")
+    if args.vtk:
+        check_output_dir(args.vtk, "--vtk")
+    if args.vtk_every < 1:
+        raise InputError(f"--vtk-every {args.vtk_every}: give a positive number of steps")
+    prob = build_problem(args.problem, overrides)
     out = run_problem(prob, integrator=args.integrator, dt=args.dt, t_end=args.t_end,
                       progress=not args.quiet, vtk_dir=args.vtk, vtk_every=args.vtk_every)
     text = json.dumps(_jsonable(out), indent=2)
@@ -92,10 +104,15 @@ def main(argv=None) -> int:
     try:
         args.func(args)
     except TopoptGranError as exc:
+        if os.environ.get("TOPOPT_GRAN_DEBUG"):
+            traceback.print_exc()
         print(f"topopt-gran: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("topopt-gran: interrupted", file=sys.stderr)
+        hint = ""
+        if args.command in ("optimize", "compare") and getattr(args, "out", None):
+            hint = f"; {args.out} holds the last completed iteration: continue with --resume"
+        print(f"topopt-gran: interrupted{hint}", file=sys.stderr)
         return 130
     return 0
 

@@ -249,8 +249,9 @@ def compare(problem: str, optimizers, overrides: dict | None = None, max_iter: i
     """
     from .plots import plot_convergence
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    from .validation import check_output_dir
+
+    out = Path(check_output_dir(out, "--out"))
     results, cache = {}, {}
     for name in optimizers:
         results[name] = optimize(problem, name, overrides, max_iter=max_iter, seed=seed, out=out / name,
@@ -404,7 +405,10 @@ def cmd_compare(args):
 def cmd_gradcheck(args):
     from .cli import write_json
     from .problem import parse_set
+    from .validation import check_output_file
 
+    if args.json:
+        check_output_file(args.json, "--json")  # before the analyses, not after
     r = gradcheck(args.problem, parse_set(args.set), integrator=args.integrator, n_check=args.n_check,
                   h=args.h)
     print(json.dumps({k: r[k] for k in ("problem", "max_rel_error", "fd_steps", "rates", "timings")}, indent=2))

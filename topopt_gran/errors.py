@@ -15,3 +15,7 @@ class ConvergenceError(TopoptGranError, RuntimeError):
 
 class InstabilityError(TopoptGranError, RuntimeError):
     """A run became unstable (NaN/inf, or a time step above the stability limit)."""
+
+
+class OutputError(TopoptGranError, OSError):
+    """A result or state file could not be written (e.g. a full disk); what was there is intact."""

@@ -19,12 +19,13 @@ class Material:
 
     def __post_init__(self):
         if not (np.isfinite(self.rho) and self.rho > 0):
-            raise InputError(f"material {self.name!r}: density rho={self.rho} must be positive")
+            raise InputError(f"material {self.name!r}: density rho={self.rho} must be positive (kg/m^3)")
         if not (np.isfinite(self.E) and self.E > 0):
-            raise InputError(f"material {self.name!r}: Young's modulus E={self.E} must be positive")
+            raise InputError(f"material {self.name!r}: Young's modulus E={self.E} must be positive (Pa)")
         if not (-1.0 < self.nu < 0.5):
             raise InputError(
-                f"material {self.name!r}: Poisson ratio nu={self.nu} must lie in (-1, 0.5)"
+                f"material {self.name!r}: Poisson ratio nu={self.nu} must lie in (-1, 0.5) "
+                "(the range of a stable isotropic elastic solid); fix the material's nu"
             )
 
     @property

@@ -9,7 +9,6 @@ default's type.
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import inspect
 import os
 from dataclasses import dataclass, field
@@ -60,12 +59,10 @@ def known_problems() -> dict[str, str]:
 def load_problem_module(name_or_path: str):
     """A registered problem name, or a path to a problem module file."""
     if name_or_path.endswith(".py") or os.sep in name_or_path:
-        if not os.path.isfile(name_or_path):
-            raise InputError(f"problem module file {name_or_path!r} does not exist")
-        spec = importlib.util.spec_from_file_location(
-            "topopt_gran_user_problem_" + os.path.splitext(os.path.basename(name_or_path))[0], name_or_path)
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
+        from .validation import load_module_file
+
+        mod = load_module_file(
+            name_or_path, "topopt_gran_user_problem_" + os.path.splitext(os.path.basename(name_or_path))[0])
     else:
         known = known_problems()
         if name_or_path not in known:
@@ -83,7 +80,9 @@ def problem_parameters(mod) -> dict:
     out = {}
     for p in inspect.signature(mod.build).parameters.values():
         if p.default is inspect.Parameter.empty:
-            raise InputError(f"problem parameter {p.name!r} of {mod.__name__} has no default; give it one")
+            where = getattr(mod, "__file__", None) or mod.__name__
+            raise InputError(f"problem parameter {p.name!r} of {where} has no default; give it one "
+                             f"(build({p.name}=...))")
         out[p.name] = p.default
     return out
 
@@ -124,7 +123,9 @@ def build_problem(name_or_path: str, overrides: dict | None = None) -> Problem:
                 f"problem {name_or_path!r} has no parameter {key!r}; its parameters: "
                 f"{', '.join(f'{k}={v!r}' for k, v in params.items())}")
         kwargs[key] = convert_value(key, val, params[key]) if isinstance(val, str) else val
-    prob = mod.build(**kwargs)
+    from .validation import call_build
+
+    prob = call_build(mod, name_or_path, kwargs)  # InputError if build raises or returns no Problem
     prob.params = {**params, **kwargs}
     return prob
 

@@ -20,7 +20,8 @@ import numpy as np
 from .adjoint import ADJOINTS, transient_gradient
 from .assembly import System
 from .errors import InputError
-from .simulate import DEFAULT_DT, simulate
+from .simulate import DEFAULT_DT, simulate, step_count
+from .validation import check_response
 
 
 @dataclass
@@ -61,9 +62,10 @@ class ReducedProblem:
         self.integrator = integrator or spec.integrator
         if self.integrator not in ADJOINTS:
             raise InputError(f"integrator {self.integrator!r} has no adjoint; use one of {', '.join(ADJOINTS)}")
-        self.dt = dt or spec.dt or DEFAULT_DT[self.integrator]
+        self.dt = dt if dt is not None else (spec.dt if spec.dt is not None else DEFAULT_DT[self.integrator])
         self.history = history or spec.history
-        self.t_end = t_end or problem.t_end
+        self.t_end = problem.t_end if t_end is None else t_end
+        step_count(self.t_end, self.dt)  # t_end > 0, dt > 0, dt <= t_end: refused before any run
         self.n = self.param.n_var
         self.lower, self.upper = self.param.lower, self.param.upper
         self.x0 = np.clip(spec.x0 if spec.x0 is not None else np.full(self.n, 0.5), self.lower, self.upper)
@@ -77,11 +79,17 @@ class ReducedProblem:
         self._fwd = None  # (value, GradientResult-in-waiting)
         self._grad = None
         self.scene.validate()
+        try:  # the objective's targets, before any run (e.g. an empty target group)
+            check_response(spec.objective(), self.scene)
+        except InputError as exc:
+            raise InputError(f"problem {problem.name!r}, objective: {exc}; check the problem's target "
+                             "groups") from None
         self.fingerprint = self._fingerprint()
 
     def _fingerprint(self) -> str:
         d = {"problem": self.problem.name, "params": {k: repr(v) for k, v in self.problem.params.items()},
              "integrator": self.integrator, "dt": self.dt, "t_end": self.t_end, "n": self.n}
+        self.fingerprint_info = d  # saved with the state: a refused resume names what differs
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
     # --- evaluation ------------------------------------------------------------------

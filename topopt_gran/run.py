@@ -12,7 +12,7 @@ def run_problem(problem, integrator: str = "newmark", dt: float | None = None, t
     per_analysis = problem.observers()
     flat = [o for group in per_analysis for o in group]
     snaps = Snapshots(vtk_every) if vtk_dir else None
-    run = simulate(problem.scene, t_end or problem.t_end, integrator, dt,
+    run = simulate(problem.scene, problem.t_end if t_end is None else t_end, integrator, dt,
                    observers=flat + ([snaps] if snaps else []), progress=progress,
                    integrator_options=integrator_options)
     out = {"problem": problem.name, "params": problem.params, **run.summary()}

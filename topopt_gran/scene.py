@@ -101,6 +101,9 @@ class Scene:
 
     def validate(self, touch_tol: float = 1e-9) -> None:
         """Check the scene before any simulation; raise InputError naming the problem."""
+        from .validation import check_scene_arrays
+
+        check_scene_arrays(self)  # types and shapes first (float64, indices in range)
         p = self.props
         for name in ("E", "nu", "rho", "R"):
             a = getattr(p, name)
@@ -109,14 +112,17 @@ class Scene:
             if not np.all(np.isfinite(a)):
                 i = int(np.flatnonzero(~np.isfinite(a))[0])
                 raise InputError(f"particle {i}: {name} is not finite ({a[i]})")
-        for name in ("E", "rho", "R"):
+        for name, what in (("E", "Young's modulus"), ("rho", "density; the mass is rho 4/3 pi R^3"),
+                           ("R", "radius")):
             a = getattr(p, name)
             if np.any(a <= 0):
                 i = int(np.flatnonzero(a <= 0)[0])
-                raise InputError(f"particle {i}: {name}={a[i]} must be positive")
+                raise InputError(f"particle {i}: {name}={a[i]} must be positive ({what}); "
+                                 f"fix its material or props.{name}")
         if np.any((p.nu <= -1) | (p.nu >= 0.5)):
             i = int(np.flatnonzero((p.nu <= -1) | (p.nu >= 0.5))[0])
-            raise InputError(f"particle {i}: Poisson ratio nu={p.nu[i]} must lie in (-1, 0.5)")
+            raise InputError(f"particle {i}: Poisson ratio nu={p.nu[i]} must lie in (-1, 0.5); "
+                             "fix its material or props.nu")
         for gname, g in self.groups.items():
             if len(g) == 0:
                 raise InputError(f"particle group {gname!r} is empty; give it at least one particle")

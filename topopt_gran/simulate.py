@@ -63,7 +63,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     dt = DEFAULT_DT.get(integrator, 1e-6) if dt is None else float(dt)
     n_steps = step_count(t_end, dt)
     if system is None:
-        scene.validate()
+        (scene if props is None else scene.with_props(props)).validate()  # a design's props too
         system = System(scene, props)
     integ = integrator_instance or make_integrator(integrator, **(integrator_options or {}))
     if not getattr(integ, "implicit", False) and stability_check != "off":

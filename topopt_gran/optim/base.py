@@ -139,7 +139,8 @@ class Optimizer:
         validate_problem(problem)
         self.check_problem(problem)
         fp = fingerprint or getattr(problem, "fingerprint", None) or default_fingerprint(problem)
-        out, saved = self._open_run_dir(out_dir, resume, overwrite, fp)
+        out, saved = self._open_run_dir(out_dir, resume, overwrite, fp,
+                                        getattr(problem, "fingerprint_info", None))
         ctx = RunContext(optimizer=self, problem=problem, fingerprint=fp, out_dir=out,
                          max_iter=max_iter, progress=progress, callback=callback, saved=saved)
         try:
@@ -161,7 +162,7 @@ class Optimizer:
             raise InputError(f"max_iter = {max_iter!r}; give a non-negative integer (--max-iter N)")
         return int(max_iter)
 
-    def _open_run_dir(self, out_dir, resume: bool, overwrite: bool, fp: str):
+    def _open_run_dir(self, out_dir, resume: bool, overwrite: bool, fp: str, info=None):
         if out_dir is None:
             if resume:
                 raise InputError("resume=True needs the run directory; pass out_dir (--out DIR)")
@@ -171,7 +172,7 @@ class Optimizer:
             (out / st.FAILED_FILE).unlink(missing_ok=True)  # from an overwritten run
             return out, None
         saved = st.load_state(out)
-        st.check_resumable(saved, self.name, fp, self.resume_options(), out / st.STATE_FILE)
+        st.check_resumable(saved, self.name, fp, self.resume_options(), out / st.STATE_FILE, info)
         return out, saved
 
     @staticmethod

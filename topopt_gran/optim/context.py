@@ -281,7 +281,8 @@ class RunContext:
             x_current=self.x_current, x_best=self.x_best, objective_best=self.f_best,
             violation_best=self.v_best, history=self.history, n_forward=counts[0],
             n_adjoint=counts[1], wall_time_s=counts[2], status=status,
-            optimizer_state=self.optimizer_state)
+            optimizer_state=self.optimizer_state,
+            problem_info=getattr(self.problem, "fingerprint_info", None))
         st.save_run(self.out_dir, state)
 
     def close(self) -> None:

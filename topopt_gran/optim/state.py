@@ -31,6 +31,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..validation import _reason, output_error
 
 STATE_FILE = "state.json"
 HISTORY_FILE = "history.csv"
@@ -122,7 +123,7 @@ def prepare_out_dir(out_dir: Path | str, resume: bool, overwrite: bool) -> Path:
         (out / ".write_test").unlink()
     except OSError as exc:
         raise InputError(
-            f"output directory {out} cannot be written ({exc.strerror or exc}); "
+            f"output directory {out} cannot be written ({_reason(str(out), exc)}); "
             "choose a writable directory with --out"
         ) from exc
     has_state = (out / STATE_FILE).exists()
@@ -156,8 +157,15 @@ def make_state(
     wall_time_s: float,
     status: str,
     optimizer_state: Mapping[str, Any] | None = None,
+    problem_info: Mapping[str, Any] | None = None,
 ) -> dict:
-    """Assemble the ``state.json`` dictionary (the single resume contract)."""
+    """Assemble the ``state.json`` dictionary (the single resume contract).
+
+    ``problem_info``: what the fingerprint was made of (problem name, parameters
+    ...), if the problem says (``fingerprint_info``); a refused resume names the
+    entries that differ.
+    """
+    extra = {} if problem_info is None else {"problem_info": dict(problem_info)}
     return {
         "format": STATE_FORMAT,
         "optimizer": optimizer,
@@ -174,13 +182,24 @@ def make_state(
         "status": status,
         "history": list(history),
         "optimizer_state": dict(optimizer_state or {}),
+        **extra,
     }
 
 
 def save_run(out_dir: Path, state: Mapping[str, Any]) -> None:
-    """Write ``history.csv`` then ``state.json`` (state last: it is the commit point)."""
-    write_history_csv(out_dir / HISTORY_FILE, state["history"])
-    write_json_atomic(out_dir / STATE_FILE, state)
+    """Write ``history.csv`` then ``state.json`` (state last: it is the commit point).
+
+    A failed write (e.g. a full disk) raises :class:`OutputError`; the previous
+    ``state.json`` is intact (atomic writes), so the run can be resumed from it.
+    """
+    for name, write, data in ((HISTORY_FILE, write_history_csv, state["history"]),
+                              (STATE_FILE, write_json_atomic, state)):
+        try:
+            write(out_dir / name, data)
+        except OSError as exc:
+            raise output_error(out_dir / name, exc, "the optimisation state",
+                               f"; the previous {STATE_FILE} in {out_dir} is intact: make room and continue "
+                               "with --resume (resume=True)") from exc
 
 
 def load_state(out_dir: Path | str) -> dict:
@@ -198,9 +217,33 @@ def load_state(out_dir: Path | str) -> dict:
     return state
 
 
+def _info_diff(saved: Mapping[str, Any] | None, current: Mapping[str, Any] | None) -> str:
+    """`` (params.v0: saved '0.155' vs now '0.2', ...)`` for two ``problem_info`` dicts."""
+    if not saved or not current:
+        return ""
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, Mapping):
+                out.update(flat(v, f"{prefix}{k}."))
+            else:
+                out[f"{prefix}{k}"] = v
+        return out
+
+    a, b = flat(saved), flat(to_jsonable(dict(current)))
+    diffs = [f"{k}: saved {a.get(k)!r} vs now {b.get(k)!r}" for k in sorted(set(a) | set(b))
+             if a.get(k) != b.get(k)]
+    return f" ({', '.join(diffs)})" if diffs else ""
+
+
 def check_resumable(state: Mapping[str, Any], optimizer: str, fingerprint: str,
-                    options: Mapping[str, Any], path: Path) -> None:
-    """Raise InputError unless ``state`` belongs to this optimiser, problem and options."""
+                    options: Mapping[str, Any], path: Path, info: Mapping[str, Any] | None = None) -> None:
+    """Raise InputError unless ``state`` belongs to this optimiser, problem and options.
+
+    ``info``: the current problem's ``fingerprint_info``; with the saved one it
+    names what differs when the fingerprints do.
+    """
     if state["optimizer"] != optimizer:
         raise InputError(
             f"cannot resume {path}: it was written by optimiser {state['optimizer']!r}, "
@@ -209,7 +252,8 @@ def check_resumable(state: Mapping[str, Any], optimizer: str, fingerprint: str,
     if state["fingerprint"] != fingerprint:
         raise InputError(
             f"cannot resume {path}: it belongs to problem {state['fingerprint']!r}, "
-            f"but this problem is {fingerprint!r}; use another --out directory"
+            f"but this problem is {fingerprint!r}{_info_diff(state.get('problem_info'), info)}; "
+            "use another --out directory (or the saved problem settings)"
         )
     saved = state.get("options", {})
     current = to_jsonable(dict(options))
@@ -225,4 +269,9 @@ def check_resumable(state: Mapping[str, Any], optimizer: str, fingerprint: str,
 def write_failed_design(out_dir: Path | None, record: Mapping[str, Any]) -> None:
     """Save the design at which an evaluation raised, with its error message."""
     if out_dir is not None:
-        write_json_atomic(out_dir / FAILED_FILE, record)
+        try:
+            write_json_atomic(out_dir / FAILED_FILE, record)
+        except OSError as exc:
+            raise output_error(out_dir / FAILED_FILE, exc, "the failed design",
+                               f" after: {record.get('error')}; the previous {STATE_FILE} is intact: "
+                               "make room and continue with --resume") from exc
