@@ -13,3 +13,7 @@ REGISTERED.append(_register_physics)
 from .cli_optimize import register as _register_optimize  # noqa: E402  (optimize, compare, gradcheck)
 
 REGISTERED.append(_register_optimize)
+
+from .cli_sweep import register as _register_sweep  # sweep (parallel parameter sweeps)  # noqa: E402
+
+REGISTERED.append(_register_sweep)

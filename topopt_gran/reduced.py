@@ -139,7 +139,13 @@ class ReducedProblem:
             out["peak"] = pk.result()["peak"]
         return out
 
+    #: optional batch evaluator (``topopt_gran.batch.attach_batch``): ``f_many`` delegates to
+    #: ``batch.f_many(self, X)``, which runs the designs in parallel and returns ``inf`` for failed ones
+    batch = None
+
     def f_many(self, X) -> np.ndarray:
+        if self.batch is not None:
+            return self.batch.f_many(self, X)
         return np.array([self.evaluate(x)["objective"] for x in X])
 
     def greyness(self, x) -> float:

@@ -1,0 +1,226 @@
+"""Batch evaluation (topopt_gran.batch) and the sweep command.
+
+Dask tests share one LocalCluster on loopback (2 workers, 1 thread each);
+the problem is the small hexagonal packing (k = 3, 11 design variables) over
+0.5 ms, ~0.06 s per transient.
+"""
+import functools
+import json
+import os
+
+import numpy as np
+import pytest
+
+from topopt_gran.batch import (BatchEvaluator, ProblemSpec, attach_batch, central_differences, evaluate_many,
+                               problem_for, resolve_executor)
+from topopt_gran.cli import main
+from topopt_gran.errors import InputError
+
+SPEC = ProblemSpec("hex_min_end", {"k": 3}, t_end=5e-4)
+
+
+def designs(n=6, seed=0):
+    rp = problem_for(SPEC)
+    rng = np.random.default_rng(seed)
+    X = np.where(rng.random((n, rp.n)) < 0.5, rp.lower, rp.upper)
+    X[-1] = rp.x0  # a grey design too
+    return X
+
+
+def reference(X, gradients=False):
+    """In-process, straight through the ReducedProblem."""
+    rp = problem_for(SPEC)
+    if not gradients:
+        return np.array([rp.evaluate(x)["objective"] for x in X]), None
+    fs, gs = [], []
+    for x in X:
+        fs.append(rp.f(x))
+        gs.append(rp.grad(x))
+    return np.array(fs), np.array(gs)
+
+
+def exit_once(marker, index, attempt, victim=1):
+    """Fault injection: the worker running task ``victim`` dies, the first time only."""
+    if index == victim and not os.path.exists(marker):
+        with open(marker, "w") as fh:
+            fh.write(str(os.getpid()))
+        os._exit(1)
+
+
+def raise_on(index, attempt, victim=2):
+    if index == victim:
+        raise MemoryError("injected")
+
+
+@pytest.fixture(scope="module")
+def client():
+    distributed = pytest.importorskip("distributed")
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                       dashboard_address=None, host="127.0.0.1",
+                                       scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+    c = distributed.Client(cluster, set_as_default=False)
+    yield c
+    c.close()
+    cluster.close()
+
+
+# ----------------------------------------------------------------------------- spec, in-process
+def test_spec_rebuilds_the_same_problem_once_per_process():
+    rp = problem_for(SPEC)
+    assert problem_for(ProblemSpec("hex_min_end", {"k": 3}, t_end=5e-4)) is rp  # cached by key
+    again = ProblemSpec.from_reduced(rp)
+    assert again.build().fingerprint == rp.fingerprint
+    assert hash(again) == hash(ProblemSpec.from_reduced(rp))
+    with pytest.raises(InputError, match="executor"):
+        resolve_executor("threads", None)
+    with pytest.raises(InputError, match="only used by the dask"):
+        resolve_executor("processes", "tcp://127.0.0.1:1")
+    assert resolve_executor(None, "processes") == ("processes", None)
+    assert resolve_executor(None, "local") == ("dask", "local")
+
+
+def test_inprocess_objectives_gradients_and_failures():
+    X = designs(4)
+    ref_f, ref_g = reference(X, gradients=True)
+    X_bad = np.vstack([X, X[:1]])
+    X_bad[-1, 0] = np.nan
+    res = evaluate_many(SPEC, X_bad, gradients=True)
+    assert res.executor == "inprocess" and res.status == ["ok"] * 4 + ["failed"]
+    assert np.array_equal(res.objectives[:4], ref_f) and np.array_equal(res.gradients[:4], ref_g)
+    assert np.isnan(res.objectives[4]) and np.isnan(res.gradients[4]).all()
+    assert res.errors[4].startswith("InputError: design variable 0 is nan")
+    assert res.attempts[4] == 1  # deterministic errors are not retried
+    assert res.failed == [4] and np.isinf(res.objectives_or_inf()[4])
+    # an unexpected exception is retried, then reported
+    res = evaluate_many(SPEC, X[:3], before_task=raise_on, retries=2)
+    assert res.status == ["ok", "ok", "failed"] and res.attempts[2] == 3
+    assert res.errors[2] == "MemoryError: injected"
+
+
+# ----------------------------------------------------------------------------- processes
+def test_processes_identical_and_survive_a_killed_worker(tmp_path):
+    X = designs(6)
+    ref, _ = reference(X)
+    X_bad = X.copy()
+    X_bad[3, 2] = np.nan
+    with BatchEvaluator(SPEC, executor="processes", n_workers=2) as ev:
+        res = ev.evaluate(X_bad)
+        assert res.executor == "processes" and res.n_workers == 2
+        assert res.failed == [3] and "design variable 2 is nan" in res.errors[3]
+        ok = [0, 1, 2, 4, 5]
+        assert np.array_equal(res.objectives[ok], ref[ok])  # bitwise: same code, same inputs
+        assert len({w for w in res.workers}) == 2 and os.getpid() not in {int(w.split(":")[1]) for w in res.workers}
+        # task 1's worker dies (os._exit) on its first attempt: the pool restarts, the batch completes
+        marker = tmp_path / "died"
+        res = ev.evaluate(X, before_task=functools.partial(exit_once, str(marker)))
+    assert marker.exists()
+    assert res.status == ["ok"] * 6 and np.array_equal(res.objectives, ref)
+    assert res.attempts[1] == 2
+
+
+def test_processes_lost_worker_reported_when_retries_spent(tmp_path):
+    X = designs(3)
+    res = evaluate_many(SPEC, X, executor="processes", retries=0,
+                        before_task=functools.partial(exit_once, str(tmp_path / "died")))
+    assert res.status[1] == "failed" and res.errors[1].startswith("lost worker")
+    assert res.status[0] == "ok" or res.errors[0].startswith("lost worker")  # in flight with the victim
+    assert res.status[2] == "ok"
+
+
+# ----------------------------------------------------------------------------- dask
+def test_dask_identical_to_inprocess(client):
+    X = designs(6)
+    ref_f, ref_g = reference(X, gradients=True)
+    res = evaluate_many(SPEC, X, executor="dask", scheduler=client)
+    assert res.executor == "dask" and res.n_workers == 2 and res.status == ["ok"] * 6
+    assert np.array_equal(res.objectives, reference(X)[0])
+    assert np.array_equal(res.objectives, ref_f)  # forward-only and history runs agree too
+    res = evaluate_many(SPEC, X[:4], gradients=True, scheduler=client)
+    assert np.array_equal(res.objectives, ref_f[:4]) and np.array_equal(res.gradients, ref_g[:4])
+    assert len(set(res.workers)) >= 1 and np.all(res.wall_time_s > 0)
+
+
+def test_dask_failed_task_reported_others_kept(client):
+    X = designs(5)
+    ref, _ = reference(X)
+    X[1, 4] = np.nan
+    res = evaluate_many(SPEC, X, scheduler=client)
+    assert res.failed == [1] and res.errors[1].startswith("InputError: design variable 4 is nan")
+    assert np.array_equal(res.objectives[[0, 2, 3, 4]], ref[[0, 2, 3, 4]])
+    assert res.summary()["failures"] == {1: res.errors[1]}
+
+
+def test_dask_survives_a_killed_worker(client, tmp_path):
+    X = designs(6)
+    ref, _ = reference(X)
+    marker = tmp_path / "died"
+    res = evaluate_many(SPEC, X, scheduler=client, before_task=functools.partial(exit_once, str(marker)))
+    assert marker.exists()  # a worker did die (the nanny restarts it, the scheduler reschedules)
+    assert res.status == ["ok"] * 6 and np.array_equal(res.objectives, ref)
+    assert int(marker.read_text()) not in {int(w.split(":")[1]) for w in res.workers}
+
+
+def test_ga_generation_through_attached_batch(client, tmp_path):
+    from topopt_gran.optim.bga import BreederGA
+
+    def run(batch):
+        rp = SPEC.build()
+        if batch:
+            with attach_batch(rp, scheduler=client) as ev:
+                assert rp.batch is ev
+                r = BreederGA(population=8).run(rp, 2, progress=False, seed=3)
+            assert rp.batch is None and ev.last_result is not None
+        else:
+            r = BreederGA(population=8).run(rp, 2, progress=False, seed=3)
+        return r, rp
+
+    plain, rp0 = run(False)
+    par, rp1 = run(True)
+    assert [h["objective"] for h in par.history] == [h["objective"] for h in plain.history]
+    assert np.array_equal(par.x, plain.x) and par.n_forward == plain.n_forward == rp1.n_forward
+
+
+def test_central_differences_in_one_batch(client):
+    rp = SPEC.build()
+    x = rp.x0.copy()
+    h = 1e-4
+    want = [(rp.evaluate(x + h * np.eye(rp.n)[i])["objective"] - rp.evaluate(x - h * np.eye(rp.n)[i])["objective"])
+            / (2 * h) for i in (0, 5)]
+    with attach_batch(rp, scheduler=client):
+        got = central_differences(rp, x, [0, 5], h)
+    assert np.array_equal(got, want)
+
+
+# ----------------------------------------------------------------------------- sweep CLI
+def test_sweep_cli_rows_table_and_plot(tmp_path):
+    out, js = tmp_path / "sw", tmp_path / "rows.json"
+    code = main(["sweep", "chain_1d", "--set", "n=10,12", "--set", "t_end=3e-4,1e-3", "--set", "v0=0.2",
+                 "--scheduler", "processes", "--json", str(js), "--out", str(out)])
+    assert code == 0
+    data = json.loads(js.read_text())
+    assert [r["params"] for r in data["rows"]] == [
+        {"n": 10, "t_end": 3e-4, "v0": 0.2}, {"n": 10, "t_end": 1e-3, "v0": 0.2},
+        {"n": 12, "t_end": 3e-4, "v0": 0.2}, {"n": 12, "t_end": 1e-3, "v0": 0.2}]
+    status = [r["status"] for r in data["rows"]]
+    assert status == ["failed", "ok", "failed", "ok"]  # 0.3 ms: the pulse has not passed the chain
+    assert "has not passed" in data["rows"][0]["error"] and data["n_failed"] == 2
+    for r in data["rows"][1::2]:
+        assert r["outputs"]["wave_speed"] > 0 and r["outputs"]["params"]["n"] == r["params"]["n"]
+    assert data["plot"] == "wave_speed" and (out / "sweep.png").stat().st_size > 0
+    md = (out / "sweep.md").read_text()
+    assert "| n | t_end | v0 | status |" in md and md.count("failed: InputError") == 2
+    assert json.loads((out / "sweep.json").read_text())["rows"] == data["rows"]
+
+
+def test_sweep_cli_local_cluster_and_errors(tmp_path, capsys):
+    js = tmp_path / "rows.json"
+    code = main(["sweep", "chain_1d", "--set", "material=steel,brass", "--fix", "n=8", "--scheduler", "local",
+                 "--json", str(js), "--out", str(tmp_path / "sw")])
+    assert code == 0
+    data = json.loads(js.read_text())
+    assert data["executor"] == "dask" and [r["params"]["material"] for r in data["rows"]] == ["steel", "brass"]
+    assert all(r["status"] == "ok" for r in data["rows"])
+    capsys.readouterr()
+    assert main(["sweep", "chain_1d", "--set", "speed=1,2"]) == 2
+    assert "no parameter 'speed'" in capsys.readouterr().err
+    assert main(["sweep", "chain_1d", "--set", "n=a,b"]) == 2
