@@ -89,10 +89,12 @@ SCENES = {
 
 # solver label -> (integrator, options)
 SOLVERS = {
-    "newmark rtol=1e-4": ("newmark", {"rtol": 1e-4}),
-    "newmark rtol=1e-6": ("newmark", {"rtol": 1e-6}),
-    "newmark rtol=1e-8": ("newmark", {"rtol": 1e-8}),
-    "newmark rtol=1e-10": ("newmark", {"rtol": 1e-10}),
+    # newton="diagonal": diagonal Jacobian M with a full-Newton fallback (the integrator's default)
+    "newmark diagonal rtol=1e-4": ("newmark", {"rtol": 1e-4, "newton": "diagonal"}),
+    "newmark diagonal rtol=1e-6": ("newmark", {"rtol": 1e-6, "newton": "diagonal"}),
+    "newmark diagonal rtol=1e-8": ("newmark", {"rtol": 1e-8, "newton": "diagonal"}),
+    "newmark diagonal rtol=1e-10": ("newmark", {"rtol": 1e-10, "newton": "diagonal"}),
+    "newmark full rtol=1e-8": ("newmark", {"rtol": 1e-8, "newton": "full"}),
     "newmark modified rtol=1e-8": ("newmark", {"rtol": 1e-8, "newton": "modified"}),
     "rk4": ("rk4", {}),
     "verlet": ("verlet", {}),
@@ -102,7 +104,7 @@ DTS = {
     "rk4": [2e-6, 1e-6, 5e-7, 2e-7, 1e-7, 5e-8],
     "verlet": [2e-6, 1e-6, 5e-7, 2e-7, 1e-7, 5e-8],
 }
-GRAD_SOLVERS = ["newmark rtol=1e-8", "rk4", "verlet"]
+GRAD_SOLVERS = ["newmark diagonal rtol=1e-8", "rk4", "verlet"]
 GRAD_DTS = [2e-6, 1e-6, 5e-7, 2e-7, 1e-7]
 
 
@@ -154,7 +156,7 @@ def gradient(sc, t_end, target, integ, opts, dt, history="store", every=None):
 
 
 # --- the study --------------------------------------------------------------------------------
-def study(scenes, quick, log):
+def study(scenes, quick, log, only=None):
     out = {}
     for name in scenes:
         # quick: the wave must still cross the targets, or only its precursor is measured
@@ -167,7 +169,9 @@ def study(scenes, quick, log):
         lim = {k: explicit_dt_limit(sc, k).dt_crit for k in ("verlet", "rk4")}
         rows = []
         for label, (integ, opts) in SOLVERS.items():
-            if quick and label in ("newmark rtol=1e-10", "newmark rtol=1e-6"):
+            if only and label not in only:
+                continue
+            if quick and label in ("newmark diagonal rtol=1e-10", "newmark diagonal rtol=1e-6", "newmark full rtol=1e-8"):
                 continue
             for dt in DTS[integ]:
                 if quick and dt < 1e-7:
@@ -183,6 +187,9 @@ def study(scenes, quick, log):
                 rows.append(row)
                 log(f"  {label:28s} dt={dt:.0e} probe={row['probe_l2']:.2e} obj={row['objective']:.2e} "
                     f"peak={row['peak_force']:.2e} drift={row['drift']:.2e} wall={row['wall']:.2f}s")
+        if only:  # supplementary forward rows, merged into the saved study by main()
+            out[name] = {"rows": rows}
+            continue
         # gradients
         gref_dt = 2e-8 if (quick or sc.n > 100) else 1e-8
         n_ref = int(round(t_end / gref_dt))
@@ -218,7 +225,7 @@ def study(scenes, quick, log):
 
 
 # --- report -------------------------------------------------------------------------------------
-def cheapest(data, solver, tol_probe, tol_obj):
+def cheapest(data, solver, tol_probe, tol_obj):  # noqa: C901
     """Largest dt of ``solver`` meeting the tolerances on every scene (None if none)."""
     ok = []
     dts = sorted({r["dt"] for d in data.values() for r in d["rows"] if r["solver"] == solver}, reverse=True)
@@ -262,13 +269,13 @@ def plot(data, path):
         axes[0, j].set_ylabel("probe acceleration L2 error")
         axes[1, j].set_ylabel("objective error")
         axes[2, j].set_ylabel("gradient error")
-        axes[2, j].set_xlabel("wall time (s)")
-        axes[1, j].set_xlabel("wall time (s)")
+        axes[2, j].set_xlabel("CPU time (s)")
+        axes[1, j].set_xlabel("CPU time (s)")
         for i in range(3):
             axes[i, j].grid(True, which="both", alpha=0.3)
     axes[0, 0].legend(fontsize=7)
     axes[2, 0].legend(fontsize=7)
-    fig.suptitle("Error against wall time (each line: one solver over dt; smaller dt = right)", fontsize=11)
+    fig.suptitle("Error against CPU time (each line: one solver over dt; smaller dt = right)", fontsize=11)
     fig.tight_layout()
     os.makedirs(os.path.dirname(path), exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -291,7 +298,7 @@ def report(data, quick, path, fig_rel, total_time):
          "chain; TC scene: right-hand column).",
          "- Peak force: largest error of any contact's peak force over the run, relative to the largest peak.",
          "- Energy drift: largest relative deviation of the total energy from its initial value.",
-         "- Cost (\"wall\" in the tables and the plot): CPU time of a second run of the same solver and dt "
+         "- Cost (\"CPU\" in the tables, x axis of the plot): CPU time of a second run of the same solver and dt "
          "with no observers, one thread (the machine was shared with other jobs, so CPU time, not elapsed "
          "time, is what is comparable). Relative numbers: the kernels are being optimised.",
          "- Gradient: the discrete adjoint of the same scheme; error is the relative 2-norm error of "
@@ -305,7 +312,7 @@ def report(data, quick, path, fig_rel, total_time):
               f"{d['ref_self_error']['probe_l2']:.1e}, objective {d['ref_self_error']['objective']:.1e}, "
               f"peak force {d['ref_self_error']['peak_force']:.1e}. Estimated explicit limits: "
               f"Verlet {d['dt_limit']['verlet']:.2e} s, RK4 {d['dt_limit']['rk4']:.2e} s.", "",
-              "| solver | dt (s) | probe L2 | objective | peak force | energy drift | Newton it/step | wall (s) |",
+              "| solver | dt (s) | probe L2 | objective | peak force | energy drift | Newton it/step | CPU (s) |",
               "|---|---|---|---|---|---|---|---|"]
         for r in d["rows"]:
             if "failed" in r:
@@ -328,8 +335,8 @@ def report(data, quick, path, fig_rel, total_time):
     # recommendations, computed from the tables
     L += ["## Recommended defaults", "",
           "Largest dt of each solver that meets the tolerance on *every* scene above, and the summed "
-          "wall time over the scenes at that dt:", "",
-          "| solver | probe L2 <= 1e-2 and objective <= 1e-3 | wall (s) | probe L2 <= 1e-3 and objective <= 1e-4 | wall (s) |",
+          "CPU time over the scenes at that dt:", "",
+          "| solver | probe L2 <= 1e-2 and objective <= 1e-3 | CPU (s) | probe L2 <= 1e-3 and objective <= 1e-4 | CPU (s) |",
           "|---|---|---|---|---|"]
     for label in SOLVERS:
         a = cheapest(data, label, 1e-2, 1e-3)
@@ -353,64 +360,82 @@ def grad_cheapest(data, solver, tol):
     return None, None
 
 
+def _row(d, solver, dt):
+    return next((r for r in d["rows"] if r["solver"] == solver and r["dt"] == dt and "failed" not in r), None)
+
+
 def recommendation(data):
     """The defaults the tables support, with the reasons, computed from the data."""
     L = ["## Findings and defaults", ""]
     tol = (1e-2, 1e-3)
-    best = {}
-    for label in SOLVERS:
-        dt = cheapest(data, label, *tol)
-        if dt:
-            best[label] = (dt, wall_of(data, label, dt))
-    nm = [lab for lab in SOLVERS if lab.startswith("newmark")]
-    # Newton tolerance: does rtol change the answer?
-    diffs, its = [], {}
-    for d in data.values():
+    best = {lab: (dt, wall_of(data, lab, dt)) for lab in SOLVERS if (dt := cheapest(data, lab, *tol))}
+    present = {r["solver"] for d in data.values() for r in d["rows"]}
+    # Newton tolerance: absolute change of each error against rtol = 1e-10, and the error it is compared with
+    lo, hi, mid = "newmark diagonal rtol=1e-4", "newmark diagonal rtol=1e-10", "newmark diagonal rtol=1e-6"
+    diff = {lo: (0.0, 0.0, ""), mid: (0.0, 0.0, "")}
+    for name, d in data.items():
         for dt in DTS["newmark"]:
-            rr = {r["solver"]: r for r in d["rows"] if r["dt"] == dt and r["solver"] in nm and "failed" not in r}
-            if "newmark rtol=1e-4" in rr and "newmark rtol=1e-10" in rr:
-                a, b = rr["newmark rtol=1e-4"], rr["newmark rtol=1e-10"]
-                diffs.append(abs(a["probe_l2"] - b["probe_l2"]) / max(b["probe_l2"], 1e-300))
-            for lab, r in rr.items():
-                its.setdefault(lab, []).append(r["newton_per_step"])
-    if diffs:
-        L.append(f"- **Newton tolerance does not matter for accuracy**: the probe error of Newmark with "
-                 f"rtol = 1e-4 and 1e-10 differs by at most {max(diffs):.1e} (relative) over all scenes and steps; "
-                 "Newton converges quadratically, so the iterate that passes 1e-4 is already at round-off. "
-                 "Newton iterations per step: " +
-                 ", ".join(f"{lab.replace('newmark ', '')} {np.mean(v):.2f}" for lab, v in its.items()) +
-                 ". Modified Newton (one factorisation per step) is the cheapest Newmark variant at the same accuracy.")
+            ref = _row(d, hi, dt)
+            for lab in diff:
+                r = _row(d, lab, dt)
+                if r and ref:
+                    for k in ("probe_l2", "objective", "peak_force"):
+                        if abs(r[k] - ref[k]) > diff[lab][0]:
+                            diff[lab] = (abs(r[k] - ref[k]), ref[k], f"{k}, {name}, dt = {dt:.0e}")
+    L.append(f"- **Newton tolerance**: against rtol = 1e-10, rtol = 1e-6 changes any error by at most "
+             f"{diff[mid][0]:.1e} (absolute; {diff[mid][2]}, where the discretisation error is {diff[mid][1]:.1e}); "
+             f"rtol = 1e-4 by up to {diff[lo][0]:.1e} ({diff[lo][2]}, discretisation error {diff[lo][1]:.1e}), "
+             f"i.e. {100 * diff[lo][0] / diff[lo][1]:.0f} % of the discretisation error there. rtol = 1e-6 is the "
+             "loosest tolerance that costs no accuracy.")
+    its = {lab: np.mean([r["newton_per_step"] for d in data.values() for r in d["rows"]
+                         if r["solver"] == lab and r.get("newton_per_step") is not None])
+           for lab in SOLVERS if lab.startswith("newmark") and lab in present}
+    L.append("- Mean Newton iterations per step: " +
+             ", ".join(f"{k.replace('newmark ', '')} {v:.2f}" for k, v in its.items()) + ".")
+    nm = {lab: wall_of(data, lab, 1e-6) for lab in SOLVERS if lab.startswith("newmark") and lab in present}
+    if nm:
+        fastest = min(nm, key=nm.get)
+        L.append("- Cost of the Newmark variants at dt = 1e-6 s, summed over the scenes: " +
+                 ", ".join(f"{k.replace('newmark ', '')} {v:.2f} s" for k, v in sorted(nm.items(), key=lambda kv: kv[1])) +
+                 f". Cheapest: {fastest}. With `beta dt^2 K` ~1e-3 of M the diagonal Jacobian (M alone) contracts "
+                 "the residual by ~1e-3 per iteration, so no factorisation is needed at all; full and modified "
+                 "Newton pay at least one sparse Cholesky factorisation per step.")
     if best:
         order = sorted(best, key=lambda k: best[k][1])
         L.append(f"- Cheapest way to probe error <= {tol[0]:g} and objective error <= {tol[1]:g} on every scene: " +
-                 "; ".join(f"{lab} at dt = {best[lab][0]:.0e} s ({best[lab][1]:.1f} s summed)" for lab in order) + ".")
-    rk = {n: [r for r in d["rows"] if r["solver"] == "rk4" and "failed" not in r] for n, d in data.items()}
-    if all(rk.values()):
-        worst = max(max(r["probe_l2"] for r in v if r["dt"] == max(x["dt"] for x in v)) for v in rk.values())
-        L.append(f"- RK4 is fourth order on the probe signals (probe error {worst:.1e} at the largest step tried, "
-                 f"{max(DTS['rk4']):.0e} s) while its stability limit is 1e-5 s or more on these scenes "
-                 "(docs/stability.md): the thesis's 5e-8 s is far smaller than accuracy needs.")
+                 "; ".join(f"{lab} at dt = {best[lab][0]:.0e} s ({best[lab][1]:.2f} s)" for lab in order) + ".")
+    worst = {lab: max((_row(d, lab, 1e-6) or {"probe_l2": np.nan})["probe_l2"] for d in data.values())
+             for lab in ("rk4", "verlet", "newmark diagonal rtol=1e-8")}
+    L.append(f"- At dt = 1e-6 s the worst probe error over the scenes is {worst['newmark diagonal rtol=1e-8']:.1e} "
+             f"for Newmark, {worst['verlet']:.1e} for Verlet (second order too, with half the error constant of the "
+             f"trapezoidal rule) and {worst['rk4']:.1e} for RK4 (fourth order). The explicit stability limits of "
+             "these scenes are 9e-6 s or more (table headers; docs/stability.md), so the thesis's 5e-8 s for "
+             "the explicit solvers is 20x smaller than accuracy needs.")
     L.append("- The **objective and gradient errors are first order in dt for every solver**, including RK4 whose "
-             "trajectory error is 1e-8 and below: the time-integral p-norm is a rectangle sum "
+             "probe error is 1e-6 and below: the time-integral p-norm is a rectangle sum "
              "`sum_{n=1}^N dt s_n^T`, whose quadrature error is O(dt) wherever the integrand is not zero at "
-             "t_end (waves still in the target when the run stops). This floor is a property of the "
-             "objective's discretisation, not of the integrator; a trapezoidal weighting of the first and last "
-             "steps would make it second order.")
+             "t_end (energy still in the target when the run stops). This floor belongs to the objective's "
+             "discretisation, not to the integrator (a trapezoidal weight on the last step would make it second "
+             "order); it is why all solvers need about the same dt for a given objective accuracy, and the "
+             "cheapest step then wins.")
     gb = {lab: grad_cheapest(data, lab, 1e-2) for lab in GRAD_SOLVERS}
     gb = {k: v for k, v in gb.items() if v[0]}
     if gb:
         L.append("- Gradient error <= 1e-2 on every scene: " +
-                 "; ".join(f"{lab} at dt = {v[0]:.0e} s ({v[1]:.1f} s forward + adjoint, summed)" for lab, v in
+                 "; ".join(f"{lab} at dt = {v[0]:.0e} s ({v[1]:.2f} s forward + adjoint)" for lab, v in
                            sorted(gb.items(), key=lambda kv: kv[1][1])) + ".")
-    L += ["", "**Defaults.** Kept as they are in `topopt_gran.simulate.DEFAULT_DT` until the owners of "
-          "`simulate.py` adopt these: implicit Newmark at 1e-6 s (the thesis's step; probe error a few 1e-3, "
-          "unconditionally stable, so it is the safe choice for designs with near-void particles where the "
-          "explicit limit collapses, see docs/stability.md), Verlet and RK4 at 5e-8 s. The study supports, "
-          "for impact scenes with solid designs, RK4 at 1e-6 s (about 20x fewer steps than 5e-8 s at a probe "
-          "error of ~1e-5 and within the explicit limit by a factor >= 10) as the accuracy-per-second "
-          "choice, and Newmark with `newton='modified'` and rtol 1e-6 when an implicit solver is needed. "
-          "The explicit stability check in `simulate` refuses any explicit step above the estimated limit, "
-          "so a larger explicit default cannot fail silently.", ""]
+    L += ["", "**Recommended defaults** (not yet applied to `topopt_gran.simulate.DEFAULT_DT`, which belongs "
+          "to the core; the values below are what this study supports):", "",
+          "- `newmark`: dt = 1e-6 s, `newton='diagonal'`, rtol = 1e-6 -- probe error a few 1e-3, objective "
+          "error ~1e-4, and unconditionally stable: the safe default for optimisation, where designs pass "
+          "through near-void particles with q > p whose explicit limit collapses to ~1e-8 s "
+          "(docs/stability.md). rtol below 1e-6 buys nothing measurable.",
+          "- `verlet`: dt = 1e-6 s (was 5e-8) -- about the accuracy of Newmark at the same step for a fraction "
+          "of the cost, and the cheapest solver for both the forward run and the gradient at engineering "
+          "accuracy; at least ~9x inside its stability limit on solid designs, and `simulate` refuses a step "
+          "above the estimated limit, so the larger default cannot fail silently on void designs.",
+          "- `rk4`: dt = 1e-6 s (was 5e-8) when probe signals are wanted to 1e-5 or better (the reference-"
+          "quality solver at a 20x smaller cost than its old default).", ""]
     return L
 
 
@@ -419,6 +444,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="shortened runs on chain_1d and single_intruder_steel")
     ap.add_argument("--scenes", nargs="*", default=None, help=f"subset of {', '.join(SCENES)}")
     ap.add_argument("--report-only", action="store_true", help="rewrite the page and figure from the saved JSON")
+    ap.add_argument("--only", nargs="*", default=None,
+                    help="run only these solver labels (forward) and merge their rows into the saved JSON")
     ap.add_argument("--out", default=None, help="output directory (default: docs/, or "
                     "benchmarks/results/quick/ with --quick)")
     args = ap.parse_args(argv)
@@ -426,10 +453,18 @@ def main(argv=None):
     out0 = args.out or os.path.join(ROOT, "benchmarks", "results", "quick") if args.quick else \
         (args.out or os.path.join(ROOT, "docs"))
     res0 = out0 if args.quick or args.out else os.path.join(ROOT, "benchmarks", "results")
-    if args.report_only:
+    if args.report_only or args.only:
         with open(os.path.join(res0, "accuracy.json")) as fh:
             saved = json.load(fh)
         data, total = saved["scenes"], saved["study_time_s"]
+        if args.only:
+            t0 = time.perf_counter()
+            extra = study([n for n in scenes if n in data], args.quick, lambda s: print(s, flush=True), only=args.only)
+            total += time.perf_counter() - t0
+            for name, d in extra.items():
+                rows = [r for r in data[name]["rows"] if r["solver"] not in args.only] + d["rows"]
+                order = list(SOLVERS)
+                data[name]["rows"] = sorted(rows, key=lambda r: (order.index(r["solver"]), -r["dt"]))
     else:
         t0 = time.perf_counter()
         data = study(scenes, args.quick, lambda s: print(s, flush=True))
