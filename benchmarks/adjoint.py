@@ -46,11 +46,15 @@ def measure(t_end, integrator, history):
     t0 = time.perf_counter()
     rp.evaluate(x)
     fwd = time.perf_counter() - t0
-    tracemalloc.start()
     t0 = time.perf_counter()
     rp.f(x)
     g = rp.grad(x)
     grad_t = time.perf_counter() - t0
+    # memory in a second, traced run (tracing slows numpy allocations, so it is not timed)
+    rp = problem(t_end, integrator, history)
+    tracemalloc.start()
+    rp.f(x)
+    rp.grad(x)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return fwd, grad_t, peak, g

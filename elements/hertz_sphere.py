@@ -144,6 +144,34 @@ def _lin_force_A_vjp(u, nodes, e, delta0, lam):
     return out
 
 
+@njit(cache=True)
+def _lin_stiffness_product_2d(u, nodes, e, delta0, A, w, out):
+    """``_lin_stiffness_product`` unrolled for d = 2 (the adjoint's hot loop)."""
+    for k in range(nodes.shape[0]):
+        i, j = nodes[k, 0], nodes[k, 1]
+        ex, ey = e[k, 0], e[k, 1]
+        s = delta0[k] + (u[i, 0] - u[j, 0]) * ex + (u[i, 1] - u[j, 1]) * ey
+        if s > 0.0:
+            proj = 1.5 * A[k] * np.sqrt(s) * ((w[i, 0] - w[j, 0]) * ex + (w[i, 1] - w[j, 1]) * ey)
+            out[i, 0] += proj * ex
+            out[i, 1] += proj * ey
+            out[j, 0] -= proj * ex
+            out[j, 1] -= proj * ey
+
+
+@njit(cache=True)
+def _lin_force_A_vjp_2d(u, nodes, e, delta0, lam):
+    """``_lin_force_A_vjp`` unrolled for d = 2."""
+    out = np.zeros((nodes.shape[0], 1))
+    for k in range(nodes.shape[0]):
+        i, j = nodes[k, 0], nodes[k, 1]
+        ex, ey = e[k, 0], e[k, 1]
+        s = delta0[k] + (u[i, 0] - u[j, 0]) * ex + (u[i, 1] - u[j, 1]) * ey
+        if s > 0.0:
+            out[k, 0] = s * np.sqrt(s) * ((lam[i, 0] - lam[j, 0]) * ex + (lam[i, 1] - lam[j, 1]) * ey)
+    return out
+
+
 class HertzSphere(HertzContact):
     """Linearised Hertz sphere-sphere contact."""
 
@@ -185,10 +213,12 @@ class HertzSphere(HertzContact):
         return _lin_energy(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
 
     def force_param_vjp(self, u, X, group, params, lam):
-        return _lin_force_A_vjp(u, group.nodes, group.data["e"], group.data["delta0"], lam)
+        kernel = _lin_force_A_vjp_2d if u.shape[1] == 2 else _lin_force_A_vjp
+        return kernel(u, group.nodes, group.data["e"], group.data["delta0"], lam)
 
     def stiffness_product(self, u, X, group, params, w, out):
-        _lin_stiffness_product(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, out)
+        kernel = _lin_stiffness_product_2d if u.shape[1] == 2 else _lin_stiffness_product
+        kernel(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, out)
 
 
 # ---------------------------------------------------------------------------

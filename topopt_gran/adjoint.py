@@ -32,30 +32,41 @@ from .simulate import simulate
 
 @dataclass
 class Sensitivity:
-    """Gradient of a response with respect to masses and element parameters."""
+    """Gradient of a response with respect to masses and element parameters.
 
-    g_mass: np.ndarray
+    The residual's mass term is accumulated per dof (``lam * a``, one in-place
+    update per step) and summed over components once, in ``g_mass``.
+    """
+
+    g_mass_direct: np.ndarray
     g_params: list
+    g_mass_dof: np.ndarray
 
     @classmethod
     def zeros(cls, system):
-        return cls(np.zeros(system.n), [np.zeros_like(bg.params) for bg in system.groups])
+        return cls(np.zeros(system.n), [np.zeros_like(bg.params) for bg in system.groups],
+                   np.zeros(system.ndof))
+
+    @property
+    def g_mass(self) -> np.ndarray:
+        return self.g_mass_direct - self.g_mass_dof.reshape(len(self.g_mass_direct), -1).sum(axis=1)
 
     def add_partials(self, p: Partials):
         if p.g_mass is not None:
-            self.g_mass += p.g_mass
+            self.g_mass_direct += p.g_mass
         for gi, idx, vals in p.g_params:
             self.g_params[gi][idx] += vals
 
     def add_residual_term(self, system, lam, state):
         """``- lam . (dM/dx a + dS/dx(u))``: the design's entry through the residual."""
-        self.g_mass -= np.sum(system.as_points(lam * state.a), axis=1)
+        self.g_mass_dof += lam * state.a
         for a, b in zip(self.g_params, system.force_param_vjp(state.u, lam)):
             a -= b
 
 
-def _z(x, like):
-    return np.zeros_like(like) if x is None else x
+def _z(x, zero):
+    """``x``, or the shared zero vector (never written to) for an absent partial."""
+    return zero if x is None else x
 
 
 def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
