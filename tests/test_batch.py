@@ -123,8 +123,11 @@ def test_processes_lost_worker_reported_when_retries_spent(tmp_path):
     res = evaluate_many(SPEC, X, executor="processes", retries=0,
                         before_task=functools.partial(exit_once, str(tmp_path / "died")))
     assert res.status[1] == "failed" and res.errors[1].startswith("lost worker")
-    assert res.status[0] == "ok" or res.errors[0].startswith("lost worker")  # in flight with the victim
-    assert res.status[2] == "ok"
+    # a task in flight beside the victim is lost with it (which one depends on timing);
+    # every other task is kept
+    others = [i for i in (0, 2) if res.status[i] != "ok"]
+    assert all(res.errors[i].startswith("lost worker") for i in others)
+    assert len(others) <= 1
 
 
 # ----------------------------------------------------------------------------- dask

@@ -62,21 +62,6 @@ def parse_options(items) -> dict:
     return out
 
 
-def ipopt_defaults(optimizer: str, options: dict | None) -> dict:
-    """Options with, for Ipopt, ``bound_relax_factor = 0`` unless given.
-
-    Ipopt relaxes the variable bounds by 1e-8 (relative) by default, so an
-    iterate can land at ``1 + 1e-8``, which the design parametrisation rejects
-    as out of bounds; with the factor 0 iterates stay within ``[x_min, 1]``.
-    """
-    opts = dict(options or {})
-    if optimizer == "ipopt":
-        raw = dict(opts.get("ipopt_options") or {})
-        raw.setdefault("bound_relax_factor", 0.0)
-        opts["ipopt_options"] = raw
-    return opts
-
-
 def rounded(rp, x) -> np.ndarray:
     """``x`` rounded to the nearer of the problem's two discrete values (ties low, as the GA)."""
     lo, hi = (np.broadcast_to(np.asarray(v, float), (rp.n,)) for v in rp.discrete_values)
@@ -154,7 +139,7 @@ def optimize(problem: str, optimizer: str, overrides: dict | None = None, max_it
     from .optim.state import to_jsonable, write_json_atomic
 
     prob, rp = reduced_problem(problem, overrides, integrator)
-    opt = get_optimizer(optimizer, **ipopt_defaults(optimizer, options))
+    opt = get_optimizer(optimizer, **dict(options or {}))
     out = Path(out)
     res = opt.run(rp, max_iter=max_iter, out_dir=out, resume=resume, progress=progress, seed=seed,
                   overwrite=overwrite)

@@ -2,9 +2,10 @@
 
     f(x) = sum_k alpha_k [ sum_{j in target k} ( sum_n w_n fhat_{j,n}^T )^{S/T} ]^{1/S}
 
-with ``w_n = 1`` (``time="sum"``, the reference definition; its value depends
-on dt) or ``w_n = dt`` (``time="integral"``, comparable across time steps and
-solvers), steps ``n = 1..N``. ``mode="average"`` is ``S = T = 1`` divided by
+with ``w_n = 1`` over steps ``n = 1..N`` (``time="sum"``, the reference
+definition; its value depends on dt) or the trapezoid weights ``dt/2, dt, ...,
+dt, dt/2`` over ``n = 0..N`` (``time="integral"``: a second-order time
+integral, comparable across time steps and solvers). ``mode="average"`` is ``S = T = 1`` divided by
 the number of terms (targets x steps, or targets x t_end for the integral).
 
 A *quantity* gives ``fhat`` for its target items at a state and the
@@ -204,24 +205,31 @@ class NestedPNorm:
         if self.ref is None:
             self.ref = system.scene.input_energy() if self.targets[0].quantity.kind == "energy" else 1.0
         self.dt, self.n_steps = dt, n_steps
-        self.w = dt if self.time == "integral" else 1.0
-        self._s = [[] for _ in self.targets]  # s per step, for the backward sweep (small)
+        self._s = [[] for _ in self.targets]  # s at every step, for the backward sweep (small)
         self.M = [np.zeros(len(t.quantity)) for t in self.targets]  # running max of s
         self.acc = [np.zeros(len(t.quantity)) for t in self.targets]  # sum w (s/M)^T
 
+    def weight(self, n: int) -> float:
+        """Time weight of step n: 1 for n >= 1 (``sum``), or the trapezoid rule
+        ``dt/2, dt, ..., dt, dt/2`` over n = 0..N (``integral``, second order)."""
+        if self.time == "sum":
+            return 1.0 if n > 0 else 0.0
+        return 0.5 * self.dt if n in (0, self.n_steps) else self.dt
+
     def record(self, n: int, state):
-        if n == 0:
-            return
+        w = self.weight(n)
         for k, t in enumerate(self.targets):
             s = t.quantity.values(state) / self.ref
             self._s[k].append(s)
+            if w == 0.0:
+                continue
             if self.mode == "average":
-                self.acc[k] += self.w * s
+                self.acc[k] += w * s
                 continue
             M_old = self.M[k]
             M_new = np.maximum(M_old, s)
             safe = np.where(M_new > 0, M_new, 1.0)
-            self.acc[k] = self.acc[k] * (M_old / safe) ** self.T + self.w * (s / safe) ** self.T
+            self.acc[k] = self.acc[k] * (M_old / safe) ** self.T + w * (s / safe) ** self.T
             self.M[k] = M_new
 
     def result(self):
@@ -233,11 +241,14 @@ class NestedPNorm:
 
     def _f(self, k):
         if self.mode == "average":
-            W = self.w * self.n_steps
-            return float(self.acc[k].sum() / (len(self.acc[k]) * W))
+            return float(self.acc[k].sum() / (len(self.acc[k]) * self._total_weight()))
         q = self._q(k)
         qm = q.max()
         return 0.0 if qm == 0 else float(qm * np.sum((q / qm) ** self.S) ** (1.0 / self.S))
+
+    def _total_weight(self) -> float:
+        """Number of steps (``sum``) or t_end (``integral``): the average's denominator."""
+        return self.n_steps * (1.0 if self.time == "sum" else self.dt)
 
     def parts(self) -> dict:
         return {t.name or f"target{k}": self._f(k) * self.ref for k, t in enumerate(self.targets)}
@@ -260,18 +271,19 @@ class NestedPNorm:
 
     def step_partials(self, n: int, state) -> Partials:
         out = Partials()
-        if n == 0:
+        w = self.weight(n)
+        if w == 0.0:
             return out
         for k, t in enumerate(self.targets):
             qty = t.quantity
             if self.mode == "average":
-                c = np.full(len(qty), t.alpha * self.w / (len(qty) * self.w * self.n_steps))
+                c = np.full(len(qty), t.alpha * w / (len(qty) * self._total_weight()))
             else:
                 q, fac = self._fac[k]
-                s = self._s[k][n - 1]
+                s = self._s[k][n]
                 with np.errstate(divide="ignore", invalid="ignore"):
                     ratio = np.where(q > 0, s / np.where(q > 0, q, 1.0), 0.0)
-                c = t.alpha * self.w * fac * ratio ** (self.T - 1.0)
+                c = t.alpha * w * fac * ratio ** (self.T - 1.0)
                 if not c.any():
                     continue  # e.g. before the wave reaches the targets: exactly no contribution
             out = merge(out, qty.vjp(state, c))

@@ -125,7 +125,10 @@ class IpoptOptimizer(Optimizer):
                 "tol": float(opts.tol), "constr_viol_tol": float(opts.constr_viol_tol),
                 "max_iter": int(max_iter),
                 "print_level": 5 if opts.verbose else 0,
-                "sb": "no" if opts.verbose else "yes"}  # sb=yes: no banner
+                "sb": "no" if opts.verbose else "yes",  # sb=yes: no banner
+                # Ipopt relaxes bounds by 1e-8 (relative) by default, so an iterate can
+                # land at 1 + 1e-8, outside the design's [x_min, 1]; keep it inside.
+                "bound_relax_factor": 0.0}
         return {**base, **dict(opts.ipopt_options or {})}
 
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
