@@ -109,7 +109,8 @@ def test_processes_identical_and_survive_a_killed_worker(tmp_path):
         assert res.failed == [3] and "design variable 2 is nan" in res.errors[3]
         ok = [0, 1, 2, 4, 5]
         assert np.array_equal(res.objectives[ok], ref[ok])  # bitwise: same code, same inputs
-        assert len({w for w in res.workers}) == 2 and os.getpid() not in {int(w.split(":")[1]) for w in res.workers}
+        # ran in worker processes, not here (how many of the two took tasks depends on load)
+        assert os.getpid() not in {int(w.split(":")[1]) for w in res.workers}
         # task 1's worker dies (os._exit) on its first attempt: the pool restarts, the batch completes
         marker = tmp_path / "died"
         res = ev.evaluate(X, before_task=functools.partial(exit_once, str(marker)))
