@@ -48,18 +48,18 @@ def reduced_problem(problem: str, overrides: dict | None = None, integrator: str
     return prob, ReducedProblem(prob, integrator=integrator)
 
 
+def _json_or_text(v: str):
+    try:
+        return json.loads(v)
+    except json.JSONDecodeError:
+        return v
+
+
 def parse_options(items) -> dict:
     """``--option key=value``: values parsed as JSON (numbers, true/false, lists), else kept as text."""
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise InputError(f"--option {item!r}: use key=value")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v.strip()
-    return out
+    from .problem import parse_set
+
+    return parse_set(items, "--option", _json_or_text)
 
 
 def rounded(rp, x) -> np.ndarray:

@@ -130,11 +130,12 @@ def build_problem(name_or_path: str, overrides: dict | None = None) -> Problem:
     return prob
 
 
-def parse_set(items) -> dict:
+def parse_set(items, flag: str = "--set", convert=None) -> dict:
+    """``key=value`` items of a repeated CLI flag -> dict (values converted by ``convert``)."""
     out = {}
     for item in items or []:
         if "=" not in item:
-            raise InputError(f"--set {item!r}: use key=value")
+            raise InputError(f"{flag} {item!r}: use key=value")
         k, v = item.split("=", 1)
-        out[k.strip()] = v.strip()
+        out[k.strip()] = convert(v.strip()) if convert else v.strip()
     return out
