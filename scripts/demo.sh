@@ -15,4 +15,4 @@ echo
 echo "result:      $OUT/result.json   (objective, x, benchmarks, peak, peak_2x, analyses, wall time)"
 echo "history:     $OUT/history.csv"
 echo "picture:     $OUT/design.png    (energy curves: $OUT/energy.png, convergence: $OUT/convergence.png)"
-echo "ParaView:    $OUT/design.vtu"
+echo "ParaView:    $OUT/design.vtu, the transient: $OUT/series/series.pvd"

@@ -150,6 +150,13 @@ def test_optimize_cli_writes_all_outputs(tmp_path, capsys):
     assert len(rows) == r["n_iter"] + 1 and {"objective", "n_forward", "n_adjoint"} <= set(rows[0])
     for f in ("design.vtu", "design.png", "energy.png", "convergence.png"):
         assert (out / f).stat().st_size > 0, f
+    # the design's transient as a ParaView series: the index lists every frame written
+    import pyvista
+
+    pvd = out / "series" / "series.pvd"
+    frames = sorted((out / "series").glob("series_*.vtu"))
+    assert len(frames) > 10 and pvd.read_text().count("<DataSet") == len(frames)
+    assert len(pyvista.PVDReader(str(pvd)).time_values) == len(frames)
     assert "benchmark no intruders" in capsys.readouterr().out
 
 

@@ -101,15 +101,17 @@ def energy_group(scene) -> np.ndarray:
     return scene.groups.get("energy", scene.groups.get("targets"))
 
 
-def energy_curve(rp, x, t_end=None, n_samples: int = 1000):
-    """``(t, E(t))``: total energy of :func:`energy_group` for design ``x`` (one forward run)."""
+def energy_curve(rp, x, t_end=None, n_samples: int = 1000, extra_observers=()):
+    """``(t, E(t))``: total energy of :func:`energy_group` for design ``x`` (one forward run,
+    which also feeds ``extra_observers``, e.g. the snapshots of the VTK time series)."""
     from .observers import GroupEnergy
     from .simulate import simulate, step_count
 
     t_end = t_end or rp.t_end
     every = max(1, step_count(t_end, rp.dt) // n_samples)
     obs = GroupEnergy({"g": energy_group(rp.scene)}, every=every)
-    simulate(rp.scene, t_end, rp.integrator, rp.dt, observers=[obs], props=rp.props(x), energy_drift=False)
+    simulate(rp.scene, t_end, rp.integrator, rp.dt, observers=[obs, *extra_observers], props=rp.props(x),
+             energy_drift=False)
     r = obs.result()
     return r["t"], r["g"]
 
@@ -196,11 +198,12 @@ def _plain(v):
 
 
 def write_pictures(out: Path, rp, x, history, benchmarks: dict, bench_obj: dict, cache: dict | None = None) -> dict:
-    """``design.vtu``, ``design.png``, ``energy.png``, ``convergence.png``; returns their paths."""
+    """``design.vtu``, ``series/*.pvd`` (the design's transient for ParaView), ``design.png``,
+    ``energy.png``, ``convergence.png``; returns their paths."""
     import warnings
 
     from .export.render import render_design
-    from .export.vtk import write_design
+    from .export.vtk import write_design, write_series
     from .plots import plot_convergence, plot_energy
 
     sc = rp.scene.with_props(rp.props(x))
@@ -210,7 +213,14 @@ def write_pictures(out: Path, rp, x, history, benchmarks: dict, bench_obj: dict,
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "pyvista cannot render off-screen": matplotlib is fine
         files["png"] = render_design(out / "design.png", sc, design_values=dv, targets=targets)
-    t, e = energy_curve(rp, x)
+    from .observers import Snapshots
+    from .simulate import step_count
+
+    snaps = Snapshots(every=max(1, step_count(rp.t_end, rp.dt) // 200))  # ~200 frames for ParaView
+    t, e = energy_curve(rp, x, extra_observers=[snaps])
+    fr = snaps.result()
+    files["series"] = write_series(out / "series", sc, fr["t"], fr["u"], fr["v"], fr["energy"],
+                                   fr["contact_force"], design=dv, targets=targets)
     cache = {} if cache is None else cache
     if "curves" not in cache:
         cache["curves"] = {name: energy_curve(rp, xb) for name, xb in benchmarks.items()}
