@@ -172,6 +172,24 @@ def _lin_force_A_vjp_2d(u, nodes, e, delta0, lam):
     return out
 
 
+@njit(cache=True)
+def _lin_energy_vjp(u, nodes, e, delta0, A, w, gu):
+    """gu += w_e dphi_e/du (= w_e S_e); returns w_e dphi_e/dA = w_e 2/5 delta^{5/2}."""
+    n_el, d = e.shape
+    gA = np.zeros((n_el, 1))
+    for k in range(n_el):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s = _gap(u, i, j, e, k, delta0[k])
+        if s > 0.0 and w[k] != 0.0:
+            s32 = s * np.sqrt(s)
+            F = w[k] * A[k] * s32
+            for c in range(d):
+                gu[i, c] += F * e[k, c]
+                gu[j, c] -= F * e[k, c]
+            gA[k, 0] = w[k] * 0.4 * s32 * s
+    return gA
+
+
 class HertzSphere(HertzContact):
     """Linearised Hertz sphere-sphere contact."""
 
@@ -211,6 +229,9 @@ class HertzSphere(HertzContact):
 
     def energy(self, u, X, group, params):
         return _lin_energy(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
+
+    def energy_vjp(self, u, X, group, params, w, gu_out):
+        return _lin_energy_vjp(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, gu_out)
 
     def force_param_vjp(self, u, X, group, params, lam):
         kernel = _lin_force_A_vjp_2d if u.shape[1] == 2 else _lin_force_A_vjp
@@ -321,6 +342,7 @@ class HertzSphereExact(HertzSphere):
     energy = HertzContact.energy
     stiffness_product = ElementType.stiffness_product
     force_param_vjp = ElementType.force_param_vjp
+    energy_vjp = ElementType.energy_vjp
 
 
 register(HertzSphere())

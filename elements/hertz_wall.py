@@ -80,6 +80,24 @@ def _wall_force_A_vjp(u, nodes, n, delta0, lam):
     return out
 
 
+@njit(cache=True)
+def _wall_energy_vjp(u, nodes, n, delta0, A, w, gu):
+    n_el, d = n.shape
+    gA = np.zeros((n_el, 1))
+    for k in range(n_el):
+        i = nodes[k, 0]
+        s = delta0[k]
+        for c in range(d):
+            s += u[i, c] * n[k, c]
+        if s > 0.0 and w[k] != 0.0:
+            s32 = s * np.sqrt(s)
+            F = w[k] * A[k] * s32
+            for c in range(d):
+                gu[i, c] += F * n[k, c]
+            gA[k, 0] = w[k] * 0.4 * s32 * s
+    return gA
+
+
 class HertzWall(HertzContact):
     name = "hertz_wall"
     n_nodes = 1
@@ -111,6 +129,9 @@ class HertzWall(HertzContact):
 
     def energy(self, u, X, group, params):
         return _wall_energy(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0])
+
+    def energy_vjp(self, u, X, group, params, w, gu_out):
+        return _wall_energy_vjp(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], w, gu_out)
 
     def force_param_vjp(self, u, X, group, params, lam):
         return _wall_force_A_vjp(u, group.nodes, group.data["n"], group.data["delta0"], lam)

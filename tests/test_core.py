@@ -156,3 +156,31 @@ def test_free_scene_conserves_momentum(integrator, dt):
     p = np.einsum("i,tid->td", pk.scene.props.mass, v)
     p0 = p[0]
     assert np.abs(p - p0).max() <= 1e-10 * np.abs(p0).max()
+
+
+@pytest.mark.parametrize("geometry", ["linearised", "exact"])
+def test_fused_kernels_equal_their_generic_definitions(geometry):
+    """Each fused kernel against the base-class definition built from the FD-checked ones."""
+    from topopt_gran.element import ElementType
+
+    rng = np.random.default_rng(7)
+    pk = small_packing(3, 3, sites=[(0, 0), (1, 1)], geometry=geometry)
+    s = System(pk.scene)
+    u = rng.normal(scale=2e-6, size=(s.n, s.dim))
+    w_field = rng.normal(size=(s.n, s.dim))
+    for bg in s.groups:
+        et, g, p = bg.etype, bg.group, bg.params
+        w_el = rng.normal(size=len(g))
+        got, ref = np.zeros_like(u), np.zeros_like(u)
+        gA = et.energy_vjp(u, s.X, g, p, w_el, got)
+        gA_ref = ElementType.energy_vjp(et, u, s.X, g, p, w_el, ref)
+        assert np.allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+        assert np.allclose(gA, gA_ref, rtol=1e-12, atol=0)
+        assert np.allclose(et.force_param_vjp(u, s.X, g, p, w_field),
+                           ElementType.force_param_vjp(et, u, s.X, g, p, w_field), rtol=1e-12, atol=0)
+        got, ref = np.zeros_like(u), np.zeros_like(u)
+        et.stiffness_product(u, s.X, g, p, w_field, got)
+        ElementType.stiffness_product(et, u, s.X, g, p, w_field, ref)
+        assert np.allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+        assert np.allclose(et.energy(u, s.X, g, p), 0.4 * et.force_magnitude(u, s.X, g, p)
+                           * np.maximum(et.delta(u, s.X, g), 0), rtol=1e-12, atol=0)

@@ -129,6 +129,19 @@ class ElementType:
         lam_local = lam[group.nodes].reshape(len(group), -1)
         return np.einsum("kpa,ka->kp", self.force_param_grad(u, X, group, params), lam_local)
 
+    def energy_vjp(self, u, X, group, params, w, gu_out) -> np.ndarray:
+        """For element weights ``w`` ``(n_el,)``: accumulate ``sum_e w_e dphi_e/du`` into
+        ``gu_out`` ``(n, d)`` and return ``w_e dphi_e/dp`` ``(n_el, n_par)``.
+
+        Energy targets call it at every step of the backward sweep. Default:
+        through ``local_force`` (which is ``dphi/du``) and ``energy_param_grad``.
+        """
+        d = u.shape[1]
+        f = w[:, None] * self.local_force(u, X, group, params)
+        for a in range(group.nodes.shape[1]):
+            np.add.at(gu_out, group.nodes[:, a], f[:, a * d:(a + 1) * d])
+        return w[:, None] * self.energy_param_grad(u, X, group, params)
+
     def stiffness_product(self, u, X, group, params, w, out) -> None:
         """Accumulate ``K_e(u) w_e`` into ``out`` ``(n, d)`` for a field ``w`` ``(n, d)``.
 

@@ -93,7 +93,7 @@ class ParticleEnergy:
             sel = np.flatnonzero((pos[bg.group.nodes] >= 0).any(axis=1))
             if len(sel):
                 sub = bg.group.subset(sel)
-                self.sub.append((gi, sel, sub, pos[sub.nodes], _local_dofs(system, sub.nodes)))
+                self.sub.append((gi, sel, sub, pos[sub.nodes]))
         return self
 
     def __len__(self):
@@ -105,7 +105,7 @@ class ParticleEnergy:
         e = 0.5 * self.mass * np.sum(V * V, axis=1)
         U = s.as_points(state.u)
         m = len(self.idx)
-        for gi, sel, sub, pos, _ in self.sub:
+        for gi, sel, sub, pos in self.sub:
             bg = s.groups[gi]
             en = bg.etype.energy_share * bg.etype.energy(U, s.X, sub, bg.params[sel])
             for a in range(pos.shape[1]):
@@ -120,16 +120,17 @@ class ParticleEnergy:
         gv[self.dofs] = ((c * self.mass)[:, None] * V).ravel()
         g_mass = np.zeros(s.n)
         g_mass[self.idx] = 0.5 * c * np.sum(V * V, axis=1)
-        gu = None
+        gu = np.zeros((s.n, s.dim))
         g_params = []
         U = s.as_points(state.u)
         cpad = np.append(c, 0.0)  # position -1 (not a target) reads 0
-        for gi, sel, sub, pos, ldofs in self.sub:
+        for gi, sel, sub, pos in self.sub:
             bg = s.groups[gi]
             w = bg.etype.energy_share * cpad[pos].sum(axis=1)
-            f = w[:, None] * bg.etype.local_force(U, s.X, sub, bg.params[sel])
-            gu = _add(gu, _scatter_local(s, ldofs, f))
-            g_params.append((gi, sel, w[:, None] * bg.etype.energy_param_grad(U, s.X, sub, bg.params[sel])))
+            g_params.append((gi, sel, bg.etype.energy_vjp(U, s.X, sub, bg.params[sel], w, gu)))
+        gu = gu.ravel()
+        if not s.all_free:
+            gu *= s.free
         return Partials(gu=gu, gv=gv, g_mass=g_mass, g_params=g_params)
 
 
