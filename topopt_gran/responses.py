@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 from .errors import InputError
 
@@ -69,6 +70,15 @@ def _scatter_local(system, ldofs, f) -> np.ndarray:
 
 
 # --- quantities ------------------------------------------------------------------
+def _share_matrix(pos: np.ndarray, m: int, share: float):
+    """``(m, n_el)`` matrix adding ``share`` of each element's energy to each of its target
+    nodes (``pos``: node positions among the ``m`` targets, -1 for others); dense while small."""
+    rows, cols = np.nonzero(pos >= 0)
+    data = np.full(len(rows), share)
+    mat = sp.csr_matrix((data, (pos[rows, cols], rows)), shape=(m, pos.shape[0]))
+    return mat.toarray() if m * pos.shape[0] <= 200_000 else mat
+
+
 class ParticleEnergy:
     """Particle total energy ``e_j`` of the particles ``idx`` (MODEL.md section 4).
 
@@ -88,12 +98,15 @@ class ParticleEnergy:
         pos[self.idx] = np.arange(len(self.idx))
         self.mass = system.mass[self.idx]
         self.dofs = (self.idx[:, None] * system.dim + np.arange(system.dim)).ravel()
-        self.sub = []  # (group index, element selection, subgroup, node positions among targets)
+        # per group: the incident elements, and the matrix that shares their
+        # energies out to the targets (energy_share per target node)
+        self.sub = []  # (group index, element selection, subgroup, share matrix (m, n_sub))
         for gi, bg in enumerate(system.groups):
             sel = np.flatnonzero((pos[bg.group.nodes] >= 0).any(axis=1))
             if len(sel):
                 sub = bg.group.subset(sel)
-                self.sub.append((gi, sel, sub, pos[sub.nodes]))
+                self.sub.append((gi, sel, sub, _share_matrix(pos[sub.nodes], len(self.idx),
+                                                             bg.etype.energy_share)))
         return self
 
     def __len__(self):
@@ -104,13 +117,9 @@ class ParticleEnergy:
         V = state.v[self.dofs].reshape(len(self.idx), s.dim)
         e = 0.5 * self.mass * np.sum(V * V, axis=1)
         U = s.as_points(state.u)
-        m = len(self.idx)
-        for gi, sel, sub, pos in self.sub:
+        for gi, sel, sub, share in self.sub:
             bg = s.groups[gi]
-            en = bg.etype.energy_share * bg.etype.energy(U, s.X, sub, bg.params[sel])
-            for a in range(pos.shape[1]):
-                ok = pos[:, a] >= 0
-                e += np.bincount(pos[ok, a], weights=en[ok], minlength=m)
+            e += share @ bg.etype.energy(U, s.X, sub, bg.params[sel])
         return e
 
     def vjp(self, state, c: np.ndarray) -> Partials:
@@ -123,10 +132,9 @@ class ParticleEnergy:
         gu = np.zeros((s.n, s.dim))
         g_params = []
         U = s.as_points(state.u)
-        cpad = np.append(c, 0.0)  # position -1 (not a target) reads 0
-        for gi, sel, sub, pos in self.sub:
+        for gi, sel, sub, share in self.sub:
             bg = s.groups[gi]
-            w = bg.etype.energy_share * cpad[pos].sum(axis=1)
+            w = share.T @ c
             g_params.append((gi, sel, bg.etype.energy_vjp(U, s.X, sub, bg.params[sel], w, gu)))
         gu = gu.ravel()
         if not s.all_free:
