@@ -196,6 +196,7 @@ class HertzSphere(HertzContact):
     name = "hertz_sphere"
     n_nodes = 2
     energy_share = 0.5
+    data_shapes = {"e": ("d",), "delta0": ()}
 
     # parameters -----------------------------------------------------------
     def parameters(self, group, props):
@@ -317,6 +318,7 @@ class HertzSphereExact(HertzSphere):
     """Hertz sphere-sphere contact with exact (finite-motion) geometry."""
 
     name = "hertz_sphere_exact"
+    data_shapes = {"Rsum": (), "delta0": ()}
 
     def _static(self, group):
         return group.data["Rsum"], group.data["delta0"]

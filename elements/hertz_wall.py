@@ -102,6 +102,7 @@ class HertzWall(HertzContact):
     name = "hertz_wall"
     n_nodes = 1
     energy_share = 1.0
+    data_shapes = {"n": ("d",), "delta0": (), "E_w": (), "nu_w": ()}
 
     def _prefactor(self, group, props):
         i = group.nodes[:, 0]

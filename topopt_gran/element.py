@@ -74,6 +74,9 @@ class ElementType:
     #: fraction of an element's energy attributed to each of its nodes
     #: (particle total energy, MODEL.md section 4)
     energy_share: float = 0.5
+    #: per-element static data the kernels read, with its trailing shape
+    #: (``"d"`` = space dimension); checked before any kernel runs
+    data_shapes: dict = {}
 
     # --- parameters from node properties ---------------------------------
     def parameters(self, group: ElementGroup, props) -> np.ndarray:

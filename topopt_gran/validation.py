@@ -31,15 +31,6 @@ import numpy as np
 
 from .errors import InputError, OutputError, TopoptGranError
 
-#: Per-element data each built-in element type reads, with its trailing shape
-#: (``"d"`` = the space dimension). Element types may declare their own as a
-#: ``data_shapes`` class attribute.
-ELEMENT_DATA = {
-    "hertz_sphere": {"e": ("d",), "delta0": ()},
-    "hertz_sphere_exact": {"Rsum": (), "delta0": ()},
-    "hertz_wall": {"n": ("d",), "delta0": (), "E_w": (), "nu_w": ()},
-}
-
 DEBUG_ENV = "TOPOPT_GRAN_DEBUG"
 
 
@@ -151,7 +142,7 @@ def check_scene_arrays(scene) -> None:
             raise InputError(f"element group {gname!r}: element {k} connects particle {nodes[k, 0]} to itself")
         g.nodes = nodes
         m = nodes.shape[0]
-        shapes = getattr(et, "data_shapes", None) or ELEMENT_DATA.get(g.kind, {})
+        shapes = et.data_shapes  # declared by each element type (topopt_gran/element.py)
         missing = [k for k in shapes if k not in g.data]
         if missing:
             raise InputError(f"element group {gname!r} ({g.kind}) lacks data {', '.join(missing)}; "
