@@ -105,16 +105,14 @@ def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
     def acc(u):
         return -system.internal_force(u) / M
 
-    def stage_reverse(U, kbar_u, kbar_v):
-        """Adjoint of ``k = g(U, V)`` (``g = (V, acc(U))``) and its design term."""
+    from .integrators.base import State
+
+    def stage_reverse(U, A, kbar_u, kbar_v):
+        """Adjoint of ``k = g(U, V)`` (``g = (V, acc(U))``, ``A = acc(U)``) and its design term."""
         w = kbar_v / M
         # design: d acc/dx = -M^{-1} (dS/dx + dM/dx acc)
-        from .integrators.base import State
-
-        sens.add_residual_term(system, w, State(0.0, U, None, acc(U)))
+        sens.add_residual_term(system, w, State(0.0, U, None, A))
         return -system.stiffness_product(U, w), kbar_u  # (Ubar, Vbar)
-
-    from .integrators.base import State
 
     for n, s in history.backward():
         P = response.step_partials(n, s)
@@ -136,19 +134,20 @@ def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
         U3, V3 = s.u + 0.5 * h * k2u, s.v + 0.5 * h * k2v
         k3u, k3v = V3, acc(U3)
         U4 = s.u + h * k3u
+        A4 = acc(U4)  # stage 4's acceleration (the design term needs it); stages 1-3 reuse theirs
         # reverse
         yu, yv = pu_next.copy(), pv_next.copy()
         k4bu, k4bv = h / 6 * pu_next, h / 6 * pv_next
         k3bu, k3bv = h / 3 * pu_next, h / 3 * pv_next
         k2bu, k2bv = h / 3 * pu_next, h / 3 * pv_next
         k1bu, k1bv = h / 6 * pu_next, h / 6 * pv_next
-        Ub, Vb = stage_reverse(U4, k4bu, k4bv)
+        Ub, Vb = stage_reverse(U4, A4, k4bu, k4bv)
         yu += Ub; yv += Vb; k3bu = k3bu + h * Ub; k3bv = k3bv + h * Vb
-        Ub, Vb = stage_reverse(U3, k3bu, k3bv)
+        Ub, Vb = stage_reverse(U3, k3v, k3bu, k3bv)
         yu += Ub; yv += Vb; k2bu = k2bu + 0.5 * h * Ub; k2bv = k2bv + 0.5 * h * Vb
-        Ub, Vb = stage_reverse(U2, k2bu, k2bv)
+        Ub, Vb = stage_reverse(U2, k2v, k2bu, k2bv)
         yu += Ub; yv += Vb; k1bu = k1bu + 0.5 * h * Ub; k1bv = k1bv + 0.5 * h * Vb
-        Ub, Vb = stage_reverse(U1, k1bu, k1bv)
+        Ub, Vb = stage_reverse(U1, s.a, k1bu, k1bv)
         yu += Ub; yv += Vb
         if n == 0:
             break
