@@ -18,15 +18,22 @@ from topopt_gran.element import register
 from ._hertz import HertzContact, hertz_energy, hertz_stiffness, prefactor_and_grad
 
 
+@njit(cache=True, inline="always")
+def _project(x, i, n, k):
+    """``x_i . n_k``."""
+    p = 0.0
+    for c in range(n.shape[1]):
+        p += x[i, c] * n[k, c]
+    return p
+
+
 @njit(cache=True)
 def _wall_add_force(u, nodes, n, delta0, A, out):
     n_el, d = n.shape
     energy = 0.0
     for k in range(n_el):
         i = nodes[k, 0]
-        s = delta0[k]
-        for c in range(d):
-            s += u[i, c] * n[k, c]
+        s = delta0[k] + _project(u, i, n, k)
         if s > 0.0:
             F = A[k] * s * np.sqrt(s)
             energy += 0.4 * F * s
@@ -37,13 +44,11 @@ def _wall_add_force(u, nodes, n, delta0, A, out):
 
 @njit(cache=True)
 def _wall_energy(u, nodes, n, delta0, A):
-    n_el, d = n.shape
+    n_el = n.shape[0]
     out = np.empty(n_el)
     for k in range(n_el):
         i = nodes[k, 0]
-        s = delta0[k]
-        for c in range(d):
-            s += u[i, c] * n[k, c]
+        s = delta0[k] + _project(u, i, n, k)
         out[k] = hertz_energy(A[k], s)
     return out
 
@@ -53,30 +58,22 @@ def _wall_stiffness_product(u, nodes, n, delta0, A, w, out):
     n_el, d = n.shape
     for k in range(n_el):
         i = nodes[k, 0]
-        s = delta0[k]
-        proj = 0.0
-        for c in range(d):
-            s += u[i, c] * n[k, c]
-            proj += w[i, c] * n[k, c]
+        s = delta0[k] + _project(u, i, n, k)
         if s > 0.0:
-            proj *= hertz_stiffness(A[k], s)
+            proj = hertz_stiffness(A[k], s) * _project(w, i, n, k)
             for c in range(d):
                 out[i, c] += proj * n[k, c]
 
 
 @njit(cache=True)
 def _wall_force_A_vjp(u, nodes, n, delta0, lam):
-    n_el, d = n.shape
+    n_el = n.shape[0]
     out = np.zeros((n_el, 1))
     for k in range(n_el):
         i = nodes[k, 0]
-        s = delta0[k]
-        proj = 0.0
-        for c in range(d):
-            s += u[i, c] * n[k, c]
-            proj += lam[i, c] * n[k, c]
+        s = delta0[k] + _project(u, i, n, k)
         if s > 0.0:
-            out[k, 0] = s * np.sqrt(s) * proj
+            out[k, 0] = s * np.sqrt(s) * _project(lam, i, n, k)
     return out
 
 
@@ -86,9 +83,7 @@ def _wall_energy_vjp(u, nodes, n, delta0, A, w, gu):
     gA = np.zeros((n_el, 1))
     for k in range(n_el):
         i = nodes[k, 0]
-        s = delta0[k]
-        for c in range(d):
-            s += u[i, c] * n[k, c]
+        s = delta0[k] + _project(u, i, n, k)
         if s > 0.0 and w[k] != 0.0:
             s32 = s * np.sqrt(s)
             F = w[k] * A[k] * s32
