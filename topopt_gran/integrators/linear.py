@@ -45,7 +45,7 @@ class CholeskySolver:
         return self.factor(b)
 
 
-def pcg(apply, b: np.ndarray, Minv: np.ndarray, rtol: float = 1e-15, max_iter: int = 40):
+def pcg(apply, b: np.ndarray, Minv: np.ndarray, rtol: float = 1e-14, max_iter: int = 40):
     """Preconditioned conjugate gradients for an SPD operator; ``None`` if not
     converged to ``|r| <= rtol |b|`` within ``max_iter`` iterations."""
     bnorm = np.linalg.norm(b)
