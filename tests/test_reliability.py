@@ -570,13 +570,13 @@ class DiskFull:
 
 
 def test_full_disk_while_saving_state_keeps_previous_state(tmp_path, monkeypatch, uninterrupted):
-    import topopt_gran.optim.state as st
+    import topopt_gran.io as tio
 
     out = tmp_path / "run"
     # prepare_out_dir's probe (1 write), then history.csv + state.json per iteration:
     # iterations 0, 1, 2 are saved, the history.csv of iteration 3 is written, its state.json fails
     disk = DiskFull(ok=1 + 2 * 3 + 1)
-    monkeypatch.setattr(st, "os", disk)
+    monkeypatch.setattr(tio, "os", disk)  # the state files go through topopt_gran.io.write_atomic
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
         rc = main(ga_argv(out))

@@ -3,33 +3,52 @@ from __future__ import annotations
 
 import os
 import tempfile
+from pathlib import Path
 
 from .errors import InputError
 
 
-def atomic_write_text(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same directory, then rename.
+def write_atomic(path: Path | str, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (temp file in the same dir + ``os.replace``).
 
-    A directory that cannot be made is an :class:`InputError`; a failed write
-    (e.g. a full disk) an :class:`OutputError`, with ``path`` left as it was.
+    The temporary file lives in the same directory so that ``os.replace`` is a
+    rename within one filesystem (atomic on POSIX and Windows). If the write
+    fails (e.g. disk full) the temporary file is removed, the old ``path`` is
+    left untouched and the ``OSError`` propagates (callers word the message).
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        # BaseException: a Ctrl-C in the middle of a write must not leave debris.
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    """:func:`write_atomic` for user-named outputs (``--json`` ...), creating the directory.
+
+    A directory that cannot be made or written is an :class:`InputError`; a
+    failed write (e.g. a full disk) an :class:`OutputError`, with ``path`` left as it was.
     """
     from .validation import _reason, output_error
 
     d = os.path.dirname(os.path.abspath(path))
     try:
         os.makedirs(d, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=os.path.basename(path))
     except OSError as exc:
         raise InputError(f"cannot write to {d!r} ({_reason(path, exc)}); choose a writable output location") from None
+    if not os.access(d, os.W_OK):
+        raise InputError(f"cannot write to {d!r} (not writable); choose a writable output location")
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise output_error(path, exc, "the file", "; it was left as it was") from exc
-        raise
+        write_atomic(path, text)
+    except OSError as exc:
+        raise output_error(path, exc, "the file", "; it was left as it was") from exc

@@ -23,13 +23,12 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..io import write_atomic
 from ..errors import InputError
 from ..validation import _reason, output_error
 
@@ -40,29 +39,7 @@ STATE_FORMAT = 1
 
 
 # ---------------------------------------------------------------- atomic I/O
-def atomic_write_text(path: Path | str, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temp file in the same dir + os.replace).
-
-    The temporary file must live in the same directory so that ``os.replace``
-    is a rename within one filesystem (atomic on POSIX and Windows).  If the
-    write fails (e.g. disk full) the temporary file is removed and the old
-    ``path`` is left untouched.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        # BaseException: a Ctrl-C in the middle of a write must not leave debris.
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+atomic_write_text = write_atomic  # the one implementation lives in topopt_gran.io
 
 
 def to_jsonable(obj: Any) -> Any:
