@@ -12,27 +12,14 @@ import os
 import sys
 import traceback
 
-import numpy as np
-
 from .errors import InputError, TopoptGranError
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    return obj
+from .io import to_jsonable
 
 
 def write_json(path: str, data: dict) -> None:
     from .io import atomic_write_text
 
-    atomic_write_text(path, json.dumps(_jsonable(data), indent=2))
+    atomic_write_text(path, json.dumps(to_jsonable(data), indent=2))
 
 
 def cmd_list(args):
@@ -62,7 +49,7 @@ def cmd_simulate(args):
     prob = build_problem(args.problem, overrides)
     out = run_problem(prob, integrator=args.integrator, dt=args.dt, t_end=args.t_end,
                       progress=not args.quiet, vtk_dir=args.vtk, vtk_every=args.vtk_every)
-    text = json.dumps(_jsonable(out), indent=2)
+    text = json.dumps(to_jsonable(out), indent=2)
     if args.json:
         write_json(args.json, out)
     print(text)

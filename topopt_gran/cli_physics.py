@@ -9,7 +9,8 @@ import json
 
 def cmd_collision_model(args):
     from .analysis.collision_model import collision_model
-    from .cli import _jsonable, write_json
+    from .cli import write_json
+    from .io import to_jsonable
     from .errors import InputError
     from .materials import BEAD_RADIUS, INTRUDER_RADIUS
 
@@ -21,7 +22,7 @@ def cmd_collision_model(args):
     out["bead_radius"], out["intruder_radius"] = R, r
     if args.json:
         write_json(args.json, out)
-    print(json.dumps(_jsonable(out), indent=2))
+    print(json.dumps(to_jsonable(out), indent=2))
 
 
 def register(subparsers):

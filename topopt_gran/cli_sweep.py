@@ -69,12 +69,12 @@ def combinations(axes) -> list[dict]:
 
 def run_row(problem: str, overrides: dict, integrator: str, dt, t_end) -> dict:
     """One sweep row (runs in a worker): ``run_problem`` outputs, JSON-ready."""
-    from .cli import _jsonable
+    from .io import to_jsonable
     from .problem import build_problem
     from .run import run_problem
 
     out = run_problem(build_problem(problem, overrides), integrator=integrator, dt=dt, t_end=t_end)
-    return _jsonable(out)
+    return to_jsonable(out)
 
 
 def sweep(problem: str, axes, integrator: str = "newmark", dt: float | None = None, t_end: float | None = None,

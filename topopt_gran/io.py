@@ -1,11 +1,36 @@
 """Small I/O helpers: atomic writes so that an interrupted run never leaves a torn file."""
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
 
 from .errors import InputError
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert numpy values/arrays and non-finite floats (to "nan", "inf", "-inf") into strict-JSON values."""
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, np.ndarray):
+        return [to_jsonable(v) for v in obj.tolist()]
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        value = float(obj)
+        if math.isfinite(value):
+            return value
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return obj
+
 
 
 def write_atomic(path: Path | str, text: str) -> None:

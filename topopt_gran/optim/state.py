@@ -28,7 +28,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from ..io import write_atomic
+from ..io import to_jsonable, write_atomic  # noqa: F401  (to_jsonable re-exported)
 from ..errors import InputError
 from ..validation import _reason, output_error
 
@@ -40,26 +40,6 @@ STATE_FORMAT = 1
 
 # ---------------------------------------------------------------- atomic I/O
 atomic_write_text = write_atomic  # the one implementation lives in topopt_gran.io
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Convert numpy values/arrays and non-finite floats into strict-JSON values."""
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, np.ndarray):
-        return [to_jsonable(v) for v in obj.tolist()]
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        value = float(obj)
-        if math.isfinite(value):
-            return value
-        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
-    return obj
 
 
 def write_json_atomic(path: Path | str, obj: Any) -> None:
