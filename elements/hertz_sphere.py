@@ -190,6 +190,26 @@ def _lin_energy_vjp(u, nodes, e, delta0, A, w, gu):
     return gA
 
 
+@njit(cache=True)
+def _lin_adjoint_products_2d(u, nodes, e, delta0, A, lam, out):
+    """``out += K lam`` and ``lam_e . dS_e/dA`` in one pass (d = 2)."""
+    gA = np.zeros((nodes.shape[0], 1))
+    for k in range(nodes.shape[0]):
+        i, j = nodes[k, 0], nodes[k, 1]
+        ex, ey = e[k, 0], e[k, 1]
+        s = delta0[k] + (u[i, 0] - u[j, 0]) * ex + (u[i, 1] - u[j, 1]) * ey
+        if s > 0.0:
+            sq = np.sqrt(s)
+            proj = (lam[i, 0] - lam[j, 0]) * ex + (lam[i, 1] - lam[j, 1]) * ey
+            gA[k, 0] = s * sq * proj
+            kp = 1.5 * A[k] * sq * proj
+            out[i, 0] += kp * ex
+            out[i, 1] += kp * ey
+            out[j, 0] -= kp * ex
+            out[j, 1] -= kp * ey
+    return gA
+
+
 class HertzSphere(HertzContact):
     """Linearised Hertz sphere-sphere contact."""
 
@@ -230,6 +250,12 @@ class HertzSphere(HertzContact):
 
     def energy(self, u, X, group, params):
         return _lin_energy(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
+
+    def adjoint_products(self, u, X, group, params, lam, out):
+        if u.shape[1] != 2:
+            return ElementType.adjoint_products(self, u, X, group, params, lam, out)
+        return _lin_adjoint_products_2d(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0],
+                                        lam, out)
 
     def energy_vjp(self, u, X, group, params, w, gu_out):
         return _lin_energy_vjp(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, gu_out)
@@ -345,6 +371,7 @@ class HertzSphereExact(HertzSphere):
     stiffness_product = ElementType.stiffness_product
     force_param_vjp = ElementType.force_param_vjp
     energy_vjp = ElementType.energy_vjp
+    adjoint_products = ElementType.adjoint_products
 
 
 register(HertzSphere())

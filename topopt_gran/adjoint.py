@@ -57,11 +57,14 @@ class Sensitivity:
         for gi, idx, vals in p.g_params:
             self.g_params[gi][idx] += vals
 
-    def add_residual_term(self, system, lam, state):
-        """``- lam . (dM/dx a + dS/dx(u))``: the design's entry through the residual."""
-        self.g_mass_dof += lam * state.a
-        for a, b in zip(self.g_params, system.force_param_vjp(state.u, lam)):
-            a -= b
+    def add_residual_term(self, system, lam, u, a) -> np.ndarray:
+        """``- lam . (dM/dx a + dS/dx(u))``, the design's entry through the residual;
+        returns ``K(u) lam``, computed in the same element pass."""
+        self.g_mass_dof += lam * a
+        Klam, g_param = system.adjoint_products(u, lam)
+        for acc, b in zip(self.g_params, g_param):
+            acc -= b
+        return Klam
 
 
 def _z(x, zero):
@@ -83,13 +86,12 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
         carry = (0.5 - beta) * dt * dt * mu_next + (1.0 - gamma) * dt * nu_next
         if n == 0:
             lam = (ga + carry) / M
-            sens.add_residual_term(system, lam, s)
+            sens.add_residual_term(system, lam, s.u, s.a)
             break
         nu = gv + dt * mu_next + nu_next
         rhs = ga + c * (gu + mu_next) + gamma * dt * nu + carry
         lam = integ.solve_K2(system, s.u, dt, rhs)
-        mu = gu - system.stiffness_product(s.u, lam) + mu_next
-        sens.add_residual_term(system, lam, s)
+        mu = gu - sens.add_residual_term(system, lam, s.u, s.a) + mu_next
         mu_next, nu_next = mu, nu
     return sens
 
@@ -105,14 +107,11 @@ def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
     def acc(u):
         return -system.internal_force(u) / M
 
-    from .integrators.base import State
-
     def stage_reverse(U, A, kbar_u, kbar_v):
         """Adjoint of ``k = g(U, V)`` (``g = (V, acc(U))``, ``A = acc(U)``) and its design term."""
         w = kbar_v / M
         # design: d acc/dx = -M^{-1} (dS/dx + dM/dx acc)
-        sens.add_residual_term(system, w, State(0.0, U, None, A))
-        return -system.stiffness_product(U, w), kbar_u  # (Ubar, Vbar)
+        return -sens.add_residual_term(system, w, U, A), kbar_u  # (Ubar, Vbar)
 
     for n, s in history.backward():
         P = response.step_partials(n, s)
@@ -121,8 +120,7 @@ def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
         # a_n = acc(u_n) is derived from u_n: fold dF/da into u and the design
         if P.ga is not None:
             lam = ga / M
-            sens.add_residual_term(system, lam, s)
-            gu = gu - system.stiffness_product(s.u, lam)
+            gu = gu - sens.add_residual_term(system, lam, s.u, s.a)
         if pu_next is None:  # n = N
             pu_next, pv_next = gu, gv
             continue

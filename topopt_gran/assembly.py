@@ -187,6 +187,17 @@ class System:
             f *= self.free
         return f
 
+    def adjoint_products(self, u: np.ndarray, lam: np.ndarray):
+        """``(K(u) lam, [lam . dS/dp_e per group])``: both products of a backward step, fused."""
+        out = np.zeros((self.n, self.dim))
+        U = self.as_points(u)
+        L = self.as_points(lam * self.free if not self.all_free else lam)
+        g = [bg.etype.adjoint_products(U, self.X, bg.group, bg.params, L, out) for bg in self.groups]
+        f = out.ravel()
+        if not self.all_free:
+            f *= self.free
+        return f, g
+
     def local(self, bg: BoundGroup, w: np.ndarray) -> np.ndarray:
         """Gather a flat field at a group's local dofs: ``(n_el, nd)``."""
         return self.as_points(w)[bg.group.nodes].reshape(len(bg.group), -1)

@@ -145,6 +145,12 @@ class ElementType:
             np.add.at(gu_out, group.nodes[:, a], f[:, a * d:(a + 1) * d])
         return w[:, None] * self.energy_param_grad(u, X, group, params)
 
+    def adjoint_products(self, u, X, group, params, lam, out) -> np.ndarray:
+        """``K_e lam_e`` accumulated into ``out`` and ``lam_e . dS_e/dp`` returned: the two
+        products of one backward step at the same state, in one pass where fused."""
+        self.stiffness_product(u, X, group, params, lam, out)
+        return self.force_param_vjp(u, X, group, params, lam)
+
     def stiffness_product(self, u, X, group, params, w, out) -> None:
         """Accumulate ``K_e(u) w_e`` into ``out`` ``(n, d)`` for a field ``w`` ``(n, d)``.
 

@@ -267,35 +267,28 @@ class NestedPNorm:
 
     # backward --------------------------------------------------------------------
     def prepare_adjoint(self):
-        """Per-item factors fixed by the forward run."""
-        self._fac = []
-        for k in range(len(self.targets)):
+        """The weights ``c_{j,n} = df/dfhat_{j,n}`` of every step, fixed by the forward run
+        (computed for all steps at once; the sweep only looks them up)."""
+        w = np.array([self.weight(n) for n in range(self.n_steps + 1)])
+        self._c = []
+        for k, t in enumerate(self.targets):
+            m = len(t.quantity)
             if self.mode == "average":
-                self._fac.append(None)
+                self._c.append(t.alpha * w[:, None] * np.ones(m) / (m * self._total_weight()))
                 continue
             q, f = self._q(k), self._f(k)
+            S = np.array(self._s[k])  # (n_steps + 1, m)
             with np.errstate(divide="ignore", invalid="ignore"):
                 fac = np.where(q > 0, (q / f) ** (self.S - 1.0), 0.0) if f > 0 else np.zeros_like(q)
-            self._fac.append((q, fac))
+                ratio = np.where(q > 0, S / np.where(q > 0, q, 1.0), 0.0)
+            self._c.append(t.alpha * w[:, None] * fac * ratio ** (self.T - 1.0))
+        self._active = [c.any(axis=1) for c in self._c]
 
     def step_partials(self, n: int, state) -> Partials:
         out = Partials()
-        w = self.weight(n)
-        if w == 0.0:
-            return out
         for k, t in enumerate(self.targets):
-            qty = t.quantity
-            if self.mode == "average":
-                c = np.full(len(qty), t.alpha * w / (len(qty) * self._total_weight()))
-            else:
-                q, fac = self._fac[k]
-                s = self._s[k][n]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    ratio = np.where(q > 0, s / np.where(q > 0, q, 1.0), 0.0)
-                c = t.alpha * w * fac * ratio ** (self.T - 1.0)
-                if not c.any():
-                    continue  # e.g. before the wave reaches the targets: exactly no contribution
-            out = merge(out, qty.vjp(state, c))
+            if self._active[k][n]:  # skips e.g. the steps before the wave reaches the targets
+                out = merge(out, t.quantity.vjp(state, self._c[k][n]))
         return out
 
 
