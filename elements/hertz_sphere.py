@@ -160,19 +160,6 @@ def _lin_stiffness_product_2d(u, nodes, e, delta0, A, w, out):
 
 
 @njit(cache=True)
-def _lin_force_A_vjp_2d(u, nodes, e, delta0, lam):
-    """``_lin_force_A_vjp`` unrolled for d = 2."""
-    out = np.zeros((nodes.shape[0], 1))
-    for k in range(nodes.shape[0]):
-        i, j = nodes[k, 0], nodes[k, 1]
-        ex, ey = e[k, 0], e[k, 1]
-        s = delta0[k] + (u[i, 0] - u[j, 0]) * ex + (u[i, 1] - u[j, 1]) * ey
-        if s > 0.0:
-            out[k, 0] = s * np.sqrt(s) * ((lam[i, 0] - lam[j, 0]) * ex + (lam[i, 1] - lam[j, 1]) * ey)
-    return out
-
-
-@njit(cache=True)
 def _lin_energy_vjp(u, nodes, e, delta0, A, w, gu):
     """gu += w_e dphi_e/du (= w_e S_e); returns w_e dphi_e/dA = w_e 2/5 delta^{5/2}."""
     n_el, d = e.shape
@@ -261,8 +248,7 @@ class HertzSphere(HertzContact):
         return _lin_energy_vjp(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, gu_out)
 
     def force_param_vjp(self, u, X, group, params, lam):
-        kernel = _lin_force_A_vjp_2d if u.shape[1] == 2 else _lin_force_A_vjp
-        return kernel(u, group.nodes, group.data["e"], group.data["delta0"], lam)
+        return _lin_force_A_vjp(u, group.nodes, group.data["e"], group.data["delta0"], lam)
 
     def stiffness_product(self, u, X, group, params, w, out):
         kernel = _lin_stiffness_product_2d if u.shape[1] == 2 else _lin_stiffness_product

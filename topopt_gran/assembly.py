@@ -198,16 +198,6 @@ class System:
             f *= self.free
         return f, g
 
-    def local(self, bg: BoundGroup, w: np.ndarray) -> np.ndarray:
-        """Gather a flat field at a group's local dofs: ``(n_el, nd)``."""
-        return self.as_points(w)[bg.group.nodes].reshape(len(bg.group), -1)
-
-    def force_param_vjp(self, u: np.ndarray, lam: np.ndarray) -> list[np.ndarray]:
-        """``lam . dS/dp_e`` for every element parameter, per group ``(n_el, n_par)``."""
-        U = self.as_points(u)
-        L = self.as_points(lam * self.free if not self.all_free else lam)
-        return [bg.etype.force_param_vjp(U, self.X, bg.group, bg.params, L) for bg in self.groups]
-
     def props_gradient(self, g_mass: np.ndarray, g_params: list[np.ndarray]) -> dict[str, np.ndarray]:
         """Chain ``d/d mass`` and ``d/d param`` to the particle properties E, nu, rho, R."""
         p = self.props
