@@ -40,9 +40,11 @@ def problem(t_end, integrator, history):
 
 
 def measure(t_end, integrator, history):
+    warm = problem(40 * DT[integrator], integrator, history)  # compile the kernels and loops
+    warm.f(warm.x0)
+    warm.grad(warm.x0)
     rp = problem(t_end, integrator, history)
     x = rp.x0
-    rp.evaluate(x, t_end=20 * DT[integrator])  # compile
     t0 = time.perf_counter()
     rp.evaluate(x)
     fwd = time.perf_counter() - t0

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from topopt_gran.element import ElementType, register
+from topopt_gran.element import CompiledKernels, ElementType, register
 
 from ._hertz import HertzContact, hertz_energy, hertz_force, hertz_stiffness, prefactor_and_grad
 
@@ -178,9 +178,8 @@ def _lin_energy_vjp(u, nodes, e, delta0, A, w, gu):
 
 
 @njit(cache=True)
-def _lin_adjoint_products_2d(u, nodes, e, delta0, A, lam, out):
-    """``out += K lam`` and ``lam_e . dS_e/dA`` in one pass (d = 2)."""
-    gA = np.zeros((nodes.shape[0], 1))
+def _lin_adjoint_acc_2d(u, nodes, e, delta0, A, lam, out, g):
+    """``out += K lam`` and ``g -= lam_e . dS_e/dA`` in one pass (d = 2)."""
     for k in range(nodes.shape[0]):
         i, j = nodes[k, 0], nodes[k, 1]
         ex, ey = e[k, 0], e[k, 1]
@@ -188,13 +187,39 @@ def _lin_adjoint_products_2d(u, nodes, e, delta0, A, lam, out):
         if s > 0.0:
             sq = np.sqrt(s)
             proj = (lam[i, 0] - lam[j, 0]) * ex + (lam[i, 1] - lam[j, 1]) * ey
-            gA[k, 0] = s * sq * proj
+            g[k, 0] -= s * sq * proj
             kp = 1.5 * A[k] * sq * proj
             out[i, 0] += kp * ex
             out[i, 1] += kp * ey
             out[j, 0] -= kp * ex
             out[j, 1] -= kp * ey
-    return gA
+
+
+@njit(cache=True)
+def _lin_adjoint_acc(u, nodes, e, delta0, A, lam, out, g):
+    """``_lin_adjoint_acc_2d`` for any d."""
+    d = e.shape[1]
+    for k in range(nodes.shape[0]):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s = _gap(u, i, j, e, k, delta0[k])
+        if s > 0.0:
+            sq = np.sqrt(s)
+            proj = 0.0
+            for c in range(d):
+                proj += (lam[i, c] - lam[j, c]) * e[k, c]
+            g[k, 0] -= s * sq * proj
+            kp = 1.5 * A[k] * sq * proj
+            for c in range(d):
+                out[i, c] += kp * e[k, c]
+                out[j, c] -= kp * e[k, c]
+
+
+@njit(cache=True)
+def _lin_adjoint_products_2d(u, nodes, e, delta0, A, lam, out):
+    """``out += K lam`` and ``lam_e . dS_e/dA`` returned (d = 2)."""
+    g = np.zeros((nodes.shape[0], 1))
+    _lin_adjoint_acc_2d(u, nodes, e, delta0, A, lam, out, g)
+    return -g
 
 
 class HertzSphere(HertzContact):
@@ -253,6 +278,13 @@ class HertzSphere(HertzContact):
     def stiffness_product(self, u, X, group, params, w, out):
         kernel = _lin_stiffness_product_2d if u.shape[1] == 2 else _lin_stiffness_product
         kernel(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, out)
+
+    def compiled(self, group, params, d):
+        data = (group.nodes, np.ascontiguousarray(group.data["e"], dtype=float),
+                np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
+        if d == 2:
+            return CompiledKernels(_lin_add_force_2d, _lin_adjoint_acc_2d, data)
+        return CompiledKernels(_lin_add_force, _lin_adjoint_acc, data)
 
 
 # ---------------------------------------------------------------------------
@@ -358,6 +390,7 @@ class HertzSphereExact(HertzSphere):
     force_param_vjp = ElementType.force_param_vjp
     energy_vjp = ElementType.energy_vjp
     adjoint_products = ElementType.adjoint_products
+    compiled = ElementType.compiled
 
 
 register(HertzSphere())

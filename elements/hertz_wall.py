@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from topopt_gran.element import register
+from topopt_gran.element import CompiledKernels, register
 
 from ._hertz import HertzContact, hertz_energy, hertz_stiffness, prefactor_and_grad
 
@@ -93,6 +93,22 @@ def _wall_energy_vjp(u, nodes, n, delta0, A, w, gu):
     return gA
 
 
+@njit(cache=True)
+def _wall_adjoint_acc(u, nodes, n, delta0, A, lam, out, g):
+    """``out += K lam`` and ``g -= lam_e . dS_e/dA`` in one pass."""
+    d = n.shape[1]
+    for k in range(nodes.shape[0]):
+        i = nodes[k, 0]
+        s = delta0[k] + _project(u, i, n, k)
+        if s > 0.0:
+            sq = np.sqrt(s)
+            proj = _project(lam, i, n, k)
+            g[k, 0] -= s * sq * proj
+            kp = 1.5 * A[k] * sq * proj
+            for c in range(d):
+                out[i, c] += kp * n[k, c]
+
+
 class HertzWall(HertzContact):
     name = "hertz_wall"
     n_nodes = 1
@@ -134,6 +150,11 @@ class HertzWall(HertzContact):
 
     def stiffness_product(self, u, X, group, params, w, out):
         _wall_stiffness_product(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], w, out)
+
+    def compiled(self, group, params, d):
+        data = (group.nodes, np.ascontiguousarray(group.data["n"], dtype=float),
+                np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
+        return CompiledKernels(_wall_add_force, _wall_adjoint_acc, data)
 
 
 register(HertzWall())

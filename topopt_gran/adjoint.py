@@ -11,7 +11,10 @@ For the Newmark family (Newmark, velocity Verlet), going n = N .. 1 from
 
 and at n = 0 (u_0, v_0 given, ``M a_0 + S(u_0) = 0``):
 ``M lam_0 = dF/da_0 + (1 - 2 beta) dt^2/2 mu_1 + (1 - gamma) dt nu_1``.
-For RK4 the adjoint is the exact reverse of its four stages.
+For RK4 the adjoint is the exact reverse of its four stages. An explicit
+Newmark run whose elements all have compiled kernels (velocity Verlet on the
+Hertz elements) sweeps back in compiled blocks (``explicit_newmark_adjoint``),
+with the same arithmetic as ``newmark_adjoint``.
 
 The design enters through the lumped masses and the element parameters;
 the result is the gradient with respect to the particle properties
@@ -23,8 +26,10 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .assembly import System
+from .compiled import loop_factory
 from .history import make_history
 from .responses import Partials
 from .simulate import simulate
@@ -96,6 +101,82 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
     return sens
 
 
+def _make_backward_loop(adjoint):
+    @njit
+    def run(U, A, iu, GU, iv, GV, ia, GA, M, free, c_a, c_v0, c_v1, dt, datas, out, lam, mu, nu,
+            g_mass_dof, gs, last_row):
+        """Rows ``B - 1 .. last_row`` of a block: ``newmark_adjoint``'s recursion with beta = 0
+        (``lam = rhs / M``), in place on ``(mu, nu)``, the accumulators and ``gs``."""
+        n_dof = M.shape[0]
+        f = out.reshape(n_dof)
+        L = lam.reshape(out.shape)
+        gu, gv, ga = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
+        for r in range(U.shape[0] - 1, last_row - 1, -1):
+            for k in range(iu.shape[0]):
+                gu[iu[k]] += GU[r, k]
+            for k in range(iv.shape[0]):
+                gv[iv[k]] += GV[r, k]
+            for k in range(ia.shape[0]):
+                ga[ia[k]] += GA[r, k]
+            for i in range(n_dof):
+                carry = c_a * mu[i] + c_v0 * nu[i]
+                nu[i] = (gv[i] + dt * mu[i]) + nu[i]
+                lam[i] = (((ga[i] + c_v1 * nu[i]) + carry) / M[i]) * free[i]
+                g_mass_dof[i] += lam[i] * A[r, i]
+            out[:] = 0.0
+            adjoint(U[r].reshape(out.shape), datas, L, out, gs)
+            for i in range(n_dof):
+                mu[i] = (gu[i] - f[i] * free[i]) + mu[i]
+            for k in range(iu.shape[0]):  # clear only what was set
+                gu[iu[k]] = 0.0
+            for k in range(iv.shape[0]):
+                gv[iv[k]] = 0.0
+            for k in range(ia.shape[0]):
+                ga[ia[k]] = 0.0
+
+    return run
+
+
+backward_loop = loop_factory(_make_backward_loop)
+
+
+def explicit_newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
+    """``newmark_adjoint`` for beta = 0, block by block in compiled code.
+
+    The response's partials of a whole block come from its ``block_partials``
+    (vectorised over the rows); step 0 (``M lam_0 = dF/da_0 + carry``) is done here.
+    """
+    cs = system.compiled
+    sens = Sensitivity.zeros(system)
+    n_dof = system.ndof
+    mu, nu, lam = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
+    out = np.zeros((system.n, system.dim))
+    free = system.free.astype(float)
+    c_a, c_v0, c_v1 = (0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt
+    run = backward_loop(cs.adjoint)
+    gs = tuple(sens.g_params)
+    for blk in history.backward_blocks():
+        P = response.block_partials(blk)
+        sens.add_partials(P)
+        first = 1 if blk.n0 == 0 else 0
+        run(blk.u, blk.a, *P.field("gu", len(blk)), *P.field("gv", len(blk)), *P.field("ga", len(blk)),
+            system.M, free, c_a, c_v0, c_v1, dt, cs.datas, out, lam, mu, nu, sens.g_mass_dof, gs,
+            first)
+        if blk.n0 == 0:
+            carry = c_a * mu + c_v0 * nu
+            lam0 = (P.row_dense("ga", 0, n_dof) + carry) / system.M
+            sens.add_residual_term(system, lam0, blk.u[0], blk.a[0])
+    return sens
+
+
+def _newmark_family_adjoint(system, integ, history, response, dt) -> Sensitivity:
+    """The compiled sweep where the forward run was compiled, else the step-by-step one."""
+    if getattr(integ, "blocked", None) is not None and integ.blocked(system) and system.compiled.adjoint \
+            is not None and hasattr(response, "block_partials"):
+        return explicit_newmark_adjoint(system, integ, history, response, dt)
+    return newmark_adjoint(system, integ, history, response, dt)
+
+
 def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
     """Reverse of ``y_{n+1} = y_n + dt/6 (k1 + 2 k2 + 2 k3 + k4)``, ``y = (u, v)``."""
     M = system.M
@@ -153,7 +234,7 @@ def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
     return sens
 
 
-ADJOINTS = {"newmark": newmark_adjoint, "verlet": newmark_adjoint, "rk4": rk4_adjoint}
+ADJOINTS = {"newmark": newmark_adjoint, "verlet": _newmark_family_adjoint, "rk4": rk4_adjoint}
 
 
 @dataclass
@@ -181,7 +262,7 @@ def transient_gradient(scene, response, t_end, integrator="newmark", dt=None, pr
     hist.bind(system, integ, dt, step_count(t_end, dt))
     t0 = time.perf_counter()
     run = simulate(scene, t_end, integrator, dt, observers=[response, *extra_observers], system=system,
-                   step_hook=hist.record, energy_drift=False, integrator_instance=integ)
+                   recorder=hist, energy_drift=False, integrator_instance=integ)
     t1 = time.perf_counter()
     response.prepare_adjoint()
     sens = ADJOINTS[integrator](system, integ, hist, response, dt)

@@ -96,6 +96,7 @@ class System:
             self.groups.append(BoundGroup(name, et, g, et.parameters(g, self.props)))
         self._pattern = None
         self._energy_cache = None
+        self._compiled = False  # not built yet (None: some element type has no kernels)
 
     # --- helpers -----------------------------------------------------------
     def as_points(self, x: np.ndarray) -> np.ndarray:
@@ -112,6 +113,16 @@ class System:
         if self._pattern is None:
             self._pattern = TangentPattern(self.groups, self.ndof, self.free, self.dim)
         return self._pattern
+
+    @property
+    def compiled(self):
+        """The groups' numba kernels fused (``topopt_gran.compiled.CompiledSystem``),
+        or None if some element type has none; built on first use."""
+        if self._compiled is False:
+            from .compiled import compile_system
+
+            self._compiled = compile_system(self)
+        return self._compiled
 
     # --- global quantities ---------------------------------------------------
     def internal_force(self, u: np.ndarray) -> np.ndarray:

@@ -23,6 +23,11 @@ dof count ``nd = k d``, ``n`` particles):
 - ``param_prop_grad``: ``d param / d prop`` of each node for each particle
   property in ``PROPS``, a dict ``prop -> (n_el, n_par, k)``.
 
+Optionally, ``compiled(group, params, d)`` returns numba kernels of the group
+(:class:`CompiledKernels`); when every group of a scene has them, explicit
+runs and their adjoint step in compiled loops instead of Python (same
+results to round-off). Without them everything still works, step by step.
+
 A new element type is one file in ``elements/`` plus one line in
 ``elements/__init__.py``.
 """
@@ -36,6 +41,24 @@ from .errors import InputError
 
 #: Per-particle properties an element parameter may depend on.
 PROPS = ("E", "nu", "rho", "R")
+
+
+@dataclass(frozen=True)
+class CompiledKernels:
+    """An element group's numba kernels for the compiled time loops.
+
+    - ``force(U, *data, out) -> float``: ``out (n, d) += S_e(U)`` for every
+      element; returns the group's potential energy;
+    - ``adjoint(U, *data, lam, out, g)`` (or None): ``out += K_e(U) lam_e`` and
+      ``g (n_el, n_par) -= lam_e . dS_e/dp``, the two products of a backward step;
+    - ``data``: the tuple of arrays both read after ``U`` (connectivity, static
+      data, current parameters; ``X`` too if the kinematics needs it), passed
+      through unchanged. The element's own fused kernels usually fit as they are.
+    """
+
+    force: object
+    adjoint: object
+    data: tuple
 
 
 @dataclass
@@ -165,6 +188,11 @@ class ElementType:
     def max_stiffness(self, delta_max, group, params) -> np.ndarray:
         """Tangent stiffness at a compression ``delta_max`` (stability estimates)."""
         raise NotImplementedError
+
+    def compiled(self, group, params, d: int) -> CompiledKernels | None:
+        """Numba kernels for the compiled time loops, or None (the default: the
+        scene then steps in Python, through the vectorised methods above)."""
+        return None
 
 
 _REGISTRY: dict[str, ElementType] = {}

@@ -1,8 +1,10 @@
 """History for the backward sweep, behind one interface the forward loop does not see.
 
 ``record(n, state)`` is called by the forward run at every step (through
-``simulate``'s ``step_hook``); ``backward()`` yields ``(n, state)`` from the
-last step down to 0.
+``simulate``'s ``recorder``), or ``record_block(block)`` for each block of a
+compiled explicit run; ``backward()`` yields ``(n, state)`` from the last
+step down to 0, ``backward_blocks()`` the same as blocks (each in increasing
+order inside), for the compiled adjoint.
 
 - ``StoreAll``: keeps every state (memory ~ N states).
 - ``Checkpointed(every=k)``: keeps every k-th state and recomputes each
@@ -13,7 +15,9 @@ from __future__ import annotations
 
 import math
 
-from .integrators.base import State
+import numpy as np
+
+from .integrators.base import Block, State
 
 
 def _copy(s: State) -> State:
@@ -21,21 +25,60 @@ def _copy(s: State) -> State:
 
 
 class StoreAll:
+    """Every state. A compiled run writes its blocks straight into buffers lent by
+    ``block_buffers``; with a ``pool`` (a list kept by the caller, e.g. a reduced
+    problem) the buffers of one evaluation are reused by the next, since touching
+    fresh memory costs more here than the steps that fill it (docs/adjoint.md)."""
+
     name = "store"
 
+    def __init__(self, pool: list | None = None):
+        self.pool = pool
+
     def bind(self, system, integrator, dt, n_steps):
-        self.states = []
+        self.blocks = []  # Block, in forward order; single states are blocks of one row
+        self.count = 0
+
+    def block_buffers(self, rows: int, ndof: int) -> Block:
+        """Buffers for the next compiled block (``record_block(..., copy=False)`` keeps them)."""
+        from .integrators.explicit import new_block
+
+        for i, b in enumerate(self.pool or ()):
+            if b.u.shape == (rows, ndof):
+                return self.pool.pop(i)
+        return new_block(rows, ndof)
 
     def record(self, n, state):
-        self.states.append(_copy(state))
+        self.blocks.append(Block.of_states(n, [state]))
+        self.count += 1
+
+    def record_block(self, blk, copy: bool = True):
+        self.blocks.append(blk.copy() if copy else blk)
+        self.count += len(blk)
+
+    def backward_blocks(self):
+        while self.blocks:
+            blk = self.blocks.pop()
+            yield blk
+            self._release(blk)  # back to the pool, or freed as the sweep goes
+
+    def _release(self, blk):
+        if self.pool is not None and blk.pe is not None:  # a compiled block: reusable
+            self.pool.append(blk)
+
+    def recycle(self):
+        """Hand the buffers to the pool without a sweep (the gradient was not asked for)."""
+        while self.blocks:
+            self._release(self.blocks.pop())
 
     def backward(self):
-        for n in range(len(self.states) - 1, -1, -1):
-            yield n, self.states[n]
+        for blk in self.backward_blocks():
+            for r in range(len(blk) - 1, -1, -1):
+                yield blk.n0 + r, blk.state(r)
 
     @property
     def n_stored(self):
-        return len(self.states)
+        return self.count
 
 
 class Checkpointed:
@@ -56,27 +99,56 @@ class Checkpointed:
             self.checkpoints[n] = _copy(state)
         self.last = n
 
-    def backward(self):
-        starts = sorted(self.checkpoints, reverse=True)
+    def record_block(self, blk, copy: bool = True):
+        first = -(-blk.n0 // self.k) * self.k  # first multiple of k in the block
+        for n in range(first, blk.n0 + len(blk), self.k):
+            self.checkpoints[n] = _copy(blk.state(n - blk.n0))
+        self.last = blk.n0 + len(blk) - 1
+
+    def _segments(self):
+        """``(checkpoint step, its state, last step of the segment)``, last segment first."""
         end = self.last
-        for c in starts:
-            seg = [self.checkpoints[c]]
+        for c in sorted(self.checkpoints, reverse=True):
+            yield c, self.checkpoints.pop(c), end
+            end = c - 1
+
+    def backward(self):
+        for c, state, end in self._segments():
+            seg = [state]
             for _ in range(c, end):
                 seg.append(self.integrator.step(self.system, seg[-1], self.dt))
             self.max_stored = max(self.max_stored, len(seg) + len(self.checkpoints))
             for i in range(len(seg) - 1, -1, -1):
                 yield c + i, seg[i]
-            end = c - 1
-            del self.checkpoints[c]
+
+    def backward_blocks(self):
+        """Segments recomputed in compiled blocks (the integrator's ``step_block``), in one
+        buffer of ``k`` rows (a segment's length at most): each block is consumed before the next is computed."""
+        from .integrators.explicit import new_block
+
+        buf = None
+        for c, state, end in self._segments():
+            if buf is None:
+                buf = new_block(self.k, self.system.ndof)
+            seg = buf.rows(0, end - c + 1)
+            seg.n0, seg.t[0], seg.u[0], seg.v[0], seg.a[0], seg.pe[0] = c, state.t, state.u, state.v, state.a, np.nan
+            if end > c:
+                self.integrator.step_block(self.system, state, self.dt, end - c, seg.rows(1, end - c + 1), n0=c)
+            self.max_stored = max(self.max_stored, len(buf) + len(self.checkpoints))
+            yield seg
 
     @property
     def n_stored(self):
         return self.max_stored
 
+    def recycle(self):
+        self.checkpoints = {}
 
-def make_history(kind: str = "store", every: int | None = None):
+
+def make_history(kind: str = "store", every: int | None = None, pool: list | None = None):
+    """``pool``: a list in which store-all history lends its buffers on to the next run."""
     if kind == "store":
-        return StoreAll()
+        return StoreAll(pool)
     if kind == "checkpoint":
         return Checkpointed(every)
     from .errors import InputError

@@ -2,6 +2,9 @@
 
 Each observer has ``start(system, n_steps, dt)``, ``record(n, state)`` (called
 at step 0 and after every step) and ``result() -> dict`` of arrays/numbers.
+Compiled explicit runs hand over blocks of steps: an observer may take them
+whole with ``record_block(block)`` (``integrators.base.Block``); otherwise it
+is fed the block's rows one by one. States are not to be kept without a copy.
 """
 from __future__ import annotations
 
@@ -37,6 +40,16 @@ class EnergyDrift(Observer):
         if self.E0 is None:
             self.E0 = E
         self.max_dev = max(self.max_dev, abs(E - self.E0))
+
+    def record_block(self, blk):
+        if blk.pe is None:
+            for r in range(len(blk)):
+                self.record(blk.n0 + r, blk.state(r))
+            return
+        E = 0.5 * (blk.v * blk.v) @ self.system.M + blk.pe
+        if self.E0 is None:
+            self.E0 = float(E[0])
+        self.max_dev = max(self.max_dev, float(np.abs(E - self.E0).max()))
 
     def result(self):
         return {"energy_drift": self.max_dev / self.E0 if self.E0 else 0.0, "initial_energy": self.E0}

@@ -75,6 +75,8 @@ class ReducedProblem:
                                 spec.discrete_values[1])
         self.n_forward = 0
         self.n_adjoint = 0
+        #: store-all history buffers handed from one evaluation to the next (compiled runs)
+        self.history_pool = []
         self._x = None
         self._fwd = None  # (value, GradientResult-in-waiting)
         self._grad = None
@@ -101,6 +103,9 @@ class ReducedProblem:
         if self._x is not None and np.array_equal(x, self._x):
             return
         self._x, self._grad = x.copy(), None
+        previous = getattr(self, "_pending", None)
+        if previous is not None and previous.hist is not None:
+            previous.hist.recycle()  # its buffers go to the next run's history
         self._pending = _PendingGradient(self, x)
         self.n_forward += 1
 
@@ -163,12 +168,12 @@ class _PendingGradient:
         self.rp = rp
         self.system = System(rp.scene, rp.props(x))
         self.response = rp.spec.objective()
-        self.hist = make_history(rp.history)
+        self.hist = make_history(rp.history, pool=rp.history_pool)
         self.integ = make_integrator(rp.integrator)
         self.hist.bind(self.system, self.integ, rp.dt, step_count(rp.t_end, rp.dt))
         t0 = time.perf_counter()
         simulate(rp.scene, rp.t_end, rp.integrator, rp.dt, observers=[self.response], system=self.system,
-                 step_hook=self.hist.record, energy_drift=False, integrator_instance=self.integ)
+                 recorder=self.hist, energy_drift=False, integrator_instance=self.integ)
         self.forward_time_s = time.perf_counter() - t0
         self.value = self.response.value()
 

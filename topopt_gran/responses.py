@@ -54,6 +54,124 @@ def merge(p: Partials, q: Partials) -> Partials:
                     p.g_params + q.g_params)
 
 
+@dataclass
+class BlockPartials:
+    """The partials of a block of steps (compiled explicit runs), a row per step.
+
+    ``gu``, ``gv``, ``ga``: lists of ``(dof indices (k,), values (B, k))``;
+    the design partials ``g_mass`` and ``g_params`` are summed over the rows
+    (they enter the gradient directly, with no recursion).
+    """
+
+    gu: list = field(default_factory=list)
+    gv: list = field(default_factory=list)
+    ga: list = field(default_factory=list)
+    g_mass: np.ndarray | None = None
+    g_params: list = field(default_factory=list)
+
+    def __iadd__(self, q: "BlockPartials"):
+        self.gu += q.gu
+        self.gv += q.gv
+        self.ga += q.ga
+        self.g_mass = _add(self.g_mass, q.g_mass)
+        self.g_params += q.g_params
+        return self
+
+    def field(self, name: str, rows: int):
+        """One field's indices and values concatenated (repeated indices add up)."""
+        parts = getattr(self, name)
+        if not parts:
+            return np.zeros(0, dtype=np.int64), np.zeros((rows, 0))
+        return (np.concatenate([i for i, _ in parts]).astype(np.int64),
+                np.ascontiguousarray(np.hstack([v for _, v in parts])))
+
+    def row_dense(self, name: str, r: int, ndof: int) -> np.ndarray:
+        out = np.zeros(ndof)
+        for idx, vals in getattr(self, name):
+            np.add.at(out, idx, vals[r])
+        return out
+
+    @classmethod
+    def from_steps(cls, partials: list, ndof: int) -> "BlockPartials":
+        """From per-step ``Partials`` (for quantities without a block VJP): dense rows."""
+        out = cls()
+        every = np.arange(ndof)
+        for name in ("gu", "gv", "ga"):
+            rows = [getattr(p, name) for p in partials]
+            if any(r is not None for r in rows):
+                getattr(out, name).append((every, np.array([np.zeros(ndof) if r is None else r for r in rows])))
+        for p in partials:
+            out.g_mass = _add(out.g_mass, p.g_mass)
+            out.g_params += p.g_params
+        return out
+
+
+class _Stacked:
+    """A subgroup of elements evaluated at the B states of a block in one kernel call.
+
+    The B copies of the subgroup's nodes are laid side by side as ``B m``
+    particles (``m`` nodes touched), so an element kernel written for one
+    displacement field evaluates all B states at once: only the element
+    contract is used, so this works for any element type.
+    """
+
+    def __init__(self, system, bg, sel):
+        self.system, self.etype = system, bg.etype
+        self.sub = bg.group.subset(sel)
+        self.params = bg.params[sel]
+        self.nodes = np.unique(self.sub.nodes)
+        self.local = np.searchsorted(self.nodes, self.sub.nodes)
+        d = system.dim
+        self.dofs = (self.nodes[:, None] * d + np.arange(d)).ravel()
+        self._replicas = {}
+
+    def _replica(self, B):
+        if B not in self._replicas:
+            from .element import ElementGroup
+
+            m, sub = len(self.nodes), self.sub
+            nodes = (self.local[None] + m * np.arange(B)[:, None, None]).reshape(-1, sub.nodes.shape[1])
+            data = {k: np.tile(v, (B,) + (1,) * (v.ndim - 1)) for k, v in sub.data.items()}
+            X = np.tile(self.system.X[self.nodes], (B, 1))
+            if len(self._replicas) > 4:  # block sizes seen: the full block, a last one, segments
+                self._replicas.clear()
+            self._replicas[B] = (ElementGroup(sub.kind, nodes, data), X, np.tile(self.params, (B, 1)))
+        return self._replicas[B]
+
+    def _u(self, U):
+        return np.ascontiguousarray(U[:, self.dofs]).reshape(-1, self.system.dim)
+
+    def energy(self, U) -> np.ndarray:
+        """``(B, n_el)`` element energies at the block's displacements ``U`` ``(B, n d)``."""
+        group, X, params = self._replica(len(U))
+        return self.etype.energy(self._u(U), X, group, params).reshape(len(U), -1)
+
+    def force_magnitude(self, U) -> np.ndarray:
+        group, X, params = self._replica(len(U))
+        return self.etype.force_magnitude(self._u(U), X, group, params).reshape(len(U), -1)
+
+    def energy_vjp(self, U, W):
+        """For weights ``W`` ``(B, n_el)``: ``(sum_e W dphi_e/du`` at ``self.dofs`` ``(B, k)``,
+        ``sum_rows W dphi/dp`` ``(n_el, n_par))``."""
+        B = len(U)
+        group, X, params = self._replica(B)
+        gu = np.zeros((B * len(self.nodes), self.system.dim))
+        gp = self.etype.energy_vjp(self._u(U), X, group, params, np.ascontiguousarray(W.ravel()), gu)
+        return gu.reshape(B, -1), gp.reshape(B, len(self.sub), -1).sum(axis=0)
+
+    def force_magnitude_vjp(self, U, C):
+        """The same for the scalar force magnitude, weights ``C`` ``(B, n_el)``."""
+        B, d = len(U), self.system.dim
+        group, X, params = self._replica(B)
+        u = self._u(U)
+        w = C.reshape(-1, 1)
+        f = w * self.etype.force_magnitude_grad(u, X, group, params)  # (B n_el, k d)
+        idx = (group.nodes[:, :, None] * d + np.arange(d)).reshape(len(f), -1)
+        gu = np.bincount(idx.ravel(), weights=f.ravel(), minlength=B * len(self.nodes) * d)
+        gp = (w * self.etype.force_magnitude_param_grad(u, X, group, params)).reshape(B, len(self.sub), -1)
+        return gu.reshape(B, -1), gp.sum(axis=0)
+
+
 def _local_dofs(system, nodes) -> np.ndarray:
     return (nodes[:, :, None] * system.dim + np.arange(system.dim)).reshape(len(nodes), -1).ravel()
 
@@ -107,6 +225,8 @@ class ParticleEnergy:
                 sub = bg.group.subset(sel)
                 self.sub.append((gi, sel, sub, _share_matrix(pos[sub.nodes], len(self.idx),
                                                              bg.etype.energy_share)))
+        self.stacks = [_Stacked(system, system.groups[gi], sel) for gi, sel, _, _ in self.sub]
+        self.free_dofs = system.free[self.dofs]
         return self
 
     def __len__(self):
@@ -141,6 +261,29 @@ class ParticleEnergy:
             gu *= s.free
         return Partials(gu=gu, gv=gv, g_mass=g_mass, g_params=g_params)
 
+    def values_block(self, blk) -> np.ndarray:
+        """``values`` at every row of a block: ``(B, m)``."""
+        V = blk.v[:, self.dofs].reshape(len(blk), len(self.idx), self.system.dim)
+        e = 0.5 * self.mass * np.sum(V * V, axis=2)
+        for (gi, sel, sub, share), st in zip(self.sub, self.stacks):
+            e += (share @ st.energy(blk.u).T).T
+        return e
+
+    def vjp_block(self, blk, C) -> BlockPartials:
+        """``vjp`` at every row, weights ``C`` ``(B, m)``."""
+        s, B, m = self.system, len(blk), len(self.idx)
+        V = blk.v[:, self.dofs].reshape(B, m, s.dim)
+        gv = ((C * self.mass)[:, :, None] * V).reshape(B, -1) * self.free_dofs
+        g_mass = np.zeros(s.n)
+        g_mass[self.idx] = 0.5 * np.sum(C[:, :, None] * V * V, axis=(0, 2))
+        out = BlockPartials(gv=[(self.dofs, gv)], g_mass=g_mass)
+        for (gi, sel, sub, share), st in zip(self.sub, self.stacks):
+            W = (share.T @ C.T).T  # (B, n_el): each element's weight
+            gu, gp = st.energy_vjp(blk.u, W)
+            out.gu.append((st.dofs, gu * s.free[st.dofs]))
+            out.g_params.append((gi, sel, gp))
+        return out
+
 
 class ReactionForce:
     """Scalar force of the elements ``idx`` of element group ``group`` (e.g. a wall's contacts)."""
@@ -162,6 +305,7 @@ class ReactionForce:
         self.sub = bg.group.subset(self.idx)
         self.params = bg.params[self.idx]
         self.ldofs = _local_dofs(system, self.sub.nodes)
+        self.stack = _Stacked(system, bg, self.idx)
         return self
 
     def __len__(self):
@@ -177,6 +321,14 @@ class ReactionForce:
         f = c[:, None] * bg.etype.force_magnitude_grad(U, s.X, self.sub, self.params)
         gp = c[:, None] * bg.etype.force_magnitude_param_grad(U, s.X, self.sub, self.params)
         return Partials(gu=_scatter_local(s, self.ldofs, f), g_params=[(self.gi, self.idx, gp)])
+
+    def values_block(self, blk) -> np.ndarray:
+        return self.stack.force_magnitude(blk.u)
+
+    def vjp_block(self, blk, C) -> BlockPartials:
+        gu, gp = self.stack.force_magnitude_vjp(blk.u, C)
+        st = self.stack
+        return BlockPartials(gu=[(st.dofs, gu * self.system.free[st.dofs])], g_params=[(self.gi, self.idx, gp)])
 
 
 # --- the nested p-norm -----------------------------------------------------------------
@@ -213,7 +365,7 @@ class NestedPNorm:
             t.quantity.bind(system)
         if self.ref is None:
             self.ref = system.scene.input_energy() if self.targets[0].quantity.kind == "energy" else 1.0
-        self.dt, self.n_steps = dt, n_steps
+        self.dt, self.n_steps, self._ndof = dt, n_steps, system.ndof
         self._s = [[] for _ in self.targets]  # s at every step, for the backward sweep (small)
         self.M = [np.zeros(len(t.quantity)) for t in self.targets]  # running max of s
         self.acc = [np.zeros(len(t.quantity)) for t in self.targets]  # sum w (s/M)^T
@@ -224,6 +376,34 @@ class NestedPNorm:
         if self.time == "sum":
             return 1.0 if n > 0 else 0.0
         return 0.5 * self.dt if n in (0, self.n_steps) else self.dt
+
+    def weights(self, n0: int, n1: int) -> np.ndarray:
+        """``weight(n)`` for n = n0 .. n1 - 1."""
+        n = np.arange(n0, n1)
+        if self.time == "sum":
+            return (n > 0).astype(float)
+        return np.where((n == 0) | (n == self.n_steps), 0.5 * self.dt, self.dt)
+
+    def record_block(self, blk):
+        """``record`` for every row of a block at once (same sums, in another order)."""
+        w = self.weights(blk.n0, blk.n0 + len(blk))
+        on = w > 0
+        for k, t in enumerate(self.targets):
+            q = t.quantity
+            S = (q.values_block(blk) if hasattr(q, "values_block")
+                 else np.array([q.values(blk.state(r)) for r in range(len(blk))])) / self.ref
+            self._s[k].append(S)
+            if self.mode == "average":
+                self.acc[k] += w @ S
+                continue
+            if not on.any():
+                continue
+            Sa, wa = S[on], w[on]
+            M_old = self.M[k]
+            M_new = np.maximum(M_old, Sa.max(axis=0))
+            safe = np.where(M_new > 0, M_new, 1.0)
+            self.acc[k] = self.acc[k] * (M_old / safe) ** self.T + wa @ (Sa / safe) ** self.T
+            self.M[k] = M_new
 
     def record(self, n: int, state):
         w = self.weight(n)
@@ -269,7 +449,7 @@ class NestedPNorm:
     def prepare_adjoint(self):
         """The weights ``c_{j,n} = df/dfhat_{j,n}`` of every step, fixed by the forward run
         (computed for all steps at once; the sweep only looks them up)."""
-        w = np.array([self.weight(n) for n in range(self.n_steps + 1)])
+        w = self.weights(0, self.n_steps + 1)
         self._c = []
         for k, t in enumerate(self.targets):
             m = len(t.quantity)
@@ -277,7 +457,7 @@ class NestedPNorm:
                 self._c.append(t.alpha * w[:, None] * np.ones(m) / (m * self._total_weight()))
                 continue
             q, f = self._q(k), self._f(k)
-            S = np.array(self._s[k])  # (n_steps + 1, m)
+            S = np.vstack(self._s[k])  # (n_steps + 1, m): rows of single steps and of blocks
             with np.errstate(divide="ignore", invalid="ignore"):
                 fac = np.where(q > 0, (q / f) ** (self.S - 1.0), 0.0) if f > 0 else np.zeros_like(q)
                 ratio = np.where(q > 0, S / np.where(q > 0, q, 1.0), 0.0)
@@ -289,6 +469,22 @@ class NestedPNorm:
         for k, t in enumerate(self.targets):
             if self._active[k][n]:  # skips e.g. the steps before the wave reaches the targets
                 out = merge(out, t.quantity.vjp(state, self._c[k][n]))
+        return out
+
+    def block_partials(self, blk) -> BlockPartials:
+        """``step_partials`` of every row of a block (the compiled adjoint's input)."""
+        out = BlockPartials()
+        n0, n1 = blk.n0, blk.n0 + len(blk)
+        for k, t in enumerate(self.targets):
+            if not self._active[k][n0:n1].any():
+                continue
+            C = self._c[k][n0:n1]
+            q = t.quantity
+            if hasattr(q, "vjp_block"):
+                out += q.vjp_block(blk, C)
+            else:
+                out += BlockPartials.from_steps([q.vjp(blk.state(r), C[r]) for r in range(len(blk))],
+                                                self._ndof)
         return out
 
 
@@ -304,6 +500,14 @@ class PeakValue:
 
     def record(self, n, state):
         self.peak = max(self.peak, float(self.quantity.values(state).max()))
+
+    def record_block(self, blk):
+        q = self.quantity
+        if not hasattr(q, "values_block"):
+            for r in range(len(blk)):
+                self.record(blk.n0 + r, blk.state(r))
+            return
+        self.peak = max(self.peak, float(q.values_block(blk).max()))
 
     def result(self):
         return {"peak": self.peak}

@@ -51,12 +51,14 @@ def step_count(t_end: float, dt: float) -> int:
 def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None = None,
              observers=(), props=None, energy_drift: bool = True, progress: bool = False,
              system: System | None = None, integrator_options: dict | None = None,
-             step_hook=None, integrator_instance=None, stability_check: str = "error") -> RunResult:
+             step_hook=None, integrator_instance=None, stability_check: str = "error",
+             recorder=None) -> RunResult:
     """Integrate ``scene`` from rest (striker at ``scene.velocity0``) up to ``t_end``.
 
     ``observers`` record what the run needs; the energy drift is tracked unless
-    ``energy_drift=False``. ``step_hook(n, state)`` (optional) sees every state:
-    the adjoint's history recorder uses it. ``stability_check`` (``"error"``,
+    ``energy_drift=False``. ``step_hook(n, state)`` (optional) sees every state.
+    ``recorder`` (optional) is an object with ``record(n, state)`` and, optionally,
+    ``record_block(block)``: the adjoint's history. ``stability_check`` (``"error"``,
     ``"warn"`` or ``"off"``): for an explicit integrator, compare ``dt`` with the
     estimated stability limit before stepping (``topopt_gran.stability``).
     """
@@ -79,20 +81,12 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
 
     t0 = time.perf_counter()
     state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
-    _feed(obs, step_hook, 0, state)
+    _feed(obs, step_hook, recorder, 0, state)
     bar = _progress(n_steps, progress, integrator)
-    chunk = max(1, n_steps // 100)
-    for n in range(1, n_steps + 1):
-        state = integ.step(system, state, dt)
-        if not math.isfinite(float(state.u @ state.u + state.v @ state.v)):
-            raise InstabilityError(
-                f"{integrator}: the state became NaN/inf at step {n} (t = {state.t:.6e} s, dt = {dt:.3e} s). "
-                f"For an explicit integrator dt is likely above its stability limit: reduce dt "
-                f"(see topopt_gran.stability.explicit_dt_limit)."
-            )
-        _feed(obs, step_hook, n, state)
-        if bar is not None and n % chunk == 0:
-            bar.update(chunk)
+    if getattr(integ, "blocked", None) is not None and integ.blocked(system):
+        state = _run_blocks(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
+    else:
+        state = _run_steps(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
@@ -106,11 +100,81 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     )
 
 
-def _feed(observers, hook, n, state):
+def _run_steps(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
+    """The Python step loop (implicit integrators, RK4, elements without compiled kernels)."""
+    chunk = max(1, n_steps // 100)
+    for n in range(1, n_steps + 1):
+        state = integ.step(system, state, dt)
+        if not math.isfinite(float(state.u @ state.u + state.v @ state.v)):
+            raise _instability(label, n, state.t, dt)
+        _feed(obs, hook, recorder, n, state)
+        if bar is not None and n % chunk == 0:
+            bar.update(chunk)
+    return state
+
+
+def block_rows(ndof: int) -> int:
+    """Steps per compiled block: ~4 MB per state array, between 8 and 256 rows."""
+    return max(8, min(256, 2**19 // max(ndof, 1)))
+
+
+def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
+    """Compiled blocks of steps; the observers see each block (or its rows) as it is done."""
+    from .integrators.explicit import new_block
+
+    rows = min(block_rows(system.ndof), n_steps)
+    lend = getattr(recorder, "block_buffers", None)  # a history that keeps the blocks it lends
+    buffers = None if lend is not None else new_block(rows, system.ndof)
+    n = 0
+    while n < n_steps:
+        m = min(rows, n_steps - n)
+        buf = lend(m, system.ndof) if lend is not None else buffers
+        blk, state, n_ok = integ.step_block(system, state, dt, m, buf, n0=n)
+        if n_ok < m:  # the observers see the good rows, then the run stops at the bad one
+            _feed_block(obs, hook, recorder, blk.rows(0, n_ok), lend is not None)
+            raise _instability(label, n + n_ok + 1, state.t + dt, dt)
+        _feed_block(obs, hook, recorder, blk, lend is not None)
+        n += m
+        if bar is not None:
+            bar.update(m)
+    return state
+
+
+def _instability(label, n, t, dt):
+    return InstabilityError(
+        f"{label}: the state became NaN/inf at step {n} (t = {t:.6e} s, dt = {dt:.3e} s). "
+        f"For an explicit integrator dt is likely above its stability limit: reduce dt "
+        f"(see topopt_gran.stability.explicit_dt_limit)."
+    )
+
+
+def _feed(observers, hook, recorder, n, state):
     for o in observers:
         o.record(n, state)
+    if recorder is not None:
+        recorder.record(n, state)
     if hook is not None:
         hook(n, state)
+
+
+def _feed_block(observers, hook, recorder, blk, lent=False):
+    """Each observer takes the block whole if it can (``record_block``), else row by row;
+    the recorder keeps the block without a copy if it ``lent`` the buffers."""
+    for o in observers:
+        if hasattr(o, "record_block"):
+            o.record_block(blk)
+        else:
+            for r in range(len(blk)):
+                o.record(blk.n0 + r, blk.state(r))
+    if recorder is not None:
+        if hasattr(recorder, "record_block"):
+            recorder.record_block(blk, copy=not lent)
+        else:
+            for r in range(len(blk)):
+                recorder.record(blk.n0 + r, blk.state(r))
+    if hook is not None:
+        for r in range(len(blk)):
+            hook(blk.n0 + r, blk.state(r))
 
 
 def _progress(n_steps, enabled, label):

@@ -36,18 +36,23 @@ class NewmarkFamily:
 
     All three converge to the same tolerance, so they give the same solution
     to within it; benchmarks/solvers.py measures their cost.
+
+    ``compiled`` (explicit only): step in compiled blocks when every element
+    type has compiled kernels (``integrators/explicit.py``; the same states);
+    ``False`` keeps the Python step loop, for comparison.
     """
 
     NEWTON_MODES = ("diagonal", "full", "modified")
 
     def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
-                 max_iter=30, newton="diagonal"):
+                 max_iter=30, newton="diagonal", compiled=True):
         self.beta, self.gamma, self.name = float(beta), float(gamma), name
         self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
         if newton not in self.NEWTON_MODES:
             raise ValueError(f"newton={newton!r}: use one of {', '.join(self.NEWTON_MODES)}")
         self.newton = newton
         self.implicit = self.beta > 0.0
+        self.compiled = bool(compiled)  # explicit: step in compiled blocks where the elements allow
         self.newton_iterations = 0
         self.fallbacks = 0  # steps where the diagonal iteration handed over to full Newton
         self._solver = None
@@ -69,6 +74,17 @@ class NewmarkFamily:
         u_p = s.u + dt * s.v + (0.5 - self.beta) * dt * dt * s.a
         v_p = s.v + (1.0 - self.gamma) * dt * s.a
         return u_p, v_p
+
+    def blocked(self, system) -> bool:
+        """Whether runs of this integrator on ``system`` step in compiled blocks
+        (explicit, and every element type has compiled kernels)."""
+        return self.compiled and not self.implicit and system.compiled is not None
+
+    def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
+        """``n`` steps in one compiled call (``integrators/explicit.py``); explicit only."""
+        from .explicit import step_block
+
+        return step_block(self, system, s, dt, n, buffers, n0)
 
     def step(self, system, s: State, dt: float) -> State:
         u_p, v_p = self.predictor(s, dt)

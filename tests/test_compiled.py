@@ -1,0 +1,161 @@
+"""The compiled explicit loops (forward blocks and the block adjoint) against the Python loops.
+
+The compiled forward step does the arithmetic of ``NewmarkFamily.step``
+operation for operation, so its states must be bitwise those of the Python
+loop; the block adjoint (and the block response sums) reorder only sums, so
+they must agree to round-off. The gradients themselves are checked against
+finite differences in test_adjoint.py, which runs Verlet through these loops.
+"""
+import numpy as np
+import pytest
+
+from topopt_gran import lattice
+from topopt_gran.assembly import System
+from topopt_gran.history import Checkpointed, StoreAll
+from topopt_gran.integrators import make_integrator
+from topopt_gran.integrators.newmark import NewmarkFamily
+from topopt_gran.responses import NestedPNorm, ParticleEnergy, ReactionForce, Target
+from topopt_gran.simulate import simulate
+
+from test_adjoint import DT, chain_scene, hex_scene, precompress, reduced
+
+T_END = 3e-4
+
+
+def _python_loop(monkeypatch):
+    """Make every Verlet run (including inside ReducedProblem) use the Python step loop."""
+    monkeypatch.setattr(NewmarkFamily, "blocked", lambda self, system: False)
+
+
+def chain_x_only():
+    """The chain with motion along x only (constrained dofs in the compiled loop)."""
+    sc, param, target = chain_scene()
+    return precompress(sc.restrict_dofs("x")), param, target
+
+
+def _run(scene, **kw):
+    return simulate(scene, T_END, "verlet", DT["verlet"], **kw)
+
+
+@pytest.mark.parametrize("scene_fn", [chain_scene, chain_x_only, hex_scene])
+def test_compiled_forward_is_bitwise_the_python_loop(scene_fn):
+    sc = scene_fn()[0]
+    assert System(sc).compiled is not None, "the Hertz elements provide compiled kernels"
+    fast = _run(sc)
+    slow = _run(sc, integrator_options={"compiled": False})
+    for f in ("u", "v", "a"):
+        assert np.array_equal(getattr(fast.final_state, f), getattr(slow.final_state, f)), f
+    assert fast.final_state.t == slow.final_state.t
+    # the block energy sums are ordered differently: round-off only
+    assert abs(fast.energy_drift - slow.energy_drift) <= 1e-9 * slow.energy_drift + 1e-15
+
+
+def test_constrained_dofs_stay_fixed_in_the_compiled_loop():
+    sc = chain_x_only()[0]
+    assert not sc.free.all(), "the chain moves along x only"
+    u = _run(sc).final_state.u
+    assert np.all(u[~sc.free.ravel()] == 0.0)
+    assert np.abs(u[sc.free.ravel()]).max() > 0
+
+
+def test_observers_without_block_method_see_every_step():
+    sc = hex_scene()[0]
+    seen = []
+    run = _run(sc, step_hook=lambda n, s: seen.append((n, s.t)))
+    assert [n for n, _ in seen] == list(range(run.steps + 1))
+    assert np.allclose([t for _, t in seen], DT["verlet"] * np.arange(run.steps + 1), rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("kind,mode,time", [("energy", "pnorm", "sum"), ("energy", "average", "integral"),
+                                            ("force", "pnorm", "integral"), ("force", "average", "sum")])
+def test_block_response_equals_the_step_response(kind, mode, time):
+    sc, _, target = hex_scene()
+    far = np.flatnonzero(sc.X[:, 0] >= sc.X[:, 0].max() - 1e-3)
+    S = 8.0 if mode == "pnorm" else 1.0
+
+    def response():
+        q = ParticleEnergy(far) if kind == "energy" else ReactionForce(*target)
+        return NestedPNorm([Target(q)], S=S, T=S, mode=mode, time=time)
+
+    fast, slow = response(), response()
+    _run(sc, observers=[fast], energy_drift=False)
+    _run(sc, observers=[slow], energy_drift=False, integrator_options={"compiled": False})
+    assert slow.value() > 0
+    assert abs(fast.value() - slow.value()) <= 1e-12 * slow.value()
+
+
+@pytest.mark.parametrize("history", ["store", "checkpoint"])
+@pytest.mark.parametrize("kind,mode", [("energy", "pnorm"), ("force", "average")])
+def test_block_adjoint_equals_the_step_adjoint(monkeypatch, history, kind, mode):
+    sc, param, target = chain_x_only()
+    rp = reduced(sc, param, target, "verlet", mode, kind, history=history)
+    g_fast = rp.grad(rp.x0)
+    _python_loop(monkeypatch)
+    rp = reduced(sc, param, target, "verlet", mode, kind, history=history)
+    g_slow = rp.grad(rp.x0)
+    assert np.abs(g_slow).max() > 0
+    assert np.abs(g_fast - g_slow).max() <= 1e-12 * np.abs(g_slow).max()
+
+
+class _PlainEnergy(ParticleEnergy):
+    """A quantity with only the per-step contract (no ``values_block``/``vjp_block``)."""
+
+    def __getattribute__(self, name):
+        if name in ("values_block", "vjp_block"):
+            raise AttributeError(name)
+        return super().__getattribute__(name)
+
+
+def test_quantity_without_block_methods_gives_the_same_gradient():
+    from topopt_gran.problem import Problem
+    from topopt_gran.reduced import OptimizationSpec, ReducedProblem
+
+    sc, param, _ = hex_scene()
+    far = np.flatnonzero(sc.X[:, 0] >= sc.X[:, 0].max() - 1e-3)
+    g = {}
+    for name, cls in (("block", ParticleEnergy), ("plain", _PlainEnergy)):
+        spec = OptimizationSpec(param, lambda cls=cls: NestedPNorm([Target(cls(far))], time="integral"),
+                                x0=np.full(param.n_var, 0.6), integrator="verlet", dt=DT["verlet"])
+        rp = ReducedProblem(Problem("t", sc, T_END, optimization=spec))
+        g[name] = rp.grad(rp.x0)
+    assert not hasattr(_PlainEnergy(far), "vjp_block")
+    assert np.abs(g["block"] - g["plain"]).max() <= 1e-12 * np.abs(g["plain"]).max()
+
+
+def test_pooled_history_buffers_do_not_leak_between_designs():
+    """Store-all buffers are reused from one evaluation to the next: results must not depend on it."""
+    sc, param, target = hex_scene()
+    rp = reduced(sc, param, target, "verlet", "pnorm", "energy", t_end=T_END)
+    x1, x2 = rp.x0, np.clip(rp.x0[::-1].copy(), 0.1, 1.0)
+    rp.grad(x1)
+    assert rp.history_pool, "the first gradient left its buffers for the next"
+    g_pooled = rp.grad(x2)
+    fresh = reduced(sc, param, target, "verlet", "pnorm", "energy", t_end=T_END)
+    assert np.array_equal(g_pooled, fresh.grad(x2))
+
+
+def test_checkpointed_blocks_recompute_the_stored_states():
+    sc = hex_scene()[0]
+    system = System(sc)
+    integ = make_integrator("verlet")
+    n = int(round(T_END / DT["verlet"]))
+    store, ckpt = StoreAll(), Checkpointed(every=7)
+    for h in (store, ckpt):
+        h.bind(system, integ, DT["verlet"], n)
+    simulate(sc, T_END, "verlet", DT["verlet"], system=system, integrator_instance=integ, recorder=store)
+    simulate(sc, T_END, "verlet", DT["verlet"], system=system, integrator_instance=integ, recorder=ckpt)
+    ref = {blk.n0 + r: blk.u[r].copy() for blk in store.backward_blocks() for r in range(len(blk))}
+    got = {}
+    for blk in ckpt.backward_blocks():
+        assert len(blk) <= 7
+        got.update({blk.n0 + r: blk.u[r].copy() for r in range(len(blk))})
+    assert sorted(got) == list(range(n + 1))
+    assert all(np.array_equal(got[k], ref[k]) for k in ref)
+
+
+def test_exact_geometry_has_no_kernels_and_steps_in_python():
+    sc = lattice.hex_packing(3, v0=0.01, geometry="exact").scene
+    assert System(sc).compiled is None
+    assert not make_integrator("verlet").blocked(System(sc))
+    run = _run(sc)
+    assert run.energy_drift < 1e-5
