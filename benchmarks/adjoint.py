@@ -3,9 +3,15 @@
 `dispersion` settings: centred striker at 0.095 m/s, 1.5 ms, objective the
 peak (S = T = 8) total energy of the last-column beads. Per solver: forward
 time (forward only, no history), gradient time (forward recording the
-history + adjoint sweep), their ratio, and the peak traced memory (numpy
-allocations, tracemalloc) of store-all vs checkpointed history, with the
-checkpointed gradient's time relative to store-all. Ratios come from one run.
+history + adjoint sweep) for the first gradient of a reduced problem and for
+the next one (at another x: what an optimiser's later iterations cost; a
+store-all history reuses the buffers of the previous evaluation, whose first
+touch dominates a first gradient here), their ratios, and the peak traced
+memory (numpy allocations, tracemalloc) of store-all vs checkpointed history,
+with the checkpointed gradient's time relative to store-all (next gradients).
+The last line compares the Verlet gradient (30 000 steps at the default
+t_end) with the JAX reference quoted in issue #3 (2 s, 0.6 GB). Ratios come
+from one run.
 
     .venv/bin/python benchmarks/adjoint.py [--t-end 1.5e-3] [--solvers newmark,verlet,rk4]
 """
@@ -48,10 +54,14 @@ def measure(t_end, integrator, history):
     t0 = time.perf_counter()
     rp.evaluate(x)
     fwd = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rp.f(x)
-    g = rp.grad(x)
-    grad_t = time.perf_counter() - t0
+    times = []
+    for xk in (x, 0.98 * x):  # first gradient, then the next one at another design
+        t0 = time.perf_counter()
+        rp.f(xk)
+        g = rp.grad(xk)
+        times.append(time.perf_counter() - t0)
+        if not times[1:]:
+            g_first = g
     # memory in a second, traced run (tracing slows numpy allocations, so it is not timed)
     rp = problem(t_end, integrator, history)
     tracemalloc.start()
@@ -59,7 +69,7 @@ def measure(t_end, integrator, history):
     rp.grad(x)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    return fwd, grad_t, peak, g
+    return fwd, times, peak, g_first
 
 
 def main():
@@ -68,14 +78,24 @@ def main():
     ap.add_argument("--solvers", default="newmark,verlet,rk4")
     args = ap.parse_args()
     print(f"20 x 20 packing, 361 TC sites at x = 0.5, t_end = {args.t_end:g} s, 190 design variables")
-    print(f"{'solver':8s} {'forward s':>9s} {'grad s':>8s} {'grad/fwd':>8s} {'mem store MB':>12s} "
-          f"{'mem ckpt MB':>11s} {'ckpt/store mem':>14s} {'ckpt/store time':>15s} {'max |dg|':>9s}")
+    print(f"{'solver':8s} {'history':10s} {'forward s':>9s} {'grad 1st s':>10s} {'grad next s':>11s} "
+          f"{'1st/fwd':>7s} {'next/fwd':>8s} {'peak MB':>8s}")
+    rows = {}
     for integ in args.solvers.split(","):
-        fwd, gs, ms, g1 = measure(args.t_end, integ, "store")
-        _, gc, mc, g2 = measure(args.t_end, integ, "checkpoint")
-        diff = np.abs(g1 - g2).max() / np.abs(g1).max()
-        print(f"{integ:8s} {fwd:9.3f} {gs:8.3f} {gs / fwd:8.2f} {ms / 1e6:12.1f} {mc / 1e6:11.1f} "
-              f"{mc / ms:14.3f} {gc / gs:15.2f} {diff:9.1e}")
+        for hist in ("store", "checkpoint"):
+            fwd, (g1, g2), mem, g = rows[integ, hist] = measure(args.t_end, integ, hist)
+            print(f"{integ:8s} {hist:10s} {fwd:9.3f} {g1:10.3f} {g2:11.3f} {g1 / fwd:7.2f} {g2 / fwd:8.2f} "
+                  f"{mem / 1e6:8.1f}")
+        s, c = rows[integ, "store"], rows[integ, "checkpoint"]
+        diff = np.abs(s[3] - c[3]).max() / np.abs(s[3]).max()
+        print(f"{integ:8s} checkpoint/store: memory {c[2] / s[2]:.3f}, time (next) {c[1][1] / s[1][1]:.2f}, "
+              f"gradients agree to {diff:.1e}")
+    if ("verlet", "store") in rows:
+        steps = int(round(args.t_end / DT["verlet"]))
+        for hist in ("store", "checkpoint"):
+            _, (g1, g2), mem, _ = rows["verlet", hist]
+            print(f"verlet {steps} steps, {hist}: gradient {g2:.2f} s (first {g1:.2f} s), {mem / 1e9:.3f} GB; "
+                  f"JAX reference 2 s, 0.6 GB: {2.0 / g2:.1f}x faster, {0.6e9 / mem:.1f}x leaner")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@ Centred striker, v0 = 0.095 m/s, 1.5 ms (the `dispersion` scene with every
 site filled). Per solver: wall time, contact updates per second (elements x
 force evaluations / s) and total-energy drift; and the ratios measured in this
 one run (the machine is shared: compare ratios, not absolute times).
+``verlet`` steps in compiled blocks (integrators/explicit.py), ``verlet-py``
+is the same integrator in the Python step loop.
 
     .venv/bin/python benchmarks/solvers.py [--t-end 1.5e-3] [--repeat 1]
 """
@@ -47,19 +49,22 @@ def main():
     print(f"force kernel alone, at t = 0.5 ms ({np.mean(dl > 0):.0%} of contacts compressed): "
           f"{bare_kernel_rate(system, mid):.3g} contact updates/s")
     rows = []
-    for integ, dt in [("verlet", 5e-8), ("rk4", 5e-8), ("newmark", 1e-6)]:
-        simulate(sc, 20 * dt, integ, dt, energy_drift=False)  # warm-up (numba compile)
-        run = simulate(sc, args.t_end, integ, dt)
+    cases = [("verlet", "verlet", 5e-8, {}), ("verlet-py", "verlet", 5e-8, {"compiled": False}),
+             ("rk4", "rk4", 5e-8, {}), ("newmark", "newmark", 1e-6, {})]
+    for label, integ, dt, opts in cases:
+        simulate(sc, 20 * dt, integ, dt, energy_drift=False, integrator_options=opts)  # warm-up (compile)
+        run = simulate(sc, args.t_end, integ, dt, integrator_options=opts)
         evals = run.steps * FORCE_EVALS_PER_STEP.get(integ, 0)
         if integ == "newmark":
             evals = run.steps + run.newton_iterations  # residual evaluations
         rate = evals * n_el / run.wall_time_s
         per_step = run.wall_time_s / run.steps
-        rows.append((integ, dt, run.steps, run.wall_time_s, per_step, rate, run.energy_drift, run.newton_iterations))
+        rows.append((label, dt, run.steps, run.wall_time_s, per_step, rate, run.energy_drift, run.newton_iterations))
     print(f"{'solver':8s} {'dt':>8s} {'steps':>7s} {'wall s':>8s} {'us/step':>8s} {'updates/s':>10s} {'drift':>9s} newton")
     for r in rows:
         print(f"{r[0]:8s} {r[1]:8.0e} {r[2]:7d} {r[3]:8.3f} {r[4]*1e6:8.1f} {r[5]:10.3g} {r[6]:9.2e} {r[7] or ''}")
     t = {r[0]: r[4] for r in rows}
+    print(f"ratio Verlet Python loop / compiled blocks: {t['verlet-py'] / t['verlet']:.1f}")
     print(f"ratio Newmark step / Verlet step: {t['newmark'] / t['verlet']:.1f}")
     print(f"ratio Newmark step / RK4 step:    {t['newmark'] / t['rk4']:.1f}")
 

@@ -103,11 +103,12 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
 
 def _make_backward_loop(adjoint):
     @njit
-    def run(U, A, iu, GU, iv, GV, ia, GA, M, free, c_a, c_v0, c_v1, dt, datas, out, lam, mu, nu,
+    def run(U, A, iu, GU, iv, GV, ia, GA, free_over_M, free, c_a, c_v0, c_v1, dt, datas, out, lam, mu, nu,
             g_mass_dof, gs, last_row):
         """Rows ``B - 1 .. last_row`` of a block: ``newmark_adjoint``'s recursion with beta = 0
-        (``lam = rhs / M``), in place on ``(mu, nu)``, the accumulators and ``gs``."""
-        n_dof = M.shape[0]
+        (``lam = rhs / M``, as a product with ``free / M``), in place on ``(mu, nu)``, the
+        accumulators and ``gs``."""
+        n_dof = free.shape[0]
         f = out.reshape(n_dof)
         L = lam.reshape(out.shape)
         gu, gv, ga = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
@@ -121,12 +122,12 @@ def _make_backward_loop(adjoint):
             for i in range(n_dof):
                 carry = c_a * mu[i] + c_v0 * nu[i]
                 nu[i] = (gv[i] + dt * mu[i]) + nu[i]
-                lam[i] = (((ga[i] + c_v1 * nu[i]) + carry) / M[i]) * free[i]
+                lam[i] = ((ga[i] + c_v1 * nu[i]) + carry) * free_over_M[i]
                 g_mass_dof[i] += lam[i] * A[r, i]
-            out[:] = 0.0
             adjoint(U[r].reshape(out.shape), datas, L, out, gs)
             for i in range(n_dof):
                 mu[i] = (gu[i] - f[i] * free[i]) + mu[i]
+                f[i] = 0.0  # ready for the next row
             for k in range(iu.shape[0]):  # clear only what was set
                 gu[iu[k]] = 0.0
             for k in range(iv.shape[0]):
@@ -150,8 +151,9 @@ def explicit_newmark_adjoint(system, integ, history, response, dt) -> Sensitivit
     sens = Sensitivity.zeros(system)
     n_dof = system.ndof
     mu, nu, lam = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
-    out = np.zeros((system.n, system.dim))
+    out = np.zeros((system.n, system.dim))  # K lam of a row; the loop leaves it zeroed
     free = system.free.astype(float)
+    free_over_M = free / system.M
     c_a, c_v0, c_v1 = (0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt
     run = backward_loop(cs.adjoint)
     gs = tuple(sens.g_params)
@@ -160,7 +162,7 @@ def explicit_newmark_adjoint(system, integ, history, response, dt) -> Sensitivit
         sens.add_partials(P)
         first = 1 if blk.n0 == 0 else 0
         run(blk.u, blk.a, *P.field("gu", len(blk)), *P.field("gv", len(blk)), *P.field("ga", len(blk)),
-            system.M, free, c_a, c_v0, c_v1, dt, cs.datas, out, lam, mu, nu, sens.g_mass_dof, gs,
+            free_over_M, free, c_a, c_v0, c_v1, dt, cs.datas, out, lam, mu, nu, sens.g_mass_dof, gs,
             first)
         if blk.n0 == 0:
             carry = c_a * mu + c_v0 * nu

@@ -36,7 +36,7 @@ class StoreAll:
         self.pool = pool
 
     def bind(self, system, integrator, dt, n_steps):
-        self.blocks = []  # Block, in forward order; single states are blocks of one row
+        self.blocks = []  # in forward order: a State per step of a Python loop, or Blocks
         self.count = 0
 
     def block_buffers(self, rows: int, ndof: int) -> Block:
@@ -49,7 +49,7 @@ class StoreAll:
         return new_block(rows, ndof)
 
     def record(self, n, state):
-        self.blocks.append(Block.of_states(n, [state]))
+        self.blocks.append((n, _copy(state)))
         self.count += 1
 
     def record_block(self, blk, copy: bool = True):
@@ -59,22 +59,30 @@ class StoreAll:
     def backward_blocks(self):
         while self.blocks:
             blk = self.blocks.pop()
+            if isinstance(blk, tuple):  # (n, state) of a Python loop
+                n, state = blk
+                blk = Block.of_states(n, [state])
             yield blk
             self._release(blk)  # back to the pool, or freed as the sweep goes
 
+    def backward(self):
+        while self.blocks:
+            item = self.blocks.pop()
+            if isinstance(item, tuple):  # (n, state) of a Python loop
+                yield item
+                continue
+            for r in range(len(item) - 1, -1, -1):
+                yield item.n0 + r, item.state(r)
+            self._release(item)
+
     def _release(self, blk):
-        if self.pool is not None and blk.pe is not None:  # a compiled block: reusable
+        if self.pool is not None and isinstance(blk, Block) and blk.pe is not None:  # a compiled block
             self.pool.append(blk)
 
     def recycle(self):
         """Hand the buffers to the pool without a sweep (the gradient was not asked for)."""
         while self.blocks:
             self._release(self.blocks.pop())
-
-    def backward(self):
-        for blk in self.backward_blocks():
-            for r in range(len(blk) - 1, -1, -1):
-                yield blk.n0 + r, blk.state(r)
 
     @property
     def n_stored(self):
