@@ -279,10 +279,10 @@ class HertzSphere(HertzContact):
         kernel = _lin_stiffness_product_2d if u.shape[1] == 2 else _lin_stiffness_product
         kernel(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, out)
 
-    def compiled(self, group, params, d):
+    def compiled(self, group, params, X):
         data = (group.nodes, np.ascontiguousarray(group.data["e"], dtype=float),
                 np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
-        if d == 2:
+        if X.shape[1] == 2:
             return CompiledKernels(_lin_add_force_2d, _lin_adjoint_acc_2d, data)
         return CompiledKernels(_lin_add_force, _lin_adjoint_acc, data)
 
@@ -390,7 +390,13 @@ class HertzSphereExact(HertzSphere):
     force_param_vjp = ElementType.force_param_vjp
     energy_vjp = ElementType.energy_vjp
     adjoint_products = ElementType.adjoint_products
-    compiled = ElementType.compiled
+
+    def compiled(self, group, params, X):
+        """The force kernel only: explicit runs step compiled, the adjoint sweeps in Python."""
+        Rsum, d0 = self._static(group)
+        data = (np.ascontiguousarray(X, dtype=float), group.nodes, np.ascontiguousarray(Rsum, dtype=float),
+                np.ascontiguousarray(d0, dtype=float), np.ascontiguousarray(params[:, 0]))
+        return CompiledKernels(_exact_add_force, None, data)
 
 
 register(HertzSphere())

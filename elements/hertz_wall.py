@@ -151,7 +151,7 @@ class HertzWall(HertzContact):
     def stiffness_product(self, u, X, group, params, w, out):
         _wall_stiffness_product(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], w, out)
 
-    def compiled(self, group, params, d):
+    def compiled(self, group, params, X):
         data = (group.nodes, np.ascontiguousarray(group.data["n"], dtype=float),
                 np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
         return CompiledKernels(_wall_add_force, _wall_adjoint_acc, data)

@@ -153,9 +153,27 @@ def test_checkpointed_blocks_recompute_the_stored_states():
     assert all(np.array_equal(got[k], ref[k]) for k in ref)
 
 
-def test_exact_geometry_has_no_kernels_and_steps_in_python():
+def exact_hex():
+    from topopt_gran.design import MaterialLaw, parametrise
+
     sc = lattice.hex_packing(3, v0=0.01, geometry="exact").scene
-    assert System(sc).compiled is None
-    assert not make_integrator("verlet").blocked(System(sc))
-    run = _run(sc)
-    assert run.energy_drift < 1e-5
+    param = parametrise(sc, MaterialLaw("steel", "ptfe"), mirror_y=0.0, ranges={"phi": (0, 1)})
+    return sc, param, ("walls", sc.elements["walls"].tags["right"])
+
+
+def test_exact_geometry_steps_compiled_and_sweeps_back_in_python(monkeypatch):
+    """The exact-geometry contact has a compiled force but no compiled adjoint kernel."""
+    sc, param, target = exact_hex()
+    cs = System(sc).compiled
+    assert cs is not None and cs.adjoint is None
+    fast = _run(sc).final_state
+    slow = _run(sc, integrator_options={"compiled": False}).final_state
+    assert np.array_equal(fast.u, slow.u) and np.array_equal(fast.v, slow.v)
+    g = {}
+    for name in ("compiled forward", "python"):
+        if name == "python":
+            _python_loop(monkeypatch)
+        rp = reduced(sc, param, target, "verlet", "pnorm", "energy", t_end=T_END, history="checkpoint")
+        g[name] = rp.grad(rp.x0)
+    assert np.abs(g["python"]).max() > 0
+    assert np.array_equal(g["compiled forward"], g["python"])

@@ -67,7 +67,7 @@ class CompiledSystem:
 
 def compile_system(system) -> CompiledSystem | None:
     """Fuse the kernels of ``system``'s groups, or None if a group has none."""
-    parts = [bg.etype.compiled(bg.group, bg.params, system.dim) for bg in system.groups]
+    parts = [bg.etype.compiled(bg.group, bg.params, system.X) for bg in system.groups]
     if not parts or any(p is None for p in parts):
         return None
     forces = tuple(p.force for p in parts)

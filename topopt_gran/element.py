@@ -23,7 +23,7 @@ dof count ``nd = k d``, ``n`` particles):
 - ``param_prop_grad``: ``d param / d prop`` of each node for each particle
   property in ``PROPS``, a dict ``prop -> (n_el, n_par, k)``.
 
-Optionally, ``compiled(group, params, d)`` returns numba kernels of the group
+Optionally, ``compiled(group, params, X)`` returns numba kernels of the group
 (:class:`CompiledKernels`); when every group of a scene has them, explicit
 runs and their adjoint step in compiled loops instead of Python (same
 results to round-off). Without them everything still works, step by step.
@@ -189,7 +189,7 @@ class ElementType:
         """Tangent stiffness at a compression ``delta_max`` (stability estimates)."""
         raise NotImplementedError
 
-    def compiled(self, group, params, d: int) -> CompiledKernels | None:
+    def compiled(self, group, params, X) -> CompiledKernels | None:
         """Numba kernels for the compiled time loops, or None (the default: the
         scene then steps in Python, through the vectorised methods above)."""
         return None
