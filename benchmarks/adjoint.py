@@ -9,6 +9,8 @@ store-all history reuses the buffers of the previous evaluation, whose first
 touch dominates a first gradient here), their ratios, and the peak traced
 memory (numpy allocations, tracemalloc) of store-all vs checkpointed history,
 with the checkpointed gradient's time relative to store-all (next gradients).
+Forward and next-gradient times are the minimum over ``--repeat`` interleaved
+runs (the machine is shared; the minimum is the least disturbed run).
 The last line compares the Verlet gradient (30 000 steps at the default
 t_end) with the JAX reference quoted in issue #3 (2 s, 0.6 GB). Ratios come
 from one run.
@@ -45,23 +47,27 @@ def problem(t_end, integrator, history):
     return ReducedProblem(Problem("bench", sc, t_end, optimization=spec))
 
 
-def measure(t_end, integrator, history):
+def measure(t_end, integrator, history, repeat):
     warm = problem(40 * DT[integrator], integrator, history)  # compile the kernels and loops
     warm.f(warm.x0)
     warm.grad(warm.x0)
     rp = problem(t_end, integrator, history)
     x = rp.x0
     t0 = time.perf_counter()
-    rp.evaluate(x)
-    fwd = time.perf_counter() - t0
-    times = []
-    for xk in (x, 0.98 * x):  # first gradient, then the next one at another design
+    rp.f(x)
+    g_first = rp.grad(x)
+    first = time.perf_counter() - t0
+    fwd, nxt = [], []
+    for k in range(repeat):  # forward-only and next gradients interleaved; the minimum of each
+        t0 = time.perf_counter()
+        rp.evaluate(x)
+        fwd.append(time.perf_counter() - t0)
+        xk = (0.98 - 0.01 * k) * x  # another design each time: no cached transient
         t0 = time.perf_counter()
         rp.f(xk)
-        g = rp.grad(xk)
-        times.append(time.perf_counter() - t0)
-        if not times[1:]:
-            g_first = g
+        rp.grad(xk)
+        nxt.append(time.perf_counter() - t0)
+    fwd, times = min(fwd), [first, min(nxt)]
     # memory in a second, traced run (tracing slows numpy allocations, so it is not timed)
     rp = problem(t_end, integrator, history)
     tracemalloc.start()
@@ -76,6 +82,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--t-end", type=float, default=1.5e-3)
     ap.add_argument("--solvers", default="newmark,verlet,rk4")
+    ap.add_argument("--repeat", type=int, default=3, help="forward and next-gradient runs (minimum taken)")
     args = ap.parse_args()
     print(f"20 x 20 packing, 361 TC sites at x = 0.5, t_end = {args.t_end:g} s, 190 design variables")
     print(f"{'solver':8s} {'history':10s} {'forward s':>9s} {'grad 1st s':>10s} {'grad next s':>11s} "
@@ -83,7 +90,7 @@ def main():
     rows = {}
     for integ in args.solvers.split(","):
         for hist in ("store", "checkpoint"):
-            fwd, (g1, g2), mem, g = rows[integ, hist] = measure(args.t_end, integ, hist)
+            fwd, (g1, g2), mem, g = rows[integ, hist] = measure(args.t_end, integ, hist, args.repeat)
             print(f"{integ:8s} {hist:10s} {fwd:9.3f} {g1:10.3f} {g2:11.3f} {g1 / fwd:7.2f} {g2 / fwd:8.2f} "
                   f"{mem / 1e6:8.1f}")
         s, c = rows[integ, "store"], rows[integ, "checkpoint"]

@@ -177,3 +177,71 @@ def test_exact_geometry_steps_compiled_and_sweeps_back_in_python(monkeypatch):
         g[name] = rp.grad(rp.x0)
     assert np.abs(g["python"]).max() > 0
     assert np.array_equal(g["compiled forward"], g["python"])
+
+
+def _sweep(history_kind, pipeline, response_hook=None):
+    """Forward run with a history, then the compiled sweep (pipelined or not)."""
+    from topopt_gran.adjoint import explicit_newmark_adjoint
+    from topopt_gran.history import make_history
+
+    sc = hex_scene()[0]
+    far = np.flatnonzero(sc.X[:, 0] >= sc.X[:, 0].max() - 1e-3)
+    system, integ = System(sc), make_integrator("verlet")
+    resp = NestedPNorm([Target(ParticleEnergy(far))], time="integral")
+    hist = make_history(history_kind, every=50)
+    hist.bind(system, integ, DT["verlet"], int(round(T_END / DT["verlet"])))
+    simulate(sc, T_END, "verlet", DT["verlet"], observers=[resp], system=system, recorder=hist,
+             integrator_instance=integ, energy_drift=False)
+    resp.prepare_adjoint()
+    if response_hook is not None:
+        response_hook(resp)
+    sens = explicit_newmark_adjoint(system, integ, hist, resp, DT["verlet"], pipeline=pipeline)
+    return np.concatenate([sens.g_mass, *[g.ravel() for g in sens.g_params]])
+
+
+@pytest.mark.parametrize("history", ["store", "checkpoint"])
+def test_pipelined_sweep_is_bitwise_the_sequential_one(history):
+    a, b = _sweep(history, True), _sweep(history, False)
+    assert np.abs(a).max() > 0
+    assert np.array_equal(a, b)
+
+
+def test_an_error_in_the_prefetch_thread_reaches_the_caller():
+    import threading
+
+    def poison(resp):
+        calls = {"n": 0}
+        real = resp.block_partials
+
+        def block_partials(blk):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise RuntimeError("partials failed")
+            return real(blk)
+
+        resp.block_partials = block_partials
+
+    with pytest.raises(RuntimeError, match="partials failed"):
+        _sweep("checkpoint", True, poison)
+    assert not any(t.name == "adjoint-prefetch" for t in threading.enumerate())
+
+
+def test_a_sweep_abandoned_midway_stops_its_prefetch_thread():
+    import threading
+
+    from topopt_gran.adjoint import _blocks_ahead
+    from topopt_gran.history import make_history
+
+    sc = hex_scene()[0]
+    system, integ = System(sc), make_integrator("verlet")
+    resp = NestedPNorm([Target(ParticleEnergy([0, 1]))], time="integral")
+    hist = make_history("checkpoint", every=20)
+    hist.bind(system, integ, DT["verlet"], int(round(T_END / DT["verlet"])))
+    simulate(sc, T_END, "verlet", DT["verlet"], observers=[resp], system=system, recorder=hist,
+             integrator_instance=integ, energy_drift=False)
+    resp.prepare_adjoint()
+    sweep = _blocks_ahead(hist, resp, pipeline=True)
+    for k, _ in zip(range(2), sweep):
+        pass
+    sweep.close()  # e.g. the caller raised (KeyboardInterrupt) in the middle of the sweep
+    assert not any(t.name == "adjoint-prefetch" for t in threading.enumerate())

@@ -22,6 +22,8 @@ the result is the gradient with respect to the particle properties
 """
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from dataclasses import dataclass
 
@@ -101,39 +103,63 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
     return sens
 
 
+@njit(cache=True)
+def _scatter_row(idx, vals, r, dense):
+    for k in range(idx.shape[0]):
+        dense[idx[k]] += vals[r, k]
+
+
+@njit(cache=True)
+def _clear(idx, dense):
+    for k in range(idx.shape[0]):
+        dense[idx[k]] = 0.0
+
+
 def _make_backward_loop(adjoint):
-    @njit
+    @njit(nogil=True)
     def run(U, A, iu, GU, iv, GV, ia, GA, free_over_M, free, c_a, c_v0, c_v1, dt, datas, out, lam, mu, nu,
             g_mass_dof, gs, last_row):
         """Rows ``B - 1 .. last_row`` of a block: ``newmark_adjoint``'s recursion with beta = 0
         (``lam = rhs / M``, as a product with ``free / M``), in place on ``(mu, nu)``, the
-        accumulators and ``gs``."""
+        accumulators and ``gs``. One pass over the dofs per row: row r's ``mu`` update and
+        row r-1's ``nu``, ``lam`` and mass term only read index i."""
         n_dof = free.shape[0]
         f = out.reshape(n_dof)
         L = lam.reshape(out.shape)
         gu, gv, ga = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
-        for r in range(U.shape[0] - 1, last_row - 1, -1):
-            for k in range(iu.shape[0]):
-                gu[iu[k]] += GU[r, k]
-            for k in range(iv.shape[0]):
-                gv[iv[k]] += GV[r, k]
-            for k in range(ia.shape[0]):
-                ga[ia[k]] += GA[r, k]
-            for i in range(n_dof):
-                carry = c_a * mu[i] + c_v0 * nu[i]
-                nu[i] = (gv[i] + dt * mu[i]) + nu[i]
-                lam[i] = ((ga[i] + c_v1 * nu[i]) + carry) * free_over_M[i]
-                g_mass_dof[i] += lam[i] * A[r, i]
+        last = U.shape[0] - 1
+        if last < last_row:  # nothing to do (the block of step 0 alone)
+            return
+        _scatter_row(iv, GV, last, gv)
+        _scatter_row(ia, GA, last, ga)
+        for i in range(n_dof):  # lam of the block's last row, from the (mu, nu) carried in
+            carry = c_a * mu[i] + c_v0 * nu[i]
+            nu[i] = (gv[i] + dt * mu[i]) + nu[i]
+            lam[i] = ((ga[i] + c_v1 * nu[i]) + carry) * free_over_M[i]
+            g_mass_dof[i] += lam[i] * A[last, i]
+        _clear(iv, gv)
+        _clear(ia, ga)
+        for r in range(last, last_row - 1, -1):
             adjoint(U[r].reshape(out.shape), datas, L, out, gs)
-            for i in range(n_dof):
-                mu[i] = (gu[i] - f[i] * free[i]) + mu[i]
-                f[i] = 0.0  # ready for the next row
-            for k in range(iu.shape[0]):  # clear only what was set
-                gu[iu[k]] = 0.0
-            for k in range(iv.shape[0]):
-                gv[iv[k]] = 0.0
-            for k in range(ia.shape[0]):
-                ga[ia[k]] = 0.0
+            _scatter_row(iu, GU, r, gu)
+            if r > last_row:
+                _scatter_row(iv, GV, r - 1, gv)
+                _scatter_row(ia, GA, r - 1, ga)
+                for i in range(n_dof):
+                    m = (gu[i] - f[i] * free[i]) + mu[i]
+                    f[i] = 0.0  # ready for the next row
+                    carry = c_a * m + c_v0 * nu[i]
+                    nv = (gv[i] + dt * m) + nu[i]
+                    li = ((ga[i] + c_v1 * nv) + carry) * free_over_M[i]
+                    mu[i], nu[i], lam[i] = m, nv, li
+                    g_mass_dof[i] += li * A[r - 1, i]
+                _clear(iv, gv)
+                _clear(ia, ga)
+            else:
+                for i in range(n_dof):
+                    mu[i] = (gu[i] - f[i] * free[i]) + mu[i]
+                    f[i] = 0.0
+            _clear(iu, gu)
 
     return run
 
@@ -141,11 +167,59 @@ def _make_backward_loop(adjoint):
 backward_loop = loop_factory(_make_backward_loop)
 
 
-def explicit_newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
+def _blocks_ahead(history, response, pipeline: bool):
+    """``(block, its partials)``, last block first. With ``pipeline`` a worker thread
+    prepares the next pair (a checkpointed segment's recomputation, the response's
+    partials) while the caller sweeps the current one: the compiled loops release
+    the GIL, so on two cores the two overlap."""
+    if not pipeline:
+        for blk in history.backward_blocks():
+            yield blk, response.block_partials(blk)
+        return
+    handoff, stop = queue.Queue(maxsize=1), threading.Event()
+
+    def produce():
+        try:
+            for blk in history.backward_blocks(n_buffers=2):
+                item = (blk, response.block_partials(blk))
+                while not stop.is_set():
+                    try:
+                        handoff.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            handoff.put(None)
+        except BaseException as exc:  # handed to the sweep, which raises it
+            handoff.put(exc)
+
+    worker = threading.Thread(target=produce, name="adjoint-prefetch", daemon=True)
+    worker.start()
+    try:
+        while (item := handoff.get()) is not None:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+            history.release(item[0])
+    finally:
+        stop.set()
+        while worker.is_alive():  # unblock a producer waiting for a buffer or the handoff
+            try:
+                blk, _ = handoff.get(timeout=0.1)
+                history.release(blk)
+            except (queue.Empty, TypeError, ValueError, KeyError):
+                pass
+        worker.join()
+
+
+def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: bool = True) -> Sensitivity:
     """``newmark_adjoint`` for beta = 0, block by block in compiled code.
 
     The response's partials of a whole block come from its ``block_partials``
-    (vectorised over the rows); step 0 (``M lam_0 = dF/da_0 + carry``) is done here.
+    (vectorised over the rows), prepared one block ahead on a worker thread
+    (``pipeline``; the result is the same either way); step 0
+    (``M lam_0 = dF/da_0 + carry``) is done here.
     """
     cs = system.compiled
     sens = Sensitivity.zeros(system)
@@ -157,8 +231,7 @@ def explicit_newmark_adjoint(system, integ, history, response, dt) -> Sensitivit
     c_a, c_v0, c_v1 = (0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt
     run = backward_loop(cs.adjoint)
     gs = tuple(sens.g_params)
-    for blk in history.backward_blocks():
-        P = response.block_partials(blk)
+    for blk, P in _blocks_ahead(history, response, pipeline):
         sens.add_partials(P)
         first = 1 if blk.n0 == 0 else 0
         run(blk.u, blk.a, *P.field("gu", len(blk)), *P.field("gv", len(blk)), *P.field("ga", len(blk)),

@@ -4,7 +4,9 @@
 ``simulate``'s ``recorder``), or ``record_block(block)`` for each block of a
 compiled explicit run; ``backward()`` yields ``(n, state)`` from the last
 step down to 0, ``backward_blocks()`` the same as blocks (each in increasing
-order inside), for the compiled adjoint.
+order inside), for the compiled adjoint. ``backward_blocks(n_buffers=2)``
+may run ahead of its consumer (on another thread): the consumer then hands
+each block back with ``release(block)`` when done with it.
 
 - ``StoreAll``: keeps every state (memory ~ N states).
 - ``Checkpointed(every=k)``: keeps every k-th state and recomputes each
@@ -14,6 +16,7 @@ order inside), for the compiled adjoint.
 from __future__ import annotations
 
 import math
+import queue
 
 import numpy as np
 
@@ -56,7 +59,8 @@ class StoreAll:
         self.blocks.append(blk.copy() if copy else blk)
         self.count += len(blk)
 
-    def backward_blocks(self):
+    def backward_blocks(self, n_buffers: int = 1):
+        """The stored blocks, last first (``n_buffers`` is moot: they are all distinct)."""
         while self.blocks:
             blk = self.blocks.pop()
             if isinstance(blk, tuple):  # (n, state) of a Python loop
@@ -64,6 +68,9 @@ class StoreAll:
                 blk = Block.of_states(n, [state])
             yield blk
             self._release(blk)  # back to the pool, or freed as the sweep goes
+
+    def release(self, blk):
+        """Nothing to do: stored blocks are distinct arrays."""
 
     def backward(self):
         while self.blocks:
@@ -129,21 +136,34 @@ class Checkpointed:
             for i in range(len(seg) - 1, -1, -1):
                 yield c + i, seg[i]
 
-    def backward_blocks(self):
-        """Segments recomputed in compiled blocks (the integrator's ``step_block``), in one
-        buffer of ``k`` rows (a segment's length at most): each block is consumed before the next is computed."""
+    def backward_blocks(self, n_buffers: int = 1):
+        """Segments recomputed in compiled blocks (the integrator's ``step_block``) into
+        buffers of ``k`` rows (a segment's length at most). With one buffer each block
+        must be consumed before the next is asked for; with more, the generator may
+        run ahead and waits for ``release`` before it reuses a buffer."""
         from .integrators.explicit import new_block
 
-        buf = None
+        free = queue.Queue()
+        for _ in range(n_buffers):
+            free.put(new_block(self.k, self.system.ndof))
+        self._lent = {}
         for c, state, end in self._segments():
-            if buf is None:
-                buf = new_block(self.k, self.system.ndof)
+            buf = free.get()
             seg = buf.rows(0, end - c + 1)
             seg.n0, seg.t[0], seg.u[0], seg.v[0], seg.a[0], seg.pe[0] = c, state.t, state.u, state.v, state.a, np.nan
             if end > c:
                 self.integrator.step_block(self.system, state, self.dt, end - c, seg.rows(1, end - c + 1), n0=c)
-            self.max_stored = max(self.max_stored, len(buf) + len(self.checkpoints))
-            yield seg
+            self.max_stored = max(self.max_stored, n_buffers * self.k + len(self.checkpoints))
+            if n_buffers == 1:
+                yield seg
+                free.put(buf)  # asked for the next: the consumer is done with this one
+            else:
+                self._lent[id(seg)] = (buf, free)
+                yield seg
+
+    def release(self, blk):
+        buf, free = self._lent.pop(id(blk))
+        free.put(buf)
 
     @property
     def n_stored(self):

@@ -17,7 +17,7 @@ from .base import Block, State
 
 
 def _make_block_loop(force):
-    @njit
+    @njit(nogil=True)  # the adjoint's prefetch thread recomputes segments while the sweep runs
     def run(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
         """Advance ``U.shape[0]`` steps in place; return how many rows were written
         before the state became non-finite (all of them, normally)."""
