@@ -14,6 +14,7 @@ from topopt_gran.assembly import System
 from topopt_gran.history import Checkpointed, StoreAll
 from topopt_gran.integrators import make_integrator
 from topopt_gran.integrators.newmark import NewmarkFamily
+from topopt_gran.integrators.rk4 import RK4
 from topopt_gran.responses import NestedPNorm, ParticleEnergy, ReactionForce, Target
 from topopt_gran.simulate import simulate
 
@@ -23,8 +24,9 @@ T_END = 3e-4
 
 
 def _python_loop(monkeypatch):
-    """Make every Verlet run (including inside ReducedProblem) use the Python step loop."""
+    """Make every explicit run (including inside ReducedProblem) use the Python step loop."""
     monkeypatch.setattr(NewmarkFamily, "blocked", lambda self, system: False)
+    monkeypatch.setattr(RK4, "blocked", lambda self, system: False)
 
 
 def chain_x_only():
@@ -33,16 +35,17 @@ def chain_x_only():
     return precompress(sc.restrict_dofs("x")), param, target
 
 
-def _run(scene, **kw):
-    return simulate(scene, T_END, "verlet", DT["verlet"], **kw)
+def _run(scene, integrator="verlet", **kw):
+    return simulate(scene, T_END, integrator, DT[integrator], **kw)
 
 
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
 @pytest.mark.parametrize("scene_fn", [chain_scene, chain_x_only, hex_scene])
-def test_compiled_forward_is_bitwise_the_python_loop(scene_fn):
+def test_compiled_forward_is_bitwise_the_python_loop(scene_fn, integrator):
     sc = scene_fn()[0]
     assert System(sc).compiled is not None, "the Hertz elements provide compiled kernels"
-    fast = _run(sc)
-    slow = _run(sc, integrator_options={"compiled": False})
+    fast = _run(sc, integrator)
+    slow = _run(sc, integrator, integrator_options={"compiled": False})
     for f in ("u", "v", "a"):
         assert np.array_equal(getattr(fast.final_state, f), getattr(slow.final_state, f)), f
     assert fast.final_state.t == slow.final_state.t
@@ -84,14 +87,15 @@ def test_block_response_equals_the_step_response(kind, mode, time):
     assert abs(fast.value() - slow.value()) <= 1e-12 * slow.value()
 
 
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
 @pytest.mark.parametrize("history", ["store", "checkpoint"])
 @pytest.mark.parametrize("kind,mode", [("energy", "pnorm"), ("force", "average")])
-def test_block_adjoint_equals_the_step_adjoint(monkeypatch, history, kind, mode):
+def test_block_adjoint_equals_the_step_adjoint(monkeypatch, history, kind, mode, integrator):
     sc, param, target = chain_x_only()
-    rp = reduced(sc, param, target, "verlet", mode, kind, history=history)
+    rp = reduced(sc, param, target, integrator, mode, kind, history=history)
     g_fast = rp.grad(rp.x0)
     _python_loop(monkeypatch)
-    rp = reduced(sc, param, target, "verlet", mode, kind, history=history)
+    rp = reduced(sc, param, target, integrator, mode, kind, history=history)
     g_slow = rp.grad(rp.x0)
     assert np.abs(g_slow).max() > 0
     assert np.abs(g_fast - g_slow).max() <= 1e-12 * np.abs(g_slow).max()

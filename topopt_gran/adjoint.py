@@ -244,12 +244,124 @@ def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: boo
     return sens
 
 
+def _compiled_sweep(system, integ, response) -> bool:
+    """Whether the sweep can run compiled: the forward run was, every element type has
+    an adjoint kernel, and the response gives block partials."""
+    return (getattr(integ, "blocked", None) is not None and integ.blocked(system)
+            and system.compiled.adjoint is not None and hasattr(response, "block_partials"))
+
+
 def _newmark_family_adjoint(system, integ, history, response, dt) -> Sensitivity:
     """The compiled sweep where the forward run was compiled, else the step-by-step one."""
-    if getattr(integ, "blocked", None) is not None and integ.blocked(system) and system.compiled.adjoint \
-            is not None and hasattr(response, "block_partials"):
+    if _compiled_sweep(system, integ, response):
         return explicit_newmark_adjoint(system, integ, history, response, dt)
     return newmark_adjoint(system, integ, history, response, dt)
+
+
+def _make_rk4_backward_loop(force, adjoint):
+    @njit(nogil=True)
+    def run(U, V, A, iu, GU, iv, GV, ia, GA, M, free, dt, datas, out, pu, pv, started, g_mass_dof, gs,
+            last_row):
+        """Rows ``B - 1 .. last_row`` of ``rk4_adjoint``: the stages of each step recomputed
+        from its stored state, then reversed (``pu, pv``: the adjoint of the next state)."""
+        n_dof = free.shape[0]
+        shape = out.shape
+        f = out.reshape(n_dof)
+        h = dt
+        gu, gv, ga = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
+        U2, U3, U4 = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
+        k2v, k3v, A4 = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
+        yu, yv, nbu, nbv, w = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
+        W = w.reshape(shape)
+        for r in range(U.shape[0] - 1, last_row - 1, -1):
+            u, v, a = U[r], V[r], A[r]
+            _scatter_row(iu, GU, r, gu)
+            _scatter_row(iv, GV, r, gv)
+            _scatter_row(ia, GA, r, ga)
+            if ia.shape[0] > 0:  # a_n = acc(u_n): fold dF/da into u and the design
+                for i in range(n_dof):
+                    w[i] = ga[i] / M[i] * free[i]
+                    g_mass_dof[i] += w[i] * a[i]
+                adjoint(u.reshape(shape), datas, W, out, gs)
+                for i in range(n_dof):
+                    gu[i] = gu[i] - f[i] * free[i]
+                    f[i] = 0.0
+            if started[0] == 0:  # n = N
+                pu[:] = gu
+                pv[:] = gv
+                started[0] = 1
+            else:
+                # the stages of step n -> n + 1
+                for i in range(n_dof):
+                    U2[i] = u[i] + (0.5 * h) * v[i]
+                force(U2.reshape(shape), datas, out)
+                for i in range(n_dof):
+                    k2v[i] = -(f[i] * free[i]) / M[i]
+                    f[i] = 0.0
+                    U3[i] = u[i] + (0.5 * h) * (v[i] + (0.5 * h) * a[i])
+                force(U3.reshape(shape), datas, out)
+                for i in range(n_dof):
+                    k3v[i] = -(f[i] * free[i]) / M[i]
+                    f[i] = 0.0
+                    U4[i] = u[i] + h * (v[i] + (0.5 * h) * k2v[i])
+                force(U4.reshape(shape), datas, out)
+                for i in range(n_dof):
+                    A4[i] = -(f[i] * free[i]) / M[i]
+                    f[i] = 0.0
+                    yu[i], yv[i] = pu[i], pv[i]
+                    nbu[i], nbv[i] = h / 6 * pu[i], h / 6 * pv[i]
+                # reverse: stage 4, 3, 2, 1 (state, its acceleration, weight of the next stage)
+                for stage in range(4, 0, -1):
+                    Us = U4 if stage == 4 else (U3 if stage == 3 else (U2 if stage == 2 else u))
+                    As = A4 if stage == 4 else (k3v if stage == 3 else (k2v if stage == 2 else a))
+                    for i in range(n_dof):
+                        w[i] = nbv[i] / M[i] * free[i]
+                        g_mass_dof[i] += w[i] * As[i]
+                    adjoint(Us.reshape(shape), datas, W, out, gs)
+                    p_next = h / 3 if stage > 2 else h / 6
+                    c_next = h if stage == 4 else 0.5 * h
+                    for i in range(n_dof):
+                        Ub = -(f[i] * free[i])
+                        Vb = nbu[i]
+                        f[i] = 0.0
+                        yu[i] += Ub
+                        yv[i] += Vb
+                        nbu[i] = p_next * pu[i] + c_next * Ub
+                        nbv[i] = p_next * pv[i] + c_next * Vb
+                for i in range(n_dof):
+                    pu[i] = gu[i] + yu[i]
+                    pv[i] = gv[i] + yv[i]
+            _clear(iu, gu)
+            _clear(iv, gv)
+            _clear(ia, ga)
+
+    return run
+
+
+rk4_backward_loop = loop_factory(_make_rk4_backward_loop)
+
+
+def rk4_compiled_adjoint(system, integ, history, response, dt, pipeline: bool = True) -> Sensitivity:
+    """``rk4_adjoint`` block by block in compiled code (blocks prepared ahead as for Verlet)."""
+    cs = system.compiled
+    sens = Sensitivity.zeros(system)
+    n_dof = system.ndof
+    pu, pv, started = np.zeros(n_dof), np.zeros(n_dof), np.zeros(1, dtype=np.int64)
+    out = np.zeros((system.n, system.dim))
+    free = system.free.astype(float)
+    run = rk4_backward_loop(cs.force, cs.adjoint)
+    gs = tuple(sens.g_params)
+    for blk, P in _blocks_ahead(history, response, pipeline):
+        sens.add_partials(P)
+        run(blk.u, blk.v, blk.a, *P.field("gu", len(blk)), *P.field("gv", len(blk)), *P.field("ga", len(blk)),
+            system.M, free, dt, cs.datas, out, pu, pv, started, sens.g_mass_dof, gs, 0)
+    return sens
+
+
+def _rk4_family_adjoint(system, integ, history, response, dt) -> Sensitivity:
+    if _compiled_sweep(system, integ, response):
+        return rk4_compiled_adjoint(system, integ, history, response, dt)
+    return rk4_adjoint(system, integ, history, response, dt)
 
 
 def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
@@ -309,7 +421,7 @@ def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
     return sens
 
 
-ADJOINTS = {"newmark": newmark_adjoint, "verlet": _newmark_family_adjoint, "rk4": rk4_adjoint}
+ADJOINTS = {"newmark": newmark_adjoint, "verlet": _newmark_family_adjoint, "rk4": _rk4_family_adjoint}
 
 
 @dataclass

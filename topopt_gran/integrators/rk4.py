@@ -5,14 +5,26 @@ from .base import State, acceleration
 
 
 class RK4:
+    """RK4; with ``compiled`` (default) it steps in compiled blocks where every element
+    type has compiled kernels (``integrators/explicit.py``, the same states as ``step``)."""
+
     name = "rk4"
     implicit = False
 
-    def __init__(self):
+    def __init__(self, compiled: bool = True):
         self.newton_iterations = 0
+        self.compiled = bool(compiled)
 
     def init(self, system, u0, v0) -> State:
         return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0))
+
+    def blocked(self, system) -> bool:
+        return self.compiled and system.compiled is not None
+
+    def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
+        from .explicit import rk4_step_block
+
+        return rk4_step_block(system, s, dt, n, buffers, n0)
 
     def step(self, system, s: State, dt: float) -> State:
         h = 0.5 * dt
