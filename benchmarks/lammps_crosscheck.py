@@ -167,9 +167,9 @@ def report(results, path, version, total):
         L.append(f"| {r['scene']} | {int(round(r['t_end'] / r['dt']))} | {r['ours_s']:.2f} | {r['lammps_loop_s']:.2f} | "
                  f"{r['lammps_process_s']:.2f} | {r['ratio']:.1f} | {r['ours_cpu_s']:.2f} / ({r['lammps_cpu_s']:.2f} - {r['lammps_startup_cpu_s']:.2f}) = "
                  + (f"{r['cpu_ratio']:.1f} |" if r["cpu_ratio"] else "below resolution |"))
-    L += ["", "Ours: `simulate(..., 'verlet', dt, energy_drift=False)` with no observers (Python loop over "
-          "numba kernels; a kernel performance pass is pending, so this ratio is the state at the date "
-          "above). LAMMPS: `Loop time` from its log (one MPI rank; on this 2-core machine one rank is faster "
+    L += ["", "Ours: `simulate(..., 'verlet', dt, energy_drift=False)` with no observers, stepping in "
+          "compiled blocks (integrators/explicit.py; the exact-geometry contact's force kernel, in a loop "
+          "generated around it), after a warm-up run that compiled it. LAMMPS: `Loop time` from its log (one MPI rank; on this 2-core machine one rank is faster "
           "than two below a few thousand particles); process time includes start-up and reading the data "
           "file; the CPU column (user + system time; LAMMPS's start-up measured by a one-step run and subtracted) is the robust one when the "
           "machine is shared with other jobs, as it was for this run. Agreement is at round-off level: the two codes integrate the same equations with the same "
