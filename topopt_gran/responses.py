@@ -447,24 +447,36 @@ class NestedPNorm:
 
     # backward --------------------------------------------------------------------
     def prepare_adjoint(self):
-        """The weights ``c_{j,n} = df/dfhat_{j,n}`` of every step, fixed by the forward run
-        (computed for all steps at once; the sweep only looks them up)."""
-        w = self.weights(0, self.n_steps + 1)
-        self._c = []
+        """Fix what the weights ``c_{j,n} = df/dfhat_{j,n}`` need from the forward run:
+        ``c_{j,n} = alpha w_n fac_j (s_{j,n} / q_j)^(T-1)``. The rows themselves are made
+        per block when the sweep asks (``weights_c``: on the compiled sweep's prefetch
+        thread), or all at once for a step-by-step sweep."""
+        self._w = self.weights(0, self.n_steps + 1)[:, None]
+        self._S, self._fac, self._qsafe = [], [], []
         for k, t in enumerate(self.targets):
-            m = len(t.quantity)
+            self._S.append(np.vstack(self._s[k]))  # (n_steps + 1, m): single steps and blocks
             if self.mode == "average":
-                self._c.append(t.alpha * w[:, None] * np.ones(m) / (m * self._total_weight()))
+                self._fac.append(np.ones(len(t.quantity)) / (len(t.quantity) * self._total_weight()))
+                self._qsafe.append(None)
                 continue
             q, f = self._q(k), self._f(k)
-            S = np.vstack(self._s[k])  # (n_steps + 1, m): rows of single steps and of blocks
             with np.errstate(divide="ignore", invalid="ignore"):
-                fac = np.where(q > 0, (q / f) ** (self.S - 1.0), 0.0) if f > 0 else np.zeros_like(q)
-                ratio = np.where(q > 0, S / np.where(q > 0, q, 1.0), 0.0)
-            self._c.append(t.alpha * w[:, None] * fac * ratio ** (self.T - 1.0))
-        self._active = [c.any(axis=1) for c in self._c]
+                self._fac.append(np.where(q > 0, (q / f) ** (self.S - 1.0), 0.0) if f > 0 else np.zeros_like(q))
+            self._qsafe.append(np.where(q > 0, q, 1.0))
+        self._c = None  # all rows, made on the first step_partials
+
+    def weights_c(self, k: int, n0: int, n1: int) -> np.ndarray:
+        """``c_{j,n}`` of target k for steps n0 .. n1 - 1, ``(n1 - n0, m)``."""
+        aw = self.targets[k].alpha * self._w[n0:n1]
+        if self.mode == "average":
+            return aw * self._fac[k]
+        # where q_j = 0, fac_j = 0 (and q is replaced by 1): those items get c = 0
+        return aw * self._fac[k] * (self._S[k][n0:n1] / self._qsafe[k]) ** (self.T - 1.0)
 
     def step_partials(self, n: int, state) -> Partials:
+        if self._c is None:
+            self._c = [self.weights_c(k, 0, self.n_steps + 1) for k in range(len(self.targets))]
+            self._active = [c.any(axis=1) for c in self._c]
         out = Partials()
         for k, t in enumerate(self.targets):
             if self._active[k][n]:  # skips e.g. the steps before the wave reaches the targets
@@ -476,9 +488,9 @@ class NestedPNorm:
         out = BlockPartials()
         n0, n1 = blk.n0, blk.n0 + len(blk)
         for k, t in enumerate(self.targets):
-            if not self._active[k][n0:n1].any():
+            C = self.weights_c(k, n0, n1)
+            if not C.any():  # e.g. the steps before the wave reaches the targets
                 continue
-            C = self._c[k][n0:n1]
             q = t.quantity
             if hasattr(q, "vjp_block"):
                 out += q.vjp_block(blk, C)
