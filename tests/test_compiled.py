@@ -249,3 +249,20 @@ def test_a_sweep_abandoned_midway_stops_its_prefetch_thread():
         pass
     sweep.close()  # e.g. the caller raised (KeyboardInterrupt) in the middle of the sweep
     assert not any(t.name == "adjoint-prefetch" for t in threading.enumerate())
+
+
+def test_auto_history_stores_small_runs_and_checkpoints_large_ones():
+    from topopt_gran.errors import InputError
+    from topopt_gran.history import STORE_LIMIT_BYTES, resolve_history
+    from topopt_gran.reduced import ReducedProblem
+
+    fits = STORE_LIMIT_BYTES // (3 * 8 * 1000) - 1  # steps of a 1000-dof scene that fit
+    assert resolve_history("auto", 1000, fits) == "store"
+    assert resolve_history("auto", 1000, fits + 2) == "checkpoint"
+    assert resolve_history("store", 1000, 10**9) == "store"
+    sc, param, target = hex_scene()
+    rp = reduced(sc, param, target, "verlet", "pnorm", "energy", t_end=T_END, history="auto")
+    rp.grad(rp.x0)
+    assert rp._pending.history_kind == "store"  # a few MB
+    with pytest.raises(InputError, match="history='stor': use 'store', 'checkpoint' or 'auto'"):
+        ReducedProblem(rp.problem, history="stor")

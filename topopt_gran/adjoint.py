@@ -32,7 +32,7 @@ from numba import njit
 
 from .assembly import System
 from .compiled import loop_factory
-from .history import make_history
+from .history import make_history, resolve_history
 from .responses import Partials
 from .simulate import simulate
 
@@ -436,7 +436,7 @@ class GradientResult:
 
 
 def transient_gradient(scene, response, t_end, integrator="newmark", dt=None, props=None,
-                       history="store", checkpoint_every=None, extra_observers=(),
+                       history="auto", checkpoint_every=None, extra_observers=(),
                        integrator_options=None) -> GradientResult:
     """Forward run recording the response and a history, then the adjoint sweep."""
     from .integrators import make_integrator
@@ -444,7 +444,7 @@ def transient_gradient(scene, response, t_end, integrator="newmark", dt=None, pr
 
     dt = DEFAULT_DT.get(integrator, 1e-6) if dt is None else dt
     system = System(scene, props)
-    hist = make_history(history, checkpoint_every)
+    hist = make_history(resolve_history(history, system.ndof, step_count(t_end, dt)), checkpoint_every)
     integ = make_integrator(integrator, **(integrator_options or {}))
     hist.bind(system, integ, dt, step_count(t_end, dt))
     t0 = time.perf_counter()

@@ -12,6 +12,8 @@ each block back with ``release(block)`` when done with it.
 - ``Checkpointed(every=k)``: keeps every k-th state and recomputes each
   segment forward, from its checkpoint, when the sweep reaches it (memory
   ~ N/k + k states, one extra forward run). ``k = None`` picks ``sqrt(N)``.
+- ``"auto"`` (the default of an optimisation spec): store-all while the
+  states fit in ``STORE_LIMIT_BYTES`` (256 MB), checkpointed beyond.
 """
 from __future__ import annotations
 
@@ -173,12 +175,34 @@ class Checkpointed:
         self.checkpoints = {}
 
 
+#: ``history="auto"``: store every state up to this much memory, checkpoint beyond
+STORE_LIMIT_BYTES = 256 * 2**20
+
+
+HISTORY_KINDS = ("store", "checkpoint", "auto")
+
+
+def check_history(kind) -> str:
+    if kind not in HISTORY_KINDS:
+        from .errors import InputError
+
+        raise InputError(f"history={kind!r}: use 'store', 'checkpoint' or 'auto'")
+    return kind
+
+
+def resolve_history(kind: str, ndof: int, n_steps: int) -> str:
+    """``"auto"`` -> ``"store"`` if all states (u, v, a) fit in ``STORE_LIMIT_BYTES``,
+    else ``"checkpoint"``; other kinds unchanged."""
+    if check_history(kind) != "auto":
+        return kind
+    return "store" if 3 * 8 * ndof * (n_steps + 1) <= STORE_LIMIT_BYTES else "checkpoint"
+
+
 def make_history(kind: str = "store", every: int | None = None, pool: list | None = None):
-    """``pool``: a list in which store-all history lends its buffers on to the next run."""
+    """``pool``: a list in which store-all history lends its buffers on to the next run.
+    ``kind="auto"`` must be resolved first (``resolve_history``)."""
     if kind == "store":
         return StoreAll(pool)
-    if kind == "checkpoint":
+    if check_history(kind) == "checkpoint":
         return Checkpointed(every)
-    from .errors import InputError
-
-    raise InputError(f"history={kind!r}: use 'store' or 'checkpoint'")
+    raise ValueError("history='auto': resolve it first (resolve_history)")

@@ -20,6 +20,7 @@ import numpy as np
 from .adjoint import ADJOINTS, transient_gradient
 from .assembly import System
 from .errors import InputError
+from .history import check_history
 from .simulate import DEFAULT_DT, simulate, step_count
 from .validation import check_response
 
@@ -43,7 +44,7 @@ class OptimizationSpec:
     peak: object = None  # () -> PeakValue
     integrator: str = "newmark"
     dt: float | None = None
-    history: str = "store"
+    history: str = "auto"  # "store", "checkpoint", or "auto" (store while it fits in 256 MB)
     objective_scale: float = 1.0
     discrete_values: tuple = (None, 1.0)  # GA: (x_min, 1) unless given
 
@@ -63,7 +64,7 @@ class ReducedProblem:
         if self.integrator not in ADJOINTS:
             raise InputError(f"integrator {self.integrator!r} has no adjoint; use one of {', '.join(ADJOINTS)}")
         self.dt = dt if dt is not None else (spec.dt if spec.dt is not None else DEFAULT_DT[self.integrator])
-        self.history = history or spec.history
+        self.history = check_history(history or spec.history)
         self.t_end = problem.t_end if t_end is None else t_end
         step_count(self.t_end, self.dt)  # t_end > 0, dt > 0, dt <= t_end: refused before any run
         self.n = self.param.n_var
@@ -161,14 +162,15 @@ class _PendingGradient:
     """A forward run with history, whose adjoint is run on demand."""
 
     def __init__(self, rp: ReducedProblem, x):
-        from .history import make_history
+        from .history import make_history, resolve_history
         from .integrators import make_integrator
         from .simulate import step_count
 
         self.rp = rp
         self.system = System(rp.scene, rp.props(x))
         self.response = rp.spec.objective()
-        self.hist = make_history(rp.history, pool=rp.history_pool)
+        self.history_kind = resolve_history(rp.history, self.system.ndof, step_count(rp.t_end, rp.dt))
+        self.hist = make_history(self.history_kind, pool=rp.history_pool)
         self.integ = make_integrator(rp.integrator)
         self.hist.bind(self.system, self.integ, rp.dt, step_count(rp.t_end, rp.dt))
         t0 = time.perf_counter()
