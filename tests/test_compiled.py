@@ -266,3 +266,23 @@ def test_auto_history_stores_small_runs_and_checkpoints_large_ones():
     assert rp._pending.history_kind == "store"  # a few MB
     with pytest.raises(InputError, match="history='stor': use 'store', 'checkpoint' or 'auto'"):
         ReducedProblem(rp.problem, history="stor")
+
+
+def test_kernels_that_break_the_contract_are_named_in_the_error(monkeypatch):
+    from numba import njit
+
+    from topopt_gran.compiled import ElementKernelError
+    from topopt_gran.element import CompiledKernels
+    from topopt_gran.elements.hertz_wall import HertzWall
+
+    @njit
+    def wrong_arity(U, out):  # the contract is force(U, *data, out)
+        return 0.0
+
+    monkeypatch.setattr(HertzWall, "compiled", lambda self, group, params, X: CompiledKernels(
+        wrong_arity, None, (group.nodes,)))
+    sc = hex_scene()[0]
+    with pytest.raises(ElementKernelError, match=r"wrong_arity.* do not fit the compiled-loop contract.*"
+                                                 r"numba says: .*return None") as exc:
+        _run(sc)
+    assert "hertz_sphere._lin_add_force_2d" in str(exc.value)  # every kernel of the scene is named

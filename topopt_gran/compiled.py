@@ -17,8 +17,16 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+from numba.core.errors import NumbaError
+
+from .errors import TopoptGranError
+
+
+class ElementKernelError(TopoptGranError, TypeError):
+    """An element type's compiled kernels do not fit the contract of the compiled loops."""
 
 _FUSED: dict = {}
+_KERNELS: dict = {}  # fused function -> the element kernels it calls (for error messages)
 
 
 def _generate(name: str, args: str, call: str, kernels: tuple, returns: bool):
@@ -33,19 +41,48 @@ def _generate(name: str, args: str, call: str, kernels: tuple, returns: bool):
         lines.append("    return total")
         exec("\n".join(lines), ns)  # noqa: S102  (source built above from fixed templates)
         _FUSED[key] = njit(ns[name])
+        _KERNELS[_FUSED[key]] = kernels
     return _FUSED[key]
 
 
 def loop_factory(make):
-    """Memoise ``make(*fused_functions) -> jitted loop`` per set of fused functions."""
+    """Memoise ``make(*fused_functions) -> jitted loop`` per set of fused functions; the
+    loop is guarded so that kernels that do not fit the contract are named, not traced."""
     cache: dict = {}
 
     def get(*functions):
         if functions not in cache:
-            cache[functions] = make(*functions)
+            cache[functions] = _guarded(make(*functions), functions)
         return cache[functions]
 
     return get
+
+
+def _guarded(loop, functions):
+    def call(*args):
+        try:
+            return loop(*args)
+        except NumbaError as exc:
+            names = sorted({f"{k.__module__}.{getattr(k, '__name__', k)}"
+                            for fn in functions for k in _KERNELS.get(fn, ())})
+            first = _gist(str(exc))
+            raise ElementKernelError(
+                f"the compiled element kernels {', '.join(names)} do not fit the compiled-loop contract "
+                f"(force(U, *data, out) -> float, adjoint(U, *data, lam, out, g); see "
+                f"topopt_gran.element.CompiledKernels): numba says: {first}. Fix the element type's "
+                f"compiled(), or let it return None (its scenes then step in Python)"
+            ) from None
+
+    call.loop = loop  # the jitted loop itself (benchmarks, inspection)
+    return call
+
+
+def _gist(message: str) -> str:
+    """The lines of a numba typing error that say what is wrong (not which pass failed)."""
+    skip = ("Failed in", "During:", "File ", "<source", "^", "-")
+    lines = [ln.strip() for ln in message.splitlines()]
+    useful = [ln for ln in lines if ln and not ln.startswith(skip)]
+    return " / ".join(useful[:2]) if useful else lines[0]
 
 
 @dataclass
