@@ -228,3 +228,19 @@ def test_sweep_cli_local_cluster_and_errors(tmp_path, capsys):
     assert main(["sweep", "chain_1d", "--set", "speed=1,2"]) == 2
     assert "no parameter 'speed'" in capsys.readouterr().err
     assert main(["sweep", "chain_1d", "--set", "n=a,b"]) == 2
+
+
+def test_optimize_cli_scheduler_runs_the_ga_populations_on_workers(tmp_path):
+    """`optimize --scheduler processes`: the same GA run as in-process (history, design, counts)."""
+    from topopt_gran.cli import main
+    from topopt_gran.cli_optimize import optimize
+
+    common = dict(overrides={"k": 3, "t_end": 5e-4}, max_iter=2, seed=3, options={"population": 6},
+                  progress=False, pictures=False)
+    plain = optimize("hex_min_end", "bga", out=tmp_path / "plain", **common)
+    par = optimize("hex_min_end", "bga", out=tmp_path / "par", scheduler="processes", workers=2, **common)
+    assert par["objective"] == plain["objective"] and np.array_equal(par["x"], plain["x"])
+    assert par["n_forward"] == plain["n_forward"]
+    # the option is on the command line and checked before any run
+    assert main(["optimize", "hex_min_end", "--optimizer", "bga", "--scheduler", "processes", "--workers", "0",
+                 "--set", "k=3", "--max-iter", "1", "--out", str(tmp_path / "bad")]) == 2

@@ -454,6 +454,8 @@ class _Dask:
 
 
 def _engine(executor: str, scheduler, n_workers: int, retries: int):
+    if executor != "inprocess" and not (isinstance(n_workers, (int, np.integer)) and n_workers >= 1):
+        raise InputError(f"n_workers={n_workers!r}: give at least one worker (--workers 1 or more)")
     if executor == "inprocess":
         return _InProcess()
     if executor == "processes":

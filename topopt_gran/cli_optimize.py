@@ -22,6 +22,7 @@ work and return dictionaries; the study script and the tests call them.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -128,14 +129,28 @@ def evaluate_designs(rp, designs: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- optimize
+def _population_workers(rp, problem: str, scheduler: str | None, workers: int):
+    """``rp.f_many`` on a batch evaluator while the optimiser runs (docs/parallel.md)."""
+    if scheduler in (None, "inprocess"):
+        return contextlib.nullcontext()
+    if not (isinstance(workers, int) and workers >= 1):
+        raise InputError(f"--workers {workers}: give at least one worker")
+    from .batch import attach_batch
+
+    return attach_batch(rp, scheduler=scheduler, n_workers=workers, name_or_path=problem)
+
+
 def optimize(problem: str, optimizer: str, overrides: dict | None = None, max_iter: int | None = None,
              seed: int | None = None, out: str | os.PathLike = "out/optimize", resume: bool = False,
              integrator: str | None = None, options: dict | None = None, progress: bool = True,
-             overwrite: bool = False, pictures: bool = True, _cache: dict | None = None) -> dict:
+             overwrite: bool = False, pictures: bool = True, _cache: dict | None = None,
+             scheduler: str | None = None, workers: int = 2) -> dict:
     """Run ``optimizer`` on ``problem``, write the run directory, return ``result.json``'s content.
 
     ``_cache``: a dict shared between runs on the same problem (``compare``) so that
-    the benchmark designs are simulated once.
+    the benchmark designs are simulated once. ``scheduler`` (``processes``, ``local``
+    or a dask address; ``inprocess``/None: no workers) evaluates populations
+    (``f_many``, the GA) on ``workers`` workers; gradient optimisers gain nothing.
     """
     from .optim import get_optimizer
     from .optim.state import to_jsonable, write_json_atomic
@@ -143,8 +158,9 @@ def optimize(problem: str, optimizer: str, overrides: dict | None = None, max_it
     prob, rp = reduced_problem(problem, overrides, integrator)
     opt = get_optimizer(optimizer, **dict(options or {}))
     out = Path(out)
-    res = opt.run(rp, max_iter=max_iter, out_dir=out, resume=resume, progress=progress, seed=seed,
-                  overwrite=overwrite)
+    with _population_workers(rp, problem, scheduler, workers):
+        res = opt.run(rp, max_iter=max_iter, out_dir=out, resume=resume, progress=progress, seed=seed,
+                      overwrite=overwrite)
     counts = (res.n_forward, res.n_adjoint)  # the run's own analyses (post-processing below not counted)
     t0 = time.perf_counter()
     x = np.asarray(res.x, float)
@@ -371,7 +387,8 @@ def cmd_optimize(args):
         raise InputError("--population is an option of the genetic algorithm (--optimizer bga)")
     r = optimize(args.problem, args.optimizer, parse_set(args.set), max_iter=args.max_iter, seed=args.seed,
                  out=args.out, resume=args.resume, integrator=args.integrator, options=opts,
-                 progress=not args.quiet, overwrite=args.overwrite)
+                 progress=not args.quiet, overwrite=args.overwrite, scheduler=args.scheduler,
+                 workers=args.workers)
     print(f"{r['problem']} with {r['optimizer']}: objective {r['objective']:.6g} ({r['status']}), "
           f"greyness {r['greyness']:.3f}, {r['n_forward']} transient + {r['n_adjoint']} adjoint analyses, "
           f"{r['wall_time_s']:.1f} s")
@@ -425,6 +442,10 @@ def register(sub):
     p.add_argument("--population", type=int, default=None, help="GA population (default 50)")
     p.add_argument("--option", action="append", metavar="KEY=VALUE", help="an optimiser option (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--scheduler", default="inprocess", metavar="inprocess|processes|local|ADDRESS",
+                   help="where the GA's populations are evaluated: here (default), worker processes, a local "
+                        "dask cluster, or the dask scheduler at ADDRESS")
+    p.add_argument("--workers", type=int, default=2, help="workers for processes/local (default 2)")
     p.set_defaults(func=cmd_optimize)
 
     p = sub.add_parser("compare", help="run several optimisers on one problem; writes compare.md and a plot")
