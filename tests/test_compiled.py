@@ -185,7 +185,7 @@ def test_exact_geometry_steps_compiled_and_sweeps_back_in_python(monkeypatch):
 
 def _sweep(history_kind, pipeline, response_hook=None):
     """Forward run with a history, then the compiled sweep (pipelined or not)."""
-    from topopt_gran.adjoint import explicit_newmark_adjoint
+    from topopt_gran.adjoint_compiled import explicit_newmark_adjoint
     from topopt_gran.history import make_history
 
     sc = hex_scene()[0]
@@ -233,7 +233,7 @@ def test_an_error_in_the_prefetch_thread_reaches_the_caller():
 def test_a_sweep_abandoned_midway_stops_its_prefetch_thread():
     import threading
 
-    from topopt_gran.adjoint import _blocks_ahead
+    from topopt_gran.adjoint_compiled import _blocks_ahead
     from topopt_gran.history import make_history
 
     sc = hex_scene()[0]
