@@ -286,3 +286,41 @@ def test_kernels_that_break_the_contract_are_named_in_the_error(monkeypatch):
                                                  r"numba says: .*return None") as exc:
         _run(sc)
     assert "hertz_sphere._lin_add_force_2d" in str(exc.value)  # every kernel of the scene is named
+
+
+def _in_3d(scene):
+    """The same scene embedded in 3-D (z = 0 everywhere; a small z velocity so z moves)."""
+    from dataclasses import replace
+
+    from topopt_gran.element import ElementGroup
+
+    def pad(a, fill=0.0):
+        return np.hstack([a, np.full((len(a), 1), fill, dtype=a.dtype)])
+
+    elements = {}
+    for name, g in scene.elements.items():
+        data = {k: (pad(v) if v.ndim == 2 else v.copy()) for k, v in g.data.items()}
+        elements[name] = ElementGroup(g.kind, g.nodes.copy(), data, dict(g.tags))
+    v0 = pad(scene.velocity0)
+    v0[scene.velocity0[:, 0] != 0, 2] = 1e-3 * scene.velocity0[scene.velocity0[:, 0] != 0, 0]
+    return replace(scene, X=pad(scene.X), elements=elements, velocity0=v0, free=pad(scene.free, True))
+
+
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
+def test_three_dimensional_scene_runs_the_general_kernels(monkeypatch, integrator):
+    """d = 3 takes the general (not d = 2 unrolled) kernels: the same checks as above."""
+    sc2, _, target = chain_scene()
+    sc = _in_3d(precompress(sc2))
+    assert sc.dim == 3 and System(sc).compiled is not None
+    fast = _run(sc, integrator).final_state
+    slow = _run(sc, integrator, integrator_options={"compiled": False}).final_state
+    assert np.array_equal(fast.u, slow.u) and np.abs(fast.u.reshape(-1, 3)[:, 2]).max() > 0
+    from topopt_gran.design import TwoPhase, parametrise
+
+    param = parametrise(sc, TwoPhase("steel", p=3, q=1))
+    rp = reduced(sc, param, target, integrator, "pnorm", "energy")
+    g_fast = rp.grad(rp.x0)
+    _python_loop(monkeypatch)
+    g_slow = reduced(sc, param, target, integrator, "pnorm", "energy").grad(rp.x0)
+    assert np.abs(g_slow).max() > 0
+    assert np.abs(g_fast - g_slow).max() <= 1e-12 * np.abs(g_slow).max()
