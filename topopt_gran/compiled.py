@@ -9,13 +9,13 @@ groups' :class:`~topopt_gran.element.CompiledKernels`, one call per group:
 
 Both are compiled once per combination of element kernels (cached here for
 the process), and the time loops that call them (``integrators/explicit.py``,
-``adjoint.py``) are generated around them the same way, with ``loop_factory``.
+``adjoint_compiled.py``) are built around them as closures, memoised by
+``loop_factory``.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 from numba import njit
 from numba.core.errors import NumbaError
 
@@ -24,6 +24,7 @@ from .errors import TopoptGranError
 
 class ElementKernelError(TopoptGranError, TypeError):
     """An element type's compiled kernels do not fit the contract of the compiled loops."""
+
 
 _FUSED: dict = {}
 _KERNELS: dict = {}  # fused function -> the element kernels it calls (for error messages)
@@ -73,7 +74,6 @@ def _guarded(loop, functions):
                 f"compiled(), or let it return None (its scenes then step in Python)"
             ) from None
 
-    call.loop = loop  # the jitted loop itself (benchmarks, inspection)
     return call
 
 
@@ -87,19 +87,11 @@ def _gist(message: str) -> str:
 
 @dataclass
 class CompiledSystem:
-    """The fused kernels of a system and the arrays they read.
-
-    ``gs_shapes``: the shape ``(n_el, n_par)`` of each group's parameter
-    sensitivity (the ``gs`` tuple of ``adjoint``).
-    """
+    """The fused kernels of a system and the arrays they read (one tuple per group)."""
 
     force: object
     adjoint: object  # None if some group has no compiled adjoint kernel
     datas: tuple
-    gs_shapes: tuple
-
-    def new_gs(self) -> tuple:
-        return tuple(np.zeros(s) for s in self.gs_shapes)
 
 
 def compile_system(system) -> CompiledSystem | None:
@@ -114,5 +106,4 @@ def compile_system(system) -> CompiledSystem | None:
         adjoints = tuple(p.adjoint for p in parts)
         adjoint = _generate("fused_adjoint", "U, datas, lam, out, gs",
                             "U, *datas[{i}], lam, out, gs[{i}]", adjoints, False)
-    return CompiledSystem(force, adjoint, tuple(p.data for p in parts),
-                          tuple(bg.params.shape for bg in system.groups))
+    return CompiledSystem(force, adjoint, tuple(p.data for p in parts))
