@@ -164,6 +164,27 @@ def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: boo
 
 
 def _make_rk4_backward_loop(force, adjoint):
+    @njit
+    def reverse_stage(Us, As, p_next, c_next, pu, pv, nbu, nbv, yu, yv, w, M, free, datas, out, gs,
+                      g_mass_dof):
+        """Adjoint of one stage ``k = (V, acc(Us))`` with weights ``(nbu, nbv)``: its share
+        ``(-K w, nbu)`` of the state's adjoint into ``(yu, yv)``, its design term, and the
+        weights of the stage before (``p_next p + c_next (-K w, nbu)``), in place."""
+        n_dof = free.shape[0]
+        f = out.reshape(n_dof)
+        for i in range(n_dof):
+            w[i] = nbv[i] / M[i] * free[i]
+            g_mass_dof[i] += w[i] * As[i]  # d acc/dx = -M^{-1} (dS/dx + dM/dx acc)
+        adjoint(Us.reshape(out.shape), datas, w.reshape(out.shape), out, gs)
+        for i in range(n_dof):
+            Ub = -(f[i] * free[i])
+            Vb = nbu[i]
+            f[i] = 0.0
+            yu[i] += Ub
+            yv[i] += Vb
+            nbu[i] = p_next * pu[i] + c_next * Ub
+            nbv[i] = p_next * pv[i] + c_next * Vb
+
     @njit(nogil=True)
     def run(U, V, A, iu, GU, iv, GV, ia, GA, M, free, dt, datas, out, pu, pv, started, g_mass_dof, gs,
             last_row):
@@ -177,7 +198,6 @@ def _make_rk4_backward_loop(force, adjoint):
         U2, U3, U4 = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
         k2v, k3v, A4 = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
         yu, yv, nbu, nbv, w = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
-        W = w.reshape(shape)
         for r in range(U.shape[0] - 1, last_row - 1, -1):
             u, v, a = U[r], V[r], A[r]
             _scatter_row(iu, GU, r, gu)
@@ -187,7 +207,7 @@ def _make_rk4_backward_loop(force, adjoint):
                 for i in range(n_dof):
                     w[i] = ga[i] / M[i] * free[i]
                     g_mass_dof[i] += w[i] * a[i]
-                adjoint(u.reshape(shape), datas, W, out, gs)
+                adjoint(u.reshape(shape), datas, w.reshape(shape), out, gs)
                 for i in range(n_dof):
                     gu[i] = gu[i] - f[i] * free[i]
                     f[i] = 0.0
@@ -215,24 +235,12 @@ def _make_rk4_backward_loop(force, adjoint):
                     f[i] = 0.0
                     yu[i], yv[i] = pu[i], pv[i]
                     nbu[i], nbv[i] = h / 6 * pu[i], h / 6 * pv[i]
-                # reverse: stage 4, 3, 2, 1 (state, its acceleration, weight of the next stage)
-                for stage in range(4, 0, -1):
-                    Us = U4 if stage == 4 else (U3 if stage == 3 else (U2 if stage == 2 else u))
-                    As = A4 if stage == 4 else (k3v if stage == 3 else (k2v if stage == 2 else a))
-                    for i in range(n_dof):
-                        w[i] = nbv[i] / M[i] * free[i]
-                        g_mass_dof[i] += w[i] * As[i]
-                    adjoint(Us.reshape(shape), datas, W, out, gs)
-                    p_next = h / 3 if stage > 2 else h / 6
-                    c_next = h if stage == 4 else 0.5 * h
-                    for i in range(n_dof):
-                        Ub = -(f[i] * free[i])
-                        Vb = nbu[i]
-                        f[i] = 0.0
-                        yu[i] += Ub
-                        yv[i] += Vb
-                        nbu[i] = p_next * pu[i] + c_next * Ub
-                        nbv[i] = p_next * pv[i] + c_next * Vb
+                # reverse: stage 4 (weights h/6 p), 3 and 2 (h/3 p + ...), 1 (h/6 p + ...)
+                args = (pu, pv, nbu, nbv, yu, yv, w, M, free, datas, out, gs, g_mass_dof)
+                reverse_stage(U4, A4, h / 3, h, *args)
+                reverse_stage(U3, k3v, h / 3, 0.5 * h, *args)
+                reverse_stage(U2, k2v, h / 6, 0.5 * h, *args)
+                reverse_stage(u, a, h / 6, 0.5 * h, *args)  # the weights it leaves are not used
                 for i in range(n_dof):
                     pu[i] = gu[i] + yu[i]
                     pv[i] = gv[i] + yv[i]
