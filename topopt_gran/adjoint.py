@@ -29,6 +29,7 @@ import numpy as np
 
 from .assembly import System
 from .history import make_history, resolve_history
+from .integrators import steps_in_blocks
 from .responses import Partials
 from .simulate import simulate
 
@@ -102,8 +103,8 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
 def _compiled_sweep(system, integ, response) -> bool:
     """Whether the sweep can run compiled: the forward run was, every element type has
     an adjoint kernel, and the response gives block partials."""
-    return (getattr(integ, "blocked", None) is not None and integ.blocked(system)
-            and system.compiled.adjoint is not None and hasattr(response, "block_partials"))
+    return (steps_in_blocks(integ, system) and system.compiled.adjoint is not None
+            and hasattr(response, "block_partials"))
 
 
 def _newmark_family_adjoint(system, integ, history, response, dt) -> Sensitivity:

@@ -261,6 +261,9 @@ class ParticleEnergy:
             gu *= s.free
         return Partials(gu=gu, gv=gv, g_mass=g_mass, g_params=g_params)
 
+    # The block twins of values/vjp. One state as a block of one row gives the same numbers,
+    # but ~2x the per-step cost (the stacking's numpy overhead pays off only over many
+    # rows: Newmark gradients were 19 % slower through it), so the per-step pair stays.
     def values_block(self, blk) -> np.ndarray:
         """``values`` at every row of a block: ``(B, m)``."""
         V = blk.v[:, self.dofs].reshape(len(blk), len(self.idx), self.system.dim)

@@ -9,7 +9,7 @@ import numpy as np
 
 from .assembly import System
 from .errors import InputError, InstabilityError
-from .integrators import make_integrator
+from .integrators import make_integrator, steps_in_blocks
 from .observers import EnergyDrift
 
 #: Default time step of each integrator (see docs/accuracy.md for the study behind them).
@@ -83,7 +83,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
     _feed(obs, step_hook, recorder, 0, state)
     bar = _progress(n_steps, progress, integrator)
-    if getattr(integ, "blocked", None) is not None and integ.blocked(system):
+    if steps_in_blocks(integ, system):
         state = _run_blocks(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
     else:
         state = _run_steps(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)

@@ -27,4 +27,11 @@ def make_integrator(name: str, **options):
         raise InputError(f"integrator {name!r}: bad option ({exc})") from None
 
 
-__all__ = ["State", "NewmarkFamily", "RK4", "INTEGRATORS", "make_integrator"]
+def steps_in_blocks(integ, system) -> bool:
+    """Whether ``integ`` runs on ``system`` in compiled blocks (``step_block``): an integrator
+    without ``blocked`` (e.g. a user's) always steps in Python."""
+    blocked = getattr(integ, "blocked", None)
+    return blocked is not None and blocked(system)
+
+
+__all__ = ["State", "NewmarkFamily", "RK4", "INTEGRATORS", "make_integrator", "steps_in_blocks"]
