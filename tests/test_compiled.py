@@ -18,7 +18,7 @@ from topopt_gran.integrators.rk4 import RK4
 from topopt_gran.responses import NestedPNorm, ParticleEnergy, ReactionForce, Target
 from topopt_gran.simulate import simulate
 
-from test_adjoint import DT, chain_scene, hex_scene, precompress, reduced
+from test_adjoint import DT, chain_scene, fd_check, hex_scene, precompress, reduced
 
 T_END = 3e-4
 
@@ -324,3 +324,5 @@ def test_three_dimensional_scene_runs_the_general_kernels(monkeypatch, integrato
     g_slow = reduced(sc, param, target, integrator, "pnorm", "energy").grad(rp.x0)
     assert np.abs(g_slow).max() > 0
     assert np.abs(g_fast - g_slow).max() <= 1e-12 * np.abs(g_slow).max()
+    err, _ = fd_check(rp, rp.x0, filter_kinks=False)  # contacts stay closed: smooth
+    assert err <= 1e-6, err
