@@ -123,6 +123,9 @@ def energy_problem(name: str, targets: dict, alpha: float, *, rows: int, cols: i
         benchmarks={"no intruders": param.lower.copy(), "all sites": np.ones(param.n_var),
                     f"educated guess ({len(guess)})": site_design(param, pk, sites, guess)},
         integrator=integrator, dt=dt, objective_scale=scale,
+        # the goal of a peak problem is the plain peak (PROBLEMS.md's baselines are stated in it);
+        # an average objective is its own goal
+        criterion="peak" if mode == "pnorm" else "objective", peak_sign=alpha,
     )
     sc.groups["educated_guess"] = np.array([pk.site_particle[s] for s in guess], dtype=np.int64)
     prob = Problem(name, sc, t_end, optimization=spec, description=description)
@@ -178,6 +181,7 @@ def layered_problem(name: str, *, rows: int, cols: int, v0: float, t_end: float,
     spec = OptimizationSpec(
         parametrisation=param, objective=objective, peak=peak, penalty=Penalty(w) if w > 0 else None,
         x0=x_start, benchmarks=bench, integrator=integrator, dt=dt, objective_scale=1.0 / f_ref,
+        peak_label="reaction force of an end-wall contact, the largest", peak_unit="N",
     )
     desc = ("square packing, wall reaction forces: max top+bottom, min end; "
             + ("each site empty/steel/brass" if variant == "three_phase" else "left sites TC, right sites brass"))

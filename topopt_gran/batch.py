@@ -78,7 +78,7 @@ class ProblemSpec:
     """What a worker needs to rebuild a reduced problem: cheap to ship, rebuilt once per process.
 
     ``overrides`` maps problem parameters to values (or ``--set`` strings);
-    ``integrator``, ``dt``, ``history``, ``t_end``: ``None`` = the problem's.
+    ``integrator``, ``dt``, ``history``, ``t_end``, ``criterion``: ``None`` = the problem's.
     """
 
     name_or_path: str
@@ -87,6 +87,7 @@ class ProblemSpec:
     dt: float | None = None
     history: str | None = None
     t_end: float | None = None
+    criterion: str | None = None
 
     def __hash__(self):
         return hash(self.key())
@@ -98,7 +99,7 @@ class ProblemSpec:
             path = os.path.abspath(path)
         return json.dumps([path, sorted((str(k), repr(v)) for k, v in self.overrides.items()),
                            self.integrator, None if self.dt is None else repr(float(self.dt)), self.history,
-                           None if self.t_end is None else repr(float(self.t_end))])
+                           None if self.t_end is None else repr(float(self.t_end)), self.criterion])
 
     def build(self):
         """A fresh :class:`ReducedProblem` (not cached; see :func:`problem_for`)."""
@@ -107,7 +108,7 @@ class ProblemSpec:
 
         prob = build_problem(self.name_or_path, dict(self.overrides))
         return ReducedProblem(prob, integrator=self.integrator, dt=self.dt, history=self.history,
-                              t_end=self.t_end)
+                              t_end=self.t_end, criterion=self.criterion)
 
     @classmethod
     def from_reduced(cls, rp, name_or_path: str | None = None) -> "ProblemSpec":
@@ -122,7 +123,8 @@ class ProblemSpec:
         if name_or_path is None and name not in known_problems():
             raise InputError(f"problem {name!r} is not a registered problem; give name_or_path (the module "
                              "file it was built from) so that workers can rebuild it")
-        return cls(name, dict(rp.problem.params), rp.integrator, float(rp.dt), rp.history, float(rp.t_end))
+        return cls(name, dict(rp.problem.params), rp.integrator, float(rp.dt), rp.history, float(rp.t_end),
+                   rp.criterion)
 
 
 #: spec key -> ReducedProblem, per process (a worker rebuilds a problem once)
@@ -202,7 +204,7 @@ def design_task(spec: ProblemSpec, x: np.ndarray, gradients: bool = False) -> di
         f = float(rp.f(x))
         g = rp.grad(x)
     else:
-        f, g = float(rp.evaluate(x)["objective"]), None
+        f, g = float(rp.evaluate(x)["criterion"]), None
     if not np.isfinite(f):
         raise InstabilityError(f"non-finite objective {f}")
     if g is not None and not np.isfinite(g).all():

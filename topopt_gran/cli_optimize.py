@@ -37,7 +37,8 @@ DISCRETE_TOL = 0.01
 
 
 # ----------------------------------------------------------------------------- set-up
-def reduced_problem(problem: str, overrides: dict | None = None, integrator: str | None = None):
+def reduced_problem(problem: str, overrides: dict | None = None, integrator: str | None = None,
+                    criterion: str | None = None):
     """Build a registered problem (or module path) and its reduced problem."""
     from .problem import build_problem
     from .reduced import ReducedProblem
@@ -46,7 +47,25 @@ def reduced_problem(problem: str, overrides: dict | None = None, integrator: str
     if prob.optimization is None:
         raise InputError(f"problem {problem!r} declares no optimisation; choose one of the optimisation "
                          "problems (see `topopt-gran list`)")
-    return prob, ReducedProblem(prob, integrator=integrator)
+    return prob, ReducedProblem(prob, integrator=integrator, criterion=criterion)
+
+
+#: The optimiser ``optimize`` runs when none is named: the adjoint-ranked discrete search,
+#: chosen by the measurements of docs/optimisers.md (0/1 designs, the best plain peaks, fewest analyses).
+DEFAULT_OPTIMIZER = "discrete"
+
+
+def run_criterion(prob, opt, criterion: str | None) -> str:
+    """What the run minimises: ``criterion`` if given, else the problem's goal quantity
+    (``OptimizationSpec.criterion``) for optimisers that judge designs by forward runs, and the
+    objective for gradient optimisers (they need ``grad f`` of the ``f`` they minimise)."""
+    if criterion is None:
+        return "objective" if opt.needs_gradient else prob.optimization.criterion
+    if criterion != "objective" and opt.needs_gradient:
+        raise InputError(f"--criterion {criterion}: optimiser {opt.name!r} needs the gradient of what it "
+                         "minimises, and only the objective has one; use --criterion objective or a "
+                         "forward-verified optimiser (discrete, bga, greedy_search, flip_search)")
+    return criterion
 
 
 def _json_or_text(v: str):
@@ -89,6 +108,16 @@ def design_values(rp, x) -> np.ndarray:
     return out
 
 
+def design_legend(rp):
+    """The picture legend of ``design_values``: the law's phases, the designed particles."""
+    from .export.render import Legend
+
+    designed = np.zeros(rp.scene.n, dtype=bool)
+    designed[rp.param.particles[rp.param.particles >= 0]] = True
+    fixed = "/".join(dict.fromkeys(str(m) for m in np.asarray(rp.scene.material)[~designed]))
+    return Legend(rp.param.law.phases(), designed, fixed_name=f"{fixed or 'bead'}, not designed")
+
+
 def n_intruders(rp, x) -> int | None:
     """Designed sites holding an intruder (``xi > 1/2``), mirrored sites counted twice."""
     f = rp.param.fields(x)
@@ -97,34 +126,27 @@ def n_intruders(rp, x) -> int | None:
     return int(np.sum(f["xi"][rp.param.map.designed("xi")] > 0.5))
 
 
-def energy_group(scene) -> np.ndarray:
-    """The particles whose energy ``energy.png`` shows: group ``energy`` if the problem sets one, else ``targets``."""
-    return scene.groups.get("energy", scene.groups.get("targets"))
-
-
-def energy_curve(rp, x, t_end=None, n_samples: int = 1000, extra_observers=()):
-    """``(t, E(t))``: total energy of :func:`energy_group` for design ``x`` (one forward run,
-    which also feeds ``extra_observers``, e.g. the snapshots of the VTK time series)."""
-    from .observers import GroupEnergy
+def peak_trace(rp, x, t_end: float, n_samples: int = 1000, extra_observers=()) -> dict:
+    """One forward run of design ``x`` over ``t_end``: the curve whose maximum is the reported plain
+    peak (``{"t", "max", "peak"}``: the problem's peak quantity, the largest over its items, per
+    sample window), feeding ``extra_observers`` too (e.g. the VTK snapshots)."""
+    from .responses import PeakTrace
     from .simulate import simulate, step_count
 
-    t_end = t_end or rp.t_end
-    every = max(1, step_count(t_end, rp.dt) // n_samples)
-    obs = GroupEnergy({"g": energy_group(rp.scene)}, every=every)
-    simulate(rp.scene, t_end, rp.integrator, rp.dt, observers=[obs, *extra_observers], props=rp.props(x),
+    trace = PeakTrace(rp.spec.peak().quantity, every=max(1, step_count(t_end, rp.dt) // n_samples))
+    simulate(rp.scene, t_end, rp.integrator, rp.dt, observers=[trace, *extra_observers], props=rp.props(x),
              energy_drift=False)
-    r = obs.result()
-    return r["t"], r["g"]
+    return trace.result()
 
 
 def evaluate_designs(rp, designs: dict) -> dict:
-    """``name -> {"objective", "peak", "max_violation"}`` (forward runs only)."""
+    """``name -> {"objective", "criterion", "peak", "max_violation"}`` (forward runs only)."""
     out = {}
     for name, x in designs.items():
         e = rp.evaluate(x, peak=True)
         viol = max([c.violation(x) if hasattr(c, "violation") else 0.0 for c in rp.constraints] or [0.0])
-        out[name] = {"objective": float(e["objective"]), "peak": float(e.get("peak", np.nan)),
-                     "max_violation": float(viol)}
+        out[name] = {"objective": float(e["objective"]), "criterion": float(e["criterion"]),
+                     "peak": float(e.get("peak", np.nan)), "max_violation": float(viol)}
     return out
 
 
@@ -140,49 +162,88 @@ def _population_workers(rp, problem: str, scheduler: str | None, workers: int):
     return attach_batch(rp, scheduler=scheduler, n_workers=workers, name_or_path=problem)
 
 
-def optimize(problem: str, optimizer: str, overrides: dict | None = None, max_iter: int | None = None,
-             seed: int | None = None, out: str | os.PathLike = "out/optimize", resume: bool = False,
-             integrator: str | None = None, options: dict | None = None, progress: bool = True,
-             overwrite: bool = False, pictures: bool = True, _cache: dict | None = None,
-             scheduler: str | None = None, workers: int = 2) -> dict:
-    """Run ``optimizer`` on ``problem``, write the run directory, return ``result.json``'s content.
+def optimize(problem: str, optimizer: str | None = None, overrides: dict | None = None,
+             max_iter: int | None = None, seed: int | None = None, out: str | os.PathLike = "out/optimize",
+             resume: bool = False, integrator: str | None = None, options: dict | None = None,
+             progress: bool = True, overwrite: bool = False, pictures: bool = True, _cache: dict | None = None,
+             scheduler: str | None = None, workers: int = 2, criterion: str | None = None) -> dict:
+    """Run ``optimizer`` (default :data:`DEFAULT_OPTIMIZER`) on ``problem``, write the run directory,
+    return ``result.json``'s content.
 
-    ``_cache``: a dict shared between runs on the same problem (``compare``) so that
-    the benchmark designs are simulated once. ``scheduler`` (``processes``, ``local``
-    or a dask address; ``inprocess``/None: no workers) evaluates populations
-    (``f_many``, the GA) on ``workers`` workers; gradient optimisers gain nothing.
+    ``criterion``: what the run minimises (:func:`run_criterion`). ``_cache``: a dict shared between
+    runs on the same problem (``compare``) so that the benchmark designs are simulated once.
+    ``scheduler`` (``processes``, ``local`` or a dask address; ``inprocess``/None: no workers)
+    evaluates populations and candidate batches (``f_many``: the GA, the discrete searches) on
+    ``workers`` workers; gradient optimisers gain nothing.
     """
     from .optim import get_optimizer
     from .optim.state import to_jsonable, write_json_atomic
+    from .problem import build_problem
 
-    prob, rp = reduced_problem(problem, overrides, integrator)
-    opt = get_optimizer(optimizer, **dict(options or {}))
+    opt = get_optimizer(optimizer or DEFAULT_OPTIMIZER, **dict(options or {}))
+    prob = build_problem(problem, overrides or {})
+    if prob.optimization is None:
+        raise InputError(f"problem {problem!r} declares no optimisation; choose one of the optimisation "
+                         "problems (see `topopt-gran list`)")
+    from .reduced import ReducedProblem
+
+    rp = ReducedProblem(prob, integrator=integrator, criterion=run_criterion(prob, opt, criterion))
     out = Path(out)
     with _population_workers(rp, problem, scheduler, workers):
         res = opt.run(rp, max_iter=max_iter, out_dir=out, resume=resume, progress=progress, seed=seed,
                       overwrite=overwrite)
-    counts = (res.n_forward, res.n_adjoint)  # the run's own analyses (post-processing below not counted)
     t0 = time.perf_counter()
+    snaps = None
+    if pictures:
+        from .observers import Snapshots
+        from .simulate import step_count
+
+        snaps = Snapshots(every=max(1, step_count(2.0 * rp.t_end, rp.dt) // 400))  # ~400 frames for ParaView
+    result = postprocess(prob, rp, opt, res, seed, _cache if _cache is not None else {},
+                         extra_observers=[snaps] if snaps else [])
+    files = {"result": str(out / "result.json"), "history": str(out / "history.csv")}
+    if pictures:
+        files.update(write_pictures(out, rp, np.asarray(res.x, float), res.history, result, snaps.result()))
+    del result["cache"]
+    result["files"] = files
+    result["postprocess_time_s"] = time.perf_counter() - t0
+    result = to_jsonable(result)
+    write_json_atomic(out / "result.json", result)
+    return result
+
+
+def over_twice_t_end(rp, x, extra_observers=()) -> dict:
+    """The design re-simulated over ``2 t_end`` (a design that only delays the wave shows):
+    its peak trace, or ``{"peak": nan}`` for a problem that declares no peak."""
+    if rp.spec.peak is None:
+        simulate_only = rp.evaluate(x, t_end=2.0 * rp.t_end)
+        return {"peak": float("nan"), "objective": simulate_only["objective"]}
+    return peak_trace(rp, x, 2.0 * rp.t_end, extra_observers=extra_observers)
+
+
+def postprocess(prob, rp, opt, res, seed, cache: dict, extra_observers=()) -> dict:
+    """``result.json``'s content: the design's own forward runs (over ``t_end``, and over twice it,
+    which also feeds ``extra_observers``), the benchmarks (simulated once per ``cache``), the
+    run's counts. The analyses of this post-processing are not counted in ``n_forward``."""
+    counts = (res.n_forward, res.n_adjoint)
     x = np.asarray(res.x, float)
-    cache = _cache if _cache is not None else {}
     if "bench" not in cache:
         cache["bench"] = evaluate_designs(rp, prob.optimization.benchmarks)
-        cache["bench_2x"] = {k: float(rp.evaluate(xb, t_end=2.0 * rp.t_end, peak=True).get("peak", np.nan))
-                             for k, xb in prob.optimization.benchmarks.items()}
+        cache["traces"] = {k: over_twice_t_end(rp, xb) for k, xb in prob.optimization.benchmarks.items()}
         cache["start"] = rp.evaluate(rp.x0, peak=True)
-    bench = cache["bench"]
+    bench, start = cache["bench"], cache["start"]
     own = rp.evaluate(x, peak=True)
-    own_2x = rp.evaluate(x, t_end=2.0 * rp.t_end, peak=True)
-    start = cache["start"]
-    xr = rounded(rp, x)
-    own_r = rp.evaluate(xr, peak=True)
+    cache["trace"] = own_2x = over_twice_t_end(rp, x, extra_observers)
+    own_r = rp.evaluate(rounded(rp, x), peak=True)
     cons = {c.name: {"value": float(c.value(x)), "lower": float(c.lower), "upper": float(c.upper)}
             for c in rp.constraints}
-    result = {
+    spec = prob.optimization
+    return {
         "problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
-        "optimizer": opt.name, "options": opt.resume_options(), "seed": seed,
+        "optimizer": opt.name, "options": opt.resume_options(), "seed": res.info.get("seed", seed),
+        "criterion": rp.criterion, "criterion_value": float(res.objective),
         "integrator": rp.integrator, "dt": rp.dt, "t_end": rp.t_end, "n": rp.n,
-        "objective": float(res.objective), "objective_resimulated": float(own["objective"]),
+        "objective": float(own["objective"]),
         "x": x, "greyness": float(res.greyness), "constraint_violation": float(res.constraint_violation),
         "constraints": cons, "n_intruders": n_intruders(rp, x),
         "objective_rounded": float(own_r["objective"]), "peak_rounded": float(own_r.get("peak", np.nan)),
@@ -193,34 +254,28 @@ def optimize(problem: str, optimizer: str, overrides: dict | None = None, max_it
         "benchmarks_peak": {k: v["peak"] for k, v in bench.items()},
         "benchmarks_violation": {k: v["max_violation"] for k, v in bench.items()},
         "peak": float(own.get("peak", np.nan)), "peak_2x": float(own_2x.get("peak", np.nan)),
-        "benchmarks_peak_2x": dict(cache["bench_2x"]),
-        "beats_benchmarks": bool(all(res.objective < v["objective"] for v in bench.values())),
+        "peak_unit": spec.peak_unit, "peak_quantity": spec.peak_label,
+        "benchmarks_peak_2x": {k: float(v["peak"]) for k, v in cache["traces"].items()},
+        "beats_benchmarks": bool(all(own["criterion"] < v["criterion"] for v in bench.values())),
         "status": res.status, "message": res.message,
-        "x_best": res.x_best, "objective_best": res.objective_best,
+        "x_best": res.x_best, "objective_best": res.objective_best, "info": dict(res.info),
+        "cache": cache,
     }
-    files = {"result": str(out / "result.json"), "history": str(out / "history.csv")}
-    if pictures:
-        files.update(write_pictures(out, rp, x, res.history, prob.optimization.benchmarks,
-                                    result["benchmarks"], cache))
-    result["files"] = files
-    result["postprocess_time_s"] = time.perf_counter() - t0
-    result = to_jsonable(result)
-    write_json_atomic(out / "result.json", result)
-    return result
 
 
 def _plain(v):
     return v if isinstance(v, (int, float, str, bool, type(None))) else repr(v)
 
 
-def write_pictures(out: Path, rp, x, history, benchmarks: dict, bench_obj: dict, cache: dict | None = None) -> dict:
-    """``design.vtu``, ``series/*.pvd`` (the design's transient for ParaView), ``design.png``,
-    ``energy.png``, ``convergence.png``; returns their paths."""
+def write_pictures(out: Path, rp, x, history, result: dict, frames: dict) -> dict:
+    """``design.vtu``, ``series/*.pvd`` (the design's transient over ``2 t_end`` for ParaView),
+    ``design.png``, ``energy.png`` (the peak quantity against time over ``2 t_end``, design and
+    benchmarks, ``t_end`` marked), ``convergence.png``; returns their paths."""
     import warnings
 
     from .export.render import render_design
     from .export.vtk import write_design, write_series
-    from .plots import plot_convergence, plot_energy
+    from .plots import plot_convergence, plot_peak_traces
 
     sc = rp.scene.with_props(rp.props(x))
     dv = design_values(rp, x)
@@ -228,24 +283,20 @@ def write_pictures(out: Path, rp, x, history, benchmarks: dict, bench_obj: dict,
     files = {"vtu": write_design(out / "design.vtu", sc, design=dv, targets=targets)}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "pyvista cannot render off-screen": matplotlib is fine
-        files["png"] = render_design(out / "design.png", sc, design_values=dv, targets=targets)
-    from .observers import Snapshots
-    from .simulate import step_count
-
-    snaps = Snapshots(every=max(1, step_count(rp.t_end, rp.dt) // 200))  # ~200 frames for ParaView
-    t, e = energy_curve(rp, x, extra_observers=[snaps])
-    fr = snaps.result()
-    files["series"] = write_series(out / "series", sc, fr["t"], fr["u"], fr["v"], fr["energy"],
-                                   fr["contact_force"], design=dv, targets=targets)
-    cache = {} if cache is None else cache
-    if "curves" not in cache:
-        cache["curves"] = {name: energy_curve(rp, xb) for name, xb in benchmarks.items()}
-    curves = cache["curves"]
-    files["energy"] = plot_energy(out / "energy.png", t, e, benchmarks=curves, scale=rp.scene.input_energy(),
-                                  ylabel="energy of the target beads / input energy",
-                                  title=f"{rp.problem.name}: design vs benchmarks")
-    files["convergence"] = plot_convergence(out / "convergence.png", history, benchmarks=bench_obj,
-                                            title=f"{rp.problem.name}")
+        files["png"] = render_design(out / "design.png", sc, design_values=dv, targets=targets,
+                                     legend=design_legend(rp))
+    files["series"] = write_series(out / "series", sc, frames["t"], frames["u"], frames["v"], frames["energy"],
+                                   frames["contact_force"], design=dv, targets=targets)
+    cache = result["cache"]
+    if rp.spec.peak is not None:
+        files["energy"] = plot_peak_traces(
+            out / "energy.png", cache["trace"], cache["traces"], t_end=rp.t_end,
+            ylabel=f"{rp.spec.peak_label} ({rp.spec.peak_unit})",
+            title=f"{rp.problem.name}: design ({result['optimizer']}) vs benchmarks")
+    bench = {k: v["criterion"] for k, v in cache["bench"].items()}
+    files["convergence"] = plot_convergence(out / "convergence.png", history, benchmarks=bench, logy=True,
+                                            title=f"{rp.problem.name}: {result['optimizer']}, "
+                                                  f"minimising the {rp.criterion}")
     return files
 
 

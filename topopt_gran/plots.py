@@ -61,6 +61,27 @@ def plot_energy(path, t, design, benchmarks=None, label="design", scale=1.0,
     return _save(fig, path)
 
 
+def plot_peak_traces(path, design: dict, benchmarks: dict | None = None, t_end: float | None = None,
+                     label="design", ylabel="peak quantity", title=None, size=(7, 4)) -> str:
+    """The curves behind plain peaks (``responses.PeakTrace`` results ``{"t", "max", "peak"}``):
+    the design thick black, benchmarks dashed, each with its peak in the legend; ``t_end`` (the
+    optimisation's horizon) as a vertical line, so a design that only delays the wave past it shows."""
+    fig, ax = _figure(size)
+    for name, tr in (benchmarks or {}).items():
+        ax.plot(np.asarray(tr["t"]) * 1e6, tr["max"], lw=1.2, ls="--", label=f"{name} (peak {tr['peak']:.3g})")
+    ax.plot(np.asarray(design["t"]) * 1e6, design["max"], color="k", lw=2.2,
+            label=f"{label} (peak {design['peak']:.3g})")
+    if t_end is not None:
+        ax.axvline(t_end * 1e6, color="0.3", ls=":", lw=1.5, label="t_end (optimised horizon)")
+    ax.set_xlabel("time (µs)")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    if title:
+        ax.set_title(title)
+    return _save(fig, path)
+
+
 def analysis_counts(rows, key=None) -> np.ndarray:
     """Cumulative transient analyses of each history row: ``rows[k][key]``
     (``key`` default: the first of :data:`ANALYSIS_KEYS` the rows have), or
@@ -73,7 +94,7 @@ def analysis_counts(rows, key=None) -> np.ndarray:
 
 
 def plot_convergence(path, histories, y="objective", x=None, benchmarks=None, best_so_far=False,
-                     logy=False, ylabel=None, title=None, size=(7, 4)) -> str:
+                     logy=False, ylabel=None, title=None, size=(7, 4), feasible_tol: float = 1e-6) -> str:
     """Objective against cumulative transient analyses, one line per optimiser;
     write a PNG and return its path.
 
@@ -82,29 +103,41 @@ def plot_convergence(path, histories, y="objective", x=None, benchmarks=None, be
     the analysis count (see :func:`analysis_counts`); ``benchmarks``:
     ``{name: objective}`` drawn as horizontal lines; ``best_so_far``: plot the
     running best, ``"min"`` (or True) or ``"max"`` (for a genetic algorithm's
-    noisy generations).
+    noisy generations). Iterates whose ``max_violation`` exceeds ``feasible_tol``
+    are marked with open red circles. ``logy``: a log axis; when every value is
+    negative (a maximised quantity) the axis shows ``-y``.
     """
     if not isinstance(histories, dict):
         histories = {"": histories}
     fig, ax = _figure(size)
+    values = [r[y] for rows in histories.values() for r in rows] + list((benchmarks or {}).values())
+    flip = logy and values and all(v < 0 for v in values)
+    sign = -1.0 if flip else 1.0
+    marked = False
     for name, rows in histories.items():
         if not rows:
             continue
         f = np.array([r[y] for r in rows], float)
         if best_so_far:
             f = (np.maximum if best_so_far == "max" else np.minimum).accumulate(f)
-        ax.plot(analysis_counts(rows, x), f, marker="o", ms=3, label=name or None)
+        n = analysis_counts(rows, x)
+        ax.plot(n, sign * f, marker="o", ms=3, label=name or None)
+        bad = np.array([r.get("max_violation", 0.0) > feasible_tol for r in rows])
+        if bad.any():
+            ax.plot(n[bad], sign * f[bad], ls="none", marker="o", ms=7, mfc="none", mec="red",
+                    label=None if marked else "infeasible iterate")
+            marked = True
     for k, (name, v) in enumerate((benchmarks or {}).items()):
-        ax.axhline(v, color=f"C{k + len(histories)}", ls=":", lw=1.2, label=name)
+        ax.axhline(sign * v, color=f"C{k + len(histories)}", ls=":", lw=1.2, label=name)
     first = next((rows[0] for rows in histories.values() if rows), {})
     counted = x in ANALYSIS_KEYS or (x is None and any(k in first for k in ANALYSIS_KEYS))
     ax.set_xlabel("transient analyses (cumulative)" if counted else x or "iteration")
-    ax.set_ylabel(ylabel or y)
-    if logy:
+    ax.set_ylabel(("-" if flip else "") + (ylabel or y))
+    if logy and all(sign * v > 0 for v in values):
         ax.set_yscale("log")
-    ax.grid(alpha=0.3)
+    ax.grid(alpha=0.3, which="both")
     if ax.get_legend_handles_labels()[0]:
-        ax.legend()
+        ax.legend(fontsize="small")
     if title:
         ax.set_title(title)
     return _save(fig, path)

@@ -33,6 +33,15 @@ class OptimizationSpec:
     ``peak()`` (optional) a fresh ``PeakValue`` of the plain quantity behind it.
     ``objective_scale`` multiplies the response value (keeps f ~ O(1) for the
     optimiser); the penalty is added after scaling.
+
+    ``criterion``: the quantity the problem's goal is stated in, which the
+    optimisers that judge designs by forward runs alone (the discrete search,
+    the GA, the baseline searches) minimise by default: ``"objective"``, or
+    ``"peak"``, the plain peak times ``objective_scale`` and ``peak_sign``
+    (+1 minimised, -1 maximised), for problems whose goal is the plain peak
+    and whose nested p-norm is its smooth stand-in for the adjoint. Gradient
+    optimisers always minimise the objective. ``ReducedProblem(criterion=)``
+    chooses; its default is the objective.
     """
 
     parametrisation: object
@@ -47,17 +56,26 @@ class OptimizationSpec:
     history: str = "auto"  # "store", "checkpoint", or "auto" (store while it fits in 256 MB)
     objective_scale: float = 1.0
     discrete_values: tuple = (None, 1.0)  # GA: (x_min, 1) unless given
+    criterion: str = "objective"
+    peak_sign: float = 1.0
+    peak_label: str = "energy of a target bead, the largest over the targets"  # what ``peak()`` measures
+    peak_unit: str = "J"
+
+
+#: What ``ReducedProblem.f`` measures (see ``OptimizationSpec.criterion``).
+CRITERIA = ("objective", "peak")
 
 
 class ReducedProblem:
     """``OptimizationProblem`` for ``topopt_gran.optim`` built from a Problem."""
 
     def __init__(self, problem, integrator: str | None = None, dt: float | None = None,
-                 history: str | None = None, t_end: float | None = None):
+                 history: str | None = None, t_end: float | None = None, criterion: str | None = None):
         spec = problem.optimization
         if spec is None:
             raise InputError(f"problem {problem.name!r} declares no optimisation (no design or objective)")
         self.problem, self.spec = problem, spec
+        self.criterion = check_criterion(criterion or "objective", spec, problem.name)
         self.scene = problem.scene
         self.param = spec.parametrisation
         self.integrator = integrator or spec.integrator
@@ -81,6 +99,7 @@ class ReducedProblem:
         self._x = None
         self._fwd = None  # (value, GradientResult-in-waiting)
         self._grad = None
+        self._g_props = None
         self.scene.validate()
         try:  # the objective's targets, before any run (e.g. an empty target group)
             check_response(spec.objective(), self.scene)
@@ -92,6 +111,8 @@ class ReducedProblem:
     def _fingerprint(self) -> str:
         d = {"problem": self.problem.name, "params": {k: repr(v) for k, v in self.problem.params.items()},
              "integrator": self.integrator, "dt": self.dt, "t_end": self.t_end, "n": self.n}
+        if self.criterion != "objective":  # (absent for the objective: fingerprints of earlier runs hold)
+            d["criterion"] = self.criterion
         self.fingerprint_info = d  # saved with the state: a refused resume names what differs
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -103,7 +124,7 @@ class ReducedProblem:
         x = self.param.check(x)
         if self._x is not None and np.array_equal(x, self._x):
             return
-        self._x, self._grad = x.copy(), None
+        self._x, self._grad, self._g_props = x.copy(), None, None
         previous = getattr(self, "_pending", None)
         if previous is not None and previous.hist is not None:
             previous.hist.recycle()  # its buffers go to the next run's history
@@ -111,28 +132,70 @@ class ReducedProblem:
         self.n_forward += 1
 
     def f(self, x) -> float:
+        """The criterion at ``x``: the objective (a forward run with history, kept for ``grad``)
+        or the scaled plain peak (a forward run)."""
+        if self.criterion == "peak":
+            return self.evaluate(x, peak=True)["criterion"]
         self._run_with_history(x)
         return self._pending.value * self.spec.objective_scale + self._penalty(self._x)
 
     def grad(self, x) -> np.ndarray:
+        if self.criterion == "peak":
+            raise InputError("the plain-peak criterion has no gradient (a maximum over time and beads); "
+                             "gradient optimisers need criterion 'objective' (its smooth nested p-norm). "
+                             "The discrete search ranks its moves with flip_sensitivity, the objective's")
         self._run_with_history(x)
         if self._grad is None:
-            g_props = self._pending.gradient()
-            self.n_adjoint += 1
-            g = self.param.props_grad_to_x(self._x, g_props) * self.spec.objective_scale
+            g = self.param.props_grad_to_x(self._x, self._props_gradient()) * self.spec.objective_scale
             if self.spec.penalty is not None:
                 g = g + self.spec.penalty.gradient(self._x)
             self._grad = g
         return self._grad.copy()
 
+    def _props_gradient(self) -> dict:
+        """``df/d(E, nu, rho, R)`` per particle at the last ``x`` (one adjoint sweep, kept)."""
+        if self._g_props is None:
+            self._g_props = self._pending.gradient()
+            self.n_adjoint += 1
+        return self._g_props
+
+    def flip_sensitivity(self, x) -> np.ndarray:
+        """Predicted change of ``f`` when design variable ``i`` alone moves to its other discrete
+        value, ``(n,)``: ``sum_props df/dprop . (prop(x with x_i flipped) - prop(x))``.
+
+        Always the smooth objective's (with criterion ``"peak"`` it is the stand-in that ranks
+        moves; the forward runs then judge them by the peak).
+        First order in the particle properties, exact in the interpolation law: at a void
+        (``x_i = x_min``) a SIMP law's ``df/dx_i`` is ~``p x_min^(p-1)`` times too small to
+        rank "add an intruder here" against "remove one there", while the property change of
+        a whole flip is what the move does. The penalty's change is exact. Costs what ``grad``
+        costs (and shares its transient and adjoint sweep).
+        """
+        self._run_with_history(x)
+        g_props = self._props_gradient()
+        x = self._x
+        lo, hi = (np.broadcast_to(np.asarray(v, float), (self.n,)) for v in self.discrete_values)
+        other = np.where(np.abs(x - lo) > np.abs(x - hi), lo, hi)
+        base = self.props(x)
+        out = np.empty(self.n)
+        for i in range(self.n):
+            xf = x.copy()
+            xf[i] = other[i]
+            pf = self.props(xf)
+            change = sum(float(np.dot(g_props[k], getattr(pf, k) - getattr(base, k))) for k in ("E", "nu", "rho"))
+            out[i] = change * self.spec.objective_scale + self._penalty(xf) - self._penalty(x)
+        return out
+
     def _penalty(self, x):
         return self.spec.penalty.value(x) if self.spec.penalty is not None else 0.0
 
     def evaluate(self, x, t_end: float | None = None, peak: bool = False) -> dict:
-        """Forward only (no history): objective, and the plain peak if asked."""
+        """Forward only (no history): objective, ``criterion`` (= f), and the plain peak if asked
+        (always with criterion ``"peak"``)."""
         x = self.param.check(x)
         resp = self.spec.objective()
         obs = [resp]
+        peak = peak or self.criterion == "peak"
         pk = self.spec.peak() if (peak and self.spec.peak is not None) else None
         if pk is not None:
             obs.append(pk)
@@ -143,6 +206,8 @@ class ReducedProblem:
                "response": resp.value(), "wall_time_s": run.wall_time_s}
         if pk is not None:
             out["peak"] = pk.result()["peak"]
+        out["criterion"] = (out["objective"] if self.criterion == "objective" else
+                            self.spec.peak_sign * out["peak"] * self.spec.objective_scale + self._penalty(x))
         return out
 
     #: optional batch evaluator (``topopt_gran.batch.attach_batch``): ``f_many`` delegates to
@@ -152,10 +217,20 @@ class ReducedProblem:
     def f_many(self, X) -> np.ndarray:
         if self.batch is not None:
             return self.batch.f_many(self, X)
-        return np.array([self.evaluate(x)["objective"] for x in X])
+        return np.array([self.evaluate(x)["criterion"] for x in X])
 
     def greyness(self, x) -> float:
         return self.param.greyness(x)
+
+
+def check_criterion(criterion, spec: OptimizationSpec, name: str) -> str:
+    """``criterion`` if it is one of :data:`CRITERIA` that ``spec`` can measure, else InputError."""
+    if criterion not in CRITERIA:
+        raise InputError(f"criterion {criterion!r}: use one of {', '.join(CRITERIA)}")
+    if criterion == "peak" and spec.peak is None:
+        raise InputError(f"problem {name!r} declares no plain peak (OptimizationSpec.peak); "
+                         "use criterion 'objective'")
+    return criterion
 
 
 class _PendingGradient:

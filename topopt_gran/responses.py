@@ -526,3 +526,44 @@ class PeakValue:
 
     def result(self):
         return {"peak": self.peak}
+
+
+class PeakTrace(PeakValue):
+    """The curve behind a plain peak: the maximum over the items of a quantity, per window of
+    ``every`` steps (each point the largest value inside its window, stamped with the window's
+    last time, so no peak falls between samples). ``max(result()["max"]) == result()["peak"]``."""
+
+    def __init__(self, quantity, every: int = 1):
+        super().__init__(quantity)
+        self.every = max(1, int(every))
+
+    def start(self, system, n_steps, dt):
+        super().start(system, n_steps, dt)
+        self.t, self.max, self._window, self._t_last = [], [], -np.inf, 0.0
+
+    def _add(self, n0: int, times, item_max) -> None:
+        """Maxima of steps ``n0, n0 + 1, ...``; a window closes at each multiple of ``every``."""
+        for k, (t, v) in enumerate(zip(np.atleast_1d(times), np.atleast_1d(item_max))):
+            self._window, self._t_last = max(self._window, float(v)), float(t)
+            if (n0 + k) % self.every == 0:
+                self.t.append(self._t_last)
+                self.max.append(self._window)
+                self._window = -np.inf
+        self.peak = max(self.peak, float(np.max(item_max)))
+
+    def record(self, n, state):
+        self._add(n, state.t, self.quantity.values(state).max())
+
+    def record_block(self, blk):
+        if not hasattr(self.quantity, "values_block"):
+            for r in range(len(blk)):
+                self.record(blk.n0 + r, blk.state(r))
+            return
+        self._add(blk.n0, blk.t, self.quantity.values_block(blk).max(axis=1))
+
+    def result(self):
+        t, m = list(self.t), list(self.max)
+        if self._window > -np.inf:  # the last, unfinished window
+            t.append(self._t_last)
+            m.append(self._window)
+        return {"peak": self.peak, "t": np.array(t), "max": np.array(m)}

@@ -79,10 +79,24 @@ def _E_nu_lame_partials(mu, lam):
     return dE_dmu, dE_dlam, dnu_dmu, dnu_dlam
 
 
+def material_names(material) -> str:
+    """``"tc"``, or ``"tc/brass"`` for per-entity materials (first-seen order)."""
+    if isinstance(material, (str, Material)):
+        return get_material(material).name
+    return "/".join(dict.fromkeys(get_material(m).name for m in material))
+
+
 class Law:
-    """Base of the interpolation laws (see the module docstring for the protocol)."""
+    """Base of the interpolation laws (see the module docstring for the protocol).
+
+    ``phases()``: ``[(design value, name), ...]`` of the pure phases on the picture scale of
+    ``topopt_gran.cli_optimize.design_values`` (0 = first phase ... 1 = last), for legends.
+    """
 
     fields: tuple[str, ...] = ()
+
+    def phases(self) -> list[tuple[float, str]]:
+        raise NotImplementedError
 
     def __call__(self, fields: dict) -> dict:
         raise NotImplementedError
@@ -98,6 +112,9 @@ class TwoPhase(Law):
     """
 
     fields = ("xi",)
+
+    def phases(self):
+        return [(0.0, "empty"), (1.0, material_names(self.A))]
 
     def __init__(self, A: str | Material | Sequence = "tc", p: float = P_DEFAULT, q: float = Q_DEFAULT):
         self.A = A
@@ -135,6 +152,9 @@ class ThreePhase(Law):
     """
 
     fields = ("xi", "phi")
+
+    def phases(self):
+        return [(0.0, "empty"), (0.5, material_names(self.B)), (1.0, material_names(self.A))]
 
     def __init__(self, A="steel", B="brass", p: float = P_DEFAULT, q: float = Q_DEFAULT):
         self.A, self.B = A, B
@@ -186,6 +206,9 @@ class MaterialLaw(Law):
 
     fields = ("phi",)
 
+    def phases(self):
+        return [(0.0, material_names(self.B)), (1.0, material_names(self.A))]
+
     def __init__(self, A="steel", B="ptfe", p: float = P_DEFAULT):
         self._three = ThreePhase(A, B, p=p, q=1.0)  # q is irrelevant at xi = 1
         self.A, self.B, self.p = A, B, self._three.p
@@ -216,6 +239,9 @@ class ModulusLaw(Law):
     """
 
     fields = ("e",)
+
+    def phases(self):
+        return [(0.0, material_names(self.B)), (1.0, material_names(self.A))]
 
     def __init__(self, A="steel", B="ptfe"):
         self.A, self.B = A, B

@@ -23,6 +23,7 @@ OPTIMIZERS: dict[str, str] = {
     "ccsaq": "topopt_gran.optim.nlopt_opt:CCSAQ",
     "slsqp": "topopt_gran.optim.nlopt_opt:SLSQP",
     "bga": "topopt_gran.optim.bga:BreederGA",
+    "discrete": "topopt_gran.optim.discrete:DiscreteSearch",
 }
 
 

@@ -60,6 +60,8 @@ class OptimResult:
     x_best: np.ndarray | None = None
     objective_best: float | None = None
     history: list[dict] = field(default_factory=list)
+    #: optimiser-specific facts of the run (e.g. the GA's distinct designs and duplicates)
+    info: dict = field(default_factory=dict)
 
     @property
     def success(self) -> bool:
@@ -80,6 +82,7 @@ class Outcome:
     objective: float
     status: str
     message: str = ""
+    info: dict = field(default_factory=dict)
 
 
 class Optimizer:
@@ -93,6 +96,10 @@ class Optimizer:
 
     name: ClassVar[str] = "base"
     default_max_iter: ClassVar[int] = 100
+    #: True if the algorithm uses ``grad f`` as the derivative of the ``f`` it minimises (a
+    #: gradient method); False if it judges designs by ``f`` alone (it may still rank moves
+    #: with sensitivities, as the discrete search does)
+    needs_gradient: ClassVar[bool] = True
     resume_free_options: ClassVar[tuple[str, ...]] = ("verbose",)
 
     @dataclass(frozen=True)
@@ -206,4 +213,4 @@ class Optimizer:
             n_forward=ctx.counters.forward, n_adjoint=ctx.counters.adjoint,
             wall_time_s=ctx.wall_time_s, n_iter=ctx.iteration, status=outcome.status,
             message=outcome.message, x_best=ctx.x_best, objective_best=ctx.f_best,
-            history=list(ctx.history))
+            history=list(ctx.history), info=dict(outcome.info))

@@ -19,7 +19,17 @@ algorithm I. Continuous parameter optimization", Evolutionary Computation
 
 Genes are continuous in ``[lower, upper]``; the design that is evaluated is
 discrete: each gene rounded to the nearer of ``problem.discrete_values``
-(default the bounds).  Fitness (minimised) is
+(default the bounds).  **Every offspring is a new design**: a child whose
+design was evaluated before in the run, or already bred in this generation,
+is bred again (new parents, recombination and mutation) up to
+``max_tries`` times; if it is still a duplicate, genes chosen at random are
+moved across the rounding midpoint one at a time until the design is new.
+Only when that fails too (a small problem whose designs are nearly all
+evaluated) is the duplicate kept; it costs no analysis and is counted
+(``info["duplicates"]``).  Without this the population collapses onto a few
+designs: truncation selection with 1/N mutation and rounding re-creates the
+parents' designs, and the run evaluates a few hundred distinct designs in
+200 generations.  Fitness (minimised) is
 ``f(design) + penalty * sum_j violation_j(design)`` (static penalty, default
 weight 1e3: choose it so that one unit of violation outweighs any objective
 gain).  A design whose evaluation fails gets fitness ``+inf`` and the run goes
@@ -44,7 +54,8 @@ import numpy as np
 
 from ..errors import InputError
 from . import state as st
-from .base import EvaluationFailed, Optimizer, Outcome, RunContext, violations
+from .base import Optimizer, Outcome, RunContext
+from .binary import Archive, discrete_values, discretise, is_high
 
 
 # ---------------------------------------------------------------- operators
@@ -55,16 +66,6 @@ def initial_genes(rng: np.random.Generator, x0: np.ndarray, lower: np.ndarray,
     if include_x0:
         genes[0] = x0
     return genes
-
-
-def is_high(genes: np.ndarray, low_value: np.ndarray, high_value: np.ndarray) -> np.ndarray:
-    """True where a gene is nearer its high discrete value (ties go low)."""
-    return np.abs(genes - low_value) > np.abs(genes - high_value)
-
-
-def discretise(genes: np.ndarray, low_value: np.ndarray, high_value: np.ndarray) -> np.ndarray:
-    """Round each gene to the nearer of its two discrete values (ties go low)."""
-    return np.where(is_high(genes, low_value, high_value), high_value, low_value)
 
 
 def truncation_count(population: int, fraction: float) -> int:
@@ -96,6 +97,19 @@ def mutate(rng: np.random.Generator, genes: np.ndarray, probability: float, rho:
     delta = bits @ (2.0 ** -np.arange(precision))
     step = hit * sign * rho * (upper - lower) * delta
     return np.clip(genes + step, lower, upper)
+
+
+def push_across(rng: np.random.Generator, genes: np.ndarray, values, accept) -> np.ndarray:
+    """Move genes, in random order, across the rounding midpoint (each to a uniform value
+    on the other side) until ``accept(genes)``; returns the last genes tried."""
+    low, high = values
+    genes = genes.copy()
+    for i in rng.permutation(genes.size):
+        mid = 0.5 * (low[i] + high[i])
+        genes[i] = rng.uniform(low[i], mid) if genes[i] > mid else rng.uniform(np.nextafter(mid, high[i]), high[i])
+        if accept(genes):
+            break
+    return genes
 
 
 # ---------------------------------------------------------------- population
@@ -131,34 +145,6 @@ class Population:
                                    for k in ("objective", "violation", "fitness")))
 
 
-class Archive:
-    """Every discrete design evaluated in the run: key -> (objective, sum, max violation).
-
-    A design is evaluated once per run; this also makes the analysis count of a
-    resumed run equal to that of an uninterrupted one (no dependence on what
-    the problem happens to have cached).  Keys are the packed high/low bits.
-    """
-
-    def __init__(self, table: dict | None = None):
-        self.table = {k: tuple(float(v) for v in vals) for k, vals in (table or {}).items()}
-
-    @staticmethod
-    def key(high_row: np.ndarray) -> str:
-        return np.packbits(high_row.astype(np.uint8)).tobytes().hex()
-
-    def __contains__(self, key: str) -> bool:
-        return key in self.table
-
-    def __getitem__(self, key: str) -> tuple:
-        return self.table[key]
-
-    def add(self, key: str, objective: float, total: float, worst: float) -> None:
-        self.table[key] = (float(objective), float(total), float(worst))
-
-    def to_state(self) -> dict:
-        return {k: list(v) for k, v in self.table.items()}
-
-
 def _rng_from_state(state: dict) -> np.random.Generator:
     bit_gen = getattr(np.random, state["bit_generator"])()
     bit_gen.state = state
@@ -170,6 +156,7 @@ class BreederGA(Optimizer):
     """Breeder genetic algorithm on discrete (two-valued) designs."""
 
     name = "bga"
+    needs_gradient = False
     default_max_iter = 200
 
     @dataclass(frozen=True)
@@ -181,6 +168,8 @@ class BreederGA(Optimizer):
         mutation_range: rho, fraction of (upper - lower). mutation_precision: k.
         penalty: weight of the summed constraint violation in the fitness.
         include_x0: seed the initial population with x0.
+        max_tries: breedings tried per child before genes are pushed across the midpoint to
+        make its design new.
         """
 
         population: int = 50
@@ -192,6 +181,7 @@ class BreederGA(Optimizer):
         mutation_precision: int = 16
         penalty: float = 1e3
         include_x0: bool = True
+        max_tries: int = 50
 
     def __init__(self, **options: Any):
         super().__init__(**options)
@@ -200,6 +190,8 @@ class BreederGA(Optimizer):
             raise InputError(f"bga options population={o.population}, truncation={o.truncation}, "
                              f"elites={o.elites}: need population >= 2, 0 < truncation <= 1 "
                              "and 0 <= elites < population")
+        if not (isinstance(o.max_tries, (int, np.integer)) and o.max_tries >= 1):
+            raise InputError(f"bga option max_tries={o.max_tries!r}: give an integer >= 1")
 
     def check_problem(self, problem: Any) -> None:
         bounds = np.concatenate([np.ravel(problem.lower), np.ravel(problem.upper)])
@@ -208,88 +200,96 @@ class BreederGA(Optimizer):
                              "has an infinite bound; give finite lower/upper bounds")
 
     # -- evaluation ------------------------------------------------------------
-    def _discrete_values(self, problem: Any, ctx: RunContext):
-        values = getattr(problem, "discrete_values", None)
-        if values is None:
-            return ctx.lower, ctx.upper
-        lo, hi = (np.broadcast_to(np.asarray(v, float), (problem.n,)) for v in values)
-        return np.minimum(lo, hi), np.maximum(lo, hi)
-
-    def _evaluate(self, ctx: RunContext, genes: np.ndarray, values, archive: "Archive"
+    def _evaluate(self, ctx: RunContext, genes: np.ndarray, values, archive: Archive
                   ) -> Population:
         """Evaluate the discrete designs of ``genes``: new designs in one f_many call."""
-        high = is_high(genes, *values)
-        keys = [archive.key(row) for row in high]
-        new = list(dict.fromkeys(k for k in keys if k not in archive))  # unique, in order
-        if new:
-            rows = np.array([high[keys.index(k)] for k in new])
-            designs = np.where(rows, values[1], values[0])
-            objective = ctx.f_many(designs)
-            for key, x, f in zip(new, designs, objective):
-                archive.add(key, f, *self._violation(ctx, x))
-        table = np.array([archive[k] for k in keys]).reshape(len(keys), 3)
-        objective, total, worst = table.T
+        objective, total, worst = archive.evaluate(ctx, is_high(genes, *values), values).T
         fitness = np.where(np.isfinite(objective), objective + self.options.penalty * total, np.inf)
         return Population(genes, objective, worst, fitness)
 
-    @staticmethod
-    def _violation(ctx: RunContext, x: np.ndarray) -> tuple[float, float]:
-        """(sum, max) of the constraint violations at ``x``; inf if they cannot be evaluated."""
-        if not ctx.constraints:
-            return 0.0, 0.0
-        try:
-            v = violations(ctx.cons(x), ctx.c_lower, ctx.c_upper)
-        except EvaluationFailed:
-            return np.inf, np.inf
-        return float(v.sum()), float(v.max())
-
     # -- generations -------------------------------------------------------------
     def _breed(self, ctx: RunContext, pop: Population, rng: np.random.Generator,
-               values, archive: Archive) -> Population:
-        """One generation: truncation, elitism, recombination, mutation, evaluation."""
+               values, archive: Archive, tally: dict) -> Population:
+        """One generation: truncation, elitism, then distinct new children, evaluated."""
         o = self.options
         # Ties (common: many genotypes round to one design) are broken at random,
         # otherwise the same few genotypes are always selected and diversity dies.
         order = np.lexsort((rng.random(pop.fitness.size), pop.fitness))
-        selected = order[:truncation_count(o.population, o.truncation)]
-        n_children = o.population - o.elites
-        first, second = draw_parent_pairs(rng, selected.size, n_children)
-        children = recombine(rng, pop.genes[selected[first]], pop.genes[selected[second]],
-                             o.d, ctx.lower, ctx.upper)
-        probability = o.mutation_probability or 1.0 / ctx.lower.size
-        children = mutate(rng, children, probability, o.mutation_range,
-                          o.mutation_precision, ctx.lower, ctx.upper)
+        selected = pop.genes[order[:truncation_count(o.population, o.truncation)]]
+        taken: set[str] = set()
+        children = np.array([self._new_child(ctx, rng, selected, values, archive, taken, tally)
+                             for _ in range(o.population - o.elites)])
         children = self._evaluate(ctx, children, values, archive)
         return Population.concat(pop.take(order[:o.elites]), children)
 
+    def _child(self, ctx: RunContext, rng: np.random.Generator, selected: np.ndarray) -> np.ndarray:
+        """One recombined and mutated child of two distinct selected parents."""
+        o = self.options
+        first, second = draw_parent_pairs(rng, len(selected), 1)
+        child = recombine(rng, selected[first[0]], selected[second[0]], o.d, ctx.lower, ctx.upper)
+        probability = o.mutation_probability or 1.0 / ctx.lower.size
+        return mutate(rng, child, probability, o.mutation_range, o.mutation_precision,
+                      ctx.lower, ctx.upper)
+
+    def _new_child(self, ctx: RunContext, rng: np.random.Generator, selected: np.ndarray,
+                   values, archive: Archive, taken: set, tally: dict) -> np.ndarray:
+        """A child whose design is neither in the archive nor among this generation's."""
+        def is_new(genes):
+            key = archive.key(is_high(genes, *values))
+            return key not in archive and key not in taken
+
+        for _ in range(self.options.max_tries):
+            child = self._child(ctx, rng, selected)
+            if is_new(child):
+                break
+        else:
+            child = push_across(rng, child, values, is_new)
+            if not is_new(child):
+                tally["duplicates"] += 1  # the design space is (nearly) exhausted
+        taken.add(archive.key(is_high(child, *values)))
+        return child
+
     def _record(self, ctx: RunContext, iteration: int, pop: Population,
-                rng: np.random.Generator, seed: Any, values, archive: Archive) -> None:
+                rng: np.random.Generator, seed: Any, values, archive: Archive, tally: dict) -> None:
         best = pop.best()
         design = discretise(pop.genes[best], *values)
         state = {"seed": seed, "rng": rng.bit_generator.state, "population": pop.to_state(),
-                 "archive": archive.to_state()}
+                 "archive": archive.to_state(), "duplicates": tally["duplicates"]}
         ctx.record(iteration, design, float(pop.objective[best]), float(pop.violation[best]),
                    optimizer_state=state)
 
+    def _initial(self, ctx: RunContext, rng: np.random.Generator, values) -> np.ndarray:
+        """``x0`` (if asked) and uniform random genes, each a different design."""
+        genes = initial_genes(rng, ctx.x_current, ctx.lower, ctx.upper,
+                              self.options.population, self.options.include_x0)
+        seen: set[str] = set()
+        for row in genes:
+            if Archive.key(is_high(row, *values)) in seen:
+                row[:] = push_across(rng, row, values,
+                                     lambda g: Archive.key(is_high(g, *values)) not in seen)
+            seen.add(Archive.key(is_high(row, *values)))
+        return genes
+
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
-        values = self._discrete_values(problem, ctx)
+        values = discrete_values(problem, ctx)
         if ctx.saved is None:
             # An unseeded run draws its seed and saves it, so it can be repeated.
             seed = int(np.random.SeedSequence().entropy) if seed is None else int(seed)
-            rng, archive = np.random.default_rng(seed), Archive()
-            genes = initial_genes(rng, ctx.x_current, ctx.lower, ctx.upper,
-                                  self.options.population, self.options.include_x0)
-            pop = self._evaluate(ctx, genes, values, archive)
-            self._record(ctx, 0, pop, rng, seed, values, archive)
+            rng, archive, tally = np.random.default_rng(seed), Archive(), {"duplicates": 0}
+            pop = self._evaluate(ctx, self._initial(ctx, rng, values), values, archive)
+            self._record(ctx, 0, pop, rng, seed, values, archive, tally)
         else:
             saved = ctx.optimizer_state
             seed, rng = saved["seed"], _rng_from_state(saved["rng"])
             pop = Population.from_state(saved["population"], problem.n)
             archive = Archive(saved["archive"])
+            tally = {"duplicates": int(saved.get("duplicates", 0))}
         while ctx.iteration < max_iter:
-            pop = self._breed(ctx, pop, rng, values, archive)
-            self._record(ctx, ctx.iteration + 1, pop, rng, seed, values, archive)
+            pop = self._breed(ctx, pop, rng, values, archive, tally)
+            self._record(ctx, ctx.iteration + 1, pop, rng, seed, values, archive, tally)
         best = pop.best()
+        info = {"seed": seed, "distinct_designs": len(archive.table), "duplicates": tally["duplicates"]}
         return Outcome(discretise(pop.genes[best], *values), float(pop.objective[best]),
                        "max_iter", f"{ctx.iteration} generations of {self.options.population}; "
-                       f"seed {seed}")
+                       f"{info['distinct_designs']} distinct designs evaluated, "
+                       f"{info['duplicates']} duplicates; seed {seed}", info)

@@ -169,17 +169,25 @@ class RunContext:
 
     def grad(self, x: np.ndarray) -> np.ndarray:
         """Objective gradient at ``x``, shape ``(n,)``."""
+        return self._sensitivity("grad", "gradient", self.problem.grad, x)
+
+    def flip_sensitivity(self, x: np.ndarray) -> np.ndarray:
+        """``problem.flip_sensitivity(x)``: predicted change of ``f`` when each variable alone
+        moves to its other discrete value, shape ``(n,)``; counted as a gradient."""
+        return self._sensitivity("flip", "flip sensitivity", self.problem.flip_sensitivity, x)
+
+    def _sensitivity(self, key: str, what: str, func: Callable, x: np.ndarray) -> np.ndarray:
+        """An ``(n,)`` derivative-like vector at ``x``, cached, shape-checked, counted as an adjoint."""
         entry = self._entry(x)
-        if "grad" not in entry:
+        if key not in entry:
             self._solved(entry)
-            g = np.asarray(self._call("gradient", self.problem.grad, x), dtype=float)
+            g = np.asarray(self._call(what, func, x), dtype=float)
             if g.shape != (self.problem.n,):
-                self._fail(x, "gradient",
-                           f"gradient has shape {g.shape}, expected ({self.problem.n},)")
-            entry["grad"] = g
+                self._fail(x, what, f"{what} has shape {g.shape}, expected ({self.problem.n},)")
+            entry[key] = g
             if not self.counters.native:
                 self.counters.own_adjoint += 1
-        return entry["grad"].copy()
+        return entry[key].copy()
 
     def cons(self, x: np.ndarray) -> np.ndarray:
         """Constraint values at ``x``, shape ``(m,)``."""

@@ -1,0 +1,90 @@
+"""What the optimisers of 0/1 designs share: the two values, rounding, and the archive.
+
+A 0/1 design puts each variable at one of two values, the problem's
+``discrete_values`` (default: the bounds), and is stored as its "high" bits.
+The :class:`Archive` keeps every design a run evaluated, with its objective
+and constraint violation: a design is run once per run, new designs go to the
+problem in one ``f_many`` call (so a batch engine runs them in parallel), and
+a resumed run, which restores the archive, costs what the uninterrupted one
+did.  The GA, the adjoint-ranked discrete search and the baseline searches use
+it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .context import EvaluationFailed, RunContext
+from .problem import violations
+
+
+def discrete_values(problem: Any, ctx: RunContext) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` value of each variable: ``problem.discrete_values``, else the bounds."""
+    values = getattr(problem, "discrete_values", None)
+    if values is None:
+        return ctx.lower.copy(), ctx.upper.copy()
+    lo, hi = (np.broadcast_to(np.asarray(v, float), (problem.n,)) for v in values)
+    return np.minimum(lo, hi), np.maximum(lo, hi)
+
+
+def is_high(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """True where a value is nearer its high discrete value (ties go low)."""
+    return np.abs(x - low) > np.abs(x - high)
+
+
+def discretise(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Round each value to the nearer of its two discrete values (ties go low)."""
+    return np.where(is_high(x, low, high), high, low)
+
+
+class Archive:
+    """Every 0/1 design evaluated in a run: key -> (objective, sum, max violation).
+
+    Keys are the packed high bits.  ``table`` is what the state saves.
+    """
+
+    def __init__(self, table: dict | None = None):
+        self.table = {k: tuple(float(v) for v in vals) for k, vals in (table or {}).items()}
+
+    @staticmethod
+    def key(high: np.ndarray) -> str:
+        return np.packbits(np.asarray(high, dtype=np.uint8)).tobytes().hex()
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.table
+
+    def __getitem__(self, key: str) -> tuple:
+        return self.table[key]
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    def to_state(self) -> dict:
+        return {k: list(v) for k, v in self.table.items()}
+
+    def evaluate(self, ctx: RunContext, highs: np.ndarray, values) -> np.ndarray:
+        """``(m, 3)`` rows (objective, sum, max violation) of the designs ``highs``;
+        designs not yet in the archive are evaluated, in one ``f_many`` call."""
+        highs = np.asarray(highs, dtype=bool).reshape(-1, values[0].size)
+        keys = [self.key(h) for h in highs]
+        new = list(dict.fromkeys(k for k in keys if k not in self))  # unique, in order
+        if new:
+            first = {k: i for i, k in reversed(list(enumerate(keys)))}
+            designs = np.array([np.where(highs[first[k]], values[1], values[0]) for k in new])
+            objective = ctx.f_many(designs)
+            for key, x, f in zip(new, designs, objective):
+                self.table[key] = (float(f), *constraint_violation(ctx, x))
+        return np.array([self.table[k] for k in keys]).reshape(len(keys), 3)
+
+
+def constraint_violation(ctx: RunContext, x: np.ndarray) -> tuple[float, float]:
+    """(sum, max) of the constraint violations at ``x``; inf if they cannot be evaluated."""
+    if not ctx.constraints:
+        return 0.0, 0.0
+    try:
+        v = violations(ctx.cons(x), ctx.c_lower, ctx.c_upper)
+    except EvaluationFailed:
+        return np.inf, np.inf
+    return float(v.sum()), float(v.max())

@@ -1,0 +1,260 @@
+"""Adjoint-ranked discrete search: every iterate a 0/1 design, every step verified by forward runs.
+
+Each variable takes one of the problem's two ``discrete_values`` (intruder
+absent/present, PTFE/steel).  One iteration from a feasible 0/1 design ``x``:
+
+1. **Sensitivities** ``s_i``: the predicted change of ``f`` when variable ``i``
+   alone moves to its other value.  A problem may offer
+   ``flip_sensitivity(x)`` (the reduced problem does: the adjoint's
+   derivatives with respect to the particle properties times the properties'
+   change, so that a void site, where a SIMP law's derivative vanishes, still
+   gets an informative value); otherwise ``grad f(x)_i (other_i - x_i)``.
+   One forward run with history and one adjoint sweep.
+2. **Candidate moves**: sets of at most ``L`` flips that keep every constraint
+   satisfied, the ``K`` with the lowest predicted change ``sum_i s_i``.  They
+   come from a small integer program (minimise ``s . d`` over binary flips
+   ``d``, constraints as the sum of their exact single-flip changes, which is
+   exact for separable constraints such as the volume and SRV, and
+   ``1 <= sum d <= L``), solved ``K`` times with a no-good cut after each
+   solution: the step of TOBS (Sivapuram & Picelli, *Finite Elem. Anal. Des.*
+   139, 2018), with the move limit ``L`` and with a verification added.
+3. **Verification**: the candidates are run forward (one ``f_many`` call, so
+   a batch engine runs them in parallel) and the best one that lowers ``f``
+   is the next iterate.  If none does, the move limit grows (``L = 1, 2, ...,
+   max_flips``), then further candidates are taken, up to ``max_candidates``
+   per iterate; when they are exhausted too, ``x`` is a local optimum of the
+   verified neighbourhood and the run has converged.
+
+An infeasible start (e.g. no intruders under an intruder-count equality) is
+first made feasible by **construction**: each iteration ranks the single flips
+that reduce the total constraint violation by ``s`` and keeps the best of the
+``K`` verified ones (the greedy search of PROBLEMS.md, with the adjoint
+choosing which designs to run).
+
+Every evaluated design is kept in an archive (saved with the state), so no
+design is run twice and a resumed run repeats the uninterrupted one exactly:
+the algorithm has no randomness.  ``n_forward`` counts the forward runs of
+the verification and those with history behind each sensitivity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.optimize import Bounds, LinearConstraint, milp
+
+from ..errors import InputError
+from .base import FEAS_TOL, Optimizer, Outcome, RunContext, violations
+from .binary import Archive, discrete_values, is_high
+
+#: Relative improvement of ``f`` below which a verified move does not count as better.
+IMPROVE_TOL = 1e-12
+
+
+class DiscreteSearch(Optimizer):
+    """Adjoint-ranked flip/swap search over 0/1 designs, verified by forward runs."""
+
+    name = "discrete"
+    needs_gradient = False
+    default_max_iter = 200
+
+    @dataclass(frozen=True)
+    class Options:
+        """Discrete search settings.
+
+        candidates: K, designs verified per try (one f_many call each).
+        max_candidates: candidates verified per iterate before it counts as a local optimum.
+        max_flips: largest move (number of flipped variables) tried.
+        start: "x0" (x0 rounded to the nearer discrete value) or "low" (every variable low:
+        no intruders, all material B).
+        budget: stop before the forward analyses exceed this (0: no limit).
+        """
+
+        candidates: int = 16
+        max_candidates: int = 48
+        max_flips: int = 3
+        start: str = "x0"
+        budget: int = 0
+
+        def __post_init__(self):
+            for key, least in (("candidates", 1), ("max_candidates", 1), ("max_flips", 1), ("budget", 0)):
+                value = getattr(self, key)
+                if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                    raise InputError(f"discrete option {key}={value!r}: give an integer >= {least}")
+            if self.max_candidates < self.candidates:
+                raise InputError(f"discrete options candidates={self.candidates} > max_candidates="
+                                 f"{self.max_candidates}: max_candidates must be at least candidates")
+            if self.start not in ("x0", "low"):
+                raise InputError(f"discrete option start={self.start!r}: use 'x0' or 'low'")
+
+    def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
+        return _Search(self.options, problem, ctx).solve(max_iter)
+
+
+class _Search:
+    """One discrete search: the current design, the archive of verified designs, the phase."""
+
+    def __init__(self, options, problem: Any, ctx: RunContext):
+        self.o, self.problem, self.ctx = options, problem, ctx
+        self.values = discrete_values(problem, ctx)
+        if np.any(self.values[0] == self.values[1]):
+            raise InputError("the discrete search needs two different values per variable "
+                             "(the problem's discrete_values or its bounds)")
+        saved = ctx.optimizer_state if ctx.saved is not None else {}
+        self.archive = Archive(saved.get("archive"))
+        self.phase = saved.get("phase", "construct")
+
+    # designs -------------------------------------------------------------------------
+    def design(self, high: np.ndarray) -> np.ndarray:
+        return np.where(high, self.values[1], self.values[0])
+
+    def start(self) -> np.ndarray:
+        if self.o.start == "low":
+            return np.zeros(self.problem.n, dtype=bool)
+        return is_high(self.ctx.x_current, *self.values)  # x0 rounded, ties low (as the GA)
+
+    def evaluate(self, highs: list[np.ndarray]) -> np.ndarray:
+        """``(m, 3)``: objective, sum and max violation of each design (archived or run)."""
+        return self.archive.evaluate(self.ctx, np.array(highs), self.values)
+
+    # sensitivities ---------------------------------------------------------------------
+    def sensitivity(self, high: np.ndarray) -> np.ndarray:
+        x = self.design(high)
+        flip = getattr(self.problem, "flip_sensitivity", None)
+        if flip is not None:
+            s = self.ctx.flip_sensitivity(x)
+        else:
+            s = self.ctx.grad(x) * (self.design(~high) - x)
+        return np.asarray(s, dtype=float)
+
+    def flip_changes(self, high: np.ndarray) -> np.ndarray:
+        """``(m, n)``: each constraint's exact change when variable i alone flips."""
+        m = len(self.ctx.constraints)
+        if m == 0:
+            return np.zeros((0, high.size))
+        g0 = self.ctx.cons(self.design(high))
+        out = np.empty((m, high.size))
+        for i in range(high.size):
+            h = high.copy()
+            h[i] = ~h[i]
+            out[:, i] = self.ctx.cons(self.design(h)) - g0
+        return out
+
+    # moves -------------------------------------------------------------------------------
+    def construction_moves(self, high, s, dg, total):
+        """Single flips that reduce the total violation, best predicted first."""
+        g0 = self.ctx.cons(self.design(high))
+        lo, hi = self.ctx.c_lower, self.ctx.c_upper
+        after = np.array([violations(g0 + dg[:, i], lo, hi).sum() for i in range(high.size)])
+        ok = np.flatnonzero(after < total - FEAS_TOL)
+        return [np.array([i]) for i in ok[np.argsort(s[ok], kind="stable")]]
+
+    def ranked_moves(self, high, s, dg, limit: int):
+        """Feasible moves of at most ``limit`` flips, lowest predicted change first (a generator:
+        one integer program per move, each solution cut off before the next)."""
+        n = high.size
+        g0 = self.ctx.cons(self.design(high)) if dg.shape[0] else np.zeros(0)
+        rows, lbs, ubs = [np.ones(n)], [1.0], [float(limit)]
+        for j in range(dg.shape[0]):
+            lo, hi = self.ctx.c_lower[j], self.ctx.c_upper[j]
+            # equalities hold to round-off only: allow a relative 1e-9
+            tol = 1e-9 * max([1.0] + [abs(b) for b in (lo, hi) if np.isfinite(b)])
+            rows.append(dg[j])
+            lbs.append(lo - g0[j] - tol if np.isfinite(lo) else -np.inf)
+            ubs.append(hi - g0[j] + tol if np.isfinite(hi) else np.inf)
+        while True:
+            res = milp(s, integrality=np.ones(n), bounds=Bounds(0, 1),
+                       constraints=LinearConstraint(np.array(rows), lbs, ubs))
+            if res.status != 0 or res.x is None:
+                return
+            d = res.x > 0.5
+            rows.append(np.where(d, 1.0, -1.0))  # no-good cut: not this move again
+            lbs.append(-np.inf)
+            ubs.append(float(d.sum()) - 1.0)
+            yield np.flatnonzero(d)
+
+    # one iteration ---------------------------------------------------------------------
+    def step(self, high: np.ndarray, f: float):
+        """The next iterate ``(design, f)``, or None when no verified move improves."""
+        s = self.sensitivity(high)
+        dg = self.flip_changes(high)
+        total = self.evaluate([high])[0, 1]
+        if total > FEAS_TOL:
+            self.phase = "construct"
+            moves = self.construction_moves(high, s, dg, total)[:self.o.candidates]
+            if not moves:
+                return None
+            trial = [self._apply(high, m) for m in moves]
+            values = self.evaluate(trial)[:, 0]
+            best = int(np.argmin(values))
+            return trial[best], float(values[best])
+        self.phase = "improve"
+        tried: set[str] = set()
+        for limit in range(1, self.o.max_flips + 1):
+            ranked = self.ranked_moves(high, s, dg, limit)
+            while len(tried) < self.o.max_candidates and not self.over_budget():
+                want = min(self.o.candidates, self.o.max_candidates - len(tried))
+                trial = self._take_new(ranked, high, tried, want)
+                if not trial:
+                    break
+                rows = self.evaluate(trial)
+                values = np.where(rows[:, 2] <= FEAS_TOL, rows[:, 0], np.inf)
+                best = int(np.argmin(values))
+                if values[best] < f - IMPROVE_TOL * abs(f):
+                    return trial[best], float(values[best])
+        return None
+
+    def _take_new(self, ranked, high, tried: set, want: int) -> list[np.ndarray]:
+        """The next ``want`` designs from the ranked moves not tried at this iterate."""
+        out = []
+        for move in ranked:
+            h = self._apply(high, move)
+            key = Archive.key(h)
+            if key not in tried:
+                tried.add(key)
+                out.append(h)
+                if len(out) >= want:
+                    break
+        return out
+
+    @staticmethod
+    def _apply(high: np.ndarray, move: np.ndarray) -> np.ndarray:
+        h = high.copy()
+        h[move] = ~h[move]
+        return h
+
+    def over_budget(self) -> bool:
+        return bool(self.o.budget) and self.ctx.counters.forward >= self.o.budget
+
+    # driver ------------------------------------------------------------------------------
+    def record(self, iteration: int, high: np.ndarray, f: float) -> None:
+        viol = self.archive[Archive.key(high)][2]
+        self.ctx.record(iteration, self.design(high), f, viol,
+                        status="construct" if viol > FEAS_TOL else "ok",
+                        optimizer_state={"archive": self.archive.to_state(), "phase": self.phase})
+
+    def solve(self, max_iter: int) -> Outcome:
+        if self.ctx.saved is None:
+            high = self.start()
+            f = float(self.evaluate([high])[0, 0])
+            self.record(0, high, f)
+        else:
+            high = is_high(self.ctx.x_current, *self.values)
+            f = self.archive[Archive.key(high)][0]
+        status = "max_iter"
+        while self.ctx.iteration < max_iter:
+            if self.over_budget():
+                status = "stopped: forward-analysis budget used"
+                break
+            nxt = self.step(high, f)
+            if nxt is None:
+                status = ("converged: no improving move among the verified candidates"
+                          if self.phase == "improve" else "failed: no flip reduces the constraint violation")
+                break
+            high, f = nxt
+            self.record(self.ctx.iteration + 1, high, f)
+        info = {"distinct_designs": len(self.archive), "phase": self.phase}
+        return Outcome(self.design(high), f, status,
+                       f"{self.ctx.iteration} moves, {len(self.archive)} distinct designs verified", info)
