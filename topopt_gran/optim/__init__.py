@@ -24,6 +24,8 @@ OPTIMIZERS: dict[str, str] = {
     "slsqp": "topopt_gran.optim.nlopt_opt:SLSQP",
     "bga": "topopt_gran.optim.bga:BreederGA",
     "discrete": "topopt_gran.optim.discrete:DiscreteSearch",
+    "greedy_search": "topopt_gran.optim.greedy_search:GreedySearch",
+    "flip_search": "topopt_gran.optim.flip_search:FlipSearch",
 }
 
 

@@ -79,6 +79,18 @@ class Archive:
         return np.array([self.table[k] for k in keys]).reshape(len(keys), 3)
 
 
+def flipped(high: np.ndarray, idx) -> np.ndarray:
+    """A copy of ``high`` with the variables ``idx`` flipped."""
+    out = high.copy()
+    out[list(idx)] = ~out[list(idx)]
+    return out
+
+
+def total_violation(ctx: RunContext, high: np.ndarray, values) -> float:
+    """Summed constraint violation of the design ``high`` (constraints only: no simulation)."""
+    return constraint_violation(ctx, np.where(high, values[1], values[0]))[0]
+
+
 def constraint_violation(ctx: RunContext, x: np.ndarray) -> tuple[float, float]:
     """(sum, max) of the constraint violations at ``x``; inf if they cannot be evaluated."""
     if not ctx.constraints:

@@ -47,7 +47,7 @@ from scipy.optimize import Bounds, LinearConstraint, milp
 
 from ..errors import InputError
 from .base import FEAS_TOL, Optimizer, Outcome, RunContext, violations
-from .binary import Archive, discrete_values, is_high
+from .binary import Archive, discrete_values, flipped, is_high
 
 #: Relative improvement of ``f`` below which a verified move does not count as better.
 IMPROVE_TOL = 1e-12
@@ -186,7 +186,7 @@ class _Search:
             moves = self.construction_moves(high, s, dg, total)[:self.o.candidates]
             if not moves:
                 return None
-            trial = [self._apply(high, m) for m in moves]
+            trial = [flipped(high, m) for m in moves]
             values = self.evaluate(trial)[:, 0]
             best = int(np.argmin(values))
             return trial[best], float(values[best])
@@ -210,7 +210,7 @@ class _Search:
         """The next ``want`` designs from the ranked moves not tried at this iterate."""
         out = []
         for move in ranked:
-            h = self._apply(high, move)
+            h = flipped(high, move)
             key = Archive.key(h)
             if key not in tried:
                 tried.add(key)
@@ -218,12 +218,6 @@ class _Search:
                 if len(out) >= want:
                     break
         return out
-
-    @staticmethod
-    def _apply(high: np.ndarray, move: np.ndarray) -> np.ndarray:
-        h = high.copy()
-        h[move] = ~h[move]
-        return h
 
     def over_budget(self) -> bool:
         return bool(self.o.budget) and self.ctx.counters.forward >= self.o.budget

@@ -1,0 +1,186 @@
+"""0/1 designs: the adjoint-ranked discrete search, the baseline searches and the GA's
+distinct offspring, against brute force on problems small enough to enumerate.
+
+Small scenes: the 4 x 4 square packing (3 x 3 = 9 sites, mirror symmetry: 6
+variables, 3 pairs and 3 axis sites, so 64 designs) and the k = 3 hexagonal
+packing (19 beads, 11 variables, 2,048 designs; slow).
+"""
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from topopt_gran.cli_optimize import optimize, reduced_problem
+from topopt_gran.optim import CountingProblem, get_optimizer
+from topopt_gran.optim.binary import Archive
+from topopt_gran.responses import ParticleEnergy, PeakValue
+from topopt_gran.simulate import simulate
+
+GRID = {"rows": 4, "cols": 4, "t_end": 4e-4}
+HEX = {"k": 3, "t_end": 3e-4, "dt": 2e-6}
+
+
+def all_designs(rp):
+    """Every 0/1 design of ``rp`` (rows), at its discrete values."""
+    lo, hi = rp.discrete_values
+    bits = np.array(list(itertools.product([False, True], repeat=rp.n)))
+    return np.where(bits, hi, lo)
+
+
+def brute_force(rp):
+    """The feasible design with the lowest f, and that f."""
+    X = all_designs(rp)
+    f = rp.f_many(X)
+    feasible = np.array([all(c.violation(x) <= 1e-6 for c in rp.constraints) for x in X])
+    best = np.flatnonzero(feasible)[np.argmin(f[feasible])]
+    return X[best], f[best]
+
+
+# ------------------------------------------------------------------ brute force
+@pytest.mark.parametrize("name,overrides,criterion", [
+    ("dispersion", {**GRID, "n_max": 3}, "peak"),       # volume equality + SRV: pair + axis site
+    ("dispersion", {**GRID, "n_max": 3}, "objective"),
+    ("deflection", GRID, "objective"),                  # unconstrained, maximised average
+])
+def test_discrete_search_finds_the_brute_force_optimum(name, overrides, criterion):
+    prob, rp = reduced_problem(name, overrides, criterion=criterion)
+    x_best, f_best = brute_force(rp)
+    res = get_optimizer("discrete").run(rp, progress=False)
+    assert res.objective == pytest.approx(f_best, rel=1e-12), (res.x, x_best)
+    np.testing.assert_array_equal(res.x, x_best)
+    assert res.greyness == 0.0 and res.constraint_violation <= 1e-6
+
+
+def test_greedy_and_flip_search_end_feasible_and_no_better_than_brute_force():
+    prob, rp = reduced_problem("dispersion", {**GRID, "n_max": 3}, criterion="peak")
+    x_best, f_best = brute_force(rp)
+    for name in ("greedy_search", "flip_search"):
+        res = get_optimizer(name).run(rp, progress=False)
+        assert res.constraint_violation <= 1e-6 and res.greyness == 0.0, name
+        assert res.objective >= f_best - 1e-15, name
+        assert res.info["distinct_designs"] == res.n_forward, name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["hex_min_end", "hex_min_center", "hex_max_sides"])
+def test_discrete_search_finds_the_brute_force_optimum_hex(name):
+    prob, rp = reduced_problem(name, HEX)
+    x_best, f_best = brute_force(rp)
+    res = get_optimizer("discrete").run(rp, progress=False)
+    assert res.objective == pytest.approx(f_best, rel=1e-12)
+
+
+# ------------------------------------------------------------------ sensitivities
+def test_flip_sensitivity_is_the_gradient_times_the_step_for_a_linear_law():
+    # p = q = 1: the properties are linear in x, so the property-space prediction of a flip
+    # must equal grad f . (other - x) exactly (grad f is checked against FD in test_adjoint.py)
+    prob, rp = reduced_problem("dispersion", {**GRID, "p": 1.0, "q": 1.0})
+    x = np.where(np.arange(rp.n) % 2 == 0, 1.0, rp.lower)
+    other = np.where(x > 0.5, rp.lower, 1.0)
+    s = rp.flip_sensitivity(x)
+    np.testing.assert_allclose(s, rp.grad(x) * (other - x), rtol=1e-10, atol=1e-14)
+    assert rp.n_adjoint == 1  # one sweep for both
+
+
+def test_flip_sensitivity_predicts_the_sign_of_single_flips():
+    # the secant in property space, at a design with intruders, against the true change
+    prob, rp = reduced_problem("dispersion", GRID)
+    x = np.where(np.arange(rp.n) % 3 == 0, 1.0, rp.lower)
+    s = rp.flip_sensitivity(x)
+    f0 = rp.evaluate(x)["objective"]
+    true = []
+    for i in range(rp.n):
+        xf = x.copy()
+        xf[i] = rp.lower[i] if x[i] > 0.5 else 1.0
+        true.append(rp.evaluate(xf)["objective"] - f0)
+    big = np.abs(true) > 0.1 * np.max(np.abs(true))
+    assert np.all(np.sign(s[big]) == np.sign(np.array(true)[big]))
+
+
+def test_peak_criterion_has_no_gradient_and_its_f_is_the_plain_peak():
+    prob, rp = reduced_problem("dispersion", GRID, criterion="peak")
+    x = np.full(rp.n, 0.5)
+    e = rp.evaluate(x, peak=True)
+    assert rp.f(x) == pytest.approx(e["peak"] / prob.scene.input_energy(), rel=1e-12)
+    with pytest.raises(Exception, match="no gradient"):
+        rp.grad(x)
+
+
+# ------------------------------------------------------------------ resume
+def test_discrete_search_resumes_to_the_uninterrupted_result(tmp_path):
+    prob, rp = reduced_problem("dispersion", {**GRID, "n_max": 3}, criterion="peak")
+    whole = get_optimizer("discrete").run(rp, progress=False, out_dir=tmp_path / "whole")
+    get_optimizer("discrete").run(rp, 1, progress=False, out_dir=tmp_path / "split")
+    resumed = get_optimizer("discrete").run(rp, progress=False, out_dir=tmp_path / "split", resume=True)
+    np.testing.assert_array_equal(whole.x, resumed.x)
+    assert whole.objective == resumed.objective and whole.n_forward == resumed.n_forward
+    assert [r["objective"] for r in whole.history] == [r["objective"] for r in resumed.history]
+
+
+# ------------------------------------------------------------------ the GA
+def test_ga_offspring_are_all_new_designs():
+    # 12 bits, 4096 designs: every child of every generation is a design not seen before,
+    # so each generation adds exactly population - elites analyses
+    w = np.linspace(-1.0, 1.0, 12)
+    prob = CountingProblem(lambda x: float(w @ x), lambda x: w.copy(), np.zeros(12), np.ones(12),
+                           np.full(12, 0.5), [], discrete_values=(0.0, 1.0))
+    res = get_optimizer("bga", population=20).run(prob, 30, progress=False, seed=4)
+    counts = [r["n_forward"] for r in res.history]
+    assert counts[0] == 20 and np.all(np.diff(counts) == 19)
+    assert res.info["distinct_designs"] == res.n_forward == counts[-1]
+    assert res.info["duplicates"] == 0
+
+
+def test_ga_counts_duplicates_when_the_design_space_is_exhausted():
+    # 4 bits = 16 designs, population 10 for 5 generations: 10 + 45 > 16 children
+    prob = CountingProblem(lambda x: float(x.sum()), lambda x: np.ones(4), np.zeros(4), np.ones(4),
+                           np.full(4, 0.5), [], discrete_values=(0.0, 1.0))
+    res = get_optimizer("bga", population=10).run(prob, 5, progress=False, seed=0)
+    assert res.n_forward == res.info["distinct_designs"] == 16
+    assert res.info["duplicates"] == 10 + 5 * 9 - 16
+    assert res.objective == 0.0
+
+
+def test_archive_runs_each_design_once():
+    calls = []
+    prob = CountingProblem(lambda x: calls.append(x.copy()) or float(x.sum()), lambda x: np.ones(3),
+                           np.zeros(3), np.ones(3), np.zeros(3), [])
+    from topopt_gran.optim.base import RunContext
+
+    ctx = RunContext(optimizer=get_optimizer("discrete"), problem=prob, fingerprint="t", out_dir=None,
+                     max_iter=1, progress=False, callback=None, saved=None)
+    archive = Archive()
+    values = (np.zeros(3), np.ones(3))
+    highs = np.array([[1, 0, 0], [1, 0, 0], [0, 1, 1]], dtype=bool)
+    rows = archive.evaluate(ctx, highs, values)
+    rows2 = archive.evaluate(ctx, highs[::-1], values)
+    assert len(calls) == 2 and list(rows[:, 0]) == [1.0, 1.0, 2.0] and list(rows2[:, 0]) == [2.0, 1.0, 1.0]
+
+
+# ------------------------------------------------------------------ optimize end to end
+def test_optimize_default_returns_a_0_1_design_whose_peak_a_fresh_simulation_confirms(tmp_path):
+    r = optimize("dispersion", None, {**GRID, "n_max": 3}, out=tmp_path, progress=False)
+    assert r["optimizer"] == "discrete" and r["criterion"] == "peak"
+    prob, rp = reduced_problem("dispersion", {**GRID, "n_max": 3})
+    x = np.asarray(r["x"])
+    lo, hi = rp.discrete_values
+    assert np.all((x == lo) | (x == hi)) and r["greyness"] == 0.0 and r["n_intruders"] == 3
+    # a fresh simulation of the design, independent of the reduced problem's evaluation
+    pk = PeakValue(ParticleEnergy(prob.scene.groups["targets"]))
+    simulate(prob.scene, prob.t_end, rp.integrator, rp.dt, observers=[pk], props=rp.props(x))
+    assert r["peak"] == pytest.approx(pk.result()["peak"], rel=1e-12)
+    assert r["criterion_value"] == pytest.approx(pk.result()["peak"] / prob.scene.input_energy(), rel=1e-12)
+    saved = json.loads((tmp_path / "result.json").read_text())
+    assert saved["x"] == r["x"] and saved["peak_unit"] == "J"
+    assert (tmp_path / "design.png").exists() and (tmp_path / "energy.png").exists()
+
+
+def test_energy_picture_curve_peaks_at_the_reported_peak_2x(tmp_path):
+    from topopt_gran.cli_optimize import peak_trace
+
+    prob, rp = reduced_problem("hex_min_end", HEX)
+    tr = peak_trace(rp, rp.x0, 2 * rp.t_end, n_samples=37)
+    e = rp.evaluate(rp.x0, t_end=2 * rp.t_end, peak=True)
+    assert np.max(tr["max"]) == tr["peak"] == pytest.approx(e["peak"], rel=1e-12)
+    assert tr["t"][-1] == pytest.approx(2 * rp.t_end, rel=1e-9)
