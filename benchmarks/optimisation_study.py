@@ -1,8 +1,14 @@
 """Optimisation study: every optimisation problem of PROBLEMS.md solved, one docs page each.
 
-For each problem (and variant) the design is optimised with Ipopt; the
-hexagonal problems are also solved with the breeder GA (population 50) for
-the gradient-vs-genetic comparison. Each run lives in ``OUT/<page>/<run>/``
+For each problem (and variant) the design is optimised with the default
+optimiser (``discrete``: the adjoint-ranked discrete search, a 0/1 design)
+and with Ipopt (the continuous relaxation the gradient method reaches); the
+hexagonal problems are also solved with the breeder GA (population 50, 200
+generations: the thesis's budget) for the gradient-vs-genetic comparison.
+Every run is seeded (``--seed``, default 0) and deterministic, so a rerun
+gives the same numbers; each table row is printed with the command that
+produces it. ``benchmarks/discrete_study.py`` shares these run directories
+and adds the baseline searches and the GA on the square packings. Each run lives in ``OUT/<page>/<run>/``
 (``topopt-gran optimize`` layout: result.json, history.csv, state.json,
 pictures, VTK); the page ``DOCS/<page>.md`` gets the picture, the energy
 curves of the design against the benchmarks and the numbers (objective, peak,
@@ -52,6 +58,21 @@ QUICK = {  # reduced scenes for --quick
 }
 
 
+METHODS = ("discrete", "ipopt", "bga")
+
+
+def command(problem, ov, method, opts, budget, seed, out) -> str:
+    """The ``topopt-gran optimize`` command that makes a run."""
+    parts = ["topopt-gran", "optimize", problem] + [a for k, v in ov.items() for a in ("--set", f"{k}={v}")]
+    if method != "discrete":  # the default optimiser
+        parts += ["--optimizer", method]
+    if budget is not None:
+        parts += ["--max-iter", str(budget)]
+    parts += [a for k, v in opts.items() for a in ("--option", f"{k}={v}")]
+    parts += ["--seed", str(seed), "--out", str(out)]
+    return " ".join(parts)
+
+
 def slug(label: str) -> str:
     s = "".join(c if c.isalnum() else "_" for c in label).lower()
     return "_".join(p for p in s.split("_") if p) or "run"
@@ -74,6 +95,7 @@ def run_all(args):
             base = out / page / slug(label)
             methods = []
             if not args.ga_only:
+                methods.append(("discrete", {}, None))
                 methods.append(("ipopt", {}, args.ipopt_iter))
             if problem in HEX and not args.no_ga:
                 methods.append(("bga", {"population": args.population}, args.ga_generations))
@@ -84,15 +106,18 @@ def run_all(args):
                 print(f"[{page} / {label}] {method} (budget {budget}){' resumed' if resume else ''} ...", flush=True)
                 r = optimize(problem, method, ov, max_iter=budget, seed=args.seed, out=d, resume=resume,
                              options=opts, progress=not args.no_progress)
+                r["command"] = command(problem, ov, method, opts, budget, args.seed, d)
+                print(f"    {r['command']}", flush=True)
                 print(f"    objective {r['objective']:.6g}, benchmarks "
                       + ", ".join(f"{k} {v:.6g}" for k, v in r["benchmarks"].items())
                       + f"; {r['n_forward']} transient / {r['n_adjoint']} adjoint, {r['wall_time_s']:.0f} s "
                       f"(+{time.perf_counter() - t0 - r['wall_time_s']:.0f} s post-processing)", flush=True)
                 runs[method] = r
-            for method in ("ipopt", "bga"):  # a method not run now but present on disk
+            for method in METHODS:  # a method not run now but present on disk
                 if method not in runs and (base / method / "result.json").exists():
                     runs[method] = json.loads((base / method / "result.json").read_text())
-            runs = {m: runs[m] for m in ("ipopt", "bga") if m in runs}
+                    runs[method].setdefault("command", "(run directory present; see its result.json)")
+            runs = {m: runs[m] for m in METHODS if m in runs}
             sections.append((label, problem, ov, runs))
             summary[f"{page} / {label}"] = {m: {k: r[k] for k in ("objective", "objective_rounded", "peak", "peak_2x",
                                                                   "benchmarks", "benchmarks_peak", "n_forward",
@@ -148,12 +173,11 @@ def write_page(docs: Path, page: str, sections, quick: bool):
             en = _copy_img(docs, r, "energy", f"{tag}_{method}_energy.png")
             cv = _copy_img(docs, r, "convergence", f"{tag}_{method}_convergence.png")
             lines += [f"### {method}", ""]
+            lines += [f"`{r.get('command', '')}`", ""]
             if img:
-                lines += [f"![{method} design]({img})", "",
-                          "Dark = material A / intruder present (value 1), light = material B / empty "
-                          "(x_min); striker arrow in red, target beads outlined in orange.", ""]
+                lines += [f"![{method} design]({img})", ""]
             if en:
-                lines += [f"![energy of the target beads]({en})", ""]
+                lines += [f"![peak quantity against time over 2 t_end]({en})", ""]
             lines += ["| design | objective | peak | peak (2 t_end) |", "|---|---|---|---|",
                       f"| **optimised ({method})** | **{fmt(r['objective'], '.6g')}** | {fmt(r['peak'])} | "
                       f"{fmt(r['peak_2x'])} |",
@@ -176,22 +200,22 @@ def write_page(docs: Path, page: str, sections, quick: bool):
                       f"{'yes' if beats else '**no**'}." + (f" Constraints: {cons}." if cons else ""), ""]
             if cv:
                 lines += [f"![convergence]({cv})", ""]
-        if "ipopt" in runs and "bga" in runs:
-            a, b = runs["ipopt"], runs["bga"]
-            lines += ["### Gradient (Ipopt) vs breeder GA", "",
-                      "| method | fitness | fitness of 0/1-rounded design | transient analyses | "
-                      "adjoint analyses | wall time (s) |", "|---|---|---|---|---|---|"]
-            for m, r in (("ipopt", a), (f"bga (population {b['options'].get('population')})", b)):
+        if "bga" in runs:
+            ga = runs["bga"]
+            lines += ["### Methods against the breeder GA", "",
+                      "| method | fitness (objective) | fitness of 0/1-rounded design | greyness | transient analyses "
+                      "| adjoint analyses | wall time (s) | vs GA | analyses / GA's |",
+                      "|---|---|---|---|---|---|---|---|---|"]
+            for m, r in runs.items():
+                gap = (r["objective"] - ga["objective"]) / abs(ga["objective"]) if ga["objective"] else float("nan")
+                used = (r["n_forward"] + r["n_adjoint"]) / ga["n_forward"] if ga["n_forward"] else float("nan")
                 lines.append(f"| {m} | {fmt(r['objective'], '.6g')} | {fmt(r['objective_rounded'], '.6g')} | "
-                             f"{r['n_forward']} | {r['n_adjoint']} | {r['wall_time_s']:.0f} |")
-            gap = (a["objective"] - b["objective"]) / abs(b["objective"]) if b["objective"] else float("nan")
-            ratio = a["n_forward"] / b["n_forward"] if b["n_forward"] else float("nan")
-            lines += ["", f"Ipopt fitness relative to the GA's: {100 * gap:+.1f} % (negative = better); Ipopt "
-                      f"used {ratio:.3f} of the GA's transient analyses (goal: within 5 % at no more than 1/10). "
-                      f"The GA ran {b['n_iter']} generations of the at most 200 of MODEL.md; its truncation "
-                      "selection had converged to a few designs by then (see its convergence plot), and "
-                      "`--ga-generations` with the same run directory resumes it exactly.",
-                      ""]
+                             f"{r['greyness']:.3f} | {r['n_forward']} | {r['n_adjoint']} | {r['wall_time_s']:.0f} | "
+                             f"{100 * gap:+.1f} % | {used:.3f} |")
+            lines += ["", "*vs GA*: objective relative to the GA's (negative = better); *analyses / GA's*: transient "
+                      "plus adjoint analyses over the GA's transient analyses (goal of issue 14 for the 0/1 design: "
+                      "within 5 % at no more than 0.1). The GA breeds only new designs (docs/optimisers.md), so its "
+                      f"{ga['n_forward']} analyses are {ga['n_forward']} distinct designs.", ""]
     (docs / f"{page}.md").write_text("\n".join(lines) + "\n")
 
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from topopt_gran import lattice
-from topopt_gran.design import X_MIN, Penalty, ThreePhase, TwoPhase, parametrise, srv_constraints
+from topopt_gran.design import X_MIN, Penalty, ThreePhase, TwoPhase, Volume, parametrise, srv_constraints
 from topopt_gran.errors import InputError
 from topopt_gran.problem import Problem
 from topopt_gran.reduced import OptimizationSpec
@@ -90,7 +90,8 @@ def hertz_peak_force(scene, i: int, j: int) -> float:
 
 def energy_problem(name: str, targets: dict, alpha: float, *, rows: int, cols: int, v0: float, t_end: float,
                    n_max: int, S: float, T: float, mode: str, p: float, q: float, x0: float, w: float,
-                   guess_k: int, integrator: str, dt: float, time: str, description: str) -> Problem:
+                   guess_k: int, integrator: str, dt: float, time: str, description: str,
+                   srv: bool = True) -> Problem:
     """``dispersion`` / ``deflection``: TwoPhase('tc') at every site, an energy objective.
 
     ``targets``: ``{group name: bead indices}`` (pooled into one target of sign ``alpha``).
@@ -103,7 +104,8 @@ def energy_problem(name: str, targets: dict, alpha: float, *, rows: int, cols: i
         sc.groups[g] = np.asarray(idx, dtype=np.int64)
     tgt = np.unique(np.concatenate([np.asarray(v) for v in targets.values()]))
     sc.groups["targets"] = tgt
-    constraints = srv_constraints(n_max, param.map) if n_max > 0 else []
+    constraints = (srv_constraints(n_max, param.map) if srv else [Volume(n_max, param.map, equality=True)]) \
+        if n_max > 0 else []
     N = int(param.map.designed("xi").sum())
     if x0 <= 0:  # automatic start
         x0 = (n_max + (N - n_max) * X_MIN) / N if n_max > 0 else 0.5
@@ -181,7 +183,7 @@ def layered_problem(name: str, *, rows: int, cols: int, v0: float, t_end: float,
     spec = OptimizationSpec(
         parametrisation=param, objective=objective, peak=peak, penalty=Penalty(w) if w > 0 else None,
         x0=x_start, benchmarks=bench, integrator=integrator, dt=dt, objective_scale=1.0 / f_ref,
-        peak_label="reaction force of an end-wall contact, the largest", peak_unit="N",
+        peak_label="end-wall contact force, max over the contacts", peak_unit="N",
     )
     desc = ("square packing, wall reaction forces: max top+bottom, min end; "
             + ("each site empty/steel/brass" if variant == "three_phase" else "left sites TC, right sites brass"))

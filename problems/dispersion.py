@@ -2,7 +2,8 @@
 
 ``n_max = 0``: unconstrained; ``n_max > 0`` (the reference variant is 20):
 volume equality plus SRV constraint, so the optimum is a 0/1 design with
-exactly ``n_max`` intruders. Benchmarks: no intruders, intruders at every
+exactly ``n_max`` intruders; ``srv = False`` keeps the volume constraint
+alone (the relaxed problem, e.g. for MMA with ``--option equalities=upper``). Benchmarks: no intruders, intruders at every
 site, and the educated guess (a 20-intruder triangle pointing at the striker,
 see ``problems/_grid.py``).
 """
@@ -11,9 +12,9 @@ from ._grid import energy_problem
 
 def build(rows: int = 20, cols: int = 20, v0: float = 0.095, t_end: float = 1.5e-3, n_max: int = 0,
           S: float = 8.0, T: float = 8.0, p: float = 3.0, q: float = 1.0, x0: float = 0.0, w: float = 0.0,
-          guess_k: int = 5, integrator: str = "newmark", dt: float = 1e-6, time: str = "sum"):
+          guess_k: int = 5, srv: bool = True, integrator: str = "newmark", dt: float = 1e-6, time: str = "sum"):
     last = [r * cols + cols - 1 for r in range(rows)]
     return energy_problem("dispersion", {"last_column": last}, 1.0, rows=rows, cols=cols, v0=v0, t_end=t_end,
-                          n_max=n_max, S=S, T=T, mode="pnorm", p=p, q=q, x0=x0, w=w, guess_k=guess_k,
+                          n_max=n_max, S=S, T=T, mode="pnorm", p=p, q=q, x0=x0, w=w, guess_k=guess_k, srv=srv,
                           integrator=integrator, dt=dt, time=time,
                           description="square packing, TC intruders: minimise the peak energy of the last column")

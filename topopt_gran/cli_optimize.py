@@ -82,6 +82,33 @@ def parse_options(items) -> dict:
     return parse_set(items, "--option", _json_or_text)
 
 
+def load_design(source, n: int, what: str = "--x0") -> np.ndarray:
+    """A design vector from an array, a ``.npy`` file or a ``result.json`` (its ``x``), checked to
+    have ``n`` finite entries."""
+    if isinstance(source, (str, os.PathLike)):
+        path = Path(source)
+        if not path.is_file():
+            raise InputError(f"{what} {path}: no such file; give a result.json (its x is used) or a .npy file")
+        try:
+            if path.suffix == ".npy":
+                x = np.load(path, allow_pickle=False)
+            else:
+                x = json.loads(path.read_text())["x"]
+        except (ValueError, KeyError, TypeError, OSError) as exc:
+            raise InputError(f"{what} {path}: cannot read a design from it ({type(exc).__name__}: {exc}); "
+                             "give a result.json with an 'x' list or a .npy array") from None
+    else:
+        x = source
+    try:
+        x = np.asarray(x, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: the design is not a list of numbers") from None
+    if x.size != n or not np.isfinite(x).all():
+        raise InputError(f"{what}: the design has {x.size} entries{'' if np.isfinite(x).all() else ' (not all finite)'}; "
+                         f"this problem has {n} design variables")
+    return x
+
+
 def rounded(rp, x) -> np.ndarray:
     """``x`` rounded to the nearer of the problem's two discrete values (ties low, as the GA)."""
     lo, hi = (np.broadcast_to(np.asarray(v, float), (rp.n,)) for v in rp.discrete_values)
@@ -166,11 +193,13 @@ def optimize(problem: str, optimizer: str | None = None, overrides: dict | None 
              max_iter: int | None = None, seed: int | None = None, out: str | os.PathLike = "out/optimize",
              resume: bool = False, integrator: str | None = None, options: dict | None = None,
              progress: bool = True, overwrite: bool = False, pictures: bool = True, _cache: dict | None = None,
-             scheduler: str | None = None, workers: int = 2, criterion: str | None = None) -> dict:
+             scheduler: str | None = None, workers: int = 2, criterion: str | None = None,
+             x0=None) -> dict:
     """Run ``optimizer`` (default :data:`DEFAULT_OPTIMIZER`) on ``problem``, write the run directory,
     return ``result.json``'s content.
 
-    ``criterion``: what the run minimises (:func:`run_criterion`). ``_cache``: a dict shared between
+    ``criterion``: what the run minimises (:func:`run_criterion`). ``x0``: the start design (an
+    array, a ``.npy`` file or a ``result.json``) instead of the problem's. ``_cache``: a dict shared between
     runs on the same problem (``compare``) so that the benchmark designs are simulated once.
     ``scheduler`` (``processes``, ``local`` or a dask address; ``inprocess``/None: no workers)
     evaluates populations and candidate batches (``f_many``: the GA, the discrete searches) on
@@ -188,6 +217,8 @@ def optimize(problem: str, optimizer: str | None = None, overrides: dict | None 
     from .reduced import ReducedProblem
 
     rp = ReducedProblem(prob, integrator=integrator, criterion=run_criterion(prob, opt, criterion))
+    if x0 is not None:
+        rp.x0 = rp.param.check(load_design(x0, rp.n))
     out = Path(out)
     with _population_workers(rp, problem, scheduler, workers):
         res = opt.run(rp, max_iter=max_iter, out_dir=out, resume=resume, progress=progress, seed=seed,
@@ -293,10 +324,12 @@ def write_pictures(out: Path, rp, x, history, result: dict, frames: dict) -> dic
             out / "energy.png", cache["trace"], cache["traces"], t_end=rp.t_end,
             ylabel=f"{rp.spec.peak_label} ({rp.spec.peak_unit})",
             title=f"{rp.problem.name}: design ({result['optimizer']}) vs benchmarks")
-    bench = {k: v["criterion"] for k, v in cache["bench"].items()}
+    bench = {k + (" (infeasible)" if v["max_violation"] > 1e-6 else ""): v["criterion"]
+             for k, v in cache["bench"].items()}
+    ylabel = "f = plain peak x objective scale" if rp.criterion == "peak" else "f = objective"
     files["convergence"] = plot_convergence(out / "convergence.png", history, benchmarks=bench, logy=True,
-                                            title=f"{rp.problem.name}: {result['optimizer']}, "
-                                                  f"minimising the {rp.criterion}")
+                                            ylabel=ylabel, title=f"{rp.problem.name}: {result['optimizer']}, "
+                                                                 f"minimising the {rp.criterion}")
     return files
 
 
@@ -434,19 +467,33 @@ def cmd_optimize(args):
     from .problem import parse_set
 
     opts = _options(args)
-    if "population" in opts and args.optimizer != "bga":
+    optimizer = args.optimizer or DEFAULT_OPTIMIZER
+    if "population" in opts and optimizer != "bga":
         raise InputError("--population is an option of the genetic algorithm (--optimizer bga)")
-    r = optimize(args.problem, args.optimizer, parse_set(args.set), max_iter=args.max_iter, seed=args.seed,
+    r = optimize(args.problem, optimizer, parse_set(args.set), max_iter=args.max_iter, seed=args.seed,
                  out=args.out, resume=args.resume, integrator=args.integrator, options=opts,
                  progress=not args.quiet, overwrite=args.overwrite, scheduler=args.scheduler,
-                 workers=args.workers)
-    print(f"{r['problem']} with {r['optimizer']}: objective {r['objective']:.6g} ({r['status']}), "
-          f"greyness {r['greyness']:.3f}, {r['n_forward']} transient + {r['n_adjoint']} adjoint analyses, "
-          f"{r['wall_time_s']:.1f} s")
-    for k, v in r["benchmarks"].items():
-        print(f"  benchmark {k}: {v:.6g}")
-    print(f"  peak {r['peak']:.4g}, over 2 t_end {r['peak_2x']:.4g}")
+                 workers=args.workers, criterion=args.criterion, x0=args.x0)
+    print(summary_text(r))
     print(f"  written: {', '.join(r['files'].values())}")
+
+
+def summary_text(r: dict) -> str:
+    """The lines ``optimize`` prints: what was minimised, the design's own figures, the benchmarks."""
+    unit = r.get("peak_unit", "")
+    lines = [f"{r['problem']} with {r['optimizer']} (minimising the {r['criterion']}): {r['status']}",
+             f"  objective {r['objective']:.6g}, peak {_fmt(r['peak'])} {unit} (over 2 t_end "
+             f"{_fmt(r['peak_2x'])} {unit}), greyness {r['greyness']:.3f}"
+             + (f", {r['n_intruders']} intruders" if r.get("n_intruders") is not None else ""),
+             f"  {r['n_forward']} transient + {r['n_adjoint']} adjoint analyses, {r['wall_time_s']:.1f} s"]
+    for k, v in r["benchmarks"].items():
+        lines.append(f"  benchmark {k}: objective {v:.6g}, peak {_fmt(r['benchmarks_peak'][k])} {unit}")
+    return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    """A number as ``%.4g``; a value the run could not measure (no peak declared) as n/a."""
+    return f"{v:.4g}" if isinstance(v, (int, float)) and np.isfinite(v) else "n/a"
 
 
 def cmd_compare(args):
@@ -484,13 +531,20 @@ def register(sub):
 
     p = sub.add_parser("optimize", help="optimise a problem's design; writes result.json, history, pictures, VTK")
     _common(p)
-    p.add_argument("--optimizer", required=True, choices=optimizer_names())
+    p.add_argument("--optimizer", default=None, choices=optimizer_names(),
+                   help=f"optimiser (default {DEFAULT_OPTIMIZER}: the adjoint-ranked discrete search, "
+                        "a 0/1 design; docs/optimisers.md compares them)")
+    p.add_argument("--criterion", default=None, choices=["objective", "peak"],
+                   help="what the run minimises (default: the problem's goal quantity for the discrete "
+                        "search, the GA and the baseline searches; the objective for gradient optimisers)")
     p.add_argument("--max-iter", type=int, default=None, help="total iteration budget (resumed parts included)")
     p.add_argument("--seed", type=int, default=None, help="random seed (genetic algorithm)")
     p.add_argument("--out", default="out/optimize", help="run directory (default out/optimize)")
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--overwrite", action="store_true", help="start again in an --out that holds a run")
     p.add_argument("--population", type=int, default=None, help="GA population (default 50)")
+    p.add_argument("--x0", metavar="FILE", default=None,
+                   help="start design: a result.json (its x) or a .npy file (default: the problem's start)")
     p.add_argument("--option", action="append", metavar="KEY=VALUE", help="an optimiser option (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--scheduler", default="inprocess", metavar="inprocess|processes|local|ADDRESS",

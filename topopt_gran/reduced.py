@@ -58,7 +58,7 @@ class OptimizationSpec:
     discrete_values: tuple = (None, 1.0)  # GA: (x_min, 1) unless given
     criterion: str = "objective"
     peak_sign: float = 1.0
-    peak_label: str = "energy of a target bead, the largest over the targets"  # what ``peak()`` measures
+    peak_label: str = "target-bead energy, max over the targets"  # what ``peak()`` measures
     peak_unit: str = "J"
 
 

@@ -52,6 +52,11 @@ class Archive:
     def key(high: np.ndarray) -> str:
         return np.packbits(np.asarray(high, dtype=np.uint8)).tobytes().hex()
 
+    @staticmethod
+    def high_of(key: str, n: int) -> np.ndarray:
+        """The design of a key (inverse of :meth:`key`)."""
+        return np.unpackbits(np.frombuffer(bytes.fromhex(key), dtype=np.uint8))[:n].astype(bool)
+
     def __contains__(self, key: str) -> bool:
         return key in self.table
 

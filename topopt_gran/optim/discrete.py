@@ -77,9 +77,13 @@ class DiscreteSearch(Optimizer):
         max_flips: int = 3
         start: str = "x0"
         budget: int = 0
+        large_moves: float = 0.25
+        large_candidates: int = 8
+        passes: tuple = ("small", "mixed")
 
         def __post_init__(self):
-            for key, least in (("candidates", 1), ("max_candidates", 1), ("max_flips", 1), ("budget", 0)):
+            for key, least in (("candidates", 1), ("max_candidates", 1), ("max_flips", 1), ("budget", 0),
+                               ("large_candidates", 1)):
                 value = getattr(self, key)
                 if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
                     raise InputError(f"discrete option {key}={value!r}: give an integer >= {least}")
@@ -88,6 +92,13 @@ class DiscreteSearch(Optimizer):
                                  f"{self.max_candidates}: max_candidates must be at least candidates")
             if self.start not in ("x0", "low"):
                 raise InputError(f"discrete option start={self.start!r}: use 'x0' or 'low'")
+            passes = (self.passes,) if isinstance(self.passes, str) else tuple(self.passes)
+            if not passes or any(p not in ("small", "mixed") for p in passes):
+                raise InputError(f"discrete option passes={self.passes!r}: a list of 'small' (moves of up to "
+                                 "max_flips flips) and 'mixed' (large moves too), e.g. ['small', 'mixed']")
+            object.__setattr__(self, "passes", passes)
+            if not (isinstance(self.large_moves, (int, float)) and 0.0 <= self.large_moves <= 1.0):
+                raise InputError(f"discrete option large_moves={self.large_moves!r}: a fraction in [0, 1]")
 
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
         return _Search(self.options, problem, ctx).solve(max_iter)
@@ -105,15 +116,21 @@ class _Search:
         saved = ctx.optimizer_state if ctx.saved is not None else {}
         self.archive = Archive(saved.get("archive"))
         self.phase = saved.get("phase", "construct")
+        self.passes = list(self.o.passes)
+        self.pass_index = int(saved.get("pass", 0))
+        self.best_key = saved.get("best")  # best feasible design of the finished passes
+        #: design key -> flip sensitivities: a later pass through the same designs runs no adjoint
+        self.s_cache = {k: np.asarray(v, float) for k, v in saved.get("sensitivities", {}).items()}
 
     # designs -------------------------------------------------------------------------
     def design(self, high: np.ndarray) -> np.ndarray:
         return np.where(high, self.values[1], self.values[0])
 
     def start(self) -> np.ndarray:
+        """The start design of every pass (``problem.x0`` rounded, ties low as the GA, or all low)."""
         if self.o.start == "low":
             return np.zeros(self.problem.n, dtype=bool)
-        return is_high(self.ctx.x_current, *self.values)  # x0 rounded, ties low (as the GA)
+        return is_high(np.asarray(self.problem.x0, float), *self.values)
 
     def evaluate(self, highs: list[np.ndarray]) -> np.ndarray:
         """``(m, 3)``: objective, sum and max violation of each design (archived or run)."""
@@ -121,13 +138,15 @@ class _Search:
 
     # sensitivities ---------------------------------------------------------------------
     def sensitivity(self, high: np.ndarray) -> np.ndarray:
-        x = self.design(high)
-        flip = getattr(self.problem, "flip_sensitivity", None)
-        if flip is not None:
-            s = self.ctx.flip_sensitivity(x)
-        else:
-            s = self.ctx.grad(x) * (self.design(~high) - x)
-        return np.asarray(s, dtype=float)
+        key = Archive.key(high)
+        if key not in self.s_cache:
+            x = self.design(high)
+            if getattr(self.problem, "flip_sensitivity", None) is not None:
+                s = self.ctx.flip_sensitivity(x)
+            else:
+                s = self.ctx.grad(x) * (self.design(~high) - x)
+            self.s_cache[key] = np.asarray(s, dtype=float)
+        return self.s_cache[key]
 
     def flip_changes(self, high: np.ndarray) -> np.ndarray:
         """``(m, n)``: each constraint's exact change when variable i alone flips."""
@@ -192,19 +211,43 @@ class _Search:
             return trial[best], float(values[best])
         self.phase = "improve"
         tried: set[str] = set()
-        for limit in range(1, self.o.max_flips + 1):
-            ranked = self.ranked_moves(high, s, dg, limit)
-            while len(tried) < self.o.max_candidates and not self.over_budget():
-                want = min(self.o.candidates, self.o.max_candidates - len(tried))
-                trial = self._take_new(ranked, high, tried, want)
-                if not trial:
+        # first batch: the best small moves and the best large ones, verified together
+        trial = []
+        for limit in (self.large_limits(high.size) if self.passes[self.pass_index] == "mixed" else []):
+            trial += self._take_new(self.ranked_moves(high, s, dg, limit), high, tried, self.o.large_candidates)
+        small = [self.ranked_moves(high, s, dg, limit) for limit in range(1, self.o.max_flips + 1)]
+        n_small = 0
+        for ranked in small:
+            while n_small < self.o.max_candidates and not self.over_budget():
+                more = self._take_new(ranked, high, tried, min(self.o.candidates, self.o.max_candidates - n_small))
+                if not more:
                     break
-                rows = self.evaluate(trial)
-                values = np.where(rows[:, 2] <= FEAS_TOL, rows[:, 0], np.inf)
-                best = int(np.argmin(values))
-                if values[best] < f - IMPROVE_TOL * abs(f):
-                    return trial[best], float(values[best])
+                n_small += len(more)
+                better = self._verify(trial + more, f)
+                trial = []
+                if better is not None:
+                    return better
+        return self._verify(trial, f)  # large moves only (no small move was left)
+
+    def _verify(self, trial: list[np.ndarray], f: float):
+        """The best feasible trial design if it lowers ``f``, as ``(design, f)``; else None."""
+        if not trial or self.over_budget():
+            return None
+        rows = self.evaluate(trial)
+        values = np.where(rows[:, 2] <= FEAS_TOL, rows[:, 0], np.inf)
+        best = int(np.argmin(values))
+        if values[best] < f - IMPROVE_TOL * abs(f):
+            return trial[best], float(values[best])
         return None
+
+    def large_limits(self, n: int) -> list[int]:
+        """Move limits of the large moves tried first at each iterate: ``large_moves * n`` flips,
+        halved while above ``max_flips`` (a TOBS-like move limit that shrinks when it fails)."""
+        out, limit = [], int(self.o.large_moves * n)
+        while limit > self.o.max_flips:
+            out.append(limit)
+            limit //= 2
+        return out
 
     def _take_new(self, ranked, high, tried: set, want: int) -> list[np.ndarray]:
         """The next ``want`` designs from the ranked moves not tried at this iterate."""
@@ -223,13 +266,23 @@ class _Search:
         return bool(self.o.budget) and self.ctx.counters.forward >= self.o.budget
 
     # driver ------------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {"archive": self.archive.to_state(), "phase": self.phase, "pass": self.pass_index,
+                "best": self.best_key, "sensitivities": self.s_cache}
+
     def record(self, iteration: int, high: np.ndarray, f: float) -> None:
         viol = self.archive[Archive.key(high)][2]
-        self.ctx.record(iteration, self.design(high), f, viol,
-                        status="construct" if viol > FEAS_TOL else "ok",
-                        optimizer_state={"archive": self.archive.to_state(), "phase": self.phase})
+        status = "construct" if viol > FEAS_TOL else self.passes[self.pass_index]
+        self.ctx.record(iteration, self.design(high), f, viol, status=status, optimizer_state=self.state())
+
+    def keep_best(self, high: np.ndarray) -> None:
+        key = Archive.key(high)
+        row = self.archive[key]
+        if row[2] <= FEAS_TOL and (self.best_key is None or row[0] < self.archive[self.best_key][0]):
+            self.best_key = key
 
     def solve(self, max_iter: int) -> Outcome:
+        """The passes in turn, each from the start design; the best feasible end design wins."""
         if self.ctx.saved is None:
             high = self.start()
             f = float(self.evaluate([high])[0, 0])
@@ -238,17 +291,30 @@ class _Search:
             high = is_high(self.ctx.x_current, *self.values)
             f = self.archive[Archive.key(high)][0]
         status = "max_iter"
+        while self.pass_index < len(self.passes):
+            status, high, f = self.one_pass(high, f, max_iter)
+            self.keep_best(high)
+            if not status.startswith("converged") or self.pass_index == len(self.passes) - 1:
+                break
+            self.pass_index += 1
+            high = self.start()
+            f = float(self.evaluate([high])[0, 0])
+        if self.best_key is not None:
+            high, f = Archive.high_of(self.best_key, high.size), self.archive[self.best_key][0]
+        info = {"distinct_designs": len(self.archive), "phase": self.phase, "passes": self.passes[:self.pass_index + 1]}
+        return Outcome(self.design(high), f, status,
+                       f"{self.ctx.iteration} moves in {self.pass_index + 1} pass(es), {len(self.archive)} distinct "
+                       "designs verified", info)
+
+    def one_pass(self, high, f, max_iter: int):
+        """Moves from ``high`` until no verified move improves: ``(status, design, f)``."""
         while self.ctx.iteration < max_iter:
             if self.over_budget():
-                status = "stopped: forward-analysis budget used"
-                break
+                return "stopped: forward-analysis budget used", high, f
             nxt = self.step(high, f)
             if nxt is None:
-                status = ("converged: no improving move among the verified candidates"
-                          if self.phase == "improve" else "failed: no flip reduces the constraint violation")
-                break
+                return ("converged: no improving move among the verified candidates" if self.phase == "improve"
+                        else "failed: no flip reduces the constraint violation"), high, f
             high, f = nxt
             self.record(self.ctx.iteration + 1, high, f)
-        info = {"distinct_designs": len(self.archive), "phase": self.phase}
-        return Outcome(self.design(high), f, status,
-                       f"{self.ctx.iteration} moves, {len(self.archive)} distinct designs verified", info)
+        return "max_iter", high, f

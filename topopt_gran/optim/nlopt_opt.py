@@ -1,13 +1,21 @@
 """NLopt gradient algorithms: MMA, CCSAQ and SLSQP.
 
 Constraint mapping (NLopt wants ``c(x) <= 0``): a constraint
-``lower <= g(x) <= upper`` becomes ``g(x) - upper <= 0`` if ``upper`` is
-finite and ``lower - g(x) <= 0`` if ``lower`` is finite (a two-sided
-constraint gives two rows).  An equality (``lower == upper``) becomes
-``g(x) - lower = 0`` for SLSQP.  MMA and CCSAQ do not take equalities; a
-problem with one is refused with an InputError (a two-inequality band was
-tried and stalls MMA/CCSAQ at wrong points; use slsqp or ipopt, or state the
-constraint as an inequality).
+``lower <= g(x) <= upper`` becomes ``(g(x) - upper) / s <= 0`` if ``upper`` is
+finite and ``(lower - g(x)) / s <= 0`` if ``lower`` is finite (a two-sided
+constraint gives two rows).  ``s`` is the constraint's reference magnitude,
+the largest of its finite bounds and ``|g(x0)|`` when that exceeds 100, else
+1: an SRV bound of ~3e5 with site gradients up to 1e6 would otherwise dwarf
+an O(1) objective, and MMA's first step jumps to a trivial design; rows of
+order 1 to 100 are what MMA is made for (Svanberg's scaling guideline) and
+stay as they are.  ``constraint_tol`` applies to the scaled rows.
+An equality (``lower == upper``) becomes ``(g(x) - lower) / s = 0`` for SLSQP.
+MMA and CCSAQ do not take equalities: by default a problem with one is
+refused with an InputError (a two-inequality band was tried and stalls
+MMA/CCSAQ at wrong points); option ``equalities="upper"`` states each
+equality as ``g <= bound`` (for the volume equality of ``n_max`` intruders:
+"at most ``n_max``", which its SRV companion still pushes to 0/1), and
+``"lower"`` as ``g >= bound``.
 
 One iteration = one objective evaluation (NLopt's ``maxeval``); history is
 recorded at every evaluation, including CCSA inner iterations and line-search
@@ -34,7 +42,8 @@ _STATUS = {nlopt.SUCCESS: "converged", nlopt.STOPVAL_REACHED: "converged (stopva
 
 @dataclass(frozen=True)
 class _Rows:
-    """Constraint rows as NLopt sees them: ``sign * (g[index] - bound)``."""
+    """Constraint rows as NLopt sees them: ``sign * (g[index] - bound)``, ``sign`` = +-1 over the
+    constraint's reference magnitude."""
 
     index: np.ndarray
     sign: np.ndarray
@@ -47,17 +56,33 @@ class _Rows:
         return self.sign[:, None] * jac[self.index]
 
 
-def _constraint_rows(c_lower: np.ndarray, c_upper: np.ndarray) -> tuple[_Rows, _Rows]:
-    """Split the constraints into NLopt inequality rows and equality rows."""
+#: Constraint magnitudes up to this are left unscaled (Svanberg's guideline for MMA: constraint
+#: values of order 1 to 100; dividing these changes MMA's conservative steps for no gain).
+UNSCALED_UP_TO = 100.0
+
+
+def reference_magnitudes(c_lower: np.ndarray, c_upper: np.ndarray, g0: np.ndarray) -> np.ndarray:
+    """Per constraint: the largest of its finite bounds and ``|g(x0)|`` where that exceeds
+    :data:`UNSCALED_UP_TO`, else 1."""
+    mags = [np.abs(g0)] + [np.where(np.isfinite(b), np.abs(b), 0.0) for b in (c_lower, c_upper)]
+    ref = np.max(mags, axis=0)
+    return np.where(ref > UNSCALED_UP_TO, ref, 1.0)
+
+
+def _constraint_rows(c_lower: np.ndarray, c_upper: np.ndarray, scale: np.ndarray,
+                     equalities: str = "keep") -> tuple[_Rows, _Rows]:
+    """Split the constraints into NLopt inequality rows and equality rows, each divided by its
+    reference magnitude ``scale``; ``equalities="upper"|"lower"`` turns each equality into that
+    one-sided inequality."""
     ineq, eq = [], []
-    for i, (lo, hi) in enumerate(zip(c_lower, c_upper)):
-        if lo == hi:
-            eq.append((i, 1.0, lo))
+    for i, (lo, hi, s) in enumerate(zip(c_lower, c_upper, scale)):
+        if lo == hi and equalities == "keep":
+            eq.append((i, 1.0 / s, lo))
             continue
-        if np.isfinite(hi):
-            ineq.append((i, 1.0, hi))
-        if np.isfinite(lo):
-            ineq.append((i, -1.0, lo))
+        if np.isfinite(hi) and not (lo == hi and equalities == "lower"):
+            ineq.append((i, 1.0 / s, hi))
+        if np.isfinite(lo) and not (lo == hi and equalities == "upper"):
+            ineq.append((i, -1.0 / s, lo))
 
     def pack(rows):
         idx, sign, bound = (np.array(v) for v in zip(*rows)) if rows else ([], [], [])
@@ -78,30 +103,41 @@ class _NloptOptimizer(Optimizer):
         """NLopt stopping and feasibility tolerances.
 
         xtol_rel, ftol_rel: NLopt relative tolerances on x and f.
-        constraint_tol: NLopt tolerance of every constraint row.
+        constraint_tol: NLopt tolerance of every constraint row (rows are scaled by the
+        constraint's reference magnitude, so it is relative).
+        equalities: "keep" (SLSQP: native; MMA/CCSAQ: refused), "upper" (state each
+        equality as g <= bound) or "lower" (g >= bound).
         """
 
         xtol_rel: float = 1e-8
         ftol_rel: float = 1e-12
         constraint_tol: float = 1e-8
+        equalities: str = "keep"
+
+        def __post_init__(self):
+            if self.equalities not in ("keep", "upper", "lower"):
+                raise InputError(f"option equalities={self.equalities!r}: use 'keep', 'upper' (g <= bound) "
+                                 "or 'lower' (g >= bound)")
 
     def check_problem(self, problem: Any) -> None:
-        if self.supports_equality:
+        if self.supports_equality or self.options.equalities != "keep":
             return
         for con in problem.constraints:
             if float(con.lower) == float(con.upper):
                 raise InputError(
                     f"optimiser {self.name!r} does not take equality constraints, but "
                     f"constraint {getattr(con, 'name', '?')!r} is an equality "
-                    f"(= {float(con.lower)}); use --optimizer slsqp or ipopt, or make it an "
-                    "inequality")
+                    f"(= {float(con.lower)}); use --optimizer slsqp or ipopt, or state it as an "
+                    "inequality with --option equalities=upper (g <= bound) or equalities=lower")
 
     def _build(self, problem: Any, ctx: RunContext, budget: int, cb: "_Callbacks") -> "nlopt.opt":
         opt = nlopt.opt(self.algorithm, problem.n)
         opt.set_lower_bounds(ctx.lower)
         opt.set_upper_bounds(ctx.upper)
         opt.set_min_objective(cb.objective)
-        ineq, eq = _constraint_rows(ctx.c_lower, ctx.c_upper)
+        scale = reference_magnitudes(ctx.c_lower, ctx.c_upper, ctx.cons(ctx.x_current)) if ctx.constraints \
+            else np.ones(0)
+        ineq, eq = _constraint_rows(ctx.c_lower, ctx.c_upper, scale, self.options.equalities)
         tol = self.options.constraint_tol
         if ineq.index.size:
             opt.add_inequality_mconstraint(cb.rows(ineq), [tol] * ineq.index.size)
