@@ -184,3 +184,28 @@ def test_energy_picture_curve_peaks_at_the_reported_peak_2x(tmp_path):
     e = rp.evaluate(rp.x0, t_end=2 * rp.t_end, peak=True)
     assert np.max(tr["max"]) == tr["peak"] == pytest.approx(e["peak"], rel=1e-12)
     assert tr["t"][-1] == pytest.approx(2 * rp.t_end, rel=1e-9)
+
+
+# ------------------------------------------------------------------ MMA on the intruder problems
+def test_reference_magnitudes_scale_only_large_constraints():
+    from topopt_gran.optim.nlopt_opt import reference_magnitudes
+
+    lo, hi = np.array([3.4e5, -np.inf, 1.0]), np.array([np.inf, 20.3, 4.0])
+    np.testing.assert_array_equal(reference_magnitudes(lo, hi, np.array([10.0, 5.0, 2e3])), [3.4e5, 1.0, 2e3])
+
+
+def test_mma_on_the_relaxed_intruder_problem_uses_the_volume_budget():
+    # volume <= n_max alone (srv=false, the equality stated as an upper bound): MMA must place
+    # intruders (objective well below the empty design's), not jump to the empty design
+    prob, rp = reduced_problem("dispersion", {**GRID, "n_max": 3, "srv": "false"})
+    res = get_optimizer("mma", equalities="upper").run(rp, 40, progress=False)
+    empty = rp.evaluate(rp.lower)["objective"]
+    assert res.constraint_violation <= 1e-6
+    assert rp.constraints[0].value(res.x) == pytest.approx(rp.constraints[0].upper, rel=1e-3)
+    assert res.objective < 0.8 * empty
+
+
+def test_mma_refuses_an_equality_with_advice():
+    prob, rp = reduced_problem("dispersion", {**GRID, "n_max": 3})
+    with pytest.raises(Exception, match="equalities=upper"):
+        get_optimizer("mma").run(rp, 2, progress=False)

@@ -215,3 +215,46 @@ def test_series_takes_system_contact_forces(tmp_path, scene):
     np.testing.assert_array_equal(mesh.cell_data["contact_force"][1], per_frame[2][0])
     wall = np.bincount(scene.elements["walls"].nodes[:, 0], per_frame[2][1], minlength=scene.n)
     np.testing.assert_array_equal(mesh.point_data["wall_force"], wall)
+
+
+@pytest.mark.parametrize("backend", ["pyvista", "mpl"])
+def test_design_picture_with_legend_shows_intruders_empty_sites_and_fixed_beads(tmp_path, backend):
+    """The optimisation picture: on the 4 x 4 packing of ``dispersion``, placed intruders in the
+    intruder colour, empty sites pale, fixed steel beads neutral grey; a legend strip on the right
+    of the packing holding a disc of each colour."""
+    from topopt_gran.cli_optimize import design_legend, design_values, reduced_problem
+    from topopt_gran.export.render import FIXED, LEGEND_WIDTH, PHASE_COLOURS
+
+    prob, rp = reduced_problem("dispersion", {"rows": 4, "cols": 4, "t_end": 3e-4})
+    x = np.where(np.arange(rp.n) % 2 == 0, 1.0, rp.lower)
+    sc = rp.scene.with_props(rp.props(x))
+    dv, legend = design_values(rp, x), design_legend(rp)
+    size = (600, 600)
+    path = render_design(tmp_path / "d.png", sc, dv, targets=["targets"], size=size, backend=backend, legend=legend)
+    img = np.asarray(Image.open(path))
+    assert img.shape[:2] == (600, 600 + LEGEND_WIDTH)
+    px = picture(sc, dv, ["targets"], size, legend=legend).view.to_pixel(sc.X)
+    sites = rp.param.particles
+    on = dv[sites] > 0.5
+    assert on.any() and (~on).any()
+    for i in sites[on]:
+        assert np.allclose(patch_mean(img, px[i], half=1), 255 * np.array(PHASE_COLOURS["tc"]), atol=12), i
+    for i in sites[~on]:
+        assert np.allclose(patch_mean(img, px[i], half=1), 255 * np.array(PHASE_COLOURS["empty"]), atol=12), i
+    fixed = [i for i in range(sc.n) if sc.kind[i] == "bead" and i not in prob.scene.groups["targets"]]
+    for i in fixed:
+        assert np.allclose(patch_mean(img, px[i]), 255 * np.array(FIXED), atol=12), i
+    strip = img[:, 600:, :3].reshape(-1, 3).astype(float)
+    for rgb in (PHASE_COLOURS["tc"], PHASE_COLOURS["empty"], FIXED):
+        assert np.min(np.abs(strip - 255 * np.array(rgb)).max(axis=1)) < 12, rgb
+
+
+def test_design_picture_refuses_a_3d_scene(tmp_path):
+    lay = L.square_layout(2, 2)
+    sc = L.build_scene(lay)
+    X3 = np.column_stack([sc.X, np.zeros(sc.n)])
+    sc3 = type(sc)(X=X3, props=sc.props, material=sc.material, velocity0=np.zeros((sc.n, 3)))
+    from topopt_gran.errors import InputError
+
+    with pytest.raises(InputError, match="3-D"):
+        render_design(tmp_path / "d.png", sc3)
