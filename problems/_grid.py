@@ -32,9 +32,15 @@ import numpy as np
 from topopt_gran import lattice
 from topopt_gran.design import X_MIN, Penalty, ThreePhase, TwoPhase, parametrise, srv_constraints
 from topopt_gran.errors import InputError
+from topopt_gran.parameters import Param
 from topopt_gran.problem import Problem
 from topopt_gran.reduced import OptimizationSpec
 from topopt_gran.responses import NestedPNorm, ParticleEnergy, PeakValue, ReactionForce, Target
+
+
+#: ``x0`` of the intruder problems: 0 picks the start from the volume budget (module docstring).
+X0_AUTO = Param("uniform start design; 0 = automatic (0.5, or the uniform design on the volume budget)",
+                "", X_MIN, 1.0, auto=0.0)
 
 
 def packing(rows: int, cols: int, v0: float, geometry: str = "linearised"):
@@ -103,8 +109,11 @@ def energy_problem(name: str, targets: dict, alpha: float, *, rows: int, cols: i
         sc.groups[g] = np.asarray(idx, dtype=np.int64)
     tgt = np.unique(np.concatenate([np.asarray(v) for v in targets.values()]))
     sc.groups["targets"] = tgt
-    constraints = srv_constraints(n_max, param.map) if n_max > 0 else []
     N = int(param.map.designed("xi").sum())
+    if n_max > N:
+        raise InputError(f"--set n_max={n_max} is out of range: this {rows} x {cols} packing has {N} designed "
+                         f"sites; give 0 (unconstrained) .. {N}")
+    constraints = srv_constraints(n_max, param.map) if n_max > 0 else []
     if x0 <= 0:  # automatic start
         x0 = (n_max + (N - n_max) * X_MIN) / N if n_max > 0 else 0.5
     x_start = np.full(param.n_var, float(x0))

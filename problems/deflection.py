@@ -4,7 +4,13 @@
 fraction of the input energy carried by the 16 target beads, negated
 (optimisers minimise). ``n_max`` and benchmarks as in ``dispersion``.
 """
-from ._grid import central, energy_problem
+from topopt_gran.parameters import Param
+
+from ._grid import X0_AUTO, central, energy_problem
+
+PARAMETERS = {"x0": X0_AUTO,
+              "n_side": Param("target beads in the middle of the top and of the bottom row (a row of fewer beads: all of them)", "beads",
+                              1, 1000)}
 
 
 def build(rows: int = 20, cols: int = 20, v0: float = 0.155, t_end: float = 2e-3, n_max: int = 0,

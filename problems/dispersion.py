@@ -6,7 +6,9 @@ exactly ``n_max`` intruders. Benchmarks: no intruders, intruders at every
 site, and the educated guess (a 20-intruder triangle pointing at the striker,
 see ``problems/_grid.py``).
 """
-from ._grid import energy_problem
+from ._grid import X0_AUTO, energy_problem
+
+PARAMETERS = {"x0": X0_AUTO}
 
 
 def build(rows: int = 20, cols: int = 20, v0: float = 0.095, t_end: float = 1.5e-3, n_max: int = 0,

@@ -25,9 +25,19 @@ from topopt_gran import lattice
 from topopt_gran.analysis.equipartition import Equipartition
 from topopt_gran.errors import InputError
 from topopt_gran.materials import BEAD_RADIUS, INTRUDER_RADIUS
+from topopt_gran.parameters import Param
 from topopt_gran.problem import Problem
 
 V0 = {"monomer": 0.147, "dimer": 0.161}
+
+PARAMETERS = {
+    "layout": Param("intruders in every site (monomer) or every other site (dimer)", choices=tuple(V0)),
+    "n": Param("beads per row", "beads", 6, 1_000_000),
+    "v0": Param("striker speed; 0 = the layout's (0.147 monomer, 0.161 dimer)", "m/s", 0.0, 1000.0,
+                low_open=True, auto=0.0),
+    "dofs": Param("moving coordinates: xy, or x (the 1.5-D model)", choices=("xy", "x")),
+    "t_end": Param("end time; 0 = 6.5e-5 s per bead pair (n + 2)", "s", 0.0, 10.0, low_open=True, auto=0.0),
+}
 
 
 def build(layout: str = "monomer", n: int = 40, v0: float = 0.0, dofs: str = "xy", intruder: str = "tc",

@@ -9,7 +9,12 @@ wall-contact forces, ``alpha = -1`` for top + bottom, ``+1`` for the end wall,
 forces scaled by the striker-on-bead peak Hertz force. Reported peak: the
 end-wall reaction force (N).
 """
+from topopt_gran.parameters import Param
+
 from ._grid import layered_problem
+
+PARAMETERS = {"variant": Param("three_phase: each site empty, steel or brass; two_phase: left sites TC, right brass",
+                               choices=("three_phase", "two_phase"))}
 
 
 def build(rows: int = 20, cols: int = 20, v0: float = 0.095, t_end: float = 1.5e-3, variant: str = "three_phase",

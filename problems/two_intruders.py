@@ -40,9 +40,19 @@ import numpy as np
 from topopt_gran import lattice
 from topopt_gran.analysis import EnergyPartition
 from topopt_gran.errors import InputError
+from topopt_gran.parameters import Param
 from topopt_gran.problem import Problem
 
 LAYOUTS = ("diagonal", "line")
+
+PARAMETERS = {
+    "layout": Param("two intruders on a diagonal, or count intruders in a line", choices=LAYOUTS),
+    "spacing": Param("interstices between intruders of the line layout", "sites", 1, 1000),
+    "count": Param("intruders of the line layout", "intruders", 1, 100),
+    "rows": Param("rows of beads (even)", "beads", 6, 1000),
+    "cols": Param("columns of beads; 0 = long enough for the layout", "beads", 3, 1000, auto=0),
+    "t_end": Param("end time; 0 = 4.5e-5 s per column (cols + 6)", "s", 0.0, 10.0, low_open=True, auto=0.0),
+}
 BEAD_TRANSIT = 4.5e-5  # s per bead of travel at v0 ~ 0.19 m/s (generous; sets the auto t_end)
 
 

@@ -205,14 +205,15 @@ def test_sweep_cli_rows_table_and_plot(tmp_path):
     assert [r["params"] for r in data["rows"]] == [
         {"n": 10, "t_end": 3e-4, "v0": 0.2}, {"n": 10, "t_end": 1e-3, "v0": 0.2},
         {"n": 12, "t_end": 3e-4, "v0": 0.2}, {"n": 12, "t_end": 1e-3, "v0": 0.2}]
-    status = [r["status"] for r in data["rows"]]
-    assert status == ["failed", "ok", "failed", "ok"]  # 0.3 ms: the pulse has not passed the chain
-    assert "has not passed" in data["rows"][0]["error"] and data["n_failed"] == 2
+    assert [r["status"] for r in data["rows"]] == ["ok"] * 4
+    for r in data["rows"][0::2]:  # 0.3 ms: the pulse has not passed the chain, so no speed (null + reason)
+        assert r["outputs"]["wave_speed"] is None and "has not passed" in r["outputs"]["wave_speed_reason"]
     for r in data["rows"][1::2]:
         assert r["outputs"]["wave_speed"] > 0 and r["outputs"]["params"]["n"] == r["params"]["n"]
+    assert data["n_failed"] == 0
     assert data["plot"] == "wave_speed" and (out / "sweep.png").stat().st_size > 0
     md = (out / "sweep.md").read_text()
-    assert "| n | t_end | v0 | status |" in md and md.count("failed: InputError") == 2
+    assert "| n | t_end | v0 | status |" in md and "failed" not in md
     assert json.loads((out / "sweep.json").read_text())["rows"] == data["rows"]
 
 

@@ -19,3 +19,17 @@ class InstabilityError(TopoptGranError, RuntimeError):
 
 class OutputError(TopoptGranError, OSError):
     """A result or state file could not be written (e.g. a full disk); what was there is intact."""
+
+
+class RunFailed(TopoptGranError, RuntimeError):
+    """The command ran but produced nothing usable (e.g. every sweep row failed); CLI exit status 1."""
+
+    exit_status = 1
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the main thread is, so that it is handled like Ctrl-C (state saved); exit 143."""
+
+
+class TopoptGranWarning(UserWarning):
+    """Something the user must know about a result or a setting (the CLI prints it as one line)."""

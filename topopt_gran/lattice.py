@@ -46,7 +46,15 @@ class Layout:
         return len(self.X)
 
 
+def _check_size(n: int, what: str) -> None:
+    """Refuse a layout too large to build, before a single particle is placed (``topopt_gran.limits``)."""
+    from .limits import check_particles
+
+    check_particles(n, what)
+
+
 def chain_layout(n: int, R: float = BEAD_RADIUS, material: str = "steel") -> Layout:
+    _check_size(n, f"a chain of {n} beads")
     lay = Layout()
     for i in range(n):
         lay.add((2.0 * R * i, 0.0), R, material)
@@ -55,6 +63,7 @@ def chain_layout(n: int, R: float = BEAD_RADIUS, material: str = "steel") -> Lay
 
 def square_layout(rows: int, cols: int, R: float = BEAD_RADIUS, material: str = "steel") -> Layout:
     """``rows x cols`` touching beads; bead ``(r, c)`` has index ``r * cols + c``."""
+    _check_size(rows * cols + (rows - 1) * (cols - 1), f"a {rows} x {cols} square packing (beads and sites)")
     lay = Layout()
     for r in range(rows):
         for c in range(cols):
@@ -82,6 +91,7 @@ def hex_layout(k: int = 5, R: float = BEAD_RADIUS, material: str = "steel") -> L
     """
     if k < 2:
         raise InputError(f"hexagonal packing needs k >= 2 beads per side, got {k}")
+    _check_size(3 * k * (k - 1) + 1, f"a hexagonal packing with k = {k}")
     lay = Layout()
     counts = [k + i for i in range(k)] + [2 * k - 2 - i for i in range(k - 1)]
     for ci, m in enumerate(counts):

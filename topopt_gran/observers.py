@@ -73,6 +73,16 @@ class _Sampled(Observer):
     def sample(self, state):
         raise NotImplementedError
 
+    #: Python/numpy overhead of one stored row (list slot, array header), for the memory estimate.
+    ROW_OVERHEAD = 128
+
+    def record_bytes(self, system) -> int:
+        """Bytes one record holds (``topopt_gran.limits`` estimates a run's memory from it)."""
+        return self.ROW_OVERHEAD + 8 * self.values_per_record(system)
+
+    def values_per_record(self, system) -> int:
+        return 1
+
 
 class ProbeSignals(_Sampled):
     """Displacement, velocity or acceleration of probe particles: ``(n_rec, n_probe, d)``."""
@@ -85,6 +95,9 @@ class ProbeSignals(_Sampled):
 
     def sample(self, state):
         return self.system.as_points(getattr(state, self.quantity))[self.particles].copy()
+
+    def values_per_record(self, system):
+        return self.particles.size * system.dim
 
     def result(self):
         return {"t": np.array(self.t), self.quantity: np.array(self.rows)}
@@ -100,6 +113,9 @@ class GroupEnergy(_Sampled):
     def sample(self, state):
         e = self.system.particle_energy(state.u, state.v)
         return [e[idx].sum() for idx in self.groups.values()]
+
+    def values_per_record(self, system):
+        return 4 * len(self.groups)  # numpy scalars in a list: ~32 bytes each
 
     def result(self):
         rows = np.array(self.rows).reshape(len(self.t), len(self.groups))
@@ -124,6 +140,9 @@ class ElementEnergy(_Sampled):
             e = en[names.index(gname)] if gname in names else np.zeros(0)
             out.append(e.sum() if idx is None else e[idx].sum())
         return out
+
+    def values_per_record(self, system):
+        return 4 * len(self.subsets)
 
     def result(self):
         rows = np.array(self.rows).reshape(len(self.t), len(self.subsets))
@@ -152,6 +171,9 @@ class Snapshots(_Sampled):
         s = self.system
         return (s.as_points(state.u).copy(), s.as_points(state.v).copy(),
                 s.particle_energy(state.u, state.v), s.contact_forces(state.u))
+
+    def values_per_record(self, system):
+        return 2 * system.ndof + system.n + sum(len(bg.group) for bg in system.groups) + 64
 
     def result(self):
         return {

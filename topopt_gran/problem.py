@@ -56,8 +56,9 @@ def known_problems() -> dict[str, str]:
     return dict(PROBLEMS)
 
 
-def load_problem_module(name_or_path: str):
-    """A registered problem name, or a path to a problem module file."""
+def load_problem_module(name_or_path: str | os.PathLike):
+    """A registered problem name, or a path (``str`` or ``pathlib.Path``) to a problem module file."""
+    name_or_path = problem_label(name_or_path)
     if name_or_path.endswith(".py") or os.sep in name_or_path:
         from .validation import load_module_file
 
@@ -75,16 +76,46 @@ def load_problem_module(name_or_path: str):
     return mod
 
 
+def problem_label(name_or_path) -> str:
+    """A problem name or module path as text; anything else is an InputError."""
+    if isinstance(name_or_path, os.PathLike):
+        return os.fspath(name_or_path)
+    if not isinstance(name_or_path, str):
+        raise InputError(f"problem {name_or_path!r} is a {type(name_or_path).__name__}; give a registered "
+                         "name (see `topopt-gran list`) or the path of a problem module (str or pathlib.Path)")
+    return name_or_path
+
+
 def problem_parameters(mod) -> dict:
-    """Parameter name -> default, from ``build``'s signature."""
+    """Parameter name -> default, from ``build``'s signature (``**params`` is not a parameter)."""
     out = {}
     for p in inspect.signature(mod.build).parameters.values():
+        if p.kind in (p.VAR_KEYWORD, p.VAR_POSITIONAL):
+            continue
         if p.default is inspect.Parameter.empty:
             where = getattr(mod, "__file__", None) or mod.__name__
             raise InputError(f"problem parameter {p.name!r} of {where} has no default; give it one "
                              f"(build({p.name}=...))")
         out[p.name] = p.default
     return out
+
+
+def takes_any_parameter(mod) -> bool:
+    """``build(**params)``: the module takes keys its signature does not name."""
+    return any(p.kind == p.VAR_KEYWORD for p in inspect.signature(mod.build).parameters.values())
+
+
+def parse_free_value(text: str):
+    """A ``--set`` value of a parameter without a default: a number or true/false if it reads as one."""
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def convert_value(key: str, text: str, default):
@@ -112,30 +143,61 @@ def convert_value(key: str, text: str, default):
             f"(default {default!r})") from None
 
 
-def build_problem(name_or_path: str, overrides: dict | None = None) -> Problem:
-    """Build a problem from its name and ``key -> value`` overrides (strings or values)."""
-    mod = load_problem_module(name_or_path)
+def check_overrides(name_or_path, mod, overrides: dict | None, flag: str = "--set") -> dict:
+    """``key -> value`` overrides checked against the module's parameters: known key, type and range.
+
+    Strings (``--set`` text) are converted to the default's type first. Raises
+    InputError naming the parameter, the value and the accepted range.
+    """
+    from .parameters import check_value, specs_of
+
     params = problem_parameters(mod)
+    specs = specs_of(mod)
+    free = takes_any_parameter(mod)
+    if overrides is not None and not isinstance(overrides, dict):
+        raise InputError(f"problem overrides {overrides!r} are a {type(overrides).__name__}; give a dict "
+                         "{parameter: value}")
     kwargs = {}
     for key, val in (overrides or {}).items():
         if key not in params:
+            if free:
+                kwargs[key] = parse_free_value(val) if isinstance(val, str) else val
+                continue
             raise InputError(
                 f"problem {name_or_path!r} has no parameter {key!r}; its parameters: "
                 f"{', '.join(f'{k}={v!r}' for k, v in params.items())}")
-        kwargs[key] = convert_value(key, val, params[key]) if isinstance(val, str) else val
+        value = convert_value(key, val, params[key]) if isinstance(val, str) else val
+        check_value(key, value, params[key], specs.get(key), flag)
+        kwargs[key] = value
+    return kwargs
+
+
+def build_problem(name_or_path: str | os.PathLike, overrides: dict | None = None) -> Problem:
+    """Build a problem from its name and ``key -> value`` overrides (strings or values)."""
+    name_or_path = problem_label(name_or_path)
+    mod = load_problem_module(name_or_path)
+    kwargs = check_overrides(name_or_path, mod, overrides)
     from .validation import call_build
 
     prob = call_build(mod, name_or_path, kwargs)  # InputError if build raises or returns no Problem
-    prob.params = {**params, **kwargs}
+    prob.params = {**problem_parameters(mod), **kwargs}
     return prob
 
 
 def parse_set(items, flag: str = "--set", convert=None) -> dict:
-    """``key=value`` items of a repeated CLI flag -> dict (values converted by ``convert``)."""
-    out = {}
+    """``key=value`` items of a repeated CLI flag -> dict (values converted by ``convert``).
+
+    A key given twice is refused: the last one would silently win.
+    """
+    out, given = {}, {}
     for item in items or []:
         if "=" not in item:
             raise InputError(f"{flag} {item!r}: use key=value")
-        k, v = item.split("=", 1)
-        out[k.strip()] = convert(v.strip()) if convert else v.strip()
+        k, v = (s.strip() for s in item.split("=", 1))
+        if not k:
+            raise InputError(f"{flag} {item!r}: the key before '=' is empty; use key=value")
+        if k in out:
+            raise InputError(f"{flag} {k} given twice ({flag} {given[k]} and {flag} {item}); "
+                             "give each key once")
+        out[k], given[k] = (convert(v) if convert else v), item
     return out

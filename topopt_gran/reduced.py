@@ -21,7 +21,7 @@ from .adjoint import ADJOINTS, transient_gradient
 from .assembly import System
 from .errors import InputError
 from .history import check_history
-from .simulate import DEFAULT_DT, simulate, step_count
+from .simulate import DEFAULT_DT, check_time, simulate, step_count
 from .validation import check_response
 
 
@@ -61,12 +61,13 @@ class ReducedProblem:
         self.scene = problem.scene
         self.param = spec.parametrisation
         self.integrator = integrator or spec.integrator
-        if self.integrator not in ADJOINTS:
+        if not isinstance(self.integrator, str) or self.integrator not in ADJOINTS:
             raise InputError(f"integrator {self.integrator!r} has no adjoint; use one of {', '.join(ADJOINTS)}")
         self.dt = dt if dt is not None else (spec.dt if spec.dt is not None else DEFAULT_DT[self.integrator])
+        self.dt = check_time("dt", self.dt, "time step")
         self.history = check_history(history or spec.history)
-        self.t_end = problem.t_end if t_end is None else t_end
-        step_count(self.t_end, self.dt)  # t_end > 0, dt > 0, dt <= t_end: refused before any run
+        self.t_end = check_time("t_end", problem.t_end if t_end is None else t_end)
+        n_steps = step_count(self.t_end, self.dt)  # t_end > 0, dt > 0, dt <= t_end: refused before any run
         self.n = self.param.n_var
         self.lower, self.upper = self.param.lower, self.param.upper
         self.x0 = np.clip(spec.x0 if spec.x0 is not None else np.full(self.n, 0.5), self.lower, self.upper)
@@ -88,6 +89,26 @@ class ReducedProblem:
             raise InputError(f"problem {problem.name!r}, objective: {exc}; check the problem's target "
                              "groups") from None
         self.fingerprint = self._fingerprint()
+        self._preflight(n_steps)
+
+    def _preflight(self, n_steps: int) -> None:
+        """Before any evaluation: the transient's time and history memory within the bounds, and a
+        warning if the impact is outside the Hertz model's validity (``topopt_gran.limits``)."""
+        from .history import resolve_history
+        from .limits import check_run
+        from .stability import hertz_validity_warning
+
+        system = System(self.scene, self.props(self.x0))
+        kind = resolve_history(self.history, system.ndof, n_steps)
+        history_bytes = 3 * 8 * system.ndof * (n_steps + 1) if kind == "store" else 0
+        check_run(system.n, n_steps, self.integrator, history_bytes, what=f"problem {self.problem.name!r}")
+        message = hertz_validity_warning(system)
+        if message:
+            import warnings
+
+            from .errors import TopoptGranWarning
+
+            warnings.warn(f"problem {self.problem.name!r}: {message}", TopoptGranWarning, stacklevel=3)
 
     def _fingerprint(self) -> str:
         d = {"problem": self.problem.name, "params": {k: repr(v) for k, v in self.problem.params.items()},
@@ -136,8 +157,8 @@ class ReducedProblem:
         pk = self.spec.peak() if (peak and self.spec.peak is not None) else None
         if pk is not None:
             obs.append(pk)
-        run = simulate(self.scene, t_end or self.t_end, self.integrator, self.dt, observers=obs,
-                       props=self.props(x), energy_drift=False)
+        run = simulate(self.scene, self.t_end if t_end is None else t_end, self.integrator, self.dt,
+                       observers=obs, props=self.props(x), energy_drift=False, preflight=False)
         self.n_forward += 1
         out = {"objective": resp.value() * self.spec.objective_scale + self._penalty(x),
                "response": resp.value(), "wall_time_s": run.wall_time_s}

@@ -143,6 +143,28 @@ class Scene:
                     f"{abs(gap[k]):.3e} m; place them touching (centre distance R_i + R_j); "
                     f"a precompression goes in the contact's delta0, not in the geometry"
                 )
+        self._check_no_overlap(touch_tol)
+
+
+    def _check_no_overlap(self, touch_tol: float) -> None:
+        """No two particles overlap (declared in contact or not): the model has no contact for
+        a pair it did not declare, so overlapping particles would pass through each other."""
+        from scipy.spatial import cKDTree
+
+        X, R = self.X, self.props.R
+        if self.n < 2:
+            return
+        pairs = cKDTree(X).query_pairs(2.0 * float(R.max()), output_type="ndarray")
+        if len(pairs) == 0:
+            return
+        i, j = pairs[:, 0], pairs[:, 1]
+        gap = np.linalg.norm(X[j] - X[i], axis=1) - R[i] - R[j]
+        bad = gap < -touch_tol * (R[i] + R[j])
+        if np.any(bad):
+            k = int(np.flatnonzero(bad)[np.argmin(gap[bad])])
+            raise InputError(f"particles {i[k]} and {j[k]} overlap by {-gap[k]:.3e} m (centre distance "
+                             f"{gap[k] + R[i[k]] + R[j[k]]:.6e} m < R_i + R_j = {R[i[k]] + R[j[k]]:.6e} m); "
+                             "place them touching or apart; a precompression goes in a contact's delta0")
 
 
 def scene_from_layout(X, R, material, kind=None) -> Scene:

@@ -3,17 +3,22 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .assembly import System
-from .errors import InputError, InstabilityError
+from .errors import InputError, InstabilityError, TopoptGranWarning
 from .integrators import make_integrator, steps_in_blocks
 from .observers import EnergyDrift
 
 #: Default time step of each integrator (see docs/accuracy.md for the study behind them).
 DEFAULT_DT = {"newmark": 1e-6, "verlet": 5e-8, "rk4": 5e-8}
+
+#: Relative energy drift above which a run's result is marked (``warnings``) and a warning issued.
+#: The defaults keep it below ~2e-4 (docs/solvers.md); 1e-2 means the step is far too large.
+DRIFT_WARN = 1e-2
 
 
 @dataclass
@@ -27,6 +32,7 @@ class RunResult:
     energy_drift: float | None
     outputs: list = field(default_factory=list)  # observer results, in the order given
     final_state: object = None
+    warnings: list = field(default_factory=list)  # what the user must know about this result
 
     def summary(self) -> dict:
         d = {"integrator": self.integrator, "dt": self.dt, "t_end": self.t_end, "steps": self.steps,
@@ -35,24 +41,51 @@ class RunResult:
             d["newton_iterations"] = self.newton_iterations
         if self.energy_drift is not None:
             d["energy_drift"] = self.energy_drift
+        if self.warnings:
+            d["warnings"] = list(self.warnings)
         return d
 
 
+def check_time(name: str, value, what: str = "time") -> float:
+    """``t_end`` / ``dt``: a positive finite number of seconds, as a float (else InputError)."""
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not (number and np.isfinite(value) and value > 0):
+        kind = "" if number or value is None else f" (a number, not a {type(value).__name__})"
+        raise InputError(f"{name}={value!r} must be a positive {what} in seconds{kind}")
+    return float(value)
+
+
 def step_count(t_end: float, dt: float) -> int:
-    if not (np.isfinite(t_end) and t_end > 0):
-        raise InputError(f"t_end={t_end} must be a positive time in seconds")
-    if not (np.isfinite(dt) and dt > 0):
-        raise InputError(f"dt={dt} must be a positive time step in seconds")
+    """Steps of a run of ``t_end`` at ``dt``; refused past the bound of ``topopt_gran.limits``."""
+    from .limits import check_steps
+
+    t_end = check_time("t_end", t_end)
+    dt = check_time("dt", dt, "time step")
     if dt > t_end:
         raise InputError(f"dt={dt} is larger than t_end={t_end}; use dt <= t_end")
-    return int(round(t_end / dt))
+    return check_steps(t_end, dt)
+
+
+def _record_bytes(observers, system, n_steps: int) -> float:
+    """Memory the observers will hold at the end of a run of ``n_steps`` (their estimate)."""
+    total = 0.0
+    for o in observers:
+        per = getattr(o, "record_bytes", None)
+        if per is not None:
+            total += per(system) * (n_steps // max(1, int(getattr(o, "every", 1))) + 1)
+    return total
+
+
+def _warn(run_warnings: list, message: str) -> None:
+    run_warnings.append(message)
+    warnings.warn(message, TopoptGranWarning, stacklevel=3)
 
 
 def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None = None,
              observers=(), props=None, energy_drift: bool = True, progress: bool = False,
              system: System | None = None, integrator_options: dict | None = None,
              step_hook=None, integrator_instance=None, stability_check: str = "error",
-             recorder=None) -> RunResult:
+             recorder=None, preflight: bool = True) -> RunResult:
     """Integrate ``scene`` from rest (striker at ``scene.velocity0``) up to ``t_end``.
 
     ``observers`` record what the run needs; the energy drift is tracked unless
@@ -61,8 +94,12 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     ``record_block(block)``: the adjoint's history. ``stability_check`` (``"error"``,
     ``"warn"`` or ``"off"``): for an explicit integrator, compare ``dt`` with the
     estimated stability limit before stepping (``topopt_gran.stability``).
+    ``preflight``: estimate the run's time and memory (``topopt_gran.limits``, refused
+    past the bounds) and warn if the impact is outside the Hertz model's validity;
+    the evaluations of an optimisation skip it (``ReducedProblem`` does it once).
+    A run whose energy drift exceeds ``DRIFT_WARN`` warns and lists it in ``warnings``.
     """
-    dt = DEFAULT_DT.get(integrator, 1e-6) if dt is None else float(dt)
+    dt = DEFAULT_DT.get(integrator, 1e-6) if dt is None else check_time("dt", dt, "time step")
     n_steps = step_count(t_end, dt)
     if system is None:
         (scene if props is None else scene.with_props(props)).validate()  # a design's props too
@@ -76,6 +113,15 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     drift = EnergyDrift() if energy_drift else None
     if drift is not None:
         obs.append(drift)
+    run_warnings: list = []
+    if preflight:
+        from .limits import check_run
+        from .stability import hertz_validity_warning
+
+        check_run(system.n, n_steps, integrator, _record_bytes(obs, system, n_steps))
+        message = hertz_validity_warning(system)
+        if message:
+            _warn(run_warnings, message)
     for o in obs:
         o.start(system, n_steps, dt)
 
@@ -92,11 +138,16 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     wall = time.perf_counter() - t0
 
     results = [o.result() for o in obs]
+    drift_value = results[-1]["energy_drift"] if drift is not None else None
+    if drift_value is not None and drift_value > DRIFT_WARN:
+        _warn(run_warnings, f"{integrator}: the total energy drifted by {100 * drift_value:.3g} % of its initial "
+                            f"value (more than {100 * DRIFT_WARN:g} %) at dt = {dt:g} s: the step is too large for "
+                            "an accurate result; reduce dt")
     return RunResult(
         steps=n_steps, dt=dt, t_end=t_end, integrator=integrator, wall_time_s=wall,
         newton_iterations=integ.newton_iterations if getattr(integ, "implicit", False) else None,
-        energy_drift=results[-1]["energy_drift"] if drift is not None else None,
-        outputs=results[: len(observers)], final_state=state,
+        energy_drift=drift_value, outputs=results[: len(observers)], final_state=state,
+        warnings=run_warnings,
     )
 
 

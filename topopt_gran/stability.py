@@ -206,3 +206,36 @@ def check_explicit_dt(system_or_scene, integrator: str, dt: float, v_max: float 
             raise InstabilityError(msg)
         warnings.warn(msg, StabilityWarning, stacklevel=3)
     return est
+
+
+#: Peak Hertz compression, relative to the smaller radius, beyond which the small-strain Hertz law is
+#: outside its validity (contact radius sqrt(R delta) > 10 % of R).
+HERTZ_OVERLAP_LIMIT = 1e-2
+
+
+def peak_overlap_ratio(system) -> tuple[float, dict]:
+    """Largest estimated ``delta_max / R`` over the contacts, and where (two-body collision at the
+    run's largest initial speed: ``method="collision"`` with ``rel_factor = 1``)."""
+    worst, where = 0.0, {}
+    R = system.props.R
+    for bg, dl in zip(system.groups, peak_compressions(system, method="collision", rel_factor=1.0)):
+        if len(bg.group) == 0:
+            continue
+        ratio = dl / R[bg.group.nodes].min(axis=1)
+        i = int(np.argmax(ratio))
+        if ratio[i] > worst:
+            worst, where = float(ratio[i]), {"group": bg.name, "nodes": bg.group.nodes[i].tolist(),
+                                             "delta_max": float(dl[i])}
+    return worst, where
+
+
+def hertz_validity_warning(system) -> str | None:
+    """A message if the impact compresses a contact past the small-strain Hertz regime, else None."""
+    ratio, where = peak_overlap_ratio(system)
+    if ratio <= HERTZ_OVERLAP_LIMIT:
+        return None
+    speed = _energy_budget(system, None)[1]
+    return (f"the impact at {speed:.3g} m/s compresses contacts to about "
+            f"{100 * ratio:.2g} % of the bead radius (estimate; {where.get('group')} between particles "
+            f"{where.get('nodes')}), past the elastic small-strain Hertz regime (<= "
+            f"{100 * HERTZ_OVERLAP_LIMIT:g} %); results at this speed are outside the model's validity")

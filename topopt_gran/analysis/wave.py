@@ -4,7 +4,6 @@ from __future__ import annotations
 import numpy as np
 
 from ..observers import PeakContactForce, ProbeSignals
-from ..errors import InputError
 from ..problem import Analysis
 
 
@@ -44,15 +43,19 @@ class WaveSpeed(Analysis):
         beads, _, _ = self._beads(problem)
         return [ProbeSignals(beads, "v"), PeakContactForce()]
 
+    #: the keys :meth:`evaluate` returns (``sweep --plot`` is checked against them before the run)
+    outputs = ("wave_speed", "nesterenko_speed", "peak_force", "wave_speed_beads", "wave_speed_reason")
+
     def evaluate(self, problem, run, observers):
+        """The speeds, or ``None`` with ``wave_speed_reason`` where they cannot be measured."""
         probe, peak = observers[0].result(), observers[1].result()
         beads, i1, i2 = self._beads(problem)
         t, v = probe["t"], probe["v"][:, :, 0]
-        for i in (i1, i2):
-            if np.argmax(v[:, i]) >= len(t) - 2:
-                raise InputError(
-                    f"the pulse has not passed bead {i} of chain {self.chain!r} by t_end = {t[-1]:.3e} s; "
-                    f"increase t_end")
+        F_peak = float(peak["contacts"].max()) if len(peak.get("contacts", [])) else 0.0
+        reason = self._unmeasurable(beads, i1, i2, t, v, F_peak)
+        if reason is not None:
+            return {"wave_speed": None, "nesterenko_speed": None, "peak_force": F_peak,
+                    "wave_speed_beads": [int(i1), int(i2)], "wave_speed_reason": reason}
         t1, t2 = peak_time(t, v[:, i1]), peak_time(t, v[:, i2])
         X = problem.scene.X
         dist = np.linalg.norm(X[beads[i2]] - X[beads[i1]])
@@ -67,3 +70,19 @@ class WaveSpeed(Analysis):
             "peak_force": F_peak,
             "wave_speed_beads": [int(i1), int(i2)],
         }
+
+    def _unmeasurable(self, beads, i1, i2, t, v, F_peak) -> str | None:
+        """Why no speed can be measured from this run, or None."""
+        if not 0 <= i1 < i2 < len(beads):
+            return (f"the chain {self.chain!r} has {len(beads)} bead(s): the speed needs two distinct beads "
+                    f"(here {i1} and {i2}); use a longer chain")
+        if F_peak <= 0.0 or not np.any(v[:, [i1, i2]] > 0.0):
+            return "no pulse travelled along the chain (no contact was compressed); give the striker a speed"
+        for i in (i1, i2):
+            if np.argmax(v[:, i]) >= len(t) - 2:
+                return (f"the pulse has not passed bead {i} of chain {self.chain!r} by t_end = {t[-1]:.3e} s; "
+                        "increase t_end")
+        t1, t2 = peak_time(t, v[:, i1]), peak_time(t, v[:, i2])
+        if not t2 > t1:
+            return f"the velocity peak at bead {i2} does not come after the one at bead {i1}"
+        return None

@@ -1,0 +1,196 @@
+"""Problem parameters: meaning, range and unit, declared once.
+
+A problem module's ``build(**params)`` signature gives each parameter its
+default, hence its type. What the signature cannot say (the accepted range,
+the unit, what the parameter means) is a :class:`Param`. The parameters that
+recur across problems (``v0``, ``t_end``, ``dt``, ``k``, ``rows`` ...) are
+declared here in :data:`SHARED`; a module declares its own, or overrides a
+shared one, in a module-level ``PARAMETERS = {name: Param(...)}``.
+
+Three readers, one source: ``topopt-gran list`` prints the specs,
+:func:`check_value` refuses a value outside them before anything is built
+(``build_problem`` and ``sweep``), and ``docs/parameters.md`` is the output of
+``topopt-gran list --markdown`` (a test keeps it current).
+
+A parameter of a user module with no spec is checked by type only (a float
+must be finite).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .errors import InputError
+
+_NO_AUTO = object()
+
+
+@dataclass(frozen=True)
+class Param:
+    """What a problem parameter means and which values it takes.
+
+    ``low``/``high``: bounds of a number (``None``: unbounded), excluded when
+    ``low_open``/``high_open``. ``choices``: the accepted strings. ``auto``: a
+    value outside the range that means "chosen by the problem" (e.g.
+    ``t_end = 0``: long enough for the pulse), stated in ``doc``.
+    """
+
+    doc: str
+    unit: str = ""
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple | None = None
+    auto: object = _NO_AUTO
+
+    def range_text(self) -> str:
+        """``(0, 1000] m/s``, ``one of newmark, verlet, rk4``, ``0 (auto) or [0.001, 1]``."""
+        if self.choices is not None:
+            return "one of " + ", ".join(map(str, self.choices))
+        if self.low is None and self.high is None:
+            text = "any finite value"
+        else:
+            lo = "-inf" if self.low is None else _num(self.low)
+            hi = "inf" if self.high is None else _num(self.high)
+            text = f"{'(' if self.low_open or self.low is None else '['}{lo}, {hi}" \
+                   f"{')' if self.high_open or self.high is None else ']'}"
+        if self.unit:
+            text += f" {self.unit}"
+        if self.auto is not _NO_AUTO:
+            text = f"{self.auto!r} (automatic) or {text}"
+        return text
+
+    def accepts(self, value) -> bool:
+        """``value`` (already of the parameter's type) lies in the range or choices."""
+        if self.auto is not _NO_AUTO and value == self.auto:
+            return True
+        if self.choices is not None:
+            return value in self.choices
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return True  # strings and flags without choices: any value
+        if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+            return False
+        return not (self.high is not None and (value > self.high or (self.high_open and value == self.high)))
+
+
+def _num(v) -> str:
+    """``1000000`` for an int bound, ``0.001``/``1e-06`` for a float one."""
+    return str(v) if isinstance(v, int) else f"{v:.6g}"
+
+
+def _materials() -> tuple:
+    from .materials import MATERIALS
+
+    return tuple(sorted(MATERIALS))
+
+
+def _ptfe_steel_ratio() -> float:
+    from .materials import MATERIALS
+
+    return MATERIALS["ptfe"].E / MATERIALS["steel"].E
+
+
+def _x_min() -> float:
+    from .design.maps import X_MIN
+
+    return X_MIN
+
+
+#: Parameters shared by the registered problems (a module's ``PARAMETERS`` take precedence).
+SHARED: dict[str, Param] = {
+    "v0": Param("striker speed (past the elastic Hertz regime a run warns)", "m/s", 0.0, 1000.0, low_open=True),
+    "t_end": Param("end time of the transient", "s", 0.0, 10.0, low_open=True),
+    "dt": Param("time step", "s", 0.0, 1e-3, low_open=True),
+    "integrator": Param("time integrator", choices=("newmark", "verlet", "rk4")),
+    "geometry": Param("Hertz contact kinematics: linearised (reference) or exact", choices=("linearised", "exact")),
+    "material": Param("bead material", choices=_materials()),
+    "intruder": Param("intruder material", choices=_materials()),
+    "walls": Param("walls around the packing"),
+    "n": Param("number of beads", "beads", 2, 1_000_000),
+    "k": Param("beads per side of the hexagonal packing", "beads", 2, 500),
+    "rows": Param("rows of beads (even: the striker is centred between two rows)", "beads", 4, 1000),
+    "cols": Param("columns of beads", "beads", 3, 1000),
+    "p": Param("SIMP exponent of the stiffness interpolation", "", 1.0, 10.0),
+    "q": Param("SIMP exponent of the density interpolation", "", 1.0, 10.0),
+    "S": Param("p-norm exponent over the target particles (8: ~max; 1: sum)", "", 1.0, 64.0),
+    "T": Param("p-norm exponent over time (8: ~max; 1: sum)", "", 1.0, 64.0),
+    "w": Param("weight of the 0/1 penalty w sum (x (1 - x))^2; 0 = no penalty", "", 0.0, 1e6),
+    "time": Param("time measure of the objective: sum over steps or integral", choices=("sum", "integral")),
+    "x0": Param("uniform start design", "", _x_min(), 1.0),
+    "n_max": Param("number of intruders allowed (volume and SRV constraints); 0 = unconstrained", "intruders",
+                   0, 1_000_000),
+    "guess_k": Param("arm length of the educated-guess triangle (4 guess_k intruders; reduced to fit)", "sites",
+                     1, 500),
+    "E0_ratio": Param("start design: every bead at this fraction of the steel Young's modulus "
+                      "(between PTFE and steel)", "", _ptfe_steel_ratio(), 1.0),
+}
+
+
+def specs_of(module) -> dict[str, Param]:
+    """Name -> :class:`Param` for the parameters of ``module`` that have one."""
+    own = getattr(module, "PARAMETERS", None) or {}
+    if not isinstance(own, dict) or not all(isinstance(v, Param) for v in own.values()):
+        where = getattr(module, "__file__", None) or module.__name__
+        raise InputError(f"problem module {where}: PARAMETERS must map names to topopt_gran.parameters.Param")
+    return {**SHARED, **own}
+
+
+def type_name(default) -> str:
+    return "str" if default is None else type(default).__name__
+
+
+def _is_kind(value, kind: type) -> bool:
+    if kind is bool:
+        return isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    return isinstance(value, kind)
+
+
+def accepted_text(kind: type, spec: Param | None) -> str:
+    """``int in [2, 1000000] beads``, ``one of newmark, verlet, rk4``, ``bool``."""
+    if spec is not None and spec.choices is not None:
+        return spec.range_text()
+    if spec is not None and kind in (int, float):
+        return f"{kind.__name__} in {spec.range_text()}"
+    return kind.__name__
+
+
+def check_arg(label: str, value, kind: type, spec: Param | None = None, sep: str = "=", default=_NO_AUTO,
+              name: str | None = None):
+    """Refuse ``value`` of argument ``label`` unless it is a ``kind`` inside ``spec``; return it.
+
+    The one message format for problem parameters (``--set n=1``), CLI flags
+    (``--vtk-every 0``, ``sep=" "``) and API arguments (``max_iter=-1``): the
+    argument, the value, the accepted type and range, what it means.
+    """
+    shown = f"{label}{sep}{value!r}"
+    accepted = accepted_text(kind, spec)
+    tail = "" if default is _NO_AUTO else f"; default {default!r}"
+    ok_auto = spec is not None and spec.auto is not _NO_AUTO and value == spec.auto
+    if not (_is_kind(value, kind) or ok_auto):
+        what = "a finite number" if kind is float else f"a value of type {kind.__name__}"
+        raise InputError(f"{shown}: expected {what} ({accepted}{tail})")
+    if spec is not None and not spec.accepts(value):
+        raise InputError(f"{shown} is out of range: {name or label.lstrip('-')} takes {accepted} "
+                         f"({spec.doc}{tail})")
+    return value
+
+
+def check_value(name: str, value, default, spec: Param | None, flag: str = "--set") -> None:
+    """Refuse ``value`` of problem parameter ``name`` if it has the wrong type or lies outside ``spec``."""
+    if default is None or not isinstance(default, (bool, int, float, str)):
+        return  # tuples, None defaults ...: the module checks them
+    check_arg(f"{flag} {name}" if flag else name, value, type(default), spec, default=default, name=name)
+
+
+def describe(name: str, default, spec: Param | None) -> str:
+    """One line of ``topopt-gran list``: default, type, range, meaning."""
+    head = f"{name} = {default!r}"
+    kind = type(default) if isinstance(default, (bool, int, float, str)) else str
+    if spec is None:
+        return f"{head:<28} {type_name(default)}"
+    return f"{head:<28} {accepted_text(kind, spec)}: {spec.doc}"
