@@ -248,7 +248,9 @@ def test_state_written_atomically_every_iteration(tmp_path, name):
 
     def check(row):
         files = sorted(os.listdir(tmp_path))
-        assert files == [HISTORY_FILE, STATE_FILE], files  # no temp file left behind
+        # no temp file left behind; the lock of the running run, and the gradient runs' evaluation record
+        record = ["evaluations.jsonl"] if name != "bga" else []
+        assert files == sorted([HISTORY_FILE, STATE_FILE, "run.lock", *record]), files
         state = json.loads((tmp_path / STATE_FILE).read_text())
         assert state["iteration"] == row["iter"] and state["history"][-1] == row
         lines = (tmp_path / HISTORY_FILE).read_text().splitlines()

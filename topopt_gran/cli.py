@@ -147,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vtk", metavar="DIR", help="write a ParaView time series to DIR")
     p.add_argument("--vtk-every", type=int, default=None, help="write every k-th step to the series (default 10)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_allow_large(p)
     p.set_defaults(func=cmd_simulate)
 
     for register in _extra_commands():
@@ -161,9 +162,15 @@ def _extra_commands():
     return cli_commands.REGISTERED
 
 
+def add_allow_large(p) -> None:
+    """``--allow-large``: lift the bounds of ``topopt_gran.limits`` (steps, particles, time, memory)."""
+    p.add_argument("--allow-large", action="store_true",
+                   help="run even past the bounds on steps (1e8), particles, estimated time and memory")
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    with _sigterm_as_interrupt(), _warnings_as_lines():
+    with _sigterm_as_interrupt(), _warnings_as_lines(), _allow_large(getattr(args, "allow_large", False)):
         try:
             args.func(args)
         except TopoptGranError as exc:
@@ -189,6 +196,14 @@ def main(argv=None) -> int:
 def _debug_traceback() -> None:
     if os.environ.get("TOPOPT_GRAN_DEBUG"):
         traceback.print_exc()
+
+
+def _allow_large(on: bool):
+    """``--allow-large`` as the environment variable (worker processes inherit it), for this command only."""
+    from .batch import _environ
+    from .limits import ALLOW_ENV
+
+    return _environ({ALLOW_ENV: "1"}) if on else contextlib.nullcontext()
 
 
 @contextlib.contextmanager

@@ -236,6 +236,6 @@ def hertz_validity_warning(system) -> str | None:
         return None
     speed = _energy_budget(system, None)[1]
     return (f"the impact at {speed:.3g} m/s compresses contacts to about "
-            f"{100 * ratio:.2g} % of the bead radius (estimate; {where.get('group')} between particles "
+            f"{100 * ratio:.3g} % of the bead radius (estimate; {where.get('group')} between particles "
             f"{where.get('nodes')}), past the elastic small-strain Hertz regime (<= "
             f"{100 * HERTZ_OVERLAP_LIMIT:g} %); results at this speed are outside the model's validity")

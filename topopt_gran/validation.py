@@ -187,6 +187,9 @@ def load_module_file(path: str, module_name: str):
         spec.loader.exec_module(mod)
     except TopoptGranError:
         raise
+    except SystemExit as exc:
+        raise InputError(f"problem module {path!r} called sys.exit({exc.code!r}) while being imported"
+                         f"{_where(exc, path)}; a problem module must not exit: raise an exception instead") from None
     except SyntaxError as exc:
         raise InputError(f"problem module {path!r} has a syntax error at line {exc.lineno}: {exc.msg}; "
                          "fix the module") from exc
@@ -205,6 +208,10 @@ def call_build(mod, label: str, kwargs: dict):
         prob = mod.build(**kwargs)
     except TopoptGranError:
         raise
+    except SystemExit as exc:
+        raise InputError(f"problem {label!r}: build() called sys.exit({exc.code!r})"
+                         f"{_where(exc, getattr(mod, '__file__', None))}; a problem module must not exit: "
+                         "raise an exception instead") from None
     except Exception as exc:
         args = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
         path = getattr(mod, "__file__", None)

@@ -16,6 +16,7 @@ Re-exports the problem-side names (:mod:`.problem`) and the run context
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,9 +24,12 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
+from ..checks import Param, check_arg
 from ..errors import InputError
+from ..lock import RunLock
 from . import state as st
 from .context import EvaluationFailed, RunContext
+from .options import check_options
 from .problem import (FEAS_TOL, GREY_TOL, Constraint, ConstraintLike, CountingProblem,
                       OptimizationProblem, default_fingerprint, greyness, max_violation,
                       validate_problem, violations)
@@ -60,6 +64,7 @@ class OptimResult:
     x_best: np.ndarray | None = None
     objective_best: float | None = None
     history: list[dict] = field(default_factory=list)
+    seed: int | None = None  # the seed the run used (a resumed run: the saved one); None if it takes none
 
     @property
     def success(self) -> bool:
@@ -94,6 +99,15 @@ class Optimizer:
     name: ClassVar[str] = "base"
     default_max_iter: ClassVar[int] = 100
     resume_free_options: ClassVar[tuple[str, ...]] = ("verbose",)
+    #: type and range of every option (``topopt_gran.optim.options``), checked in ``__init__``
+    option_specs: ClassVar[dict] = {}
+    #: resume by replaying the saved run's problem calls to a fresh solver (``.replay``): for
+    #: algorithms whose internal state cannot be saved (Ipopt, NLopt); exact
+    replays_on_resume: ClassVar[bool] = False
+    #: the algorithm draws random numbers (``seed`` has an effect)
+    uses_seed: ClassVar[bool] = False
+    #: the algorithm evaluates batches of designs (``f_many``), which batch evaluators run in parallel
+    evaluates_batches: ClassVar[bool] = False
 
     @dataclass(frozen=True)
     class Options:
@@ -106,6 +120,7 @@ class Optimizer:
             raise InputError(f"optimiser {self.name!r} has no option(s) {', '.join(unknown)}; "
                              f"known options: {', '.join(known) or '(none)'}")
         self.options = self.Options(**options)
+        check_options(self.name, self.options, self.option_specs)
 
     def resume_options(self) -> dict:
         """Options that must match between a run and its resume."""
@@ -136,25 +151,28 @@ class Optimizer:
         KeyboardInterrupt is re-raised after the state has been written.
         """
         max_iter = self._check_max_iter(max_iter)
+        seed = self._check_seed(seed)
         validate_problem(problem)
         self.check_problem(problem)
         fp = fingerprint or getattr(problem, "fingerprint", None) or default_fingerprint(problem)
-        out, saved = self._open_run_dir(out_dir, resume, overwrite, fp,
-                                        getattr(problem, "fingerprint_info", None))
-        ctx = RunContext(optimizer=self, problem=problem, fingerprint=fp, out_dir=out,
-                         max_iter=max_iter, progress=progress, callback=callback, saved=saved)
-        try:
-            if saved is not None and self._saved_run_is_done(saved, max_iter):
-                return self._result(ctx, self._outcome_from_saved(ctx, saved))
-            outcome = self._solve_safely(problem, ctx, max_iter, seed)
-        except KeyboardInterrupt:
-            # The last iteration is already on disk; only mark the state as interrupted.
-            ctx.save("interrupted", at_last_iteration=True)
-            raise
-        finally:
-            ctx.close()
-        ctx.save(outcome.status)
-        return self._result(ctx, outcome)
+        with self._run_dir(out_dir, resume, overwrite, fp, problem, seed) as (out, saved):
+            ctx = RunContext(optimizer=self, problem=problem, fingerprint=fp, out_dir=out,
+                             max_iter=max_iter, progress=progress, callback=callback, saved=saved)
+            try:
+                if saved is not None and self._saved_run_is_done(saved, max_iter):
+                    return self._result(ctx, self._outcome_from_saved(ctx, saved))
+                ctx.begin_solve()
+                outcome = self._solve_safely(problem, ctx, max_iter, seed)
+                if ctx.interrupted is not None:
+                    raise ctx.interrupted  # the solver caught it in a callback and returned
+            except KeyboardInterrupt:
+                # The last iteration is already on disk; only mark the state as interrupted.
+                ctx.save("interrupted", at_last_iteration=True)
+                raise
+            finally:
+                ctx.close()
+            ctx.save(outcome.status)
+            return self._result(ctx, outcome)
 
     def _check_max_iter(self, max_iter: int | None) -> int:
         max_iter = self.default_max_iter if max_iter is None else max_iter
@@ -162,18 +180,40 @@ class Optimizer:
             raise InputError(f"max_iter = {max_iter!r}; give a non-negative integer (--max-iter N)")
         return int(max_iter)
 
-    def _open_run_dir(self, out_dir, resume: bool, overwrite: bool, fp: str, info=None):
+    @staticmethod
+    def _check_seed(seed):
+        if seed is None:
+            return None
+        return int(check_arg("seed", seed if not isinstance(seed, np.integer) else int(seed), int,
+                             Param("random seed (--seed)", "", 0, None)))
+
+    @contextlib.contextmanager
+    def _run_dir(self, out_dir, resume: bool, overwrite: bool, fp: str, problem, seed):
+        """``(out, saved)``: the run directory, locked for this run (``topopt_gran.lock``), and the
+        saved state to continue (None for a new run); everything checked before any evaluation."""
         if out_dir is None:
             if resume:
                 raise InputError("resume=True needs the run directory; pass out_dir (--out DIR)")
-            return None, None
-        out = st.prepare_out_dir(out_dir, resume, overwrite)
-        if not resume:
-            (out / st.FAILED_FILE).unlink(missing_ok=True)  # from an overwritten run
-            return out, None
-        saved = st.load_state(out)
-        st.check_resumable(saved, self.name, fp, self.resume_options(), out / st.STATE_FILE, info)
-        return out, saved
+            yield None, None
+            return
+        out = st.writable_dir(out_dir)
+        with RunLock(out):
+            st.check_presence(out, resume, overwrite)
+            if not resume:
+                for name in (st.FAILED_FILE, st.EVALUATIONS_FILE):  # from an overwritten run
+                    (out / name).unlink(missing_ok=True)
+                yield out, None
+                return
+            saved = st.load_state(out)
+            path = out / st.STATE_FILE
+            st.check_resumable(saved, self.name, fp, self.resume_options(), path,
+                               getattr(problem, "fingerprint_info", None))
+            st.check_design_length(saved, int(problem.n), path)
+            saved_seed = saved["optimizer_state"].get("seed")
+            if seed is not None and saved_seed is not None and seed != saved_seed:
+                raise InputError(f"--seed {seed}: the run saved in {out} used seed {saved_seed}, and a resumed run "
+                                 f"keeps it; drop --seed (or give --seed {saved_seed})")
+            yield out, saved
 
     @staticmethod
     def _saved_run_is_done(saved: dict, max_iter: int) -> bool:
@@ -206,4 +246,4 @@ class Optimizer:
             n_forward=ctx.counters.forward, n_adjoint=ctx.counters.adjoint,
             wall_time_s=ctx.wall_time_s, n_iter=ctx.iteration, status=outcome.status,
             message=outcome.message, x_best=ctx.x_best, objective_best=ctx.f_best,
-            history=list(ctx.history))
+            history=list(ctx.history), seed=ctx.optimizer_state.get("seed") if self.uses_seed else None)

@@ -43,7 +43,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..checks import Param
 from . import state as st
+from .options import Option
 from .base import EvaluationFailed, Optimizer, Outcome, RunContext, violations
 
 
@@ -171,6 +173,8 @@ class BreederGA(Optimizer):
 
     name = "bga"
     default_max_iter = 200
+    uses_seed = True
+    evaluates_batches = True
 
     @dataclass(frozen=True)
     class Options:
@@ -192,6 +196,21 @@ class BreederGA(Optimizer):
         mutation_precision: int = 16
         penalty: float = 1e3
         include_x0: bool = True
+
+    option_specs = {  # types and ranges, checked when the optimiser is made (topopt_gran.optim.options)
+        "population": Option(int, Param("individuals per generation (lambda)", "", 2, 100_000)),
+        "truncation": Option(float, Param("fraction selected as parents (T)", "", 0.0, 1.0, low_open=True)),
+        "elites": Option(int, Param("best individuals kept unchanged (< population)", "", 0, 100_000)),
+        "d": Option(float, Param("extension of the intermediate recombination", "", 0.0, 10.0)),
+        "mutation_probability": Option(float, Param("per-gene mutation probability; None = 1/N", "", 0.0, 1.0,
+                                                    low_open=True), optional=True),
+        "mutation_range": Option(float, Param("mutation step rho, fraction of (upper - lower)", "", 0.0, 1.0,
+                                              low_open=True)),
+        "mutation_precision": Option(int, Param("mutation precision k (smallest step rho 2^-(k-1))", "", 1, 64)),
+        "penalty": Option(float, Param("weight of the summed constraint violation in the fitness", "", 0.0,
+                                       1e12)),
+        "include_x0": Option(bool, Param("seed the initial population with x0")),
+    }
 
     def __init__(self, **options: Any):
         super().__init__(**options)

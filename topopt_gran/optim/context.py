@@ -3,13 +3,21 @@
 Evaluations are cached for the last few ``x``, failures are saved to
 ``failed_design.json`` and raised as :class:`EvaluationFailed`, analyses are
 counted, and every recorded iteration is written to the run directory
-atomically before the next one starts.
+atomically before the next one starts. For optimisers that resume by replay
+(``Optimizer.replays_on_resume``) every problem call is also appended to
+``evaluations.jsonl`` and, on resume, answered from it (:mod:`.replay`).
+
+An interrupt (Ctrl-C, SIGTERM) inside a problem call is remembered and
+raised again at every later call, so a solver that catches exceptions in its
+callbacks (cyipopt) cannot go on with a half-finished evaluation; the run
+re-raises it when the solver returns.
 """
 
 from __future__ import annotations
 
 import time
 import traceback
+import warnings
 from collections import OrderedDict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping
@@ -17,8 +25,10 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping
 import numpy as np
 from tqdm.auto import tqdm
 
+from ..errors import InputError, TopoptGranWarning
 from . import state as st
 from .problem import FEAS_TOL, greyness, max_violation
+from .replay import Replay
 
 if TYPE_CHECKING:
     from .base import Optimizer
@@ -58,6 +68,12 @@ class _Counters:
         used = self.problem.n_adjoint - self.start[1] if self.native else self.own_adjoint
         return int(self.offset[1] + used)
 
+    def rebase(self, counts: tuple[int, int]) -> None:
+        """Count on from ``counts`` (what has been used so far) from now."""
+        self.offset = counts
+        self.start = (self.problem.n_forward, self.problem.n_adjoint) if self.native else (0, 0)
+        self.own_forward = self.own_adjoint = 0
+
 
 # ---------------------------------------------------------------- context
 class RunContext:
@@ -90,6 +106,10 @@ class RunContext:
         self._cache: OrderedDict[bytes, dict] = OrderedDict()
         self._t0 = time.perf_counter()
         self._restore(saved)
+        self.interrupted: BaseException | None = None  # a Ctrl-C / SIGTERM met inside a problem call
+        self.log, self.replay = self._open_log(saved)
+        self.replay_until = 0  # iterations whose rows the replay re-traces (already in the history)
+        self._committed = None if self.log is None else {"bytes": self.log.size, "events": self.log.events}
         self.counters = _Counters(problem, self._count_offset)
         self.pbar = tqdm(total=max_iter, initial=self.iteration, disable=not progress,
                          desc=optimizer.name, unit="it", leave=False)
@@ -116,6 +136,37 @@ class RunContext:
         self._count_offset = (int(saved["n_forward"]), int(saved["n_adjoint"]))
         self._wall_offset = float(saved["wall_time_s"])
 
+    def _open_log(self, saved: dict | None):
+        """The evaluation log of a replaying optimiser (new, or the saved run's) and its replay."""
+        if self.out_dir is None or not getattr(self.optimizer, "replays_on_resume", False):
+            return None, None
+        if saved is None:
+            return st.EvaluationLog.start(self.out_dir), None
+        committed = saved.get("evaluations")
+        if committed is None:
+            raise InputError(f"cannot resume {self.out_dir / st.STATE_FILE}: it has no record of the run's "
+                             f"evaluations ({st.EVALUATIONS_FILE}, written since the exact resume of gradient "
+                             "optimisers), so it cannot be continued exactly; start a new run (--overwrite)")
+        log, events, sizes = st.EvaluationLog.open(self.out_dir, committed)
+        return log, Replay(events, sizes)
+
+    def begin_solve(self) -> None:
+        """Called once before the optimiser starts: a replaying run starts again from iteration 0."""
+        if self.replay is not None:
+            self.replay_until, self.iteration = self.iteration, 0
+
+    @property
+    def x_start(self) -> np.ndarray:
+        """Where the optimiser starts: ``x0`` for a new or replayed run, else the saved iterate."""
+        if self.saved is None or self.replay is not None:
+            return np.asarray(self.problem.x0, dtype=float).copy()
+        return self.x_current.copy()
+
+    @property
+    def replaying(self) -> bool:
+        """True while the optimiser re-traces iterations that the saved run already recorded."""
+        return self.iteration < self.replay_until
+
     @property
     def wall_time_s(self) -> float:
         return self._wall_offset + (time.perf_counter() - self._t0)
@@ -131,16 +182,46 @@ class RunContext:
         return self._cache[key]
 
     def _call(self, what: str, func: Callable, x: np.ndarray):
-        """Call ``func(x)``; on an exception or non-finite value save the design and raise."""
+        """Call ``func(x)``; on an exception or non-finite value save the design and raise.
+
+        During a replay the recorded answer is returned instead; live calls are logged.
+        """
         x = np.array(x, dtype=float)
+        if self.interrupted is not None:
+            raise self.interrupted
+        if self.replay is not None and self.replay.active:
+            served = self.replay.take(what, x)
+            if served is not None:
+                if "failed" in served:
+                    raise EvaluationFailed(served["failed"])
+                return served["value"]
+            self._diverge(what)
         try:
             value = func(x)
             arr = np.asarray(value, dtype=float)
+        except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM: no failure of the design
+            self.interrupted = exc
+            raise
         except Exception as exc:  # any failure of the simulation at this design
             self._fail(x, what, f"{type(exc).__name__}: {exc}", traceback.format_exc())
         if not np.isfinite(arr).all():
             self._fail(x, what, f"non-finite {what} value")
+        if self.log is not None:
+            self.log.append({"call": what, "x": x, "value": value})
         return value
+
+    def _diverge(self, what: str) -> None:
+        """The optimiser asked for something the record does not hold: evaluate from here on."""
+        warnings.warn(f"{self.optimizer.name}: the resumed run left the recorded path at iteration "
+                      f"{self.iteration} ({what} at a point the saved run did not evaluate next); it goes on "
+                      "from there by evaluating, and is no longer an exact continuation of the saved run",
+                      TopoptGranWarning, stacklevel=4)
+        self.replay.stop()
+        self.log.cut(self.replay.consumed_events, self.replay.consumed_bytes)
+        self.history = [r for r in self.history if r["iter"] <= self.iteration]
+        last = self.history[-1] if self.history else {"n_forward": 0, "n_adjoint": 0}
+        self.counters.rebase((int(last["n_forward"]), int(last["n_adjoint"])))
+        self.replay_until = self.iteration
 
     def _save_failure(self, x: np.ndarray, what: str, error: str, tb: str = "") -> dict:
         """Write ``failed_design.json`` (the latest failure) and return its record."""
@@ -151,10 +232,16 @@ class RunContext:
         return record
 
     def _fail(self, x: np.ndarray, what: str, error: str, tb: str = "") -> None:
-        raise EvaluationFailed(self._save_failure(x, what, error, tb))
+        record = self._save_failure(x, what, error, tb)
+        if self.log is not None:  # part of the path if the run goes on past it (backtracking)
+            self.log.append({"call": what, "x": x, "failed": record})
+        raise EvaluationFailed(record)
 
     def _solved(self, entry: dict) -> None:
-        """Count one forward analysis per new ``x`` if the problem does not count itself."""
+        """Count one forward analysis per new ``x`` if the problem does not count itself
+        (an answer from the replay of a saved run is not an analysis)."""
+        if self.replay is not None and self.replay.active:
+            return
         if not self.counters.native and not entry.get("solved"):
             self.counters.own_forward += 1
         entry["solved"] = True
@@ -172,12 +259,13 @@ class RunContext:
         entry = self._entry(x)
         if "grad" not in entry:
             self._solved(entry)
+            live = not (self.replay is not None and self.replay.active)
             g = np.asarray(self._call("gradient", self.problem.grad, x), dtype=float)
             if g.shape != (self.problem.n,):
                 self._fail(x, "gradient",
                            f"gradient has shape {g.shape}, expected ({self.problem.n},)")
             entry["grad"] = g
-            if not self.counters.native:
+            if not self.counters.native and live:
                 self.counters.own_adjoint += 1
         return entry["grad"].copy()
 
@@ -243,8 +331,14 @@ class RunContext:
 
     def record(self, iteration: int, x: np.ndarray, objective: float, violation: float,
                status: str = "ok", optimizer_state: Mapping[str, Any] | None = None) -> dict:
-        """Append one history row for ``x``, save the state, update progress; return the row."""
+        """Append one history row for ``x``, save the state, update progress; return the row.
+
+        While a replay re-traces saved iterations their rows are already there: nothing is written.
+        """
         x = np.array(x, dtype=float)
+        if int(iteration) <= self.replay_until and self.replay is not None:
+            self.iteration = int(iteration)
+            return next((r for r in self.history if r["iter"] == int(iteration)), {})
         self.iteration, self.x_current = int(iteration), x
         if self._is_better(objective, violation):
             self.x_best, self.f_best, self.v_best = x.copy(), float(objective), float(violation)
@@ -256,6 +350,8 @@ class RunContext:
         self.history.append(row)
         if optimizer_state is not None:
             self.optimizer_state = dict(optimizer_state)
+        if self.log is not None:
+            self._committed = self._commit_log()
         self.save("running")
         self.pbar.update(max(0, self.iteration - self.pbar.n))
         self.pbar.set_postfix(f=f"{objective:.6g}", viol=f"{violation:.2g}", refresh=False)
@@ -272,6 +368,8 @@ class RunContext:
         """
         if self.out_dir is None:
             return
+        if self.replaying:
+            return  # the saved state is still the latest: nothing after it has been recorded
         last = self.history[-1] if (at_last_iteration and self.history) else None
         counts = ((last["n_forward"], last["n_adjoint"], last["wall_time_s"]) if last else
                   (self.counters.forward, self.counters.adjoint, self.wall_time_s))
@@ -282,8 +380,19 @@ class RunContext:
             violation_best=self.v_best, history=self.history, n_forward=counts[0],
             n_adjoint=counts[1], wall_time_s=counts[2], status=status,
             optimizer_state=self.optimizer_state,
-            problem_info=getattr(self.problem, "fingerprint_info", None))
+            problem_info=getattr(self.problem, "fingerprint_info", None), evaluations=self._committed)
         st.save_run(self.out_dir, state)
+
+    def _commit_log(self) -> dict:
+        """Make the logged calls durable before the state that refers to them is written."""
+        try:
+            return self.log.commit()
+        except OSError as exc:
+            raise st.output_error(self.log.path, exc, "the evaluation record",
+                                  f"; the previous {st.STATE_FILE} in {self.out_dir} is intact: make room "
+                                  "and continue with --resume (resume=True)") from exc
 
     def close(self) -> None:
         self.pbar.close()
+        if self.log is not None:
+            self.log.close()

@@ -11,22 +11,29 @@ taken as the last point at which a derivative (objective gradient or
 constraint Jacobian) was asked: Ipopt evaluates derivatives only at accepted
 iterates, and the constraint Jacobian also during the restoration phase.
 
-Resume restarts Ipopt from the saved iterate with the remaining iteration
-budget.  Ipopt's internal state (L-BFGS memory, multipliers, barrier
-parameter) is not restored, so a resumed run matches an uninterrupted one
-only up to that restart.
+Resume is exact: Ipopt's internal state (L-BFGS memory, multipliers, barrier
+parameter) cannot be saved, so a resumed run starts Ipopt again from ``x0``
+and answers its calls from the record of the saved run until the saved
+iterate is reached (:mod:`topopt_gran.optim.replay`); it then equals the
+uninterrupted run bit for bit.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import tempfile
 from dataclasses import dataclass
 from typing import Any, Mapping
 
 import cyipopt
 import numpy as np
 
+from ..checks import Param
 from ..errors import InputError
 from .base import EvaluationFailed, Optimizer, Outcome, RunContext
+from .options import Option
 
 #: Ipopt treats bounds at or beyond +-1e19 as absent.
 _IPOPT_INF = 1e20
@@ -38,6 +45,55 @@ def _finite_or_inf(values: np.ndarray) -> np.ndarray:
     return np.clip(np.asarray(values, dtype=float), -_IPOPT_INF, _IPOPT_INF)
 
 
+class _Probe:
+    """A one-variable problem on which raw options are tried before a run."""
+
+    def objective(self, x):
+        return float(x[0] ** 2)
+
+    def gradient(self, x):
+        return 2.0 * x
+
+
+@contextlib.contextmanager
+def _captured_stdout(sink: list):
+    """Ipopt explains a rejected option on the C-level stdout: collect that text into ``sink``."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+            tmp.seek(0)
+            sink.append(tmp.read().decode(errors="replace"))
+
+
+def _gist(text: str) -> str:
+    """Ipopt's explanation of a rejected option, on one line."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("###")]
+    return " ".join(lines)[:400] or "Ipopt gave no reason"
+
+
+def check_raw_options(options: Mapping[str, Any]) -> None:
+    """Give every option to a one-variable Ipopt problem: a bad name, type or value is an
+    InputError with Ipopt's own explanation now, before any evaluation of the real problem."""
+    nlp = cyipopt.Problem(n=1, m=0, problem_obj=_Probe(), lb=[0.0], ub=[1.0])
+    for key, value in options.items():
+        if not isinstance(key, str) or isinstance(value, bool) or not isinstance(value, (str, int, float)):
+            raise InputError(f"ipopt option ipopt_options[{key!r}]={value!r}: an Ipopt option takes a str, int or "
+                             "float (for yes/no options the strings 'yes' and 'no')")
+        said: list = []
+        try:
+            with _captured_stdout(said):
+                nlp.add_option(key, value)
+        except TypeError:
+            raise InputError(f"Ipopt rejected option {key} = {value!r}: {_gist(said[0] if said else '')}; "
+                             "check its name and type (a Real option needs a float, e.g. 0.0)") from None
+
+
 class _Callbacks:
     """The object cyipopt calls; every evaluation goes through the run context."""
 
@@ -45,9 +101,7 @@ class _Callbacks:
         self.ctx = ctx
         self.n = n
         self.backtrack = backtrack
-        self.offset = ctx.iteration  # Ipopt counts from 0 again after a resume
-        self.fresh = ctx.saved is None
-        self.x_iterate = ctx.x_current.copy()
+        self.x_iterate = ctx.x_start
 
     def _value(self, fn, x):
         """Evaluate a value; on failure let Ipopt cut the step if asked to backtrack."""
@@ -75,14 +129,14 @@ class _Callbacks:
 
     def intermediate(self, alg_mod, iter_count, obj_value, inf_pr, inf_du, mu, d_norm,
                      regularization_size, alpha_du, alpha_pr, ls_trials):
-        """Record one Ipopt iteration (the resumed start point is not recorded twice)."""
-        if iter_count == 0 and not self.fresh:
-            return True
+        """Record one Ipopt iteration; stop Ipopt (return False) after an interrupt it caught."""
+        if self.ctx.interrupted is not None:
+            return False
         x = self.x_iterate
         status = "restoration" if alg_mod == 1 else "ok"
         # In restoration Ipopt may not have evaluated f at x; use its value then.
         objective = self.ctx.f(x) if status == "ok" else float(obj_value)
-        self.ctx.record(self.offset + iter_count, x, objective, self.ctx.violation(x), status)
+        self.ctx.record(iter_count, x, objective, self.ctx.violation(x), status)
         return True
 
 
@@ -91,6 +145,7 @@ class IpoptOptimizer(Optimizer):
 
     name = "ipopt"
     default_max_iter = 100
+    replays_on_resume = True  # L-BFGS memory, multipliers and barrier live inside Ipopt (.replay)
 
     @dataclass(frozen=True)
     class Options:
@@ -112,11 +167,20 @@ class IpoptOptimizer(Optimizer):
         verbose: bool = False
         ipopt_options: Mapping[str, Any] | None = None
 
+    option_specs = {
+        "tol": Option(float, Param("Ipopt's overall NLP tolerance", "", 0.0, 1.0, low_open=True)),
+        "constr_viol_tol": Option(float, Param("Ipopt's constraint violation tolerance", "", 0.0, 1.0,
+                                               low_open=True)),
+        "lbfgs_memory": Option(int, Param("L-BFGS pairs kept (limited_memory_max_history)", "", 1, 1000)),
+        "on_failure": Option(str, Param("at a failed evaluation: stop the run, or let Ipopt cut the step",
+                                        choices=("stop", "backtrack"))),
+        "verbose": Option(bool, Param("Ipopt's own output")),
+        "ipopt_options": Option(dict, Param("raw Ipopt options, each checked by Ipopt itself"), optional=True),
+    }
+
     def __init__(self, **options: Any):
         super().__init__(**options)
-        if self.options.on_failure not in ("stop", "backtrack"):
-            raise InputError(f"ipopt option on_failure = {self.options.on_failure!r}; "
-                             "use 'stop' or 'backtrack'")
+        check_raw_options(self._ipopt_options(1))  # names, types and values, before any evaluation
 
     def _ipopt_options(self, max_iter: int) -> dict:
         opts = self.options
@@ -143,7 +207,7 @@ class IpoptOptimizer(Optimizer):
             except TypeError as exc:
                 raise InputError(f"Ipopt rejected option {key} = {value!r} ({exc}); check its "
                                  "name and type (a Real option needs a float, e.g. 0.0)") from exc
-        x, info = nlp.solve(ctx.x_current.copy())
+        x, info = nlp.solve(ctx.x_start)
         message = info["status_msg"]
         message = message.decode() if isinstance(message, bytes) else str(message)
         status = _STATUS.get(info["status"], f"stopped: {message}")

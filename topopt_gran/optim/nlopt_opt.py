@@ -11,9 +11,10 @@ constraint as an inequality).
 
 One iteration = one objective evaluation (NLopt's ``maxeval``); history is
 recorded at every evaluation, including CCSA inner iterations and line-search
-points.  Resume restarts the algorithm from the last evaluated point with the
-remaining evaluations; the MMA asymptotes / SLSQP quasi-Newton matrix are not
-restored.
+points.  Resume is exact: the algorithm starts again from ``x0`` and its calls
+are answered from the record of the saved run until the saved point is
+reached (:mod:`topopt_gran.optim.replay`), so the MMA asymptotes and the
+SLSQP quasi-Newton matrix are rebuilt exactly as they were.
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ import nlopt
 import numpy as np
 
 from ..errors import InputError
+from ..checks import Param
 from .base import EvaluationFailed, Optimizer, Outcome, RunContext
+from .options import Option
 
 _STATUS = {nlopt.SUCCESS: "converged", nlopt.STOPVAL_REACHED: "converged (stopval)",
            nlopt.FTOL_REACHED: "converged (ftol)", nlopt.XTOL_REACHED: "converged (xtol)",
@@ -72,6 +75,7 @@ class _NloptOptimizer(Optimizer):
     algorithm: ClassVar[int]
     supports_equality: ClassVar[bool] = False
     default_max_iter = 200
+    replays_on_resume = True  # the MMA asymptotes / SLSQP quasi-Newton matrix live inside NLopt (.replay)
 
     @dataclass(frozen=True)
     class Options:
@@ -84,6 +88,12 @@ class _NloptOptimizer(Optimizer):
         xtol_rel: float = 1e-8
         ftol_rel: float = 1e-12
         constraint_tol: float = 1e-8
+
+    option_specs = {
+        "xtol_rel": Option(float, Param("NLopt relative tolerance on x (0: off)", "", 0.0, 1.0)),
+        "ftol_rel": Option(float, Param("NLopt relative tolerance on f (0: off)", "", 0.0, 1.0)),
+        "constraint_tol": Option(float, Param("NLopt tolerance of every constraint row", "", 0.0, 1e6)),
+    }
 
     def check_problem(self, problem: Any) -> None:
         if self.supports_equality:
@@ -116,7 +126,7 @@ class _NloptOptimizer(Optimizer):
         cb = _Callbacks(ctx, max_iter)
         opt = self._build(problem, ctx, max_iter - ctx.iteration, cb)
         try:
-            x = opt.optimize(ctx.x_current.copy())
+            x = opt.optimize(ctx.x_start)
         except nlopt.ForcedStop:
             if cb.failure is not None:
                 raise cb.failure from None  # base class: clean stop, last good design

@@ -11,6 +11,12 @@ Files in a run directory:
 - ``history.csv``: one row per iteration, same rows as ``state["history"]``.
 - ``failed_design.json``: written only when an evaluation raised; the design,
   the error message and the iteration.
+- ``evaluations.jsonl`` (gradient optimisers): every call of the problem
+  (objective, gradient, each constraint and Jacobian) with its ``x`` and its
+  value, one JSON line each, appended as they happen. ``state.json`` records
+  how many bytes of it belong to the saved run (the commit point), so a
+  resumed run replays exactly those calls (see :class:`EvaluationLog`).
+- ``run.lock``: the owner of the directory while a run writes it (``topopt_gran.lock``).
 
 JSON is strict (no ``NaN``/``Infinity`` literals): non-finite floats are
 written as the strings ``"inf"``, ``"-inf"`` and ``"nan"`` and read back by
@@ -23,6 +29,7 @@ import csv
 import io
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -35,6 +42,7 @@ from ..validation import _reason, output_error
 STATE_FILE = "state.json"
 HISTORY_FILE = "history.csv"
 FAILED_FILE = "failed_design.json"
+EVALUATIONS_FILE = "evaluations.jsonl"
 STATE_FORMAT = 1
 
 
@@ -66,13 +74,16 @@ def write_history_csv(path: Path | str, rows: Sequence[Mapping[str, Any]]) -> No
 
 # ------------------------------------------------------------- run directory
 def prepare_out_dir(out_dir: Path | str, resume: bool, overwrite: bool) -> Path:
-    """Create/check the run directory before any evaluation.
+    """Create/check the run directory before any evaluation (:func:`writable_dir`, :func:`check_presence`)."""
+    out = writable_dir(out_dir)
+    check_presence(out, resume, overwrite)
+    return out
 
-    Raises InputError if the directory cannot be written, if ``resume`` is asked
-    for a directory without a state, or if a fresh run would overwrite the
-    state of an earlier run (long runs are not thrown away by a missing
-    ``--resume``).
-    """
+
+def writable_dir(out_dir: Path | str) -> Path:
+    """Create the run directory and prove it writable (a probe file), or InputError."""
+    if not isinstance(out_dir, (str, os.PathLike)):
+        raise InputError(f"out_dir={out_dir!r} is a {type(out_dir).__name__}; give a path (str or pathlib.Path)")
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -83,6 +94,14 @@ def prepare_out_dir(out_dir: Path | str, resume: bool, overwrite: bool) -> Path:
             f"output directory {out} cannot be written ({_reason(str(out), exc)}); "
             "choose a writable directory with --out"
         ) from exc
+    return out
+
+
+def check_presence(out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse ``resume`` of a directory without a state, and a fresh run over an earlier run's state
+    (long runs are not thrown away by a missing ``--resume``)."""
+    if resume and overwrite:
+        raise InputError("--resume continues the run saved in --out and --overwrite starts it again; give one")
     has_state = (out / STATE_FILE).exists()
     if resume and not has_state:
         raise InputError(
@@ -95,7 +114,6 @@ def prepare_out_dir(out_dir: Path | str, resume: bool, overwrite: bool) -> Path:
             "pass --resume to continue it, or choose another --out directory "
             "(or delete it / pass overwrite=True to start again)"
         )
-    return out
 
 
 def make_state(
@@ -115,14 +133,18 @@ def make_state(
     status: str,
     optimizer_state: Mapping[str, Any] | None = None,
     problem_info: Mapping[str, Any] | None = None,
+    evaluations: Mapping[str, int] | None = None,
 ) -> dict:
     """Assemble the ``state.json`` dictionary (the single resume contract).
 
     ``problem_info``: what the fingerprint was made of (problem name, parameters
     ...), if the problem says (``fingerprint_info``); a refused resume names the
-    entries that differ.
+    entries that differ. ``evaluations``: ``{"bytes": b, "events": k}``, the
+    committed part of ``evaluations.jsonl`` (gradient optimisers).
     """
     extra = {} if problem_info is None else {"problem_info": dict(problem_info)}
+    if evaluations is not None:
+        extra["evaluations"] = {"bytes": int(evaluations["bytes"]), "events": int(evaluations["events"])}
     return {
         "format": STATE_FORMAT,
         "optimizer": optimizer,
@@ -160,18 +182,143 @@ def save_run(out_dir: Path, state: Mapping[str, Any]) -> None:
 
 
 def load_state(out_dir: Path | str) -> dict:
-    """Read ``state.json``; a file that does not parse is reported, not guessed at."""
+    """Read ``state.json``; a file that does not parse or has the wrong shape is reported, not guessed at."""
     path = Path(out_dir) / STATE_FILE
     try:
         state = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(f"cannot read the saved state {path}: {exc}; start a new run") from exc
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read the saved state {path}: {exc}; start a new run "
+                         "(--overwrite) or use another --out") from exc
+    if not isinstance(state, dict):
+        raise _unusable(path, f"it holds a JSON {type(state).__name__}, not an object")
     if state.get("format") != STATE_FORMAT:
         raise InputError(
             f"{path} has state format {state.get('format')!r}, this version reads "
             f"{STATE_FORMAT}; start a new run in another directory"
         )
+    _check_shape(state, path)
     return state
+
+
+def _unusable(path: Path, why: str) -> InputError:
+    return InputError(f"{path} is not a usable optimisation state ({why}); it was edited or written by "
+                      "something else: start a new run (--overwrite) or use another --out")
+
+
+#: key -> (accepted JSON types, what it is); None is accepted where listed
+_STATE_KEYS = {
+    "optimizer": ((str,), "the optimiser's name"), "fingerprint": ((str,), "the problem's fingerprint"),
+    "options": ((dict,), "the options"), "iteration": ((int,), "the iteration"),
+    "x_current": ((list,), "the current design"), "x_best": ((list, type(None)), "the best design"),
+    "objective_best": ((int, float, str, type(None)), "the best objective"),
+    "violation_best": ((int, float, str, type(None)), "the best violation"),
+    "n_forward": ((int,), "the transient count"), "n_adjoint": ((int,), "the adjoint count"),
+    "wall_time_s": ((int, float), "the wall time"), "status": ((str,), "the status"),
+    "history": ((list,), "the history"), "optimizer_state": ((dict,), "the optimiser's own state"),
+}
+
+
+def _check_shape(state: Mapping[str, Any], path: Path) -> None:
+    """Every entry a resume reads is there and of the right JSON type (numbers of a design checked too)."""
+    for key, (types, what) in _STATE_KEYS.items():
+        if key not in state:
+            raise _unusable(path, f"it has no {key!r} ({what})")
+        value = state[key]
+        if isinstance(value, bool) or not isinstance(value, types):
+            raise _unusable(path, f"{key!r} ({what}) is {value!r:.60}")
+    if state["iteration"] < 0 or state["n_forward"] < 0 or state["n_adjoint"] < 0:
+        raise _unusable(path, "a negative iteration or count")
+    for key in ("x_current", "x_best"):
+        if state[key] is not None:
+            try:
+                as_float_array(state[key])
+            except (TypeError, ValueError):
+                raise _unusable(path, f"{key!r} is not a list of numbers") from None
+    if not all(isinstance(r, dict) and isinstance(r.get("iter"), int) for r in state["history"]):
+        raise _unusable(path, "'history' is not a list of rows with an 'iter'")
+    ev = state.get("evaluations")
+    if ev is not None and not (isinstance(ev, dict) and all(isinstance(ev.get(k), int) and ev[k] >= 0
+                                                          for k in ("bytes", "events"))):
+        raise _unusable(path, f"'evaluations' is {ev!r:.60}")
+
+
+def check_design_length(state: Mapping[str, Any], n: int, path: Path) -> None:
+    """The saved designs have this problem's ``n`` variables."""
+    for key in ("x_current", "x_best"):
+        if state[key] is not None and len(as_float_array(state[key])) != n:
+            raise _unusable(path, f"{key!r} has {len(as_float_array(state[key]))} variables, this problem {n}")
+
+
+class EvaluationLog:
+    """``evaluations.jsonl``: the problem calls of a gradient run, appended in order.
+
+    One line per call: ``{"call": "objective", "x": [...], "value": ...}`` or,
+    for a failed call, ``"failed": <failed_design record>`` instead of a value.
+    Floats are written with ``repr`` (JSON), which reads back bit for bit.
+    :meth:`commit` makes the lines so far durable and returns the
+    ``{"bytes", "events"}`` that ``state.json`` records; on resume
+    :meth:`open` drops anything after the committed part (calls of an
+    iteration that was not finished) and returns the committed calls.
+    """
+
+    def __init__(self, path: Path, events: int, size: int):
+        self.path, self.events, self.size = path, events, size
+        self._fh = None
+
+    @classmethod
+    def start(cls, out_dir: Path) -> "EvaluationLog":
+        """A new, empty log (a fresh run)."""
+        path = Path(out_dir) / EVALUATIONS_FILE
+        path.write_bytes(b"")
+        return cls(path, 0, 0)
+
+    @classmethod
+    def open(cls, out_dir: Path, committed: Mapping[str, int]) -> tuple["EvaluationLog", list[dict], list[int]]:
+        """The committed calls of a saved run and their sizes in bytes; the file is cut back to them."""
+        path = Path(out_dir) / EVALUATIONS_FILE
+        n_bytes, n_events = int(committed["bytes"]), int(committed["events"])
+        try:
+            with open(path, "rb") as fh:
+                data = fh.read(n_bytes)
+        except OSError as exc:
+            raise InputError(f"cannot read {path} ({exc.strerror}), the record of the saved run's evaluations; "
+                             "start a new run (--overwrite)") from None
+        lines = data.splitlines(keepends=True)
+        if len(data) != n_bytes or len(lines) != n_events or (lines and not lines[-1].endswith(b"\n")):
+            raise InputError(f"{path} holds {len(lines)} evaluations ({len(data)} bytes), the state says "
+                             f"{n_events} ({n_bytes} bytes): the file was changed; start a new run (--overwrite)")
+        try:
+            events = [json.loads(line) for line in lines]
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path} is damaged ({exc}); start a new run (--overwrite)") from None
+        os.truncate(path, n_bytes)
+        return cls(path, n_events, n_bytes), events, [len(line) for line in lines]
+
+    def cut(self, events: int, size: int) -> None:
+        """Keep only the first ``events`` calls (``size`` bytes): a replay that diverged there."""
+        self.close()
+        os.truncate(self.path, size)
+        self.events, self.size = events, size
+
+    def append(self, event: Mapping[str, Any]) -> None:
+        line = (json.dumps(to_jsonable(dict(event)), allow_nan=False) + "\n").encode()
+        if self._fh is None:
+            self._fh = open(self.path, "ab")
+        self._fh.write(line)
+        self.events += 1
+        self.size += len(line)
+
+    def commit(self) -> dict:
+        """Flush and fsync what was appended; the ``{"bytes", "events"}`` to record in the state."""
+        if self._fh is not None:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        return {"bytes": self.size, "events": self.events}
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
 
 def _info_diff(saved: Mapping[str, Any] | None, current: Mapping[str, Any] | None) -> str:
