@@ -491,7 +491,7 @@ def _optimizer_run(out, name, max_iter, resume=False):
     from topopt_gran.cli_optimize import optimize
 
     return optimize("hex_min_end", name, HEX, max_iter=max_iter, out=out, progress=False, resume=resume,
-                    pictures=False, seed=GA["seed"],
+                    pictures=False, seed=GA["seed"] if name == "bga" else None,
                     options={"population": GA["population"]} if name == "bga" else None)
 
 

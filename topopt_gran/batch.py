@@ -226,6 +226,13 @@ def _call(func: Callable, args: tuple, hook: Callable | None, index: int, attemp
             "wall_time_s": time.perf_counter() - t0, "cpu_time_s": time.process_time() - c0}
 
 
+def _done(on_done: Callable | None, index: int, record: dict) -> dict:
+    """A task's final record; ``on_done(index, record)`` sees it as soon as it is known (``sweep``)."""
+    if on_done is not None:
+        on_done(index, record)
+    return record
+
+
 # ----------------------------------------------------------------------------- engines
 class _InProcess:
     name = "inprocess"
@@ -234,7 +241,7 @@ class _InProcess:
     def warm(self, spec, gradients):
         return [warm_worker(spec, gradients)]
 
-    def run(self, func, arglist, hook, retries):
+    def run(self, func, arglist, hook, retries, on_done=None):
         results = [None] * len(arglist)
         for i, args in enumerate(arglist):
             attempt = 1
@@ -243,7 +250,7 @@ class _InProcess:
                 if r["status"] == "ok" or not r["retry"] or attempt > retries:
                     break
                 attempt += 1
-            results[i] = r
+            results[i] = _done(on_done, i, r)
         return results
 
     def close(self):
@@ -296,7 +303,7 @@ class _Processes:
         self.warm_args = (spec, gradients)
         return self._start()
 
-    def run(self, func, arglist, hook, retries):
+    def run(self, func, arglist, hook, retries, on_done=None):
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
@@ -311,9 +318,10 @@ class _Processes:
             if attempts[i] <= retries:
                 pending.appendleft(i)
             else:
-                results[i] = {"index": i, "attempt": attempts[i], "worker": None, "status": "failed",
-                              "value": None, "retry": False, "wall_time_s": float("nan"),
-                              "error": f"lost worker: {type(exc).__name__}: {exc}"}
+                results[i] = _done(on_done, i, {"index": i, "attempt": attempts[i], "worker": None,
+                                                "status": "failed", "value": None, "retry": False,
+                                                "wall_time_s": float("nan"),
+                                                "error": f"lost worker: {type(exc).__name__}: {exc}"})
 
         def finish(fut, i):
             try:
@@ -327,7 +335,7 @@ class _Processes:
             if r["status"] != "ok" and r["retry"] and attempts[i] <= retries:
                 pending.appendleft(i)
             else:
-                results[i] = r
+                results[i] = _done(on_done, i, r)
             return False
 
         while pending or inflight:
@@ -410,7 +418,7 @@ class _Dask:
         self._warmed.add(key)
         return list(out.values())
 
-    def run(self, func, arglist, hook, retries):
+    def run(self, func, arglist, hook, retries, on_done=None):
         from distributed import as_completed
         from distributed.scheduler import KilledWorker
 
@@ -442,7 +450,7 @@ class _Dask:
             if "index" not in r:
                 r = {"index": i, "attempt": attempts[i], "worker": None, "value": None,
                      "wall_time_s": float("nan"), **r}
-            results[i] = r
+            results[i] = _done(on_done, i, r)
         return results
 
     def close(self):
@@ -483,6 +491,80 @@ def resolve_executor(executor: str | None, scheduler) -> tuple[str, Any]:
     if scheduler is not None and executor != "dask":
         raise InputError(f"a scheduler ({scheduler!r}) is only used by the dask executor, not {executor!r}")
     return executor, scheduler
+
+
+SCHEDULER_NAMES = ("inprocess", "processes", "local")
+#: seconds a ``--scheduler`` address has to answer before it is refused
+SCHEDULER_TIMEOUT_S = 5.0
+
+
+def check_scheduler(scheduler, option: str = "--scheduler", timeout: float = SCHEDULER_TIMEOUT_S) -> None:
+    """Refuse a malformed or unreachable scheduler before any evaluation (within ``timeout`` s).
+
+    Accepted: ``None``, ``inprocess``, ``processes``, ``local``, a dask ``Client``, or the
+    address of a running dask scheduler, ``tcp://host:port`` / ``tls://host:port`` /
+    ``host:port``, which must accept a connection now.
+    """
+    if scheduler is None or scheduler in SCHEDULER_NAMES or not isinstance(scheduler, str):
+        if scheduler is not None and not isinstance(scheduler, str) and not hasattr(scheduler, "submit"):
+            raise InputError(f"{option} {scheduler!r}: give one of {', '.join(SCHEDULER_NAMES)}, a dask "
+                             "scheduler address (tcp://host:port) or a dask Client")
+        return
+    host, port = _parse_address(scheduler, option)
+    t0 = time.perf_counter()
+    try:  # a plain connection first: "refused" is known at once (dask's connect retries until its timeout)
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+        why = None
+    except OSError as exc:
+        why = f"timed out after {timeout:g} s" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+    if why is None:
+        left = max(0.5, timeout - (time.perf_counter() - t0))
+        why = _dask_handshake(scheduler if "://" in scheduler else f"tcp://{scheduler}", left)
+    if why is not None:
+        raise InputError(f"{option} {scheduler!r}: no dask scheduler answers at {host}:{port} ({why}); "
+                         f"start one (`dask scheduler`) or use {', '.join(SCHEDULER_NAMES)}")
+
+
+def _dask_handshake(address: str, timeout: float) -> str | None:
+    """None if a dask scheduler at ``address`` completes dask's connection handshake within
+    ``timeout`` s, else why not (refused, timed out, something else listening)."""
+    import asyncio
+
+    try:
+        from distributed.comm import connect
+    except ImportError:
+        return "dask.distributed is not installed: pip install 'dask[distributed]'"
+
+    async def probe():
+        comm = await connect(address, timeout=timeout)
+        await comm.close()
+
+    try:
+        asyncio.run(asyncio.wait_for(probe(), timeout))
+    except (asyncio.TimeoutError, TimeoutError):
+        return f"timed out after {timeout:.3g} s"
+    except OSError as exc:
+        cause = exc.__cause__ if isinstance(exc.__cause__, OSError) else exc
+        return cause.strerror or str(exc)
+    except Exception as exc:  # a server that does not speak dask's protocol, e.g. an HTTP proxy
+        return f"the server there does not speak dask's protocol ({type(exc).__name__})"
+    return None
+
+
+def _parse_address(address: str, option: str) -> tuple[str, int]:
+    """``(host, port)`` of ``[tcp|tls]://host:port`` or ``host:port``, or InputError saying what is wrong."""
+    want = f"one of {', '.join(SCHEDULER_NAMES)}, or the address of a dask scheduler, tcp://host:port"
+    scheme, sep, rest = address.partition("://")
+    if not sep:
+        scheme, rest = "tcp", address
+    if scheme not in ("tcp", "tls"):
+        raise InputError(f"{option} {address!r}: unknown scheme {scheme!r}; give {want}")
+    host, colon, port_text = rest.rpartition(":")
+    host = host.strip("[]")
+    if not colon or not host or not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise InputError(f"{option} {address!r} is not a scheduler name or host:port address; give {want}")
+    return host, int(port_text)
 
 
 # ----------------------------------------------------------------------------- results
@@ -644,10 +726,12 @@ def evaluate_many(problem_spec: ProblemSpec, designs, gradients: bool = False, e
 
 def map_tasks(func: Callable, arglist: Sequence[tuple], executor: str | None = None, scheduler=None,
               retries: int = 1, n_workers: int = 2, before_task: Callable | None = None,
-              warm: ProblemSpec | None = None) -> TaskResults:
+              warm: ProblemSpec | None = None, on_done: Callable | None = None) -> TaskResults:
     """``func(*args)`` for each tuple of ``arglist`` (``func`` picklable: a module-level function).
 
     Same executors, failure records and retries as :func:`evaluate_many`.
+    ``on_done(index, record)`` is called here, in this process, as each task's
+    final record arrives (``sweep`` writes its rows as they finish).
     """
     executor, scheduler = resolve_executor(executor, scheduler)
     arglist = [tuple(a) for a in arglist]
@@ -659,7 +743,7 @@ def map_tasks(func: Callable, arglist: Sequence[tuple], executor: str | None = N
         t0 = time.perf_counter()
         eng.warm(warm, False)
         t_setup = time.perf_counter() - t0
-        records = eng.run(func, arglist, before_task, retries)
+        records = eng.run(func, arglist, before_task, retries, on_done)
         return _collect(records, eng.name, eng.n_workers, time.perf_counter() - t_start, t_setup)
     finally:
         eng.close()

@@ -77,17 +77,25 @@ def resolve_run_settings(prob, overrides: dict, integrator: str | None, dt: floa
     of them silently winning.
     """
     spec = getattr(prob, "optimization", None)
-    declared = {"integrator": getattr(spec, "integrator", None), "dt": getattr(spec, "dt", None),
-                "t_end": prob.t_end}
-    for key, flag, value in (("integrator", "--integrator", integrator), ("dt", "--dt", dt),
-                             ("t_end", "--t-end", t_end)):
-        if value is not None and key in overrides and declared[key] != value:
-            raise InputError(f"{flag} {value} and --set {key}={overrides[key]} give two values of one setting; "
-                             "give one of them")
+    declared = {"integrator": getattr(spec, "integrator", None), "dt": getattr(spec, "dt", None)}
+    refuse_flag_and_set(prob, overrides, {"integrator": ("--integrator", integrator), "dt": ("--dt", dt),
+                                          "t_end": ("--t-end", t_end)})
     integrator = integrator or declared["integrator"] or "newmark"
     if dt is None and declared["dt"] is not None and integrator == declared["integrator"]:
         dt = declared["dt"]  # the problem's step for its own integrator (another integrator: its default)
     return integrator, dt, t_end
+
+
+def refuse_flag_and_set(prob, overrides: dict, flags: dict) -> None:
+    """A flag (``--dt 1e-6``) and a ``--set`` of the same problem parameter with another value
+    contradict each other: refused, rather than one of them silently winning.
+
+    ``flags``: parameter -> (flag, value or None).
+    """
+    for key, (flag, value) in flags.items():
+        if value is not None and key in overrides and prob.params.get(key) != value:
+            raise InputError(f"{flag} {value} and --set {key}={overrides[key]} give two values of one setting; "
+                             "give one of them")
 
 
 def cmd_simulate(args):

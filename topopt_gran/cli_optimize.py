@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .checks import Param, check_arg
 from .errors import InputError
 
 #: Design variables farther than this from the nearer discrete value count as grey.
@@ -39,6 +40,7 @@ DISCRETE_TOL = 0.01
 # ----------------------------------------------------------------------------- set-up
 def reduced_problem(problem: str, overrides: dict | None = None, integrator: str | None = None):
     """Build a registered problem (or module path) and its reduced problem."""
+    from .cli import refuse_flag_and_set
     from .problem import build_problem
     from .reduced import ReducedProblem
 
@@ -46,6 +48,7 @@ def reduced_problem(problem: str, overrides: dict | None = None, integrator: str
     if prob.optimization is None:
         raise InputError(f"problem {problem!r} declares no optimisation; choose one of the optimisation "
                          "problems (see `topopt-gran list`)")
+    refuse_flag_and_set(prob, overrides or {}, {"integrator": ("--integrator", integrator)})
     return prob, ReducedProblem(prob, integrator=integrator)
 
 
@@ -129,35 +132,78 @@ def evaluate_designs(rp, designs: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- optimize
-def _population_workers(rp, problem: str, scheduler: str | None, workers: int):
+def _population_workers(rp, problem: str, scheduler: str | None, workers: int | None):
     """``rp.f_many`` on a batch evaluator while the optimiser runs (docs/parallel.md)."""
     if scheduler in (None, "inprocess"):
         return contextlib.nullcontext()
-    if not (isinstance(workers, int) and workers >= 1):
-        raise InputError(f"--workers {workers}: give at least one worker")
     from .batch import attach_batch
 
-    return attach_batch(rp, scheduler=scheduler, n_workers=workers, name_or_path=problem)
+    return attach_batch(rp, scheduler=scheduler, n_workers=2 if workers is None else workers, name_or_path=problem)
+
+
+def checked_optimizer(optimizer: str, options: dict | None, seed=None, scheduler=None, workers=None):
+    """The optimiser with its options checked, and the flags that have no effect with it refused.
+
+    ``--seed`` for an algorithm that draws no random numbers, ``--scheduler`` for one that
+    evaluates one design at a time, ``--workers`` without a scheduler that starts workers:
+    each would be accepted and do nothing, so each is an InputError.
+    """
+    from .batch import check_scheduler
+    from .optim import get_optimizer
+
+    if options is not None and not isinstance(options, dict):
+        raise InputError(f"options={options!r}: give a dict {{option: value}} (--option key=value)")
+    if not isinstance(optimizer, str):
+        raise InputError(f"optimizer={optimizer!r}: give an optimiser name (--optimizer)")
+    opt = get_optimizer(optimizer, **dict(options or {}))
+    if seed is not None and not opt.uses_seed:
+        raise InputError(f"--seed {seed}: optimiser {opt.name!r} draws no random numbers, so a seed has no "
+                         "effect; drop --seed")
+    if scheduler not in (None, "inprocess") and not opt.evaluates_batches:
+        raise InputError(f"--scheduler {scheduler}: optimiser {opt.name!r} evaluates one design at a time, so "
+                         "there is nothing to spread over workers; drop --scheduler (it serves populations, "
+                         "--optimizer bga)")
+    if workers is not None:
+        check_arg("--workers", workers, int, Param("worker processes", "", 1, 1024), sep=" ")
+        if scheduler not in ("processes", "local"):
+            raise InputError(f"--workers {workers} sets how many workers --scheduler processes or local starts; "
+                             f"with --scheduler {scheduler or 'inprocess'} it has no effect")
+    check_scheduler(scheduler)  # an unreachable address is refused now, not at the first population
+    return opt
 
 
 def optimize(problem: str, optimizer: str, overrides: dict | None = None, max_iter: int | None = None,
              seed: int | None = None, out: str | os.PathLike = "out/optimize", resume: bool = False,
              integrator: str | None = None, options: dict | None = None, progress: bool = True,
              overwrite: bool = False, pictures: bool = True, _cache: dict | None = None,
-             scheduler: str | None = None, workers: int = 2) -> dict:
+             scheduler: str | None = None, workers: int | None = None) -> dict:
     """Run ``optimizer`` on ``problem``, write the run directory, return ``result.json``'s content.
 
     ``_cache``: a dict shared between runs on the same problem (``compare``) so that
     the benchmark designs are simulated once. ``scheduler`` (``processes``, ``local``
     or a dask address; ``inprocess``/None: no workers) evaluates populations
-    (``f_many``, the GA) on ``workers`` workers; gradient optimisers gain nothing.
+    (``f_many``, the GA) on ``workers`` workers (default 2). Every argument is
+    checked and the problem built (nothing evaluated) before the run directory
+    is made and locked (``topopt_gran.lock``); result.json and the pictures are
+    written under the lock.
     """
-    from .optim import get_optimizer
+    from .lock import RunLock
+    from .optim.state import writable_dir
+
+    opt = checked_optimizer(optimizer, options, seed, scheduler, workers)
+    opt.check_max_iter(max_iter)
+    prob, rp = reduced_problem(problem, overrides, integrator)
+    out = writable_dir(out)
+    with RunLock(out):
+        return _optimize_locked(problem, prob, rp, opt, max_iter, seed, out, resume, progress, overwrite,
+                                pictures, _cache, scheduler, workers)
+
+
+def _optimize_locked(problem, prob, rp, opt, max_iter, seed, out: Path, resume, progress, overwrite, pictures,
+                     _cache, scheduler, workers) -> dict:
+    """:func:`optimize` once its arguments are checked and ``out`` is locked."""
     from .optim.state import to_jsonable, write_json_atomic
 
-    prob, rp = reduced_problem(problem, overrides, integrator)
-    opt = get_optimizer(optimizer, **dict(options or {}))
-    out = Path(out)
     with _population_workers(rp, problem, scheduler, workers):
         res = opt.run(rp, max_iter=max_iter, out_dir=out, resume=resume, progress=progress, seed=seed,
                       overwrite=overwrite)
@@ -180,7 +226,7 @@ def optimize(problem: str, optimizer: str, overrides: dict | None = None, max_it
             for c in rp.constraints}
     result = {
         "problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
-        "optimizer": opt.name, "options": opt.resume_options(), "seed": seed,
+        "optimizer": opt.name, "options": opt.resume_options(), "seed": res.seed,
         "integrator": rp.integrator, "dt": rp.dt, "t_end": rp.t_end, "n": rp.n,
         "objective": float(res.objective), "objective_resimulated": float(own["objective"]),
         "x": x, "greyness": float(res.greyness), "constraint_violation": float(res.constraint_violation),
@@ -256,16 +302,33 @@ def compare(problem: str, optimizers, overrides: dict | None = None, max_iter: i
             overwrite: bool = False, pictures: bool = False) -> dict:
     """Run each optimiser on the same problem (``DIR/<name>``); write ``compare.md`` and ``convergence.png``.
 
-    ``options``: ``{optimiser name: {option: value}}``.
+    ``options``: ``{optimiser name: {option: value}}``. ``seed`` goes to the optimisers that
+    draw random numbers. Every optimiser and its options are checked before the first runs.
     """
+    from .lock import RunLock
     from .plots import plot_convergence
-
     from .validation import check_output_dir
 
+    optimizers = list(optimizers) if not isinstance(optimizers, str) else [optimizers]
+    if not optimizers or len(set(optimizers)) != len(optimizers):
+        raise InputError(f"--optimizers {','.join(map(str, optimizers))}: give each optimiser once, e.g. ipopt,mma,bga")
+    extra = sorted(set(options or {}) - set(optimizers))
+    if extra:
+        raise InputError(f"options for {', '.join(extra)}, which is not among --optimizers "
+                         f"{','.join(optimizers)}: they would have no effect")
+    seeds = {name: seed if checked_optimizer(name, (options or {}).get(name)).uses_seed else None
+             for name in optimizers}
     out = Path(check_output_dir(out, "--out"))
+    with RunLock(out):
+        return _compare_locked(problem, optimizers, overrides, max_iter, seeds, out, integrator, options, progress,
+                               resume, overwrite, pictures, plot_convergence)
+
+
+def _compare_locked(problem, optimizers, overrides, max_iter, seeds, out, integrator, options, progress, resume,
+                    overwrite, pictures, plot_convergence) -> dict:
     results, cache = {}, {}
     for name in optimizers:
-        results[name] = optimize(problem, name, overrides, max_iter=max_iter, seed=seed, out=out / name,
+        results[name] = optimize(problem, name, overrides, max_iter=max_iter, seed=seeds[name], out=out / name,
                                  resume=resume, integrator=integrator, options=(options or {}).get(name),
                                  progress=progress, overwrite=overwrite, pictures=pictures, _cache=cache)
     histories = {}
@@ -322,8 +385,15 @@ def gradcheck(problem: str, overrides: dict | None = None, integrator: str | Non
     ``log2(r(eps) / r(eps/2))`` are ~2 where ``f`` is smooth (contacts
     opening and closing make it only C^1: see tests/test_adjoint.py).
     """
+    for label, value, kind, spec in (
+            ("n_check", n_check, int, Param("gradient components checked (--n-check)", "", 1, 100_000)),
+            ("h", h, float, Param("finite-difference step in design units (--h)", "", 0.0, 0.1, low_open=True)),
+            ("taylor_eps", taylor_eps, float, Param("first Taylor step", "", 0.0, 1.0, low_open=True)),
+            ("taylor_halvings", taylor_halvings, int, Param("Taylor step halvings", "", 1, 40)),
+            ("seed", seed, int, Param("seed of the Taylor direction", "", 0, None))):
+        check_arg(label, value, kind, spec)
     prob, rp = reduced_problem(problem, overrides, integrator)
-    x = rp.x0.copy() if x is None else np.asarray(x, float)
+    x = rp.x0.copy() if x is None else rp.param.check(x)
     t0 = time.perf_counter()
     f0 = rp.f(x)
     t_fwd = time.perf_counter() - t0
@@ -383,6 +453,8 @@ def cmd_optimize(args):
     from .problem import parse_set
 
     opts = _options(args)
+    if args.population is not None and "population" in parse_options(args.option):
+        raise InputError("--population and --option population=... both set the population; give one")
     if "population" in opts and args.optimizer != "bga":
         raise InputError("--population is an option of the genetic algorithm (--optimizer bga)")
     r = optimize(args.problem, args.optimizer, parse_set(args.set), max_iter=args.max_iter, seed=args.seed,
@@ -405,7 +477,10 @@ def cmd_compare(args):
     if not names:
         raise InputError("--optimizers: give a comma-separated list, e.g. ipopt,mma,bga")
     options = {}
-    if args.population is not None and "bga" in names:
+    if args.population is not None:
+        if "bga" not in names:
+            raise InputError(f"--population {args.population} sets the genetic algorithm's population, but "
+                             f"--optimizers {args.optimizers} has no bga: it would have no effect")
         options["bga"] = {"population": args.population}
     c = compare(args.problem, names, parse_set(args.set), max_iter=args.max_iter, seed=args.seed, out=args.out,
                 integrator=args.integrator, options=options, progress=not args.quiet, resume=args.resume,
@@ -422,13 +497,14 @@ def cmd_gradcheck(args):
     if args.json:
         check_output_file(args.json, "--json")  # before the analyses, not after
     r = gradcheck(args.problem, parse_set(args.set), integrator=args.integrator, n_check=args.n_check,
-                  h=args.h)
+                  h=args.h)  # h and n_check are checked before the problem is built
     print(json.dumps({k: r[k] for k in ("problem", "max_rel_error", "fd_steps", "rates", "timings")}, indent=2))
     if args.json:
         write_json(args.json, r)
 
 
 def register(sub):
+    from .cli import add_allow_large
     from .optim import optimizer_names
 
     p = sub.add_parser("optimize", help="optimise a problem's design; writes result.json, history, pictures, VTK")
@@ -445,7 +521,8 @@ def register(sub):
     p.add_argument("--scheduler", default="inprocess", metavar="inprocess|processes|local|ADDRESS",
                    help="where the GA's populations are evaluated: here (default), worker processes, a local "
                         "dask cluster, or the dask scheduler at ADDRESS")
-    p.add_argument("--workers", type=int, default=2, help="workers for processes/local (default 2)")
+    p.add_argument("--workers", type=int, default=None, help="workers for processes/local (default 2)")
+    add_allow_large(p)
     p.set_defaults(func=cmd_optimize)
 
     p = sub.add_parser("compare", help="run several optimisers on one problem; writes compare.md and a plot")
@@ -458,6 +535,7 @@ def register(sub):
     p.add_argument("--resume", action="store_true")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", action="store_true")
+    add_allow_large(p)
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("gradcheck", help="adjoint gradient vs central finite differences, plus a Taylor test")
@@ -465,4 +543,5 @@ def register(sub):
     p.add_argument("--n-check", type=int, default=3, help="check the K largest-|g| components")
     p.add_argument("--h", type=float, default=1e-5, help="finite-difference step")
     p.add_argument("--json", metavar="FILE", help="write the full report to FILE")
+    add_allow_large(p)
     p.set_defaults(func=cmd_gradcheck)

@@ -19,6 +19,12 @@ with ``params`` (the swept values), ``status``, ``error``, ``wall_time_s``,
 the scalar outputs) and ``sweep.png`` (one scalar output, ``--plot`` or the
 first the problem reports, against the first swept parameter; one line per
 combination of the others). ``--json FILE`` writes the JSON there as well.
+
+Outputs first: every value, flag and output location (``--out``, ``--json``,
+``--plot``, ``--scheduler``) is checked before the first row runs; ``sweep.json``
+is rewritten (atomically) as each row finishes (``"complete": false`` until the
+last), so rows that finished are never lost; ``--out`` is locked for the sweep
+(``topopt_gran.lock``). If every row failed the command exits with status 1.
 """
 from __future__ import annotations
 
@@ -27,7 +33,7 @@ import math
 import sys
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, RunFailed
 
 #: run-summary keys left out of the table (the same in every row) and of the default plot choice
 _CONSTANT = ("problem", "params", "integrator", "dt", "t_end", "steps")
@@ -35,10 +41,13 @@ _RUN_KEYS = ("wall_time_s", "newton_iterations", "energy_drift")
 
 
 def parse_axes(problem: str, items) -> list[tuple[str, list]]:
-    """``--set key=v1,v2`` items -> ``[(key, [values...]), ...]``, values converted to the defaults' types."""
+    """``--set key=v1,v2`` items -> ``[(key, [values...]), ...]``, each value converted to its default's
+    type and checked against the parameter's range (``topopt_gran.parameters``) before anything runs."""
+    from .parameters import check_value, specs_of
     from .problem import convert_value, load_problem_module, problem_parameters
 
-    params = problem_parameters(load_problem_module(problem))
+    mod = load_problem_module(problem)
+    params, specs = problem_parameters(mod), specs_of(mod)
     axes, seen = [], set()
     for item in items or []:
         if "=" not in item:
@@ -55,7 +64,10 @@ def parse_axes(problem: str, items) -> list[tuple[str, list]]:
         texts = [t.strip() for t in text.split(sep) if t.strip()]
         if not texts:
             raise InputError(f"--set {key}=: give at least one value")
-        axes.append((key, [convert_value(key, t, default) for t in texts]))
+        values = [convert_value(key, t, default) for t in texts]
+        for v in values:
+            check_value(key, v, default, specs.get(key))
+        axes.append((key, values))
     if not axes:
         raise InputError("give at least one --set key=v1,v2,... to sweep over")
     return axes
@@ -77,24 +89,69 @@ def run_row(problem: str, overrides: dict, integrator: str, dt, t_end) -> dict:
     return to_jsonable(out)
 
 
+def _row(i: int, params: dict, record: dict) -> dict:
+    """One row of ``sweep.json`` from a task's final record."""
+    ok = record["status"] == "ok"
+    return {"index": i, "params": params, "status": record["status"], "error": record["error"],
+            "wall_time_s": float(record["wall_time_s"]), "attempts": record["attempt"],
+            "worker": record["worker"], "outputs": record["value"] if ok else None}
+
+
+def check_sweep_args(problem, axes, integrator, dt, t_end, scheduler, n_workers, retries, fixed) -> None:
+    """Every argument of :func:`sweep`, before the first row runs (same messages as the CLI)."""
+    from .batch import check_scheduler
+    from .checks import Param, check_arg
+    from .problem import check_overrides, load_problem_module, problem_label
+    from .simulate import check_time
+
+    problem = problem_label(problem)
+    if not isinstance(axes, (list, tuple)) or not axes or not all(
+            isinstance(a, (list, tuple)) and len(a) == 2 and isinstance(a[1], (list, tuple)) and a[1] for a in axes):
+        raise InputError(f"axes={axes!r:.80}: give [(parameter, [values ...]), ...] (--set key=v1,v2,...)")
+    check_arg("integrator", integrator, str, Param("time integrator", choices=("newmark", "verlet", "rk4")))
+    for name, value, what in (("dt", dt, "time step"), ("t_end", t_end, "time")):
+        if value is not None:
+            check_time(name, value, what)
+    check_arg("--retries", retries, int, Param("retries of a row whose worker was lost", "", 0, 100), sep=" ")
+    check_arg("--workers", n_workers, int, Param("worker processes", "", 1, 1024), sep=" ")
+    check_scheduler(scheduler)
+    mod = load_problem_module(problem)
+    check_overrides(problem, mod, fixed, flag="--fix")
+    clash = set(fixed or {}) & {k for k, _ in axes}
+    if clash:
+        raise InputError(f"parameter(s) {', '.join(sorted(clash))} both swept (--set) and fixed (--fix)")
+
+
 def sweep(problem: str, axes, integrator: str = "newmark", dt: float | None = None, t_end: float | None = None,
           scheduler: str | None = "inprocess", n_workers: int = 2, retries: int = 1, fixed: dict | None = None,
-          before_task=None) -> dict:
-    """Run every combination of ``axes`` (``[(key, values)]``); ``fixed``: overrides common to all rows."""
-    from .batch import map_tasks
+          before_task=None, on_row=None) -> dict:
+    """Run every combination of ``axes`` (``[(key, values)]``); ``fixed``: overrides common to all rows.
 
+    ``on_row(rows)``: called with the rows so far (``None`` where not finished) each time one finishes.
+    """
+    from .batch import map_tasks
+    from .problem import problem_label
+
+    check_sweep_args(problem, axes, integrator, dt, t_end, scheduler, n_workers, retries, fixed)
+    problem = problem_label(problem)
     combos = combinations(axes)
     args = [(problem, {**(fixed or {}), **c}, integrator, dt, t_end) for c in combos]
+    rows: list = [None] * len(combos)
+
+    def done(i, record):
+        rows[i] = _row(i, combos[i], record)
+        if on_row is not None:
+            on_row(rows)
+
     res = map_tasks(run_row, args, scheduler=scheduler, retries=retries, n_workers=n_workers,
-                    before_task=before_task)
-    rows = []
-    for i, c in enumerate(combos):
-        rows.append({"index": i, "params": c, "status": res.status[i], "error": res.errors[i],
-                     "wall_time_s": float(res.wall_time_s[i]), "attempts": res.attempts[i],
-                     "worker": res.workers[i], "outputs": res.values[i] if res.status[i] == "ok" else None})
+                    before_task=before_task, on_done=done)
+    rows = [_row(i, c, {"status": res.status[i], "error": res.errors[i], "wall_time_s": res.wall_time_s[i],
+                        "attempt": res.attempts[i], "worker": res.workers[i], "value": res.values[i]})
+            for i, c in enumerate(combos)]
     return {"problem": problem, "swept": [k for k, _ in axes], "fixed": fixed or {}, "integrator": integrator,
             "dt": dt, "t_end": t_end, "executor": res.executor, "n_workers": res.n_workers,
-            "total_wall_time_s": res.total_wall_time_s, "n_failed": len(res.failed), "rows": rows}
+            "total_wall_time_s": res.total_wall_time_s, "n_failed": len(res.failed), "rows": rows,
+            "complete": True}
 
 
 # ----------------------------------------------------------------------------- table and plot
@@ -182,42 +239,104 @@ def plot_sweep(path, result: dict, key: str) -> str:
 
 
 def write_outputs(result: dict, out_dir, plot_key: str | None = None, json_file: str | None = None) -> dict:
-    """``sweep.json``, ``sweep.md`` and ``sweep.png`` in ``out_dir``; returns the paths written."""
+    """``sweep.json``, ``sweep.md`` and ``sweep.png`` in ``out_dir``; returns the paths written.
+
+    The JSON goes first: a ``--plot`` that the rows do not report is refused after it is written.
+    """
     from .cli import write_json
     from .io import atomic_write_text
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = {"json": str(out / "sweep.json"), "md": str(out / "sweep.md")}
-    key = plot_key or default_plot_key(result)
-    if plot_key is not None and plot_key not in scalar_outputs(result):
-        raise InputError(f"--plot {plot_key!r}: not a scalar output of the rows; scalar outputs: "
-                         f"{', '.join(scalar_outputs(result)) or 'none'}")
+    if json_file:
+        files["json_file"] = str(json_file)
+    bad_plot = plot_key is not None and plot_key not in scalar_outputs(result)
+    key = None if bad_plot else (plot_key or default_plot_key(result))
     result["plot"] = key
     if key is not None:
-        files["plot"] = plot_sweep(out / "sweep.png", result, key)
+        files["plot"] = str(out / "sweep.png")
     result["files"] = files
     write_json(files["json"], result)
     if json_file:
         write_json(json_file, result)
-        files["json_file"] = json_file
     atomic_write_text(files["md"], markdown_table(result))
+    if bad_plot:
+        raise InputError(f"--plot {plot_key!r}: not a scalar output of the rows (sweep.json and sweep.md are "
+                         f"written); scalar outputs: {', '.join(scalar_outputs(result)) or 'none'}")
+    if key is not None:
+        plot_sweep(out / "sweep.png", result, key)
     return files
+
+
+#: keys of the run summary every row reports (``RunResult.summary``)
+_SUMMARY_KEYS = ("integrator", "dt", "t_end", "steps", "wall_time_s", "newton_iterations", "energy_drift")
+
+
+def check_plot_key(problem: str, axes, fixed: dict, plot_key: str | None) -> None:
+    """Refuse a ``--plot`` that the problem's analyses do not declare, before the run.
+
+    The problem is built once (nothing is simulated) to read its analyses'
+    ``outputs``; if one of them declares none, the key is checked after the run.
+    """
+    if plot_key is None:
+        return
+    from .problem import build_problem
+
+    first = {**(fixed or {}), **combinations(axes)[0]}
+    analyses = build_problem(problem, first).analyses
+    if any(a.outputs is None for a in analyses):
+        return
+    known = [*_SUMMARY_KEYS, *(k for a in analyses for k in a.outputs)]
+    if plot_key not in known:
+        raise InputError(f"--plot {plot_key!r}: the problem reports no such output; it reports "
+                         f"{', '.join(known)}")
+
+
+class RowWriter:
+    """``sweep.json`` rewritten atomically each time a row finishes (``"complete": false`` until the end)."""
+
+    def __init__(self, out_dir, problem: str, axes, fixed: dict, integrator: str):
+        self.path = Path(out_dir) / "sweep.json"
+        self.head = {"problem": problem, "swept": [k for k, _ in axes], "fixed": fixed or {},
+                     "integrator": integrator, "complete": False}
+
+    def __call__(self, rows: list) -> None:
+        from .cli import write_json
+
+        done = [r for r in rows if r is not None]
+        write_json(str(self.path), {**self.head, "n_done": len(done), "n_rows": len(rows),
+                                    "n_failed": sum(r["status"] != "ok" for r in done), "rows": done})
 
 
 # ----------------------------------------------------------------------------- CLI
 def cmd_sweep(args):
+    from .lock import RunLock
     from .problem import parse_set
+    from .validation import check_output_dir, check_output_file
 
     axes = parse_axes(args.problem, args.set)
     fixed = parse_set(args.fix)
-    clash = set(fixed) & {k for k, _ in axes}
-    if clash:
-        raise InputError(f"parameter(s) {', '.join(sorted(clash))} both swept (--set) and fixed (--fix)")
-    result = sweep(args.problem, axes, integrator=args.integrator, dt=args.dt, t_end=args.t_end,
-                   scheduler=args.scheduler, n_workers=args.workers, retries=args.retries, fixed=fixed)
-    files = write_outputs(result, args.out, args.plot, args.json)
+    workers = 2 if args.workers is None else args.workers
+    if args.workers is not None and args.scheduler not in ("processes", "local"):
+        raise InputError(f"--workers {args.workers} sets how many workers --scheduler processes or local starts; "
+                         f"with --scheduler {args.scheduler} it has no effect")
+    check_sweep_args(args.problem, axes, args.integrator, args.dt, args.t_end, args.scheduler, workers,
+                     args.retries, fixed)
+    check_plot_key(args.problem, axes, fixed, args.plot)
+    out = check_output_dir(args.out, "--out")
+    if args.json:
+        check_output_file(args.json, "--json")
+    with RunLock(out):
+        result = sweep(args.problem, axes, integrator=args.integrator, dt=args.dt, t_end=args.t_end,
+                       scheduler=args.scheduler, n_workers=workers, retries=args.retries, fixed=fixed,
+                       on_row=RowWriter(out, args.problem, axes, fixed, args.integrator))
+        files = write_outputs(result, out, args.plot, args.json)
     print(markdown_table(result))
+    if result["n_failed"] == len(result["rows"]):
+        first = next(r["error"] for r in result["rows"])
+        raise RunFailed(f"every one of the {len(result['rows'])} rows failed (first: {first}); their errors are "
+                        f"in {files['json']}")
     if result["n_failed"]:
         print(f"topopt-gran sweep: {result['n_failed']} of {len(result['rows'])} rows failed (see the table)",
               file=sys.stderr)
@@ -225,6 +344,8 @@ def cmd_sweep(args):
 
 
 def register(subparsers):
+    from .cli import add_allow_large
+
     p = subparsers.add_parser(
         "sweep", help="run a problem forward for every combination of parameter values (in parallel); "
                       "writes JSON rows, a markdown table and a plot")
@@ -238,10 +359,11 @@ def register(subparsers):
     p.add_argument("--scheduler", default="inprocess", metavar="inprocess|processes|local|ADDRESS",
                    help="where rows run: this process (default), local processes, a dask LocalCluster "
                         "(local) or the dask scheduler at ADDRESS (tcp://host:port)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes for processes/local (default 2)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes for processes/local (default 2)")
     p.add_argument("--retries", type=int, default=1, help="retries of a row whose worker was lost (default 1)")
     p.add_argument("--plot", metavar="KEY", default=None,
                    help="the scalar output to plot (default: the problem's first)")
     p.add_argument("--json", metavar="FILE", help="also write the JSON to FILE")
     p.add_argument("--out", default="out/sweep", help="directory for sweep.json, sweep.md, sweep.png")
+    add_allow_large(p)
     p.set_defaults(func=cmd_sweep)

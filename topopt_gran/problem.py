@@ -42,6 +42,10 @@ class Problem:
 class Analysis:
     """Forward post-processing: declares observers, turns their records into outputs."""
 
+    #: the output keys :meth:`evaluate` returns, if the analysis declares them (``sweep --plot``
+    #: is checked against them before the run); None: not declared
+    outputs: tuple | None = None
+
     def observers(self, problem) -> list:
         return []
 

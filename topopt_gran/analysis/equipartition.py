@@ -135,6 +135,10 @@ def leading_amplitude(t, vx, arrival: float = 0.01, window: float = 1e-4):
 
 
 class Equipartition(Analysis):
+    outputs = ("amplitude_excited", "amplitude_other", "peak_excited", "peak_other", "flux_excited",
+               "flux_other", "equal_after", "equal_after_flux", "equal_tol", "leakage", "leakage_contact",
+               "transverse_max")
+
     def __init__(self, excited: str = "excited", other: str = "other", tol: float = 0.1, edge: int = 3,
                  sample_dt: float = 2.5e-7, window: float = 1e-4):
         self.excited, self.other, self.tol, self.edge = excited, other, tol, edge

@@ -64,6 +64,9 @@ TimedGroupEnergy, TimedElementEnergy = timed(GroupEnergy), timed(ElementEnergy)
 
 
 class EnergyPartition(Analysis):
+    outputs = ("partition", "partition_other", "partition_balance", "partition_time", "partition_settled",
+               "partition_deflected", "partition_walls_reached", "partition_tracked")
+
     def __init__(self, chains: tuple[str, ...], wall_threshold: float = 1e-3, sample_dt: float = 5e-7,
                  trigger_walls: tuple[str, ...] | None = None, settle: float = 0.1,
                  track: tuple[str, ...] | None = None):

@@ -247,8 +247,16 @@ class Parametrisation:
         return np.ones(self.n_var)
 
     def check(self, x) -> np.ndarray:
-        """``x`` as a float ``(n_var,)`` array, or :class:`InputError` saying what is wrong."""
-        x = np.asarray(x, dtype=float)
+        """``x`` as a float ``(n_var,)`` array, or :class:`InputError` saying what is wrong
+        (strings are not read as numbers)."""
+        try:
+            raw = np.asarray(x)
+        except Exception:  # ragged lists and the like
+            raw = np.asarray(None)
+        if raw.dtype.kind not in "iuf":
+            raise InputError(f"design vector {x!r:.60} is not an array of numbers (dtype {raw.dtype}); "
+                             "give a numpy array of floats")
+        x = raw.astype(float)
         if x.shape != (self.n_var,):
             raise InputError(f"design vector has shape {x.shape}; this problem has {self.n_var} design variables")
         bad = np.flatnonzero(~np.isfinite(x))

@@ -150,7 +150,7 @@ class Optimizer:
         A failed evaluation ends the run cleanly (status ``failed: ...``); a
         KeyboardInterrupt is re-raised after the state has been written.
         """
-        max_iter = self._check_max_iter(max_iter)
+        max_iter = self.check_max_iter(max_iter)
         seed = self._check_seed(seed)
         validate_problem(problem)
         self.check_problem(problem)
@@ -174,18 +174,19 @@ class Optimizer:
             ctx.save(outcome.status)
             return self._result(ctx, outcome)
 
-    def _check_max_iter(self, max_iter: int | None) -> int:
+    def check_max_iter(self, max_iter: int | None) -> int:
+        """The total iteration budget: ``default_max_iter`` or a non-negative int (else InputError)."""
         max_iter = self.default_max_iter if max_iter is None else max_iter
-        if not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
-            raise InputError(f"max_iter = {max_iter!r}; give a non-negative integer (--max-iter N)")
-        return int(max_iter)
+        max_iter = int(max_iter) if isinstance(max_iter, np.integer) else max_iter
+        return check_arg("max_iter", max_iter, int,
+                         Param("total iteration budget, resumed parts included (--max-iter)", "", 0, None))
 
     @staticmethod
     def _check_seed(seed):
         if seed is None:
             return None
-        return int(check_arg("seed", seed if not isinstance(seed, np.integer) else int(seed), int,
-                             Param("random seed (--seed)", "", 0, None)))
+        seed = int(seed) if isinstance(seed, np.integer) else seed
+        return check_arg("seed", seed, int, Param("random seed (--seed)", "", 0, None))
 
     @contextlib.contextmanager
     def _run_dir(self, out_dir, resume: bool, overwrite: bool, fp: str, problem, seed):
