@@ -1,4 +1,7 @@
-"""Small scenes shared by the tests."""
+"""Small scenes shared by the tests, and the CLI run in this process."""
+import contextlib
+import io
+
 import numpy as np
 
 from topopt_gran import lattice
@@ -27,3 +30,13 @@ def mirror_pairs(X, y0=None, tol=1e-9):
     j = d.argmin(axis=1)
     assert np.all(d[np.arange(len(X)), j] < tol * np.abs(X).max())
     return j
+
+
+def cli(argv: list[str]) -> tuple[int, str]:
+    """``topopt-gran ARGV`` in this process: (exit status, what it wrote on stderr)."""
+    from topopt_gran.cli import main
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = main(argv)
+    return rc, err.getvalue()

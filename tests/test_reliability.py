@@ -85,8 +85,45 @@ def build(case: str = "ok", t_end: float = 1e-4):
     return Problem("bad_scene", sc, t_end)
 '''
 
+OVERLAP_LAYOUT_MODULE = '''
+"""Three beads of a user layout, the last two overlapping (test fixture)."""
+from topopt_gran import lattice
+from topopt_gran.materials import BEAD_RADIUS as R
+from topopt_gran.problem import Problem
+
+
+def build(t_end: float = 1e-4):
+    lay = lattice.Layout()
+    for x in (0.0, 2 * R, 3.9 * R):  # 0 and 1 touch; 1 and 2 overlap by 0.1 R (no contact is made)
+        lay.add((x, 0.0), R, "steel")
+    sc = lattice.build_scene(lay)
+    sc.velocity0[0, 0] = 0.1
+    return Problem("overlap_layout", sc, t_end)
+'''
+
+KWARGS_MODULE = '''
+"""``build(**params)``, the form the README shows (test fixture)."""
+import numpy as np
+from topopt_gran import lattice
+from topopt_gran.materials import BEAD_RADIUS
+from topopt_gran.problem import Problem
+
+
+def build(**params):
+    n = int(params.get("n", 3))
+    sc = lattice.build_scene(lattice.chain_layout(n, BEAD_RADIUS, "steel"))
+    sc.velocity0[0, 0] = float(params.get("v0", 0.1))
+    return Problem("kwargs_chain", sc, float(params.get("t_end", 5e-5)))
+'''
+
 MODULES = {
     "bad_scene.py": BAD_SCENE_MODULE,
+    "overlap_layout.py": OVERLAP_LAYOUT_MODULE,
+    "kwargs_build.py": KWARGS_MODULE,
+    "exits.py": "import sys\n\n\ndef build(n: int = 1):\n    sys.exit(3)\n",
+    "exits_on_import.py": "import sys\nsys.exit('no')\n\n\ndef build():\n    pass\n",
+    "huge_packing.py": ("from topopt_gran import lattice\n\n\ndef build(rows: int = 2000):\n"
+                        "    return lattice.square_packing(rows, rows)\n"),
     "no_build.py": "x = 1\n",
     "syntax_error.py": "def build(:\n",
     "import_error.py": "import not_a_module_xyz\n\ndef build():\n    pass\n",
@@ -101,6 +138,11 @@ def sets(ov: dict) -> list[str]:
     return [a for k, v in ov.items() for a in ("--set", f"{k}={v}")]
 
 
+#: the arguments of a resume of the fixture run directory (GA, population 2)
+RESUME_ARGS = [*sets(dict(HEX, t_end="1e-4")), "--optimizer", "bga", "--population", "2", "--max-iter", "1",
+               "--resume"]
+
+
 def make_fixtures(tmp: Path) -> dict:
     """Files the bad-input cases refer to; returns the ``{name}`` substitutions."""
     tmp.mkdir(parents=True, exist_ok=True)
@@ -113,7 +155,27 @@ def make_fixtures(tmp: Path) -> dict:
 
         optimize("hex_min_end", "bga", dict(HEX, t_end="1e-4"), max_iter=0, seed=0, out=run,
                  options={"population": 2}, progress=False, pictures=False)
+    saved = json.loads((run / "state.json").read_text())
+    for name, state in BROKEN_STATES.items():  # run directories whose state.json has the wrong shape
+        broken = tmp / name
+        broken.mkdir(exist_ok=True)
+        (broken / "state.json").write_text(json.dumps(state(dict(saved))))
     return {"tmp": str(tmp), "file": str(tmp / "a_file"), "run": str(run)}
+
+
+def _without(key):
+    def state(s):
+        s.pop(key)
+        return s
+    return state
+
+
+BROKEN_STATES = {
+    "state_list": lambda s: [1, 2, 3],
+    "state_format_only": lambda s: {"format": 1},
+    "state_no_history": _without("history"),
+    "state_short_x": lambda s: dict(s, x_current=s["x_current"][:3]),
+}
 
 
 # ------------------------------------------------------------------ API cases
@@ -176,6 +238,26 @@ def simulate_int_and_list_arrays(tmp):
     b = simulate(bad_scene.build("ok").scene, 2e-5, "verlet", 1e-8)
     assert np.allclose(a.final_state.u, b.final_state.u, rtol=1e-12, atol=0)
     return "runs; arrays converted to float64 (same result as the float scene)"
+
+
+def design_of_strings(tmp):
+    _rp().f(["0.5"] * 11)
+
+
+def simulate_dt_string(tmp):
+    from topopt_gran.problem import build_problem
+    from topopt_gran.simulate import simulate
+
+    simulate(build_problem("chain_1d", {"n": 5}).scene, 1e-4, "newmark", "1e-6")
+
+
+def problem_as_path(tmp):
+    """Not an error: a pathlib.Path names a problem module as a str does."""
+    from topopt_gran.problem import build_problem
+
+    prob = build_problem(ROOT / "problems" / "chain_1d.py", {"n": 5})
+    assert prob.scene.n == 6  # 5 beads and the striker
+    return "accepted: the module at the Path is built"
 
 
 def simulate_with_bad_design_props(tmp):
@@ -317,6 +399,161 @@ BAD_INPUTS = [
      ["simulate", "{tmp}/bad_scene.py", "--set", "case=node_out_of_range"],
      r"element group 'contacts' \(hertz_sphere\) nodes refers to particle 7, but there are particles 0\.\.2"),
     ("int_arrays", "int-typed arrays and lists in a scene (API)", simulate_int_and_list_arrays, None),
+    # ---- issue 15: inputs a new user types
+    ("chain_one_bead", "a chain of one bead (was: zero-size reduction)", ["simulate", "chain_1d", "--set", "n=1"],
+     r"--set n=1 is out of range: n takes int in \[2, 1000000\] beads"),
+    ("steps_overflow", "t_end/dt past any integer (was: OverflowError)",
+     ["simulate", "chain_1d", "--t-end", "1e300", "--dt", "1e-10"],
+     r"t_end/dt = 1e\+300 s / 1e-10 s = more than 1e308 steps, beyond the 1e\+12 steps any run can take"),
+    ("steps_too_many", "t_end = 1000 s (1e9 steps: hours and GBs)", ["simulate", "chain_1d", "--t-end", "1e3"],
+     r"t_end/dt = 1000 s / 1e-06 s = 1e\+09 steps, more than the bound of 1e\+08; .* pass --allow-large"),
+    ("dt_tiny", "dt = 1e-300", ["simulate", "chain_1d", "--dt", "1e-300"],
+     r"= more than 1e308 steps|= 1e\+297 steps, beyond the 1e\+12 steps"),
+    ("packing_huge", "a 100000 x 100000 packing", ["simulate", "single_intruder", "--set", "rows=100000",
+                                                   "--set", "cols=100000"],
+     r"--set rows=100000 is out of range: rows takes int in \[4, 1000\] beads"),
+    ("user_packing_huge", "a user module building a 2000 x 2000 packing", ["simulate", "{tmp}/huge_packing.py"],
+     r"a 2000 x 2000 square packing \(beads and sites\) has 8e\+06 particles, more than the bound of 2e\+06"),
+    ("dt_flag_abc", "--dt abc (argparse)", ["simulate", "chain_1d", "--dt", "abc"],
+     r"topopt-gran simulate: argument --dt: invalid float value: 'abc' \(see topopt-gran simulate --help\)"),
+    ("gradcheck_h_zero", "gradcheck --h 0 (was: ZeroDivisionError)",
+     ["gradcheck", "hex_min_end", "--set", "k=3", "--h", "0"],
+     r"h=0\.0 is out of range: h takes float in \(0, 0\.1\]"),
+    ("ipopt_tol_abc", "ipopt --option tol=abc", ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "ipopt",
+                                                 "--option", "tol=abc", "--out", "{tmp}/never"],
+     r"ipopt option tol='abc': expected a finite number \(float in \(0, 1\]\)"),
+    ("ipopt_lbfgs_abc", "ipopt --option lbfgs_memory=abc",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "ipopt", "--option", "lbfgs_memory=abc",
+      "--out", "{tmp}/never"],
+     r"ipopt option lbfgs_memory='abc': expected a value of type int \(int in \[1, 1000\]\)"),
+    ("ipopt_options_5", "ipopt --option ipopt_options=5",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "ipopt", "--option", "ipopt_options=5",
+      "--out", "{tmp}/never"],
+     r"ipopt option ipopt_options=5: expected a mapping of option names to values"),
+    ("ipopt_raw_bogus", "ipopt --option ipopt_options={\"mu_strategy\": \"bogus\"}",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "ipopt", "--option",
+      'ipopt_options={{"mu_strategy": "bogus"}}', "--out", "{tmp}/never"],
+     r"Ipopt rejected option mu_strategy = 'bogus': Setting: \"bogus\" is not a valid setting .* monotone"),
+    ("bga_population_abc", "bga --option population=abc",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "bga", "--option", "population=abc",
+      "--out", "{tmp}/never"],
+     r"bga option population='abc': expected a value of type int \(int in \[2, 100000\]\)"),
+    ("bga_truncation_nan", "bga --option truncation=nan",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "bga", "--option", "truncation=nan",
+      "--out", "{tmp}/never"],
+     r"bga option truncation='nan': expected a finite number \(float in \(0, 1\]\)"),
+    ("mma_xtol_abc", "mma --option xtol_rel=abc",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "mma", "--option", "xtol_rel=abc",
+      "--out", "{tmp}/never"],
+     r"mma option xtol_rel='abc': expected a finite number \(float in \[0, 1\]\)"),
+    ("bga_precision_zero", "bga --option mutation_precision=0 (was: after generation 0 was paid for)",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "bga", "--option", "mutation_precision=0",
+      "--out", "{tmp}/never"],
+     r"bga option mutation_precision=0 is out of range: mutation_precision takes int in \[1, 64\]"),
+    ("bga_probability_5", "bga --option mutation_probability=5 (was: accepted)",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "bga", "--option", "mutation_probability=5",
+      "--out", "{tmp}/never"],
+     r"bga option mutation_probability=5 is out of range: mutation_probability takes float in \(0, 1\]"),
+    ("option_twice", "--option given twice", ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "mma",
+                                              "--option", "xtol_rel=1e-6", "--option", "xtol_rel=1e-8",
+                                              "--out", "{tmp}/never"],
+     r"--option xtol_rel given twice \(--option xtol_rel=1e-6 and --option xtol_rel=1e-8\)"),
+    ("state_list", "a state.json that is a JSON list",
+     ["optimize", "hex_min_end", *RESUME_ARGS, "--out", "{tmp}/state_list"],
+     r"state\.json is not a usable optimisation state \(it holds a JSON list, not an object\)"),
+    ("state_format_only", "a state.json holding only {\"format\": 1}",
+     ["optimize", "hex_min_end", *RESUME_ARGS, "--out", "{tmp}/state_format_only"],
+     r"state\.json is not a usable optimisation state \(it has no 'optimizer'"),
+    ("state_no_history", "a state.json without history",
+     ["optimize", "hex_min_end", *RESUME_ARGS, "--out", "{tmp}/state_no_history"],
+     r"state\.json is not a usable optimisation state \(it has no 'history' \(the history\)\)"),
+    ("state_short_x", "a state.json whose x has the wrong length",
+     ["optimize", "hex_min_end", *RESUME_ARGS, "--out", "{tmp}/state_short_x"],
+     r"state\.json is not a usable optimisation state \('x_current' has 3 variables, this problem 11\)"),
+    ("resume_other_seed", "--resume --seed 99 of a run seeded 0 (was: recorded 99)",
+     ["optimize", "hex_min_end", *RESUME_ARGS, "--seed", "99", "--out", "{run}"],
+     r"--seed 99: the run saved in .*run_hex_min_end used seed 0, and a resumed run keeps it"),
+    ("resume_and_overwrite", "--resume with --overwrite",
+     ["optimize", "hex_min_end", *RESUME_ARGS, "--overwrite", "--out", "{run}"],
+     r"--resume continues the run saved in --out and --overwrite starts it again; give one"),
+    ("seed_for_ipopt", "--seed for Ipopt (no effect)", ["optimize", "hex_min_end", "--set", "k=3", "--optimizer",
+                                                        "ipopt", "--seed", "3", "--out", "{tmp}/never"],
+     r"--seed 3: optimiser 'ipopt' draws no random numbers, so a seed has no effect"),
+    ("scheduler_for_mma", "--scheduler processes for MMA (no effect)",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "mma", "--scheduler", "processes",
+      "--out", "{tmp}/never"],
+     r"--scheduler processes: optimiser 'mma' evaluates one design at a time"),
+    ("workers_inprocess", "--workers without a scheduler that starts workers",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "bga", "--workers", "4", "--out", "{tmp}/never"],
+     r"--workers 4 sets how many workers --scheduler processes or local starts; with --scheduler inprocess"),
+    ("optimize_scheduler_bogus", "optimize --scheduler bogus (was: ran in-process)",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "bga", "--scheduler", "bogus",
+      "--out", "{tmp}/never"],
+     r"--scheduler 'bogus' is not a scheduler name or host:port address"),
+    ("optimize_scheduler_nothing", "optimize --scheduler tcp://127.0.0.1:9, nothing listening (was: ran in-process)",
+     ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "bga", "--scheduler", "tcp://127.0.0.1:9",
+      "--out", "{tmp}/never"],
+     r"--scheduler 'tcp://127\.0\.0\.1:9': no dask scheduler answers at 127\.0\.0\.1:9 \(Connection refused\)"),
+    ("compare_population_without_bga", "compare --optimizers ipopt --population 4 (was: accepted)",
+     ["compare", "hex_min_end", "--set", "k=3", "--optimizers", "ipopt", "--population", "4",
+      "--out", "{tmp}/never"],
+     r"--population 4 sets the genetic algorithm's population, but --optimizers ipopt has no bga"),
+    ("set_twice", "--set n=5 --set n=30 (was: the last won)", ["simulate", "chain_1d", "--set", "n=5",
+                                                              "--set", "n=30"],
+     r"--set n given twice \(--set n=5 and --set n=30\); give each key once"),
+    ("E0_ratio_negative", "E0_ratio < 0 (was: clamped)", ["simulate", "hex_min_end", "--set", "E0_ratio=-1"],
+     r"--set E0_ratio=-1\.0 is out of range: E0_ratio takes float in \[0\.0065285, 1\]"),
+    ("w_negative", "w < 0 (was: read as no penalty)", ["simulate", "hex_min_end", "--set", "w=-1"],
+     r"--set w=-1\.0 is out of range: w takes float in \[0, 1e\+06\]"),
+    ("n_max_negative", "n_max < 0 (was: read as unconstrained)", ["simulate", "dispersion", "--set", "n_max=-1"],
+     r"--set n_max=-1 is out of range: n_max takes int in \[0, 1000000\] intruders"),
+    ("n_max_over_sites", "n_max above the number of sites",
+     ["simulate", "dispersion", "--set", "rows=4", "--set", "cols=4", "--set", "n_max=10"],
+     r"--set n_max=10 is out of range: this 4 x 4 packing has 9 designed sites"),
+    ("x0_two", "x0 = 2 (was: clamped)", ["simulate", "dispersion", "--set", "x0=2"],
+     r"--set x0=2\.0 is out of range: x0 takes float in 0\.0 \(automatic\) or \[0\.001, 1\]"),
+    ("v0_zero", "v0 = 0 (was: wave speed 'inf')", ["simulate", "chain_1d", "--set", "v0=0"],
+     r"--set v0=0\.0 is out of range: v0 takes float in \(0, 1000\] m/s"),
+    ("dt_flag_and_set", "--dt and --set dt disagree", ["simulate", "hex_min_end", "--set", "k=3", "--set",
+                                                       "dt=1e-6", "--dt", "2e-6"],
+     r"--dt 2e-06 and --set dt=1e-6 give two values of one setting; give one of them"),
+    ("integrator_flag_and_set", "--integrator and --set integrator disagree",
+     ["gradcheck", "hex_min_end", "--set", "k=3", "--set", "integrator=verlet", "--integrator", "newmark"],
+     r"--integrator newmark and --set integrator=verlet give two values of one setting"),
+    ("vtk_every_without_vtk", "--vtk-every without --vtk (no effect)",
+     ["simulate", "chain_1d", "--vtk-every", "5"], r"--vtk-every 5 has no effect without --vtk DIR"),
+    ("overlap_in_user_layout", "overlapping beads in a user layout (was: accepted)",
+     ["simulate", "{tmp}/overlap_layout.py"],
+     r"particles 1 and 2 overlap by 9\.520e-04 m \(centre distance"),
+    ("module_exits", "sys.exit inside build() (was: the CLI ended silently)", ["simulate", "{tmp}/exits.py"],
+     r"problem '.*exits\.py': build\(\) called sys\.exit\(3\) \(at .*exits\.py:5\); a problem module must not exit"),
+    ("module_exits_on_import", "sys.exit while a problem module is imported", ["simulate", "{tmp}/exits_on_import.py"],
+     r"problem module '.*exits_on_import\.py' called sys\.exit\('no'\) while being imported"),
+    ("kwargs_build", "a module with build(**params), as the README shows (was: refused)",
+     ["simulate", "{tmp}/kwargs_build.py", "--set", "n=4", "--quiet"], None),
+    ("sweep_out_under_file", "sweep --out under a regular file (was: after every row ran)",
+     ["sweep", "chain_1d", "--set", "n=4,5", "--out", "{file}/sweep"],
+     r"output directory '.*a_file/sweep' cannot be written \(.*a_file is a file, not a directory\)"),
+    ("sweep_out_read_only", "sweep --out in a place that cannot be written",
+     ["sweep", "chain_1d", "--set", "n=4,5", "--out", "/sys/topopt_gran_sweep"],
+     r"output directory '/sys/topopt_gran_sweep' cannot be written \(Operation not permitted|Read-only"),
+    ("sweep_scheduler_bogus", "sweep --scheduler bogus (was: after 41 s, two tracebacks)",
+     ["sweep", "chain_1d", "--set", "n=4,5", "--scheduler", "bogus", "--out", "{tmp}/never"],
+     r"--scheduler 'bogus' is not a scheduler name or host:port address"),
+    ("sweep_retries_negative", "sweep --retries -1 (was: accepted)",
+     ["sweep", "chain_1d", "--set", "n=4,5", "--retries", "-1", "--out", "{tmp}/never"],
+     r"--retries -1 is out of range: retries takes int in \[0, 100\]"),
+    ("sweep_plot_unknown", "sweep --plot nope (was: refused after the run, no sweep.json)",
+     ["sweep", "chain_1d", "--set", "n=4,5", "--plot", "nope", "--out", "{tmp}/never"],
+     r"--plot 'nope': the problem reports no such output; it reports .*wave_speed"),
+    ("sweep_value_out_of_range", "sweep --set v0=0.1,-1", ["sweep", "chain_1d", "--set", "v0=0.1,-1",
+                                                          "--out", "{tmp}/never"],
+     r"--set v0=-1\.0 is out of range: v0 takes float in \(0, 1000\] m/s"),
+    ("design_of_strings", "a design vector of strings (API; was: read as numbers)", design_of_strings,
+     r"design vector \['0\.5', .* is not an array of numbers \(dtype <U3\)"),
+    ("simulate_dt_string", "simulate(..., dt='1e-6') (API)", simulate_dt_string,
+     r"dt='1e-6' must be a positive time step in seconds \(a number, not a str\)"),
+    ("problem_as_path", "a pathlib.Path for the problem (API; was: AttributeError)", problem_as_path, None),
 ]
 
 

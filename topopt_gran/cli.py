@@ -99,11 +99,10 @@ def refuse_flag_and_set(prob, overrides: dict, flags: dict) -> None:
 
 
 def cmd_simulate(args):
-    from .parameters import Param, check_arg
     from .problem import build_problem, parse_set
-    from .run import run_problem
+    from .run import check_vtk_args, run_problem
     from .simulate import check_time
-    from .validation import check_output_dir, check_output_file
+    from .validation import check_output_file
 
     overrides = parse_set(args.set)
     # every flag is checked before the problem is built, outputs before the run
@@ -112,12 +111,10 @@ def cmd_simulate(args):
             check_time(name, value, what)
     if args.vtk_every is not None and not args.vtk:
         raise InputError(f"--vtk-every {args.vtk_every} has no effect without --vtk DIR; add --vtk or drop it")
-    vtk_every = 10 if args.vtk_every is None else check_arg(
-        "--vtk-every", args.vtk_every, int, Param("steps between frames of the series", "steps", 1), sep=" ")
+    vtk_every = 10 if args.vtk_every is None else args.vtk_every
     if args.json:
         check_output_file(args.json, "--json")
-    if args.vtk:
-        check_output_dir(args.vtk, "--vtk")
+    check_vtk_args(args.vtk, vtk_every)
     prob = build_problem(args.problem, overrides)
     integrator, dt, t_end = resolve_run_settings(prob, overrides, args.integrator, args.dt, args.t_end)
     out = run_problem(prob, integrator=integrator, dt=dt, t_end=t_end,
@@ -177,7 +174,10 @@ def add_allow_large(p) -> None:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a malformed command line (its one line, 2)
+        return exc.code if isinstance(exc.code, int) else 2
     with _sigterm_as_interrupt(), _warnings_as_lines(), _allow_large(getattr(args, "allow_large", False)):
         try:
             args.func(args)
@@ -195,8 +195,8 @@ def main(argv=None) -> int:
         except OSError as exc:  # a full disk, a read-only place ... met while writing an output
             _debug_traceback()
             where = f" {exc.filename!r}" if exc.filename else ""
-            print(f"topopt-gran: error: cannot write{where}: {exc.strerror or exc}; what was written before "
-                  "is intact (set TOPOPT_GRAN_DEBUG=1 for the traceback)", file=sys.stderr)
+            print(f"topopt-gran: error: cannot write{where}: {exc.strerror or exc}; make room or choose another "
+                  "output location (set TOPOPT_GRAN_DEBUG=1 for the traceback)", file=sys.stderr)
             return 2
     return 0
 

@@ -192,6 +192,7 @@ def optimize(problem: str, optimizer: str, overrides: dict | None = None, max_it
 
     opt = checked_optimizer(optimizer, options, seed, scheduler, workers)
     opt.check_max_iter(max_iter)
+    opt.check_seed(seed)
     prob, rp = reduced_problem(problem, overrides, integrator)
     out = writable_dir(out)
     with RunLock(out):
@@ -309,7 +310,11 @@ def compare(problem: str, optimizers, overrides: dict | None = None, max_iter: i
     from .plots import plot_convergence
     from .validation import check_output_dir
 
-    optimizers = list(optimizers) if not isinstance(optimizers, str) else [optimizers]
+    if isinstance(optimizers, str):
+        optimizers = [optimizers]
+    if not isinstance(optimizers, (list, tuple)) or not all(isinstance(n, str) for n in optimizers):
+        raise InputError(f"optimizers={optimizers!r}: give a list of optimiser names, e.g. ['ipopt', 'mma', 'bga']")
+    optimizers = list(optimizers)
     if not optimizers or len(set(optimizers)) != len(optimizers):
         raise InputError(f"--optimizers {','.join(map(str, optimizers))}: give each optimiser once, e.g. ipopt,mma,bga")
     extra = sorted(set(options or {}) - set(optimizers))

@@ -42,19 +42,25 @@ def write_atomic(path: Path | str, text: str) -> None:
     left untouched and the ``OSError`` propagates (callers word the message).
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        exc.filename = exc.filename or os.fspath(path)  # the message names the file meant, not a temp name
+        raise
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         # BaseException: a Ctrl-C in the middle of a write must not leave debris.
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError):
+            exc.filename = os.fspath(path)
         raise
 
 

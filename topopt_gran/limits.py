@@ -62,7 +62,8 @@ def check_steps(t_end: float, dt: float) -> int:
     """``round(t_end / dt)`` if it is within the bound; computed in floating point first (no overflow)."""
     ratio = t_end / dt
     if ratio > HARD_MAX_STEPS:
-        raise InputError(f"t_end/dt = {t_end:g} s / {dt:g} s = {ratio:.3g} steps, beyond the {HARD_MAX_STEPS:.0e} "
+        shown = f"{ratio:.3g}" if math.isfinite(ratio) else "more than 1e308"
+        raise InputError(f"t_end/dt = {t_end:g} s / {dt:g} s = {shown} steps, beyond the {HARD_MAX_STEPS:.0e} "
                          "steps any run can take; shorten t_end or raise dt")
     if ratio > MAX_STEPS and not allowed():
         raise InputError(f"t_end/dt = {t_end:g} s / {dt:g} s = {ratio:.3g} steps, more than the bound of "
@@ -98,6 +99,3 @@ def check_run(n_particles: int, n_steps: int, integrator: str, memory_bytes: flo
                          f"{_gib(free)} of memory available; record less often (every=...), shorten t_end, "
                          f"or {_HOW}")
 
-
-def finite_positive(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0

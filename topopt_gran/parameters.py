@@ -12,8 +12,9 @@ Three readers, one source: ``topopt-gran list`` prints the specs,
 (``build_problem`` and ``sweep``), and ``docs/parameters.md`` is the output of
 ``topopt-gran list --markdown`` (a test keeps it current).
 
-A parameter of a user module with no spec is checked by type only (a float
-must be finite).
+The shared specs serve the registered problems. A user's module declares its
+own ``PARAMETERS`` (or none); a parameter without a spec is checked by type
+only (a float must be finite).
 """
 from __future__ import annotations
 
@@ -69,12 +70,17 @@ SHARED: dict[str, Param] = {
 
 
 def specs_of(module) -> dict[str, Param]:
-    """Name -> :class:`Param` for the parameters of ``module`` that have one."""
+    """Name -> :class:`Param` for the parameters of ``module`` that have one.
+
+    The shared specs apply to the registered problems (``topopt_gran.problems``); a user's
+    module has only its own ``PARAMETERS`` (its ``n`` need not be a number of beads).
+    """
     own = getattr(module, "PARAMETERS", None) or {}
     if not isinstance(own, dict) or not all(isinstance(v, Param) for v in own.values()):
         where = getattr(module, "__file__", None) or module.__name__
         raise InputError(f"problem module {where}: PARAMETERS must map names to topopt_gran.parameters.Param")
-    return {**SHARED, **own}
+    registered = module.__name__.startswith("topopt_gran.problems.")
+    return {**SHARED, **own} if registered else dict(own)
 
 
 def type_name(default) -> str:

@@ -26,6 +26,7 @@ written here. See ``docs/paraview.md``.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from xml.sax.saxutils import quoteattr
 
@@ -144,9 +145,25 @@ def _mesh(scene, points, pdata, cdata) -> meshio.Mesh:
     return meshio.Mesh(pad3(points), cells, point_data=pdata, cell_data=cell_data)
 
 
+@contextlib.contextmanager
+def _writing(path):
+    """A failed write (a full disk, a read-only place) as an OutputError naming the file."""
+    try:
+        yield
+    except OSError as exc:
+        from ..validation import output_error
+
+        raise output_error(path, exc, "the VTK file", "; make room or write elsewhere (--vtk DIR)") from exc
+
+
 def _write_vtu(path, mesh) -> None:
     """meshio's ``.vtu`` writer drops field data, so the material legend is
     inserted as an ASCII ``<FieldData>`` block (which meshio and VTK read)."""
+    with _writing(path):
+        _write_vtu_file(path, mesh)
+
+
+def _write_vtu_file(path, mesh) -> None:
     meshio.write(path, mesh, file_format="vtu")
     arrays = "".join(f'<DataArray type="Int32" Name="material_code_{m}" NumberOfTuples="1" '
                      f'format="ascii">{c}</DataArray>\n' for m, c in MATERIAL_CODES.items())
@@ -186,7 +203,7 @@ def write_pvd(path, files, times) -> str:
     ``.pvd``) at ``times``."""
     rows = "\n".join(f'    <DataSet timestep="{float(t)!r}" group="" part="0" file={quoteattr(f)}/>'
                      for t, f in zip(times, files))
-    with open(path, "w") as fh:
+    with _writing(path), open(path, "w") as fh:
         fh.write('<?xml version="1.0"?>\n'
                  '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">\n'
                  f"  <Collection>\n{rows}\n  </Collection>\n</VTKFile>\n")
@@ -240,7 +257,8 @@ def write_series(directory, scene, times, U, V=None, energy=None, contact_force=
     times, U = np.asarray(times, dtype=float), np.asarray(U, dtype=float)
     if U.shape != (len(times), scene.n, scene.dim):
         raise ValueError(f"U has shape {U.shape}; expected ({len(times)}, {scene.n}, {scene.dim})")
-    os.makedirs(directory, exist_ok=True)
+    with _writing(directory):
+        os.makedirs(directory, exist_ok=True)
     static = point_data(scene, design, targets)
     lines, wall = (None, None) if contact_force is None else split_forces(scene, contact_force, len(times))
     frames = range(0, len(times), every)

@@ -151,7 +151,7 @@ class Optimizer:
         KeyboardInterrupt is re-raised after the state has been written.
         """
         max_iter = self.check_max_iter(max_iter)
-        seed = self._check_seed(seed)
+        seed = self.check_seed(seed)
         validate_problem(problem)
         self.check_problem(problem)
         fp = fingerprint or getattr(problem, "fingerprint", None) or default_fingerprint(problem)
@@ -182,7 +182,7 @@ class Optimizer:
                          Param("total iteration budget, resumed parts included (--max-iter)", "", 0, None))
 
     @staticmethod
-    def _check_seed(seed):
+    def check_seed(seed):
         if seed is None:
             return None
         seed = int(seed) if isinstance(seed, np.integer) else seed
