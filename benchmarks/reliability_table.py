@@ -44,6 +44,7 @@ def main() -> int:
             msg = msg.strip().replace(str(tmp), "$TMP").replace("topopt-gran: error: ", "")
             tried = f"`{spec.__name__}()` (API)" if callable(spec) else \
                 f"`{shell([a.format(**subs) for a in spec]).replace(str(tmp), '$TMP')}`"
+            msg = msg or "(accepted: runs, nothing on stderr)"
             print(f"| {what} | {tried} | {rc} | {msg.replace('|', '&#124;')} |")
     return 0
 

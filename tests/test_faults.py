@@ -53,6 +53,7 @@ def slowed(method):
 for name in ("f", "grad", "evaluate"):
     setattr(red.ReducedProblem, name, slowed(getattr(red.ReducedProblem, name)))
 co.write_pictures = lambda *a, **k: {}
+from topopt_gran.cli import main
 
 sys.exit(main(sys.argv[1:]))
 '''

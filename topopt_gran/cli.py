@@ -189,6 +189,8 @@ def main(argv=None) -> int:
             hint = ""
             if args.command in ("optimize", "compare") and getattr(args, "out", None):
                 hint = f"; {args.out} holds the last completed iteration: continue with --resume"
+            elif args.command == "sweep":
+                hint = f"; {os.path.join(args.out, 'sweep.json')} holds the rows that finished"
             what = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
             print(f"topopt-gran: {what}{hint}", file=sys.stderr)
             return 143 if isinstance(exc, Terminated) else 130

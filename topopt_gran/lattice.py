@@ -46,6 +46,14 @@ class Layout:
         return len(self.X)
 
 
+def _counts(**counts) -> None:
+    """The bead counts of a builder are integers >= 1 (a str or a float is an InputError, not a TypeError)."""
+    from .checks import Param, check_arg
+
+    for name, value in counts.items():
+        check_arg(name, int(value) if isinstance(value, np.integer) else value, int, Param("a number of beads", "", 1))
+
+
 def _check_size(n: int, what: str) -> None:
     """Refuse a layout too large to build, before a single particle is placed (``topopt_gran.limits``)."""
     from .limits import check_particles
@@ -54,6 +62,7 @@ def _check_size(n: int, what: str) -> None:
 
 
 def chain_layout(n: int, R: float = BEAD_RADIUS, material: str = "steel") -> Layout:
+    _counts(n=n)
     _check_size(n, f"a chain of {n} beads")
     lay = Layout()
     for i in range(n):
@@ -63,6 +72,7 @@ def chain_layout(n: int, R: float = BEAD_RADIUS, material: str = "steel") -> Lay
 
 def square_layout(rows: int, cols: int, R: float = BEAD_RADIUS, material: str = "steel") -> Layout:
     """``rows x cols`` touching beads; bead ``(r, c)`` has index ``r * cols + c``."""
+    _counts(rows=rows, cols=cols)
     _check_size(rows * cols + (rows - 1) * (cols - 1), f"a {rows} x {cols} square packing (beads and sites)")
     lay = Layout()
     for r in range(rows):
@@ -89,6 +99,7 @@ def hex_layout(k: int = 5, R: float = BEAD_RADIUS, material: str = "steel") -> L
     spaced ``sqrt(3) R`` apart, beads ``2 R`` apart within a column, centred
     on ``y = 0``. The left and right faces are vertical.
     """
+    _counts(k=k)
     if k < 2:
         raise InputError(f"hexagonal packing needs k >= 2 beads per side, got {k}")
     _check_size(3 * k * (k - 1) + 1, f"a hexagonal packing with k = {k}")
@@ -246,6 +257,7 @@ def square_packing(rows: int = 20, cols: int = 20, intruders=(), intruder_materi
     number of rows), or ``("row", r)`` (hitting the first bead of row ``r``).
     The left wall has an opening where the striker enters.
     """
+    _counts(rows=rows, cols=cols)
     if rows < 2 or cols < 2:
         raise InputError(f"a square packing needs at least 2 x 2 beads, got {rows} x {cols}")
     lay = square_layout(rows, cols, R, bead_material)
