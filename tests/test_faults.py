@@ -44,14 +44,18 @@ import sys, time
 import topopt_gran.cli_optimize as co
 import topopt_gran.reduced as red
 
-def slowed(method):
+import topopt_gran.optim.context as ctx
+
+def slowed(method, pause):
     def slow(self, *a, **kw):
-        time.sleep(0.08)
+        time.sleep(pause)
         return method(self, *a, **kw)
     return slow
 
 for name in ("f", "grad", "evaluate"):
-    setattr(red.ReducedProblem, name, slowed(getattr(red.ReducedProblem, name)))
+    setattr(red.ReducedProblem, name, slowed(getattr(red.ReducedProblem, name), 0.05))
+# every iteration takes a while, also a GA generation whose designs are all in the archive
+ctx.RunContext.record = slowed(ctx.RunContext.record, 0.1)
 co.write_pictures = lambda *a, **k: {}
 from topopt_gran.cli import main
 
@@ -126,7 +130,8 @@ def test_signal_at_random_iteration_then_resume_equals_uninterrupted(tmp_path, u
     state = json.loads((out / "state.json").read_text())  # never torn
     assert at <= state["iteration"] < RUNS[name]["max_iter"], why
     assert not (out / "result.json").exists(), why  # an interrupted run is not post-processed
-    assert not [f for f in os.listdir(out) if f.startswith(".")], why  # no temporary file left
+    if sig != signal.SIGKILL:  # a kill -9 in the middle of a write cannot clean up; the resume does
+        assert not [f for f in os.listdir(out) if f.startswith(".")], why  # no temporary file left
     if sig == signal.SIGKILL:
         assert state["status"] == "running" and (out / "run.lock").exists(), why  # a stale lock stays
     else:
@@ -136,6 +141,7 @@ def test_signal_at_random_iteration_then_resume_equals_uninterrupted(tmp_path, u
         assert state["status"] == "interrupted" and not (out / "run.lock").exists(), why
     resumed = comparable(run_here(name, out, resume=True))
     assert resumed == uninterrupted(name), why
+    assert not [f for f in os.listdir(out) if f.startswith(".")], why
 
 
 def test_resume_of_a_run_that_used_its_budget_returns_it_as_saved(tmp_path, uninterrupted):

@@ -712,8 +712,8 @@ def test_killed_optimisation_resumes_to_the_uninterrupted_result(tmp_path, unint
     _, stderr = proc.communicate(timeout=60)
     state = json.loads((out / "state.json").read_text())  # parses: never a torn file
     assert 2 <= state["iteration"] < GA["max_iter"]
-    assert not [f for f in os.listdir(out) if f.startswith(".")]  # no temporary file left
-    if sig == signal.SIGINT:
+    if sig == signal.SIGINT:  # a kill -9 in the middle of a write cannot clean up: the resume does
+        assert not [f for f in os.listdir(out) if f.startswith(".")]  # no temporary file left
         assert proc.returncode == 130 and "Traceback" not in stderr
         assert stderr.strip().endswith(f"topopt-gran: interrupted; {out} holds the last completed iteration: "
                                        "continue with --resume"), stderr
@@ -722,6 +722,7 @@ def test_killed_optimisation_resumes_to_the_uninterrupted_result(tmp_path, unint
         assert proc.returncode == -signal.SIGKILL and state["status"] == "running"
     resumed = with_history(ga_run(out, resume=True), out)
     assert same_run(resumed, uninterrupted)
+    assert not [f for f in os.listdir(out) if f.startswith(".")]
 
 
 def _optimizer_run(out, name, max_iter, resume=False):

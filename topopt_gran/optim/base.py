@@ -199,6 +199,7 @@ class Optimizer:
             return
         out = st.writable_dir(out_dir)
         with RunLock(out):
+            st.remove_stale_temporaries(out)  # left by a writer killed mid-write; the lock is ours now
             st.check_presence(out, resume, overwrite)
             if not resume:
                 for name in (st.FAILED_FILE, st.EVALUATIONS_FILE):  # from an overwritten run

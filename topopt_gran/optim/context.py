@@ -218,6 +218,7 @@ class RunContext:
                       TopoptGranWarning, stacklevel=4)
         self.replay.stop()
         self.log.cut(self.replay.consumed_events, self.replay.consumed_bytes)
+        self._committed = {"bytes": self.log.size, "events": self.log.events}
         self.history = [r for r in self.history if r["iter"] <= self.iteration]
         last = self.history[-1] if self.history else {"n_forward": 0, "n_adjoint": 0}
         self.counters.rebase((int(last["n_forward"]), int(last["n_adjoint"])))
@@ -337,7 +338,7 @@ class RunContext:
         """
         x = np.array(x, dtype=float)
         if int(iteration) <= self.replay_until and self.replay is not None:
-            self.iteration = int(iteration)
+            self.iteration, self.x_current = int(iteration), x
             return next((r for r in self.history if r["iter"] == int(iteration)), {})
         self.iteration, self.x_current = int(iteration), x
         if self._is_better(objective, violation):

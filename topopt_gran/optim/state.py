@@ -97,6 +97,17 @@ def writable_dir(out_dir: Path | str) -> Path:
     return out
 
 
+def remove_stale_temporaries(out: Path) -> list[str]:
+    """Delete the temporary files of atomic writes that a kill -9 cut short (``.state.json.xxxx.tmp``);
+    call it only while holding the directory's lock (no other writer can be using them)."""
+    gone = []
+    for name in (STATE_FILE, HISTORY_FILE, FAILED_FILE, "result.json", ".write_test"):
+        for tmp in out.glob(f".{name}.*.tmp"):
+            tmp.unlink(missing_ok=True)
+            gone.append(tmp.name)
+    return gone
+
+
 def check_presence(out: Path, resume: bool, overwrite: bool) -> None:
     """Refuse ``resume`` of a directory without a state, and a fresh run over an earlier run's state
     (long runs are not thrown away by a missing ``--resume``)."""
