@@ -68,14 +68,16 @@ def parameters_markdown() -> str:
 
 
 def resolve_run_settings(prob, overrides: dict, integrator: str | None, dt: float | None,
-                         t_end: float | None) -> tuple[str, float | None, float | None]:
-    """``(integrator, dt, t_end)`` of a forward run: the flags, else what the problem declares.
+                         t_end: float | None) -> tuple[str, float | None]:
+    """``(integrator, dt)`` of a forward run: the flags, else what the problem declares.
 
     A problem that declares an integrator and a time step (its optimisation
     spec, from ``--set integrator=... --set dt=...``) runs with them; a flag
     that contradicts a ``--set`` of the same setting is refused rather than one
     of them silently winning.
     """
+    from .problem import refuse_flag_and_set
+
     spec = getattr(prob, "optimization", None)
     declared = {"integrator": getattr(spec, "integrator", None), "dt": getattr(spec, "dt", None)}
     refuse_flag_and_set(prob, overrides, {"integrator": ("--integrator", integrator), "dt": ("--dt", dt),
@@ -83,19 +85,7 @@ def resolve_run_settings(prob, overrides: dict, integrator: str | None, dt: floa
     integrator = integrator or declared["integrator"] or "newmark"
     if dt is None and declared["dt"] is not None and integrator == declared["integrator"]:
         dt = declared["dt"]  # the problem's step for its own integrator (another integrator: its default)
-    return integrator, dt, t_end
-
-
-def refuse_flag_and_set(prob, overrides: dict, flags: dict) -> None:
-    """A flag (``--dt 1e-6``) and a ``--set`` of the same problem parameter with another value
-    contradict each other: refused, rather than one of them silently winning.
-
-    ``flags``: parameter -> (flag, value or None).
-    """
-    for key, (flag, value) in flags.items():
-        if value is not None and key in overrides and prob.params.get(key) != value:
-            raise InputError(f"{flag} {value} and --set {key}={overrides[key]} give two values of one setting; "
-                             "give one of them")
+    return integrator, dt
 
 
 def cmd_simulate(args):
@@ -106,7 +96,7 @@ def cmd_simulate(args):
 
     overrides = parse_set(args.set)
     # every flag is checked before the problem is built, outputs before the run
-    for name, flag, value, what in (("t_end", "--t-end", args.t_end, "time"), ("dt", "--dt", args.dt, "time step")):
+    for name, value, what in (("t_end", args.t_end, "time"), ("dt", args.dt, "time step")):
         if value is not None:
             check_time(name, value, what)
     if args.vtk_every is not None and not args.vtk:
@@ -116,8 +106,8 @@ def cmd_simulate(args):
         check_output_file(args.json, "--json")
     check_vtk_args(args.vtk, vtk_every)
     prob = build_problem(args.problem, overrides)
-    integrator, dt, t_end = resolve_run_settings(prob, overrides, args.integrator, args.dt, args.t_end)
-    out = run_problem(prob, integrator=integrator, dt=dt, t_end=t_end,
+    integrator, dt = resolve_run_settings(prob, overrides, args.integrator, args.dt, args.t_end)
+    out = run_problem(prob, integrator=integrator, dt=dt, t_end=args.t_end,
                       progress=not args.quiet, vtk_dir=args.vtk, vtk_every=vtk_every)
     text = json.dumps(to_jsonable(out), indent=2)
     if args.json:

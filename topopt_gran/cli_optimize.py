@@ -40,8 +40,7 @@ DISCRETE_TOL = 0.01
 # ----------------------------------------------------------------------------- set-up
 def reduced_problem(problem: str, overrides: dict | None = None, integrator: str | None = None):
     """Build a registered problem (or module path) and its reduced problem."""
-    from .cli import refuse_flag_and_set
-    from .problem import build_problem
+    from .problem import build_problem, refuse_flag_and_set
     from .reduced import ReducedProblem
 
     prob = build_problem(problem, overrides or {})

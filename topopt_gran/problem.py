@@ -188,6 +188,18 @@ def build_problem(name_or_path: str | os.PathLike, overrides: dict | None = None
     return prob
 
 
+def refuse_flag_and_set(prob: "Problem", overrides: dict, flags: dict) -> None:
+    """A flag (``--dt 1e-6``) and a ``--set`` of the same problem parameter with another value
+    contradict each other: refused, rather than one of them silently winning.
+
+    ``flags``: parameter -> (flag, value or None).
+    """
+    for key, (flag, value) in flags.items():
+        if value is not None and key in overrides and prob.params.get(key) != value:
+            raise InputError(f"{flag} {value} and --set {key}={overrides[key]} give two values of one setting; "
+                             "give one of them")
+
+
 def parse_set(items, flag: str = "--set", convert=None) -> dict:
     """``key=value`` items of a repeated CLI flag -> dict (values converted by ``convert``).
 
