@@ -7,7 +7,9 @@ alone (the relaxed problem, e.g. for MMA with ``--option equalities=upper``). Be
 site, and the educated guess (a 20-intruder triangle pointing at the striker,
 see ``problems/_grid.py``).
 """
-from ._grid import energy_problem
+from ._grid import X0_AUTO, energy_problem
+
+PARAMETERS = {"x0": X0_AUTO}
 
 
 def build(rows: int = 20, cols: int = 20, v0: float = 0.095, t_end: float = 1.5e-3, n_max: int = 0,

@@ -53,9 +53,11 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..checks import Param
 from . import state as st
 from .base import Optimizer, Outcome, RunContext
 from .binary import Archive, discrete_values, discretise, is_high
+from .options import Option
 
 
 # ---------------------------------------------------------------- operators
@@ -158,6 +160,8 @@ class BreederGA(Optimizer):
     name = "bga"
     needs_gradient = False
     default_max_iter = 200
+    uses_seed = True
+    evaluates_batches = True
 
     @dataclass(frozen=True)
     class Options:
@@ -183,6 +187,23 @@ class BreederGA(Optimizer):
         include_x0: bool = True
         max_tries: int = 50
 
+    option_specs = {  # types and ranges, checked when the optimiser is made (topopt_gran.optim.options)
+        "population": Option(int, Param("individuals per generation (lambda)", "", 2, 100_000)),
+        "truncation": Option(float, Param("fraction selected as parents (T)", "", 0.0, 1.0, low_open=True)),
+        "elites": Option(int, Param("best individuals kept unchanged (< population)", "", 0, 100_000)),
+        "d": Option(float, Param("extension of the intermediate recombination", "", 0.0, 10.0)),
+        "mutation_probability": Option(float, Param("per-gene mutation probability; None = 1/N", "", 0.0, 1.0,
+                                                    low_open=True), optional=True),
+        "mutation_range": Option(float, Param("mutation step rho, fraction of (upper - lower)", "", 0.0, 1.0,
+                                              low_open=True)),
+        "mutation_precision": Option(int, Param("mutation precision k (smallest step rho 2^-(k-1))", "", 1, 64)),
+        "penalty": Option(float, Param("weight of the summed constraint violation in the fitness", "", 0.0,
+                                       1e12)),
+        "include_x0": Option(bool, Param("seed the initial population with x0")),
+        "max_tries": Option(int, Param("breedings per child before genes are pushed across the midpoint", "",
+                                       1, 100_000)),
+    }
+
     def __init__(self, **options: Any):
         super().__init__(**options)
         o = self.options
@@ -190,8 +211,6 @@ class BreederGA(Optimizer):
             raise InputError(f"bga options population={o.population}, truncation={o.truncation}, "
                              f"elites={o.elites}: need population >= 2, 0 < truncation <= 1 "
                              "and 0 <= elites < population")
-        if not (isinstance(o.max_tries, (int, np.integer)) and o.max_tries >= 1):
-            raise InputError(f"bga option max_tries={o.max_tries!r}: give an integer >= 1")
 
     def check_problem(self, problem: Any) -> None:
         bounds = np.concatenate([np.ravel(problem.lower), np.ravel(problem.upper)])

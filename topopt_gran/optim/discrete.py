@@ -45,10 +45,14 @@ from typing import Any
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, milp
 
+from ..checks import Param
 from ..errors import InputError
 from .base import FEAS_TOL, Optimizer, Outcome, RunContext, violations
 from .binary import Archive, discrete_values, flipped, is_high
+from .options import Option
 
+#: The ``passes`` option: one search (``small`` moves only, or ``mixed`` with large moves) or both in turn.
+PASSES = ("small+mixed", "small", "mixed", "mixed+small")
 #: Relative improvement of ``f`` below which a verified move does not count as better.
 IMPROVE_TOL = 1e-12
 
@@ -58,6 +62,7 @@ class DiscreteSearch(Optimizer):
 
     name = "discrete"
     needs_gradient = False
+    evaluates_batches = True
     default_max_iter = 200
 
     @dataclass(frozen=True)
@@ -70,6 +75,8 @@ class DiscreteSearch(Optimizer):
         start: "x0" (x0 rounded to the nearer discrete value) or "low" (every variable low:
         no intruders, all material B).
         budget: stop before the forward analyses exceed this (0: no limit).
+        large_moves, large_candidates: the large moves of a "mixed" pass (docs/optimisers.md).
+        passes: "small+mixed" (default), "small", "mixed" or "mixed+small".
         """
 
         candidates: int = 16
@@ -79,26 +86,28 @@ class DiscreteSearch(Optimizer):
         budget: int = 0
         large_moves: float = 0.25
         large_candidates: int = 8
-        passes: tuple = ("small", "mixed")
+        passes: str = "small+mixed"
 
-        def __post_init__(self):
-            for key, least in (("candidates", 1), ("max_candidates", 1), ("max_flips", 1), ("budget", 0),
-                               ("large_candidates", 1)):
-                value = getattr(self, key)
-                if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
-                    raise InputError(f"discrete option {key}={value!r}: give an integer >= {least}")
-            if self.max_candidates < self.candidates:
-                raise InputError(f"discrete options candidates={self.candidates} > max_candidates="
-                                 f"{self.max_candidates}: max_candidates must be at least candidates")
-            if self.start not in ("x0", "low"):
-                raise InputError(f"discrete option start={self.start!r}: use 'x0' or 'low'")
-            passes = (self.passes,) if isinstance(self.passes, str) else tuple(self.passes)
-            if not passes or any(p not in ("small", "mixed") for p in passes):
-                raise InputError(f"discrete option passes={self.passes!r}: a list of 'small' (moves of up to "
-                                 "max_flips flips) and 'mixed' (large moves too), e.g. ['small', 'mixed']")
-            object.__setattr__(self, "passes", passes)
-            if not (isinstance(self.large_moves, (int, float)) and 0.0 <= self.large_moves <= 1.0):
-                raise InputError(f"discrete option large_moves={self.large_moves!r}: a fraction in [0, 1]")
+    option_specs = {  # types and ranges, checked when the optimiser is made (topopt_gran.optim.options)
+        "candidates": Option(int, Param("designs verified per batch", "", 1, 100_000)),
+        "max_candidates": Option(int, Param("small moves verified per iterate before it is a local optimum", "",
+                                            1, 1_000_000)),
+        "max_flips": Option(int, Param("largest small move (flipped variables)", "", 1, 1000)),
+        "start": Option(str, Param("start design: x0 rounded, or every variable low", choices=("x0", "low"))),
+        "budget": Option(int, Param("forward analyses after which the search stops (0: no limit)", "", 0,
+                                    10**9)),
+        "large_moves": Option(float, Param("largest large move as a fraction of the variables (0: none)", "",
+                                           0.0, 1.0)),
+        "large_candidates": Option(int, Param("designs verified per large-move limit", "", 1, 100_000)),
+        "passes": Option(str, Param("searches from the start, in turn: small moves, or with large moves too",
+                                    choices=PASSES)),
+    }
+
+    def __init__(self, **options: Any):
+        super().__init__(**options)  # types and ranges first
+        if self.options.max_candidates < self.options.candidates:
+            raise InputError(f"discrete options candidates={self.options.candidates} > max_candidates="
+                             f"{self.options.max_candidates}: max_candidates must be at least candidates")
 
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
         return _Search(self.options, problem, ctx).solve(max_iter)
@@ -116,7 +125,7 @@ class _Search:
         saved = ctx.optimizer_state if ctx.saved is not None else {}
         self.archive = Archive(saved.get("archive"))
         self.phase = saved.get("phase", "construct")
-        self.passes = list(self.o.passes)
+        self.passes = self.o.passes.split("+")
         self.pass_index = int(saved.get("pass", 0))
         self.best_key = saved.get("best")  # best feasible design of the finished passes
         #: design key -> flip sensitivities: a later pass through the same designs runs no adjoint

@@ -25,6 +25,7 @@ class FlipSearch(Optimizer):
     name = "flip_search"
     default_max_iter = 1000
     needs_gradient = False
+    evaluates_batches = True
 
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
         values = discrete_values(problem, ctx)

@@ -27,6 +27,7 @@ class GreedySearch(Optimizer):
     name = "greedy_search"
     default_max_iter = 1000
     needs_gradient = False
+    evaluates_batches = True
 
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
         values = discrete_values(problem, ctx)

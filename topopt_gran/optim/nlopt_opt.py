@@ -19,9 +19,10 @@ equality as ``g <= bound`` (for the volume equality of ``n_max`` intruders:
 
 One iteration = one objective evaluation (NLopt's ``maxeval``); history is
 recorded at every evaluation, including CCSA inner iterations and line-search
-points.  Resume restarts the algorithm from the last evaluated point with the
-remaining evaluations; the MMA asymptotes / SLSQP quasi-Newton matrix are not
-restored.
+points.  Resume is exact: the algorithm starts again from ``x0`` and its calls
+are answered from the record of the saved run until the saved point is
+reached (:mod:`topopt_gran.optim.replay`), so the MMA asymptotes and the
+SLSQP quasi-Newton matrix are rebuilt exactly as they were.
 """
 
 from __future__ import annotations
@@ -33,7 +34,9 @@ import nlopt
 import numpy as np
 
 from ..errors import InputError
+from ..checks import Param
 from .base import EvaluationFailed, Optimizer, Outcome, RunContext
+from .options import Option
 
 _STATUS = {nlopt.SUCCESS: "converged", nlopt.STOPVAL_REACHED: "converged (stopval)",
            nlopt.FTOL_REACHED: "converged (ftol)", nlopt.XTOL_REACHED: "converged (xtol)",
@@ -97,6 +100,7 @@ class _NloptOptimizer(Optimizer):
     algorithm: ClassVar[int]
     supports_equality: ClassVar[bool] = False
     default_max_iter = 200
+    replays_on_resume = True  # the MMA asymptotes / SLSQP quasi-Newton matrix live inside NLopt (.replay)
 
     @dataclass(frozen=True)
     class Options:
@@ -114,10 +118,13 @@ class _NloptOptimizer(Optimizer):
         constraint_tol: float = 1e-8
         equalities: str = "keep"
 
-        def __post_init__(self):
-            if self.equalities not in ("keep", "upper", "lower"):
-                raise InputError(f"option equalities={self.equalities!r}: use 'keep', 'upper' (g <= bound) "
-                                 "or 'lower' (g >= bound)")
+    option_specs = {
+        "xtol_rel": Option(float, Param("NLopt relative tolerance on x (0: off)", "", 0.0, 1.0)),
+        "ftol_rel": Option(float, Param("NLopt relative tolerance on f (0: off)", "", 0.0, 1.0)),
+        "constraint_tol": Option(float, Param("NLopt tolerance of every constraint row", "", 0.0, 1e6)),
+        "equalities": Option(str, Param("how equalities reach NLopt: keep (SLSQP), upper (g <= bound), "
+                                        "lower (g >= bound)", choices=("keep", "upper", "lower"))),
+    }
 
     def check_problem(self, problem: Any) -> None:
         if self.supports_equality or self.options.equalities != "keep":
@@ -135,7 +142,8 @@ class _NloptOptimizer(Optimizer):
         opt.set_lower_bounds(ctx.lower)
         opt.set_upper_bounds(ctx.upper)
         opt.set_min_objective(cb.objective)
-        scale = reference_magnitudes(ctx.c_lower, ctx.c_upper, ctx.cons(ctx.x_current)) if ctx.constraints \
+        # from the start point, so that a replayed resume builds the same rows
+        scale = reference_magnitudes(ctx.c_lower, ctx.c_upper, ctx.cons(ctx.x_start)) if ctx.constraints \
             else np.ones(0)
         ineq, eq = _constraint_rows(ctx.c_lower, ctx.c_upper, scale, self.options.equalities)
         tol = self.options.constraint_tol
@@ -152,7 +160,7 @@ class _NloptOptimizer(Optimizer):
         cb = _Callbacks(ctx, max_iter)
         opt = self._build(problem, ctx, max_iter - ctx.iteration, cb)
         try:
-            x = opt.optimize(ctx.x_current.copy())
+            x = opt.optimize(ctx.x_start)
         except nlopt.ForcedStop:
             if cb.failure is not None:
                 raise cb.failure from None  # base class: clean stop, last good design
