@@ -638,7 +638,8 @@ def register(sub):
 
     p = sub.add_parser("compare", help="run several optimisers on one problem; writes compare.md and a plot")
     _common(p)
-    p.add_argument("--optimizers", default="ipopt,mma,bga", help="comma-separated (default ipopt,mma,bga)")
+    p.add_argument("--optimizers", default="discrete,ipopt,bga",
+                   help="comma-separated (default discrete,ipopt,bga)")
     p.add_argument("--max-iter", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--population", type=int, default=None, help="GA population (default 50)")

@@ -214,14 +214,19 @@ HERTZ_OVERLAP_LIMIT = 1e-2
 
 
 def peak_overlap_ratio(system) -> tuple[float, dict]:
-    """Largest estimated ``delta_max / R`` over the contacts, and where (two-body collision at the
-    run's largest initial speed: ``method="collision"`` with ``rel_factor = 1``)."""
+    """Largest estimated ``delta_max / R`` over the impact's contacts (those of the particles moving
+    at t = 0), and where: the two-body collision at the run's largest initial speed
+    (``method="collision"`` with ``rel_factor = 1``). Only the impact: a contact deep in the
+    packing sees a wave that has spread the energy, and a near-void design particle (an empty
+    site at ``x_min``) would give a meaningless huge compression."""
     worst, where = 0.0, {}
     R = system.props.R
+    v0 = np.asarray(system.scene.velocity0, dtype=float).reshape(system.n, system.dim)
+    moving = np.linalg.norm(v0, axis=1) > 0
     for bg, dl in zip(system.groups, peak_compressions(system, method="collision", rel_factor=1.0)):
         if len(bg.group) == 0:
             continue
-        ratio = dl / R[bg.group.nodes].min(axis=1)
+        ratio = np.where(moving[bg.group.nodes].any(axis=1), dl / R[bg.group.nodes].min(axis=1), 0.0)
         i = int(np.argmax(ratio))
         if ratio[i] > worst:
             worst, where = float(ratio[i]), {"group": bg.name, "nodes": bg.group.nodes[i].tolist(),

@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, milp
+from scipy.stats import spearmanr
 
 from ..checks import Param
 from ..errors import InputError
@@ -52,7 +53,10 @@ from .binary import Archive, discrete_values, flipped, is_high
 from .options import Option
 
 #: The ``passes`` option: one search (``small`` moves only, or ``mixed`` with large moves) or both in turn.
-PASSES = ("small+mixed", "small", "mixed", "mixed+small")
+PASSES = ("small+mixed", "small", "mixed", "mixed+small", "escalate")
+#: Spearman correlation of verified single-flip changes with their sensitivities above which the
+#: sensitivities are trusted to rank (else exact changes measured at earlier designs rank instead).
+TRUSTED_RANKING = 0.5
 #: Relative improvement of ``f`` below which a verified move does not count as better.
 IMPROVE_TOL = 1e-12
 
@@ -128,6 +132,11 @@ class _Search:
         self.passes = self.o.passes.split("+")
         self.pass_index = int(saved.get("pass", 0))
         self.best_key = saved.get("best")  # best feasible design of the finished passes
+        self.k_construct = int(saved.get("k_construct", self.o.candidates))
+        self.stale = dict(saved.get("stale", {}))  # flip -> exact change at the last construction step
+        self.calibration = float(saved.get("calibration", 1.0))
+        #: rank correlation of the last verified single flips with their sensitivities
+        self.rank_quality = float(saved.get("rank_quality", 1.0))
         #: design key -> flip sensitivities: a later pass through the same designs runs no adjoint
         self.s_cache = {k: np.asarray(v, float) for k, v in saved.get("sensitivities", {}).items()}
 
@@ -172,12 +181,65 @@ class _Search:
 
     # moves -------------------------------------------------------------------------------
     def construction_moves(self, high, s, dg, total):
-        """Single flips that reduce the total violation, best predicted first."""
+        """Single flips that reduce the total violation, best first by their score, and the scores:
+        a flip's exact change at the previous construction step if it was verified there (the lazy
+        greedy's stale gain: an intruder helps less once others are placed), else its sensitivity
+        scaled by how the last verified changes compared with their predictions."""
         g0 = self.ctx.cons(self.design(high))
         lo, hi = self.ctx.c_lower, self.ctx.c_upper
         after = np.array([violations(g0 + dg[:, i], lo, hi).sum() for i in range(high.size)])
         ok = np.flatnonzero(after < total - FEAS_TOL)
-        return [np.array([i]) for i in ok[np.argsort(s[ok], kind="stable")]]
+        score = self.scores(high, s)
+        return [np.array([i]) for i in ok[np.argsort(score[ok], kind="stable")]], score
+
+    def scores(self, high, s) -> np.ndarray:
+        """The predicted change of each single flip that ranks the moves: exact where the flipped
+        design is in the archive, else the flip's exact change at an earlier design (stale: the
+        lazy greedy's bound), else the sensitivity scaled by how verified changes compared with
+        their predictions. Where the sensitivities rank poorly (steel/PTFE flips change E 150-fold,
+        far outside their linear range), the exact changes take over as they are measured."""
+        score = self.calibration * s
+        if self.rank_quality < TRUSTED_RANKING:
+            for i, gain in self.stale.items():
+                score[int(i)] = gain
+        f0 = self.archive[Archive.key(high)][0]
+        for i in range(high.size):
+            key = Archive.key(flipped(high, [i]))
+            if key in self.archive and np.isfinite(self.archive[key][0]):
+                score[i] = self.archive[key][0] - f0
+        return score
+
+    def learn(self, high, f, trial, values, s) -> None:
+        """After a verification: the exact changes of the single flips in it (kept as stale gains)
+        and the least-squares factor between exact and predicted changes."""
+        singles = [(int(np.flatnonzero(t ^ high)[0]), v) for t, v in zip(trial, values)
+                   if np.count_nonzero(t ^ high) == 1 and np.isfinite(v)]
+        if not singles:
+            return
+        idx, vals = np.array([i for i, _ in singles]), np.array([v for _, v in singles])
+        true, pred = vals - f, s[idx]
+        self.stale.update({str(i): float(t) for i, t in zip(idx, true)})
+        if np.dot(pred, pred) > 0:
+            self.calibration = max(float(np.dot(true, pred) / np.dot(pred, pred)), 0.0) or 1.0
+        if len(idx) >= 4:
+            rho = spearmanr(pred, true)[0]
+            self.rank_quality = float(rho) if np.isfinite(rho) else 0.0
+
+    def moved(self, old, new) -> None:
+        """A move was accepted: the stale gains of the flipped variables no longer apply."""
+        for i in np.flatnonzero(old ^ new):
+            self.stale.pop(str(int(i)), None)
+
+    def adapt_construction(self, best: int, verified: int) -> None:
+        """How many additions the next construction step verifies first. Within a step the batch
+        doubles while the best verified addition ranked in its second half (the sensitivities rank
+        poorly, e.g. when no energy reaches the targets yet); the next step starts from twice the
+        last size in that case, and goes back towards ``candidates`` when the best ranked in the
+        first quarter."""
+        if best >= verified / 2:
+            self.k_construct = 2 * self.k_construct
+        elif best < verified / 4:
+            self.k_construct = max(self.o.candidates, self.k_construct // 2)
 
     def ranked_moves(self, high, s, dg, limit: int):
         """Feasible moves of at most ``limit`` flips, lowest predicted change first (a generator:
@@ -211,20 +273,39 @@ class _Search:
         total = self.evaluate([high])[0, 1]
         if total > FEAS_TOL:
             self.phase = "construct"
-            moves = self.construction_moves(high, s, dg, total)[:self.o.candidates]
-            if not moves:
+            ranked, score = self.construction_moves(high, s, dg, total)
+            if not ranked:
                 return None
-            trial = [flipped(high, m) for m in moves]
-            values = self.evaluate(trial)[:, 0]
-            best = int(np.argmin(values))
+            f_here = float(self.evaluate([high])[0, 0])
+            k = self.k_construct
+            while True:
+                moves = ranked[:k]
+                trial = [flipped(high, m) for m in moves]
+                values = self.evaluate(trial)[:, 0]
+                best = int(np.argmin(values))
+                # verify more while the best verified addition ranked in the second half (the
+                # sensitivities rank poorly here) or, where they have ranked poorly, an unverified
+                # one scores better than it does (the lazy greedy's test: its stale gain may hold)
+                rest = score[[m[0] for m in ranked[k:]]]
+                lazy = self.rank_quality < TRUSTED_RANKING and np.any(rest < values[best] - f_here)
+                if len(moves) == len(ranked) or self.over_budget() or (best < len(moves) / 2 and not lazy):
+                    break
+                k *= 2
+            self.adapt_construction(best, len(moves))
+            self.stale = {}  # construction: only this step's gains carry to the next
+            self.learn(high, f_here, trial, values, s)
+            self.moved(high, trial[best])
             return trial[best], float(values[best])
         self.phase = "improve"
+        score = self.scores(high, s)
+        kind = self.passes[self.pass_index]
         tried: set[str] = set()
-        # first batch: the best small moves and the best large ones, verified together
-        trial = []
-        for limit in (self.large_limits(high.size) if self.passes[self.pass_index] == "mixed" else []):
-            trial += self._take_new(self.ranked_moves(high, s, dg, limit), high, tried, self.o.large_candidates)
-        small = [self.ranked_moves(high, s, dg, limit) for limit in range(1, self.o.max_flips + 1)]
+        large = []
+        for limit in (self.large_limits(high.size) if kind in ("mixed", "escalate") else []):
+            large += self._take_new(self.ranked_moves(high, score, dg, limit), high, tried, self.o.large_candidates)
+        # "mixed": the large moves go with the first batch of small ones; "escalate": after them
+        trial = large if kind == "mixed" else []
+        small = [self.ranked_moves(high, score, dg, limit) for limit in range(1, self.o.max_flips + 1)]
         n_small = 0
         for ranked in small:
             while n_small < self.o.max_candidates and not self.over_budget():
@@ -232,20 +313,23 @@ class _Search:
                 if not more:
                     break
                 n_small += len(more)
-                better = self._verify(trial + more, f)
+                better = self._verify(trial + more, f, high, s)
                 trial = []
                 if better is not None:
                     return better
-        return self._verify(trial, f)  # large moves only (no small move was left)
+        return self._verify(trial if kind == "mixed" else large, f, high, s)
 
-    def _verify(self, trial: list[np.ndarray], f: float):
-        """The best feasible trial design if it lowers ``f``, as ``(design, f)``; else None."""
+    def _verify(self, trial: list[np.ndarray], f: float, high, s):
+        """The best feasible trial design if it lowers ``f``, as ``(design, f)``; else None. The
+        exact changes of its single flips are learnt (:meth:`learn`)."""
         if not trial or self.over_budget():
             return None
         rows = self.evaluate(trial)
         values = np.where(rows[:, 2] <= FEAS_TOL, rows[:, 0], np.inf)
+        self.learn(high, f, trial, rows[:, 0], s)
         best = int(np.argmin(values))
         if values[best] < f - IMPROVE_TOL * abs(f):
+            self.moved(high, trial[best])
             return trial[best], float(values[best])
         return None
 
@@ -277,7 +361,8 @@ class _Search:
     # driver ------------------------------------------------------------------------------
     def state(self) -> dict:
         return {"archive": self.archive.to_state(), "phase": self.phase, "pass": self.pass_index,
-                "best": self.best_key, "sensitivities": self.s_cache}
+                "best": self.best_key, "sensitivities": self.s_cache, "k_construct": self.k_construct,
+                "stale": self.stale, "calibration": self.calibration, "rank_quality": self.rank_quality}
 
     def record(self, iteration: int, high: np.ndarray, f: float) -> None:
         viol = self.archive[Archive.key(high)][2]
@@ -306,6 +391,8 @@ class _Search:
             if not status.startswith("converged") or self.pass_index == len(self.passes) - 1:
                 break
             self.pass_index += 1
+            # the construction replays (archived, free)
+            self.k_construct, self.stale, self.calibration, self.rank_quality = self.o.candidates, {}, 1.0, 1.0
             high = self.start()
             f = float(self.evaluate([high])[0, 0])
         if self.best_key is not None:
