@@ -116,6 +116,12 @@ def test_discrete_search_resumes_to_the_uninterrupted_result(tmp_path):
     np.testing.assert_array_equal(whole.x, resumed.x)
     assert whole.objective == resumed.objective and whole.n_forward == resumed.n_forward
     assert [r["objective"] for r in whole.history] == [r["objective"] for r in resumed.history]
+    # a finished run resumed again returns its answer (the best of the passes, not the last
+    # iterate) and its facts, without an evaluation
+    again = get_optimizer("discrete").run(rp, progress=False, out_dir=tmp_path / "whole", resume=True)
+    np.testing.assert_array_equal(again.x, whole.x)
+    assert again.objective == whole.objective and again.info == whole.info
+    assert again.n_forward == whole.n_forward
 
 
 # ------------------------------------------------------------------ the GA
@@ -129,7 +135,7 @@ def test_ga_offspring_are_all_new_designs():
     counts = [r["n_forward"] for r in res.history]
     assert counts[0] == 20 and np.all(np.diff(counts) == 19)
     assert res.info["distinct_designs"] == res.n_forward == counts[-1]
-    assert res.info["duplicates"] == 0
+    assert res.info["duplicates"] == 0 and res.info["seed"] == 4
 
 
 def test_ga_counts_duplicates_when_the_design_space_is_exhausted():

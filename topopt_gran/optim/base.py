@@ -229,9 +229,15 @@ class Optimizer:
         return int(saved["iteration"]) >= max_iter or saved["status"] == "converged"
 
     def _outcome_from_saved(self, ctx: RunContext, saved: dict) -> Outcome:
+        x, f, info = self.saved_answer(ctx)
+        return Outcome(x, f, saved["status"], "nothing left to do: the saved run already used its budget or "
+                       "converged", info)
+
+    def saved_answer(self, ctx: RunContext) -> tuple[np.ndarray, float, dict]:
+        """The answer of a finished saved run: ``(x, f, info)`` (override where it is not the last
+        recorded iterate, or to restore ``info`` from ``ctx.optimizer_state``)."""
         last = ctx.history[-1] if ctx.history else {"objective": np.nan}
-        return Outcome(ctx.x_current, float(last["objective"]), saved["status"],
-                       "nothing left to do: the saved run already used its budget or converged")
+        return ctx.x_current, float(last["objective"]), {}
 
     def _solve_safely(self, problem, ctx: RunContext, max_iter: int, seed) -> Outcome:
         """Run ``_solve``; a failed evaluation ends the run with the last good design."""

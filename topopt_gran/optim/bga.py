@@ -289,6 +289,15 @@ class BreederGA(Optimizer):
             seen.add(Archive.key(is_high(row, *values)))
         return genes
 
+    def saved_answer(self, ctx: RunContext):
+        x, f, _ = super().saved_answer(ctx)
+        state = ctx.optimizer_state
+        return x, f, self._info(state["seed"], len(state["archive"]), int(state.get("duplicates", 0)))
+
+    @staticmethod
+    def _info(seed, distinct: int, duplicates: int) -> dict:
+        return {"seed": seed, "distinct_designs": distinct, "duplicates": duplicates}
+
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
         values = discrete_values(problem, ctx)
         if ctx.saved is None:
@@ -307,7 +316,7 @@ class BreederGA(Optimizer):
             pop = self._breed(ctx, pop, rng, values, archive, tally)
             self._record(ctx, ctx.iteration + 1, pop, rng, seed, values, archive, tally)
         best = pop.best()
-        info = {"seed": seed, "distinct_designs": len(archive.table), "duplicates": tally["duplicates"]}
+        info = self._info(seed, len(archive), tally["duplicates"])
         return Outcome(discretise(pop.genes[best], *values), float(pop.objective[best]),
                        "max_iter", f"{ctx.iteration} generations of {self.options.population}; "
                        f"{info['distinct_designs']} distinct designs evaluated, "

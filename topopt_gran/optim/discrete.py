@@ -44,7 +44,6 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, milp
-from scipy.stats import spearmanr
 
 from ..checks import Param
 from ..errors import InputError
@@ -54,9 +53,6 @@ from .options import Option
 
 #: The ``passes`` option: one search (``small`` moves only, or ``mixed`` with large moves) or both in turn.
 PASSES = ("small+mixed", "small", "mixed", "mixed+small", "escalate")
-#: Spearman correlation of verified single-flip changes with their sensitivities above which the
-#: sensitivities are trusted to rank (else exact changes measured at earlier designs rank instead).
-TRUSTED_RANKING = 0.5
 #: Relative improvement of ``f`` below which a verified move does not count as better.
 IMPROVE_TOL = 1e-12
 
@@ -116,6 +112,11 @@ class DiscreteSearch(Optimizer):
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
         return _Search(self.options, problem, ctx).solve(max_iter)
 
+    def saved_answer(self, ctx: RunContext):
+        """The best design of the passes (not necessarily the last iterate)."""
+        search = _Search(self.options, ctx.problem, ctx)
+        return search.answer(is_high(ctx.x_current, *search.values))
+
 
 class _Search:
     """One discrete search: the current design, the archive of verified designs, the phase."""
@@ -132,13 +133,22 @@ class _Search:
         self.passes = self.o.passes.split("+")
         self.pass_index = int(saved.get("pass", 0))
         self.best_key = saved.get("best")  # best feasible design of the finished passes
+        self.found = saved.get("found")  # (f, n_forward, n_adjoint) when the best iterate was reached
         self.k_construct = int(saved.get("k_construct", self.o.candidates))
         self.stale = dict(saved.get("stale", {}))  # flip -> exact change at the last construction step
         self.calibration = float(saved.get("calibration", 1.0))
-        #: rank correlation of the last verified single flips with their sensitivities
-        self.rank_quality = float(saved.get("rank_quality", 1.0))
+
         #: design key -> flip sensitivities: a later pass through the same designs runs no adjoint
         self.s_cache = {k: np.asarray(v, float) for k, v in saved.get("sensitivities", {}).items()}
+
+    @property
+    def lazy(self) -> bool:
+        """A "mixed" pass hedges against sensitivities that rank poorly: it ranks by exact changes
+        measured at earlier designs where it has them and verifies more additions when the ranking
+        misses (the lazy greedy). A "small" pass trusts the sensitivities alone. Measured: on
+        ``dispersion`` the trusting construction finds the better design, on ``deflection``, where
+        at first no energy reaches the targets and the sensitivities are ~1e-100, the hedging one."""
+        return self.passes[self.pass_index] == "mixed"
 
     # designs -------------------------------------------------------------------------
     def design(self, high: np.ndarray) -> np.ndarray:
@@ -199,7 +209,7 @@ class _Search:
         their predictions. Where the sensitivities rank poorly (steel/PTFE flips change E 150-fold,
         far outside their linear range), the exact changes take over as they are measured."""
         score = self.calibration * s
-        if self.rank_quality < TRUSTED_RANKING:
+        if self.lazy:
             for i, gain in self.stale.items():
                 score[int(i)] = gain
         f0 = self.archive[Archive.key(high)][0]
@@ -221,9 +231,7 @@ class _Search:
         self.stale.update({str(i): float(t) for i, t in zip(idx, true)})
         if np.dot(pred, pred) > 0:
             self.calibration = max(float(np.dot(true, pred) / np.dot(pred, pred)), 0.0) or 1.0
-        if len(idx) >= 4:
-            rho = spearmanr(pred, true)[0]
-            self.rank_quality = float(rho) if np.isfinite(rho) else 0.0
+
 
     def moved(self, old, new) -> None:
         """A move was accepted: the stale gains of the flipped variables no longer apply."""
@@ -283,15 +291,18 @@ class _Search:
                 trial = [flipped(high, m) for m in moves]
                 values = self.evaluate(trial)[:, 0]
                 best = int(np.argmin(values))
-                # verify more while the best verified addition ranked in the second half (the
-                # sensitivities rank poorly here) or, where they have ranked poorly, an unverified
-                # one scores better than it does (the lazy greedy's test: its stale gain may hold)
+                # a "mixed" pass verifies more while the best verified addition ranked in the second
+                # half (the sensitivities rank poorly here) or an unverified one scores better than
+                # it does (the lazy greedy's test: its stale gain may still hold); a "small" pass
+                # trusts the ranking
+                if not self.lazy or len(moves) == len(ranked) or self.over_budget():
+                    break
                 rest = score[[m[0] for m in ranked[k:]]]
-                lazy = self.rank_quality < TRUSTED_RANKING and np.any(rest < values[best] - f_here)
-                if len(moves) == len(ranked) or self.over_budget() or (best < len(moves) / 2 and not lazy):
+                if best < len(moves) / 2 and not np.any(rest < values[best] - f_here):
                     break
                 k *= 2
-            self.adapt_construction(best, len(moves))
+            if self.lazy:
+                self.adapt_construction(best, len(moves))
             self.stale = {}  # construction: only this step's gains carry to the next
             self.learn(high, f_here, trial, values, s)
             self.moved(high, trial[best])
@@ -361,11 +372,14 @@ class _Search:
     # driver ------------------------------------------------------------------------------
     def state(self) -> dict:
         return {"archive": self.archive.to_state(), "phase": self.phase, "pass": self.pass_index,
-                "best": self.best_key, "sensitivities": self.s_cache, "k_construct": self.k_construct,
-                "stale": self.stale, "calibration": self.calibration, "rank_quality": self.rank_quality}
+                "best": self.best_key, "sensitivities": self.s_cache, "k_construct": self.k_construct, "found": self.found,
+                "stale": self.stale, "calibration": self.calibration}
 
     def record(self, iteration: int, high: np.ndarray, f: float) -> None:
         viol = self.archive[Archive.key(high)][2]
+        if viol <= FEAS_TOL and (self.found is None or f < self.found[0]):
+            # the analyses spent when the best design so far was first reached
+            self.found = (float(f), self.ctx.counters.forward, self.ctx.counters.adjoint)
         status = "construct" if viol > FEAS_TOL else self.passes[self.pass_index]
         self.ctx.record(iteration, self.design(high), f, viol, status=status, optimizer_state=self.state())
 
@@ -391,16 +405,25 @@ class _Search:
             if not status.startswith("converged") or self.pass_index == len(self.passes) - 1:
                 break
             self.pass_index += 1
-            # the construction replays (archived, free)
-            self.k_construct, self.stale, self.calibration, self.rank_quality = self.o.candidates, {}, 1.0, 1.0
+            # the next pass constructs afresh (its own ranking; designs already run cost nothing)
+            self.k_construct, self.stale, self.calibration = self.o.candidates, {}, 1.0
             high = self.start()
             f = float(self.evaluate([high])[0, 0])
+        x, f, info = self.answer(high)
+        return Outcome(x, f, status, f"{self.ctx.iteration} moves in {self.pass_index + 1} pass(es), "
+                       f"{len(self.archive)} distinct designs verified", info)
+
+    def answer(self, high: np.ndarray):
+        """``(x, f, info)``: the best feasible end design of the passes, else ``high``."""
+        self.keep_best(high)
         if self.best_key is not None:
-            high, f = Archive.high_of(self.best_key, high.size), self.archive[self.best_key][0]
-        info = {"distinct_designs": len(self.archive), "phase": self.phase, "passes": self.passes[:self.pass_index + 1]}
-        return Outcome(self.design(high), f, status,
-                       f"{self.ctx.iteration} moves in {self.pass_index + 1} pass(es), {len(self.archive)} distinct "
-                       "designs verified", info)
+            high = Archive.high_of(self.best_key, high.size)
+        f = self.archive[Archive.key(high)][0]
+        info = {"distinct_designs": len(self.archive), "phase": self.phase,
+                "passes": self.passes[:self.pass_index + 1]}
+        if self.found is not None:
+            info["best_found_after"] = {"n_forward": int(self.found[1]), "n_adjoint": int(self.found[2])}
+        return self.design(high), float(f), info
 
     def one_pass(self, high, f, max_iter: int):
         """Moves from ``high`` until no verified move improves: ``(status, design, f)``."""
