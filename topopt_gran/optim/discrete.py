@@ -203,7 +203,7 @@ class _Search:
         return [np.array([i]) for i in ok[np.argsort(score[ok], kind="stable")]], score
 
     def scores(self, high, s) -> np.ndarray:
-        """The predicted change of each single flip that ranks the moves: exact where the flipped
+        """The predicted change of each single flip that ranks the additions: exact where the flipped
         design is in the archive, else the flip's exact change at an earlier design (stale: the
         lazy greedy's bound), else the sensitivity scaled by how verified changes compared with
         their predictions. Where the sensitivities rank poorly (steel/PTFE flips change E 150-fold,
@@ -308,7 +308,9 @@ class _Search:
             self.moved(high, trial[best])
             return trial[best], float(values[best])
         self.phase = "improve"
-        score = self.scores(high, s)
+        # moves rank by the sensitivities themselves: measured gains helped the construction (the
+        # lazy greedy) but steered the improvement of hex_min_end into a worse basin (0.0305 vs 0.0213)
+        score = s
         kind = self.passes[self.pass_index]
         tried: set[str] = set()
         large = []
