@@ -272,3 +272,33 @@ def test_memory_estimate_refuses_what_the_machine_cannot_hold(monkeypatch):
     with pytest.raises(InputError, match=r"would hold about .* GiB of records, more than the .* available"):
         simulate(sc, 1e-2, "newmark", 1e-6, observers=[ProbeSignals(np.arange(6), "v")])  # 10^4 rows of 6 x 2
     simulate(sc, 1e-4, "newmark", 1e-6, observers=[ProbeSignals(np.arange(6), "v", every=100)])  # 2 rows: fine
+
+
+def test_wave_speed_of_a_pulse_that_has_not_reached_the_far_bead_is_null_with_the_t_end_it_needs(tmp_path):
+    """Issue 16: ``chain_1d --set n=60`` reported -853.68 m/s with status ok (the argmax of a bead the
+    pulse had not reached). Now: null, with the t_end the pulse needs; at that t_end the speed is
+    measured and within 2 % of Nesterenko's (the continuum long-wave value, MODEL.md section 9)."""
+    out, _ = run_json(["simulate", "chain_1d", "--set", "n=60"], tmp_path)
+    assert out["wave_speed"] is None and out["nesterenko_speed"] is None
+    m = re.search(r"has not passed bead 45 .* increase t_end \(the pulse needs about ([0-9.e-]+) s", out["wave_speed_reason"])
+    assert m, out["wave_speed_reason"]
+    needed = float(m.group(1))
+    assert 1.5e-3 < needed < 4e-3
+    ok, _ = run_json(["simulate", "chain_1d", "--set", "n=60", "--t-end", str(needed)], tmp_path)
+    assert ok["wave_speed"] > 0 and "wave_speed_reason" not in ok
+    assert abs(ok["wave_speed"] / ok["nesterenko_speed"] - 1) < 0.02
+
+
+def test_wave_speed_takes_the_leading_pulse_not_a_larger_later_peak():
+    """A later, larger velocity peak (a reflection, a rebound) at either bead is not the leading pulse."""
+    from topopt_gran.analysis.wave import WaveSpeed
+
+    t = np.linspace(0.0, 1.0, 1001)
+    pulse = lambda t0, a=1.0: a * np.exp(-((t - t0) / 0.02) ** 2)  # noqa: E731
+    v = np.stack([pulse(0.2) + pulse(0.8, 3.0), pulse(0.4) + pulse(0.9, 5.0)], axis=1)
+    w = WaveSpeed("chain", first=0, last=1)
+    assert w._unmeasurable(np.arange(2), 0, 1, t, v, 1.0) is None
+    t1, t2 = w._pulse_times(t, v, 0, 1)
+    assert t1 == pytest.approx(0.2, abs=1e-4) and t2 == pytest.approx(0.4, abs=1e-4)
+    cut = t < 0.3  # the pulse at bead 1 has not come, only noise-free rest
+    assert "has not passed bead 1" in w._unmeasurable(np.arange(2), 0, 1, t[cut], v[cut], 1.0)
