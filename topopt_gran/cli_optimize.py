@@ -294,9 +294,13 @@ def _optimize_locked(problem, prob, rp, opt, max_iter, seed, out: Path, resume, 
 def over_twice_t_end(rp, x, extra_observers=()) -> dict:
     """The design re-simulated over ``2 t_end`` (a design that only delays the wave shows):
     its peak trace, or ``{"peak": nan}`` for a problem that declares no peak."""
-    if rp.spec.peak is None:
-        simulate_only = rp.evaluate(x, t_end=2.0 * rp.t_end)
-        return {"peak": float("nan"), "objective": simulate_only["objective"]}
+    if rp.spec.peak is None:  # the run still feeds extra_observers (the VTK series)
+        from .simulate import simulate
+
+        resp = rp.spec.objective()
+        simulate(rp.scene, 2.0 * rp.t_end, rp.integrator, rp.dt, observers=[resp, *extra_observers],
+                 props=rp.props(x), energy_drift=False)
+        return {"peak": None, "objective": resp.value() * rp.spec.objective_scale + rp._penalty(x)}
     return peak_trace(rp, x, 2.0 * rp.t_end, extra_observers=extra_observers)
 
 
@@ -317,6 +321,10 @@ def postprocess(prob, rp, opt, res, seed, cache: dict, extra_observers=()) -> di
     cons = {c.name: {"value": float(c.value(x)), "lower": float(c.lower), "upper": float(c.upper)}
             for c in rp.constraints}
     spec = prob.optimization
+
+    def peak_of(e):  # a problem that declares no peak has none to report: null, not a number
+        return None if spec.peak is None else float(e.get("peak", np.nan))
+
     return {
         "problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
         "optimizer": opt.name, "options": opt.resume_options(), "seed": res.seed,
@@ -325,16 +333,17 @@ def postprocess(prob, rp, opt, res, seed, cache: dict, extra_observers=()) -> di
         "objective": float(own["objective"]),
         "x": x, "greyness": float(res.greyness), "constraint_violation": float(res.constraint_violation),
         "constraints": cons, "n_intruders": n_intruders(rp, x),
-        "objective_rounded": float(own_r["objective"]), "peak_rounded": float(own_r.get("peak", np.nan)),
+        "objective_rounded": float(own_r["objective"]), "peak_rounded": peak_of(own_r),
         "n_forward": int(counts[0]), "n_adjoint": int(counts[1]), "n_iter": int(res.n_iter),
         "wall_time_s": float(res.wall_time_s),
-        "start": {"objective": float(start["objective"]), "peak": float(start.get("peak", np.nan))},
+        "start": {"objective": float(start["objective"]), "peak": peak_of(start)},
         "benchmarks": {k: v["objective"] for k, v in bench.items()},
-        "benchmarks_peak": {k: v["peak"] for k, v in bench.items()},
+        "benchmarks_peak": {k: peak_of(v) for k, v in bench.items()},
         "benchmarks_violation": {k: v["max_violation"] for k, v in bench.items()},
-        "peak": float(own.get("peak", np.nan)), "peak_2x": float(own_2x.get("peak", np.nan)),
-        "peak_unit": spec.peak_unit, "peak_quantity": spec.peak_label,
-        "benchmarks_peak_2x": {k: float(v["peak"]) for k, v in cache["traces"].items()},
+        "peak": peak_of(own), "peak_2x": peak_of(own_2x),
+        "peak_unit": None if spec.peak is None else spec.peak_unit,
+        "peak_quantity": None if spec.peak is None else spec.peak_label,
+        "benchmarks_peak_2x": {k: peak_of(v) for k, v in cache["traces"].items()},
         "beats_benchmarks": bool(all(own["criterion"] < v["criterion"] for v in bench.values())),
         "status": res.status, "message": res.message,
         "x_best": res.x_best, "objective_best": res.objective_best, "info": dict(res.info),
@@ -450,14 +459,14 @@ def compare_markdown(results: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         lines.append(f"| {name} | {r['objective']:.6g} | {r['objective_rounded']:.6g} | {r['greyness']:.3f} | "
-                     f"{r['peak']:.4g} | {r['peak_2x']:.4g} | {r['n_forward']} | {r['n_adjoint']} | "
+                     f"{_fmt(r['peak'])} | {_fmt(r['peak_2x'])} | {r['n_forward']} | {r['n_adjoint']} | "
                      f"{r['wall_time_s']:.1f} | {r['n_iter']} | {r['status']} |")
     lines += ["", "Benchmark designs (same objective):", "", "| design | fitness | peak | peak (2 t_end) |",
               "|---|---|---|---|"]
     for k, v in first["benchmarks"].items():
-        lines.append(f"| {k} | {v:.6g} | {first['benchmarks_peak'][k]:.4g} | "
-                     f"{first['benchmarks_peak_2x'].get(k, float('nan')):.4g} |")
-    lines.append(f"| start design | {first['start']['objective']:.6g} | {first['start']['peak']:.4g} | |")
+        lines.append(f"| {k} | {v:.6g} | {_fmt(first['benchmarks_peak'][k])} | "
+                     f"{_fmt(first['benchmarks_peak_2x'].get(k))} |")
+    lines.append(f"| start design | {first['start']['objective']:.6g} | {_fmt(first['start']['peak'])} | |")
     return "\n".join(lines) + "\n"
 
 
@@ -559,13 +568,18 @@ def cmd_optimize(args):
 def summary_text(r: dict) -> str:
     """The lines ``optimize`` prints: what was minimised, the design's own figures, the benchmarks."""
     unit = r.get("peak_unit", "")
+
+    def peak(v) -> str:  # nothing for a problem that declares no peak
+        return "" if v is None else f", peak {_fmt(v)} {unit}"
+
     lines = [f"{r['problem']} with {r['optimizer']} (minimising the {r['criterion']}): {r['status']}",
-             f"  objective {r['objective']:.6g}, peak {_fmt(r['peak'])} {unit} (over 2 t_end "
-             f"{_fmt(r['peak_2x'])} {unit}), greyness {r['greyness']:.3f}"
+             f"  objective {r['objective']:.6g}{peak(r['peak'])}"
+             + ("" if r["peak_2x"] is None else f" (over 2 t_end {_fmt(r['peak_2x'])} {unit})")
+             + f", greyness {r['greyness']:.3f}"
              + (f", {r['n_intruders']} intruders" if r.get("n_intruders") is not None else ""),
              f"  {r['n_forward']} transient + {r['n_adjoint']} adjoint analyses, {r['wall_time_s']:.1f} s"]
     for k, v in r["benchmarks"].items():
-        lines.append(f"  benchmark {k}: objective {v:.6g}, peak {_fmt(r['benchmarks_peak'][k])} {unit}")
+        lines.append(f"  benchmark {k}: objective {v:.6g}{peak(r['benchmarks_peak'][k])}")
     return "\n".join(lines)
 
 
