@@ -171,6 +171,8 @@ FLAGS = [  # (command line without the flag, flag, bad values)
      "--workers", ["-1", "0", "abc", "100000"]),
     (["gradcheck", "hex_min_end", "--set", "k=3"], "--n-check", ["-1", "0", "abc"]),
     (["gradcheck", "hex_min_end", "--set", "k=3"], "--h", ["nan", "inf", "-1", "0", "1e300", "abc"]),
+    (["gradcheck", "hex_min_end", "--set", "k=3"], "--tol", ["nan", "inf", "-1", "0", "2", "1e300", "abc"]),
+    (["gradcheck", "hex_min_end", "--set", "k=3"], "--x", ["{tmp}/missing.npy", "{tmp}/never"]),
     (["sweep", "chain_1d", "--set", "n=4,5", "--out", OUT], "--retries", ["-1", "abc", "1000"]),
     (["sweep", "chain_1d", "--set", "n=4,5", "--scheduler", "processes", "--out", OUT], "--workers",
      ["-1", "0", "abc"]),
@@ -184,7 +186,7 @@ def test_every_bad_flag_value_is_refused(base, flag, values, tmp_path):
     argv = [a.format(tmp=tmp_path) for a in base]
     name = flag.lstrip("-").replace("-", "_")
     for value in values:
-        rc, msg = cli([*argv, flag, value])
+        rc, msg = cli([*argv, flag, value.format(tmp=tmp_path)])
         assert rc == 2 and "Traceback" not in msg and len(msg.strip().splitlines()) == 1, (flag, value, msg)
         # the message names the flag or its API name (population is the GA's option)
         assert re.search(rf"{flag}|\b{name}\b|option population", msg), (flag, value, msg)

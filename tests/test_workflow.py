@@ -47,3 +47,76 @@ def test_optimize_a_problem_without_peak_writes_every_file_and_reports_no_peak(t
     rc, err = cli(["optimize", str(no_peak_problem(tmp_path)), "--set", "n=6", "--set", "t_end=6e-4",
                    "--max-iter", "1", "--out", str(tmp_path / "cli"), "--quiet"])
     assert rc == 0, err
+
+
+# ------------------------------------------------------------------ gradcheck
+def strict_json(text: str):
+    """``json.loads`` that refuses NaN and Infinity (what the JSON standard does)."""
+    def refuse(token):
+        raise ValueError(f"not strict JSON: {token}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def run_cli(argv, capsys):
+    from topopt_gran.cli import main
+
+    rc = main(argv)
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def test_gradcheck_of_a_0_1_design_checks_components_at_the_bounds_and_prints_strict_json(tmp_path, capsys):
+    """Was: every component on a bound skipped, ``"max_rel_error": NaN`` (not JSON) and no verdict.
+    Now one-sided second-order differences at the bounds, PASS/FAIL against ``--tol``, strict JSON."""
+    x = np.ones(11)
+    x[[3, 4, 5]] = 0.001
+    np.save(tmp_path / "x.npy", x)
+    (tmp_path / "result.json").write_text(json.dumps({"x": x.tolist(), "objective": 1.0}))
+    base = ["gradcheck", "hex_min_end", "--set", "k=3", "--n-check", "3", "--h", "1e-7"]
+    for source in ("x.npy", "result.json"):
+        rc, out, err = run_cli([*base, "--x", str(tmp_path / source)], capsys)
+        r = strict_json(out)
+        assert rc == 0 and r["verdict"] == "PASS", (out, err)
+        assert {s["scheme"] for s in r["fd_steps"]} <= {"forward", "backward"} and len(r["fd_steps"]) == 3
+        assert all(s["x"] in (0.001, 1.0) for s in r["fd_steps"])
+        assert r["max_rel_error"] < 1e-5 and "PASS" in err and "tolerance 1e-05" in err
+    rc, out, err = run_cli([*base, "--x", str(tmp_path / "x.npy"), "--tol", "1e-12"], capsys)
+    assert rc == 1 and strict_json(out)["verdict"] == "FAIL" and "FAIL" in err
+
+
+def test_gradcheck_one_sided_differences_are_second_order():
+    from topopt_gran.cli_optimize import fd_derivative
+
+    f = lambda x: float(np.exp(3 * x[0]))  # noqa: E731
+    lo, hi = np.zeros(1), np.ones(1)
+    for x0, scheme in ((0.0, "forward"), (1.0, "backward"), (0.5, "central")):
+        errs = []
+        for h in (1e-2, 5e-3):
+            s, d = fd_derivative(f, np.array([x0]), 0, h, lo, hi)
+            assert s == scheme
+            errs.append(abs(d - 3 * np.exp(3 * x0)))
+        assert 3.5 < errs[0] / errs[1] < 4.5  # h halved: error / 4
+    assert fd_derivative(f, np.array([0.5]), 0, 0.6, lo, hi)[0] is None
+
+
+def test_gradcheck_with_a_zero_gradient_is_inconclusive_not_a_pass(capsys):
+    """A wave that has not reached the targets: g = fd = 0 everywhere; a PASS would check nothing.
+    (Explicit steps move the wave one contact per step: 4 steps do not reach the far face.)"""
+    rc, out, err = run_cli(["gradcheck", "hex_min_end", "--set", "k=3", "--set", "integrator=verlet",
+                            "--set", "dt=5e-8", "--set", "t_end=2e-7", "--n-check", "2"], capsys)
+    r = strict_json(out)
+    assert rc == 1 and r["verdict"] == "INCONCLUSIVE" and "checks nothing" in r["warnings"][0]
+    assert "topopt-gran: warning: gradcheck" in err
+
+
+def test_gradcheck_x_file_of_the_wrong_length_or_content_is_refused(tmp_path):
+    np.save(tmp_path / "short.npy", np.ones(3))
+    (tmp_path / "nox.json").write_text('{"objective": 1}')
+    (tmp_path / "out.npy").write_text("not numpy")
+    bounds = np.full(11, 2.0)
+    np.save(tmp_path / "outside.npy", bounds)
+    for name, words in (("short.npy", "3 entries; this problem has 11"), ("nox.json", "cannot read a design"),
+                        ("out.npy", "cannot read a design"), ("outside.npy", "outside [0.001, 1]")):
+        rc, msg = cli(["gradcheck", "hex_min_end", "--set", "k=3", "--x", str(tmp_path / name)])
+        assert rc == 2 and words in msg and "--x" in msg or words in msg, (name, msg)

@@ -170,7 +170,7 @@ def main(argv=None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     with _sigterm_as_interrupt(), _warnings_as_lines(), _allow_large(getattr(args, "allow_large", False)):
         try:
-            args.func(args)
+            status = args.func(args)  # a command may return its exit status (gradcheck: 1 on FAIL)
         except TopoptGranError as exc:
             _debug_traceback()
             print(f"topopt-gran: error: {exc}", file=sys.stderr)
@@ -190,7 +190,7 @@ def main(argv=None) -> int:
             print(f"topopt-gran: error: cannot write{where}: {exc.strerror or exc}; make room or choose another "
                   "output location (set TOPOPT_GRAN_DEBUG=1 for the traceback)", file=sys.stderr)
             return 2
-    return 0
+    return status if isinstance(status, int) else 0
 
 
 def _debug_traceback() -> None:

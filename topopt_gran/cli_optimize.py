@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -471,28 +472,63 @@ def compare_markdown(results: dict) -> str:
 
 
 # ----------------------------------------------------------------------------- gradcheck
-def gradcheck(problem: str, overrides: dict | None = None, integrator: str | None = None, n_check: int = 3,
-              h: float = 1e-5, taylor_eps: float = 1e-2, taylor_halvings: int = 4, seed: int = 0,
-              x: np.ndarray | None = None) -> dict:
-    """Adjoint gradient vs central differences on the ``n_check`` largest-|g| components, and a Taylor test.
+#: ``gradcheck``'s defaults: the finite-difference step and the relative error it calls a PASS. Central
+#: differences of these objectives at h = 1e-5 carry ~2e-5 of truncation error (it falls as h^2:
+#: 1.6e-7 at 1e-6, hex_min_end k = 3), so the default step is 1e-6 and the tolerance 1e-5.
+GRADCHECK_H = 1e-6
+GRADCHECK_TOL = 1e-5
 
-    FD: ``(f(x + h e_i) - f(x - h e_i)) / 2h``; components where ``x_i +- h``
-    leaves the bounds are skipped. Relative error
-    ``|g - fd| / max(|g|, |fd|)``. Taylor test along a random direction
-    ``d`` (scaled to stay in the bounds): ``r(eps) = |f(x + eps d) - f(x) - eps g.d|``
-    for ``eps = taylor_eps / 2^k``, ``k = 0..taylor_halvings``; the rates
-    ``log2(r(eps) / r(eps/2))`` are ~2 where ``f`` is smooth (contacts
-    opening and closing make it only C^1: see tests/test_adjoint.py).
+
+def fd_derivative(f, x, i: int, h: float, lower, upper):
+    """``(scheme, df/dx_i)`` by second-order finite differences of ``f`` that stay in the bounds:
+    central ``(f(x+h) - f(x-h)) / 2h`` inside, one-sided ``(-3 f(x) + 4 f(x+h) - f(x+2h)) / 2h``
+    (or its mirror) at a bound; ``(None, nan)`` if not even ``2h`` fits between the bounds."""
+    def at(step):
+        xs = x.copy()
+        xs[i] += step
+        return f(xs)
+
+    if x[i] - h >= lower[i] and x[i] + h <= upper[i]:
+        return "central", (at(h) - at(-h)) / (2 * h)
+    if x[i] + 2 * h <= upper[i]:
+        return "forward", (-3 * f(x) + 4 * at(h) - at(2 * h)) / (2 * h)
+    if x[i] - 2 * h >= lower[i]:
+        return "backward", (3 * f(x) - 4 * at(-h) + at(-2 * h)) / (2 * h)
+    return None, float("nan")
+
+
+def gradcheck(problem: str, overrides: dict | None = None, integrator: str | None = None, n_check: int = 3,
+              h: float = GRADCHECK_H, taylor_eps: float = 1e-2, taylor_halvings: int = 4, seed: int = 0,
+              x=None, tol: float = GRADCHECK_TOL) -> dict:
+    """Adjoint gradient vs finite differences on the ``n_check`` largest-|g| components, a verdict,
+    and a Taylor test.
+
+    ``x``: the design checked (an array, a ``.npy`` file or a ``result.json``; default the
+    problem's start). FD (:func:`fd_derivative`): central where ``x_i +- h`` stays in the bounds,
+    second-order one-sided at a bound (a 0/1 design is checked, not skipped). Relative error
+    ``|g - fd| / max(|g|, |fd|)``; ``verdict`` is ``PASS`` if every checked component is within
+    ``tol``, ``FAIL`` if one is not, ``INCONCLUSIVE`` (with a warning) if the gradient and the
+    differences are zero at every checked component, which shows nothing (e.g. the wave does not
+    reach the targets by ``t_end``). A check that can check no component is refused. Taylor test
+    along a random direction ``d`` (scaled to stay in the bounds):
+    ``r(eps) = |f(x + eps d) - f(x) - eps g.d|`` for ``eps = taylor_eps / 2^k``,
+    ``k = 0..taylor_halvings``; the rates ``log2(r(eps) / r(eps/2))`` are ~2 where ``f`` is smooth
+    (contacts opening and closing make it only C^1: see tests/test_adjoint.py).
     """
+    import warnings
+
+    from .errors import TopoptGranWarning
+
     for label, value, kind, spec in (
             ("n_check", n_check, int, Param("gradient components checked (--n-check)", "", 1, 100_000)),
             ("h", h, float, Param("finite-difference step in design units (--h)", "", 0.0, 0.1, low_open=True)),
+            ("tol", tol, float, Param("largest relative error that passes (--tol)", "", 0.0, 1.0, low_open=True)),
             ("taylor_eps", taylor_eps, float, Param("first Taylor step", "", 0.0, 1.0, low_open=True)),
             ("taylor_halvings", taylor_halvings, int, Param("Taylor step halvings", "", 1, 40)),
             ("seed", seed, int, Param("seed of the Taylor direction", "", 0, None))):
         check_arg(label, value, kind, spec)
     prob, rp = reduced_problem(problem, overrides, integrator)
-    x = rp.x0.copy() if x is None else rp.param.check(x)
+    x = rp.x0.copy() if x is None else rp.param.check(load_design(x, rp.n, "--x"))
     t0 = time.perf_counter()
     f0 = rp.f(x)
     t_fwd = time.perf_counter() - t0
@@ -500,20 +536,31 @@ def gradcheck(problem: str, overrides: dict | None = None, integrator: str | Non
     g = rp.grad(x)
     t_adj = time.perf_counter() - t0
     t0 = time.perf_counter()
+    objective = lambda xs: rp.evaluate(xs)["objective"]  # noqa: E731  (forward only, no history)
     steps = []
     for i in np.argsort(-np.abs(g)):
         if len(steps) >= n_check:
             break
-        if x[i] - h < rp.lower[i] or x[i] + h > rp.upper[i]:
+        scheme, fd = fd_derivative(objective, x, int(i), h, rp.lower, rp.upper)
+        if scheme is None:
             continue
-        xp, xm = x.copy(), x.copy()
-        xp[i] += h
-        xm[i] -= h
-        fd = (rp.evaluate(xp)["objective"] - rp.evaluate(xm)["objective"]) / (2 * h)
         den = max(abs(g[i]), abs(fd))
-        steps.append({"index": int(i), "adjoint": float(g[i]), "fd": float(fd),
-                      "rel_error": float(abs(g[i] - fd) / den) if den > 0 else 0.0})
+        steps.append({"index": int(i), "x": float(x[i]), "scheme": scheme, "adjoint": float(g[i]),
+                      "fd": float(fd), "rel_error": float(abs(g[i] - fd) / den) if den > 0 else 0.0})
+    if not steps:
+        raise InputError(f"gradcheck checked no component: no design variable has room for a step of 2 h = "
+                         f"{2 * h:g} between its bounds; use a smaller --h")
     t_fd = time.perf_counter() - t0
+    max_err = max(s["rel_error"] for s in steps)
+    run_warnings = []
+    if all(s["adjoint"] == 0.0 and s["fd"] == 0.0 for s in steps):
+        verdict = "INCONCLUSIVE"
+        run_warnings.append(f"gradcheck: the gradient and the finite differences are zero at all {len(steps)} "
+                            "checked components, which checks nothing (does the wave reach the targets by "
+                            "t_end?); check another design (--x) or a longer t_end")
+        warnings.warn(run_warnings[-1], TopoptGranWarning, stacklevel=2)
+    else:
+        verdict = "PASS" if max_err <= tol else "FAIL"
     rng = np.random.default_rng(seed)
     d = rng.standard_normal(rp.n)
     room = np.where(d > 0, rp.upper - x, x - rp.lower)
@@ -523,13 +570,22 @@ def gradcheck(problem: str, overrides: dict | None = None, integrator: str | Non
     eps_list = [taylor_eps / 2**k for k in range(taylor_halvings + 1)]
     rem = []
     for eps in eps_list:
-        rem.append(abs(rp.evaluate(np.clip(x + eps * d, rp.lower, rp.upper))["objective"] - f0 - eps * gd))
-    rates = [float(np.log2(a / b)) if a > 0 and b > 0 else float("nan") for a, b in zip(rem[:-1], rem[1:])]
-    return {"problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
-            "integrator": rp.integrator, "dt": rp.dt, "n": rp.n, "f": float(f0), "h": h,
-            "max_rel_error": max([s["rel_error"] for s in steps] or [float("nan")]), "fd_steps": steps,
-            "taylor": {"eps": eps_list, "remainder": [float(r) for r in rem], "g_dot_d": gd},
-            "rates": rates, "timings": {"forward": t_fwd, "adjoint": t_adj, "fd": t_fd}}
+        rem.append(abs(objective(np.clip(x + eps * d, rp.lower, rp.upper)) - f0 - eps * gd))
+    rates = [float(np.log2(a / b)) if a > 0 and b > 0 else None for a, b in zip(rem[:-1], rem[1:])]
+    out = {"problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
+           "integrator": rp.integrator, "dt": rp.dt, "n": rp.n, "f": float(f0), "h": h, "tol": tol,
+           "verdict": verdict, "max_rel_error": max_err, "n_checked": len(steps), "fd_steps": steps,
+           "taylor": {"eps": eps_list, "remainder": [float(r) for r in rem], "g_dot_d": gd},
+           "rates": rates, "timings": {"forward": t_fwd, "adjoint": t_adj, "fd": t_fd}}
+    if run_warnings:
+        out["warnings"] = run_warnings
+    return out
+
+
+def verdict_line(r: dict) -> str:
+    """``gradcheck``'s one-line verdict."""
+    return (f"gradcheck {r['problem']}: {r['verdict']}: largest relative error {r['max_rel_error']:.2e} "
+            f"over {r['n_checked']} component(s) (tolerance {r['tol']:g}, h = {r['h']:g})")
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -609,16 +665,20 @@ def cmd_compare(args):
 
 def cmd_gradcheck(args):
     from .cli import write_json
+    from .io import to_jsonable
     from .problem import parse_set
     from .validation import check_output_file
 
     if args.json:
         check_output_file(args.json, "--json")  # before the analyses, not after
     r = gradcheck(args.problem, parse_set(args.set), integrator=args.integrator, n_check=args.n_check,
-                  h=args.h)  # h and n_check are checked before the problem is built
-    print(json.dumps({k: r[k] for k in ("problem", "max_rel_error", "fd_steps", "rates", "timings")}, indent=2))
+                  h=args.h, tol=args.tol, x=args.x)  # h, tol, n_check are checked before the problem is built
+    keys = ("problem", "verdict", "max_rel_error", "tol", "fd_steps", "rates", "timings", "warnings")
+    print(json.dumps(to_jsonable({k: r[k] for k in keys if k in r}), indent=2))  # strict JSON
     if args.json:
         write_json(args.json, r)
+    print(verdict_line(r), file=sys.stderr)
+    return 0 if r["verdict"] == "PASS" else 1
 
 
 def register(sub):
@@ -665,8 +725,14 @@ def register(sub):
 
     p = sub.add_parser("gradcheck", help="adjoint gradient vs central finite differences, plus a Taylor test")
     _common(p)
-    p.add_argument("--n-check", type=int, default=3, help="check the K largest-|g| components")
-    p.add_argument("--h", type=float, default=1e-5, help="finite-difference step")
+    p.add_argument("--n-check", type=int, default=3, metavar="K",
+                   help="check the K largest-|g| components (default 3)")
+    p.add_argument("--h", type=float, default=GRADCHECK_H,
+                   help=f"finite-difference step in design units (default {GRADCHECK_H:g}; one-sided at a bound)")
+    p.add_argument("--tol", type=float, default=GRADCHECK_TOL,
+                   help=f"largest relative error that passes (default {GRADCHECK_TOL:g}); exit status 1 otherwise")
+    p.add_argument("--x", metavar="FILE", default=None,
+                   help="the design to check: a result.json (its x) or a .npy file (default: the problem's start)")
     p.add_argument("--json", metavar="FILE", help="write the full report to FILE")
     add_allow_large(p)
     p.set_defaults(func=cmd_gradcheck)
