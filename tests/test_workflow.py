@@ -120,3 +120,29 @@ def test_gradcheck_x_file_of_the_wrong_length_or_content_is_refused(tmp_path):
                         ("out.npy", "cannot read a design"), ("outside.npy", "outside [0.001, 1]")):
         rc, msg = cli(["gradcheck", "hex_min_end", "--set", "k=3", "--x", str(tmp_path / name)])
         assert rc == 2 and words in msg and "--x" in msg or words in msg, (name, msg)
+
+
+# ------------------------------------------------------------------ file modes
+@pytest.mark.parametrize("umask", [0o022, 0o002, 0o077])
+def test_outputs_are_as_readable_as_the_umask_allows(tmp_path, umask):
+    """Was: result.json, history.csv, sweep.json, state.json written 0600 (mkstemp's mode), so
+    colleagues could not read them. Now ``0666 & ~umask``, as a plain ``open`` gives."""
+    import os
+    import stat
+
+    from topopt_gran.io import atomic_write_text, current_umask, write_atomic
+    from topopt_gran.optim.state import write_json_atomic
+
+    old = os.umask(umask)
+    try:
+        assert current_umask() == umask
+        write_atomic(tmp_path / "a.txt", "x")
+        atomic_write_text(str(tmp_path / "sub" / "b.json"), "{}")
+        write_json_atomic(tmp_path / "state.json", {"a": 1})
+        rc, msg = cli(["simulate", "chain_1d", "--set", "n=4", "--set", "t_end=1e-5", "--quiet",
+                       "--json", str(tmp_path / "sim.json")])
+        assert rc == 0, msg
+    finally:
+        os.umask(old)
+    for name in ("a.txt", "sub/b.json", "state.json", "sim.json"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~umask, name

@@ -33,11 +33,27 @@ def to_jsonable(obj: Any) -> Any:
 
 
 
+def current_umask() -> int:
+    """The process's file-mode creation mask (Linux: read from ``/proc``, so nothing changes it;
+    elsewhere set and restored at once)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path: Path | str, text: str) -> None:
     """Write ``text`` to ``path`` atomically (temp file in the same dir + ``os.replace``).
 
     The temporary file lives in the same directory so that ``os.replace`` is a
-    rename within one filesystem (atomic on POSIX and Windows). If the write
+    rename within one filesystem (atomic on POSIX and Windows); it gets the mode
+    a plain ``open`` would give (``0666`` less the umask), not ``mkstemp``'s ``0600``. If the write
     fails (e.g. disk full) the temporary file is removed, the old ``path`` is
     left untouched and the ``OSError`` propagates (callers word the message).
     """
@@ -48,6 +64,8 @@ def write_atomic(path: Path | str, text: str) -> None:
         exc.filename = exc.filename or os.fspath(path)  # the message names the file meant, not a temp name
         raise
     try:
+        # mkstemp makes the file 0600; an output is as readable as any file the user creates
+        os.fchmod(fd, 0o666 & ~current_umask())
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
             fh.write(text)
             fh.flush()
