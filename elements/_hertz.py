@@ -112,5 +112,18 @@ class HertzContact(ElementType):
         dl = self._compression(u, X, group)
         return (0.4 * dl * dl * np.sqrt(dl))[:, None]
 
-    def max_stiffness(self, delta_max, group, params):
-        return 1.5 * params[:, 0] * np.sqrt(np.maximum(delta_max, 0.0))
+    # stability estimates: the closed form of the default search in ElementType.peak_tangent
+    def peak_compression(self, group, params, energy):
+        """``delta`` with ``2/5 A delta^{5/2} = energy``, at least the precompression ``delta0``."""
+        d0 = np.maximum(group.data.get("delta0", np.zeros(len(group))), 0.0)
+        return np.maximum((2.5 * np.asarray(energy, float) / np.maximum(params[:, 0], 1e-300)) ** 0.4, d0)
+
+    def peak_tangent(self, group, params, X, energy):
+        """The element's own tangent with every contact moved along its gap gradient to its peak
+        compression (``k g g^T``, plus the curved gap's term for the exact geometry)."""
+        local, Xl = group.detached(X)
+        zero = np.zeros_like(Xl)
+        g = self.gap_gradient(zero, Xl, local)
+        more = self.peak_compression(group, params, energy) - self.delta(zero, Xl, local)
+        u = ((more / np.sum(g * g, axis=1))[:, None] * g).reshape(Xl.shape)
+        return self.local_stiffness(u, Xl, local, params)

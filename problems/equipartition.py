@@ -12,10 +12,10 @@ that the intruders' push apart of the rows is resisted, as in a channel; no
 walls at the ends (the far end is free, so nothing is reflected back into
 the rows). The striker does not touch the side wall.
 
-``dofs = x`` is the 1.5-D model: every particle moves along x only. The
-linear damping of that model is not a problem parameter (the core
-integrators are conservative): use
-``topopt_gran.analysis.equipartition.run_equipartition(..., damping=lambda)``.
+``dofs = x`` is the 1.5-D model: every particle moves along x only. Its
+linear damping ``-lambda v`` (``damping = lambda``, kg/s) is a ``damper``
+element on each intruder (``elements/damper.py``), so every integrator and
+its adjoint take it into account.
 
 Output: see ``topopt_gran.analysis.equipartition``.
 """
@@ -37,11 +37,13 @@ PARAMETERS = {
                 low_open=True, auto=0.0),
     "dofs": Param("moving coordinates: xy, or x (the 1.5-D model)", choices=("xy", "x")),
     "t_end": Param("end time; 0 = 6.5e-5 s per bead pair (n + 2)", "s", 0.0, 10.0, low_open=True, auto=0.0),
+    "damping": Param("linear damping -lambda v on each intruder (the 1.5-D model's radiation loss; 0 = none)",
+                     "kg/s", 0.0, 1e6),
 }
 
 
 def build(layout: str = "monomer", n: int = 40, v0: float = 0.0, dofs: str = "xy", intruder: str = "tc",
-          walls: bool = True, t_end: float = 0.0, geometry: str = "linearised") -> Problem:
+          walls: bool = True, t_end: float = 0.0, geometry: str = "linearised", damping: float = 0.0) -> Problem:
     if layout not in V0:
         raise InputError(f"layout={layout!r}: use one of {', '.join(V0)}")
     if n < 6:
@@ -61,8 +63,11 @@ def build(layout: str = "monomer", n: int = 40, v0: float = 0.0, dofs: str = "xy
     sc.groups.update({"excited": np.arange(n), "other": np.arange(n, 2 * n),
                       "intruders": np.array(ids, dtype=np.int64)})
     sc.probes = np.array([0, n, n - 1, 2 * n - 1])
+    if damping > 0:
+        lattice.add_dampers(sc, ids, damping)
     if dofs != "xy":
         sc = sc.restrict_dofs(dofs)
     t_end = t_end or 6.5e-5 * (n + 2)
     return Problem("equipartition", sc, t_end, analyses=[Equipartition()],
-                   description=f"two rows of {n} steel beads, {layout} TC intruders, dofs={dofs}")
+                   description=f"two rows of {n} steel beads, {layout} TC intruders, dofs={dofs}"
+                               + (f", damping {damping:g} kg/s" if damping > 0 else ""))

@@ -12,7 +12,7 @@ import pytest
 
 from topopt_gran import cli, lattice
 from topopt_gran.analysis.collision_model import collision_fractions, collision_model, sphere_mass
-from topopt_gran.analysis.equipartition import DampedVerlet, equal_after, run_equipartition
+from topopt_gran.analysis.equipartition import equal_after, run_equipartition
 from topopt_gran.analysis.independence import check_prescription, independence_study, line_run, required_count
 from topopt_gran.analysis.solitary import FWHM_THEORY, adjacent_pulse, chain_pulse
 from topopt_gran.errors import InputError
@@ -228,27 +228,47 @@ def test_damping_removes_energy_from_the_rows():
     assert run_equipartition("dimer", "x", damping=20.0)["equal_after"] > damped["equal_after"]
 
 
-def test_damped_verlet_decay_matches_exponential():
-    """A free sphere with linear damping c: v(t) = v0 exp(-c t / m)."""
+def test_damper_element_decay_matches_exponential():
+    """A free sphere with a linear damper c (the 1.5-D model's damping, now an element):
+    v(t) = v0 exp(-c t / m). (Was: the analysis module's DampedVerlet, replaced by the element.)"""
     lay = lattice.chain_layout(1)
     sc = lattice.build_scene(lay)
     sc.velocity0[0, 0] = 0.3
     m = sc.props.mass[0]
-    c = np.array([m / 1e-4, 0.0])  # decay time 0.1 ms
-    probe = ProbeSignals([0], "v")
-    simulate(sc, 3e-4, "verlet", 1e-6, observers=[probe], integrator_instance=DampedVerlet(c), energy_drift=False)
-    rec = probe.result()
-    exact = 0.3 * np.exp(-rec["t"] / 1e-4)
-    assert np.max(np.abs(rec["v"][:, 0, 0] - exact)) < 1e-5 * 0.3
+    lattice.add_dampers(sc, [0], m / 1e-4)  # decay time 0.1 ms
+    for integrator, dt, tol in (("verlet", 1e-6, 1e-5), ("newmark", 1e-6, 1e-5), ("rk4", 1e-6, 1e-9)):
+        probe = ProbeSignals([0], "v")
+        run = simulate(sc, 3e-4, integrator, dt, observers=[probe])
+        rec = probe.result()
+        exact = 0.3 * np.exp(-rec["t"] / 1e-4)
+        assert np.max(np.abs(rec["v"][:, 0, 0] - exact)) < tol * 0.3, integrator
+        # the energy balance: kinetic energy + dissipated work = the initial energy
+        assert run.energy_drift < 1e-4 and run.dissipated_energy == pytest.approx(
+            0.5 * m * (0.3**2 - rec["v"][-1, 0, 0] ** 2), rel=1e-4)
 
 
-def test_damped_verlet_without_damping_is_verlet():
-    prob = build_problem("chain_1d", {"n": 5})
-    p1, p2 = ProbeSignals([0, 4], "u"), ProbeSignals([0, 4], "u")
-    simulate(prob.scene, 2e-4, "verlet", 5e-8, observers=[p1])
-    simulate(prob.scene, 2e-4, "verlet", 5e-8, observers=[p2],
-             integrator_instance=DampedVerlet(np.zeros(prob.scene.n * 2)))
-    assert np.allclose(p1.result()["u"], p2.result()["u"], rtol=0, atol=1e-18)
+def test_damped_verlet_step_is_central_differences_treatment():
+    """Velocity Verlet with a damper: v_{n+1} = (v_p + dt/2 f) / (1 + dt c / (2 m)), f = -S/M, as the
+    former DampedVerlet stepped it (to the Newton tolerance)."""
+    from topopt_gran.assembly import System
+    from topopt_gran.integrators import make_integrator
+
+    prob = build_problem("equipartition", {"n": 6, "dofs": "x", "damping": 50.0})
+    system = System(prob.scene)
+    integ = make_integrator("verlet")
+    dt = 5e-8
+    s = integ.init(system, np.zeros(system.ndof), prob.scene.velocity0.ravel())
+    for _ in range(200):
+        s_next = integ.step(system, s, dt)
+        c = np.zeros((system.n, system.dim))
+        c[prob.scene.group("intruders")] = 50.0
+        c = c.ravel()
+        u = s.u + dt * s.v + 0.5 * dt * dt * s.a
+        f = -system.internal_force(u) / system.M
+        v = (s.v + 0.5 * dt * s.a + 0.5 * dt * f) / (1.0 + 0.5 * dt * c / system.M) * system.free
+        assert np.allclose(s_next.u, u, rtol=0, atol=1e-20)
+        assert np.allclose(s_next.v, v, rtol=0, atol=1e-9 * np.abs(v).max())
+        s = s_next
 
 
 # --- solitary wave --------------------------------------------------------------------

@@ -11,6 +11,19 @@ For the Newmark family (Newmark, velocity Verlet), going n = N .. 1 from
 
 and at n = 0 (u_0, v_0 given, ``M a_0 + S(u_0) = 0``):
 ``M lam_0 = dF/da_0 + (1 - 2 beta) dt^2/2 mu_1 + (1 - gamma) dt nu_1``.
+
+With velocity-dependent elements (residual ``M a + S(u) + D(u, v)``, ``C_n = dD/dv``,
+``K_n`` including ``dD/du``) the velocity update's multiplier picks up ``-C_n^T lam_n``
+and ``K2`` its ``gamma dt C_n`` (stationarity of the Lagrangian in ``v_n`` and ``a_n``):
+
+    nu~_n = dF/dv_n + dt mu_{n+1} + nu_{n+1}
+    K2_n^T lam_n = dF/da_n + beta dt^2 (dF/du_n + mu_{n+1}) + gamma dt nu~_n + (carry as above),
+                   K2_n = M + gamma dt C_n + beta dt^2 K_n
+    mu_n  = dF/du_n - K_n^T lam_n + mu_{n+1},   nu_n = nu~_n - C_n^T lam_n
+
+(for ``C = 0`` the equations above). RK4's stage reversal gains ``-C^T w`` in the
+stage velocity's adjoint. docs/adjoint.md derives both; the tests check them against
+central differences.
 For RK4 the adjoint is the exact reverse of its four stages. Explicit runs
 whose elements all have compiled kernels (Verlet and RK4 on the Hertz
 elements) sweep back in compiled blocks instead (``adjoint_compiled.py``),
@@ -61,14 +74,18 @@ class Sensitivity:
         for gi, idx, vals in p.g_params:
             self.g_params[gi][idx] += vals
 
-    def add_residual_term(self, system, lam, u, a) -> np.ndarray:
-        """``- lam . (dM/dx a + dS/dx(u))``, the design's entry through the residual;
-        returns ``K(u) lam``, computed in the same element pass."""
+    def add_residual_term(self, system, lam, u, a, v=None):
+        """``- lam . (dM/dx a + dS/dx(u, v))``, the design's entry through the residual;
+        returns ``(K^T lam, C^T lam)``, computed in the same element pass (``C^T lam`` is None
+        unless the system has velocity-dependent elements and ``v`` is given)."""
         self.g_mass_dof += lam * a
-        Klam, g_param = system.adjoint_products(u, lam)
+        if v is not None and system.velocity_dependent:
+            Klam, Clam, g_param = system.adjoint_products_v(u, v, lam)
+        else:
+            (Klam, g_param), Clam = system.adjoint_products(u, lam), None
         for acc, b in zip(self.g_params, g_param):
             acc -= b
-        return Klam
+        return Klam, Clam
 
 
 def _z(x, zero):
@@ -90,13 +107,14 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
         carry = (0.5 - beta) * dt * dt * mu_next + (1.0 - gamma) * dt * nu_next
         if n == 0:
             lam = (ga + carry) / M
-            sens.add_residual_term(system, lam, s.u, s.a)
+            sens.add_residual_term(system, lam, s.u, s.a, s.v)
             break
         nu = gv + dt * mu_next + nu_next
         rhs = ga + c * (gu + mu_next) + gamma * dt * nu + carry
-        lam = integ.solve_K2(system, s.u, dt, rhs)
-        mu = gu - sens.add_residual_term(system, lam, s.u, s.a) + mu_next
-        mu_next, nu_next = mu, nu
+        lam = integ.solve_K2(system, s.u, dt, rhs, s.v)
+        Klam, Clam = sens.add_residual_term(system, lam, s.u, s.a, s.v)
+        mu = gu - Klam + mu_next
+        mu_next, nu_next = mu, (nu if Clam is None else nu - Clam)
     return sens
 
 
@@ -132,23 +150,27 @@ def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
     zero = np.zeros(system.ndof)
     pu_next = pv_next = None
 
-    def acc(u):
-        return -system.internal_force(u) / M
+    def acc(u, v):
+        return -system.internal_force(u, v) / M
 
-    def stage_reverse(U, A, kbar_u, kbar_v):
-        """Adjoint of ``k = g(U, V)`` (``g = (V, acc(U))``, ``A = acc(U)``) and its design term."""
+    def stage_reverse(U, V, A, kbar_u, kbar_v):
+        """Adjoint of ``k = g(U, V)`` (``g = (V, acc(U, V))``, ``A = acc(U, V)``) and its design term."""
         w = kbar_v / M
         # design: d acc/dx = -M^{-1} (dS/dx + dM/dx acc)
-        return -sens.add_residual_term(system, w, U, A), kbar_u  # (Ubar, Vbar)
+        Klam, Clam = sens.add_residual_term(system, w, U, A, V)
+        return -Klam, (kbar_u if Clam is None else kbar_u - Clam)  # (Ubar, Vbar)
 
     for n, s in history.backward():
         P = response.step_partials(n, s)
         sens.add_partials(P)
         gu, gv, ga = _z(P.gu, zero), _z(P.gv, zero), _z(P.ga, zero)
-        # a_n = acc(u_n) is derived from u_n: fold dF/da into u and the design
+        # a_n = acc(u_n, v_n) is derived from the state: fold dF/da into u, v and the design
         if P.ga is not None:
             lam = ga / M
-            gu = gu - sens.add_residual_term(system, lam, s.u, s.a)
+            Klam, Clam = sens.add_residual_term(system, lam, s.u, s.a, s.v)
+            gu = gu - Klam
+            if Clam is not None:
+                gv = gv - Clam
         if pu_next is None:  # n = N
             pu_next, pv_next = gu, gv
             continue
@@ -156,24 +178,24 @@ def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
         U1, V1 = s.u, s.v
         k1u, k1v = V1, s.a
         U2, V2 = s.u + 0.5 * h * k1u, s.v + 0.5 * h * k1v
-        k2u, k2v = V2, acc(U2)
+        k2u, k2v = V2, acc(U2, V2)
         U3, V3 = s.u + 0.5 * h * k2u, s.v + 0.5 * h * k2v
-        k3u, k3v = V3, acc(U3)
-        U4 = s.u + h * k3u
-        A4 = acc(U4)  # stage 4's acceleration (the design term needs it); stages 1-3 reuse theirs
+        k3u, k3v = V3, acc(U3, V3)
+        U4, V4 = s.u + h * k3u, s.v + h * k3v
+        A4 = acc(U4, V4)  # stage 4's acceleration (the design term needs it); stages 1-3 reuse theirs
         # reverse
         yu, yv = pu_next.copy(), pv_next.copy()
         k4bu, k4bv = h / 6 * pu_next, h / 6 * pv_next
         k3bu, k3bv = h / 3 * pu_next, h / 3 * pv_next
         k2bu, k2bv = h / 3 * pu_next, h / 3 * pv_next
         k1bu, k1bv = h / 6 * pu_next, h / 6 * pv_next
-        Ub, Vb = stage_reverse(U4, A4, k4bu, k4bv)
+        Ub, Vb = stage_reverse(U4, V4, A4, k4bu, k4bv)
         yu += Ub; yv += Vb; k3bu = k3bu + h * Ub; k3bv = k3bv + h * Vb
-        Ub, Vb = stage_reverse(U3, k3v, k3bu, k3bv)
+        Ub, Vb = stage_reverse(U3, V3, k3v, k3bu, k3bv)
         yu += Ub; yv += Vb; k2bu = k2bu + 0.5 * h * Ub; k2bv = k2bv + 0.5 * h * Vb
-        Ub, Vb = stage_reverse(U2, k2v, k2bu, k2bv)
+        Ub, Vb = stage_reverse(U2, V2, k2v, k2bu, k2bv)
         yu += Ub; yv += Vb; k1bu = k1bu + 0.5 * h * Ub; k1bv = k1bv + 0.5 * h * Vb
-        Ub, Vb = stage_reverse(U1, s.a, k1bu, k1bv)
+        Ub, Vb = stage_reverse(U1, V1, s.a, k1bu, k1bv)
         yu += Ub; yv += Vb
         if n == 0:
             break

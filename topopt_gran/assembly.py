@@ -8,6 +8,11 @@ CSC data array are computed once per system, on first use.
 Dofs are numbered ``particle * d + component``; vectors are flat ``(n d,)``.
 Constrained dofs (``scene.free == False``) get zero force, and their rows and
 columns of ``K`` are dropped, so ``M + c K`` stays SPD and they never move.
+
+Velocity-dependent element types (dashpots, dampers) add ``D(u, v)`` to the
+force when a velocity is given, their ``C = dD/dv`` to the tangent
+(``tangent_data(..., v, c_v)``: ``c K + c_v C``) and their transposed terms
+to the adjoint's products (:meth:`System.adjoint_products_v`).
 """
 from __future__ import annotations
 
@@ -97,6 +102,10 @@ class System:
         self._pattern = None
         self._energy_cache = None
         self._compiled = False  # not built yet (None: some element type has no kernels)
+        #: some element depends on velocities: the residual is ``M a + S(u) + D(u, v)``
+        self.velocity_dependent = any(bg.etype.velocity_dependent for bg in self.groups)
+        #: every element's tangent (and damping matrix) is symmetric: Cholesky applies
+        self.symmetric = all(bg.etype.symmetric_tangent for bg in self.groups)
 
     # --- helpers -----------------------------------------------------------
     def as_points(self, x: np.ndarray) -> np.ndarray:
@@ -125,8 +134,9 @@ class System:
         return self._compiled
 
     # --- global quantities ---------------------------------------------------
-    def internal_force(self, u: np.ndarray) -> np.ndarray:
-        """``S(u)``, flat, zero on constrained dofs."""
+    def internal_force(self, u: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
+        """``S(u)``, plus ``D(u, v)`` of the velocity-dependent elements if ``v`` is given; flat,
+        zero on constrained dofs."""
         out = np.zeros((self.n, self.dim))
         U = self.as_points(u)
         pe = 0.0
@@ -134,18 +144,40 @@ class System:
             pe += bg.etype.add_force(U, self.X, bg.group, bg.params, out)
         # the potential energy comes with the force; keep it for the same array
         self._energy_cache = (u, pe)
+        if v is not None and self.velocity_dependent:
+            V = self.as_points(v)
+            for bg in self.groups:
+                if bg.etype.velocity_dependent:
+                    bg.etype.add_damping_force(U, V, self.X, bg.group, bg.params, out)
         f = out.ravel()
         if not self.all_free:
             f *= self.free
         return f
 
-    def tangent_data(self, u: np.ndarray, c: float = 1.0, diag: np.ndarray | None = None) -> np.ndarray:
-        """CSC data of ``c K(u) + diag(diag)`` on the fixed pattern (plus a trash slot)."""
+    def damping_power(self, u: np.ndarray, v: np.ndarray) -> float:
+        """Power ``v . D(u, v)`` (W) the velocity-dependent elements take out of the motion."""
+        if not self.velocity_dependent:
+            return 0.0
+        out = np.zeros((self.n, self.dim))
+        U, V = self.as_points(u), self.as_points(v * self.free if not self.all_free else v)
+        return float(sum(bg.etype.add_damping_force(U, V, self.X, bg.group, bg.params, out)
+                         for bg in self.groups if bg.etype.velocity_dependent))
+
+    def tangent_data(self, u: np.ndarray, c: float = 1.0, diag: np.ndarray | None = None,
+                     v: np.ndarray | None = None, c_v: float = 0.0) -> np.ndarray:
+        """CSC data of ``c K(u, v) + c_v C(u, v) + diag(diag)`` on the fixed pattern (plus a trash
+        slot); ``K`` includes ``dD/du`` and ``C = dD/dv`` of the velocity-dependent elements when ``v``
+        is given."""
         pat = self.pattern
         data = np.zeros(pat.nnz + 1)
         U = self.as_points(u)
+        V = None if v is None or not self.velocity_dependent else self.as_points(v)
         for bg, idx in zip(self.groups, pat.group_index):
             Ke = bg.etype.local_stiffness(U, self.X, bg.group, bg.params)
+            if V is not None and bg.etype.velocity_dependent:
+                Ke = Ke + bg.etype.damping_stiffness(U, V, self.X, bg.group, bg.params)
+                if c_v != 0.0:
+                    _scatter_add(data, idx, c_v * bg.etype.local_damping(U, V, self.X, bg.group, bg.params).ravel())
             _scatter_add(data, idx, c * Ke.ravel())
         if diag is not None:
             data[pat.diag] += diag
@@ -181,10 +213,17 @@ class System:
                 e += np.bincount(bg.group.nodes[:, a], weights=share, minlength=self.n)
         return e
 
-    def contact_forces(self, u: np.ndarray) -> list[np.ndarray]:
-        """Scalar force of every element, per group (in ``self.groups`` order)."""
+    def contact_forces(self, u: np.ndarray, v: np.ndarray | None = None) -> list[np.ndarray]:
+        """Scalar force of every element, per group (in ``self.groups`` order); with ``v``, a
+        velocity-dependent element's includes its damping part."""
         U = self.as_points(u)
-        return [bg.etype.force_magnitude(U, self.X, bg.group, bg.params) for bg in self.groups]
+        out = []
+        for bg in self.groups:
+            f = bg.etype.force_magnitude(U, self.X, bg.group, bg.params)
+            if v is not None and bg.etype.velocity_dependent:
+                f = f + bg.etype.damping_force_magnitude(U, self.as_points(v), self.X, bg.group, bg.params)
+            out.append(f)
+        return out
 
     # --- products and sensitivities for the adjoint -------------------------------
     def stiffness_product(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -208,6 +247,23 @@ class System:
         if not self.all_free:
             f *= self.free
         return f, g
+
+    def adjoint_products_v(self, u: np.ndarray, v: np.ndarray, lam: np.ndarray):
+        """``(K^T lam, C^T lam, [lam . dS/dp_e per group])`` with the velocity-dependent elements'
+        terms (``K`` includes ``dD/du``, ``C = dD/dv``); the backward step of a damped run."""
+        Klam, g = self.adjoint_products(u, lam)
+        if not self.velocity_dependent:
+            return Klam, None, g
+        out_u, out_v = np.zeros((self.n, self.dim)), np.zeros((self.n, self.dim))
+        U, V = self.as_points(u), self.as_points(v)
+        L = self.as_points(lam * self.free if not self.all_free else lam)
+        for k, bg in enumerate(self.groups):
+            if bg.etype.velocity_dependent:
+                g[k] = g[k] + bg.etype.damping_adjoint_products(U, V, self.X, bg.group, bg.params, L, out_u, out_v)
+        fu, fv = out_u.ravel(), out_v.ravel()
+        if not self.all_free:
+            fu, fv = fu * self.free, fv * self.free
+        return Klam + fu, fv, g
 
     def props_gradient(self, g_mass: np.ndarray, g_params: list[np.ndarray]) -> dict[str, np.ndarray]:
         """Chain ``d/d mass`` and ``d/d param`` to the particle properties E, nu, rho, R."""

@@ -96,6 +96,8 @@ class CompiledSystem:
 
 def compile_system(system) -> CompiledSystem | None:
     """Fuse the kernels of ``system``'s groups, or None if a group has none."""
+    if system.velocity_dependent:  # the compiled loops have no velocity argument
+        return None
     parts = [bg.etype.compiled(bg.group, bg.params, system.X) for bg in system.groups]
     if not parts or any(p is None for p in parts):
         return None

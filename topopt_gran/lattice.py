@@ -233,6 +233,42 @@ def wall_group(scene: Scene, walls: dict[str, Wall], material: str, exclude: set
     )
 
 
+def _coefficient(c, n: int, what: str) -> np.ndarray:
+    """A damping coefficient (N s/m): a finite number >= 0, or one per element."""
+    from .checks import Param, check_arg
+
+    if np.ndim(c) == 0:
+        check_arg(what, float(c) if isinstance(c, (int, np.integer)) and not isinstance(c, bool) else c, float,
+                  Param("damping coefficient", "N s/m", 0.0, None))
+    a = np.broadcast_to(np.asarray(c, dtype=float), (n,)).copy()
+    if not np.all(np.isfinite(a) & (a >= 0)):
+        raise InputError(f"{what}: every damping coefficient must be a finite number >= 0 (N s/m)")
+    return a
+
+
+def add_dashpots(scene: Scene, c, contacts: str = "contacts", name: str = "dashpots") -> Scene:
+    """A ``dashpot`` (restitution, ``elements/dashpot.py``) in parallel with every contact of the
+    group ``contacts``, coefficient ``c`` (N s/m; one value or one per contact); returns ``scene``."""
+    g = scene.elements[contacts]
+    e = g.data.get("e")
+    if e is None:
+        i, j = g.nodes[:, 0], g.nodes[:, 1]
+        e = scene.X[j] - scene.X[i]
+        e = e / np.linalg.norm(e, axis=1)[:, None]
+    scene.elements[name] = ElementGroup("dashpot", g.nodes.copy(), data={
+        "e": np.array(e, dtype=float), "delta0": np.array(g.data.get("delta0", np.zeros(len(g))), dtype=float),
+        "c": _coefficient(c, len(g), f"dashpot coefficient c of {contacts!r}")})
+    return scene
+
+
+def add_dampers(scene: Scene, particles, c, name: str = "dampers") -> Scene:
+    """A ``damper`` (``D = c v`` to the fixed frame, ``elements/damper.py``) on each of ``particles``,
+    coefficient ``c`` (N s/m = kg/s); returns ``scene``."""
+    idx = np.asarray(particles, dtype=np.int64).reshape(-1, 1)
+    scene.elements[name] = ElementGroup("damper", idx, data={"c": _coefficient(c, len(idx), "damper coefficient c")})
+    return scene
+
+
 # --- ready-made scenes ---------------------------------------------------------
 @dataclass
 class SquarePacking:

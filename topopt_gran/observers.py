@@ -25,7 +25,12 @@ class Observer:
 
 
 class EnergyDrift(Observer):
-    """Largest relative deviation of the total energy from its initial value."""
+    """Largest relative deviation of the total energy from its initial value.
+
+    With velocity-dependent elements (dampers) the energy they took out is added back: the
+    balance ``E(t) + W(t) = E(0)``, ``W`` the dissipated work (trapezoid rule over the steps of
+    the power ``v . D(u, v)``), whose deviation is then the drift; ``W`` is reported too.
+    """
 
     def __init__(self, every: int = 1):
         self.every = every
@@ -34,15 +39,22 @@ class EnergyDrift(Observer):
         super().start(system, n_steps, dt)
         self.E0 = None
         self.max_dev = 0.0
+        self.dissipated, self._power = 0.0, None
 
     def record(self, n, state):
         E = self.system.total_energy(state.u, state.v)
+        if self.system.velocity_dependent:
+            P = self.system.damping_power(state.u, state.v)
+            if self._power is not None:
+                self.dissipated += 0.5 * self.dt * (self._power + P)
+            self._power = P
+            E += self.dissipated
         if self.E0 is None:
             self.E0 = E
         self.max_dev = max(self.max_dev, abs(E - self.E0))
 
     def record_block(self, blk):
-        if blk.pe is None:
+        if blk.pe is None or self.system.velocity_dependent:
             for r in range(len(blk)):
                 self.record(blk.n0 + r, blk.state(r))
             return
@@ -52,7 +64,10 @@ class EnergyDrift(Observer):
         self.max_dev = max(self.max_dev, float(np.abs(E - self.E0).max()))
 
     def result(self):
-        return {"energy_drift": self.max_dev / self.E0 if self.E0 else 0.0, "initial_energy": self.E0}
+        out = {"energy_drift": self.max_dev / self.E0 if self.E0 else 0.0, "initial_energy": self.E0}
+        if self.system.velocity_dependent:
+            out["dissipated_energy"] = self.dissipated
+        return out
 
 
 class _Sampled(Observer):
@@ -157,7 +172,7 @@ class PeakContactForce(Observer):
         self.peak = [np.zeros(len(bg.group)) for bg in system.groups]
 
     def record(self, n, state):
-        for p, f in zip(self.peak, self.system.contact_forces(state.u)):
+        for p, f in zip(self.peak, self.system.contact_forces(state.u, state.v)):
             np.maximum(p, f, out=p)
 
     def result(self):
@@ -170,7 +185,7 @@ class Snapshots(_Sampled):
     def sample(self, state):
         s = self.system
         return (s.as_points(state.u).copy(), s.as_points(state.v).copy(),
-                s.particle_energy(state.u, state.v), s.contact_forces(state.u))
+                s.particle_energy(state.u, state.v), s.contact_forces(state.u, state.v))
 
     def values_per_record(self, system):
         return 2 * system.ndof + system.n + sum(len(bg.group) for bg in system.groups) + 64

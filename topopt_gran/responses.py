@@ -305,6 +305,10 @@ class ReactionForce:
             raise InputError(f"reaction-force target: the scene has no element group {self.group_name!r}")
         self.gi = names.index(self.group_name)
         bg = system.groups[self.gi]
+        if bg.etype.velocity_dependent:
+            raise InputError(f"reaction-force target on {self.group_name!r}: its element type "
+                             f"{bg.etype.name!r} depends on velocities, which a force target does not "
+                             "differentiate; target the contact group it is in parallel with")
         self.sub = bg.group.subset(self.idx)
         self.params = bg.params[self.idx]
         self.ldofs = _local_dofs(system, self.sub.nodes)

@@ -33,6 +33,7 @@ class RunResult:
     outputs: list = field(default_factory=list)  # observer results, in the order given
     final_state: object = None
     warnings: list = field(default_factory=list)  # what the user must know about this result
+    dissipated_energy: float | None = None  # J taken out by velocity-dependent elements (None: none)
 
     def summary(self) -> dict:
         d = {"integrator": self.integrator, "dt": self.dt, "t_end": self.t_end, "steps": self.steps,
@@ -41,6 +42,8 @@ class RunResult:
             d["newton_iterations"] = self.newton_iterations
         if self.energy_drift is not None:
             d["energy_drift"] = self.energy_drift
+        if self.dissipated_energy is not None:
+            d["dissipated_energy"] = self.dissipated_energy
         if self.warnings:
             d["warnings"] = list(self.warnings)
         return d
@@ -139,6 +142,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
 
     results = [o.result() for o in obs]
     drift_value = results[-1]["energy_drift"] if drift is not None else None
+    dissipated = results[-1].get("dissipated_energy") if drift is not None else None
     if drift_value is not None and drift_value > DRIFT_WARN:
         _warn(run_warnings, f"{integrator}: the total energy drifted by {100 * drift_value:.3g} % of its initial "
                             f"value (more than {100 * DRIFT_WARN:g} %) at dt = {dt:g} s: the step is too large for "
@@ -147,7 +151,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
         steps=n_steps, dt=dt, t_end=t_end, integrator=integrator, wall_time_s=wall,
         newton_iterations=integ.newton_iterations if getattr(integ, "implicit", False) else None,
         energy_drift=drift_value, outputs=results[: len(observers)], final_state=state,
-        warnings=run_warnings,
+        warnings=run_warnings, dissipated_energy=dissipated,
     )
 
 

@@ -154,6 +154,7 @@ def check_scene_arrays(scene) -> None:
                 k = int(np.flatnonzero(~np.isfinite(a.reshape(m, -1)).all(axis=1))[0])
                 raise InputError(f"element group {gname!r} data {key!r} of element {k} is not finite")
             g.data[key] = a
+        et.check_data(gname, g)  # the element type's own ranges (e.g. a damping coefficient >= 0)
         for tag, idx in list(g.tags.items()):
             g.tags[tag] = index_array(f"element group {gname!r} tag {tag!r}", idx, m, noun="element")
 
@@ -171,30 +172,31 @@ def _where(exc: BaseException, path: str | None = None) -> str:
     return f" (at {f.filename}:{f.lineno})"
 
 
-def load_module_file(path: str, module_name: str):
-    """Import a problem module from a file; a missing file or a failing import is an InputError."""
+def load_module_file(path: str, module_name: str, what: str = "problem module",
+                     defines: str = "defines build(**params)"):
+    """Import a problem module (or ``what``: an element module ...) from a file; a missing file or a
+    failing import is an InputError."""
     if os.path.isdir(path):
-        raise InputError(f"problem module {path!r} is a directory; give the path to a .py file that "
-                         "defines build(**params)")
+        raise InputError(f"{what} {path!r} is a directory; give the path to a .py file that {defines}")
     if not os.path.isfile(path):
-        raise InputError(f"problem module file {path!r} does not exist; give the path to a .py file "
-                         "that defines build(**params), or a registered name (see `topopt-gran list`)")
+        hint = ", or a registered name (see `topopt-gran list`)" if what == "problem module" else ""
+        raise InputError(f"{what} file {path!r} does not exist; give the path to a .py file that {defines}{hint}")
     spec = importlib.util.spec_from_file_location(module_name, path)
     if spec is None or spec.loader is None:
-        raise InputError(f"problem module {path!r} is not a Python file; give a .py file")
+        raise InputError(f"{what} {path!r} is not a Python file; give a .py file")
     mod = importlib.util.module_from_spec(spec)
     try:
         spec.loader.exec_module(mod)
     except TopoptGranError:
         raise
     except SystemExit as exc:
-        raise InputError(f"problem module {path!r} called sys.exit({exc.code!r}) while being imported"
-                         f"{_where(exc, path)}; a problem module must not exit: raise an exception instead") from None
+        raise InputError(f"{what} {path!r} called sys.exit({exc.code!r}) while being imported"
+                         f"{_where(exc, path)}; a {what} must not exit: raise an exception instead") from None
     except SyntaxError as exc:
-        raise InputError(f"problem module {path!r} has a syntax error at line {exc.lineno}: {exc.msg}; "
+        raise InputError(f"{what} {path!r} has a syntax error at line {exc.lineno}: {exc.msg}; "
                          "fix the module") from exc
     except Exception as exc:
-        raise InputError(f"problem module {path!r} failed to import: {type(exc).__name__}: {exc}"
+        raise InputError(f"{what} {path!r} failed to import: {type(exc).__name__}: {exc}"
                          f"{_where(exc, path)}; fix the module (set {DEBUG_ENV}=1 for the traceback)") from exc
     return mod
 

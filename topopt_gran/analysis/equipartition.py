@@ -34,48 +34,23 @@ through the intruders in the sites between them. Outputs (docs/physics.md,
 
 The 1.5-D model is the same scene with every particle restricted to x
 (``Scene.restrict_dofs("x")``). Its optional linear damping ``-lambda v`` on
-the intruders needs a velocity-dependent force, which the core integrators
-(conservative, ``M a + S(u) = 0``) do not have: :class:`DampedVerlet` here is
-velocity Verlet with the damping treated exactly as central differences do
-(``v_{n+1} = (v_p - dt/2 S(u_{n+1})/M) / (1 + dt c/(2M))``); with ``c = 0`` it is
-the core's ``verlet``. Use :func:`run_equipartition`.
+the intruders is a ``damper`` element on each (the problem's ``damping``
+parameter): velocity Verlet then treats it as central differences do
+(``v_{n+1} = (v_p - dt/2 S(u_{n+1})/M) / (1 + dt c/(2M))``), and every other
+integrator and the adjoints take it into account. :func:`run_equipartition`
+runs it.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ..errors import InputError
-from ..integrators.base import State, acceleration
 from ..observers import ElementEnergy, ProbeSignals
 from ..problem import Analysis
 from .partition import timed
 
 TimedProbe, TimedElementEnergy = timed(ProbeSignals), timed(ElementEnergy)
 _trapezoid = getattr(np, "trapezoid", None) or np.trapz
-
-
-class DampedVerlet:
-    """Velocity Verlet for ``M a + C v + S(u) = 0`` with a diagonal ``C`` (flat ``(n d,)``)."""
-
-    implicit = False
-    newton_iterations = 0
-    name = "verlet_damped"
-
-    def __init__(self, c):
-        self.c = np.asarray(c, dtype=float)
-
-    def init(self, system, u0, v0) -> State:
-        a = acceleration(system, u0) - self.c * v0 / system.M
-        return State(0.0, u0.copy(), v0.copy(), a * system.free)
-
-    def step(self, system, s: State, dt: float) -> State:
-        u = s.u + dt * s.v + 0.5 * dt * dt * s.a
-        v_p = s.v + 0.5 * dt * s.a
-        f = -system.internal_force(u) / system.M
-        v = (v_p + 0.5 * dt * f) / (1.0 + 0.5 * dt * self.c / system.M)
-        v *= system.free
-        a = f - self.c * v / system.M
-        return State(s.t + dt, u, v, a * system.free)
 
 
 def _row_contacts(system, row):
@@ -188,19 +163,10 @@ def run_equipartition(layout: str = "monomer", dofs: str = "xy", damping: float 
     from ..problem import build_problem
     from ..simulate import simulate
 
-    prob = build_problem("equipartition", {"layout": layout, "dofs": dofs, **params})
-    if damping < 0:
-        raise InputError(f"damping={damping}: use lambda >= 0 (kg/s)")
-    sc = prob.scene
-    c = np.zeros((sc.n, sc.dim))
-    c[sc.group("intruders")] = damping
-    integ = DampedVerlet(c.ravel()) if damping > 0 else None
+    prob = build_problem("equipartition", {"layout": layout, "dofs": dofs, "damping": damping, **params})
     obs = prob.observers()
     flat = [o for g in obs for o in g]
-    run = simulate(sc, t_end or prob.t_end, "verlet", dt, observers=flat, integrator_instance=integ)
-    out = {"problem": prob.name, "params": {**prob.params, "damping": damping}, **run.summary()}
-    if damping > 0:
-        out["integrator"] = DampedVerlet.name
-        out.pop("energy_drift", None)  # not a drift: the damping removes energy by design
+    run = simulate(prob.scene, t_end or prob.t_end, "verlet", dt, observers=flat)
+    out = {"problem": prob.name, "params": prob.params, **run.summary()}
     out.update(prob.analyse(run, obs))
     return out

@@ -54,6 +54,7 @@ class Block:
                    np.array([s.v for s in states]), np.array([s.a for s in states]))
 
 
-def acceleration(system, u: np.ndarray) -> np.ndarray:
-    """``a = -M^{-1} S(u)`` (zero on constrained dofs, since S is)."""
-    return -system.internal_force(u) / system.M
+def acceleration(system, u: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
+    """``a = -M^{-1} (S(u) + D(u, v))`` (zero on constrained dofs, since S is); ``D`` only for a
+    system with velocity-dependent elements and a given ``v``."""
+    return -system.internal_force(u, v) / system.M

@@ -8,6 +8,12 @@ With ``beta > 0`` the residual is solved by Newton on ``a_{n+1}`` with
 ``K2 = M + beta dt^2 K`` (sparse Cholesky). With ``beta = 0`` (velocity
 Verlet / central difference, ``gamma = 1/2``) ``u_{n+1}`` does not depend on
 ``a_{n+1}`` and ``a_{n+1} = -M^{-1} S(u_{n+1})`` directly.
+
+With velocity-dependent elements the residual is
+``R = M a_{n+1} + S(u_{n+1}) + D(u_{n+1}, v_{n+1})`` and Newton's matrix
+``K2 = M + gamma dt C + beta dt^2 K``; velocity Verlet then solves for
+``a_{n+1}`` too (with ``K2 = M + dt/2 C``: for a linear damper it is the usual
+``v_{n+1} = (v_p - dt/2 M^-1 S) / (1 + dt/2 M^-1 C)``), still explicit in ``u``.
 """
 from __future__ import annotations
 
@@ -62,7 +68,7 @@ class NewmarkFamily:
         self.newton_iterations = 0
         self.fallbacks = 0
         self._atol = None
-        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0))
+        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0, v0))
 
     def cholesky(self, system) -> CholeskySolver:
         if self._solver is None:
@@ -88,15 +94,17 @@ class NewmarkFamily:
 
     def step(self, system, s: State, dt: float) -> State:
         u_p, v_p = self.predictor(s, dt)
-        if not self.implicit:
+        if not self.implicit and not system.velocity_dependent:
             a = acceleration(system, u_p)
             return State(s.t + dt, u_p, v_p + self.gamma * dt * a, a)
-        a, u = self._newton(system, u_p, s, dt)
+        a, u = self._newton(system, u_p, s, dt, v_p)
         return State(s.t + dt, u, v_p + self.gamma * dt * a, a)
 
-    def _newton(self, system, u_p, s: State, dt: float):
-        """Converged ``a_{n+1}`` and the ``u_{n+1}`` its residual was evaluated at."""
+    def _newton(self, system, u_p, s: State, dt: float, v_p=None):
+        """Converged ``a_{n+1}`` and the ``u_{n+1}`` its residual was evaluated at (with
+        velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt a_{n+1}`` too)."""
         c = self.beta * dt * dt
+        c_v = self.gamma * dt if system.velocity_dependent else 0.0
         M = system.M
         if self._atol is None:
             vmax = max(np.abs(s.v).max(), 1e-30)
@@ -107,7 +115,8 @@ class NewmarkFamily:
         previous = np.inf
         for it in range(self.max_iter + 1):
             u = u_p + c * a
-            R = M * a + system.internal_force(u)
+            v = v_p + c_v * a if c_v else None
+            R = M * a + system.internal_force(u, v)
             rnorm = np.linalg.norm(R)
             if rnorm <= self.rtol * np.linalg.norm(M * a) + self._atol:
                 self.newton_iterations += it
@@ -122,7 +131,7 @@ class NewmarkFamily:
                 a -= R / M
                 continue
             if self.newton != "modified" or not factored:
-                self.cholesky(system).refactor(system.tangent_data(u, c, diag=M))
+                self.cholesky(system).refactor(system.tangent_data(u, c, diag=M, v=v, c_v=c_v))
                 factored = True
             a -= self._solver.solve(R)
         worst = int(np.argmax(np.abs(R)))
@@ -133,14 +142,25 @@ class NewmarkFamily:
             f"(now {self.rtol:g}), or check for near-void particles with huge stiffness-to-mass ratio."
         )
 
-    def solve_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray) -> np.ndarray:
-        """``(M + beta dt^2 K(u))^{-1} rhs`` exactly (to round-off), for the adjoint.
+    def solve_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
+        """``K2^{-T} rhs`` exactly (to round-off), for the adjoint: ``K2 = M + beta dt^2 K(u)``, plus
+        ``gamma dt C(u, v)`` with velocity-dependent elements.
 
         Preconditioned CG with ``M`` (K2 is SPD and within ~1e-3 of M here);
         sparse Cholesky if CG does not reach round-off quickly (stiff cases,
-        or an indefinite exact-geometry tangent).
+        or an indefinite exact-geometry tangent). A damped system is factorised
+        directly (Cholesky; LU of the transpose if a tangent is not symmetric).
         """
         c = self.beta * dt * dt
+        if system.velocity_dependent and v is not None:
+            data = system.tangent_data(u, c, diag=system.M, v=v, c_v=self.gamma * dt)
+            if not system.symmetric:
+                from scipy.sparse.linalg import splu
+
+                return splu(system.pattern.matrix(data).T.tocsc()).solve(rhs)
+            solver = self.cholesky(system)
+            solver.refactor(data)
+            return solver.solve(rhs)
         if not self.implicit:
             return rhs / system.M
         if self.newton == "diagonal":

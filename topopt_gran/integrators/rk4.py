@@ -1,4 +1,4 @@
-"""Classical explicit Runge-Kutta of order 4 on ``u' = v, v' = -M^{-1} S(u)``."""
+"""Classical explicit Runge-Kutta of order 4 on ``u' = v, v' = -M^{-1} (S(u) + D(u, v))``."""
 from __future__ import annotations
 
 from .base import State, acceleration
@@ -16,7 +16,7 @@ class RK4:
         self.compiled = bool(compiled)
 
     def init(self, system, u0, v0) -> State:
-        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0))
+        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0, v0))
 
     def blocked(self, system) -> bool:
         return self.compiled and system.compiled is not None
@@ -29,9 +29,13 @@ class RK4:
     def step(self, system, s: State, dt: float) -> State:
         h = 0.5 * dt
         k1u, k1v = s.v, s.a
-        k2u, k2v = s.v + h * k1v, acceleration(system, s.u + h * k1u)
-        k3u, k3v = s.v + h * k2v, acceleration(system, s.u + h * k2u)
-        k4u, k4v = s.v + dt * k3v, acceleration(system, s.u + dt * k3u)
+        # each stage's velocity is its displacement slope (k_u): the forces see it (dampers)
+        k2u = s.v + h * k1v
+        k2v = acceleration(system, s.u + h * k1u, k2u)
+        k3u = s.v + h * k2v
+        k3v = acceleration(system, s.u + h * k2u, k3u)
+        k4u = s.v + dt * k3v
+        k4v = acceleration(system, s.u + dt * k3u, k4u)
         u = s.u + dt / 6.0 * (k1u + 2.0 * k2u + 2.0 * k3u + k4u)
         v = s.v + dt / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-        return State(s.t + dt, u, v, acceleration(system, u))
+        return State(s.t + dt, u, v, acceleration(system, u, v))

@@ -1,0 +1,192 @@
+"""Issue 16: the element contract completed -- velocity-dependent elements (dashpot, damper) with
+their adjoint terms, stability from each element's own tangent, elements of the user's own.
+
+The dashpot's adjoint is checked against central differences on a precompressed chain whose
+contacts stay closed (so the dashpots stay active and f is smooth), for every integrator; its
+energy loss against the closed-form coefficient of restitution of a linear spring-dashpot
+collision, and with Hertz's law against an independent high-accuracy ODE integration.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from topopt_gran import lattice
+from topopt_gran.design import TwoPhase, parametrise
+from topopt_gran.element import load_element_file
+from topopt_gran.materials import BEAD_RADIUS, MATERIALS
+from topopt_gran.observers import Observer, ProbeSignals
+from topopt_gran.problem import Problem, build_problem
+from topopt_gran.reduced import OptimizationSpec, ReducedProblem
+from topopt_gran.responses import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.simulate import simulate
+
+ROOT = Path(__file__).resolve().parent.parent
+DT = {"newmark": 2e-6, "verlet": 1e-7, "rk4": 2e-7}
+PRECOMPRESSION = 4e-6
+
+
+class MinCompression(Observer):
+    """Smallest compression of the Hertz contacts over the run (the dashpots stay active)."""
+
+    def start(self, system, n_steps, dt):
+        super().start(system, n_steps, dt)
+        self.min = np.inf
+
+    def record(self, n, state):
+        bg = self.system.group("contacts")
+        self.min = min(self.min, float(bg.etype.delta(self.system.as_points(state.u), self.system.X, bg.group).min()))
+
+    def result(self):
+        return {"min_delta": self.min}
+
+
+def damped_chain(c_dashpot=50.0, c_damper=20.0):
+    """6 precompressed beads against a wall, a dashpot in every bead-bead contact, dampers on
+    beads 1 and 4; a two-phase design per bead (mass and stiffness)."""
+    lay = lattice.chain_layout(6)
+    s = lattice.place_striker(lay, [0])
+    sc = lattice.build_scene(lay, {"end": lattice.bounding_walls_square(lay, range(6))["right"]})
+    for g in sc.elements.values():
+        g.data["delta0"] = np.full(len(g), PRECOMPRESSION)
+    sc.velocity0[s, 0] = 0.01
+    if c_dashpot:
+        lattice.add_dashpots(sc, c_dashpot)
+    if c_damper:
+        lattice.add_dampers(sc, [1, 4], c_damper)
+    return sc, parametrise(sc, TwoPhase("steel", p=3, q=1))
+
+
+def reduced(scene, param, integrator, t_end=1.5e-4):
+    far = np.array([5])
+
+    def objective():
+        return NestedPNorm([Target(ParticleEnergy(far), 1.0)], S=8, T=8, time="integral")
+
+    x0 = np.random.default_rng(3).uniform(0.4, 0.9, param.n_var)
+    spec = OptimizationSpec(param, objective, x0=x0, integrator=integrator, dt=DT[integrator], history="store")
+    return ReducedProblem(Problem("damped", scene, t_end, optimization=spec))
+
+
+def central(f, x, i, h):
+    e = np.zeros_like(x)
+    e[i] = h
+    return (f(x + e) - f(x - e)) / (2 * h)
+
+
+@pytest.mark.parametrize("integrator", ["newmark", "verlet", "rk4"])
+def test_damped_adjoint_matches_central_differences(integrator):
+    """Dashpots in every contact and two dampers: the adjoint (with the C^T terms of docs/adjoint.md)
+    matches central differences to 1e-6 relative, and without those terms it would not."""
+    sc, param = damped_chain()
+    rp = reduced(sc, param, integrator)
+    obs = MinCompression()
+    simulate(rp.scene, rp.t_end, integrator, rp.dt, observers=[obs], props=rp.props(rp.x0), energy_drift=False)
+    assert obs.result()["min_delta"] > 0.05 * PRECOMPRESSION  # contacts, hence dashpots, stay closed
+    x = rp.x0
+    g = rp.grad(x)
+    f = lambda z: rp.evaluate(z)["objective"]  # noqa: E731
+    worst = 0.0
+    for i in np.argsort(-np.abs(g))[:3]:
+        d = central(f, x, i, 1e-5)
+        assert abs(central(f, x, i, 5e-6) - d) < 1e-7 * abs(d)  # FD itself converged
+        worst = max(worst, abs(d - g[i]) / abs(d))
+    assert worst <= 1e-6, worst
+    # the damping matters to the gradient: the undamped scene's differs by far more than 1e-6
+    sc0, param0 = damped_chain(0.0, 0.0)
+    g0 = reduced(sc0, param0, integrator).grad(x)
+    assert np.abs(g0 - g).max() > 1e-3 * np.abs(g).max()
+
+
+@pytest.mark.parametrize("integrator", ["newmark", "verlet", "rk4"])
+def test_gradient_with_respect_to_the_damping_coefficients(integrator):
+    """df/dc of every dashpot and damper (the elements' own parameter) against central differences."""
+    from topopt_gran.adjoint import transient_gradient
+    from topopt_gran.assembly import System
+
+    sc, _ = damped_chain()
+    t_end = 1.5e-4
+
+    def response():
+        return NestedPNorm([Target(ParticleEnergy([5]), 1.0)], S=8, T=8, time="integral")
+
+    res = transient_gradient(sc, response(), t_end, integrator, DT[integrator], history="store")
+    names = [bg.name for bg in System(sc).groups]
+
+    def value(group, k, c):
+        old = sc.elements[group].data["c"][k]
+        sc.elements[group].data["c"][k] = c
+        try:
+            r = response()
+            simulate(sc, t_end, integrator, DT[integrator], observers=[r], energy_drift=False)
+            return r.value()
+        finally:
+            sc.elements[group].data["c"][k] = old
+
+    for group, k in (("dashpots", 2), ("dampers", 1)):
+        c = sc.elements[group].data["c"][k]
+        h = 1e-4 * c
+        fd = (value(group, k, c + h) - value(group, k, c - h)) / (2 * h)
+        adj = res.sensitivity.g_params[names.index(group)][k, 0]
+        assert adj == pytest.approx(fd, rel=1e-6), (group, adj, fd)
+
+
+# ------------------------------------------------------------------ restitution
+def linear_spring_problem(c, k=3e7, v0=0.2, t_end=1e-4):
+    load_element_file(ROOT / "examples" / "linear_spring.py")
+    return build_problem(str(ROOT / "examples" / "linear_spring.py"), {"k": k, "c": c, "v0": v0, "t_end": t_end})
+
+
+@pytest.mark.parametrize("c", [20.0, 100.0, 400.0])
+def test_linear_spring_dashpot_collision_matches_the_closed_form_restitution(c):
+    """Two beads, a linear contact spring k and the dashpot c in parallel: e = exp(-zeta pi /
+    sqrt(1 - zeta^2)), zeta = c / (2 sqrt(k m_eff)) (the contact ends when the compression returns
+    to zero); the energy the dashpot took out is (1 - e^2) of the relative kinetic energy. The
+    dashpot switches on and off with the contact inside a step: a first-order error ~ c dt / m_eff
+    (6e-5 of e at zeta = 0.3, dt = 1e-8 s), hence 1e-4."""
+    from topopt_gran.run import run_problem
+
+    prob = linear_spring_problem(c)
+    out = run_problem(prob, integrator="verlet", dt=1e-8)
+    e, closed = out["restitution"], out["restitution_closed_form"]
+    assert 0.0 < closed < 1.0 and e == pytest.approx(closed, rel=1e-4), (e, closed)
+    m_eff = 1.0 / np.sum(1.0 / prob.scene.props.mass)
+    assert out["dissipated_energy"] == pytest.approx((1 - closed**2) * 0.5 * m_eff * 0.2**2, rel=2e-4)
+    assert out["energy_drift"] < 1e-6  # kinetic + dissipated = the initial energy
+
+
+def hertz_dashpot_restitution_ode(A, m_eff, c, v0):
+    """``m_eff x'' = -A x^{3/2} - c x'`` from ``x = 0, x' = v0`` until ``x = 0`` again (DOP853, rtol 1e-12)."""
+    from scipy.integrate import solve_ivp
+
+    def f(t, y):
+        return [y[1], (-A * max(y[0], 0.0) ** 1.5 - c * y[1]) / m_eff]
+
+    def back(t, y):
+        return y[0]
+
+    back.terminal, back.direction = True, -1
+    sol = solve_ivp(f, (0, 1.0), [0.0, v0], method="DOP853", rtol=1e-12, atol=1e-22, events=back,
+                    first_step=1e-12)
+    return -sol.y_events[0][0][1] / v0
+
+
+@pytest.mark.parametrize("c", [5.0, 50.0])
+def test_hertz_dashpot_collision_matches_an_ode_integration(c):
+    """Hertz contact + dashpot: no closed form (the stiffness varies with the compression), so the
+    simulated restitution is compared with an independent ODE integration of the two-body collision."""
+    s = MATERIALS["steel"]
+    sc = lattice.build_scene(lattice.chain_layout(2))
+    sc.velocity0[0, 0] = 0.2
+    lattice.add_dashpots(sc, c)
+    probe = ProbeSignals([0, 1], "v")
+    run = simulate(sc, 1e-4, "verlet", 1e-8, observers=[probe])
+    v = probe.result()["v"][-1, :, 0]
+    A = 4.0 / 3.0 * np.sqrt(BEAD_RADIUS / 2) / (2 * (1 - s.nu**2) / s.E)
+    m_eff = sc.props.mass[0] / 2
+    e_ode = hertz_dashpot_restitution_ode(A, m_eff, c, 0.2)
+    assert e_ode < 1 - 1e-3
+    assert (v[1] - v[0]) / 0.2 == pytest.approx(e_ode, rel=2e-5)
+    assert run.dissipated_energy == pytest.approx((1 - e_ode**2) * 0.5 * m_eff * 0.04, rel=1e-3)
