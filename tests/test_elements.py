@@ -190,3 +190,145 @@ def test_hertz_dashpot_collision_matches_an_ode_integration(c):
     assert e_ode < 1 - 1e-3
     assert (v[1] - v[0]) / 0.2 == pytest.approx(e_ode, rel=2e-5)
     assert run.dissipated_energy == pytest.approx((1 - e_ode**2) * 0.5 * m_eff * 0.04, rel=1e-3)
+
+
+# ------------------------------------------------------------------ stability from the element's own tangent
+def test_a_user_element_runs_with_every_integrator_and_its_stability_limit_is_its_own():
+    """Was: verlet and rk4 died in stability.py ('LinearSpring' object has no attribute
+    'gap_gradient') and took any first parameter for a Hertz prefactor. Now the estimate asks the
+    element for its tangent: two beads on a spring k, omega_max = sqrt(2 k / m) exactly."""
+    import math
+
+    from topopt_gran.errors import InstabilityError
+    from topopt_gran.run import run_problem
+    from topopt_gran.stability import explicit_dt_limit
+
+    prob = linear_spring_problem(0.0)
+    m = prob.scene.props.mass[0]
+    for integrator in ("verlet", "rk4", "newmark"):
+        out = run_problem(prob, integrator=integrator, dt=2e-8 if integrator != "newmark" else 1e-7)
+        assert out["restitution"] == pytest.approx(1.0, abs=1e-5), integrator  # elastic, energy conserved
+    est = explicit_dt_limit(prob.scene, "verlet")
+    assert est.omega_max == pytest.approx(math.sqrt(2 * 3e7 / m), rel=1e-12)
+    assert est.stiffest["k"] == pytest.approx(3e7, rel=1e-12) and est.stiffest["delta_max"] is None
+    with pytest.raises(InstabilityError, match="stability limit"):
+        simulate(prob.scene, 1e-4, "verlet", 1.5 * est.dt_crit)
+
+
+@pytest.mark.parametrize("geometry,walls", [("linearised", False), ("linearised", True), ("exact", False)])
+def test_default_peak_tangent_search_finds_the_hertz_closed_form(geometry, walls):
+    """The contract's default (a search over the element's own energy and tangent) gives what the
+    Hertz types compute in closed form."""
+    from topopt_gran.assembly import System
+    from topopt_gran.element import ElementType
+
+    sc = build_problem("chain_1d", {"n": 5, "geometry": geometry, "walls": walls}).scene
+    for bg in System(sc).groups:
+        E = np.geomspace(1e-9, 1e-3, len(bg.group))
+        closed = bg.etype.peak_tangent(bg.group, bg.params, sc.X, E)
+        search = ElementType.peak_tangent(bg.etype, bg.group, bg.params, sc.X, E)
+        assert np.abs(closed).max() > 0
+        np.testing.assert_allclose(search, closed, rtol=1e-8, atol=1e-10 * np.abs(closed).max())
+
+
+def test_rk4_limit_with_damping_and_verlet_limit_without_it():
+    """A free bead on a strong damper: RK4 is explicit in C (the real eigenvalue -c/m must stay in its
+    region, which ends at -2.785), Verlet treats C implicitly (no limit from it)."""
+    from topopt_gran.errors import InstabilityError
+    from topopt_gran.stability import RK4_LEFT_RADIUS, explicit_dt_limit, rk4_left_radius
+
+    assert rk4_left_radius() == pytest.approx(RK4_LEFT_RADIUS, abs=1e-4) and RK4_LEFT_RADIUS < 2.785
+    sc = lattice.build_scene(lattice.chain_layout(1))
+    sc.velocity0[0, 0] = 0.3
+    m = sc.props.mass[0]
+    rate = 1e5  # c / m, 1/s
+    lattice.add_dampers(sc, [0], rate * m)
+    est = explicit_dt_limit(sc, "rk4")
+    assert est.damping_rate == pytest.approx(rate) and est.dt_crit == pytest.approx(RK4_LEFT_RADIUS / rate)
+    ok = simulate(sc, 200 * est.dt_crit, "rk4", 0.95 * est.dt_crit, observers=[ProbeSignals([0], "v")],
+                  energy_drift=False)
+    assert abs(ok.outputs[0]["v"][-1, 0, 0]) < 0.3 * 1e-3  # decayed
+    with pytest.raises(InstabilityError, match="damping rate"):
+        simulate(sc, 1e-4, "rk4", 1.1 * est.dt_crit)
+    # and the estimate was right to refuse: past -2.785 on the real axis RK4 amplifies
+    bad = simulate(sc, 100 * 3.0 / rate, "rk4", 3.0 / rate, stability_check="off",
+                   observers=[ProbeSignals([0], "v")], energy_drift=False)
+    assert abs(bad.outputs[0]["v"][-1, 0, 0]) > 1e10
+    assert explicit_dt_limit(sc, "verlet").dt_crit == float("inf")  # no stiffness, implicit damping
+    over = simulate(sc, 1e-3, "verlet", 10.0 / rate, observers=[ProbeSignals([0], "v")], energy_drift=False)
+    # v_{n+1} = v_n (1 - z/2) / (1 + z/2), z = c dt / m = 10: |ratio| = 2/3, it decays, never amplifies
+    assert over.outputs[0]["v"][-1, 0, 0] == pytest.approx(0.3 * (-2 / 3) ** 10, rel=1e-9)
+
+
+# ------------------------------------------------------------------ elements of your own, and bad input
+def test_registering_element_types_refuses_what_would_go_wrong_silently(tmp_path):
+    from topopt_gran.element import ElementType, get_element_type, register
+    from topopt_gran.errors import InputError
+
+    class Impostor(ElementType):
+        name = "hertz_sphere"
+
+    with pytest.raises(InputError, match="'hertz_sphere' is taken by .*give .*Impostor another name"):
+        register(Impostor())
+    assert type(get_element_type("hertz_sphere")).__name__ == "HertzSphere"  # not replaced
+
+    class Nameless(ElementType):
+        pass
+
+    with pytest.raises(InputError, match="has no name"):
+        register(Nameless())
+    with pytest.raises(InputError, match="instance of a topopt_gran.element.ElementType"):
+        register(object())
+    with pytest.raises(InputError, match="unknown element type 'nope'; known: .*dashpot.*entry point"):
+        get_element_type("nope")
+    (tmp_path / "empty.py").write_text("x = 1\n")
+    with pytest.raises(InputError, match="registered no element type"):
+        load_element_file(tmp_path / "empty.py")
+    with pytest.raises(InputError, match="element module file .* does not exist"):
+        load_element_file(tmp_path / "missing.py")
+    (tmp_path / "broken.py").write_text("import nonexistent_module_xyz\n")
+    with pytest.raises(InputError, match="element module .* failed to import: ModuleNotFoundError"):
+        load_element_file(tmp_path / "broken.py")
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -1.0, "abc", None])
+def test_bad_damping_coefficients_are_refused(value):
+    from topopt_gran.errors import InputError
+
+    sc = lattice.build_scene(lattice.chain_layout(3))
+    with pytest.raises(InputError, match="dashpot coefficient c"):
+        lattice.add_dashpots(sc, value)
+    with pytest.raises(InputError, match="damper coefficient c"):
+        lattice.add_dampers(sc, [0], value)
+    # set behind the builder's back: Scene.validate refuses it before any run
+    lattice.add_dashpots(sc, 1.0)
+    sc.elements["dashpots"].data["c"][1] = -1.0
+    with pytest.raises(InputError, match="'dashpots' \\(dashpot\\) data 'c' of element 1 is -1.0; a damping "
+                                         "coefficient \\(N s/m\\) must be >= 0"):
+        simulate(sc, 1e-5, "newmark")
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0x", "1e300"])
+def test_bad_equipartition_damping_is_refused(value):
+    from helpers import cli
+
+    rc, msg = cli(["simulate", "equipartition", "--set", "n=6", "--set", "dofs=x", "--set", f"damping={value}"])
+    assert rc == 2 and "damping" in msg and len(msg.strip().splitlines()) == 1, msg
+
+
+def test_vtk_writes_every_element_parameter_under_its_name_and_nan_where_absent(tmp_path):
+    """Was: design.vtu wrote A = 0 for a user's element type."""
+    import meshio
+
+    from topopt_gran.export.vtk import element_type_codes, write_design
+
+    prob = linear_spring_problem(30.0)
+    mesh = meshio.read(write_design(tmp_path / "d.vtu", prob.scene))
+    lines = {k: v[1] for k, v in mesh.cell_data.items()}
+    # line 0: the user's spring (k = 3e7, no A, no c); line 1: the dashpot in parallel (c = 30)
+    np.testing.assert_array_equal(lines["k"], [3e7, np.nan])
+    np.testing.assert_array_equal(lines["c"], [np.nan, 30.0])
+    assert np.isnan(lines["A"]).all()
+    codes = element_type_codes()
+    np.testing.assert_array_equal(lines["element_type"], [codes["linear_spring"], codes["dashpot"]])
+    assert int(mesh.field_data["element_type_code_dashpot"][0]) == codes["dashpot"]

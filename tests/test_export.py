@@ -69,8 +69,12 @@ def test_design_round_trip(tmp_path, scene):
     for k, v in {"A": A, "peak_force": peak}.items():
         np.testing.assert_array_equal(mesh.cell_data[k][0], 0.0)
         np.testing.assert_array_equal(mesh.cell_data[k][1], v)
+    from topopt_gran.export.vtk import element_type_codes
+
     assert {k: int(v[0]) for k, v in mesh.field_data.items()} == {
-        f"material_code_{k}": c for k, c in MATERIAL_CODES.items()}
+        **{f"material_code_{k}": c for k, c in MATERIAL_CODES.items()},
+        **{f"element_type_code_{k}": c for k, c in element_type_codes().items()}}
+    np.testing.assert_array_equal(mesh.cell_data["element_type"][1], element_type_codes()["hertz_sphere"])
 
 
 def test_default_prefactors_are_the_systems(tmp_path, scene):

@@ -14,8 +14,12 @@ Point data (per particle): ``radius`` (m), ``mass`` (kg), ``material``
 :data:`MATERIAL_CODES`), ``design`` (interpolated design value, default 1),
 flags (``uint8``) ``is_target``, ``is_probe``, ``is_striker``,
 ``is_wall_contact``, ``is_intruder`` and ``group_<name>`` for every particle
-group. Cell data: ``A`` (Hertz prefactor, N/m^1.5) and ``peak_force`` (N);
-both are zero on the vertex cells.
+group. Cell data: ``A`` (Hertz prefactor, N/m^1.5), every other parameter of
+the two-node element types in the scene under its own name (e.g. ``k`` of a
+linear spring, ``c`` of a dashpot; NaN on the lines of a type that does not
+have it, since no value is not 0), ``element_type`` (integer code, legend as
+field data ``element_type_code_<name>``) and ``peak_force`` (N); all zero on
+the vertex cells.
 
 A time series is one ``.vtu`` per written step (points displaced to
 ``X + u``; point data ``displacement``, ``velocity``, ``energy``; cell data
@@ -58,19 +62,38 @@ def contact_cells(scene) -> tuple[np.ndarray, list[str]]:
     return np.concatenate(pairs), names
 
 
-def contact_prefactors(scene, props=None) -> np.ndarray:
-    """Hertz prefactor ``A`` of each line cell, from the element types (``(m,)``)."""
+def contact_parameters(scene, props=None) -> dict[str, np.ndarray]:
+    """Every parameter of the line cells' element types, by name: ``(m,)`` each, NaN on the lines
+    of a type without it (``A`` always present: the Hertz prefactor)."""
     props = scene.props if props is None else props
-    out = []
-    for g in scene.elements.values():
-        if g.nodes.shape[1] != 2:
-            continue
+    groups = [g for g in scene.elements.values() if g.nodes.shape[1] == 2]
+    names = ["A"] + sorted({p for g in groups for p in get_element_type(g.kind).param_names} - {"A"})
+    out = {p: [] for p in names}
+    for g in groups:
         et = get_element_type(g.kind)
-        if "A" in et.param_names and len(g):
-            out.append(et.parameters(g, props)[:, et.param_names.index("A")])
-        else:
-            out.append(np.zeros(len(g)))
-    return np.concatenate(out) if out else np.zeros(0)
+        values = et.parameters(g, props) if len(g) else np.zeros((0, len(et.param_names)))
+        for p in names:
+            out[p].append(values[:, et.param_names.index(p)] if p in et.param_names else np.full(len(g), np.nan))
+    return {p: np.concatenate(v) if v else np.zeros(0) for p, v in out.items()}
+
+
+def contact_prefactors(scene, props=None) -> np.ndarray:
+    """Hertz prefactor ``A`` of each line cell (``(m,)``; NaN where the element type has none)."""
+    return contact_parameters(scene, props)["A"]
+
+
+def element_type_codes() -> dict[str, int]:
+    """Integer code of each known element type in the ``element_type`` cell array."""
+    from ..element import element_types
+
+    return {name: k for k, name in enumerate(sorted(element_types()))}
+
+
+def contact_types(scene) -> np.ndarray:
+    """``element_type`` code of each line cell."""
+    codes = element_type_codes()
+    parts = [np.full(len(g), codes[g.kind]) for g in scene.elements.values() if g.nodes.shape[1] == 2]
+    return np.concatenate(parts).astype(float) if parts else np.zeros(0)
 
 
 def particle_design(scene, design=None) -> np.ndarray:
@@ -165,8 +188,10 @@ def _write_vtu(path, mesh) -> None:
 
 def _write_vtu_file(path, mesh) -> None:
     meshio.write(path, mesh, file_format="vtu")
-    arrays = "".join(f'<DataArray type="Int32" Name="material_code_{m}" NumberOfTuples="1" '
-                     f'format="ascii">{c}</DataArray>\n' for m, c in MATERIAL_CODES.items())
+    codes = {f"material_code_{m}": c for m, c in MATERIAL_CODES.items()}
+    codes.update({f"element_type_code_{m}": c for m, c in element_type_codes().items()})
+    arrays = "".join(f'<DataArray type="Int32" Name="{name}" NumberOfTuples="1" '
+                     f'format="ascii">{c}</DataArray>\n' for name, c in codes.items())
     with open(path) as fh:
         text = fh.read()
     text = text.replace("<UnstructuredGrid>\n", f"<UnstructuredGrid>\n<FieldData>\n{arrays}</FieldData>\n", 1)
@@ -189,10 +214,11 @@ def write_design(path, scene, design=None, contact_A=None, peak_force=None,
     for name, v in (extra_point_data or {}).items():
         pdata[name] = np.asarray(v)
     m = len(contact_cells(scene)[0])
-    cdata = {
-        "A": contact_prefactors(scene) if contact_A is None else contact_A,
-        "peak_force": np.zeros(m) if peak_force is None else peak_force,
-    }
+    cdata = contact_parameters(scene)
+    if contact_A is not None:
+        cdata["A"] = contact_A
+    cdata["element_type"] = contact_types(scene)
+    cdata["peak_force"] = np.zeros(m) if peak_force is None else peak_force
     path = os.fspath(path)
     _write_vtu(path, _mesh(scene, scene.X, pdata, cdata))
     return path
