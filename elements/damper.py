@@ -14,6 +14,8 @@ from ._viscous import Viscous
 
 
 class Damper(Viscous):
+    """Linear damper of one particle to the fixed frame, D = c v (the 1.5-D model's damping)."""
+
     name = "damper"
     n_nodes = 1
     energy_share = 1.0

@@ -25,6 +25,8 @@ from ._viscous import Viscous
 
 
 class Dashpot(Viscous):
+    """Linear dashpot c between two particles while they are in contact (restitution)."""
+
     name = "dashpot"
     n_nodes = 2
     data_shapes = {"e": ("d",), "delta0": (), "c": ()}

@@ -110,6 +110,8 @@ def _wall_adjoint_acc(u, nodes, n, delta0, A, lam, out, g):
 
 
 class HertzWall(HertzContact):
+    """Hertz sphere-wall contact (a wall is a sphere of infinite radius)."""
+
     name = "hertz_wall"
     n_nodes = 1
     energy_share = 1.0

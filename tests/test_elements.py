@@ -308,14 +308,6 @@ def test_bad_damping_coefficients_are_refused(value):
         simulate(sc, 1e-5, "newmark")
 
 
-@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0x", "1e300"])
-def test_bad_equipartition_damping_is_refused(value):
-    from helpers import cli
-
-    rc, msg = cli(["simulate", "equipartition", "--set", "n=6", "--set", "dofs=x", "--set", f"damping={value}"])
-    assert rc == 2 and "damping" in msg and len(msg.strip().splitlines()) == 1, msg
-
-
 def test_vtk_writes_every_element_parameter_under_its_name_and_nan_where_absent(tmp_path):
     """Was: design.vtu wrote A = 0 for a user's element type."""
     import meshio

@@ -146,3 +146,66 @@ def test_outputs_are_as_readable_as_the_umask_allows(tmp_path, umask):
         os.umask(old)
     for name in ("a.txt", "sub/b.json", "state.json", "sim.json"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~umask, name
+
+
+# ------------------------------------------------------------------ evaluate a design
+def test_simulate_a_design_reports_what_result_json_says_of_it(tmp_path):
+    """``simulate PROBLEM --design result.json|x.npy`` runs that design and reports its objective,
+    plain peak, constraints and target energies: the numbers optimize wrote, bit for bit; result.json
+    says what each design variable controls."""
+    from topopt_gran.cli_optimize import optimize
+
+    r = optimize(str(EXAMPLE_PROBLEM), "discrete", {"n": 6, "t_end": 1e-3}, max_iter=2, out=tmp_path / "run",
+                 progress=False, pictures=False)
+    dv = r["design_variables"]
+    assert [d["index"] for d in dv] == list(range(r["n"])) and [d["particles"] for d in dv] == [[2], [3], [4]]
+    assert dv[0]["lower"]["phase"] == "ptfe" and dv[0]["upper"]["phase"] == "steel" and dv[0]["field"] == "phi"
+    np.save(tmp_path / "x.npy", np.asarray(r["x"]))
+    for source in ("run/result.json", "x.npy"):
+        out = tmp_path / "sim.json"
+        rc, msg = cli(["simulate", str(EXAMPLE_PROBLEM), "--set", "n=6", "--set", "t_end=1e-3", "--design",
+                       str(tmp_path / source), "--quiet", "--json", str(out), "--vtk", str(tmp_path / "vtk")])
+        assert rc == 0, msg
+        s = json.loads(out.read_text())
+        assert s["objective"] == r["objective"] and s["peak"] == r["peak"] and s["peak_unit"] == "J"
+        assert s["design"]["x"] == r["x"] and s["design"]["source"].endswith(source.split("/")[-1])
+        assert s["targets"]["target0"]["unit"] == "J" and s["targets"]["target0"]["peak"] == r["peak"]
+        assert set(s["objective_parts"]) == {"target0"}
+    import meshio
+
+    frame = meshio.read(sorted((tmp_path / "vtk").glob("*.vtu"))[0])
+    np.testing.assert_array_equal(frame.point_data["design"][2:5], np.where(np.asarray(r["x"]) > 0.5, 1.0, 0.0))
+    # without --design: the start design, and the objective is reported too
+    rc, msg = cli(["simulate", str(EXAMPLE_PROBLEM), "--set", "n=6", "--quiet", "--json", str(tmp_path / "s0.json")])
+    s0 = json.loads((tmp_path / "s0.json").read_text())
+    assert rc == 0 and "start design" in s0["design"]["source"] and s0["objective"] > 0
+
+
+def test_simulate_design_reports_constraints_of_a_constrained_problem(tmp_path):
+    x = np.full(6, 0.001)
+    x[:2] = 1.0
+    np.save(tmp_path / "x.npy", x)
+    out = tmp_path / "s.json"
+    rc, msg = cli(["simulate", "dispersion", "--set", "rows=4", "--set", "cols=4", "--set", "n_max=2",
+                   "--set", "t_end=2e-4", "--design", str(tmp_path / "x.npy"), "--quiet", "--json", str(out)])
+    assert rc == 0, msg
+    s = json.loads(out.read_text())
+    assert set(s["constraints"]) >= {"volume"} and s["constraint_violation"] >= 0
+    assert s["constraints"]["volume"]["value"] == pytest.approx(4 * 1.0 + 5 * 0.001)  # mirrored sites count twice
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["simulate", "chain_1d", "--design", "{tmp}/x.npy"], "declares no design"),
+    (["simulate", "hex_min_end", "--set", "k=3", "--design", "{tmp}/missing.npy"], "--design"),
+    (["simulate", "hex_min_end", "--set", "k=3", "--design", "{tmp}/x.npy"], "3 entries; this problem has 11"),
+    (["simulate", "hex_min_end", "--set", "k=3", "--design", "{tmp}/bad.json"], "cannot read a design"),
+    (["simulate", "hex_min_end", "--set", "k=3", "--design", "{tmp}/nan.npy"], "not all finite"),
+    (["simulate", "hex_min_end", "--set", "k=3", "--design", "{tmp}/big.npy"], "outside [0.001, 1]"),
+])
+def test_bad_designs_are_refused_with_the_reason(tmp_path, argv, words):
+    np.save(tmp_path / "x.npy", np.ones(3))
+    np.save(tmp_path / "nan.npy", np.full(11, np.nan))
+    np.save(tmp_path / "big.npy", np.full(11, 2.0))
+    (tmp_path / "bad.json").write_text("[1, 2")
+    rc, msg = cli([a.format(tmp=tmp_path) for a in argv] + ["--quiet"])
+    assert rc == 2 and words in msg and len(msg.strip().splitlines()) == 1, msg

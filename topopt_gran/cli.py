@@ -27,21 +27,53 @@ def write_json(path: str, data: dict) -> None:
 
 def cmd_list(args):
     from .parameters import describe, specs_of
-    from .problem import known_problems, load_problem_module, problem_parameters
+    from .problem import known_problems, load_problem_module, problem_origin, problem_parameters
 
     if args.markdown:
         print(parameters_markdown())
         return
+    print("problems (name: what; parameters: default, accepted range and unit, meaning):")
     for name in sorted(known_problems()):
         mod = load_problem_module(name)
         specs = specs_of(mod)
-        print(f"{name}: {_first_line(mod.__doc__)}")
+        origin = problem_origin(name)
+        print(f"{name}: {_first_line(mod.__doc__, name)}" + ("" if origin == "built-in" else f" [{origin}]"))
         for k, v in problem_parameters(mod).items():
             print(f"    {describe(k, v, specs.get(k))}")
+    print("\nelement types (name: nodes, parameters; what):")
+    for name, et in sorted(element_origins().items()):
+        etype, origin = et
+        pars = ", ".join(etype.param_names) or "none"
+        extra = " velocity-dependent;" if etype.velocity_dependent else ""
+        print(f"{name}: {etype.n_nodes} node(s), parameters {pars};{extra} {_first_line(type(etype).__doc__)}"
+              + ("" if origin == "built-in" else f" [{origin}]"))
 
 
-def _first_line(doc: str | None) -> str:
-    return (doc or "").strip().splitlines()[0] if (doc or "").strip() else ""
+def element_origins() -> dict:
+    """Element type name -> (type, where it comes from: built-in, a package's entry point, a file)."""
+    from .element import element_types
+
+    out = {}
+    for name, et in element_types().items():
+        module = type(et).__module__
+        if module.startswith("topopt_gran."):
+            origin = "built-in"
+        elif module.startswith("topopt_gran_user_"):
+            origin = "from a file"
+        else:
+            origin = f"module {module}"
+        out[name] = (et, origin)
+    return out
+
+
+def _first_line(doc: str | None, name: str | None = None) -> str:
+    """The first line of a docstring as plain text: reST literals (````x````) unquoted, and a leading
+    ``name:`` dropped (the listing prints the name already)."""
+    text = (doc or "").strip().splitlines()[0] if (doc or "").strip() else ""
+    text = text.replace("``", "")
+    if name is not None and text.startswith(f"{name}:"):
+        text = text[len(name) + 1:].strip()
+    return text
 
 
 def parameters_markdown() -> str:
@@ -56,7 +88,7 @@ def parameters_markdown() -> str:
     for name in sorted(known_problems()):
         mod = load_problem_module(name)
         specs = specs_of(mod)
-        lines += [f"## `{name}`", "", _first_line(mod.__doc__), "",
+        lines += [f"## `{name}`", "", _first_line(mod.__doc__, name), "",
                   "| parameter | default | accepted | meaning |", "|---|---|---|---|"]
         for k, v in problem_parameters(mod).items():
             spec = specs.get(k)
@@ -108,7 +140,7 @@ def cmd_simulate(args):
     prob = build_problem(args.problem, overrides)
     integrator, dt = resolve_run_settings(prob, overrides, args.integrator, args.dt, args.t_end)
     out = run_problem(prob, integrator=integrator, dt=dt, t_end=args.t_end,
-                      progress=not args.quiet, vtk_dir=args.vtk, vtk_every=vtk_every)
+                      progress=not args.quiet, vtk_dir=args.vtk, vtk_every=vtk_every, design=args.design)
     text = json.dumps(to_jsonable(out), indent=2)
     if args.json:
         write_json(args.json, out)
@@ -141,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="also write the outputs to FILE")
     p.add_argument("--vtk", metavar="DIR", help="write a ParaView time series to DIR")
     p.add_argument("--vtk-every", type=int, default=None, help="write every k-th step to the series (default 10)")
+    p.add_argument("--design", metavar="FILE", default=None,
+                   help="an optimisation problem's design to run: a result.json (its x) or a .npy file "
+                        "(default: the problem's start design); reports its objective, peak, constraints "
+                        "and target energies")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_allow_large(p)
     p.set_defaults(func=cmd_simulate)
@@ -184,6 +220,10 @@ def main(argv=None) -> int:
             what = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
             print(f"topopt-gran: {what}{hint}", file=sys.stderr)
             return 143 if isinstance(exc, Terminated) else 130
+        except BrokenPipeError:  # the reader went away (`topopt-gran list | head`): stop quietly
+            with contextlib.suppress(OSError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 141
         except OSError as exc:  # a full disk, a read-only place ... met while writing an output
             _debug_traceback()
             where = f" {exc.filename!r}" if exc.filename else ""

@@ -33,6 +33,7 @@ import numpy as np
 
 from .checks import Param, check_arg
 from .errors import InputError
+from .io import load_design  # noqa: F401  (re-exported: --x0, gradcheck --x)
 
 #: Design variables farther than this from the nearer discrete value count as grey.
 DISCRETE_TOL = 0.01
@@ -92,33 +93,6 @@ def parse_options(items) -> dict:
     return parse_set(items, "--option", _json_or_text)
 
 
-def load_design(source, n: int, what: str = "--x0") -> np.ndarray:
-    """A design vector from an array, a ``.npy`` file or a ``result.json`` (its ``x``), checked to
-    have ``n`` finite entries."""
-    if isinstance(source, (str, os.PathLike)):
-        path = Path(source)
-        if not path.is_file():
-            raise InputError(f"{what} {path}: no such file; give a result.json (its x is used) or a .npy file")
-        try:
-            if path.suffix == ".npy":
-                x = np.load(path, allow_pickle=False)
-            else:
-                x = json.loads(path.read_text())["x"]
-        except (ValueError, KeyError, TypeError, OSError) as exc:
-            raise InputError(f"{what} {path}: cannot read a design from it ({type(exc).__name__}: {exc}); "
-                             "give a result.json with an 'x' list or a .npy array") from None
-    else:
-        x = source
-    try:
-        x = np.asarray(x, dtype=float).ravel()
-    except (TypeError, ValueError):
-        raise InputError(f"{what}: the design is not a list of numbers") from None
-    if x.size != n or not np.isfinite(x).all():
-        raise InputError(f"{what}: the design has {x.size} entries{'' if np.isfinite(x).all() else ' (not all finite)'}; "
-                         f"this problem has {n} design variables")
-    return x
-
-
 def rounded(rp, x) -> np.ndarray:
     """``x`` rounded to the nearer of the problem's two discrete values (ties low, as the GA)."""
     lo, hi = (np.broadcast_to(np.asarray(v, float), (rp.n,)) for v in rp.discrete_values)
@@ -127,22 +101,9 @@ def rounded(rp, x) -> np.ndarray:
 
 
 def design_values(rp, x) -> np.ndarray:
-    """Grey value in [0, 1] of every particle for the picture and the VTK file.
-
-    Designed particles: ``xi`` (two-phase), ``phi`` (material problems: 1 =
-    material A), ``e`` (modulus law), ``xi (1 + phi) / 2`` (three-phase: empty
-    0, material B 1/2, material A 1). Other particles: 1 (striker, lattice
-    beads of fixed material).
-    """
-    f = rp.param.fields(x)
-    if "xi" in f and "phi" in f:
-        v = f["xi"] * (1.0 + f["phi"]) / 2.0
-    else:
-        v = f[next(k for k in ("xi", "phi", "e") if k in f)]
-    out = np.ones(rp.scene.n)
-    on = rp.param.particles >= 0
-    out[rp.param.particles[on]] = np.clip(v[on], 0.0, 1.0)
-    return out
+    """Grey value in [0, 1] of every particle for the picture and the VTK file
+    (:meth:`topopt_gran.design.Parametrisation.particle_values`)."""
+    return rp.param.particle_values(x, rp.scene.n)
 
 
 def design_legend(rp):
@@ -332,7 +293,8 @@ def postprocess(prob, rp, opt, res, seed, cache: dict, extra_observers=()) -> di
         "criterion": rp.criterion, "criterion_value": float(res.objective),
         "integrator": rp.integrator, "dt": rp.dt, "t_end": rp.t_end, "n": rp.n,
         "objective": float(own["objective"]),
-        "x": x, "greyness": float(res.greyness), "constraint_violation": float(res.constraint_violation),
+        "x": x, "design_variables": rp.param.describe_variables(rp.scene.sites),
+        "greyness": float(res.greyness), "constraint_violation": float(res.constraint_violation),
         "constraints": cons, "n_intruders": n_intruders(rp, x),
         "objective_rounded": float(own_r["objective"]), "peak_rounded": peak_of(own_r),
         "n_forward": int(counts[0]), "n_adjoint": int(counts[1]), "n_iter": int(res.n_iter),

@@ -1,6 +1,7 @@
 """Small I/O helpers: atomic writes so that an interrupted run never leaves a torn file."""
 from __future__ import annotations
 
+import json
 import math
 import os
 import tempfile
@@ -101,3 +102,30 @@ def atomic_write_text(path: str, text: str) -> None:
         write_atomic(path, text)
     except OSError as exc:
         raise output_error(path, exc, "the file", "; it was left as it was") from exc
+
+
+def load_design(source, n: int, what: str = "--x0") -> np.ndarray:
+    """A design vector from an array, a ``.npy`` file or a ``result.json`` (its ``x``), checked to
+    have ``n`` finite entries."""
+    if isinstance(source, (str, os.PathLike)):
+        path = Path(source)
+        if not path.is_file():
+            raise InputError(f"{what} {path}: no such file; give a result.json (its x is used) or a .npy file")
+        try:
+            if path.suffix == ".npy":
+                x = np.load(path, allow_pickle=False)
+            else:
+                x = json.loads(path.read_text())["x"]
+        except (ValueError, KeyError, TypeError, OSError) as exc:
+            raise InputError(f"{what} {path}: cannot read a design from it ({type(exc).__name__}: {exc}); "
+                             "give a result.json with an 'x' list or a .npy array") from None
+    else:
+        x = source
+    try:
+        x = np.asarray(x, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: the design is not a list of numbers") from None
+    if x.size != n or not np.isfinite(x).all():
+        raise InputError(f"{what}: the design has {x.size} entries{'' if np.isfinite(x).all() else ' (not all finite)'}; "
+                         f"this problem has {n} design variables")
+    return x

@@ -54,10 +54,46 @@ class Analysis:
 
 
 # --- finding and building problem modules -------------------------------------
+#: Entry-point group through which installed packages contribute problems: ``name = "module"``
+#: (a module that defines ``build(**params) -> Problem``) in their ``pyproject.toml``.
+PROBLEM_ENTRY_POINTS = "topopt_gran.problems"
+
+
 def known_problems() -> dict[str, str]:
+    """Problem name -> module: the registered ones (``problems/``, module file name) and the
+    installed packages' (entry points of :data:`PROBLEM_ENTRY_POINTS`, ``package:module``)."""
     from .problems import PROBLEMS
 
-    return dict(PROBLEMS)
+    out = dict(PROBLEMS)
+    for name, ep in plugin_problems().items():
+        out.setdefault(name, ep.value)
+    return out
+
+
+def plugin_problems() -> dict:
+    """Name -> entry point of the problems installed packages contribute (a registered name wins)."""
+    from .element import entry_points
+    from .problems import PROBLEMS
+
+    return {ep.name: ep for ep in entry_points(PROBLEM_ENTRY_POINTS) if ep.name not in PROBLEMS}
+
+
+def problem_origin(name: str) -> str:
+    """Where a known problem comes from: ``built-in`` or ``package <dist> (<module>)``."""
+    ep = plugin_problems().get(name)
+    if ep is None:
+        return "built-in"
+    return f"package {getattr(ep.dist, 'name', '?')} ({ep.value})"
+
+
+def _load_plugin_problem(name: str, ep):
+    try:
+        mod = ep.load()
+    except Exception as exc:
+        raise InputError(f"problem {name!r} of package {getattr(ep.dist, 'name', '?')} (entry point {ep.value!r} "
+                         f"in group {PROBLEM_ENTRY_POINTS!r}) failed to load: {type(exc).__name__}: {exc}; fix "
+                         "or uninstall that package") from exc
+    return mod
 
 
 def load_problem_module(name_or_path: str | os.PathLike):
@@ -69,12 +105,17 @@ def load_problem_module(name_or_path: str | os.PathLike):
         mod = load_module_file(
             name_or_path, "topopt_gran_user_problem_" + os.path.splitext(os.path.basename(name_or_path))[0])
     else:
-        known = known_problems()
-        if name_or_path not in known:
-            raise InputError(
-                f"unknown problem {name_or_path!r}; known problems: {', '.join(sorted(known))} "
-                f"(or give a path to a problem module .py file)")
-        mod = importlib.import_module(f"topopt_gran.problems.{known[name_or_path]}")
+        from .problems import PROBLEMS
+
+        if name_or_path in PROBLEMS:
+            mod = importlib.import_module(f"topopt_gran.problems.{PROBLEMS[name_or_path]}")
+        else:
+            plugins = plugin_problems()
+            if name_or_path not in plugins:
+                raise InputError(
+                    f"unknown problem {name_or_path!r}; known problems: {', '.join(sorted(known_problems()))} "
+                    f"(or give a path to a problem module .py file)")
+            mod = _load_plugin_problem(name_or_path, plugins[name_or_path])
     if not callable(getattr(mod, "build", None)):
         raise InputError(f"problem module {name_or_path!r} defines no build(**params) function")
     return mod

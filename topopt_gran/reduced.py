@@ -62,6 +62,13 @@ class OptimizationSpec:
     peak_unit: str = "J"
 
 
+def start_design(spec: OptimizationSpec) -> np.ndarray:
+    """The problem's start design: ``spec.x0`` (default 0.5 everywhere) clipped to the bounds."""
+    param = spec.parametrisation
+    x0 = spec.x0 if spec.x0 is not None else np.full(param.n_var, 0.5)
+    return np.clip(np.asarray(x0, dtype=float), param.lower, param.upper)
+
+
 #: What ``ReducedProblem.f`` measures (see ``OptimizationSpec.criterion``).
 CRITERIA = ("objective", "peak")
 
@@ -88,7 +95,7 @@ class ReducedProblem:
         n_steps = step_count(self.t_end, self.dt)  # t_end > 0, dt > 0, dt <= t_end: refused before any run
         self.n = self.param.n_var
         self.lower, self.upper = self.param.lower, self.param.upper
-        self.x0 = np.clip(spec.x0 if spec.x0 is not None else np.full(self.n, 0.5), self.lower, self.upper)
+        self.x0 = start_design(spec)
         self.constraints = list(spec.constraints)
         lo = self.lower[0]
         self.discrete_values = (spec.discrete_values[0] if spec.discrete_values[0] is not None else lo,

@@ -98,6 +98,12 @@ class Law:
     def phases(self) -> list[tuple[float, str]]:
         raise NotImplementedError
 
+    def field_phases(self, field: str) -> tuple[str, str]:
+        """What field ``field`` at 0 and at 1 makes of an entity (``result.json``'s
+        ``design_variables``). Default: the first and the last phase (one-field laws)."""
+        ph = self.phases()
+        return ph[0][1], ph[-1][1]
+
     def __call__(self, fields: dict) -> dict:
         raise NotImplementedError
 
@@ -155,6 +161,10 @@ class ThreePhase(Law):
 
     def phases(self):
         return [(0.0, "empty"), (0.5, material_names(self.B)), (1.0, material_names(self.A))]
+
+    def field_phases(self, field):
+        a, b = material_names(self.A), material_names(self.B)
+        return ("empty", f"{b} or {a} (as phi says)") if field == "xi" else (b, a)
 
     def __init__(self, A="steel", B="brass", p: float = P_DEFAULT, q: float = Q_DEFAULT):
         self.A, self.B = A, B

@@ -315,6 +315,52 @@ class Parametrisation:
     def greyness(self, x) -> float:
         return greyness(self.check(x), self.x_min)
 
+    def particle_values(self, x, n: int) -> np.ndarray:
+        """Grey value in [0, 1] of each of ``n`` particles for pictures and VTK files.
+
+        Designed particles: ``xi`` (two-phase), ``phi`` (material problems: 1 =
+        material A), ``e`` (modulus law), ``xi (1 + phi) / 2`` (three-phase: empty
+        0, material B 1/2, material A 1); the scale of ``law.phases()``. Other
+        particles: 1 (striker, lattice beads of fixed material).
+        """
+        f = self.fields(x)
+        if "xi" in f and "phi" in f:
+            v = f["xi"] * (1.0 + f["phi"]) / 2.0
+        else:
+            v = f[next(k for k in ("xi", "phi", "e") if k in f)]
+        out = np.ones(n)
+        on = self.particles >= 0
+        out[self.particles[on]] = np.clip(v[on], 0.0, 1.0)
+        return out
+
+    def describe_variables(self, sites=None) -> list[dict]:
+        """What each design variable controls: ``{"index", "field", "particles", ["sites"], "lower",
+        "upper"}``, the bounds each as ``{"x", "field" (its value there), "phase"}`` (what the
+        entities are: a material, "empty", or "near ..." where the field is not exactly 0 or 1).
+        ``sites``: the scene's design sites; where the entities are those sites their indices are
+        given too."""
+        by_sites = sites is not None and np.array_equal(np.asarray(sites), self.particles)
+        out = []
+        for i in range(self.n_var):
+            for f in self.map.fields:
+                row = self.map.PT[f].getrow(i)
+                if row.nnz == 0:
+                    continue
+                ents = row.indices
+                a, b = float(row.data[0]), float(self.map.c[f][ents[0]])
+                names = self.law.field_phases(f) if f in self.law.fields else ("0", "1")
+                entry = {"index": i, "field": f, "particles": [int(p) for p in self.particles[ents] if p >= 0]}
+                if by_sites:
+                    entry["sites"] = [int(e) for e in ents]
+                for side, x in (("lower", self.x_min), ("upper", 1.0)):
+                    value = a * x + b
+                    near = 0 if abs(value) <= abs(value - 1.0) else 1
+                    exact = value == float(near)
+                    entry[side] = {"x": x, "field": value,
+                                   "phase": names[near] if exact else f"near {names[near]} ({f} = {value:.3g})"}
+                out.append(entry)
+        return out
+
 
 def parametrise(scene, law: Law, entities=None, mirror_y: float | None = None, design=None,
                 fixed: dict | None = None, ranges: dict | None = None, x_min: float = X_MIN,

@@ -1,0 +1,1 @@
+"""granplug: a topopt_gran plugin (an element type and a problem) for the tests."""
