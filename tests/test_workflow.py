@@ -209,3 +209,117 @@ def test_bad_designs_are_refused_with_the_reason(tmp_path, argv, words):
     (tmp_path / "bad.json").write_text("[1, 2")
     rc, msg = cli([a.format(tmp=tmp_path) for a in argv] + ["--quiet"])
     assert rc == 2 and words in msg and len(msg.strip().splitlines()) == 1, msg
+
+
+# ------------------------------------------------------------------ progress
+def test_the_optimiser_progress_bar_shows_the_iteration_it_counts(capsys):
+    """Was: the bar drew iteration k with iteration k-1's objective (set_postfix after update, and
+    tqdm's 0.1 s throttle). Every frame now shows the objective recorded for the count it shows."""
+    import re
+
+    from topopt_gran.optim import CountingProblem, get_optimizer
+
+    def f(x):
+        return float(np.sum((x - 0.3) ** 2))
+
+    prob = CountingProblem(f, lambda x: 2 * (x - 0.3), np.zeros(3), np.ones(3), np.full(3, 0.9))
+    res = get_optimizer("mma").run(prob, max_iter=6, progress=True)
+    err = capsys.readouterr().err
+    frames = re.findall(r"(\d+)/6 \[[^\]]*f=([0-9.e+-]+)", err)
+    assert len(frames) >= 3, err
+    by_iter = {r["iter"]: r["objective"] for r in res.history}
+    for n, shown in frames:
+        assert float(shown) == pytest.approx(by_iter[int(n)], rel=1e-5), (n, shown, by_iter)
+
+
+# ------------------------------------------------------------------ CLI conventions
+def _subparsers():
+    import argparse
+
+    from topopt_gran.cli import build_parser
+
+    ap = build_parser()
+    sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+    return ap, sub.choices
+
+
+def test_every_option_of_every_command_has_help_and_says_its_default():
+    from topopt_gran.cli import HelpFormatter
+
+    fmt = HelpFormatter("topopt-gran")
+    _, commands = _subparsers()
+    assert set(commands) >= {"list", "simulate", "optimize", "compare", "gradcheck", "sweep", "collision-model"}
+    for name, p in commands.items():
+        assert p.description or name, name
+        for a in p._actions:
+            if not a.option_strings or a.dest == "help":
+                continue
+            text = fmt._get_help_string(a)
+            assert a.help, (name, a.option_strings)
+            if a.nargs != 0 and not a.required:  # an option with a value: what happens without it
+                assert "default" in text, (name, a.option_strings, text)
+        # every command has --quiet and --verbose
+        assert {"--quiet", "--verbose"} <= {o for a in p._actions for o in a.option_strings}, name
+
+
+def test_version_flag_and_attribute():
+    from importlib.metadata import version
+
+    import topopt_gran
+
+    assert topopt_gran.__version__ == version("topopt_gran") and topopt_gran.__version__[0].isdigit()
+    from topopt_gran.cli import main
+
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["--version"]) == 0
+    assert out.getvalue().strip() == f"topopt-gran {topopt_gran.__version__}"
+
+
+def test_optimize_needs_no_optimizer_flag(tmp_path):
+    rc, msg = cli(["optimize", str(EXAMPLE_PROBLEM), "--set", "n=5", "--set", "t_end=4e-4", "--max-iter", "1",
+                   "--out", str(tmp_path / "run"), "--quiet"])
+    assert rc == 0, msg
+    assert json.loads((tmp_path / "run" / "result.json").read_text())["optimizer"] == "discrete"
+
+
+def test_quiet_and_verbose_go_through_logging(tmp_path, capsys):
+    from topopt_gran.cli import main
+
+    base = ["simulate", "chain_1d", "--set", "n=4", "--set", "t_end=2e-5"]
+    assert main([*base, "--quiet"]) == 0
+    quiet = capsys.readouterr().err
+    assert quiet == ""  # no bar, no info
+    assert main([*base, "-v"]) == 0
+    info = capsys.readouterr().err
+    assert "topopt-gran: info: " in info and "debug" not in info
+    assert main([*base, "-vv"]) == 0
+    debug = capsys.readouterr().err
+    assert "topopt-gran: debug: " in debug and "topopt-gran: info: " in debug
+
+
+def test_sweep_selects_and_plots_nested_outputs_with_a_progress_bar(tmp_path, capsys):
+    """``partition.transmitted``, the main result of the single-intruder study, is a column of the
+    table and a --plot key (was: nested outputs could not be selected); rows move a bar."""
+    from topopt_gran.cli import main
+
+    out = tmp_path / "sw"
+    rc = main(["sweep", "single_intruder", "--set", "intruder=tc,ptfe", "--fix", "rows=8", "--fix", "cols=8",
+               "--fix", "t_end=4e-4", "--out", str(out), "--plot", "partition.transmitted"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    data = json.loads((out / "sweep.json").read_text())
+    assert data["plot"] == "partition.transmitted" and (out / "sweep.png").is_file()
+    md = (out / "sweep.md").read_text()
+    head = md.splitlines()[2]
+    assert "partition.transmitted" in head and "params." not in head
+    for row in data["rows"]:
+        t = row["outputs"]["partition"]["transmitted"]
+        assert f"{t:.6g}" in md
+    assert "2/2" in cap.err and "row" in cap.err  # the bar
+    rc = main(["sweep", "single_intruder", "--set", "intruder=tc,ptfe", "--fix", "rows=8", "--fix", "cols=8",
+               "--out", str(tmp_path / "never"), "--plot", "nope.transmitted", "--quiet"])
+    assert rc == 2 and "no such output" in capsys.readouterr().err and not (tmp_path / "never").exists()

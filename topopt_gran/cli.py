@@ -147,38 +147,63 @@ def cmd_simulate(args):
     print(text)
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default: ``(default: X)`` where the help does not say it
+    already (an option whose default is None says in words what happens without it)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (action.option_strings and "default" not in text and action.nargs != 0 and not action.required
+                and action.default not in (None, argparse.SUPPRESS)):
+            text += " (default: %(default)s)"
+        return text
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with the CLI's one-line error format (``topopt-gran: error: ...``, exit 2)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message):
         self.exit(2, f"topopt-gran: error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="topopt-gran", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True)
+#: ``--set`` help, shared by the commands that build a problem
+SET_HELP = "override a problem parameter (repeatable; default: the problem's values, see `list`)"
 
-    p = sub.add_parser("list", help="the problems and their parameters: default, type, range, unit, meaning")
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    ap = _Parser(prog="topopt-gran", description=__doc__.splitlines()[0])
+    ap.add_argument("--version", action="version", version=f"topopt-gran {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("list", help="the problems and their parameters (default, type, range, unit, meaning), "
+                                    "and the element types")
     p.add_argument("--markdown", action="store_true", help="print the table of docs/parameters.md")
+    add_common(p, allow_large=False)
     p.set_defaults(func=cmd_list)
 
-    p = sub.add_parser("simulate", help="run a problem's transient and print its outputs")
+    p = sub.add_parser("simulate", help="run a problem's transient (an optimisation problem at a design) and "
+                                        "print its outputs")
     p.add_argument("problem", help="a problem name (see `list`) or a path to a problem module")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a problem parameter")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     p.add_argument("--integrator", default=None, choices=["newmark", "rk4", "verlet"],
                    help="time integrator (default: the problem's, else newmark)")
     p.add_argument("--dt", type=float, default=None,
                    help="time step in s (default: the problem's for its integrator, else the integrator's)")
     p.add_argument("--t-end", type=float, default=None, help="end time in s (default: the problem's)")
-    p.add_argument("--json", metavar="FILE", help="also write the outputs to FILE")
-    p.add_argument("--vtk", metavar="DIR", help="write a ParaView time series to DIR")
+    p.add_argument("--json", metavar="FILE", help="also write the outputs to FILE (default: printed only)")
+    p.add_argument("--vtk", metavar="DIR", help="write a ParaView time series to DIR (default: none)")
     p.add_argument("--vtk-every", type=int, default=None, help="write every k-th step to the series (default 10)")
     p.add_argument("--design", metavar="FILE", default=None,
                    help="an optimisation problem's design to run: a result.json (its x) or a .npy file "
                         "(default: the problem's start design); reports its objective, peak, constraints "
                         "and target energies")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_allow_large(p)
+    add_common(p)
     p.set_defaults(func=cmd_simulate)
 
     for register in _extra_commands():
@@ -193,10 +218,55 @@ def _extra_commands():
     return cli_commands.REGISTERED
 
 
-def add_allow_large(p) -> None:
-    """``--allow-large``: lift the bounds of ``topopt_gran.limits`` (steps, particles, time, memory)."""
-    p.add_argument("--allow-large", action="store_true",
-                   help="run even past the bounds on steps (1e8), particles, estimated time and memory")
+def add_common(p, allow_large: bool = True, progress: bool = True) -> None:
+    """The options every command has: ``--quiet`` / ``--verbose`` (through ``logging``, see
+    :func:`configure_logging`) and, where it runs transients, ``--allow-large`` (lift the bounds of
+    ``topopt_gran.limits``: steps, particles, time, memory)."""
+    bars = "no progress bars and " if progress else ""
+    p.add_argument("--quiet", "-q", action="store_true",
+                   help=f"{bars}no info messages; warnings and errors still print")
+    p.add_argument("--verbose", "-v", action="count", default=0,
+                   help="-v: say what each step does (info), -vv: debug details (default: warnings only)")
+    if allow_large:
+        p.add_argument("--allow-large", action="store_true",
+                       help="run even past the bounds on steps (1e8), particles, estimated time and memory")
+
+
+def configure_logging(quiet: bool = False, verbose: int = 0) -> None:
+    """The ``topopt_gran`` logger to stderr as ``topopt-gran: <level>: message``: warnings by default,
+    info with ``-v``, debug with ``-vv``, errors only with ``--quiet``."""
+    import logging
+
+    level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
+    logger = logging.getLogger("topopt_gran")
+    for h in list(logger.handlers):
+        if getattr(h, "_topopt_gran_cli", False):
+            logger.removeHandler(h)
+    handler = _BarSafeHandler()
+    handler._topopt_gran_cli = True
+    handler.setFormatter(_LevelFormatter())
+    logger.addHandler(handler)
+    logger.setLevel(level)
+    logger.propagate = False
+
+
+class _BarSafeHandler:
+    """A logging handler that prints through ``tqdm.write``, so a line never lands inside a progress bar."""
+
+    level = 0
+
+    def handle(self, record) -> None:
+        from tqdm.auto import tqdm
+
+        tqdm.write(self.formatter.format(record), file=sys.stderr)
+
+    def setFormatter(self, formatter) -> None:  # noqa: N802  (logging's name)
+        self.formatter = formatter
+
+
+class _LevelFormatter:
+    def format(self, record) -> str:
+        return f"topopt-gran: {record.levelname.lower()}: {record.getMessage()}"
 
 
 def main(argv=None) -> int:
@@ -204,6 +274,7 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a malformed command line (its one line, 2)
         return exc.code if isinstance(exc.code, int) else 2
+    configure_logging(getattr(args, "quiet", False), getattr(args, "verbose", 0))
     with _sigterm_as_interrupt(), _warnings_as_lines(), _allow_large(getattr(args, "allow_large", False)):
         try:
             status = args.func(args)  # a command may return its exit status (gradcheck: 1 on FAIL)

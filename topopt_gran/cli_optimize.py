@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import sys
 import time
@@ -34,6 +35,8 @@ import numpy as np
 from .checks import Param, check_arg
 from .errors import InputError
 from .io import load_design  # noqa: F401  (re-exported: --x0, gradcheck --x)
+
+log = logging.getLogger(__name__)
 
 #: Design variables farther than this from the nearer discrete value count as grey.
 DISCRETE_TOL = 0.01
@@ -233,6 +236,8 @@ def _optimize_locked(problem, prob, rp, opt, max_iter, seed, out: Path, resume, 
     with _population_workers(rp, problem, scheduler, workers):
         res = opt.run(rp, max_iter=max_iter, out_dir=out, resume=resume, progress=progress, seed=seed,
                       overwrite=overwrite)
+    from tqdm.auto import tqdm
+
     t0 = time.perf_counter()
     snaps = None
     if pictures:
@@ -240,11 +245,20 @@ def _optimize_locked(problem, prob, rp, opt, max_iter, seed, out: Path, resume, 
         from .simulate import step_count
 
         snaps = Snapshots(every=max(1, step_count(2.0 * rp.t_end, rp.dt) // 400))  # ~400 frames for ParaView
+    # post-processing takes a few forward runs (seconds to minutes): a bar over its two stages
+    bar = tqdm(total=2 if pictures else 1, desc="post-processing: design and benchmark runs", unit="stage",
+               disable=not progress, leave=False, mininterval=0)
+    log.info("post-processing %s: the design's own forward runs and the benchmarks", out)
     result = postprocess(prob, rp, opt, res, seed, _cache if _cache is not None else {},
                          extra_observers=[snaps] if snaps else [])
+    bar.update(1)
     files = {"result": str(out / "result.json"), "history": str(out / "history.csv")}
     if pictures:
+        bar.set_description("post-processing: pictures and VTK")
+        log.info("writing the pictures and the VTK files of %s", out)
         files.update(write_pictures(out, rp, np.asarray(res.x, float), res.history, result, snaps.result()))
+        bar.update(1)
+    bar.close()
     del result["cache"]
     result["files"] = files
     result["postprocess_time_s"] = time.perf_counter() - t0
@@ -461,7 +475,7 @@ def fd_derivative(f, x, i: int, h: float, lower, upper):
 
 def gradcheck(problem: str, overrides: dict | None = None, integrator: str | None = None, n_check: int = 3,
               h: float = GRADCHECK_H, taylor_eps: float = 1e-2, taylor_halvings: int = 4, seed: int = 0,
-              x=None, tol: float = GRADCHECK_TOL) -> dict:
+              x=None, tol: float = GRADCHECK_TOL, progress: bool = False) -> dict:
     """Adjoint gradient vs finite differences on the ``n_check`` largest-|g| components, a verdict,
     and a Taylor test.
 
@@ -498,6 +512,10 @@ def gradcheck(problem: str, overrides: dict | None = None, integrator: str | Non
     g = rp.grad(x)
     t_adj = time.perf_counter() - t0
     t0 = time.perf_counter()
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=n_check + taylor_halvings + 1, desc="gradcheck: finite differences, Taylor test",
+               unit="check", disable=not progress, leave=False, mininterval=0)
     objective = lambda xs: rp.evaluate(xs)["objective"]  # noqa: E731  (forward only, no history)
     steps = []
     for i in np.argsort(-np.abs(g)):
@@ -509,6 +527,9 @@ def gradcheck(problem: str, overrides: dict | None = None, integrator: str | Non
         den = max(abs(g[i]), abs(fd))
         steps.append({"index": int(i), "x": float(x[i]), "scheme": scheme, "adjoint": float(g[i]),
                       "fd": float(fd), "rel_error": float(abs(g[i] - fd) / den) if den > 0 else 0.0})
+        log.info("gradcheck: x[%d] = %g: adjoint %.10g, %s difference %.10g, relative error %.2e", i, x[i],
+                 g[i], scheme, fd, steps[-1]["rel_error"])
+        bar.update(1)
     if not steps:
         raise InputError(f"gradcheck checked no component: no design variable has room for a step of 2 h = "
                          f"{2 * h:g} between its bounds; use a smaller --h")
@@ -531,8 +552,11 @@ def gradcheck(problem: str, overrides: dict | None = None, integrator: str | Non
     gd = float(g @ d)
     eps_list = [taylor_eps / 2**k for k in range(taylor_halvings + 1)]
     rem = []
+    bar.total = len(steps) + len(eps_list)
     for eps in eps_list:
         rem.append(abs(objective(np.clip(x + eps * d, rp.lower, rp.upper)) - f0 - eps * gd))
+        bar.update(1)
+    bar.close()
     rates = [float(np.log2(a / b)) if a > 0 and b > 0 else None for a, b in zip(rem[:-1], rem[1:])]
     out = {"problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
            "integrator": rp.integrator, "dt": rp.dt, "n": rp.n, "f": float(f0), "h": h, "tol": tol,
@@ -552,8 +576,10 @@ def verdict_line(r: dict) -> str:
 
 # ----------------------------------------------------------------------------- CLI
 def _common(p, integrator=True):
+    from .cli import SET_HELP
+
     p.add_argument("problem", help="an optimisation problem (see `list`) or a path to a problem module")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a problem parameter")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     if integrator:
         p.add_argument("--integrator", default=None, choices=["newmark", "verlet", "rk4"],
                        help="time integrator (default: the problem's)")
@@ -634,7 +660,7 @@ def cmd_gradcheck(args):
     if args.json:
         check_output_file(args.json, "--json")  # before the analyses, not after
     r = gradcheck(args.problem, parse_set(args.set), integrator=args.integrator, n_check=args.n_check,
-                  h=args.h, tol=args.tol, x=args.x)  # h, tol, n_check are checked before the problem is built
+                  h=args.h, tol=args.tol, x=args.x, progress=not args.quiet)  # checked before the build
     keys = ("problem", "verdict", "max_rel_error", "tol", "fd_steps", "rates", "timings", "warnings")
     print(json.dumps(to_jsonable({k: r[k] for k in keys if k in r}), indent=2))  # strict JSON
     if args.json:
@@ -644,9 +670,12 @@ def cmd_gradcheck(args):
 
 
 def register(sub):
-    from .cli import add_allow_large
-    from .optim import optimizer_names
+    from .cli import add_common
+    from .optim import optimizer_class, optimizer_names
 
+    budgets = ", ".join(f"{n} {optimizer_class(n).default_max_iter}" for n in optimizer_names())
+    max_iter_help = (f"total iteration budget, resumed parts included (default: the optimiser's own: {budgets}; "
+                     "NLopt counts evaluations, the GA generations)")
     p = sub.add_parser("optimize", help="optimise a problem's design; writes result.json, history, pictures, VTK")
     _common(p)
     p.add_argument("--optimizer", default=None, choices=optimizer_names(),
@@ -655,37 +684,38 @@ def register(sub):
     p.add_argument("--criterion", default=None, choices=["objective", "peak"],
                    help="what the run minimises (default: the problem's goal quantity for the discrete "
                         "search, the GA and the baseline searches; the objective for gradient optimisers)")
-    p.add_argument("--max-iter", type=int, default=None, help="total iteration budget (resumed parts included)")
-    p.add_argument("--seed", type=int, default=None, help="random seed (genetic algorithm)")
+    p.add_argument("--max-iter", type=int, default=None, help=max_iter_help)
+    p.add_argument("--seed", type=int, default=None,
+                   help="random seed of the optimisers that draw random numbers (bga) (default: drawn, and "
+                        "recorded in result.json, so the run can be repeated)")
     p.add_argument("--out", default="out/optimize", help="run directory (default out/optimize)")
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--overwrite", action="store_true", help="start again in an --out that holds a run")
     p.add_argument("--population", type=int, default=None, help="GA population (default 50)")
     p.add_argument("--x0", metavar="FILE", default=None,
                    help="start design: a result.json (its x) or a .npy file (default: the problem's start)")
-    p.add_argument("--option", action="append", metavar="KEY=VALUE", help="an optimiser option (repeatable)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--option", action="append", metavar="KEY=VALUE",
+                   help="an optimiser option (repeatable; default: the optimiser's, docs/optimisers.md)")
     p.add_argument("--scheduler", default="inprocess", metavar="inprocess|processes|local|ADDRESS",
                    help="where the GA's populations are evaluated: here (default), worker processes, a local "
                         "dask cluster, or the dask scheduler at ADDRESS")
     p.add_argument("--workers", type=int, default=None, help="workers for processes/local (default 2)")
-    add_allow_large(p)
+    add_common(p)
     p.set_defaults(func=cmd_optimize)
 
     p = sub.add_parser("compare", help="run several optimisers on one problem; writes compare.md and a plot")
     _common(p)
     p.add_argument("--optimizers", default="ipopt,mma,bga", help="comma-separated (default ipopt,mma,bga)")
-    p.add_argument("--max-iter", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-iter", type=int, default=None, help=max_iter_help)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the optimisers that draw random numbers")
     p.add_argument("--population", type=int, default=None, help="GA population (default 50)")
-    p.add_argument("--out", default="out/compare")
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--quiet", action="store_true")
-    add_allow_large(p)
+    p.add_argument("--out", default="out/compare", help="directory; each optimiser's run in DIR/<name>")
+    p.add_argument("--resume", action="store_true", help="continue the runs saved in --out")
+    p.add_argument("--overwrite", action="store_true", help="start again in an --out that holds runs")
+    add_common(p)
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("gradcheck", help="adjoint gradient vs central finite differences, plus a Taylor test")
+    p = sub.add_parser("gradcheck", help="adjoint gradient vs finite differences (PASS/FAIL), plus a Taylor test")
     _common(p)
     p.add_argument("--n-check", type=int, default=3, metavar="K",
                    help="check the K largest-|g| components (default 3)")
@@ -695,6 +725,6 @@ def register(sub):
                    help=f"largest relative error that passes (default {GRADCHECK_TOL:g}); exit status 1 otherwise")
     p.add_argument("--x", metavar="FILE", default=None,
                    help="the design to check: a result.json (its x) or a .npy file (default: the problem's start)")
-    p.add_argument("--json", metavar="FILE", help="write the full report to FILE")
-    add_allow_large(p)
+    p.add_argument("--json", metavar="FILE", help="write the full report to FILE (default: the summary is printed)")
+    add_common(p)
     p.set_defaults(func=cmd_gradcheck)

@@ -35,5 +35,8 @@ def register(subparsers):
     p.add_argument("--bead-radius", type=float, default=None, help="bead radius in m (default 9.52e-3)")
     p.add_argument("--intruder-radius", type=float, default=None,
                    help="intruder radius in m (default (sqrt 2 - 1) x bead radius)")
-    p.add_argument("--json", metavar="FILE", help="also write the result to FILE")
+    p.add_argument("--json", metavar="FILE", help="also write the result to FILE (default: printed only)")
+    from .cli import add_common
+
+    add_common(p, allow_large=False, progress=False)
     p.set_defaults(func=cmd_collision_model)

@@ -29,11 +29,14 @@ last), so rows that finished are never lost; ``--out`` is locked for the sweep
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 import sys
 from pathlib import Path
 
 from .errors import InputError, RunFailed
+
+log = logging.getLogger(__name__)
 
 #: run-summary keys left out of the table (the same in every row) and of the default plot choice
 _CONSTANT = ("problem", "params", "integrator", "dt", "t_end", "steps")
@@ -124,11 +127,14 @@ def check_sweep_args(problem, axes, integrator, dt, t_end, scheduler, n_workers,
 
 def sweep(problem: str, axes, integrator: str = "newmark", dt: float | None = None, t_end: float | None = None,
           scheduler: str | None = "inprocess", n_workers: int = 2, retries: int = 1, fixed: dict | None = None,
-          before_task=None, on_row=None) -> dict:
+          before_task=None, on_row=None, progress: bool = False) -> dict:
     """Run every combination of ``axes`` (``[(key, values)]``); ``fixed``: overrides common to all rows.
 
     ``on_row(rows)``: called with the rows so far (``None`` where not finished) each time one finishes.
+    ``progress``: a bar over the rows, moved as each finishes.
     """
+    from tqdm.auto import tqdm
+
     from .batch import map_tasks
     from .problem import problem_label
 
@@ -137,14 +143,22 @@ def sweep(problem: str, axes, integrator: str = "newmark", dt: float | None = No
     combos = combinations(axes)
     args = [(problem, {**(fixed or {}), **c}, integrator, dt, t_end) for c in combos]
     rows: list = [None] * len(combos)
+    bar = tqdm(total=len(combos), desc=f"sweep {problem}", unit="row", disable=not progress, leave=False,
+               mininterval=0)
 
     def done(i, record):
         rows[i] = _row(i, combos[i], record)
+        bar.update(1)
+        log.info("sweep row %d of %d (%s): %s in %.2f s", i + 1, len(combos), combos[i], record["status"],
+                 record["wall_time_s"])
         if on_row is not None:
             on_row(rows)
 
-    res = map_tasks(run_row, args, scheduler=scheduler, retries=retries, n_workers=n_workers,
-                    before_task=before_task, on_done=done)
+    try:
+        res = map_tasks(run_row, args, scheduler=scheduler, retries=retries, n_workers=n_workers,
+                        before_task=before_task, on_done=done)
+    finally:
+        bar.close()
     rows = [_row(i, c, {"status": res.status[i], "error": res.errors[i], "wall_time_s": res.wall_time_s[i],
                         "attempt": res.attempts[i], "worker": res.workers[i], "value": res.values[i]})
             for i, c in enumerate(combos)]
@@ -159,20 +173,37 @@ def _is_scalar(v) -> bool:
     return isinstance(v, (int, float, str, bool)) or v is None
 
 
+def flat_outputs(outputs: dict | None, prefix: str = "") -> dict:
+    """A row's scalar outputs with nested ones under dotted keys (``partition.transmitted``)."""
+    flat = {}
+    for k, v in (outputs or {}).items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            flat.update(flat_outputs(v, key + "."))
+        elif _is_scalar(v):
+            flat[key] = v
+    return flat
+
+
+def output(row: dict, key: str):
+    """The value of a (possibly dotted) output key in a row, or None."""
+    return flat_outputs(row["outputs"]).get(key)
+
+
 def scalar_outputs(result: dict) -> list[str]:
-    """Scalar output keys, in the order the first successful rows report them."""
+    """Scalar output keys (nested ones dotted: ``partition.transmitted``), in the order the first
+    successful rows report them."""
     keys = []
     for row in result["rows"]:
-        for k, v in (row["outputs"] or {}).items():
-            if k not in _CONSTANT and k not in keys and _is_scalar(v):
+        for k in flat_outputs(row["outputs"]):
+            if k.split(".", 1)[0] not in _CONSTANT and k not in keys:
                 keys.append(k)
     return keys
 
 
 def default_plot_key(result: dict) -> str | None:
     keys = scalar_outputs(result)
-    numeric = [k for k in keys if any(isinstance((r["outputs"] or {}).get(k), (int, float))
-                                      and not isinstance((r["outputs"] or {}).get(k), bool)
+    numeric = [k for k in keys if any(isinstance(output(r, k), (int, float)) and not isinstance(output(r, k), bool)
                                       for r in result["rows"])]
     physics = [k for k in numeric if k not in _RUN_KEYS]
     return (physics or numeric or [None])[0]
@@ -194,7 +225,7 @@ def markdown_table(result: dict) -> str:
              f"{result['total_wall_time_s']:.1f} s)", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in result["rows"]:
-        o = row["outputs"] or {}
+        o = flat_outputs(row["outputs"])
         status = row["status"] if row["status"] == "ok" else f"failed: {row['error']}"
         cells = [_fmt(row["params"][k]) for k in swept] + [_fmt(status)] + [_fmt(o.get(k)) for k in outs]
         lines.append("| " + " | ".join(cells) + " |")
@@ -220,7 +251,7 @@ def plot_sweep(path, result: dict, key: str) -> str:
     for label, rows in groups.items():
         pts = []
         for row in rows:
-            y = (row["outputs"] or {}).get(key)
+            y = output(row, key)
             if isinstance(y, (int, float)) and not isinstance(y, bool) and math.isfinite(y):
                 x = row["params"][first]
                 pts.append((x if numeric_x else xs_all.index(x), float(y)))
@@ -288,7 +319,7 @@ def check_plot_key(problem: str, axes, fixed: dict, plot_key: str | None) -> Non
     if any(a.outputs is None for a in analyses):
         return
     known = [*_SUMMARY_KEYS, *(k for a in analyses for k in a.outputs)]
-    if plot_key not in known:
+    if plot_key not in known and plot_key.split(".", 1)[0] not in known:  # a nested key: its parent declared
         raise InputError(f"--plot {plot_key!r}: the problem reports no such output; it reports "
                          f"{', '.join(known)}")
 
@@ -330,7 +361,7 @@ def cmd_sweep(args):
     with RunLock(out):
         result = sweep(args.problem, axes, integrator=args.integrator, dt=args.dt, t_end=args.t_end,
                        scheduler=args.scheduler, n_workers=workers, retries=args.retries, fixed=fixed,
-                       on_row=RowWriter(out, args.problem, axes, fixed, args.integrator))
+                       on_row=RowWriter(out, args.problem, axes, fixed, args.integrator), progress=not args.quiet)
         files = write_outputs(result, out, args.plot, args.json)
     print(markdown_table(result))
     if result["n_failed"] == len(result["rows"]):
@@ -344,7 +375,7 @@ def cmd_sweep(args):
 
 
 def register(subparsers):
-    from .cli import add_allow_large
+    from .cli import add_common
 
     p = subparsers.add_parser(
         "sweep", help="run a problem forward for every combination of parameter values (in parallel); "
@@ -352,8 +383,9 @@ def register(subparsers):
     p.add_argument("problem", help="a problem name (see `list`) or a path to a problem module")
     p.add_argument("--set", action="append", metavar="KEY=V1,V2,...", required=True,
                    help="a swept parameter and its values (repeatable: the cartesian product is run)")
-    p.add_argument("--fix", action="append", metavar="KEY=VALUE", help="a parameter fixed for every row")
-    p.add_argument("--integrator", default="newmark", choices=["newmark", "rk4", "verlet"])
+    p.add_argument("--fix", action="append", metavar="KEY=VALUE",
+                   help="a parameter fixed for every row (repeatable; default: the problem's values)")
+    p.add_argument("--integrator", default="newmark", choices=["newmark", "rk4", "verlet"], help="time integrator")
     p.add_argument("--dt", type=float, default=None, help="time step in s (default: the integrator's)")
     p.add_argument("--t-end", type=float, default=None, help="end time in s (default: the problem's)")
     p.add_argument("--scheduler", default="inprocess", metavar="inprocess|processes|local|ADDRESS",
@@ -362,8 +394,9 @@ def register(subparsers):
     p.add_argument("--workers", type=int, default=None, help="worker processes for processes/local (default 2)")
     p.add_argument("--retries", type=int, default=1, help="retries of a row whose worker was lost (default 1)")
     p.add_argument("--plot", metavar="KEY", default=None,
-                   help="the scalar output to plot (default: the problem's first)")
-    p.add_argument("--json", metavar="FILE", help="also write the JSON to FILE")
+                   help="the scalar output to plot, nested ones dotted, e.g. partition.transmitted "
+                        "(default: the problem's first)")
+    p.add_argument("--json", metavar="FILE", help="also write the JSON to FILE (default: only in --out)")
     p.add_argument("--out", default="out/sweep", help="directory for sweep.json, sweep.md, sweep.png")
-    add_allow_large(p)
+    add_common(p)
     p.set_defaults(func=cmd_sweep)

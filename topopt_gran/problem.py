@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import logging
 import os
 from dataclasses import dataclass, field
 
 from .errors import InputError
 from .scene import Scene
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -224,6 +227,7 @@ def build_problem(name_or_path: str | os.PathLike, overrides: dict | None = None
     kwargs = check_overrides(name_or_path, mod, overrides)
     from .validation import call_build
 
+    log.debug("building problem %s with %s", name_or_path, kwargs or "its defaults")
     prob = call_build(mod, name_or_path, kwargs)  # InputError if build raises or returns no Problem
     prob.params = {**problem_parameters(mod), **kwargs}
     return prob

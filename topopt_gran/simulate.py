@@ -1,6 +1,7 @@
 """Run a transient: build the system, step it, feed the observers, report."""
 from __future__ import annotations
 
+import logging
 import math
 import time
 import warnings
@@ -12,6 +13,8 @@ from .assembly import System
 from .errors import InputError, InstabilityError, TopoptGranWarning
 from .integrators import make_integrator, steps_in_blocks
 from .observers import EnergyDrift
+
+log = logging.getLogger(__name__)
 
 #: Default time step of each integrator (see docs/accuracy.md for the study behind them).
 DEFAULT_DT = {"newmark": 1e-6, "verlet": 5e-8, "rk4": 5e-8}
@@ -111,7 +114,10 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     if not getattr(integ, "implicit", False) and stability_check != "off":
         from .stability import check_explicit_dt
 
-        check_explicit_dt(system, getattr(integ, "name", integrator), dt, policy=stability_check)
+        est = check_explicit_dt(system, getattr(integ, "name", integrator), dt, policy=stability_check)
+        if est is not None:
+            log.debug("%s: estimated stability limit dt_crit = %.3e s (omega_max = %.3e rad/s), dt = %.3e s",
+                      integrator, est.dt_crit, est.omega_max, dt)
     obs = list(observers)
     drift = EnergyDrift() if energy_drift else None
     if drift is not None:
@@ -128,6 +134,10 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     for o in obs:
         o.start(system, n_steps, dt)
 
+    log.log(logging.INFO if preflight else logging.DEBUG,
+            "%s: %d steps of %.3e s to t_end = %.3e s, %d particles, %d element groups%s", integrator, n_steps, dt,
+            n_steps * dt, system.n, len(system.groups), " (velocity-dependent elements)"
+            if system.velocity_dependent else "")
     t0 = time.perf_counter()
     state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
     _feed(obs, step_hook, recorder, 0, state)
@@ -140,6 +150,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
         bar.close()
     wall = time.perf_counter() - t0
 
+    log.debug("%s: %d steps in %.3f s", integrator, n_steps, wall)
     results = [o.result() for o in obs]
     drift_value = results[-1]["energy_drift"] if drift is not None else None
     dissipated = results[-1].get("dissipated_energy") if drift is not None else None

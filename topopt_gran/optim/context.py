@@ -111,8 +111,10 @@ class RunContext:
         self.replay_until = 0  # iterations whose rows the replay re-traces (already in the history)
         self._committed = None if self.log is None else {"bytes": self.log.size, "events": self.log.events}
         self.counters = _Counters(problem, self._count_offset)
+        # mininterval 0: every iteration is drawn with its own figures (tqdm's default 0.1 s
+        # throttle would show the previous iteration's)
         self.pbar = tqdm(total=max_iter, initial=self.iteration, disable=not progress,
-                         desc=optimizer.name, unit="it", leave=False)
+                         desc=optimizer.name, unit="it", leave=False, mininterval=0)
 
     # -- state restore -----------------------------------------------------
     def _restore(self, saved: dict | None) -> None:
@@ -362,8 +364,14 @@ class RunContext:
         if self.log is not None:
             self._committed = self._commit_log()
         self.save("running")
-        self.pbar.update(max(0, self.iteration - self.pbar.n))
+        # the figures first, then the count: the bar is drawn once, with this iteration's f (it
+        # showed the previous one's)
         self.pbar.set_postfix(f=f"{objective:.6g}", viol=f"{violation:.2g}", refresh=False)
+        moved = max(0, self.iteration - self.pbar.n)
+        if moved:
+            self.pbar.update(moved)
+        else:
+            self.pbar.refresh()
         if self.callback is not None:
             self.callback(row)
         return row
