@@ -323,3 +323,35 @@ def test_sweep_selects_and_plots_nested_outputs_with_a_progress_bar(tmp_path, ca
     rc = main(["sweep", "single_intruder", "--set", "intruder=tc,ptfe", "--fix", "rows=8", "--fix", "cols=8",
                "--out", str(tmp_path / "never"), "--plot", "nope.transmitted", "--quiet"])
     assert rc == 2 and "no such output" in capsys.readouterr().err and not (tmp_path / "never").exists()
+
+
+# ------------------------------------------------------------------ 3-D
+def test_optimize_a_3d_problem_writes_everything_but_the_picture_and_says_why(tmp_path):
+    """A 3-D user problem (and one without a peak): the run and its result.json are not lost to the
+    2-D picture; design.png is not drawn (a warning says so), design.vtu keeps the three coordinates."""
+    import meshio
+
+    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.errors import TopoptGranWarning
+
+    with pytest.warns(TopoptGranWarning, match="design.png is not drawn for a 3-D scene"):
+        r = optimize(str(ROOT / "tests" / "data" / "chain3d.py"), "discrete", max_iter=1, out=tmp_path, progress=False)
+    assert (tmp_path / "result.json").is_file() and not (tmp_path / "design.png").exists()
+    assert "png" not in r["files"] and r["peak"] is None
+    pts = meshio.read(tmp_path / "design.vtu").points
+    assert pts.shape[1] == 3 and np.ptp(pts[:, 0]) > 0
+
+
+def test_planar_builders_refuse_a_3d_layout():
+    from topopt_gran import lattice
+    from topopt_gran.errors import InputError
+
+    lay = lattice.Layout()
+    for i in range(3):
+        lay.add((0.02 * i, 0.0, 0.0), 0.01, "steel")
+    for build in (lambda: lattice.place_striker(lay, [0]), lambda: lattice.bounding_walls_square(lay, range(3)),
+                  lambda: lattice.bounding_walls_hex(lay, range(3))):
+        with pytest.raises(InputError, match="builds in the x-y plane; this layout is 3-D"):
+            build()
+    with pytest.raises(InputError, match="has 2 coordinates, the layout's first has 3"):
+        lattice.add_intruders(lay, [(0, 0)])

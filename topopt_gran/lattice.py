@@ -35,7 +35,11 @@ class Layout:
 
     def add(self, x, R, material, kind="bead") -> int:
         get_material(material)
-        self.X.append(np.asarray(x, dtype=float))
+        x = np.asarray(x, dtype=float)
+        if self.X and x.shape != self.X[0].shape:
+            raise InputError(f"particle {len(self.X)} at {x.tolist()} has {x.size} coordinates, the layout's "
+                             f"first has {self.X[0].size}; give every particle the same number of coordinates")
+        self.X.append(x)
         self.R.append(float(R))
         self.material.append(material)
         self.kind.append(kind)
@@ -117,12 +121,22 @@ def channel_layout(n: int, R: float = BEAD_RADIUS, material: str = "steel") -> L
     return square_layout(2, n, R, material)
 
 
+def planar(lay: Layout, what: str) -> None:
+    """Refuse a layout that is not in the x-y plane for a builder that only builds there (it would
+    place particles and walls as if the scene were flat), until 3-D builders exist."""
+    d = lay.X[0].size if lay.X else 2
+    if d != 2:
+        raise InputError(f"{what} builds in the x-y plane; this layout is {d}-D. Place the striker and walls of a "
+                         f"{d}-D scene yourself (Layout.add, Wall(point, normal), build_scene)")
+
+
 def place_striker(lay: Layout, targets, R: float = BEAD_RADIUS, material: str = "steel") -> int:
     """A striker on the -x side touching every bead in ``targets`` (one or two beads).
 
     With one target it sits on the target's row; with two it is centred
-    between them, touching both.
+    between them, touching both. (2-D layouts only.)
     """
+    planar(lay, "place_striker")
     T = np.array([lay.X[t] for t in targets])
     Rt = np.array([lay.R[t] for t in targets])
     if len(targets) == 1:
@@ -148,7 +162,8 @@ class Wall:
 
 
 def bounding_walls_square(lay: Layout, idx) -> dict[str, Wall]:
-    """Left, right, top and bottom walls touching the beads ``idx``."""
+    """Left, right, top and bottom walls touching the beads ``idx`` (2-D layouts only)."""
+    planar(lay, "bounding_walls_square")
     X = np.array([lay.X[i] for i in idx])
     R = np.array([lay.R[i] for i in idx])
     return {
@@ -160,7 +175,8 @@ def bounding_walls_square(lay: Layout, idx) -> dict[str, Wall]:
 
 
 def bounding_walls_hex(lay: Layout, idx) -> dict[str, Wall]:
-    """The six faces of a hexagonal packing (vertical left/right faces)."""
+    """The six faces of a hexagonal packing (vertical left/right faces; 2-D layouts only)."""
+    planar(lay, "bounding_walls_hex")
     X = np.array([lay.X[i] for i in idx])
     R = np.array([lay.R[i] for i in idx])
     walls = {}
