@@ -355,3 +355,39 @@ def test_planar_builders_refuse_a_3d_layout():
             build()
     with pytest.raises(InputError, match="has 2 coordinates, the layout's first has 3"):
         lattice.add_intruders(lay, [(0, 0)])
+
+
+# ------------------------------------------------------------------ documented outputs
+def documented_keys(section: str) -> set:
+    """The backticked keys of the first column of docs/outputs.md's tables under ``section``."""
+    import re
+
+    text = (ROOT / "docs" / "outputs.md").read_text()
+    part = text.split(section, 1)[1].split("\n# ", 1)[0]
+    keys = set()
+    for line in part.splitlines():
+        if line.startswith("| `"):
+            keys |= set(re.findall(r"`([a-z_0-9]+)`", line.split("|")[1]))
+    return keys
+
+
+def test_every_result_json_and_simulate_key_is_documented(tmp_path):
+    """Was: five result.json keys documented nowhere. Every key optimize and simulate write is in
+    docs/outputs.md (a key added without its line fails here)."""
+    from topopt_gran.cli_optimize import optimize
+
+    r = optimize(str(EXAMPLE_PROBLEM), "discrete", {"n": 5, "t_end": 4e-4}, max_iter=1, out=tmp_path / "run",
+                 progress=False)
+    assert set(r) <= documented_keys("## `result.json`"), set(r) - documented_keys("## `result.json`")
+    simulated = {}
+    for argv in (["simulate", str(EXAMPLE_PROBLEM), "--set", "n=5", "--set", "t_end=4e-4"],
+                 ["simulate", "chain_1d", "--set", "n=8"], ["simulate", "single_intruder", "--set", "rows=6",
+                                                            "--set", "cols=6", "--set", "t_end=2e-4"],
+                 ["simulate", str(ROOT / "examples" / "linear_spring.py"), "--set", "c=10"]):
+        out = tmp_path / "s.json"
+        rc, msg = cli([*argv, "--quiet", "--json", str(out), "--vtk", str(tmp_path / "vtk")])
+        assert rc == 0, msg
+        simulated.update(json.loads(out.read_text()))
+    documented = documented_keys("# `topopt-gran simulate` output")
+    analyses_own = {"restitution", "restitution_closed_form", "zeta"}  # the example's own analysis
+    assert set(simulated) - analyses_own <= documented, set(simulated) - analyses_own - documented

@@ -430,6 +430,7 @@ def _compare_locked(problem, optimizers, overrides, max_iter, seeds, out, integr
 def compare_markdown(results: dict) -> str:
     """The side-by-side table of a comparison (one row per method, then the benchmarks)."""
     first = next(iter(results.values()))
+    unit = f" ({first['peak_unit']})" if first.get("peak_unit") else ""
     params = ", ".join(f"{k}={v}" for k, v in first["params"].items())
     lines = [f"# {first['problem']}: optimisers compared", "",
              f"Problem parameters: {params}; integrator {first['integrator']}, dt = {first['dt']:g} s, "
@@ -437,14 +438,14 @@ def compare_markdown(results: dict) -> str:
              "Fitness = objective of the returned design (minimised). Transient / adjoint analyses and wall "
              "time are those of the optimisation run (benchmarks and post-processing not counted). "
              "`rounded` = objective of the design rounded to 0/1 (the GA's designs already are).", "",
-             "| method | fitness | rounded | greyness | peak | peak (2 t_end) | transient analyses | "
+             f"| method | fitness | rounded | greyness | peak{unit} | peak (2 t_end){unit} | transient analyses | "
              "adjoint analyses | wall time (s) | iterations | status |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         lines.append(f"| {name} | {r['objective']:.6g} | {r['objective_rounded']:.6g} | {r['greyness']:.3f} | "
                      f"{_fmt(r['peak'])} | {_fmt(r['peak_2x'])} | {r['n_forward']} | {r['n_adjoint']} | "
                      f"{r['wall_time_s']:.1f} | {r['n_iter']} | {r['status']} |")
-    lines += ["", "Benchmark designs (same objective):", "", "| design | fitness | peak | peak (2 t_end) |",
+    lines += ["", "Benchmark designs (same objective):", "", f"| design | fitness | peak{unit} | peak (2 t_end){unit} |",
               "|---|---|---|---|"]
     for k, v in first["benchmarks"].items():
         lines.append(f"| {k} | {v:.6g} | {_fmt(first['benchmarks_peak'][k])} | "

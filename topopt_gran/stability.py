@@ -189,7 +189,7 @@ def omega_max(system, v_max: float | None = None, method: str = "energy", rel_fa
         # the stiffest element on its own: trace(M_e^-1 K_e) (exact for a rank-one tangent)
         minv = np.repeat(1.0 / system.mass[bg.group.nodes], system.dim, axis=1)
         w2 = np.einsum("ka,kaa->k", minv, Ke)
-        i = int(np.argmax(w2))
+        i = int(np.flatnonzero(w2 >= w2.max() * (1 - 1e-12))[0])  # the first of equals (round-off ties)
         if w2[i] > 0 and math.sqrt(w2[i]) > best["omega"]:
             k = float(np.linalg.eigvalsh(0.5 * (Ke[i] + Ke[i].T)).max()) / bg.group.nodes.shape[1]
             dl = bg.etype.peak_compression(bg.group.subset([i]), bg.params[[i]], budget[[i]])
