@@ -2,6 +2,7 @@
 import numpy as np
 
 from topopt_gran import lattice
+from topopt_gran.analysis.restitution import linear_dashpot_restitution
 from topopt_gran.element import ElementType, register
 from topopt_gran.parameters import Param
 from topopt_gran.problem import Analysis, Problem
@@ -70,9 +71,8 @@ class Restitution(Analysis):
         v = observers[0].result()["v"][-1, :, 0]
         k, c, v0 = problem.params["k"], problem.params["c"], problem.params["v0"]
         m_eff = 1.0 / np.sum(1.0 / problem.scene.props.mass)
-        zeta = c / (2.0 * np.sqrt(k * m_eff))
-        return {"restitution": float((v[1] - v[0]) / v0), "zeta": float(zeta),
-                "restitution_closed_form": float(np.exp(-zeta * np.pi / np.sqrt(1.0 - zeta**2)))}
+        return {"restitution": float((v[1] - v[0]) / v0), "zeta": float(c / (2.0 * np.sqrt(k * m_eff))),
+                "restitution_closed_form": linear_dashpot_restitution(k, c, m_eff)}
 
 
 PARAMETERS = {"k": Param("contact spring stiffness", "N/m", 0.0, None, low_open=True),

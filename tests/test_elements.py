@@ -16,7 +16,6 @@ import pytest
 from topopt_gran import lattice
 from topopt_gran.design import TwoPhase, parametrise
 from topopt_gran.element import load_element_file
-from topopt_gran.materials import BEAD_RADIUS, MATERIALS
 from topopt_gran.observers import Observer, ProbeSignals
 from topopt_gran.problem import Problem, build_problem
 from topopt_gran.reduced import OptimizationSpec, ReducedProblem
@@ -157,39 +156,33 @@ def test_linear_spring_dashpot_collision_matches_the_closed_form_restitution(c):
     assert out["energy_drift"] < 1e-6  # kinetic + dissipated = the initial energy
 
 
-def hertz_dashpot_restitution_ode(A, m_eff, c, v0):
-    """``m_eff x'' = -A x^{3/2} - c x'`` from ``x = 0, x' = v0`` until ``x = 0`` again (DOP853, rtol 1e-12)."""
-    from scipy.integrate import solve_ivp
-
-    def f(t, y):
-        return [y[1], (-A * max(y[0], 0.0) ** 1.5 - c * y[1]) / m_eff]
-
-    def back(t, y):
-        return y[0]
-
-    back.terminal, back.direction = True, -1
-    sol = solve_ivp(f, (0, 1.0), [0.0, v0], method="DOP853", rtol=1e-12, atol=1e-22, events=back,
-                    first_step=1e-12)
-    return -sol.y_events[0][0][1] / v0
-
-
 @pytest.mark.parametrize("c", [5.0, 50.0])
 def test_hertz_dashpot_collision_matches_an_ode_integration(c):
     """Hertz contact + dashpot: no closed form (the stiffness varies with the compression), so the
-    simulated restitution is compared with an independent ODE integration of the two-body collision."""
-    s = MATERIALS["steel"]
-    sc = lattice.build_scene(lattice.chain_layout(2))
-    sc.velocity0[0, 0] = 0.2
-    lattice.add_dashpots(sc, c)
-    probe = ProbeSignals([0, 1], "v")
-    run = simulate(sc, 1e-4, "verlet", 1e-8, observers=[probe])
-    v = probe.result()["v"][-1, :, 0]
-    A = 4.0 / 3.0 * np.sqrt(BEAD_RADIUS / 2) / (2 * (1 - s.nu**2) / s.E)
-    m_eff = sc.props.mass[0] / 2
-    e_ode = hertz_dashpot_restitution_ode(A, m_eff, c, 0.2)
-    assert e_ode < 1 - 1e-3
-    assert (v[1] - v[0]) / 0.2 == pytest.approx(e_ode, rel=2e-5)
-    assert run.dissipated_energy == pytest.approx((1 - e_ode**2) * 0.5 * m_eff * 0.04, rel=1e-3)
+    simulated restitution is compared with an independent ODE integration of the two-body collision
+    (analysis/restitution.py; docs/elements.md quotes these numbers)."""
+    from topopt_gran.analysis.restitution import collision_restitution
+
+    r = collision_restitution(c=c)
+    assert r["restitution_ode"] < 1 - 1e-3
+    assert r["restitution"] == pytest.approx(r["restitution_ode"], rel=2e-5)
+    assert r["dissipated_energy"] == pytest.approx(r["dissipated_energy_ode"], rel=1e-3)
+
+
+def test_restitution_closed_form_and_its_domain():
+    from topopt_gran.analysis.restitution import hertz_dashpot_restitution_ode, linear_dashpot_restitution
+
+    assert linear_dashpot_restitution(1e7, 0.0, 0.01) == 1.0
+    with pytest.raises(ValueError, match="underdamped"):
+        linear_dashpot_restitution(1e7, 1e5, 0.01)
+    # the ODE reference reproduces the closed form when its law is linear: a sanity check of the reference
+    k, m, c = 3e7, 0.0145, 100.0
+    from scipy.integrate import solve_ivp
+
+    sol = solve_ivp(lambda t, y: [y[1], (-k * max(y[0], 0) - c * y[1]) / m], (0, 1), [0, 0.2], method="DOP853",
+                    rtol=1e-12, atol=1e-22, events=lambda t, y: y[0] if t > 0 else 1.0)
+    assert -sol.y_events[0][-1][1] / 0.2 == pytest.approx(linear_dashpot_restitution(k, c, m), rel=1e-9)
+    assert hertz_dashpot_restitution_ode(1e10, m, 0.0, 0.2) == pytest.approx(1.0, abs=1e-9)
 
 
 # ------------------------------------------------------------------ stability from the element's own tangent
