@@ -78,6 +78,8 @@ def build(case: str = "ok", t_end: float = 1e-4):
         p.E = np.array(["steel"] * 3, dtype=object)
     elif case == "node_out_of_range":
         c.nodes[0, 1] = 7
+    elif case == "kind":
+        c.kind = "hertz_spere"
     elif case == "int_arrays":  # not an error: converted to float64
         p.E = np.full(3, 193_000_000_000, dtype=np.int64)
         c.data["delta0"] = np.zeros(2, dtype=np.int64)
@@ -149,6 +151,7 @@ def make_fixtures(tmp: Path) -> dict:
     for name, text in MODULES.items():
         (tmp / name).write_text(text)
     (tmp / "a_file").write_text("a regular file, not a directory\n")
+    np.save(tmp / "x11.npy", np.full(11, 0.5))
     run = tmp / "run_hex_min_end"
     if not (run / "state.json").exists():
         from topopt_gran.cli_optimize import optimize
@@ -211,6 +214,30 @@ def empty_target_in_objective(tmp):
     prob = build_problem("hex_min_end", HEX)
     prob.optimization.objective = lambda: NestedPNorm([Target(ParticleEnergy(np.array([], dtype=int)))])
     ReducedProblem(prob)
+
+
+def dashpot_negative(tmp):
+    from topopt_gran import lattice
+
+    lattice.add_dashpots(lattice.build_scene(lattice.chain_layout(3)), -1.0)
+
+
+def element_name_taken(tmp):
+    from topopt_gran.element import ElementType, register
+
+    class MyHertz(ElementType):
+        name = "hertz_sphere"
+
+    register(MyHertz())
+
+
+def force_target_on_dashpot(tmp):
+    from topopt_gran import lattice
+    from topopt_gran.assembly import System
+    from topopt_gran.responses import ReactionForce
+
+    sc = lattice.add_dashpots(lattice.build_scene(lattice.chain_layout(3)), 1.0)
+    ReactionForce("dashpots", [0]).bind(System(sc))
 
 
 def material_poisson(tmp):
@@ -554,6 +581,27 @@ BAD_INPUTS = [
     ("simulate_dt_string", "simulate(..., dt='1e-6') (API)", simulate_dt_string,
      r"dt='1e-6' must be a positive time step in seconds \(a number, not a str\)"),
     ("problem_as_path", "a pathlib.Path for the problem (API; was: AttributeError)", problem_as_path, None),
+    # issue 16: evaluating designs, gradcheck, elements of one's own
+    ("design_no_optimisation", "simulate --design for a problem without a design",
+     ["simulate", "chain_1d", "--design", "{tmp}/x11.npy"],
+     r"--design: problem 'chain_1d' declares no design \(no OptimizationSpec\)"),
+    ("design_wrong_length_file", "simulate --design x.npy of the wrong length",
+     ["simulate", "dispersion", "--set", "rows=4", "--set", "cols=4", "--design", "{tmp}/x11.npy"],
+     r"--design: the design has 11 entries; this problem has 6 design variables"),
+    ("gradcheck_tol_zero", "gradcheck --tol 0", ["gradcheck", "hex_min_end", "--set", "k=3", "--tol", "0"],
+     r"tol=0\.0 is out of range: tol takes float in \(0, 1\]"),
+    ("gradcheck_x_missing", "gradcheck --x of a missing file",
+     ["gradcheck", "hex_min_end", "--set", "k=3", "--x", "{tmp}/missing.npy"],
+     r"--x .*missing\.npy: no such file; give a result\.json"),
+    ("dashpot_negative", "a dashpot with c = -1 N s/m (API)", dashpot_negative,
+     r"dashpot coefficient c of 'contacts'=-1\.0 is out of range"),
+    ("element_name_taken", "an element type named like a built-in one (API)", element_name_taken,
+     r"element type name 'hertz_sphere' is taken by topopt_gran\.elements\.hertz_sphere\.HertzSphere"),
+    ("element_kind_unknown", "an element group of an unknown kind", ["simulate", "{tmp}/bad_scene.py",
+                                                                     "--set", "case=kind"],
+     r"unknown element type 'hertz_spere'; known: damper, dashpot, hertz_sphere"),
+    ("force_target_on_dashpot", "a reaction-force target on a dashpot group (API)", force_target_on_dashpot,
+     r"reaction-force target on 'dashpots': its element type 'dashpot' depends on velocities"),
 ]
 
 

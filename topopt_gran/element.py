@@ -354,7 +354,7 @@ def register(etype: ElementType) -> ElementType:
     if not isinstance(etype.name, str) or not etype.name:
         raise InputError(f"element type {type(etype).__name__} has no name; set the class attribute name = '...'")
     old = _REGISTRY.get(etype.name)
-    if old is not None and _qualname(old) != _qualname(etype):
+    if old is not None and _identity(old) != _identity(etype):
         raise InputError(f"element type name {etype.name!r} is taken by {_qualname(old)}; give "
                          f"{_qualname(etype)} another name")
     _REGISTRY[etype.name] = etype
@@ -362,14 +362,20 @@ def register(etype: ElementType) -> ElementType:
 
 
 def _qualname(obj) -> str:
-    """The class of ``obj`` as ``where.QualName``: its source file where the class has methods (a
-    file loaded twice under two module names is the same class), else its module."""
+    """The class of ``obj`` as ``module.QualName`` (for messages)."""
+    cls = type(obj)
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def _identity(obj) -> str:
+    """What makes two element classes the same: their source file and name where the class has
+    methods (a file loaded twice, under two module names, is the same class), else the module."""
     cls = type(obj)
     for v in vars(cls).values():
         code = getattr(v, "__code__", None)
         if code is not None:
             return f"{code.co_filename}:{cls.__qualname__}"
-    return f"{cls.__module__}.{cls.__qualname__}"
+    return _qualname(obj)
 
 
 def load_element_file(path) -> list[str]:

@@ -255,7 +255,7 @@ def _coefficient(c, n: int, what: str) -> np.ndarray:
 
     if np.ndim(c) == 0:
         check_arg(what, float(c) if isinstance(c, (int, np.integer)) and not isinstance(c, bool) else c, float,
-                  Param("damping coefficient", "N s/m", 0.0, None))
+                  Param("damping coefficient", "N s/m", 0.0, None), name="c")
     a = np.broadcast_to(np.asarray(c, dtype=float), (n,)).copy()
     if not np.all(np.isfinite(a) & (a >= 0)):
         raise InputError(f"{what}: every damping coefficient must be a finite number >= 0 (N s/m)")
