@@ -25,7 +25,7 @@ from topopt_gran.analysis.equipartition import run_equipartition
 from topopt_gran.analysis.independence import check_prescription, independence_study, line_run
 from topopt_gran.analysis.partition import TimedGroupEnergy
 from topopt_gran.analysis.solitary import adjacent_pulse, chain_pulse
-from topopt_gran.cli import _jsonable
+from topopt_gran.io import to_jsonable as _jsonable
 from topopt_gran.problem import build_problem
 from topopt_gran.simulate import simulate
 

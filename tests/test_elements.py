@@ -317,3 +317,15 @@ def test_vtk_writes_every_element_parameter_under_its_name_and_nan_where_absent(
     codes = element_type_codes()
     np.testing.assert_array_equal(lines["element_type"], [codes["linear_spring"], codes["dashpot"]])
     assert int(mesh.field_data["element_type_code_dashpot"][0]) == codes["dashpot"]
+
+
+@pytest.mark.parametrize("integrator", ["newmark", "verlet", "rk4"])
+def test_damped_checkpointed_gradient_equals_store_all(integrator):
+    """The checkpointed history recomputes damped segments with the same steps (bitwise states)."""
+    sc, param = damped_chain()
+    g = {}
+    for hist in ("store", "checkpoint"):
+        rp = reduced(sc, param, integrator)
+        rp.history = hist
+        g[hist] = rp.grad(rp.x0)
+    assert np.abs(g["store"] - g["checkpoint"]).max() <= 1e-12 * np.abs(g["store"]).max()

@@ -391,3 +391,16 @@ def test_every_result_json_and_simulate_key_is_documented(tmp_path):
     documented = documented_keys("# `topopt-gran simulate` output")
     analyses_own = {"restitution", "restitution_closed_form", "zeta"}  # the example's own analysis
     assert set(simulated) - analyses_own <= documented, set(simulated) - analyses_own - documented
+
+
+def test_an_unseeded_ga_records_the_seed_it_drew_and_that_seed_repeats_the_run(tmp_path):
+    """Was: unseeded GA runs differed and recorded ``"seed": null``."""
+    from topopt_gran.cli_optimize import optimize
+
+    kw = dict(overrides={"n": 5, "t_end": 4e-4}, max_iter=2, progress=False, pictures=False,
+              options={"population": 4})
+    first = optimize(str(EXAMPLE_PROBLEM), "bga", out=tmp_path / "a", **kw)
+    assert isinstance(first["seed"], int) and first["seed"] == first["info"]["seed"]
+    again = optimize(str(EXAMPLE_PROBLEM), "bga", out=tmp_path / "b", seed=first["seed"], **kw)
+    assert again["x"] == first["x"] and again["objective"] == first["objective"]
+    assert again["seed"] == first["seed"]
