@@ -72,3 +72,27 @@ def test_simulate_and_gradcheck_run_the_plugin_problem(plugin_python):
     for integrator in ("verlet", "rk4"):  # its stability estimate comes from its own tangent
         r = run(py, "simulate", "plug_chain", "--integrator", integrator, "--quiet", cwd=root)
         assert r.returncode == 0, r.stderr
+
+
+def test_a_plugin_that_fails_to_load_is_named_with_its_package(monkeypatch):
+    """A broken installed package is one message naming it and its entry point, not a traceback."""
+    from topopt_gran import element, problem
+    from topopt_gran.errors import InputError
+
+    class Dist:
+        name = "brokenplug"
+
+    class BrokenEP:
+        name, value, dist = "broken", "brokenplug.module", Dist()
+
+        def load(self):
+            raise ImportError("No module named 'brokenplug'")
+
+    monkeypatch.setattr(element, "entry_points", lambda group: [BrokenEP()])
+    monkeypatch.setattr(element, "_PLUGINS_LOADED", set())
+    with pytest.raises(InputError, match="element plugin 'broken' = 'brokenplug.module' .*package brokenplug.* "
+                                         "failed to load: ImportError"):
+        element.load_plugins()
+    with pytest.raises(InputError, match="problem 'broken' of package brokenplug .* failed to load"):
+        problem.load_problem_module("broken")
+    assert "broken" in problem.known_problems() and problem.problem_origin("broken").startswith("package brokenplug")
