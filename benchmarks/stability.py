@@ -312,7 +312,10 @@ def report(data, quick, path, fig_rel):
          "Gershgorin bound on `M^-1/2 K M^-1/2` with every contact at its peak; "
          "`dt_crit = 2/omega_max` (Verlet), `2 sqrt(2)/omega_max` (RK4). The *collision* variant uses each "
          "pair's two-body collision at twice the impact speed instead: closer on ordinary scenes, but not a "
-         "bound (it misses near-void particles squeezed by heavy neighbours).", "",
+         "bound (it misses near-void particles squeezed by heavy neighbours). Each element type gives its own "
+         "tangent at that energy (`peak_tangent`, docs/elements.md): the Hertz types in this closed form, "
+         "another type (a linear spring, a user's) by a search over its own energy and tangent; dashpots "
+         "and dampers add their damping matrix to RK4's limit.", "",
          f"![limits]({fig_rel})", "",
          "## Estimated against observed limits", "",
          "Observed: bisection on dt, unstable = NaN or an energy drift above 100 % over the run "
