@@ -391,6 +391,10 @@ def test_every_result_json_and_simulate_key_is_documented(tmp_path):
     documented = documented_keys("# `topopt-gran simulate` output")
     analyses_own = {"restitution", "restitution_closed_form", "zeta"}  # the example's own analysis
     assert set(simulated) - analyses_own <= documented, set(simulated) - analyses_own - documented
+    from topopt_gran.cli_optimize import gradcheck
+
+    g = gradcheck(str(EXAMPLE_PROBLEM), {"n": 5, "t_end": 4e-4}, n_check=1, taylor_halvings=1)
+    assert set(g) <= documented_keys("# `topopt-gran gradcheck` output"), set(g)
 
 
 def test_an_unseeded_ga_records_the_seed_it_drew_and_that_seed_repeats_the_run(tmp_path):
