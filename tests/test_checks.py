@@ -35,7 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 ZERO_MEANS = {(p, "w") for p in ("hex_min_end", "hex_min_center", "hex_max_sides", "dispersion", "deflection",
                                  "layered")} | {
     ("dispersion", "n_max"), ("deflection", "n_max"), ("dispersion", "x0"), ("deflection", "x0"),
-    ("equipartition", "v0"), ("equipartition", "t_end"), ("two_intruders", "cols"), ("two_intruders", "t_end")}
+    ("equipartition", "v0"), ("equipartition", "t_end"), ("equipartition", "damping"), ("two_intruders", "cols"),
+    ("two_intruders", "t_end")}
 
 
 def assert_refused(argv: list[str], names: str) -> None:
@@ -171,6 +172,8 @@ FLAGS = [  # (command line without the flag, flag, bad values)
      "--workers", ["-1", "0", "abc", "100000"]),
     (["gradcheck", "hex_min_end", "--set", "k=3"], "--n-check", ["-1", "0", "abc"]),
     (["gradcheck", "hex_min_end", "--set", "k=3"], "--h", ["nan", "inf", "-1", "0", "1e300", "abc"]),
+    (["gradcheck", "hex_min_end", "--set", "k=3"], "--tol", ["nan", "inf", "-1", "0", "2", "1e300", "abc"]),
+    (["gradcheck", "hex_min_end", "--set", "k=3"], "--x", ["{tmp}/missing.npy", "{tmp}/never"]),
     (["sweep", "chain_1d", "--set", "n=4,5", "--out", OUT], "--retries", ["-1", "abc", "1000"]),
     (["sweep", "chain_1d", "--set", "n=4,5", "--scheduler", "processes", "--out", OUT], "--workers",
      ["-1", "0", "abc"]),
@@ -184,7 +187,7 @@ def test_every_bad_flag_value_is_refused(base, flag, values, tmp_path):
     argv = [a.format(tmp=tmp_path) for a in base]
     name = flag.lstrip("-").replace("-", "_")
     for value in values:
-        rc, msg = cli([*argv, flag, value])
+        rc, msg = cli([*argv, flag, value.format(tmp=tmp_path)])
         assert rc == 2 and "Traceback" not in msg and len(msg.strip().splitlines()) == 1, (flag, value, msg)
         # the message names the flag or its API name (population is the GA's option)
         assert re.search(rf"{flag}|\b{name}\b|option population", msg), (flag, value, msg)
@@ -272,3 +275,33 @@ def test_memory_estimate_refuses_what_the_machine_cannot_hold(monkeypatch):
     with pytest.raises(InputError, match=r"would hold about .* GiB of records, more than the .* available"):
         simulate(sc, 1e-2, "newmark", 1e-6, observers=[ProbeSignals(np.arange(6), "v")])  # 10^4 rows of 6 x 2
     simulate(sc, 1e-4, "newmark", 1e-6, observers=[ProbeSignals(np.arange(6), "v", every=100)])  # 2 rows: fine
+
+
+def test_wave_speed_of_a_pulse_that_has_not_reached_the_far_bead_is_null_with_the_t_end_it_needs(tmp_path):
+    """Issue 16: ``chain_1d --set n=60`` reported -853.68 m/s with status ok (the argmax of a bead the
+    pulse had not reached). Now: null, with the t_end the pulse needs; at that t_end the speed is
+    measured and within 2 % of Nesterenko's (the continuum long-wave value, MODEL.md section 9)."""
+    out, _ = run_json(["simulate", "chain_1d", "--set", "n=60"], tmp_path)
+    assert out["wave_speed"] is None and out["nesterenko_speed"] is None
+    m = re.search(r"has not passed bead 45 .* increase t_end \(the pulse needs about ([0-9.e-]+) s", out["wave_speed_reason"])
+    assert m, out["wave_speed_reason"]
+    needed = float(m.group(1))
+    assert 1.5e-3 < needed < 4e-3
+    ok, _ = run_json(["simulate", "chain_1d", "--set", "n=60", "--t-end", str(needed)], tmp_path)
+    assert ok["wave_speed"] > 0 and "wave_speed_reason" not in ok
+    assert abs(ok["wave_speed"] / ok["nesterenko_speed"] - 1) < 0.02
+
+
+def test_wave_speed_takes_the_leading_pulse_not_a_larger_later_peak():
+    """A later, larger velocity peak (a reflection, a rebound) at either bead is not the leading pulse."""
+    from topopt_gran.analysis.wave import WaveSpeed
+
+    t = np.linspace(0.0, 1.0, 1001)
+    pulse = lambda t0, a=1.0: a * np.exp(-((t - t0) / 0.02) ** 2)  # noqa: E731
+    v = np.stack([pulse(0.2) + pulse(0.8, 3.0), pulse(0.4) + pulse(0.9, 5.0)], axis=1)
+    w = WaveSpeed("chain", first=0, last=1)
+    assert w._unmeasurable(np.arange(2), 0, 1, t, v, 1.0) is None
+    t1, t2 = w._pulse_times(t, v, 0, 1)
+    assert t1 == pytest.approx(0.2, abs=1e-4) and t2 == pytest.approx(0.4, abs=1e-4)
+    cut = t < 0.3  # the pulse at bead 1 has not come, only noise-free rest
+    assert "has not passed bead 1" in w._unmeasurable(np.arange(2), 0, 1, t[cut], v[cut], 1.0)

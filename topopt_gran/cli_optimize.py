@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -32,6 +34,9 @@ import numpy as np
 
 from .checks import Param, check_arg
 from .errors import InputError
+from .io import load_design  # noqa: F401  (re-exported: --x0, gradcheck --x)
+
+log = logging.getLogger(__name__)
 
 #: Design variables farther than this from the nearer discrete value count as grey.
 DISCRETE_TOL = 0.01
@@ -91,33 +96,6 @@ def parse_options(items) -> dict:
     return parse_set(items, "--option", _json_or_text)
 
 
-def load_design(source, n: int, what: str = "--x0") -> np.ndarray:
-    """A design vector from an array, a ``.npy`` file or a ``result.json`` (its ``x``), checked to
-    have ``n`` finite entries."""
-    if isinstance(source, (str, os.PathLike)):
-        path = Path(source)
-        if not path.is_file():
-            raise InputError(f"{what} {path}: no such file; give a result.json (its x is used) or a .npy file")
-        try:
-            if path.suffix == ".npy":
-                x = np.load(path, allow_pickle=False)
-            else:
-                x = json.loads(path.read_text())["x"]
-        except (ValueError, KeyError, TypeError, OSError) as exc:
-            raise InputError(f"{what} {path}: cannot read a design from it ({type(exc).__name__}: {exc}); "
-                             "give a result.json with an 'x' list or a .npy array") from None
-    else:
-        x = source
-    try:
-        x = np.asarray(x, dtype=float).ravel()
-    except (TypeError, ValueError):
-        raise InputError(f"{what}: the design is not a list of numbers") from None
-    if x.size != n or not np.isfinite(x).all():
-        raise InputError(f"{what}: the design has {x.size} entries{'' if np.isfinite(x).all() else ' (not all finite)'}; "
-                         f"this problem has {n} design variables")
-    return x
-
-
 def rounded(rp, x) -> np.ndarray:
     """``x`` rounded to the nearer of the problem's two discrete values (ties low, as the GA)."""
     lo, hi = (np.broadcast_to(np.asarray(v, float), (rp.n,)) for v in rp.discrete_values)
@@ -126,22 +104,9 @@ def rounded(rp, x) -> np.ndarray:
 
 
 def design_values(rp, x) -> np.ndarray:
-    """Grey value in [0, 1] of every particle for the picture and the VTK file.
-
-    Designed particles: ``xi`` (two-phase), ``phi`` (material problems: 1 =
-    material A), ``e`` (modulus law), ``xi (1 + phi) / 2`` (three-phase: empty
-    0, material B 1/2, material A 1). Other particles: 1 (striker, lattice
-    beads of fixed material).
-    """
-    f = rp.param.fields(x)
-    if "xi" in f and "phi" in f:
-        v = f["xi"] * (1.0 + f["phi"]) / 2.0
-    else:
-        v = f[next(k for k in ("xi", "phi", "e") if k in f)]
-    out = np.ones(rp.scene.n)
-    on = rp.param.particles >= 0
-    out[rp.param.particles[on]] = np.clip(v[on], 0.0, 1.0)
-    return out
+    """Grey value in [0, 1] of every particle for the picture and the VTK file
+    (:meth:`topopt_gran.design.Parametrisation.particle_values`)."""
+    return rp.param.particle_values(x, rp.scene.n)
 
 
 def design_legend(rp):
@@ -271,6 +236,8 @@ def _optimize_locked(problem, prob, rp, opt, max_iter, seed, out: Path, resume, 
     with _population_workers(rp, problem, scheduler, workers):
         res = opt.run(rp, max_iter=max_iter, out_dir=out, resume=resume, progress=progress, seed=seed,
                       overwrite=overwrite)
+    from tqdm.auto import tqdm
+
     t0 = time.perf_counter()
     snaps = None
     if pictures:
@@ -278,11 +245,20 @@ def _optimize_locked(problem, prob, rp, opt, max_iter, seed, out: Path, resume, 
         from .simulate import step_count
 
         snaps = Snapshots(every=max(1, step_count(2.0 * rp.t_end, rp.dt) // 400))  # ~400 frames for ParaView
+    # post-processing takes a few forward runs (seconds to minutes): a bar over its two stages
+    bar = tqdm(total=2 if pictures else 1, desc="post-processing: design and benchmark runs", unit="stage",
+               disable=not progress, leave=False, mininterval=0)
+    log.info("post-processing %s: the design's own forward runs and the benchmarks", out)
     result = postprocess(prob, rp, opt, res, seed, _cache if _cache is not None else {},
                          extra_observers=[snaps] if snaps else [])
+    bar.update(1)
     files = {"result": str(out / "result.json"), "history": str(out / "history.csv")}
     if pictures:
+        bar.set_description("post-processing: pictures and VTK")
+        log.info("writing the pictures and the VTK files of %s", out)
         files.update(write_pictures(out, rp, np.asarray(res.x, float), res.history, result, snaps.result()))
+        bar.update(1)
+    bar.close()
     del result["cache"]
     result["files"] = files
     result["postprocess_time_s"] = time.perf_counter() - t0
@@ -294,9 +270,13 @@ def _optimize_locked(problem, prob, rp, opt, max_iter, seed, out: Path, resume, 
 def over_twice_t_end(rp, x, extra_observers=()) -> dict:
     """The design re-simulated over ``2 t_end`` (a design that only delays the wave shows):
     its peak trace, or ``{"peak": nan}`` for a problem that declares no peak."""
-    if rp.spec.peak is None:
-        simulate_only = rp.evaluate(x, t_end=2.0 * rp.t_end)
-        return {"peak": float("nan"), "objective": simulate_only["objective"]}
+    if rp.spec.peak is None:  # the run still feeds extra_observers (the VTK series)
+        from .simulate import simulate
+
+        resp = rp.spec.objective()
+        simulate(rp.scene, 2.0 * rp.t_end, rp.integrator, rp.dt, observers=[resp, *extra_observers],
+                 props=rp.props(x), energy_drift=False)
+        return {"peak": None, "objective": resp.value() * rp.spec.objective_scale + rp._penalty(x)}
     return peak_trace(rp, x, 2.0 * rp.t_end, extra_observers=extra_observers)
 
 
@@ -317,24 +297,30 @@ def postprocess(prob, rp, opt, res, seed, cache: dict, extra_observers=()) -> di
     cons = {c.name: {"value": float(c.value(x)), "lower": float(c.lower), "upper": float(c.upper)}
             for c in rp.constraints}
     spec = prob.optimization
+
+    def peak_of(e):  # a problem that declares no peak has none to report: null, not a number
+        return None if spec.peak is None else float(e.get("peak", np.nan))
+
     return {
         "problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
         "optimizer": opt.name, "options": opt.resume_options(), "seed": res.seed,
         "criterion": rp.criterion, "criterion_value": float(res.objective),
         "integrator": rp.integrator, "dt": rp.dt, "t_end": rp.t_end, "n": rp.n,
         "objective": float(own["objective"]),
-        "x": x, "greyness": float(res.greyness), "constraint_violation": float(res.constraint_violation),
+        "x": x, "design_variables": rp.param.describe_variables(rp.scene.sites),
+        "greyness": float(res.greyness), "constraint_violation": float(res.constraint_violation),
         "constraints": cons, "n_intruders": n_intruders(rp, x),
-        "objective_rounded": float(own_r["objective"]), "peak_rounded": float(own_r.get("peak", np.nan)),
+        "objective_rounded": float(own_r["objective"]), "peak_rounded": peak_of(own_r),
         "n_forward": int(counts[0]), "n_adjoint": int(counts[1]), "n_iter": int(res.n_iter),
         "wall_time_s": float(res.wall_time_s),
-        "start": {"objective": float(start["objective"]), "peak": float(start.get("peak", np.nan))},
+        "start": {"objective": float(start["objective"]), "peak": peak_of(start)},
         "benchmarks": {k: v["objective"] for k, v in bench.items()},
-        "benchmarks_peak": {k: v["peak"] for k, v in bench.items()},
+        "benchmarks_peak": {k: peak_of(v) for k, v in bench.items()},
         "benchmarks_violation": {k: v["max_violation"] for k, v in bench.items()},
-        "peak": float(own.get("peak", np.nan)), "peak_2x": float(own_2x.get("peak", np.nan)),
-        "peak_unit": spec.peak_unit, "peak_quantity": spec.peak_label,
-        "benchmarks_peak_2x": {k: float(v["peak"]) for k, v in cache["traces"].items()},
+        "peak": peak_of(own), "peak_2x": peak_of(own_2x),
+        "peak_unit": None if spec.peak is None else spec.peak_unit,
+        "peak_quantity": None if spec.peak is None else spec.peak_label,
+        "benchmarks_peak_2x": {k: peak_of(v) for k, v in cache["traces"].items()},
         "beats_benchmarks": bool(all(own["criterion"] < v["criterion"] for v in bench.values())),
         "status": res.status, "message": res.message,
         "x_best": res.x_best, "objective_best": res.objective_best, "info": dict(res.info),
@@ -360,10 +346,16 @@ def write_pictures(out: Path, rp, x, history, result: dict, frames: dict) -> dic
     dv = design_values(rp, x)
     targets = ["targets"] if "targets" in rp.scene.groups else []
     files = {"vtu": write_design(out / "design.vtu", sc, design=dv, targets=targets)}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "pyvista cannot render off-screen": matplotlib is fine
-        files["png"] = render_design(out / "design.png", sc, design_values=dv, targets=targets,
-                                     legend=design_legend(rp))
+    if sc.dim == 2:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "pyvista cannot render off-screen": matplotlib is fine
+            files["png"] = render_design(out / "design.png", sc, design_values=dv, targets=targets,
+                                         legend=design_legend(rp))
+    else:  # the picture would flatten the scene: say so, and write everything else
+        from .errors import TopoptGranWarning
+
+        warnings.warn(f"design.png is not drawn for a {sc.dim}-D scene (a top view would hide beads behind "
+                      "each other); open design.vtu in ParaView", TopoptGranWarning, stacklevel=2)
     files["series"] = write_series(out / "series", sc, frames["t"], frames["u"], frames["v"], frames["energy"],
                                    frames["contact_force"], design=dv, targets=targets)
     cache = result["cache"]
@@ -438,6 +430,7 @@ def _compare_locked(problem, optimizers, overrides, max_iter, seeds, out, integr
 def compare_markdown(results: dict) -> str:
     """The side-by-side table of a comparison (one row per method, then the benchmarks)."""
     first = next(iter(results.values()))
+    unit = f" ({first['peak_unit']})" if first.get("peak_unit") else ""
     params = ", ".join(f"{k}={v}" for k, v in first["params"].items())
     lines = [f"# {first['problem']}: optimisers compared", "",
              f"Problem parameters: {params}; integrator {first['integrator']}, dt = {first['dt']:g} s, "
@@ -445,45 +438,80 @@ def compare_markdown(results: dict) -> str:
              "Fitness = objective of the returned design (minimised). Transient / adjoint analyses and wall "
              "time are those of the optimisation run (benchmarks and post-processing not counted). "
              "`rounded` = objective of the design rounded to 0/1 (the GA's designs already are).", "",
-             "| method | fitness | rounded | greyness | peak | peak (2 t_end) | transient analyses | "
+             f"| method | fitness | rounded | greyness | peak{unit} | peak (2 t_end){unit} | transient analyses | "
              "adjoint analyses | wall time (s) | iterations | status |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         lines.append(f"| {name} | {r['objective']:.6g} | {r['objective_rounded']:.6g} | {r['greyness']:.3f} | "
-                     f"{r['peak']:.4g} | {r['peak_2x']:.4g} | {r['n_forward']} | {r['n_adjoint']} | "
+                     f"{_fmt(r['peak'])} | {_fmt(r['peak_2x'])} | {r['n_forward']} | {r['n_adjoint']} | "
                      f"{r['wall_time_s']:.1f} | {r['n_iter']} | {r['status']} |")
-    lines += ["", "Benchmark designs (same objective):", "", "| design | fitness | peak | peak (2 t_end) |",
+    lines += ["", "Benchmark designs (same objective):", "", f"| design | fitness | peak{unit} | peak (2 t_end){unit} |",
               "|---|---|---|---|"]
     for k, v in first["benchmarks"].items():
-        lines.append(f"| {k} | {v:.6g} | {first['benchmarks_peak'][k]:.4g} | "
-                     f"{first['benchmarks_peak_2x'].get(k, float('nan')):.4g} |")
-    lines.append(f"| start design | {first['start']['objective']:.6g} | {first['start']['peak']:.4g} | |")
+        lines.append(f"| {k} | {v:.6g} | {_fmt(first['benchmarks_peak'][k])} | "
+                     f"{_fmt(first['benchmarks_peak_2x'].get(k))} |")
+    lines.append(f"| start design | {first['start']['objective']:.6g} | {_fmt(first['start']['peak'])} | |")
     return "\n".join(lines) + "\n"
 
 
 # ----------------------------------------------------------------------------- gradcheck
-def gradcheck(problem: str, overrides: dict | None = None, integrator: str | None = None, n_check: int = 3,
-              h: float = 1e-5, taylor_eps: float = 1e-2, taylor_halvings: int = 4, seed: int = 0,
-              x: np.ndarray | None = None) -> dict:
-    """Adjoint gradient vs central differences on the ``n_check`` largest-|g| components, and a Taylor test.
+#: ``gradcheck``'s defaults: the finite-difference step and the relative error it calls a PASS. Central
+#: differences of these objectives at h = 1e-5 carry ~2e-5 of truncation error (it falls as h^2:
+#: 1.6e-7 at 1e-6, hex_min_end k = 3), so the default step is 1e-6 and the tolerance 1e-5.
+GRADCHECK_H = 1e-6
+GRADCHECK_TOL = 1e-5
 
-    FD: ``(f(x + h e_i) - f(x - h e_i)) / 2h``; components where ``x_i +- h``
-    leaves the bounds are skipped. Relative error
-    ``|g - fd| / max(|g|, |fd|)``. Taylor test along a random direction
-    ``d`` (scaled to stay in the bounds): ``r(eps) = |f(x + eps d) - f(x) - eps g.d|``
-    for ``eps = taylor_eps / 2^k``, ``k = 0..taylor_halvings``; the rates
-    ``log2(r(eps) / r(eps/2))`` are ~2 where ``f`` is smooth (contacts
-    opening and closing make it only C^1: see tests/test_adjoint.py).
+
+def fd_derivative(f, x, i: int, h: float, lower, upper):
+    """``(scheme, df/dx_i)`` by second-order finite differences of ``f`` that stay in the bounds:
+    central ``(f(x+h) - f(x-h)) / 2h`` inside, one-sided ``(-3 f(x) + 4 f(x+h) - f(x+2h)) / 2h``
+    (or its mirror) at a bound; ``(None, nan)`` if not even ``2h`` fits between the bounds."""
+    def at(step):
+        xs = x.copy()
+        xs[i] += step
+        return f(xs)
+
+    if x[i] - h >= lower[i] and x[i] + h <= upper[i]:
+        return "central", (at(h) - at(-h)) / (2 * h)
+    if x[i] + 2 * h <= upper[i]:
+        return "forward", (-3 * f(x) + 4 * at(h) - at(2 * h)) / (2 * h)
+    if x[i] - 2 * h >= lower[i]:
+        return "backward", (3 * f(x) - 4 * at(-h) + at(-2 * h)) / (2 * h)
+    return None, float("nan")
+
+
+def gradcheck(problem: str, overrides: dict | None = None, integrator: str | None = None, n_check: int = 3,
+              h: float = GRADCHECK_H, taylor_eps: float = 1e-2, taylor_halvings: int = 4, seed: int = 0,
+              x=None, tol: float = GRADCHECK_TOL, progress: bool = False) -> dict:
+    """Adjoint gradient vs finite differences on the ``n_check`` largest-|g| components, a verdict,
+    and a Taylor test.
+
+    ``x``: the design checked (an array, a ``.npy`` file or a ``result.json``; default the
+    problem's start). FD (:func:`fd_derivative`): central where ``x_i +- h`` stays in the bounds,
+    second-order one-sided at a bound (a 0/1 design is checked, not skipped). Relative error
+    ``|g - fd| / max(|g|, |fd|)``; ``verdict`` is ``PASS`` if every checked component is within
+    ``tol``, ``FAIL`` if one is not, ``INCONCLUSIVE`` (with a warning) if the gradient and the
+    differences are zero at every checked component, which shows nothing (e.g. the wave does not
+    reach the targets by ``t_end``). A check that can check no component is refused. Taylor test
+    along a random direction ``d`` (scaled to stay in the bounds):
+    ``r(eps) = |f(x + eps d) - f(x) - eps g.d|`` for ``eps = taylor_eps / 2^k``,
+    ``k = 0..taylor_halvings``; the rates ``log2(r(eps) / r(eps/2))`` are ~2 where ``f`` is smooth
+    (contacts opening and closing make it only C^1: see tests/test_adjoint.py).
     """
+    import warnings
+
+    from .errors import TopoptGranWarning
+
     for label, value, kind, spec in (
             ("n_check", n_check, int, Param("gradient components checked (--n-check)", "", 1, 100_000)),
             ("h", h, float, Param("finite-difference step in design units (--h)", "", 0.0, 0.1, low_open=True)),
+            ("tol", tol, float, Param("largest relative error that passes (--tol)", "", 0.0, 1.0, low_open=True)),
             ("taylor_eps", taylor_eps, float, Param("first Taylor step", "", 0.0, 1.0, low_open=True)),
             ("taylor_halvings", taylor_halvings, int, Param("Taylor step halvings", "", 1, 40)),
             ("seed", seed, int, Param("seed of the Taylor direction", "", 0, None))):
         check_arg(label, value, kind, spec)
     prob, rp = reduced_problem(problem, overrides, integrator)
-    x = rp.x0.copy() if x is None else rp.param.check(x)
+    x = rp.x0.copy() if x is None else rp.param.check(load_design(x, rp.n, "--x"))
     t0 = time.perf_counter()
     f0 = rp.f(x)
     t_fwd = time.perf_counter() - t0
@@ -491,20 +519,38 @@ def gradcheck(problem: str, overrides: dict | None = None, integrator: str | Non
     g = rp.grad(x)
     t_adj = time.perf_counter() - t0
     t0 = time.perf_counter()
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=n_check + taylor_halvings + 1, desc="gradcheck: finite differences, Taylor test",
+               unit="check", disable=not progress, leave=False, mininterval=0)
+    objective = lambda xs: rp.evaluate(xs)["objective"]  # noqa: E731  (forward only, no history)
     steps = []
     for i in np.argsort(-np.abs(g)):
         if len(steps) >= n_check:
             break
-        if x[i] - h < rp.lower[i] or x[i] + h > rp.upper[i]:
+        scheme, fd = fd_derivative(objective, x, int(i), h, rp.lower, rp.upper)
+        if scheme is None:
             continue
-        xp, xm = x.copy(), x.copy()
-        xp[i] += h
-        xm[i] -= h
-        fd = (rp.evaluate(xp)["objective"] - rp.evaluate(xm)["objective"]) / (2 * h)
         den = max(abs(g[i]), abs(fd))
-        steps.append({"index": int(i), "adjoint": float(g[i]), "fd": float(fd),
-                      "rel_error": float(abs(g[i] - fd) / den) if den > 0 else 0.0})
+        steps.append({"index": int(i), "x": float(x[i]), "scheme": scheme, "adjoint": float(g[i]),
+                      "fd": float(fd), "rel_error": float(abs(g[i] - fd) / den) if den > 0 else 0.0})
+        log.info("gradcheck: x[%d] = %g: adjoint %.10g, %s difference %.10g, relative error %.2e", i, x[i],
+                 g[i], scheme, fd, steps[-1]["rel_error"])
+        bar.update(1)
+    if not steps:
+        raise InputError(f"gradcheck checked no component: no design variable has room for a step of 2 h = "
+                         f"{2 * h:g} between its bounds; use a smaller --h")
     t_fd = time.perf_counter() - t0
+    max_err = max(s["rel_error"] for s in steps)
+    run_warnings = []
+    if all(s["adjoint"] == 0.0 and s["fd"] == 0.0 for s in steps):
+        verdict = "INCONCLUSIVE"
+        run_warnings.append(f"gradcheck: the gradient and the finite differences are zero at all {len(steps)} "
+                            "checked components, which checks nothing (does the wave reach the targets by "
+                            "t_end?); check another design (--x) or a longer t_end")
+        warnings.warn(run_warnings[-1], TopoptGranWarning, stacklevel=2)
+    else:
+        verdict = "PASS" if max_err <= tol else "FAIL"
     rng = np.random.default_rng(seed)
     d = rng.standard_normal(rp.n)
     room = np.where(d > 0, rp.upper - x, x - rp.lower)
@@ -513,20 +559,34 @@ def gradcheck(problem: str, overrides: dict | None = None, integrator: str | Non
     gd = float(g @ d)
     eps_list = [taylor_eps / 2**k for k in range(taylor_halvings + 1)]
     rem = []
+    bar.total = len(steps) + len(eps_list)
     for eps in eps_list:
-        rem.append(abs(rp.evaluate(np.clip(x + eps * d, rp.lower, rp.upper))["objective"] - f0 - eps * gd))
-    rates = [float(np.log2(a / b)) if a > 0 and b > 0 else float("nan") for a, b in zip(rem[:-1], rem[1:])]
-    return {"problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
-            "integrator": rp.integrator, "dt": rp.dt, "n": rp.n, "f": float(f0), "h": h,
-            "max_rel_error": max([s["rel_error"] for s in steps] or [float("nan")]), "fd_steps": steps,
-            "taylor": {"eps": eps_list, "remainder": [float(r) for r in rem], "g_dot_d": gd},
-            "rates": rates, "timings": {"forward": t_fwd, "adjoint": t_adj, "fd": t_fd}}
+        rem.append(abs(objective(np.clip(x + eps * d, rp.lower, rp.upper)) - f0 - eps * gd))
+        bar.update(1)
+    bar.close()
+    rates = [float(np.log2(a / b)) if a > 0 and b > 0 else None for a, b in zip(rem[:-1], rem[1:])]
+    out = {"problem": prob.name, "params": {k: _plain(v) for k, v in prob.params.items()},
+           "integrator": rp.integrator, "dt": rp.dt, "n": rp.n, "f": float(f0), "h": h, "tol": tol,
+           "verdict": verdict, "max_rel_error": max_err, "n_checked": len(steps), "fd_steps": steps,
+           "taylor": {"eps": eps_list, "remainder": [float(r) for r in rem], "g_dot_d": gd},
+           "rates": rates, "timings": {"forward": t_fwd, "adjoint": t_adj, "fd": t_fd}}
+    if run_warnings:
+        out["warnings"] = run_warnings
+    return out
+
+
+def verdict_line(r: dict) -> str:
+    """``gradcheck``'s one-line verdict."""
+    return (f"gradcheck {r['problem']}: {r['verdict']}: largest relative error {r['max_rel_error']:.2e} "
+            f"over {r['n_checked']} component(s) (tolerance {r['tol']:g}, h = {r['h']:g})")
 
 
 # ----------------------------------------------------------------------------- CLI
 def _common(p, integrator=True):
+    from .cli import SET_HELP
+
     p.add_argument("problem", help="an optimisation problem (see `list`) or a path to a problem module")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a problem parameter")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     if integrator:
         p.add_argument("--integrator", default=None, choices=["newmark", "verlet", "rk4"],
                        help="time integrator (default: the problem's)")
@@ -559,13 +619,18 @@ def cmd_optimize(args):
 def summary_text(r: dict) -> str:
     """The lines ``optimize`` prints: what was minimised, the design's own figures, the benchmarks."""
     unit = r.get("peak_unit", "")
+
+    def peak(v) -> str:  # nothing for a problem that declares no peak
+        return "" if v is None else f", peak {_fmt(v)} {unit}"
+
     lines = [f"{r['problem']} with {r['optimizer']} (minimising the {r['criterion']}): {r['status']}",
-             f"  objective {r['objective']:.6g}, peak {_fmt(r['peak'])} {unit} (over 2 t_end "
-             f"{_fmt(r['peak_2x'])} {unit}), greyness {r['greyness']:.3f}"
+             f"  objective {r['objective']:.6g}{peak(r['peak'])}"
+             + ("" if r["peak_2x"] is None else f" (over 2 t_end {_fmt(r['peak_2x'])} {unit})")
+             + f", greyness {r['greyness']:.3f}"
              + (f", {r['n_intruders']} intruders" if r.get("n_intruders") is not None else ""),
              f"  {r['n_forward']} transient + {r['n_adjoint']} adjoint analyses, {r['wall_time_s']:.1f} s"]
     for k, v in r["benchmarks"].items():
-        lines.append(f"  benchmark {k}: objective {v:.6g}, peak {_fmt(r['benchmarks_peak'][k])} {unit}")
+        lines.append(f"  benchmark {k}: objective {v:.6g}{peak(r['benchmarks_peak'][k])}")
     return "\n".join(lines)
 
 
@@ -595,22 +660,29 @@ def cmd_compare(args):
 
 def cmd_gradcheck(args):
     from .cli import write_json
+    from .io import to_jsonable
     from .problem import parse_set
     from .validation import check_output_file
 
     if args.json:
         check_output_file(args.json, "--json")  # before the analyses, not after
     r = gradcheck(args.problem, parse_set(args.set), integrator=args.integrator, n_check=args.n_check,
-                  h=args.h)  # h and n_check are checked before the problem is built
-    print(json.dumps({k: r[k] for k in ("problem", "max_rel_error", "fd_steps", "rates", "timings")}, indent=2))
+                  h=args.h, tol=args.tol, x=args.x, progress=not args.quiet)  # checked before the build
+    keys = ("problem", "verdict", "max_rel_error", "tol", "fd_steps", "rates", "timings", "warnings")
+    print(json.dumps(to_jsonable({k: r[k] for k in keys if k in r}), indent=2))  # strict JSON
     if args.json:
         write_json(args.json, r)
+    print(verdict_line(r), file=sys.stderr)
+    return 0 if r["verdict"] == "PASS" else 1
 
 
 def register(sub):
-    from .cli import add_allow_large
-    from .optim import optimizer_names
+    from .cli import add_common
+    from .optim import optimizer_class, optimizer_names
 
+    budgets = ", ".join(f"{n} {optimizer_class(n).default_max_iter}" for n in optimizer_names())
+    max_iter_help = (f"total iteration budget, resumed parts included (default: the optimiser's own: {budgets}; "
+                     "NLopt counts evaluations, the GA generations)")
     p = sub.add_parser("optimize", help="optimise a problem's design; writes result.json, history, pictures, VTK")
     _common(p)
     p.add_argument("--optimizer", default=None, choices=optimizer_names(),
@@ -619,41 +691,48 @@ def register(sub):
     p.add_argument("--criterion", default=None, choices=["objective", "peak"],
                    help="what the run minimises (default: the problem's goal quantity for the discrete "
                         "search, the GA and the baseline searches; the objective for gradient optimisers)")
-    p.add_argument("--max-iter", type=int, default=None, help="total iteration budget (resumed parts included)")
-    p.add_argument("--seed", type=int, default=None, help="random seed (genetic algorithm)")
+    p.add_argument("--max-iter", type=int, default=None, help=max_iter_help)
+    p.add_argument("--seed", type=int, default=None,
+                   help="random seed of the optimisers that draw random numbers (bga) (default: drawn, and "
+                        "recorded in result.json, so the run can be repeated)")
     p.add_argument("--out", default="out/optimize", help="run directory (default out/optimize)")
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--overwrite", action="store_true", help="start again in an --out that holds a run")
     p.add_argument("--population", type=int, default=None, help="GA population (default 50)")
     p.add_argument("--x0", metavar="FILE", default=None,
                    help="start design: a result.json (its x) or a .npy file (default: the problem's start)")
-    p.add_argument("--option", action="append", metavar="KEY=VALUE", help="an optimiser option (repeatable)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--option", action="append", metavar="KEY=VALUE",
+                   help="an optimiser option (repeatable; default: the optimiser's, docs/optimisers.md)")
     p.add_argument("--scheduler", default="inprocess", metavar="inprocess|processes|local|ADDRESS",
                    help="where the GA's populations are evaluated: here (default), worker processes, a local "
                         "dask cluster, or the dask scheduler at ADDRESS")
     p.add_argument("--workers", type=int, default=None, help="workers for processes/local (default 2)")
-    add_allow_large(p)
+    add_common(p)
     p.set_defaults(func=cmd_optimize)
 
     p = sub.add_parser("compare", help="run several optimisers on one problem; writes compare.md and a plot")
     _common(p)
     p.add_argument("--optimizers", default="discrete,ipopt,bga",
                    help="comma-separated (default discrete,ipopt,bga)")
-    p.add_argument("--max-iter", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-iter", type=int, default=None, help=max_iter_help)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the optimisers that draw random numbers")
     p.add_argument("--population", type=int, default=None, help="GA population (default 50)")
-    p.add_argument("--out", default="out/compare")
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--quiet", action="store_true")
-    add_allow_large(p)
+    p.add_argument("--out", default="out/compare", help="directory; each optimiser's run in DIR/<name>")
+    p.add_argument("--resume", action="store_true", help="continue the runs saved in --out")
+    p.add_argument("--overwrite", action="store_true", help="start again in an --out that holds runs")
+    add_common(p)
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("gradcheck", help="adjoint gradient vs central finite differences, plus a Taylor test")
+    p = sub.add_parser("gradcheck", help="adjoint gradient vs finite differences (PASS/FAIL), plus a Taylor test")
     _common(p)
-    p.add_argument("--n-check", type=int, default=3, help="check the K largest-|g| components")
-    p.add_argument("--h", type=float, default=1e-5, help="finite-difference step")
-    p.add_argument("--json", metavar="FILE", help="write the full report to FILE")
-    add_allow_large(p)
+    p.add_argument("--n-check", type=int, default=3, metavar="K",
+                   help="check the K largest-|g| components (default 3)")
+    p.add_argument("--h", type=float, default=GRADCHECK_H,
+                   help=f"finite-difference step in design units (default {GRADCHECK_H:g}; one-sided at a bound)")
+    p.add_argument("--tol", type=float, default=GRADCHECK_TOL,
+                   help=f"largest relative error that passes (default {GRADCHECK_TOL:g}); exit status 1 otherwise")
+    p.add_argument("--x", metavar="FILE", default=None,
+                   help="the design to check: a result.json (its x) or a .npy file (default: the problem's start)")
+    p.add_argument("--json", metavar="FILE", help="write the full report to FILE (default: the summary is printed)")
+    add_common(p)
     p.set_defaults(func=cmd_gradcheck)
