@@ -60,7 +60,9 @@ def command(problem, overrides, method, out, extra=()):
         parts += ["--set", f"{k}={v}"]
     if method != "discrete":  # the default optimiser
         parts += ["--optimizer", method]
-    parts += ["--seed", "0", *extra, "--out", str(out)]
+    if method == "bga":  # the only one that draws random numbers (a seed is refused by the others)
+        parts += ["--seed", "0"]
+    parts += [*extra, "--out", str(out)]
     return " ".join(shlex.quote(p) for p in parts)
 
 
@@ -78,7 +80,7 @@ def random_start(problem, overrides, seed: int) -> np.ndarray:
 
 def run(problem, overrides, method, out: Path, args, x0=None, extra=()):
     resume = (out / "state.json").exists()
-    r = optimize(problem, method, overrides, seed=0, out=out,
+    r = optimize(problem, method, overrides, seed=0 if method == "bga" else None, out=out,
                  resume=resume, progress=not args.quiet, scheduler=args.scheduler, workers=args.workers,
                  pictures=not args.no_pictures, x0=x0)
     r["command"] = command(problem, overrides, method, out, extra)

@@ -69,7 +69,9 @@ def command(problem, ov, method, opts, budget, seed, out) -> str:
     if budget is not None:
         parts += ["--max-iter", str(budget)]
     parts += [a for k, v in opts.items() for a in ("--option", f"{k}={v}")]
-    parts += ["--seed", str(seed), "--out", str(out)]
+    if seed is not None:
+        parts += ["--seed", str(seed)]
+    parts += ["--out", str(out)]
     return " ".join(parts)
 
 
@@ -104,9 +106,10 @@ def run_all(args):
                 resume = (d / "state.json").exists()
                 t0 = time.perf_counter()
                 print(f"[{page} / {label}] {method} (budget {budget}){' resumed' if resume else ''} ...", flush=True)
-                r = optimize(problem, method, ov, max_iter=budget, seed=args.seed, out=d, resume=resume,
+                seed = args.seed if method == "bga" else None  # the others draw no random numbers
+                r = optimize(problem, method, ov, max_iter=budget, seed=seed, out=d, resume=resume,
                              options=opts, progress=not args.no_progress)
-                r["command"] = command(problem, ov, method, opts, budget, args.seed, d)
+                r["command"] = command(problem, ov, method, opts, budget, seed, d)
                 print(f"    {r['command']}", flush=True)
                 print(f"    objective {r['objective']:.6g}, benchmarks "
                       + ", ".join(f"{k} {v:.6g}" for k, v in r["benchmarks"].items())

@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
 # The README demo: sets everything up from nothing (like scripts/test.sh), then
-# runs a short optimisation of a hexagonal material problem (61 beads, steel/PTFE,
-# 33 design variables) with Ipopt and prints where the result, picture and VTK
-# file are. About a minute or two on 2 cores. Extra arguments go to
-# `topopt-gran optimize`, e.g. `--max-iter 40` or `--optimizer mma`.
+# runs the default optimiser (the adjoint-ranked discrete search) on a 10 x 10
+# square packing: where to put exactly 8 tungsten-carbide intruders (81 sites,
+# 45 symmetric design variables) so that the peak energy reaching the far wall
+# is lowest. Prints where the result, pictures and VTK files are. About half a
+# minute of optimisation plus set-up. Extra arguments go to `topopt-gran
+# optimize`, e.g. `--optimizer ipopt` or `--set n_max=12`.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 source "$ROOT/scripts/setup_env.sh"
 cd "$ROOT"
 export MPLBACKEND=Agg
 OUT="${DEMO_OUT:-out/demo}"
-topopt-gran optimize hex_min_end --optimizer ipopt --max-iter 15 --out "$OUT" --overwrite "$@"
+topopt-gran optimize dispersion --set rows=10 --set cols=10 --set n_max=8 --set t_end=8e-4 \
+    --out "$OUT" --overwrite "$@"
 echo
 echo "result:      $OUT/result.json   (objective, x, benchmarks, peak, peak_2x, analyses, wall time)"
 echo "history:     $OUT/history.csv"

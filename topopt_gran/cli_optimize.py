@@ -321,7 +321,8 @@ def postprocess(prob, rp, opt, res, seed, cache: dict, extra_observers=()) -> di
         "peak_unit": None if spec.peak is None else spec.peak_unit,
         "peak_quantity": None if spec.peak is None else spec.peak_label,
         "benchmarks_peak_2x": {k: peak_of(v) for k, v in cache["traces"].items()},
-        "beats_benchmarks": bool(all(own["criterion"] < v["criterion"] for v in bench.values())),
+        "beats_benchmarks": bool(all(own["criterion"] < v["criterion"] for v in bench.values()
+                                     if v["max_violation"] <= 1e-6)),  # every feasible benchmark
         "status": res.status, "message": res.message,
         "x_best": res.x_best, "objective_best": res.objective_best, "info": dict(res.info),
         "cache": cache,

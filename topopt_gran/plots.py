@@ -104,7 +104,8 @@ def plot_convergence(path, histories, y="objective", x=None, benchmarks=None, be
     ``{name: objective}`` drawn as horizontal lines; ``best_so_far``: plot the
     running best, ``"min"`` (or True) or ``"max"`` (for a genetic algorithm's
     noisy generations). Iterates whose ``max_violation`` exceeds ``feasible_tol``
-    are marked with open red circles. ``logy``: a log axis; when every value is
+    are marked with open red circles; a history that goes back to ``construct``
+    rows (a new pass from the start) is drawn in separate segments. ``logy``: a log axis; when every value is
     negative (a maximised quantity) the axis shows ``-y``.
     """
     if not isinstance(histories, dict):
@@ -121,7 +122,15 @@ def plot_convergence(path, histories, y="objective", x=None, benchmarks=None, be
         if best_so_far:
             f = (np.maximum if best_so_far == "max" else np.minimum).accumulate(f)
         n = analysis_counts(rows, x)
-        ax.plot(n, sign * f, marker="o", ms=3, label=name or None)
+        # a run that starts again from its start design (the discrete search's second pass: its
+        # rows go back to "construct") is drawn as a new segment, not joined to the last one
+        status = [r.get("status", "") for r in rows]
+        cut = [k for k in range(1, len(rows)) if status[k] == "construct" and status[k - 1] != "construct"]
+        colour = None
+        for a, b in zip([0] + cut, cut + [len(rows)]):
+            line, = ax.plot(n[a:b], sign * f[a:b], marker="o", ms=3, color=colour,
+                            label=(name or None) if colour is None else None)
+            colour = line.get_color()
         bad = np.array([r.get("max_violation", 0.0) > feasible_tol for r in rows])
         if bad.any():
             ax.plot(n[bad], sign * f[bad], ls="none", marker="o", ms=7, mfc="none", mec="red",
