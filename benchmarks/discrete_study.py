@@ -6,8 +6,8 @@ resumes from its saved state, so a finished run costs nothing but its post-proce
 - ``discrete``: ``topopt-gran optimize PROBLEM`` with no ``--optimizer`` (the default: the
   adjoint-ranked discrete search, docs/optimisers.md);
 - ``greedy_search`` (square packings with ``n_max``) or ``flip_search`` (material problems);
-- ``bga``, the breeder GA at the thesis budget (population 50, 200 generations: 9,850 distinct
-  designs);
+- ``bga``, the breeder GA at the thesis budget (population 50; 200 generations, 9,850 distinct
+  designs, on the hexagonal problems; 102 generations, 5,048 designs, on the square packings);
 - for ``dispersion``: the discrete search from four more starts, random 0/1 designs with
   exactly ``n_max`` intruders (seeds 1-4), for the spread over starts.
 
@@ -51,6 +51,10 @@ BASELINE = {"dispersion": "greedy_search", "deflection": "greedy_search",
 #: figures of the published study that the spec gives (PROBLEMS.md, issue 14); None: not given
 PUBLISHED = {"deflection": "2.3x the all-sites design's mean"}
 N_STARTS = 4  # extra random starts for dispersion
+#: GA generations: the thesis spent 5,000-10,000 transient analyses per hexagonal problem; 200
+#: generations of 50 (9,850 designs) there, 102 (5,048, the lower end) on the 20 x 20 packings,
+#: whose transients cost ~1.5x more
+GA_GENERATIONS = {"dispersion": 102, "deflection": 102}
 
 
 def command(problem, overrides, method, out, extra=()):
@@ -80,8 +84,12 @@ def random_start(problem, overrides, seed: int) -> np.ndarray:
 
 def run(problem, overrides, method, out: Path, args, x0=None, extra=()):
     resume = (out / "state.json").exists()
-    r = optimize(problem, method, overrides, seed=0 if method == "bga" else None, out=out,
-                 resume=resume, progress=not args.quiet, scheduler=args.scheduler, workers=args.workers,
+    max_iter = GA_GENERATIONS.get(problem) if method == "bga" else None
+    if max_iter is not None:
+        extra = ("--max-iter", str(max_iter), *extra)
+    r = optimize(problem, method, overrides, max_iter=max_iter, seed=0 if method == "bga" else None, out=out,
+                 resume=resume, progress=not args.quiet, scheduler=args.scheduler,
+                 workers=None if args.scheduler == "inprocess" else args.workers,
                  pictures=not args.no_pictures, x0=x0)
     r["command"] = command(problem, overrides, method, out, extra)
     return r
@@ -167,7 +175,7 @@ def main(argv=None):
     ap.add_argument("--out", default="out/study", help="run directories (shared with optimisation_study.py)")
     ap.add_argument("--json", default=None, help="also write every result here")
     ap.add_argument("--scheduler", default="inprocess")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2, help="workers for --scheduler processes|local")
     ap.add_argument("--no-pictures", action="store_true")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)

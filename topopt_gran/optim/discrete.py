@@ -11,25 +11,31 @@ absent/present, PTFE/steel).  One iteration from a feasible 0/1 design ``x``:
    gets an informative value); otherwise ``grad f(x)_i (other_i - x_i)``.
    One forward run with history and one adjoint sweep.
 2. **Candidate moves**: sets of at most ``L`` flips that keep every constraint
-   satisfied, the ``K`` with the lowest predicted change ``sum_i s_i``.  They
-   come from a small integer program (minimise ``s . d`` over binary flips
-   ``d``, constraints as the sum of their exact single-flip changes, which is
-   exact for separable constraints such as the volume and SRV, and
-   ``1 <= sum d <= L``), solved ``K`` times with a no-good cut after each
+   satisfied, ranked by their predicted change ``sum_i s_i``.  They come from
+   a small integer program (minimise ``s . d`` over binary flips ``d``,
+   constraints as the sum of their exact single-flip changes, which is exact
+   for separable constraints such as the volume and SRV, and
+   ``1 <= sum d <= L``), solved once per move with a no-good cut after each
    solution: the step of TOBS (Sivapuram & Picelli, *Finite Elem. Anal. Des.*
-   139, 2018), with the move limit ``L`` and with a verification added.
+   139, 2018), with a move limit and a verification added.
 3. **Verification**: the candidates are run forward (one ``f_many`` call, so
    a batch engine runs them in parallel) and the best one that lowers ``f``
-   is the next iterate.  If none does, the move limit grows (``L = 1, 2, ...,
-   max_flips``), then further candidates are taken, up to ``max_candidates``
-   per iterate; when they are exhausted too, ``x`` is a local optimum of the
-   verified neighbourhood and the run has converged.
+   is the next iterate.  Small moves (``L = 1 .. max_flips``) are verified in
+   batches of ``candidates`` up to ``max_candidates`` per iterate; a "mixed"
+   pass puts the best large moves (``L = large_moves * n``, halved while above
+   ``max_flips``) into the first batch.  When nothing verified improves, ``x``
+   is a local optimum of the verified neighbourhood.
 
 An infeasible start (e.g. no intruders under an intruder-count equality) is
-first made feasible by **construction**: each iteration ranks the single flips
-that reduce the total constraint violation by ``s`` and keeps the best of the
-``K`` verified ones (the greedy search of PROBLEMS.md, with the adjoint
-choosing which designs to run).
+first made feasible by **construction**: single flips that reduce the total
+constraint violation, ranked, the best verified one kept.
+
+Two **passes** from the same start, sharing the archive and the
+sensitivities, and the better end design is the answer: ``small`` trusts the
+sensitivities; ``mixed`` hedges against poor ones (its construction ranks by
+exact changes measured at earlier designs where it has them and verifies more
+while the ranking misses, the lazy greedy; its improvement adds the large
+moves).  docs/optimisers.md has the measurements behind each choice.
 
 Every evaluated design is kept in an archive (saved with the state), so no
 design is run twice and a resumed run repeats the uninterrupted one exactly:
@@ -52,7 +58,7 @@ from .binary import Archive, discrete_values, flipped, is_high
 from .options import Option
 
 #: The ``passes`` option: one search (``small`` moves only, or ``mixed`` with large moves) or both in turn.
-PASSES = ("small+mixed", "small", "mixed", "mixed+small", "escalate")
+PASSES = ("small+mixed", "small", "mixed", "mixed+small")
 #: Relative improvement of ``f`` below which a verified move does not count as better.
 IMPROVE_TOL = 1e-12
 
@@ -310,17 +316,12 @@ class _Search:
         self.phase = "improve"
         # moves rank by the sensitivities themselves: measured gains helped the construction (the
         # lazy greedy) but steered the improvement of hex_min_end into a worse basin (0.0305 vs 0.0213)
-        score = s
-        kind = self.passes[self.pass_index]
         tried: set[str] = set()
-        large = []
-        for limit in (self.large_limits(high.size) if kind in ("mixed", "escalate") else []):
-            large += self._take_new(self.ranked_moves(high, score, dg, limit), high, tried, self.o.large_candidates)
-        # "mixed": the large moves go with the first batch of small ones; "escalate": after them
-        trial = large if kind == "mixed" else []
-        small = [self.ranked_moves(high, score, dg, limit) for limit in range(1, self.o.max_flips + 1)]
+        trial = []  # the large moves of a "mixed" pass go with the first batch of small ones
+        for limit in (self.large_limits(high.size) if self.passes[self.pass_index] == "mixed" else []):
+            trial += self._take_new(self.ranked_moves(high, s, dg, limit), high, tried, self.o.large_candidates)
         n_small = 0
-        for ranked in small:
+        for ranked in [self.ranked_moves(high, s, dg, limit) for limit in range(1, self.o.max_flips + 1)]:
             while n_small < self.o.max_candidates and not self.over_budget():
                 more = self._take_new(ranked, high, tried, min(self.o.candidates, self.o.max_candidates - n_small))
                 if not more:
@@ -330,7 +331,7 @@ class _Search:
                 trial = []
                 if better is not None:
                     return better
-        return self._verify(trial if kind == "mixed" else large, f, high, s)
+        return self._verify(trial, f, high, s)  # large moves only, if no small move was left
 
     def _verify(self, trial: list[np.ndarray], f: float, high, s):
         """The best feasible trial design if it lowers ``f``, as ``(design, f)``; else None. The
