@@ -174,20 +174,23 @@ def main(argv=None):
                                               "flip_search, discrete, starts")
     ap.add_argument("--out", default="out/study", help="run directories (shared with optimisation_study.py)")
     ap.add_argument("--json", default=None, help="also write every result here")
+    ap.add_argument("--markdown", default=None, help="also write the tables and goals here (docs)")
     ap.add_argument("--scheduler", default="inprocess")
     ap.add_argument("--workers", type=int, default=2, help="workers for --scheduler processes|local")
     ap.add_argument("--no-pictures", action="store_true")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     args.skip = {s for s in args.skip.split(",") if s}
-    everything = {}
+    everything, text = {}, []
     for problem in [p for p in args.problems.split(",") if p]:
         if problem not in PROBLEMS:
             sys.exit(f"unknown problem {problem!r}; choose from {', '.join(PROBLEMS)}")
         rows = study(problem, args)
         everything[problem] = rows
-        print(table(problem, rows))
-        print("\nGoals:\n" + "\n".join(f"- {g}" for g in goals(problem, rows)) + "\n", flush=True)
+        text.append(table(problem, rows) + "\n\nGoals:\n\n" + "\n".join(f"- {g}" for g in goals(problem, rows)) + "\n")
+        print(text[-1], flush=True)
+    if args.markdown:
+        Path(args.markdown).write_text("\n".join(text))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(to_jsonable(everything), indent=1))

@@ -7,7 +7,7 @@ and constraint violation: a design is run once per run, new designs go to the
 problem in one ``f_many`` call (so a batch engine runs them in parallel), and
 a resumed run, which restores the archive, costs what the uninterrupted one
 did.  The GA, the adjoint-ranked discrete search and the baseline searches use
-it.
+it (:class:`ArchiveSearch` is the base of the searches).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .base import Optimizer, Outcome
 from .context import EvaluationFailed, RunContext
 from .problem import violations
 
@@ -105,3 +106,32 @@ def constraint_violation(ctx: RunContext, x: np.ndarray) -> tuple[float, float]:
     except EvaluationFailed:
         return np.inf, np.inf
     return float(v.sum()), float(v.max())
+
+
+class ArchiveSearch(Optimizer):
+    """Base of the baseline searches: 0/1 iterates, every candidate run forward through one archive
+    (saved in the state, so a resumed run costs what the uninterrupted one did)."""
+
+    needs_gradient = False
+    evaluates_batches = True
+    default_max_iter = 1000
+
+    def begin(self, problem: Any, ctx: RunContext, start: np.ndarray):
+        """``(values, archive, design, f)`` at the start (recorded as iteration 0) or the saved iterate."""
+        values = discrete_values(problem, ctx)
+        archive = Archive((ctx.optimizer_state if ctx.saved is not None else {}).get("archive"))
+        high = start if ctx.saved is None else is_high(ctx.x_current, *values)
+        f, _, viol = archive.evaluate(ctx, high[None], values)[0]
+        if ctx.saved is None:
+            self.record(ctx, 0, high, (f, 0.0, viol), values, archive)
+        return values, archive, high, f
+
+    @staticmethod
+    def record(ctx: RunContext, iteration: int, high, row, values, archive: Archive) -> None:
+        ctx.record(iteration, np.where(high, values[1], values[0]), float(row[0]), float(row[2]),
+                   optimizer_state={"archive": archive.to_state()})
+
+    @staticmethod
+    def finish(high, f: float, values, archive: Archive, status: str, message: str) -> Outcome:
+        return Outcome(np.where(high, values[1], values[0]), float(f), status, message,
+                       {"distinct_designs": len(archive)})

@@ -15,37 +15,28 @@ from typing import Any
 
 import numpy as np
 
-from .base import FEAS_TOL, Optimizer, Outcome, RunContext
-from .binary import Archive, discrete_values, flipped, is_high, total_violation
+from .base import FEAS_TOL, Outcome, RunContext
+from .binary import ArchiveSearch, discrete_values, flipped, is_high, total_violation
 
 
-class FlipSearch(Optimizer):
+class FlipSearch(ArchiveSearch):
     """Best-improvement single- then pair-flip descent, every candidate run forward."""
 
     name = "flip_search"
-    default_max_iter = 1000
-    needs_gradient = False
-    evaluates_batches = True
 
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
         values = discrete_values(problem, ctx)
-        saved = ctx.optimizer_state if ctx.saved is not None else {}
-        archive = Archive(saved.get("archive"))
-        high = is_high(ctx.x_current, *values)
-        f, _, viol = archive.evaluate(ctx, high[None], values)[0]
-        if ctx.saved is None:
-            ctx.record(0, np.where(high, values[1], values[0]), f, viol, optimizer_state={"archive": archive.to_state()})
+        values, archive, high, f = self.begin(problem, ctx, is_high(ctx.x_current, *values))
         status = "max_iter"
         while ctx.iteration < max_iter:
             move = self._best_move(ctx, archive, values, high, f)
             if move is None:
                 status = "converged: no single or pair flip improves"
                 break
-            high, (f, _, viol) = move
-            ctx.record(ctx.iteration + 1, np.where(high, values[1], values[0]), f, viol,
-                       optimizer_state={"archive": archive.to_state()})
-        return Outcome(np.where(high, values[1], values[0]), float(f), status,
-                       f"{len(archive)} distinct designs run", {"distinct_designs": len(archive)})
+            high, row = move
+            f = row[0]
+            self.record(ctx, ctx.iteration + 1, high, row, values, archive)
+        return self.finish(high, f, values, archive, status, f"{len(archive)} distinct designs run")
 
     @staticmethod
     def _best_move(ctx, archive, values, high, f):

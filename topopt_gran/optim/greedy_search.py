@@ -17,26 +17,17 @@ from typing import Any
 
 import numpy as np
 
-from .base import FEAS_TOL, Optimizer, Outcome, RunContext
-from .binary import Archive, discrete_values, flipped, is_high, total_violation
+from .base import FEAS_TOL, Outcome, RunContext
+from .binary import ArchiveSearch, flipped, total_violation
 
 
-class GreedySearch(Optimizer):
+class GreedySearch(ArchiveSearch):
     """Greedy forward selection of units, every candidate run forward."""
 
     name = "greedy_search"
-    default_max_iter = 1000
-    needs_gradient = False
-    evaluates_batches = True
 
     def _solve(self, problem: Any, ctx: RunContext, max_iter: int, seed) -> Outcome:
-        values = discrete_values(problem, ctx)
-        saved = ctx.optimizer_state if ctx.saved is not None else {}
-        archive = Archive(saved.get("archive"))
-        high = np.zeros(problem.n, dtype=bool) if ctx.saved is None else is_high(ctx.x_current, *values)
-        f, _, viol = archive.evaluate(ctx, high[None], values)[0]
-        if ctx.saved is None:
-            ctx.record(0, np.where(high, values[1], values[0]), f, viol, optimizer_state={"archive": archive.to_state()})
+        values, archive, high, f = self.begin(problem, ctx, np.zeros(problem.n, dtype=bool))
         status = "max_iter"
         while ctx.iteration < max_iter:
             total = total_violation(ctx, high, values)
@@ -52,12 +43,10 @@ class GreedySearch(Optimizer):
             if total <= FEAS_TOL and rows[best, 0] >= f:
                 status = "converged: no addition lowers f"
                 break
-            high, (f, _, viol) = cand[best], rows[best]
-            ctx.record(ctx.iteration + 1, np.where(high, values[1], values[0]), f, viol,
-                       optimizer_state={"archive": archive.to_state()})
+            high, f = cand[best], rows[best, 0]
+            self.record(ctx, ctx.iteration + 1, high, rows[best], values, archive)
             if total_violation(ctx, high, values) <= FEAS_TOL and ctx.constraints:
                 status = "converged: feasible"
                 break
-        return Outcome(np.where(high, values[1], values[0]), float(f), status,
-                       f"{int(high.sum())} units high, {len(archive)} distinct designs run",
-                       {"distinct_designs": len(archive)})
+        return self.finish(high, f, values, archive, status,
+                           f"{int(high.sum())} units high, {len(archive)} distinct designs run")
