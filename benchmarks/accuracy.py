@@ -45,14 +45,14 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from topopt_gran import lattice  # noqa: E402
-from topopt_gran.adjoint import transient_gradient  # noqa: E402
+from topopt_gran.model import lattice  # noqa: E402
+from topopt_gran.adjoint.sweeps import transient_gradient  # noqa: E402
 from topopt_gran.errors import TopoptGranError  # noqa: E402
-from topopt_gran.observers import PeakContactForce, ProbeSignals  # noqa: E402
-from topopt_gran.problem import build_problem  # noqa: E402
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, Target  # noqa: E402
-from topopt_gran.simulate import simulate  # noqa: E402
-from topopt_gran.stability import explicit_dt_limit  # noqa: E402
+from topopt_gran.solve.observers import PeakContactForce, ProbeSignals  # noqa: E402
+from topopt_gran.model.problem import build_problem  # noqa: E402
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target  # noqa: E402
+from topopt_gran.solve.simulate import simulate  # noqa: E402
+from topopt_gran.solve.stability import explicit_dt_limit  # noqa: E402
 
 SAMPLE_DT = 2e-6
 
@@ -424,7 +424,7 @@ def recommendation(data):
         L.append("- Gradient error <= 1e-2 on every scene: " +
                  "; ".join(f"{lab} at dt = {v[0]:.0e} s ({v[1]:.2f} s forward + adjoint)" for lab, v in
                            sorted(gb.items(), key=lambda kv: kv[1][1])) + ".")
-    L += ["", "**Recommended defaults** (not yet applied to `topopt_gran.simulate.DEFAULT_DT`, which belongs "
+    L += ["", "**Recommended defaults** (not yet applied to `topopt_gran.solve.simulate.DEFAULT_DT`, which belongs "
           "to the core; the values below are what this study supports):", "",
           "- `newmark`: dt = 1e-6 s, `newton='diagonal'`, rtol = 1e-6 -- probe error a few 1e-3, objective "
           "error ~1e-4, and unconditionally stable: the safe default for optimisation, where designs pass "

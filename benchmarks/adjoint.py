@@ -23,11 +23,11 @@ import tracemalloc
 
 import numpy as np
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.design import TwoPhase, parametrise
-from topopt_gran.problem import Problem
-from topopt_gran.reduced import OptimizationSpec, ReducedProblem
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.model.problem import Problem
+from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 
 DT = {"newmark": 1e-6, "verlet": 5e-8, "rk4": 5e-8}
 

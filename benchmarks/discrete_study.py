@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from topopt_gran.cli_optimize import optimize, reduced_problem
-from topopt_gran.io import to_jsonable
+from topopt_gran.cli.optimize import optimize, reduced_problem
+from topopt_gran.io.files import to_jsonable
 
 PROBLEMS = {
     "dispersion": {"n_max": 20},

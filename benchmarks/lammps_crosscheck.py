@@ -31,11 +31,11 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from topopt_gran import lattice  # noqa: E402
-from topopt_gran.lammps import estar, hertz_state, lammps_binary, run_lammps  # noqa: E402
-from topopt_gran.observers import Snapshots  # noqa: E402
-from topopt_gran.problem import build_problem  # noqa: E402
-from topopt_gran.simulate import simulate  # noqa: E402
+from topopt_gran.model import lattice  # noqa: E402
+from topopt_gran.io.lammps import estar, hertz_state, lammps_binary, run_lammps  # noqa: E402
+from topopt_gran.solve.observers import Snapshots  # noqa: E402
+from topopt_gran.model.problem import build_problem  # noqa: E402
+from topopt_gran.solve.simulate import simulate  # noqa: E402
 
 
 def chain():
@@ -113,7 +113,7 @@ def compare(name, sc, probes, t_end, dt, every, log):
 
 
 def simulate_force(sc, u):
-    from topopt_gran.assembly import System
+    from topopt_gran.solve.assembly import System
 
     if not hasattr(simulate_force, "_sys") or simulate_force._sc is not sc:
         simulate_force._sys, simulate_force._sc = System(sc), sc
@@ -133,7 +133,7 @@ def report(results, path, version, total):
          "Ours is `F = A_ij delta^{3/2}` with `A_ij = 4/3 sqrt(R_eff) E*_ij`, so", "",
          "    k_n = A_ij / sqrt(R_eff) = 4/3 E*_ij,   1/E*_ij = (1 - nu_i^2)/E_i + (1 - nu_j^2)/E_j", "",
          f"in Pa, independent of the radii (steel-steel: k_n = {4 / 3 * estar(193e9, 0.3, 193e9, 0.3):.4e} Pa). "
-         "Passing `A` itself makes steel about 14x too soft. `topopt_gran.lammps.write_input` writes:", "",
+         "Passing `A` itself makes steel about 14x too soft. `topopt_gran.io.lammps.write_input` writes:", "",
          "- `units si`, `dimension 2`, `atom_style sphere`, data file with diameter `2R` and density `rho` "
          "(LAMMPS's mass is `rho 4/3 pi R^3` even in 2-D: checked, the dumped masses match ours exactly);",
          "- one atom type per distinct (E, nu) and an explicit `pair_coeff i j hertz k_n 0.0 tangential "
@@ -142,7 +142,7 @@ def report(results, path, version, total):
          "- `comm_modify vel yes`, `fix nve/sphere` (velocity Verlet), `fix enforce2d`, `timestep dt`;",
          "- `dump custom ... id mass x y vx vy fx fy` with `format float %.17g`: LAMMPS reports zero "
          "potential energy for `pair_style granular`, so the Hertz potential is computed from the dumped "
-         "positions (`topopt_gran.lammps.hertz_state`).", "",
+         "positions (`topopt_gran.io.lammps.hertz_state`).", "",
          "LAMMPS has exact geometry and dynamic contact detection, so the comparison uses our "
          "`hertz_sphere_exact` contacts and scenes without walls; both codes use velocity Verlet at the same dt.", "",
          "## Results", "",

@@ -25,9 +25,9 @@ from topopt_gran.analysis.equipartition import run_equipartition
 from topopt_gran.analysis.independence import check_prescription, independence_study, line_run
 from topopt_gran.analysis.partition import TimedGroupEnergy
 from topopt_gran.analysis.solitary import adjacent_pulse, chain_pulse
-from topopt_gran.io import to_jsonable as _jsonable
-from topopt_gran.problem import build_problem
-from topopt_gran.simulate import simulate
+from topopt_gran.io.files import to_jsonable as _jsonable
+from topopt_gran.model.problem import build_problem
+from topopt_gran.solve.simulate import simulate
 
 MATERIALS = ("tc", "steel", "brass", "ptfe")
 CHAINS = ("reflected", "transmitted", "up", "adjacent", "bottom")

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/reliability_table.py > /tmp/table.md
 
 Runs every case of ``tests/test_reliability.py::BAD_INPUTS`` (CLI cases through
-``topopt_gran.cli.main``, API cases through the function) in a temporary
+``topopt_gran.cli.app.main``, API cases through the function) in a temporary
 directory and prints one markdown row per case: what was tried, the exit
 status (2 = refused with a message; API cases: 2 = ``InputError`` raised) and
 the message (temporary paths shortened to ``$TMP``).

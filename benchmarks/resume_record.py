@@ -21,7 +21,7 @@ HEX = {"k": 3, "t_end": 4e-4, "dt": 2e-6}
 
 
 def hex_runs(name: str, tmp: Path) -> dict:
-    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.cli.optimize import optimize
     from topopt_gran.optim.state import load_state
 
     def run(out, max_iter, resume=False):

@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from topopt_gran import lattice
-from topopt_gran.assembly import System
-from topopt_gran.simulate import simulate
+from topopt_gran.model import lattice
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.simulate import simulate
 
 FORCE_EVALS_PER_STEP = {"verlet": 1, "rk4": 4}
 

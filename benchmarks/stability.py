@@ -10,7 +10,7 @@ props set directly) on the 20 x 20 all-sites TC scene, impact speeds 1e-3 ..
 10 m/s, long runs (10 ms), a 100 x 100 packing, nested p-norm exponents up to
 32 (value and adjoint gradient checked against central finite differences),
 and time steps up to and past each explicit solver's limit: the estimated
-limit (``topopt_gran.stability``) against the observed one (bisection on dt:
+limit (``topopt_gran.solve.stability``) against the observed one (bisection on dt:
 unstable = NaN or an energy drift above 100 %).
 
 Every run goes through ``simulate`` with its default stability check
@@ -39,14 +39,14 @@ warnings.filterwarnings("ignore", category=RuntimeWarning)  # overflow on the wa
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from topopt_gran import lattice  # noqa: E402
-from topopt_gran.adjoint import transient_gradient  # noqa: E402
+from topopt_gran.model import lattice  # noqa: E402
+from topopt_gran.adjoint.sweeps import transient_gradient  # noqa: E402
 from topopt_gran.errors import ConvergenceError, InstabilityError, TopoptGranError  # noqa: E402
-from topopt_gran.materials import BEAD_RADIUS, get_material  # noqa: E402
-from topopt_gran.problem import build_problem  # noqa: E402
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, Target  # noqa: E402
-from topopt_gran.simulate import DEFAULT_DT, simulate  # noqa: E402
-from topopt_gran.stability import explicit_dt_limit  # noqa: E402
+from topopt_gran.model.materials import BEAD_RADIUS, get_material  # noqa: E402
+from topopt_gran.model.problem import build_problem  # noqa: E402
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target  # noqa: E402
+from topopt_gran.solve.simulate import DEFAULT_DT, simulate  # noqa: E402
+from topopt_gran.solve.stability import explicit_dt_limit  # noqa: E402
 
 X_MIN = 1e-3
 SOLVERS = ("newmark", "verlet", "rk4")
@@ -298,7 +298,7 @@ def report(data, quick, path, fig_rel):
          f"{data['study_time_s'] / 60:.1f} min). Wall times are relative (kernels are being optimised).", "",
          "## How failures are reported", "",
          "- **Explicit step above the estimated limit**: `simulate` calls "
-         "`topopt_gran.stability.check_explicit_dt` before the first step and raises `InstabilityError` "
+         "`topopt_gran.solve.stability.check_explicit_dt` before the first step and raises `InstabilityError` "
          "naming dt, the estimate, omega_max, the stiffest contact (particles, k, delta) and a suggested "
          "step (`stability_check='warn'` warns instead, `'off'` skips it; the check costs one pass over the "
          "elements).",

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from topopt_gran.element import ElementType
+from topopt_gran.model.element import ElementType
 
 
 @njit(cache=True, inline="always")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from topopt_gran.element import ElementType
+from topopt_gran.model.element import ElementType
 
 
 class Viscous(ElementType):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from topopt_gran.element import register
+from topopt_gran.model.element import register
 
 from ._viscous import Viscous
 

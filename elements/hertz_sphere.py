@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from topopt_gran.element import CompiledKernels, ElementType, register
+from topopt_gran.model.element import CompiledKernels, ElementType, register
 
 from ._hertz import HertzContact, hertz_energy, hertz_force, hertz_stiffness, prefactor_and_grad
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from topopt_gran.element import CompiledKernels, register
+from topopt_gran.model.element import CompiledKernels, register
 
 from ._hertz import HertzContact, hertz_energy, hertz_stiffness, prefactor_and_grad
 

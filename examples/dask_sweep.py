@@ -14,7 +14,7 @@ import argparse
 import contextlib
 import json
 
-from topopt_gran.cli_sweep import output, sweep, write_outputs
+from topopt_gran.cli.sweep import output, sweep, write_outputs
 
 
 def main(argv=None):

@@ -1,12 +1,12 @@
 """linear_spring: two beads colliding through a linear contact spring of your own (plus, with c > 0, the built-in dashpot); measures the coefficient of restitution."""
 import numpy as np
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.analysis.restitution import linear_dashpot_restitution
-from topopt_gran.element import ElementType, register
-from topopt_gran.parameters import Param
-from topopt_gran.problem import Analysis, Problem
-from topopt_gran.observers import ProbeSignals
+from topopt_gran.model.element import ElementType, register
+from topopt_gran.model.parameters import Param
+from topopt_gran.model.problem import Analysis, Problem
+from topopt_gran.solve.observers import ProbeSignals
 
 
 class LinearSpring(ElementType):

@@ -1,12 +1,12 @@
 """ptfe_chain: a steel chain against a wall whose middle beads are each steel or PTFE; minimise the peak energy of the bead at the wall."""
 import numpy as np
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.design import MaterialLaw, parametrise
-from topopt_gran.parameters import Param
-from topopt_gran.problem import Problem
-from topopt_gran.reduced import OptimizationSpec
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, PeakValue, Target
+from topopt_gran.model.parameters import Param
+from topopt_gran.model.problem import Problem
+from topopt_gran.reduced.functional import OptimizationSpec
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, PeakValue, Target
 
 PARAMETERS = {
     "n": Param("beads in the chain (the first two and the last stay steel)", "beads", 5, 200),

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 
-from topopt_gran.problem import build_problem
-from topopt_gran.reduced import ReducedProblem
+from topopt_gran.model.problem import build_problem
+from topopt_gran.reduced.functional import ReducedProblem
 
 
 def main(argv=None):

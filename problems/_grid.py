@@ -29,13 +29,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.design import X_MIN, Penalty, ThreePhase, TwoPhase, Volume, parametrise, srv_constraints
 from topopt_gran.errors import InputError
-from topopt_gran.parameters import Param
-from topopt_gran.problem import Problem
-from topopt_gran.reduced import OptimizationSpec
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, PeakValue, ReactionForce, Target
+from topopt_gran.model.parameters import Param
+from topopt_gran.model.problem import Problem
+from topopt_gran.reduced.functional import OptimizationSpec
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, PeakValue, ReactionForce, Target
 
 
 #: ``x0`` of the intruder problems: 0 picks the start from the volume budget (module docstring).

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.design import MaterialLaw, Penalty, parametrise
-from topopt_gran.problem import Problem
-from topopt_gran.reduced import OptimizationSpec
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, PeakValue, Target
+from topopt_gran.model.problem import Problem
+from topopt_gran.reduced.functional import OptimizationSpec
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, PeakValue, Target
 
 
 def phi_for_modulus(law: MaterialLaw, E_target: float) -> float:

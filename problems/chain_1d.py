@@ -3,10 +3,10 @@
 Checks: solitary-wave speed against Nesterenko's formula, energy conservation,
 wave shape.
 """
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.analysis import WaveSpeed
-from topopt_gran.materials import BEAD_RADIUS
-from topopt_gran.problem import Problem
+from topopt_gran.model.materials import BEAD_RADIUS
+from topopt_gran.model.problem import Problem
 
 
 def build(n: int = 20, v0: float = 0.2, material: str = "steel", walls: bool = False,

@@ -4,7 +4,7 @@
 fraction of the input energy carried by the 16 target beads, negated
 (optimisers minimise). ``n_max`` and benchmarks as in ``dispersion``.
 """
-from topopt_gran.parameters import Param
+from topopt_gran.model.parameters import Param
 
 from ._grid import X0_AUTO, central, energy_problem
 

@@ -21,12 +21,12 @@ Output: see ``topopt_gran.analysis.equipartition``.
 """
 import numpy as np
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.analysis.equipartition import Equipartition
 from topopt_gran.errors import InputError
-from topopt_gran.materials import BEAD_RADIUS, INTRUDER_RADIUS
-from topopt_gran.parameters import Param
-from topopt_gran.problem import Problem
+from topopt_gran.model.materials import BEAD_RADIUS, INTRUDER_RADIUS
+from topopt_gran.model.parameters import Param
+from topopt_gran.model.problem import Problem
 
 V0 = {"monomer": 0.147, "dimer": 0.161}
 

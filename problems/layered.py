@@ -9,7 +9,7 @@ wall-contact forces, ``alpha = -1`` for top + bottom, ``+1`` for the end wall,
 forces scaled by the striker-on-bead peak Hertz force. Reported peak: the
 end-wall reaction force (N).
 """
-from topopt_gran.parameters import Param
+from topopt_gran.model.parameters import Param
 
 from ._grid import layered_problem
 

@@ -14,9 +14,9 @@ Output: the energy partition (see ``topopt_gran.analysis.partition``).
 """
 import numpy as np
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.analysis import EnergyPartition
-from topopt_gran.problem import Problem
+from topopt_gran.model.problem import Problem
 
 CHAINS = ("reflected", "transmitted", "up", "bottom", "adjacent")
 

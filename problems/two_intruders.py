@@ -37,11 +37,11 @@ raise ``rows`` if the other chains matter.
 """
 import numpy as np
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.analysis import EnergyPartition
 from topopt_gran.errors import InputError
-from topopt_gran.parameters import Param
-from topopt_gran.problem import Problem
+from topopt_gran.model.parameters import Param
+from topopt_gran.model.problem import Problem
 
 LAYOUTS = ("diagonal", "line")
 

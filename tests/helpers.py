@@ -4,8 +4,8 @@ import io
 
 import numpy as np
 
-from topopt_gran import lattice
-from topopt_gran.materials import BEAD_RADIUS
+from topopt_gran.model import lattice
+from topopt_gran.model.materials import BEAD_RADIUS
 
 
 def two_spheres(v=0.2, material="steel", geometry="linearised"):
@@ -34,7 +34,7 @@ def mirror_pairs(X, y0=None, tol=1e-9):
 
 def cli(argv: list[str]) -> tuple[int, str]:
     """``topopt-gran ARGV`` in this process: (exit status, what it wrote on stderr)."""
-    from topopt_gran.cli import main
+    from topopt_gran.cli.app import main
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):

@@ -19,14 +19,14 @@ scene is also checked at one fixed h, without the filter, at 1e-4.
 import numpy as np
 import pytest
 
-from topopt_gran import lattice
-from topopt_gran.assembly import System
+from topopt_gran.model import lattice
+from topopt_gran.solve.assembly import System
 from topopt_gran.design import MaterialLaw, TwoPhase, parametrise
-from topopt_gran.materials import BEAD_RADIUS
-from topopt_gran.observers import Observer
-from topopt_gran.problem import Problem, build_problem
-from topopt_gran.reduced import OptimizationSpec, ReducedProblem
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, ReactionForce, Target
+from topopt_gran.model.materials import BEAD_RADIUS
+from topopt_gran.solve.observers import Observer
+from topopt_gran.model.problem import Problem, build_problem
+from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, ReactionForce, Target
 
 DT = {"newmark": 2e-6, "verlet": 1e-7, "rk4": 2e-7}
 PRECOMPRESSION = 4e-6  # m; the waves below (v0 = 0.01 m/s) compress by ~1 micrometre
@@ -121,7 +121,7 @@ def fd_check(rp, x, k=3, h=1e-5, filter_kinks=True):
 
 
 def assert_contacts_stay_closed(rp, x):
-    from topopt_gran.simulate import simulate
+    from topopt_gran.solve.simulate import simulate
 
     obs = MinCompression()
     simulate(rp.scene, rp.t_end, rp.integrator, rp.dt, observers=[obs], props=rp.props(x), energy_drift=False)
@@ -189,8 +189,8 @@ def test_symmetric_design_gives_symmetric_gradient_and_response():
     x = np.random.default_rng(1).uniform(0.2, 1.0, param.n_var)
     props = param.props(x, sc.props)
     from topopt_gran.design import mirror_pairs
-    from topopt_gran.observers import ProbeSignals
-    from topopt_gran.simulate import simulate
+    from topopt_gran.solve.observers import ProbeSignals
+    from topopt_gran.solve.simulate import simulate
 
     pairs = mirror_pairs(sc.X, axis=1, center=0.0)
     probe = ProbeSignals(np.arange(sc.n), "u", every=20)

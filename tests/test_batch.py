@@ -1,4 +1,4 @@
-"""Batch evaluation (topopt_gran.batch) and the sweep command.
+"""Batch evaluation (topopt_gran.batch.engines) and the sweep command.
 
 Dask tests share one LocalCluster on loopback (2 workers, 1 thread each);
 the problem is the small hexagonal packing (k = 3, 11 design variables) over
@@ -11,9 +11,9 @@ import os
 import numpy as np
 import pytest
 
-from topopt_gran.batch import (BatchEvaluator, ProblemSpec, attach_batch, central_differences, evaluate_many,
+from topopt_gran.batch.engines import (BatchEvaluator, ProblemSpec, attach_batch, central_differences, evaluate_many,
                                problem_for, resolve_executor)
-from topopt_gran.cli import main
+from topopt_gran.cli.app import main
 from topopt_gran.errors import InputError
 
 SPEC = ProblemSpec("hex_min_end", {"k": 3}, t_end=5e-4)
@@ -233,8 +233,8 @@ def test_sweep_cli_local_cluster_and_errors(tmp_path, capsys):
 
 def test_optimize_cli_scheduler_runs_the_ga_populations_on_workers(tmp_path):
     """`optimize --scheduler processes`: the same GA run as in-process (history, design, counts)."""
-    from topopt_gran.cli import main
-    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.cli.app import main
+    from topopt_gran.cli.optimize import optimize
 
     common = dict(overrides={"k": 3, "t_end": 5e-4}, max_iter=2, seed=3, options={"population": 6},
                   progress=False, pictures=False)

@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 
 from helpers import cli
-from topopt_gran.cli import parameters_markdown
+from topopt_gran.cli.app import parameters_markdown
 from topopt_gran.optim import optimizer_class, optimizer_names
-from topopt_gran.parameters import specs_of
-from topopt_gran.problem import check_overrides, known_problems, load_problem_module, problem_parameters
+from topopt_gran.model.parameters import specs_of
+from topopt_gran.model.problem import check_overrides, known_problems, load_problem_module, problem_parameters
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -223,7 +223,7 @@ def test_an_impact_past_the_hertz_regime_warns(tmp_path):
     out, msg = run_json(["simulate", "chain_1d", "--set", "n=5", "--set", "v0=1e3", "--set", "t_end=2e-5"], tmp_path)
     assert "past the elastic small-strain Hertz regime" in msg and len(out["warnings"]) == 1
     # the estimate: two equal steel beads, delta = (5 m_eff v^2 / (4 A))^(2/5) (MODEL.md section 2)
-    from topopt_gran.materials import BEAD_RADIUS as R, MATERIALS
+    from topopt_gran.model.materials import BEAD_RADIUS as R, MATERIALS
 
     s = MATERIALS["steel"]
     A = 4 * s.E * s.E * math.sqrt(R / 2) / (3 * 2 * s.E * (1 - s.nu**2))
@@ -249,7 +249,7 @@ def test_wave_speed_that_cannot_be_measured_is_null_with_a_reason(tmp_path):
 
 def test_allow_large_lifts_the_step_bound_only_when_asked():
     from topopt_gran.errors import InputError
-    from topopt_gran.limits import ALLOW_ENV, MAX_STEPS, check_steps
+    from topopt_gran.solve.limits import ALLOW_ENV, MAX_STEPS, check_steps
 
     with pytest.raises(InputError, match="pass --allow-large"):
         check_steps(2.0, 1e-8)
@@ -264,11 +264,11 @@ def test_allow_large_lifts_the_step_bound_only_when_asked():
 
 
 def test_memory_estimate_refuses_what_the_machine_cannot_hold(monkeypatch):
-    import topopt_gran.limits as lim
+    import topopt_gran.solve.limits as lim
     from topopt_gran.errors import InputError
-    from topopt_gran.observers import ProbeSignals
-    from topopt_gran.problem import build_problem
-    from topopt_gran.simulate import simulate
+    from topopt_gran.solve.observers import ProbeSignals
+    from topopt_gran.model.problem import build_problem
+    from topopt_gran.solve.simulate import simulate
 
     monkeypatch.setattr(lim, "available_memory", lambda: 10**6)  # a machine with 1 MB free
     sc = build_problem("chain_1d", {"n": 5}).scene

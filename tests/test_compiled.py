@@ -9,14 +9,14 @@ finite differences in test_adjoint.py, which runs Verlet through these loops.
 import numpy as np
 import pytest
 
-from topopt_gran import lattice
-from topopt_gran.assembly import System
-from topopt_gran.history import Checkpointed, StoreAll
-from topopt_gran.integrators import make_integrator
-from topopt_gran.integrators.newmark import NewmarkFamily
-from topopt_gran.integrators.rk4 import RK4
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, ReactionForce, Target
-from topopt_gran.simulate import simulate
+from topopt_gran.model import lattice
+from topopt_gran.solve.assembly import System
+from topopt_gran.adjoint.history import Checkpointed, StoreAll
+from topopt_gran.solve.integrators import make_integrator
+from topopt_gran.solve.integrators.newmark import NewmarkFamily
+from topopt_gran.solve.integrators.rk4 import RK4
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, ReactionForce, Target
+from topopt_gran.solve.simulate import simulate
 
 from test_adjoint import DT, chain_scene, fd_check, hex_scene, precompress, reduced
 
@@ -111,8 +111,8 @@ class _PlainEnergy(ParticleEnergy):
 
 
 def test_quantity_without_block_methods_gives_the_same_gradient():
-    from topopt_gran.problem import Problem
-    from topopt_gran.reduced import OptimizationSpec, ReducedProblem
+    from topopt_gran.model.problem import Problem
+    from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
 
     sc, param, _ = hex_scene()
     far = np.flatnonzero(sc.X[:, 0] >= sc.X[:, 0].max() - 1e-3)
@@ -185,8 +185,8 @@ def test_exact_geometry_steps_compiled_and_sweeps_back_in_python(monkeypatch):
 
 def _sweep(history_kind, pipeline, response_hook=None):
     """Forward run with a history, then the compiled sweep (pipelined or not)."""
-    from topopt_gran.adjoint_compiled import explicit_newmark_adjoint
-    from topopt_gran.history import make_history
+    from topopt_gran.adjoint.compiled_sweeps import explicit_newmark_adjoint
+    from topopt_gran.adjoint.history import make_history
 
     sc = hex_scene()[0]
     far = np.flatnonzero(sc.X[:, 0] >= sc.X[:, 0].max() - 1e-3)
@@ -233,8 +233,8 @@ def test_an_error_in_the_prefetch_thread_reaches_the_caller():
 def test_a_sweep_abandoned_midway_stops_its_prefetch_thread():
     import threading
 
-    from topopt_gran.adjoint_compiled import _blocks_ahead
-    from topopt_gran.history import make_history
+    from topopt_gran.adjoint.compiled_sweeps import _blocks_ahead
+    from topopt_gran.adjoint.history import make_history
 
     sc = hex_scene()[0]
     system, integ = System(sc), make_integrator("verlet")
@@ -253,8 +253,8 @@ def test_a_sweep_abandoned_midway_stops_its_prefetch_thread():
 
 def test_auto_history_stores_small_runs_and_checkpoints_large_ones():
     from topopt_gran.errors import InputError
-    from topopt_gran.history import STORE_LIMIT_BYTES, resolve_history
-    from topopt_gran.reduced import ReducedProblem
+    from topopt_gran.adjoint.history import STORE_LIMIT_BYTES, resolve_history
+    from topopt_gran.reduced.functional import ReducedProblem
 
     fits = STORE_LIMIT_BYTES // (3 * 8 * 1000) - 1  # steps of a 1000-dof scene that fit
     assert resolve_history("auto", 1000, fits) == "store"
@@ -271,8 +271,8 @@ def test_auto_history_stores_small_runs_and_checkpoints_large_ones():
 def test_kernels_that_break_the_contract_are_named_in_the_error(monkeypatch):
     from numba import njit
 
-    from topopt_gran.compiled import ElementKernelError
-    from topopt_gran.element import CompiledKernels
+    from topopt_gran.solve.compiled import ElementKernelError
+    from topopt_gran.model.element import CompiledKernels
     from topopt_gran.elements.hertz_wall import HertzWall
 
     @njit
@@ -292,7 +292,7 @@ def _in_3d(scene):
     """The same scene embedded in 3-D (z = 0 everywhere; a small z velocity so z moves)."""
     from dataclasses import replace
 
-    from topopt_gran.element import ElementGroup
+    from topopt_gran.model.element import ElementGroup
 
     def pad(a, fill=0.0):
         return np.hstack([a, np.full((len(a), 1), fill, dtype=a.dtype)])

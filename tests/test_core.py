@@ -2,13 +2,13 @@
 import numpy as np
 import pytest
 
-from topopt_gran.assembly import System
-from topopt_gran.element import get_element_type
-from topopt_gran.materials import BEAD_RADIUS, MATERIALS
-from topopt_gran.observers import ProbeSignals
-from topopt_gran.problem import build_problem
-from topopt_gran.run import run_problem
-from topopt_gran.simulate import simulate
+from topopt_gran.solve.assembly import System
+from topopt_gran.model.element import get_element_type
+from topopt_gran.model.materials import BEAD_RADIUS, MATERIALS
+from topopt_gran.solve.observers import ProbeSignals
+from topopt_gran.model.problem import build_problem
+from topopt_gran.studies.forward import run_problem
+from topopt_gran.solve.simulate import simulate
 
 from helpers import mirror_pairs, small_packing, two_spheres
 
@@ -161,7 +161,7 @@ def test_free_scene_conserves_momentum(integrator, dt):
 @pytest.mark.parametrize("geometry", ["linearised", "exact"])
 def test_fused_kernels_equal_their_generic_definitions(geometry):
     """Each fused kernel against the base-class definition built from the FD-checked ones."""
-    from topopt_gran.element import ElementType
+    from topopt_gran.model.element import ElementType
 
     rng = np.random.default_rng(7)
     pk = small_packing(3, 3, sites=[(0, 0), (1, 1)], geometry=geometry)

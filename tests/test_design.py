@@ -7,8 +7,8 @@ from topopt_gran.design import (
     Volume, greyness, local_frequency_ratio, mirror_pairs, parametrise, srv_constraints,
 )
 from topopt_gran.errors import InputError
-from topopt_gran.materials import MATERIALS
-from topopt_gran.scene import ParticleProps, scene_from_layout
+from topopt_gran.model.materials import MATERIALS
+from topopt_gran.model.scene import ParticleProps, scene_from_layout
 
 GRID = np.concatenate([[X_MIN], np.linspace(0.01, 0.99, 9), [0.999, 1.0]])
 
@@ -362,8 +362,8 @@ def test_srv_largest_at_01_designs():
 
 def test_square_packing_sites_give_190_variables():
     """20 x 20 packing: 361 sites mirrored about the horizontal centre line -> 190 variables."""
-    from topopt_gran.lattice import square_site_centre
-    from topopt_gran.materials import BEAD_RADIUS as R
+    from topopt_gran.model.lattice import square_site_centre
+    from topopt_gran.model.materials import BEAD_RADIUS as R
     X = np.array([square_site_centre(r, c) for r in range(19) for c in range(19)])
     y0 = 0.5 * (X[:, 1].min() + X[:, 1].max())
     pairs = mirror_pairs(X, axis=1, center=y0)

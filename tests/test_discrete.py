@@ -11,11 +11,11 @@ import json
 import numpy as np
 import pytest
 
-from topopt_gran.cli_optimize import optimize, reduced_problem
+from topopt_gran.cli.optimize import optimize, reduced_problem
 from topopt_gran.optim import CountingProblem, get_optimizer
 from topopt_gran.optim.binary import Archive
-from topopt_gran.responses import ParticleEnergy, PeakValue
-from topopt_gran.simulate import simulate
+from topopt_gran.responses.pnorm import ParticleEnergy, PeakValue
+from topopt_gran.solve.simulate import simulate
 
 GRID = {"rows": 4, "cols": 4, "t_end": 4e-4}
 HEX = {"k": 3, "t_end": 3e-4, "dt": 2e-6}
@@ -183,7 +183,7 @@ def test_optimize_default_returns_a_0_1_design_whose_peak_a_fresh_simulation_con
 
 
 def test_energy_picture_curve_peaks_at_the_reported_peak_2x(tmp_path):
-    from topopt_gran.cli_optimize import peak_trace
+    from topopt_gran.cli.optimize import peak_trace
 
     prob, rp = reduced_problem("hex_min_end", HEX)
     tr = peak_trace(rp, rp.x0, 2 * rp.t_end, n_samples=37)

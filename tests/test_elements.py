@@ -13,14 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.design import TwoPhase, parametrise
-from topopt_gran.element import load_element_file
-from topopt_gran.observers import Observer, ProbeSignals
-from topopt_gran.problem import Problem, build_problem
-from topopt_gran.reduced import OptimizationSpec, ReducedProblem
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, Target
-from topopt_gran.simulate import simulate
+from topopt_gran.model.element import load_element_file
+from topopt_gran.solve.observers import Observer, ProbeSignals
+from topopt_gran.model.problem import Problem, build_problem
+from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.solve.simulate import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = {"newmark": 2e-6, "verlet": 1e-7, "rk4": 2e-7}
@@ -102,8 +102,8 @@ def test_damped_adjoint_matches_central_differences(integrator):
 @pytest.mark.parametrize("integrator", ["newmark", "verlet", "rk4"])
 def test_gradient_with_respect_to_the_damping_coefficients(integrator):
     """df/dc of every dashpot and damper (the elements' own parameter) against central differences."""
-    from topopt_gran.adjoint import transient_gradient
-    from topopt_gran.assembly import System
+    from topopt_gran.adjoint.sweeps import transient_gradient
+    from topopt_gran.solve.assembly import System
 
     sc, _ = damped_chain()
     t_end = 1.5e-4
@@ -145,7 +145,7 @@ def test_linear_spring_dashpot_collision_matches_the_closed_form_restitution(c):
     to zero); the energy the dashpot took out is (1 - e^2) of the relative kinetic energy. The
     dashpot switches on and off with the contact inside a step: a first-order error ~ c dt / m_eff
     (6e-5 of e at zeta = 0.3, dt = 1e-8 s), hence 1e-4."""
-    from topopt_gran.run import run_problem
+    from topopt_gran.studies.forward import run_problem
 
     prob = linear_spring_problem(c)
     out = run_problem(prob, integrator="verlet", dt=1e-8)
@@ -193,8 +193,8 @@ def test_a_user_element_runs_with_every_integrator_and_its_stability_limit_is_it
     import math
 
     from topopt_gran.errors import InstabilityError
-    from topopt_gran.run import run_problem
-    from topopt_gran.stability import explicit_dt_limit
+    from topopt_gran.studies.forward import run_problem
+    from topopt_gran.solve.stability import explicit_dt_limit
 
     prob = linear_spring_problem(0.0)
     m = prob.scene.props.mass[0]
@@ -212,8 +212,8 @@ def test_a_user_element_runs_with_every_integrator_and_its_stability_limit_is_it
 def test_default_peak_tangent_search_finds_the_hertz_closed_form(geometry, walls):
     """The contract's default (a search over the element's own energy and tangent) gives what the
     Hertz types compute in closed form."""
-    from topopt_gran.assembly import System
-    from topopt_gran.element import ElementType
+    from topopt_gran.solve.assembly import System
+    from topopt_gran.model.element import ElementType
 
     sc = build_problem("chain_1d", {"n": 5, "geometry": geometry, "walls": walls}).scene
     for bg in System(sc).groups:
@@ -228,7 +228,7 @@ def test_rk4_limit_with_damping_and_verlet_limit_without_it():
     """A free bead on a strong damper: RK4 is explicit in C (the real eigenvalue -c/m must stay in its
     region, which ends at -2.785), Verlet treats C implicitly (no limit from it)."""
     from topopt_gran.errors import InstabilityError
-    from topopt_gran.stability import RK4_LEFT_RADIUS, explicit_dt_limit, rk4_left_radius
+    from topopt_gran.solve.stability import RK4_LEFT_RADIUS, explicit_dt_limit, rk4_left_radius
 
     assert rk4_left_radius() == pytest.approx(RK4_LEFT_RADIUS, abs=1e-4) and RK4_LEFT_RADIUS < 2.785
     sc = lattice.build_scene(lattice.chain_layout(1))
@@ -255,7 +255,7 @@ def test_rk4_limit_with_damping_and_verlet_limit_without_it():
 
 # ------------------------------------------------------------------ elements of your own, and bad input
 def test_registering_element_types_refuses_what_would_go_wrong_silently(tmp_path):
-    from topopt_gran.element import ElementType, get_element_type, register
+    from topopt_gran.model.element import ElementType, get_element_type, register
     from topopt_gran.errors import InputError
 
     class Impostor(ElementType):
@@ -270,7 +270,7 @@ def test_registering_element_types_refuses_what_would_go_wrong_silently(tmp_path
 
     with pytest.raises(InputError, match="has no name"):
         register(Nameless())
-    with pytest.raises(InputError, match="instance of a topopt_gran.element.ElementType"):
+    with pytest.raises(InputError, match="instance of a topopt_gran.model.element.ElementType"):
         register(object())
     with pytest.raises(InputError, match="unknown element type 'nope'; known: .*dashpot.*entry point"):
         get_element_type("nope")
@@ -305,7 +305,7 @@ def test_vtk_writes_every_element_parameter_under_its_name_and_nan_where_absent(
     """Was: design.vtu wrote A = 0 for a user's element type."""
     import meshio
 
-    from topopt_gran.export.vtk import element_type_codes, write_design
+    from topopt_gran.io.vtk import element_type_codes, write_design
 
     prob = linear_spring_problem(30.0)
     mesh = meshio.read(write_design(tmp_path / "d.vtu", prob.scene))

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from topopt_gran import lattice as L
-from topopt_gran.assembly import System
-from topopt_gran.export import MATERIAL_CODES, View, contact_cells, render_design, write_design, write_series
-from topopt_gran.export.render import picture, pyvista_can_render
-from topopt_gran.plots import plot_convergence, plot_energy
+from topopt_gran.model import lattice as L
+from topopt_gran.solve.assembly import System
+from topopt_gran.io.render import View, render_design
+from topopt_gran.io.vtk import MATERIAL_CODES, contact_cells, write_design, write_series
+from topopt_gran.io.render import picture, pyvista_can_render
+from topopt_gran.io.plots import plot_convergence, plot_energy
 
 
 def square_scene(ptfe=()):
@@ -69,7 +70,7 @@ def test_design_round_trip(tmp_path, scene):
     for k, v in {"A": A, "peak_force": peak}.items():
         np.testing.assert_array_equal(mesh.cell_data[k][0], 0.0)
         np.testing.assert_array_equal(mesh.cell_data[k][1], v)
-    from topopt_gran.export.vtk import element_type_codes
+    from topopt_gran.io.vtk import element_type_codes
 
     assert {k: int(v[0]) for k, v in mesh.field_data.items()} == {
         **{f"material_code_{k}": c for k, c in MATERIAL_CODES.items()},
@@ -131,7 +132,7 @@ def test_pyvista_reads_vtu_and_pvd(tmp_path, scene):
 
 
 def test_importing_export_does_not_import_pyvista():
-    code = "import sys, topopt_gran.export, topopt_gran.plots; print('pyvista' in sys.modules)"
+    code = "import sys, topopt_gran.io, topopt_gran.io.plots; print('pyvista' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
@@ -226,8 +227,8 @@ def test_design_picture_with_legend_shows_intruders_empty_sites_and_fixed_beads(
     """The optimisation picture: on the 4 x 4 packing of ``dispersion``, placed intruders in the
     intruder colour, empty sites pale, fixed steel beads neutral grey; a legend strip on the right
     of the packing holding a disc of each colour."""
-    from topopt_gran.cli_optimize import design_legend, design_values, reduced_problem
-    from topopt_gran.export.render import FIXED, LEGEND_WIDTH, PHASE_COLOURS
+    from topopt_gran.cli.optimize import design_legend, design_values, reduced_problem
+    from topopt_gran.io.render import FIXED, LEGEND_WIDTH, PHASE_COLOURS
 
     prob, rp = reduced_problem("dispersion", {"rows": 4, "cols": 4, "t_end": 3e-4})
     x = np.where(np.arange(rp.n) % 2 == 0, 1.0, rp.lower)

@@ -41,8 +41,8 @@ SEED = int(os.environ.get("TOPOPT_GRAN_FAULT_SEED", time.time_ns() % 2**31))
 DRIVER = '''
 """``topopt-gran`` with slowed evaluations and no pictures (test driver)."""
 import sys, time
-import topopt_gran.cli_optimize as co
-import topopt_gran.reduced as red
+import topopt_gran.cli.optimize as co
+import topopt_gran.reduced.functional as red
 
 import topopt_gran.optim.context as ctx
 
@@ -57,7 +57,7 @@ for name in ("f", "grad", "evaluate"):
 # every iteration takes a while, also a GA generation whose designs are all in the archive
 ctx.RunContext.record = slowed(ctx.RunContext.record, 0.1)
 co.write_pictures = lambda *a, **k: {}
-from topopt_gran.cli import main
+from topopt_gran.cli.app import main
 
 sys.exit(main(sys.argv[1:]))
 '''
@@ -74,7 +74,7 @@ def argv(name: str, out: Path) -> list[str]:
 
 def run_here(name: str, out: Path, resume: bool = False) -> dict:
     """The run in this process (``optimize``), with the history of its state."""
-    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.cli.optimize import optimize
     from topopt_gran.optim.state import load_state
 
     run = RUNS[name]
@@ -167,7 +167,7 @@ def test_second_writer_on_one_out_is_refused_with_the_owner(tmp_path):
 
 
 def test_lock_of_a_dead_process_is_taken_over_with_a_warning(tmp_path):
-    from topopt_gran.lock import LOCK_FILE, RunLock
+    from topopt_gran.io.lock import LOCK_FILE, RunLock
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     pid = int(dead.stdout)
@@ -205,7 +205,7 @@ def test_full_disk_on_vtk_output_is_one_message(tmp_path, monkeypatch):
 
 
 class _FullForResult:
-    """``tempfile`` for topopt_gran.io whose temporary file for result.json cannot be made (ENOSPC)."""
+    """``tempfile`` for topopt_gran.io.files whose temporary file for result.json cannot be made (ENOSPC)."""
 
     def __getattr__(self, name):
         import tempfile
@@ -221,7 +221,7 @@ class _FullForResult:
 
 
 def test_full_disk_on_result_json_is_one_message_and_the_state_is_kept(tmp_path, monkeypatch):
-    import topopt_gran.io as tio
+    import topopt_gran.io.files as tio
 
     monkeypatch.setattr(tio, "tempfile", _FullForResult())
     rc, msg = _cli(argv("bga", tmp_path / "run"))
@@ -251,7 +251,7 @@ def test_bad_scheduler_refused_within_5_s_before_any_evaluation(tmp_path, schedu
 
 # ------------------------------------------------------------------ sweep outputs
 def test_sweep_writes_each_row_as_it_finishes(tmp_path):
-    from topopt_gran.cli_sweep import RowWriter, sweep, write_outputs
+    from topopt_gran.cli.sweep import RowWriter, sweep, write_outputs
 
     out = tmp_path / "sweep"
     out.mkdir()

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from topopt_gran.errors import InstabilityError
-from topopt_gran.integrators import make_integrator
-from topopt_gran.problem import build_problem
-from topopt_gran.simulate import simulate
-from topopt_gran.stability import StabilityWarning, check_explicit_dt, explicit_dt_limit
-from topopt_gran.lammps import lammps_binary
+from topopt_gran.solve.integrators import make_integrator
+from topopt_gran.model.problem import build_problem
+from topopt_gran.solve.simulate import simulate
+from topopt_gran.solve.stability import StabilityWarning, check_explicit_dt, explicit_dt_limit
+from topopt_gran.io.lammps import lammps_binary
 
 from helpers import small_packing
 
@@ -175,8 +175,8 @@ def test_convergence_order(integrator, order, dts):
 # --- LAMMPS ---------------------------------------------------------------------------------------
 @pytest.mark.skipif(lammps_binary() is None, reason="LAMMPS (lmp) is not installed")
 def test_lammps_chain_agrees_with_verlet():
-    from topopt_gran.lammps import hertz_state, run_lammps
-    from topopt_gran.observers import Snapshots
+    from topopt_gran.io.lammps import hertz_state, run_lammps
+    from topopt_gran.solve.observers import Snapshots
 
     sc = chain(n=12, v0=0.2, geometry="exact")
     dt, t_end, every = 5e-8, 1.5e-4, 100

@@ -22,9 +22,9 @@ import json
 import numpy as np
 import pytest
 
-from topopt_gran.cli import main
-from topopt_gran.cli_optimize import compare, gradcheck, n_intruders, optimize, reduced_problem
-from topopt_gran.problem import build_problem
+from topopt_gran.cli.app import main
+from topopt_gran.cli.optimize import compare, gradcheck, n_intruders, optimize, reduced_problem
+from topopt_gran.model.problem import build_problem
 
 GRID = {"rows": 4, "cols": 4, "t_end": 3e-4}
 HEX = {"k": 3, "t_end": 5e-4, "dt": 2e-6}

@@ -10,17 +10,18 @@ import math
 import numpy as np
 import pytest
 
-from topopt_gran import cli, lattice
+from topopt_gran.cli import app as cli
+from topopt_gran.model import lattice
 from topopt_gran.analysis.collision_model import collision_fractions, collision_model, sphere_mass
 from topopt_gran.analysis.equipartition import equal_after, run_equipartition
 from topopt_gran.analysis.independence import check_prescription, independence_study, line_run, required_count
 from topopt_gran.analysis.solitary import FWHM_THEORY, adjacent_pulse, chain_pulse
 from topopt_gran.errors import InputError
-from topopt_gran.materials import BEAD_RADIUS, INTRUDER_RADIUS
-from topopt_gran.observers import ProbeSignals
-from topopt_gran.problem import build_problem
-from topopt_gran.run import run_problem
-from topopt_gran.simulate import simulate
+from topopt_gran.model.materials import BEAD_RADIUS, INTRUDER_RADIUS
+from topopt_gran.solve.observers import ProbeSignals
+from topopt_gran.model.problem import build_problem
+from topopt_gran.studies.forward import run_problem
+from topopt_gran.solve.simulate import simulate
 
 MATERIALS = ("tc", "steel", "brass", "ptfe")
 BALANCE = 1e-5  # |sum of partition fractions (with 'other') - 1|; Verlet's drift here is ~3e-7
@@ -250,8 +251,8 @@ def test_damper_element_decay_matches_exponential():
 def test_damped_verlet_step_is_central_differences_treatment():
     """Velocity Verlet with a damper: v_{n+1} = (v_p + dt/2 f) / (1 + dt c / (2 m)), f = -S/M, as the
     former DampedVerlet stepped it (to the Newton tolerance)."""
-    from topopt_gran.assembly import System
-    from topopt_gran.integrators import make_integrator
+    from topopt_gran.solve.assembly import System
+    from topopt_gran.solve.integrators import make_integrator
 
     prob = build_problem("equipartition", {"n": 6, "dofs": "x", "damping": 50.0})
     system = System(prob.scene)

@@ -76,7 +76,7 @@ def test_simulate_and_gradcheck_run_the_plugin_problem(plugin_python):
 
 def test_a_plugin_that_fails_to_load_is_named_with_its_package(monkeypatch):
     """A broken installed package is one message naming it and its entry point, not a traceback."""
-    from topopt_gran import element, problem
+    from topopt_gran.model import element, problem
     from topopt_gran.errors import InputError
 
     class Dist:

@@ -29,9 +29,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from topopt_gran import lattice
-from topopt_gran.assembly import System
-from topopt_gran.simulate import simulate
+from topopt_gran.model import lattice
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.simulate import simulate
 
 #: ``TOPOPT_GRAN_EXAMPLES=300`` runs every property on that many fresh random examples (a stress run);
 #: by default a fixed (derandomised) set of 20-30 examples keeps the suite fast and repeatable.
@@ -97,8 +97,8 @@ def test_contact_forces_are_action_reaction(scene, seed, scale):
 @given(name=st.sampled_from(["hex_min_end", "hex_max_sides"]), integrator=st.sampled_from(["newmark", "verlet"]),
        v0=st.floats(1e-3, 1.0), seed=st.integers(0, 2**32 - 1))
 def test_gradient_is_finite_at_random_designs(name, integrator, v0, seed):
-    from topopt_gran.problem import build_problem
-    from topopt_gran.reduced import ReducedProblem
+    from topopt_gran.model.problem import build_problem
+    from topopt_gran.reduced.functional import ReducedProblem
 
     prob = build_problem(name, {"k": 3, "v0": v0, "t_end": 1e-4})
     dt = 2e-6 if integrator == "newmark" else 5e-8

@@ -1,6 +1,6 @@
 """Reliability: bad input gets one clear message before any simulation; long runs lose nothing.
 
-Part 1 (``BAD_INPUTS``): every bad input of issue 9 through ``topopt_gran.cli.main``
+Part 1 (``BAD_INPUTS``): every bad input of issue 9 through ``topopt_gran.cli.app.main``
 (exit status 2, one line on stderr, no traceback) or, for inputs that only
 exist in the Python API (a design vector, a material), through the API
 (``InputError``). ``benchmarks/reliability_table.py`` runs the same cases and
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topopt_gran.cli import main
+from topopt_gran.cli.app import main
 from topopt_gran.errors import ConvergenceError, InputError, OutputError, TopoptGranError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,9 +41,9 @@ CLI = ROOT / ".venv" / "bin" / "topopt-gran"
 BAD_SCENE_MODULE = '''
 """A 3-bead chain broken on purpose: ``build(case=...)`` (test fixture)."""
 import numpy as np
-from topopt_gran import lattice
-from topopt_gran.materials import BEAD_RADIUS
-from topopt_gran.problem import Problem
+from topopt_gran.model import lattice
+from topopt_gran.model.materials import BEAD_RADIUS
+from topopt_gran.model.problem import Problem
 
 
 def build(case: str = "ok", t_end: float = 1e-4):
@@ -89,9 +89,9 @@ def build(case: str = "ok", t_end: float = 1e-4):
 
 OVERLAP_LAYOUT_MODULE = '''
 """Three beads of a user layout, the last two overlapping (test fixture)."""
-from topopt_gran import lattice
-from topopt_gran.materials import BEAD_RADIUS as R
-from topopt_gran.problem import Problem
+from topopt_gran.model import lattice
+from topopt_gran.model.materials import BEAD_RADIUS as R
+from topopt_gran.model.problem import Problem
 
 
 def build(t_end: float = 1e-4):
@@ -106,9 +106,9 @@ def build(t_end: float = 1e-4):
 KWARGS_MODULE = '''
 """``build(**params)``, the form the README shows (test fixture)."""
 import numpy as np
-from topopt_gran import lattice
-from topopt_gran.materials import BEAD_RADIUS
-from topopt_gran.problem import Problem
+from topopt_gran.model import lattice
+from topopt_gran.model.materials import BEAD_RADIUS
+from topopt_gran.model.problem import Problem
 
 
 def build(**params):
@@ -154,7 +154,7 @@ def make_fixtures(tmp: Path) -> dict:
     np.save(tmp / "x11.npy", np.full(11, 0.5))
     run = tmp / "run_hex_min_end"
     if not (run / "state.json").exists():
-        from topopt_gran.cli_optimize import optimize
+        from topopt_gran.cli.optimize import optimize
 
         optimize("hex_min_end", "bga", dict(HEX, t_end="1e-4"), max_iter=0, seed=0, out=run,
                  options={"population": 2}, progress=False, pictures=False)
@@ -183,7 +183,7 @@ BROKEN_STATES = {
 
 # ------------------------------------------------------------------ API cases
 def _rp():
-    from topopt_gran.cli_optimize import reduced_problem
+    from topopt_gran.cli.optimize import reduced_problem
 
     return reduced_problem("hex_min_end", HEX)[1]
 
@@ -207,9 +207,9 @@ def design_out_of_bounds(tmp):
 
 
 def empty_target_in_objective(tmp):
-    from topopt_gran.problem import build_problem
-    from topopt_gran.reduced import ReducedProblem
-    from topopt_gran.responses import NestedPNorm, ParticleEnergy, Target
+    from topopt_gran.model.problem import build_problem
+    from topopt_gran.reduced.functional import ReducedProblem
+    from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 
     prob = build_problem("hex_min_end", HEX)
     prob.optimization.objective = lambda: NestedPNorm([Target(ParticleEnergy(np.array([], dtype=int)))])
@@ -217,13 +217,13 @@ def empty_target_in_objective(tmp):
 
 
 def dashpot_negative(tmp):
-    from topopt_gran import lattice
+    from topopt_gran.model import lattice
 
     lattice.add_dashpots(lattice.build_scene(lattice.chain_layout(3)), -1.0)
 
 
 def element_name_taken(tmp):
-    from topopt_gran.element import ElementType, register
+    from topopt_gran.model.element import ElementType, register
 
     class MyHertz(ElementType):
         name = "hertz_sphere"
@@ -232,22 +232,22 @@ def element_name_taken(tmp):
 
 
 def force_target_on_dashpot(tmp):
-    from topopt_gran import lattice
-    from topopt_gran.assembly import System
-    from topopt_gran.responses import ReactionForce
+    from topopt_gran.model import lattice
+    from topopt_gran.solve.assembly import System
+    from topopt_gran.responses.pnorm import ReactionForce
 
     sc = lattice.add_dashpots(lattice.build_scene(lattice.chain_layout(3)), 1.0)
     ReactionForce("dashpots", [0]).bind(System(sc))
 
 
 def material_poisson(tmp):
-    from topopt_gran.materials import Material
+    from topopt_gran.model.materials import Material
 
     Material("rubber", rho=1100.0, E=0.01e9, nu=0.5)
 
 
 def material_modulus(tmp):
-    from topopt_gran.materials import Material
+    from topopt_gran.model.materials import Material
 
     Material("foam", rho=30.0, E=-1.0, nu=0.3)
 
@@ -259,7 +259,7 @@ def simulate_int_and_list_arrays(tmp):
         import bad_scene
     finally:
         sys.path.remove(str(tmp))
-    from topopt_gran.simulate import simulate
+    from topopt_gran.solve.simulate import simulate
 
     a = simulate(bad_scene.build("int_arrays").scene, 2e-5, "verlet", 1e-8)
     b = simulate(bad_scene.build("ok").scene, 2e-5, "verlet", 1e-8)
@@ -272,15 +272,15 @@ def design_of_strings(tmp):
 
 
 def simulate_dt_string(tmp):
-    from topopt_gran.problem import build_problem
-    from topopt_gran.simulate import simulate
+    from topopt_gran.model.problem import build_problem
+    from topopt_gran.solve.simulate import simulate
 
     simulate(build_problem("chain_1d", {"n": 5}).scene, 1e-4, "newmark", "1e-6")
 
 
 def problem_as_path(tmp):
     """Not an error: a pathlib.Path names a problem module as a str does."""
-    from topopt_gran.problem import build_problem
+    from topopt_gran.model.problem import build_problem
 
     prob = build_problem(ROOT / "problems" / "chain_1d.py", {"n": 5})
     assert prob.scene.n == 6  # 5 beads and the striker
@@ -288,7 +288,7 @@ def problem_as_path(tmp):
 
 
 def simulate_with_bad_design_props(tmp):
-    from topopt_gran.simulate import simulate
+    from topopt_gran.solve.simulate import simulate
 
     rp = _rp()
     props = rp.props(rp.x0)
@@ -674,8 +674,8 @@ GA = dict(population=6, max_iter=8, seed=3)
 DRIVER = '''
 """``topopt-gran`` with slowed evaluations and no pictures (test driver)."""
 import sys, time
-import topopt_gran.cli_optimize as co
-import topopt_gran.reduced as red
+import topopt_gran.cli.optimize as co
+import topopt_gran.reduced.functional as red
 
 _evaluate = red.ReducedProblem.evaluate
 
@@ -687,7 +687,7 @@ def slow(self, x, **kw):
 
 red.ReducedProblem.evaluate = slow
 co.write_pictures = lambda *a, **k: {}
-from topopt_gran.cli import main
+from topopt_gran.cli.app import main
 
 sys.exit(main(sys.argv[1:]))
 '''
@@ -700,7 +700,7 @@ def ga_argv(out) -> list[str]:
 
 
 def ga_run(out, resume=False, max_iter=None):
-    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.cli.optimize import optimize
 
     return optimize("hex_min_end", "bga", HEX, max_iter=max_iter or GA["max_iter"], seed=GA["seed"],
                     out=out, resume=resume, options={"population": GA["population"]}, progress=False,
@@ -774,7 +774,7 @@ def test_killed_optimisation_resumes_to_the_uninterrupted_result(tmp_path, unint
 
 
 def _optimizer_run(out, name, max_iter, resume=False):
-    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.cli.optimize import optimize
 
     return optimize("hex_min_end", name, HEX, max_iter=max_iter, out=out, progress=False, resume=resume,
                     pictures=False, seed=GA["seed"] if name == "bga" else None,
@@ -782,7 +782,7 @@ def _optimizer_run(out, name, max_iter, resume=False):
 
 
 def test_crash_in_objective_stops_gradient_run_with_last_good_design(tmp_path, monkeypatch):
-    import topopt_gran.reduced as red
+    import topopt_gran.reduced.functional as red
 
     f = red.ReducedProblem.f
     seen = []
@@ -812,7 +812,7 @@ def test_crash_in_objective_stops_gradient_run_with_last_good_design(tmp_path, m
 
 
 def test_crash_in_objective_at_one_design_ga_goes_on(tmp_path, monkeypatch):
-    import topopt_gran.reduced as red
+    import topopt_gran.reduced.functional as red
 
     real = red.simulate
     calls, bad = [], {}
@@ -856,13 +856,13 @@ class DiskFull:
 
 
 def test_full_disk_while_saving_state_keeps_previous_state(tmp_path, monkeypatch, uninterrupted):
-    import topopt_gran.io as tio
+    import topopt_gran.io.files as tio
 
     out = tmp_path / "run"
     # prepare_out_dir's probe (1 write), then history.csv + state.json per iteration:
     # iterations 0, 1, 2 are saved, the history.csv of iteration 3 is written, its state.json fails
     disk = DiskFull(ok=1 + 2 * 3 + 1)
-    monkeypatch.setattr(tio, "os", disk)  # the state files go through topopt_gran.io.write_atomic
+    monkeypatch.setattr(tio, "os", disk)  # the state files go through topopt_gran.io.files.write_atomic
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
         rc = main(ga_argv(out))
@@ -879,7 +879,7 @@ def test_full_disk_while_saving_state_keeps_previous_state(tmp_path, monkeypatch
 
 
 def test_full_disk_on_json_output_leaves_old_file(tmp_path, monkeypatch):
-    import topopt_gran.io as tio
+    import topopt_gran.io.files as tio
 
     target = tmp_path / "out.json"
     target.write_text('{"old": true}')

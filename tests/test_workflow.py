@@ -28,7 +28,7 @@ def test_optimize_a_problem_without_peak_writes_every_file_and_reports_no_peak(t
     """Was: ``ValueError: Unknown format code 'g' for object of type 'str'`` after the files were
     written (and ``Snapshots`` never started: no series). Now the run ends, result.json holds null
     peaks (no number the run did not compute), the summary prints none, the series is written."""
-    from topopt_gran.cli_optimize import compare_markdown, optimize, summary_text
+    from topopt_gran.cli.optimize import compare_markdown, optimize, summary_text
 
     out = tmp_path / "run"
     r = optimize(str(no_peak_problem(tmp_path)), "discrete", {"n": 6, "t_end": 6e-4}, max_iter=2, out=out,
@@ -59,7 +59,7 @@ def strict_json(text: str):
 
 
 def run_cli(argv, capsys):
-    from topopt_gran.cli import main
+    from topopt_gran.cli.app import main
 
     rc = main(argv)
     cap = capsys.readouterr()
@@ -86,7 +86,7 @@ def test_gradcheck_of_a_0_1_design_checks_components_at_the_bounds_and_prints_st
 
 
 def test_gradcheck_one_sided_differences_are_second_order():
-    from topopt_gran.cli_optimize import fd_derivative
+    from topopt_gran.cli.optimize import fd_derivative
 
     f = lambda x: float(np.exp(3 * x[0]))  # noqa: E731
     lo, hi = np.zeros(1), np.ones(1)
@@ -130,7 +130,7 @@ def test_outputs_are_as_readable_as_the_umask_allows(tmp_path, umask):
     import os
     import stat
 
-    from topopt_gran.io import atomic_write_text, current_umask, write_atomic
+    from topopt_gran.io.files import atomic_write_text, current_umask, write_atomic
     from topopt_gran.optim.state import write_json_atomic
 
     old = os.umask(umask)
@@ -153,7 +153,7 @@ def test_simulate_a_design_reports_what_result_json_says_of_it(tmp_path):
     """``simulate PROBLEM --design result.json|x.npy`` runs that design and reports its objective,
     plain peak, constraints and target energies: the numbers optimize wrote, bit for bit; result.json
     says what each design variable controls."""
-    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.cli.optimize import optimize
 
     r = optimize(str(EXAMPLE_PROBLEM), "discrete", {"n": 6, "t_end": 1e-3}, max_iter=2, out=tmp_path / "run",
                  progress=False, pictures=False)
@@ -236,7 +236,7 @@ def test_the_optimiser_progress_bar_shows_the_iteration_it_counts(capsys):
 def _subparsers():
     import argparse
 
-    from topopt_gran.cli import build_parser
+    from topopt_gran.cli.app import build_parser
 
     ap = build_parser()
     sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
@@ -244,7 +244,7 @@ def _subparsers():
 
 
 def test_every_option_of_every_command_has_help_and_says_its_default():
-    from topopt_gran.cli import HelpFormatter
+    from topopt_gran.cli.app import HelpFormatter
 
     fmt = HelpFormatter("topopt-gran")
     _, commands = _subparsers()
@@ -268,7 +268,7 @@ def test_version_flag_and_attribute():
     import topopt_gran
 
     assert topopt_gran.__version__ == version("topopt_gran") and topopt_gran.__version__[0].isdigit()
-    from topopt_gran.cli import main
+    from topopt_gran.cli.app import main
 
     import contextlib
     import io
@@ -287,7 +287,7 @@ def test_optimize_needs_no_optimizer_flag(tmp_path):
 
 
 def test_quiet_and_verbose_go_through_logging(tmp_path, capsys):
-    from topopt_gran.cli import main
+    from topopt_gran.cli.app import main
 
     base = ["simulate", "chain_1d", "--set", "n=4", "--set", "t_end=2e-5"]
     assert main([*base, "--quiet"]) == 0
@@ -304,7 +304,7 @@ def test_quiet_and_verbose_go_through_logging(tmp_path, capsys):
 def test_sweep_selects_and_plots_nested_outputs_with_a_progress_bar(tmp_path, capsys):
     """``partition.transmitted``, the main result of the single-intruder study, is a column of the
     table and a --plot key (was: nested outputs could not be selected); rows move a bar."""
-    from topopt_gran.cli import main
+    from topopt_gran.cli.app import main
 
     out = tmp_path / "sw"
     rc = main(["sweep", "single_intruder", "--set", "intruder=tc,ptfe", "--fix", "rows=8", "--fix", "cols=8",
@@ -331,7 +331,7 @@ def test_optimize_a_3d_problem_writes_everything_but_the_picture_and_says_why(tm
     2-D picture; design.png is not drawn (a warning says so), design.vtu keeps the three coordinates."""
     import meshio
 
-    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.cli.optimize import optimize
     from topopt_gran.errors import TopoptGranWarning
 
     with pytest.warns(TopoptGranWarning, match="design.png is not drawn for a 3-D scene"):
@@ -343,7 +343,7 @@ def test_optimize_a_3d_problem_writes_everything_but_the_picture_and_says_why(tm
 
 
 def test_planar_builders_refuse_a_3d_layout():
-    from topopt_gran import lattice
+    from topopt_gran.model import lattice
     from topopt_gran.errors import InputError
 
     lay = lattice.Layout()
@@ -374,7 +374,7 @@ def documented_keys(section: str) -> set:
 def test_every_result_json_and_simulate_key_is_documented(tmp_path):
     """Was: five result.json keys documented nowhere. Every key optimize and simulate write is in
     docs/outputs.md (a key added without its line fails here)."""
-    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.cli.optimize import optimize
 
     r = optimize(str(EXAMPLE_PROBLEM), "discrete", {"n": 5, "t_end": 4e-4}, max_iter=1, out=tmp_path / "run",
                  progress=False)
@@ -391,7 +391,7 @@ def test_every_result_json_and_simulate_key_is_documented(tmp_path):
     documented = documented_keys("# `topopt-gran simulate` output")
     analyses_own = {"restitution", "restitution_closed_form", "zeta"}  # the example's own analysis
     assert set(simulated) - analyses_own <= documented, set(simulated) - analyses_own - documented
-    from topopt_gran.cli_optimize import gradcheck
+    from topopt_gran.cli.optimize import gradcheck
 
     g = gradcheck(str(EXAMPLE_PROBLEM), {"n": 5, "t_end": 4e-4}, n_check=1, taylor_halvings=1)
     assert set(g) <= documented_keys("# `topopt-gran gradcheck` output"), set(g)
@@ -399,7 +399,7 @@ def test_every_result_json_and_simulate_key_is_documented(tmp_path):
 
 def test_an_unseeded_ga_records_the_seed_it_drew_and_that_seed_repeats_the_run(tmp_path):
     """Was: unseeded GA runs differed and recorded ``"seed": null``."""
-    from topopt_gran.cli_optimize import optimize
+    from topopt_gran.cli.optimize import optimize
 
     kw = dict(overrides={"n": 5, "t_end": 4e-4}, max_iter=2, progress=False, pictures=False,
               options={"population": 4})

@@ -3,7 +3,7 @@
 :class:`Param` states what a value means and which values it takes (range,
 unit, choices, an "automatic" value); :func:`check_arg` refuses anything else
 with one message naming the argument, the value and the accepted range. Used
-for problem parameters (``topopt_gran.parameters``), CLI flags and API
+for problem parameters (``topopt_gran.model.parameters``), CLI flags and API
 arguments, and optimiser options (``topopt_gran.optim.options``), so that
 every bad input reads the same way.
 """
@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .errors import InputError
+from topopt_gran.errors import InputError
 
 _NO_AUTO = object()
 

@@ -1,12 +1,12 @@
 """chain3d: a 3-D chain of steel beads along x (three coordinates per particle), steel/PTFE design, no peak."""
 import numpy as np
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.design import MaterialLaw, parametrise
-from topopt_gran.problem import Problem
-from topopt_gran.reduced import OptimizationSpec
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, Target
-from topopt_gran.scene import scene_from_layout
-from topopt_gran.element import ElementGroup
+from topopt_gran.model.problem import Problem
+from topopt_gran.reduced.functional import OptimizationSpec
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.model.scene import scene_from_layout
+from topopt_gran.model.element import ElementGroup
 
 def build(n: int = 6, t_end: float = 4e-4):
     R = 9.52e-3

@@ -44,8 +44,8 @@ from __future__ import annotations
 
 import math
 
-from ..errors import InputError
-from ..materials import BEAD_RADIUS, INTRUDER_RADIUS, get_material
+from topopt_gran.errors import InputError
+from topopt_gran.model.materials import BEAD_RADIUS, INTRUDER_RADIUS, get_material
 
 FRACTIONS = ("reflected", "transmitted", "up", "adjacent", "bottom")
 

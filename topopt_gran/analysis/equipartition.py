@@ -44,10 +44,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import InputError
-from ..observers import ElementEnergy, ProbeSignals
-from ..problem import Analysis
-from .partition import timed
+from topopt_gran.errors import InputError
+from topopt_gran.solve.observers import ElementEnergy, ProbeSignals
+from topopt_gran.model.problem import Analysis
+from topopt_gran.analysis.partition import timed
 
 TimedProbe, TimedElementEnergy = timed(ProbeSignals), timed(ElementEnergy)
 _trapezoid = getattr(np, "trapezoid", None) or np.trapz
@@ -160,8 +160,8 @@ def run_equipartition(layout: str = "monomer", dofs: str = "xy", damping: float 
                       t_end: float | None = None, **params) -> dict:
     """Build and run ``equipartition`` (optionally 1.5-D with damping ``lambda`` [kg/s]
     on the intruders) with velocity Verlet; returns the run summary and the outputs."""
-    from ..problem import build_problem
-    from ..simulate import simulate
+    from topopt_gran.model.problem import build_problem
+    from topopt_gran.solve.simulate import simulate
 
     prob = build_problem("equipartition", {"layout": layout, "dofs": dofs, "damping": damping, **params})
     obs = prob.observers()

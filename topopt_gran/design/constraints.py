@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import InputError
-from .maps import X_MIN, DesignMap
+from topopt_gran.errors import InputError
+from topopt_gran.design.maps import X_MIN, DesignMap
 
 SRV_ETA = 0.001
 

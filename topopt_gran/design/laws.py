@@ -22,8 +22,8 @@ from typing import Sequence
 
 import numpy as np
 
-from ..errors import InputError
-from ..materials import Material, get_material
+from topopt_gran.errors import InputError
+from topopt_gran.model.materials import Material, get_material
 
 P_DEFAULT = 3.0
 Q_DEFAULT = 1.0
@@ -90,7 +90,7 @@ class Law:
     """Base of the interpolation laws (see the module docstring for the protocol).
 
     ``phases()``: ``[(design value, name), ...]`` of the pure phases on the picture scale of
-    ``topopt_gran.cli_optimize.design_values`` (0 = first phase ... 1 = last), for legends.
+    ``topopt_gran.cli.optimize.design_values`` (0 = first phase ... 1 = last), for legends.
     """
 
     fields: tuple[str, ...] = ()

@@ -21,9 +21,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from ..errors import InputError
-from ..scene import ParticleProps
-from .laws import PROPS, Law
+from topopt_gran.errors import InputError
+from topopt_gran.model.scene import ParticleProps
+from topopt_gran.design.laws import PROPS, Law
 
 X_MIN = 0.001
 GREY_TOL = 0.01

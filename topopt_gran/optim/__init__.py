@@ -13,8 +13,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from ..errors import InputError
-from .base import (Constraint, ConstraintLike, CountingProblem, EvaluationFailed,
+from topopt_gran.errors import InputError
+from topopt_gran.optim.base import (Constraint, ConstraintLike, CountingProblem, EvaluationFailed,
                    OptimizationProblem, OptimResult, Optimizer, greyness)
 
 OPTIMIZERS: dict[str, str] = {

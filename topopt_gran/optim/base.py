@@ -24,13 +24,13 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from ..checks import Param, check_arg
-from ..errors import InputError
-from ..lock import RunLock
-from . import state as st
-from .context import EvaluationFailed, RunContext
-from .options import check_options
-from .problem import (FEAS_TOL, GREY_TOL, Constraint, ConstraintLike, CountingProblem,
+from topopt_gran.checks import Param, check_arg
+from topopt_gran.errors import InputError
+from topopt_gran.io.lock import RunLock
+from topopt_gran.optim import state as st
+from topopt_gran.optim.context import EvaluationFailed, RunContext
+from topopt_gran.optim.options import check_options
+from topopt_gran.optim.problem import (FEAS_TOL, GREY_TOL, Constraint, ConstraintLike, CountingProblem,
                       OptimizationProblem, default_fingerprint, greyness, max_violation,
                       validate_problem, violations)
 
@@ -197,7 +197,7 @@ class Optimizer:
 
     @contextlib.contextmanager
     def _run_dir(self, out_dir, resume: bool, overwrite: bool, fp: str, problem, seed):
-        """``(out, saved)``: the run directory, locked for this run (``topopt_gran.lock``), and the
+        """``(out, saved)``: the run directory, locked for this run (``topopt_gran.io.lock``), and the
         saved state to continue (None for a new run); everything checked before any evaluation."""
         if out_dir is None:
             if resume:

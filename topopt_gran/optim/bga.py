@@ -52,12 +52,12 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
-from ..checks import Param
-from . import state as st
-from .base import Optimizer, Outcome, RunContext
-from .binary import Archive, discrete_values, discretise, is_high
-from .options import Option
+from topopt_gran.errors import InputError
+from topopt_gran.checks import Param
+from topopt_gran.optim import state as st
+from topopt_gran.optim.base import Optimizer, Outcome, RunContext
+from topopt_gran.optim.binary import Archive, discrete_values, discretise, is_high
+from topopt_gran.optim.options import Option
 
 
 # ---------------------------------------------------------------- operators

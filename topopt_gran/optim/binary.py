@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from .base import Optimizer, Outcome
-from .context import EvaluationFailed, RunContext
-from .problem import violations
+from topopt_gran.optim.base import Optimizer, Outcome
+from topopt_gran.optim.context import EvaluationFailed, RunContext
+from topopt_gran.optim.problem import violations
 
 
 def discrete_values(problem: Any, ctx: RunContext) -> tuple[np.ndarray, np.ndarray]:

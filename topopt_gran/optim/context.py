@@ -25,13 +25,13 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..errors import InputError, TopoptGranWarning
-from . import state as st
-from .problem import FEAS_TOL, greyness, max_violation
-from .replay import Replay
+from topopt_gran.errors import InputError, TopoptGranWarning
+from topopt_gran.optim import state as st
+from topopt_gran.optim.problem import FEAS_TOL, greyness, max_violation
+from topopt_gran.optim.replay import Replay
 
 if TYPE_CHECKING:
-    from .base import Optimizer
+    from topopt_gran.optim.base import Optimizer
 
 
 # ---------------------------------------------------------------- failures

@@ -51,11 +51,11 @@ from typing import Any
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, milp
 
-from ..checks import Param
-from ..errors import InputError
-from .base import FEAS_TOL, Optimizer, Outcome, RunContext, violations
-from .binary import Archive, discrete_values, flipped, is_high
-from .options import Option
+from topopt_gran.checks import Param
+from topopt_gran.errors import InputError
+from topopt_gran.optim.base import FEAS_TOL, Optimizer, Outcome, RunContext, violations
+from topopt_gran.optim.binary import Archive, discrete_values, flipped, is_high
+from topopt_gran.optim.options import Option
 
 #: The ``passes`` option: one search (``small`` moves only, or ``mixed`` with large moves) or both in turn.
 PASSES = ("small+mixed", "small", "mixed", "mixed+small")

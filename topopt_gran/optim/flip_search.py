@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from .base import FEAS_TOL, Outcome, RunContext
-from .binary import ArchiveSearch, discrete_values, flipped, is_high, total_violation
+from topopt_gran.optim.base import FEAS_TOL, Outcome, RunContext
+from topopt_gran.optim.binary import ArchiveSearch, discrete_values, flipped, is_high, total_violation
 
 
 class FlipSearch(ArchiveSearch):

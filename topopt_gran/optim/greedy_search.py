@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from .base import FEAS_TOL, Outcome, RunContext
-from .binary import ArchiveSearch, flipped, total_violation
+from topopt_gran.optim.base import FEAS_TOL, Outcome, RunContext
+from topopt_gran.optim.binary import ArchiveSearch, flipped, total_violation
 
 
 class GreedySearch(ArchiveSearch):

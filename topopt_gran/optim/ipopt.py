@@ -30,10 +30,10 @@ from typing import Any, Mapping
 import cyipopt
 import numpy as np
 
-from ..checks import Param
-from ..errors import InputError
-from .base import EvaluationFailed, Optimizer, Outcome, RunContext
-from .options import Option
+from topopt_gran.checks import Param
+from topopt_gran.errors import InputError
+from topopt_gran.optim.base import EvaluationFailed, Optimizer, Outcome, RunContext
+from topopt_gran.optim.options import Option
 
 #: Ipopt treats bounds at or beyond +-1e19 as absent.
 _IPOPT_INF = 1e20

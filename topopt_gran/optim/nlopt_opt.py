@@ -33,10 +33,10 @@ from typing import Any, ClassVar
 import nlopt
 import numpy as np
 
-from ..errors import InputError
-from ..checks import Param
-from .base import EvaluationFailed, Optimizer, Outcome, RunContext
-from .options import Option
+from topopt_gran.errors import InputError
+from topopt_gran.checks import Param
+from topopt_gran.optim.base import EvaluationFailed, Optimizer, Outcome, RunContext
+from topopt_gran.optim.options import Option
 
 _STATUS = {nlopt.SUCCESS: "converged", nlopt.STOPVAL_REACHED: "converged (stopval)",
            nlopt.FTOL_REACHED: "converged (ftol)", nlopt.XTOL_REACHED: "converged (xtol)",

@@ -13,8 +13,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from ..errors import InputError
-from ..checks import Param, check_arg
+from topopt_gran.errors import InputError
+from topopt_gran.checks import Param, check_arg
 
 
 @dataclass(frozen=True)

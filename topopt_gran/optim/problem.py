@@ -14,7 +14,7 @@ from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from ..errors import InputError
+from topopt_gran.errors import InputError
 
 #: Distance from a bound below which a variable counts as "at the bound" (greyness).
 GREY_TOL = 0.01

@@ -22,7 +22,7 @@ from collections import deque
 
 import numpy as np
 
-from .state import as_float_array
+from topopt_gran.optim.state import as_float_array
 
 
 class Replay:

@@ -16,7 +16,7 @@ Files in a run directory:
   value, one JSON line each, appended as they happen. ``state.json`` records
   how many bytes of it belong to the saved run (the commit point), so a
   resumed run replays exactly those calls (see :class:`EvaluationLog`).
-- ``run.lock``: the owner of the directory while a run writes it (``topopt_gran.lock``).
+- ``run.lock``: the owner of the directory while a run writes it (``topopt_gran.io.lock``).
 
 JSON is strict (no ``NaN``/``Infinity`` literals): non-finite floats are
 written as the strings ``"inf"``, ``"-inf"`` and ``"nan"`` and read back by
@@ -34,9 +34,9 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from ..io import to_jsonable, write_atomic  # noqa: F401  (to_jsonable re-exported)
-from ..errors import InputError
-from ..validation import _reason, output_error
+from topopt_gran.io.files import to_jsonable, write_atomic  # noqa: F401  (to_jsonable re-exported)
+from topopt_gran.errors import InputError
+from topopt_gran.model.validation import _reason, output_error
 
 STATE_FILE = "state.json"
 HISTORY_FILE = "history.csv"
@@ -46,7 +46,7 @@ STATE_FORMAT = 1
 
 
 # ---------------------------------------------------------------- atomic I/O
-atomic_write_text = write_atomic  # the one implementation lives in topopt_gran.io
+atomic_write_text = write_atomic  # the one implementation lives in topopt_gran.io.files
 
 
 def write_json_atomic(path: Path | str, obj: Any) -> None:

@@ -1,12 +1,12 @@
 """plug_chain: a chain of plugin springs, each bead steel or PTFE; minimise the energy reaching the last bead."""
 import numpy as np
 
-from topopt_gran import lattice
+from topopt_gran.model import lattice
 from topopt_gran.design import MaterialLaw, parametrise
-from topopt_gran.parameters import Param
-from topopt_gran.problem import Problem
-from topopt_gran.reduced import OptimizationSpec
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.model.parameters import Param
+from topopt_gran.model.problem import Problem
+from topopt_gran.reduced.functional import OptimizationSpec
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 
 PARAMETERS = {"n": Param("beads", "beads", 4, 100), "t_end": Param("end time", "s", 0.0, 1.0, low_open=True)}
 

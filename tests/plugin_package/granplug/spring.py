@@ -1,7 +1,7 @@
 """The element type of the plugin: a linear contact spring whose stiffness scales with the beads' E."""
 import numpy as np
 
-from topopt_gran.element import ElementType, register
+from topopt_gran.model.element import ElementType, register
 
 
 class PlugSpring(ElementType):

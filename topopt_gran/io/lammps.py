@@ -1,0 +1,189 @@
+"""Run a scene in LAMMPS (optional; Debian package ``lammps``, binary ``lmp``).
+
+Mapping (see docs/lammps.md): ``pair_style granular`` with the ``hertz``
+normal model computes ``F = k_n sqrt(R_eff delta) delta``, so our prefactor
+``A_ij = 4/3 sqrt(R_eff) E*_ij`` maps to ``k_n = A_ij / sqrt(R_eff) = 4/3 E*_ij``
+(Pa, independent of the radii). Every pair of atom types gets an explicit
+``pair_coeff`` (automatic mixing of unlike pairs silently becomes a linear
+spring in the 2021 build); the mandatory tangential model is
+``linear_nohistory`` with zero coefficients, the damping ``velocity`` with a
+zero coefficient; ``comm_modify vel yes``. LAMMPS reports zero potential
+energy for this pair style, so energies are computed here from the dumped
+positions (written with 17 significant digits).
+
+LAMMPS has exact geometry (contacts follow the motion and are detected
+dynamically): compare it with ``hertz_sphere_exact`` scenes, without walls.
+Integration is velocity Verlet (``fix nve/sphere``), the same scheme as our
+``verlet`` integrator, so at the same ``dt`` the two agree to round-off
+wherever the contact sets agree.
+"""
+from __future__ import annotations
+
+import os
+import re
+import resource
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from topopt_gran.errors import InputError
+
+
+def lammps_binary() -> str | None:
+    """Path of ``lmp`` (or ``$TOPOPT_GRAN_LMP``), or None when LAMMPS is not installed."""
+    return os.environ.get("TOPOPT_GRAN_LMP") or shutil.which("lmp")
+
+
+def estar(E1, nu1, E2, nu2):
+    return 1.0 / ((1.0 - nu1**2) / E1 + (1.0 - nu2**2) / E2)
+
+
+@dataclass
+class LammpsRun:
+    t: np.ndarray  # (n_frames,)
+    x: np.ndarray  # (n_frames, n, 2) positions
+    v: np.ndarray  # (n_frames, n, 2) velocities
+    f: np.ndarray  # (n_frames, n, 2) forces
+    mass: np.ndarray  # (n,) masses as LAMMPS computed them
+    loop_time_s: float  # LAMMPS "Loop time" (time stepping only)
+    wall_time_s: float  # whole process
+    cpu_time_s: float  # CPU time of the whole LAMMPS process (user + system)
+    steps: int
+    input: str  # the input script
+
+
+def _types(props):
+    """Atom type of each particle: one type per distinct (E, nu)."""
+    keys = list(zip(np.round(props.E, 6), np.round(props.nu, 12)))
+    uniq = sorted(set(keys))
+    index = {k: i + 1 for i, k in enumerate(uniq)}
+    return np.array([index[k] for k in keys]), uniq
+
+
+def write_input(scene, t_end: float, dt: float, every: int, workdir: str, props=None,
+                dump: bool = True) -> str:
+    """Write ``data.gran`` and ``in.gran`` for ``scene`` into ``workdir``; return the input text."""
+    if scene.dim != 2:
+        raise InputError("the LAMMPS export handles 2-D scenes (dimension 2)")
+    if any(g.kind == "hertz_wall" and len(g) for g in scene.elements.values()):
+        raise InputError("the LAMMPS cross-check is for scenes without walls (build with walls=False)")
+    p = props if props is not None else scene.props
+    n = scene.n
+    types, uniq = _types(p)
+    pad = 4.0 * p.R.max()
+    lo, hi = scene.X.min(axis=0) - pad, scene.X.max(axis=0) + pad
+    lines = ["topopt_gran scene", "", f"{n} atoms", f"{len(uniq)} atom types", "",
+             f"{lo[0]:.17g} {hi[0]:.17g} xlo xhi", f"{lo[1]:.17g} {hi[1]:.17g} ylo yhi",
+             f"{-pad:.17g} {pad:.17g} zlo zhi", "", "Atoms # sphere", ""]
+    for i in range(n):
+        lines.append(f"{i + 1} {types[i]} {2 * p.R[i]:.17g} {p.rho[i]:.17g} "
+                     f"{scene.X[i, 0]:.17g} {scene.X[i, 1]:.17g} 0")
+    lines += ["", "Velocities", ""]
+    v0 = scene.velocity0
+    for i in range(n):
+        lines.append(f"{i + 1} {v0[i, 0]:.17g} {v0[i, 1]:.17g} 0 0 0 0")
+    with open(os.path.join(workdir, "data.gran"), "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+    steps = int(round(t_end / dt))
+    inp = ["units si", "dimension 2", "boundary f f p", "atom_style sphere", "atom_modify map array",
+           "comm_modify vel yes", "newton off", "read_data data.gran",
+           f"neighbor {0.05 * p.R.min():.6g} bin", "neigh_modify delay 0 every 1 check yes",
+           "pair_style granular"]
+    for a in range(len(uniq)):
+        for b in range(a, len(uniq)):
+            (Ea, nua), (Eb, nub) = uniq[a], uniq[b]
+            kn = 4.0 / 3.0 * estar(Ea, nua, Eb, nub)
+            inp.append(f"pair_coeff {a + 1} {b + 1} hertz {kn:.17g} 0.0 "
+                       f"tangential linear_nohistory 0.0 0.0 damping velocity")
+    inp += ["fix integ all nve/sphere", "fix twod all enforce2d", f"timestep {dt:.17g}",
+            "thermo_style custom step time ke", f"thermo {max(steps, 1)}"]
+    if dump:
+        inp += [f"dump d all custom {every} dump.gran id mass x y vx vy fx fy",
+                "dump_modify d sort id format float %.17g"]
+    inp.append(f"run {steps}")
+    text = "\n".join(inp) + "\n"
+    with open(os.path.join(workdir, "in.gran"), "w") as fh:
+        fh.write(text)
+    return text
+
+
+def read_dump(path: str, n: int):
+    """Frames of a ``dump custom id mass x y vx vy fx fy`` file (sorted by id)."""
+    steps, frames = [], []
+    with open(path) as fh:
+        lines = fh.read().split("\n")
+    k = 0
+    while k < len(lines):
+        if lines[k].startswith("ITEM: TIMESTEP"):
+            steps.append(int(lines[k + 1]))
+            k += 2
+        elif lines[k].startswith("ITEM: ATOMS"):
+            block = np.loadtxt(lines[k + 1:k + 1 + n], ndmin=2)
+            frames.append(block)
+            k += 1 + n
+        else:
+            k += 1
+    arr = np.array(frames)  # (n_frames, n, 8)
+    return np.array(steps), arr
+
+
+def run_lammps(scene, t_end: float, dt: float, every: int = 1, props=None, dump: bool = True,
+               workdir: str | None = None, binary: str | None = None) -> LammpsRun:
+    """Run ``scene`` in LAMMPS with velocity Verlet at ``dt``; dump every ``every`` steps."""
+    lmp = binary or lammps_binary()
+    if lmp is None:
+        raise InputError("LAMMPS is not installed (no 'lmp' on PATH): apt-get install lammps, "
+                         "or set TOPOPT_GRAN_LMP to the binary")
+    own = workdir is None
+    wd = tempfile.mkdtemp(prefix="topopt_gran_lmp_") if own else workdir
+    try:
+        text = write_input(scene, t_end, dt, every, wd, props, dump)
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        proc = subprocess.run([lmp, "-in", "in.gran", "-log", "log.gran", "-screen", "none", "-nocite"],
+                              cwd=wd, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+        log = open(os.path.join(wd, "log.gran")).read() if os.path.exists(os.path.join(wd, "log.gran")) else ""
+        if proc.returncode != 0 or "ERROR" in log:
+            err = [ln for ln in (log + proc.stdout + proc.stderr).splitlines() if "ERROR" in ln]
+            raise RuntimeError(f"LAMMPS failed ({proc.returncode}): {err[:3] or proc.stderr[-500:]}")
+        m = re.search(r"Loop time of ([0-9.eE+-]+)", log)
+        loop = float(m.group(1)) if m else float("nan")
+        steps = int(round(t_end / dt))
+        if dump:
+            st, arr = read_dump(os.path.join(wd, "dump.gran"), scene.n)
+            t = st * dt
+            mass = arr[0, :, 1]
+            x, v, f = arr[:, :, 2:4], arr[:, :, 4:6], arr[:, :, 6:8]
+        else:
+            t = np.zeros(0)
+            mass = np.zeros(scene.n)
+            x = v = f = np.zeros((0, scene.n, 2))
+        return LammpsRun(t, x, v, f, mass, loop, wall, cpu, steps, text)
+    finally:
+        if own:
+            shutil.rmtree(wd, ignore_errors=True)
+
+
+def hertz_state(scene, x, props=None):
+    """Contact forces and Hertz potential of the scene's contact pairs at positions ``x`` ``(n, 2)``.
+
+    Uses every touching pair of the scene's contact group (the contact set of
+    the scenes compared here does not change: no new contacts form).
+    """
+    from topopt_gran.solve.assembly import System
+
+    p = props if props is not None else scene.props
+    g = scene.elements["contacts"]
+    i, j = g.nodes[:, 0], g.nodes[:, 1]
+    A = System(scene, p).group("contacts").params[:, 0]
+    L = np.linalg.norm(x[j] - x[i], axis=1)
+    dl = np.maximum(p.R[i] + p.R[j] + g.data["delta0"] - L, 0.0)
+    return A * dl**1.5, 0.4 * A * dl**2.5

@@ -1,0 +1,360 @@
+"""Design pictures: a top-down view of the packing.
+
+Each particle is a disc of its radius. Without a legend, grey from white
+(PTFE, design value 0) to black (steel, value 1). With a :class:`Legend`
+(what ``optimize`` draws), the designed particles take the colour of their
+phase (an empty site pale, an intruder in a strong colour, steel dark
+blue-grey, PTFE cream; values in between are blended and named "partial"),
+the particles the design does not control a neutral grey, and a legend on
+the right names them all. Target particles carry an orange ring; the striker
+has a red ring and a red arrow along its initial velocity (+x by default);
+walls are thick blue lines. The camera is a
+top-down parallel projection fitted to the scene (:class:`View`), so world
+coordinates map to pixels exactly (:meth:`View.to_pixel`).
+
+:func:`render_design` draws with pyvista off-screen (no display needed: the
+VTK wheel falls back to EGL or OSMesa without an X server);
+:func:`render_design_mpl` draws the same picture with matplotlib and is used
+when pyvista cannot render. pyvista is imported only inside the pyvista
+renderer.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import subprocess
+import sys
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from topopt_gran.errors import InputError
+from topopt_gran.model.materials import get_material
+from topopt_gran.io.vtk import target_mask
+
+BACKGROUND = (0.86, 0.89, 0.93)
+EDGE = (0.45, 0.45, 0.45)
+TARGET = (1.0, 0.55, 0.0)
+STRIKER = (0.85, 0.1, 0.1)
+WALL = (0.12, 0.23, 0.45)
+N_SEG = 72  # polygon vertices per disc
+FIXED = (0.72, 0.72, 0.72)  # particles the design does not control
+#: phase colours by material name; "empty" is a pale disc, unknown names take tab10 colours
+PHASE_COLOURS = {"empty": (0.97, 0.97, 0.97), "tc": (0.80, 0.05, 0.30), "steel": (0.25, 0.25, 0.28),
+                 "brass": (0.86, 0.64, 0.10), "ptfe": (0.98, 0.90, 0.68), "delrin": (0.55, 0.35, 0.20)}
+LEGEND_WIDTH = 250  # pixels added on the right for the legend
+
+
+@dataclass
+class Legend:
+    """What the colours mean: ``phases`` ``[(design value, name), ...]`` (the law's pure phases,
+    e.g. ``[(0, "empty"), (1, "tc")]``), ``designed`` ``(n,)`` mask of the particles the design
+    controls, ``fixed_name`` how to call the others."""
+
+    phases: list
+    designed: np.ndarray
+    fixed_name: str = "fixed (not designed)"
+
+    def colour(self, name: str, k: int):
+        if name in PHASE_COLOURS:
+            return PHASE_COLOURS[name]
+        from matplotlib import colormaps
+
+        return tuple(colormaps["tab10"](k % 10)[:3])
+
+    def colours(self, value: np.ndarray) -> np.ndarray:
+        """``(n, 3)`` RGB: designed particles blended between their phases' colours, others grey."""
+        out = np.tile(FIXED, (len(value), 1))
+        d = np.asarray(self.designed, bool)
+        out[d] = self._blend(np.asarray(value, float)[d])
+        return out
+
+    def _blend(self, value: np.ndarray) -> np.ndarray:
+        stops = np.array([v for v, _ in self.phases])
+        rgb = np.array([self.colour(name, k) for k, (_, name) in enumerate(self.phases)])
+        return np.column_stack([np.interp(value, stops, rgb[:, c]) for c in range(3)])
+
+    def entries(self, value: np.ndarray) -> list:
+        """``[(label, rgb), ...]``: each phase with its count, the "partial" (grey) values if any,
+        then the particles not designed."""
+        d = np.asarray(self.designed, bool)
+        vd = np.asarray(value, float)[d]
+        stops = np.array([v for v, _ in self.phases])
+        near = np.abs(vd[:, None] - stops[None, :]) < 0.01
+        kind = "intruder, " if any(name == "empty" for _, name in self.phases) else ""
+        out = [(f"{'empty site' if name == 'empty' else kind + name} ({int(near[:, k].sum())})",
+                self.colour(name, k)) for k, (_, name) in enumerate(self.phases)]
+        grey = vd[~near.any(axis=1)]
+        if grey.size:
+            out.append((f"partial, in between ({grey.size})", tuple(self._blend(np.median(grey, keepdims=True))[0])))
+        if np.any(~d):
+            out.append((f"{self.fixed_name} ({int(np.sum(~d))})", FIXED))
+        return out
+
+
+@dataclass
+class View:
+    """Parallel top-down view: ``centre`` (world), ``scale`` = half the image
+    height in world units (VTK's parallel scale), ``size = (width, height)``
+    in pixels."""
+
+    centre: np.ndarray
+    scale: float
+    size: tuple[int, int]
+
+    @property
+    def half_width(self) -> float:
+        return self.scale * self.size[0] / self.size[1]
+
+    def to_pixel(self, xy) -> np.ndarray:
+        """World ``(k, 2)`` points to image ``(k, 2)`` ``(column, row)`` pixel
+        coordinates (row 0 at the top)."""
+        xy = np.atleast_2d(np.asarray(xy, dtype=float))[:, :2]
+        w, h = self.size
+        px = h / (2.0 * self.scale)
+        return np.column_stack([w / 2 + (xy[:, 0] - self.centre[0]) * px,
+                                h / 2 - (xy[:, 1] - self.centre[1]) * px])
+
+
+@dataclass
+class Picture:
+    """What to draw, in world coordinates (shared by both renderers)."""
+
+    X: np.ndarray  # (n, 2) centres
+    R: np.ndarray  # (n,)
+    rgb: np.ndarray  # (n, 3) disc colours
+    targets: np.ndarray  # (n,) bool
+    striker: int | None
+    arrow: tuple[np.ndarray, np.ndarray] | None  # start, vector
+    walls: list[tuple[np.ndarray, np.ndarray]]  # segment end points
+    view: View
+    legend: list = None  # [(label, rgb), ...] drawn on the right, or None
+
+
+def material_value(scene) -> np.ndarray:
+    """Default grey value: ``log(E / E_ptfe) / log(E_steel / E_ptfe)`` clipped
+    to [0, 1] (steel and tungsten carbide 1, PTFE 0, brass ~0.9)."""
+    lo, hi = get_material("ptfe").E, get_material("steel").E
+    return np.clip(np.log(scene.props.E / lo) / np.log(hi / lo), 0.0, 1.0)
+
+
+def wall_segments(scene) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One segment per wall contact: the wall line through the contact point
+    ``X_i + R_i n``, ``R_i`` to either side, or up to the corner where the
+    particle touches another wall. Neighbouring contacts join into a
+    continuous wall; an opening (a bead left out, e.g. for the striker) stays
+    open."""
+    walls = [(i, n[:2]) for g in scene.elements.values() if g.kind == "hertz_wall"
+             for i, n in zip(g.nodes[:, 0], g.data["n"])]
+    segs = []
+    for i, n in walls:
+        x, r = scene.X[i, :2], scene.props.R[i]
+        t = np.array([-n[1], n[0]])
+        ends = [-r, r]
+        for j, m in walls:  # corner with another wall touching the same particle
+            if j == i and abs(t @ m) > 1e-9:
+                c = r * (1 - n @ m) / (t @ m)  # (x + r n + c t - x) . m = r
+                ends[int(c > 0)] = c
+        segs.append((x + r * n + ends[0] * t, x + r * n + ends[1] * t))
+    return segs
+
+
+def picture(scene, design_values=None, targets=(), size=(800, 800), margin=0.06,
+            legend: Legend | None = None) -> Picture:
+    """Lay out the picture and fit the view to it (a legend is drawn in ``LEGEND_WIDTH`` more
+    pixels on the right of the view)."""
+    if scene.dim != 2:
+        raise InputError(f"the design picture draws 2-D scenes; this scene is {scene.dim}-D (a top view "
+                         "would hide the beads behind each other). Open design.vtu in ParaView instead")
+    X, R = scene.X[:, :2], np.asarray(scene.props.R, dtype=float)
+    value = (material_value(scene) if design_values is None
+             else np.clip(np.asarray(design_values, dtype=float), 0.0, 1.0))
+    if value.shape != (scene.n,):
+        raise ValueError(f"design_values has shape {value.shape}; expected ({scene.n},)")
+    rgb = np.tile(1.0 - value[:, None], (1, 3)) if legend is None else legend.colours(value)
+    walls = wall_segments(scene)
+    arrow = None
+    pts = [X - R[:, None], X + R[:, None]] + [np.array(s) for s in walls]
+    if scene.striker is not None:
+        s = scene.striker
+        v = scene.velocity0[s, :2]
+        d = v / np.linalg.norm(v) if np.linalg.norm(v) > 0 else np.array([1.0, 0.0])
+        start = X[s] - 3.2 * R[s] * d
+        arrow = (start, 1.9 * R[s] * d)
+        pts.append(start[None])
+    pts = np.vstack(pts)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    w, h = size
+    half = (hi - lo) / 2 * (1 + 2 * margin)
+    scale = max(half[1], half[0] * h / w)
+    view = View((lo + hi) / 2, float(scale), (int(w), int(h)))
+    entries = None if legend is None else legend.entries(value)
+    return Picture(X, R, rgb, target_mask(scene, targets), scene.striker, arrow, walls, view, entries)
+
+
+def render_design(path_png, scene, design_values=None, targets=(), size=(800, 800),
+                  backend="auto", legend: Legend | None = None) -> str:
+    """Draw a design to ``path_png``; return the path.
+
+    ``design_values``: ``(n,)`` grey value per particle in [0, 1] (default
+    :func:`material_value`); ``targets``: group names (or index arrays) to
+    outline; ``size = (width, height)`` in pixels. ``backend``: ``"pyvista"``,
+    ``"mpl"`` or ``"auto"`` (pyvista if it can render off-screen here, which is
+    probed once in a subprocess, else matplotlib). ``legend``: colour by phase and name the
+    phases, the targets and the striker on the right (see :class:`Legend`).
+    """
+    pic = picture(scene, design_values, targets, size, legend=legend)
+    if backend == "auto":
+        backend = "pyvista" if pyvista_can_render() else "mpl"
+        if backend == "mpl":
+            warnings.warn("pyvista cannot render off-screen here; drawing with matplotlib")
+    if backend == "pyvista":
+        return _render_pyvista(os.fspath(path_png), pic)
+    if backend == "mpl":
+        return _render_mpl(os.fspath(path_png), pic)
+    raise ValueError(f"backend={backend!r}: use 'auto', 'pyvista' or 'mpl'")
+
+
+def render_design_mpl(path_png, scene, design_values=None, targets=(), size=(800, 800),
+                      legend: Legend | None = None) -> str:
+    """The same picture as :func:`render_design`, drawn with matplotlib."""
+    return render_design(path_png, scene, design_values, targets, size, backend="mpl", legend=legend)
+
+
+@functools.lru_cache(maxsize=1)
+def pyvista_can_render() -> bool:
+    """Whether pyvista renders off-screen here (tried in a subprocess: a VTK
+    that finds no usable OpenGL context may crash instead of raising)."""
+    code = ("import pyvista as pv; p = pv.Plotter(off_screen=True, window_size=(16, 16)); "
+            "p.add_mesh(pv.Sphere()); assert p.screenshot(None).shape == (16, 16, 3)")
+    try:
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def _circles(X, R, z, closed_faces: bool):
+    """Polygon discs (``faces``) or closed polylines (``lines``) in VTK layout."""
+    phi = np.linspace(0, 2 * np.pi, N_SEG, endpoint=False)
+    ring = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    P = (X[:, None, :] + R[:, None, None] * ring[None]).reshape(-1, 2)
+    P = np.column_stack([P, np.full(len(P), z)])
+    ids = np.arange(len(P)).reshape(len(X), N_SEG)
+    if closed_faces:
+        return P, np.column_stack([np.full(len(X), N_SEG), ids]).ravel()
+    return P, np.column_stack([np.full(len(X), N_SEG + 1), ids, ids[:, :1]]).ravel()
+
+
+def _render_pyvista(path, pic: Picture) -> str:
+    import pyvista as pv
+    from vtkmodules.vtkCommonCore import vtkLogger
+
+    view, (w, h) = pic.view, pic.view.size
+    lw = max(1.0, h / 500)
+    eps = 1e-3 * view.scale
+    cutoff = vtkLogger.GetCurrentVerbosityCutoff()
+    if not os.environ.get("DISPLAY"):  # silence VTK's "bad X server connection" before EGL takes over
+        vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
+    try:
+        p = pv.Plotter(off_screen=True, window_size=(w, h))
+        p.ren_win.Render()
+    finally:
+        vtkLogger.SetStderrVerbosity(cutoff)
+    p.set_background(BACKGROUND)
+    P, faces = _circles(pic.X, pic.R, 0.0, True)
+    discs = pv.PolyData(P, faces=faces)
+    discs.cell_data["rgb"] = (np.clip(pic.rgb, 0, 1) * 255).astype(np.uint8)
+    p.add_mesh(discs, scalars="rgb", rgb=True, show_scalar_bar=False, lighting=False)
+
+    def rings(mask, factor, z, color, width):
+        if np.any(mask):
+            P, lines = _circles(pic.X[mask], factor * pic.R[mask], z, False)
+            p.add_mesh(pv.PolyData(P, lines=lines), color=color, line_width=width, lighting=False)
+
+    rings(np.ones(len(pic.R), bool), 1.0, eps, EDGE, lw)
+    rings(pic.targets, 0.8, 2 * eps, TARGET, 3 * lw)
+    if pic.striker is not None:
+        rings(np.arange(len(pic.R)) == pic.striker, 0.8, 2 * eps, STRIKER, 3 * lw)
+    for a, b in pic.walls:
+        p.add_mesh(pv.Line((*a, 3 * eps), (*b, 3 * eps)), color=WALL, line_width=6 * lw, lighting=False)
+    if pic.arrow is not None:
+        start, vec = pic.arrow
+        L = float(np.linalg.norm(vec))
+        arrow = pv.Arrow(start=(*start, 4 * eps), direction=(*vec, 0.0), tip_length=0.35, tip_radius=0.18,
+                         shaft_radius=0.06, scale=L)
+        p.add_mesh(arrow, color=STRIKER, lighting=False)
+    cx, cy = view.centre
+    p.camera_position = [(cx, cy, 100 * view.scale), (cx, cy, 0.0), (0.0, 1.0, 0.0)]
+    p.camera.parallel_projection = True
+    p.camera.parallel_scale = view.scale
+    p.renderer.ResetCameraClippingRange()
+    if not pic.legend:
+        p.screenshot(path)
+        p.close()
+        return path
+    image = p.screenshot(None, return_img=True)
+    p.close()
+    fig, ax = _legend_figure(pic)
+    ax.imshow(image, extent=(0, 1, 0, 1), aspect="auto", interpolation="nearest")
+    fig.savefig(path, dpi=100, facecolor=BACKGROUND)
+    return path
+
+
+def _legend_figure(pic: Picture):
+    """A figure of the view's size plus ``LEGEND_WIDTH`` pixels on the right holding the legend;
+    returns it and the axes of the view (axis off)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    (w, h), dpi = pic.view.size, 100
+    extra = LEGEND_WIDTH if pic.legend else 0
+    fig = Figure(figsize=((w + extra) / dpi, h / dpi), dpi=dpi, facecolor=BACKGROUND)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((0, 0, w / (w + extra), 1))
+    ax.set_axis_off()
+    if pic.legend:
+        handles = [Line2D([], [], ls="none", marker="o", ms=11, mfc=rgb, mec=EDGE, label=label)
+                   for label, rgb in _legend_rows(pic)]
+        fig.legend(handles=handles, loc="center right", frameon=False, fontsize=10)
+    return fig, ax
+
+
+def _render_mpl(path, pic: Picture) -> str:
+    from matplotlib.collections import LineCollection, PatchCollection
+    from matplotlib.patches import Circle, FancyArrow
+
+    view, h, dpi = pic.view, pic.view.size[1], 100
+    lw = max(1.0, h / 500) * 72 / dpi  # pixels -> points
+    fig, ax = _legend_figure(pic)
+    (cx, cy), hw = view.centre, view.half_width
+    ax.set_xlim(cx - hw, cx + hw)
+    ax.set_ylim(cy - view.scale, cy + view.scale)
+    ax.add_collection(PatchCollection([Circle(x, r) for x, r in zip(pic.X, pic.R)],
+                                      facecolors=np.clip(pic.rgb, 0, 1), edgecolors=EDGE, linewidths=lw))
+    ring = lambda i, c: Circle(pic.X[i], 0.8 * pic.R[i], fill=False, edgecolor=c, lw=3 * lw)  # noqa: E731
+    ax.add_collection(PatchCollection([ring(i, TARGET) for i in np.flatnonzero(pic.targets)],
+                                      match_original=True))
+    if pic.striker is not None:
+        ax.add_patch(ring(pic.striker, STRIKER))
+    ax.add_collection(LineCollection([np.array(s) for s in pic.walls], colors=[WALL], linewidths=6 * lw))
+    if pic.arrow is not None:
+        (x, y), (dx, dy) = pic.arrow
+        L = np.hypot(dx, dy)
+        ax.add_patch(FancyArrow(x, y, dx, dy, width=0.12 * L, head_width=0.36 * L, head_length=0.35 * L,
+                                length_includes_head=True, color=STRIKER))
+    fig.savefig(path, dpi=dpi, facecolor=BACKGROUND)
+    return path
+
+
+def _legend_rows(pic: Picture) -> list:
+    """The phase entries, then the rings and the arrow."""
+    rows = list(pic.legend)
+    if np.any(pic.targets):
+        rows.append(("target (orange ring)", TARGET))
+    if pic.striker is not None:
+        rows.append(("striker (red ring, arrow)", STRIKER))
+    if pic.walls:
+        rows.append(("wall (blue line)", WALL))
+    return rows

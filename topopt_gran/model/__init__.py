@@ -1,0 +1,4 @@
+"""The model: what is simulated. Scene (particles, element groups, sets), the element
+contract and registry, lattices, materials, problem parameters and the problem loader.
+
+Imports only ``errors`` and ``checks``; every later stage builds on it."""

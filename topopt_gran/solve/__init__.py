@@ -1,0 +1,2 @@
+"""The forward solve: assembly of the element groups, compiled kernels, time integrators,
+observers, stability and cost estimates, and ``simulate``."""

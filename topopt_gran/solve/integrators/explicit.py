@@ -1,0 +1,142 @@
+"""Compiled block stepping of the explicit integrators: the Newmark family with
+``beta = 0`` (velocity Verlet) and RK4.
+
+One call advances ``B`` steps inside numba, with the system's fused force
+(``topopt_gran.solve.compiled``), and writes every state into the rows of a
+:class:`~topopt_gran.solve.integrators.base.Block`. The arithmetic is that of
+``NewmarkFamily.step``, operation for operation, so both give the same
+states; the Python loop's per-step overhead (~15 us here, against ~12 us of
+force kernel on a 762-body packing) is gone.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from topopt_gran.solve.compiled import loop_factory
+from topopt_gran.solve.integrators.base import Block, State
+
+
+@njit(inline="always")
+def _store(r, i, u, v, a, U, V, A):
+    """Row r, dof i of the block; returns ``u_i^2 + v_i^2`` for the finiteness check."""
+    U[r, i] = u[i]
+    V[r, i] = v[i]
+    A[r, i] = a[i]
+    return u[i] * u[i] + v[i] * v[i]
+
+
+def _make_block_loop(force):
+    @njit(nogil=True)  # the adjoint's prefetch thread recomputes segments while the sweep runs
+    def run(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
+        """Advance ``U.shape[0]`` steps in place; return how many rows were written
+        before the state became non-finite (all of them, normally)."""
+        n_dof = u.shape[0]
+        f = out.reshape(n_dof)
+        Ux = u.reshape(out.shape)
+        for r in range(U.shape[0]):
+            for i in range(n_dof):
+                u[i] = (u[i] + dt * v[i]) + c_a * a[i]
+                v[i] = v[i] + c_v0 * a[i]
+                f[i] = 0.0
+            pe = force(Ux, datas, out)
+            norm = 0.0
+            for i in range(n_dof):
+                a[i] = -(f[i] * free[i]) / M[i]
+                v[i] = v[i] + c_v1 * a[i]
+                norm += _store(r, i, u, v, a, U, V, A)
+            if not np.isfinite(norm):
+                return r
+            PE[r] = pe
+        return U.shape[0]
+
+    return run
+
+
+block_loop = loop_factory(_make_block_loop)
+
+
+def new_block(n_rows: int, ndof: int) -> Block:
+    return Block(0, np.empty(n_rows), np.empty((n_rows, ndof)), np.empty((n_rows, ndof)),
+                 np.empty((n_rows, ndof)), np.empty(n_rows))
+
+
+def _advance(system, s: State, dt: float, n: int, buffers, n0: int, loop):
+    """Run ``loop(u, v, a, free, out, blk)`` over ``n`` fresh rows from ``s``: ``(block of steps
+    n0+1 .. n0+n, last state, rows written)``; fewer rows than ``n`` means the state became
+    NaN/inf at the next one."""
+    blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
+    u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
+    n_ok = loop(u, v, a, system.free.astype(float), np.zeros((system.n, system.dim)), blk)
+    blk.t[:] = np.cumsum(np.concatenate([[s.t], np.full(n, dt)]))[1:]
+    blk.n0 = n0 + 1
+    return blk, State(float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a), n_ok
+
+
+def step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
+    """``n`` explicit Newmark steps from ``s`` in one compiled call (see ``_advance``)."""
+    cs = system.compiled
+    run = block_loop(cs.force)
+    c = ((0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt, dt)
+    return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
+        u, v, a, system.M, free, *c, cs.datas, out, b.u, b.v, b.a, b.pe))
+
+
+# --- RK4 -------------------------------------------------------------------------------
+def _make_rk4_block_loop(force):
+    @njit(nogil=True)
+    def run(u, v, a, M, free, dt, datas, out, U, V, A, PE):
+        """``RK4.step`` ``U.shape[0]`` times in place, operation for operation; rows as above."""
+        n_dof = u.shape[0]
+        f = out.reshape(n_dof)
+        shape = out.shape
+        h, c6 = 0.5 * dt, dt / 6.0
+        Us, k2u, k3u = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
+        k2v, k3v = np.empty(n_dof), np.empty(n_dof)
+        Ux = Us.reshape(shape)
+        for r in range(U.shape[0]):
+            for i in range(n_dof):
+                k2u[i] = v[i] + h * a[i]
+                Us[i] = u[i] + h * v[i]
+                f[i] = 0.0
+            force(Ux, datas, out)
+            for i in range(n_dof):
+                k2v[i] = -(f[i] * free[i]) / M[i]
+                k3u[i] = v[i] + h * k2v[i]
+                Us[i] = u[i] + h * k2u[i]
+                f[i] = 0.0
+            force(Ux, datas, out)
+            for i in range(n_dof):
+                k3v[i] = -(f[i] * free[i]) / M[i]
+                Us[i] = u[i] + dt * k3u[i]
+                f[i] = 0.0
+            force(Ux, datas, out)
+            for i in range(n_dof):
+                k4v = -(f[i] * free[i]) / M[i]
+                k4u = v[i] + dt * k3v[i]
+                un = u[i] + c6 * (((v[i] + 2.0 * k2u[i]) + 2.0 * k3u[i]) + k4u)
+                v[i] = v[i] + c6 * (((a[i] + 2.0 * k2v[i]) + 2.0 * k3v[i]) + k4v)
+                u[i] = un
+                f[i] = 0.0
+            pe = force(u.reshape(shape), datas, out)
+            norm = 0.0
+            for i in range(n_dof):
+                a[i] = -(f[i] * free[i]) / M[i]
+                norm += _store(r, i, u, v, a, U, V, A)
+            if not np.isfinite(norm):
+                return r
+            PE[r] = pe
+        return U.shape[0]
+
+    return run
+
+
+rk4_block_loop = loop_factory(_make_rk4_block_loop)
+
+
+def rk4_step_block(system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
+    """``n`` RK4 steps from ``s`` in one compiled call (see ``_advance``)."""
+    cs = system.compiled
+    run = rk4_block_loop(cs.force)
+    return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
+        u, v, a, system.M, free, dt, cs.datas, out, b.u, b.v, b.a, b.pe))

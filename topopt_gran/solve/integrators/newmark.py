@@ -1,0 +1,173 @@
+"""The Newmark family: implicit average acceleration and velocity Verlet in one.
+
+    u_{n+1} = u_n + dt v_n + dt^2/2 ((1 - 2 beta) a_n + 2 beta a_{n+1})
+    v_{n+1} = v_n + dt ((1 - gamma) a_n + gamma a_{n+1})
+    R(a_{n+1}) = M a_{n+1} + S(u_{n+1}(a_{n+1})) = 0
+
+With ``beta > 0`` the residual is solved by Newton on ``a_{n+1}`` with
+``K2 = M + beta dt^2 K`` (sparse Cholesky). With ``beta = 0`` (velocity
+Verlet / central difference, ``gamma = 1/2``) ``u_{n+1}`` does not depend on
+``a_{n+1}`` and ``a_{n+1} = -M^{-1} S(u_{n+1})`` directly.
+
+With velocity-dependent elements the residual is
+``R = M a_{n+1} + S(u_{n+1}) + D(u_{n+1}, v_{n+1})`` and Newton's matrix
+``K2 = M + gamma dt C + beta dt^2 K``; velocity Verlet then solves for
+``a_{n+1}`` too (with ``K2 = M + dt/2 C``: for a linear damper it is the usual
+``v_{n+1} = (v_p - dt/2 M^-1 S) / (1 + dt/2 M^-1 C)``), still explicit in ``u``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from topopt_gran.errors import ConvergenceError
+from topopt_gran.solve.integrators.base import State, acceleration
+from topopt_gran.solve.integrators.linear import CholeskySolver, pcg
+
+
+class NewmarkFamily:
+    """Newmark integrator with parameters ``beta``, ``gamma``.
+
+    Newton options: ``rtol`` on ``|R| <= rtol |M a| + atol``, where
+    ``atol = atol_factor * m_max v_max / dt`` is a floor in force units;
+    ``max_iter`` iterations per step; ``newton`` picks the Jacobian used:
+
+    - ``"diagonal"`` (default): ``da = -R / M``. Since ``beta dt^2 K`` is
+      ~1e-3 of ``M`` in these scenes, this converges linearly at that rate and
+      costs one force evaluation per iteration; if the residual falls by less
+      than a factor 10 in an iteration (stiff contacts, large dt), the step
+      switches to full Newton.
+    - ``"full"``: ``K2 = M + beta dt^2 K`` refactorised (sparse Cholesky) every
+      iteration: quadratic convergence, one factorisation per iteration.
+    - ``"modified"``: ``K2`` factorised once per step and reused.
+
+    All three converge to the same tolerance, so they give the same solution
+    to within it; benchmarks/solvers.py measures their cost.
+
+    ``compiled`` (explicit only): step in compiled blocks when every element
+    type has compiled kernels (``integrators/explicit.py``; the same states);
+    ``False`` keeps the Python step loop, for comparison.
+    """
+
+    NEWTON_MODES = ("diagonal", "full", "modified")
+
+    def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
+                 max_iter=30, newton="diagonal", compiled=True):
+        self.beta, self.gamma, self.name = float(beta), float(gamma), name
+        self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
+        if newton not in self.NEWTON_MODES:
+            raise ValueError(f"newton={newton!r}: use one of {', '.join(self.NEWTON_MODES)}")
+        self.newton = newton
+        self.implicit = self.beta > 0.0
+        self.compiled = bool(compiled)  # explicit: step in compiled blocks where the elements allow
+        self.newton_iterations = 0
+        self.fallbacks = 0  # steps where the diagonal iteration handed over to full Newton
+        self._solver = None
+        self._atol = None
+
+    def init(self, system, u0, v0) -> State:
+        self.newton_iterations = 0
+        self.fallbacks = 0
+        self._atol = None
+        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0, v0))
+
+    def cholesky(self, system) -> CholeskySolver:
+        if self._solver is None:
+            self._solver = CholeskySolver(system)
+        return self._solver
+
+    def predictor(self, s: State, dt: float):
+        """The parts of ``u_{n+1}``, ``v_{n+1}`` known before ``a_{n+1}``."""
+        u_p = s.u + dt * s.v + (0.5 - self.beta) * dt * dt * s.a
+        v_p = s.v + (1.0 - self.gamma) * dt * s.a
+        return u_p, v_p
+
+    def blocked(self, system) -> bool:
+        """Whether runs of this integrator on ``system`` step in compiled blocks
+        (explicit, and every element type has compiled kernels)."""
+        return self.compiled and not self.implicit and system.compiled is not None
+
+    def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
+        """``n`` steps in one compiled call (``integrators/explicit.py``); explicit only."""
+        from topopt_gran.solve.integrators.explicit import step_block
+
+        return step_block(self, system, s, dt, n, buffers, n0)
+
+    def step(self, system, s: State, dt: float) -> State:
+        u_p, v_p = self.predictor(s, dt)
+        if not self.implicit and not system.velocity_dependent:
+            a = acceleration(system, u_p)
+            return State(s.t + dt, u_p, v_p + self.gamma * dt * a, a)
+        a, u = self._newton(system, u_p, s, dt, v_p)
+        return State(s.t + dt, u, v_p + self.gamma * dt * a, a)
+
+    def _newton(self, system, u_p, s: State, dt: float, v_p=None):
+        """Converged ``a_{n+1}`` and the ``u_{n+1}`` its residual was evaluated at (with
+        velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt a_{n+1}`` too)."""
+        c = self.beta * dt * dt
+        c_v = self.gamma * dt if system.velocity_dependent else 0.0
+        M = system.M
+        if self._atol is None:
+            vmax = max(np.abs(s.v).max(), 1e-30)
+            self._atol = self.atol_factor * system.mass.max() * vmax / dt
+        a = s.a.copy()
+        diagonal = self.newton == "diagonal"
+        factored = False
+        previous = np.inf
+        for it in range(self.max_iter + 1):
+            u = u_p + c * a
+            v = v_p + c_v * a if c_v else None
+            R = M * a + system.internal_force(u, v)
+            rnorm = np.linalg.norm(R)
+            if rnorm <= self.rtol * np.linalg.norm(M * a) + self._atol:
+                self.newton_iterations += it
+                return a, u
+            if it == self.max_iter:
+                break
+            if diagonal and rnorm > 0.1 * previous:
+                diagonal = False  # contraction too slow for the diagonal Jacobian
+                self.fallbacks += 1
+            previous = rnorm
+            if diagonal:
+                a -= R / M
+                continue
+            if self.newton != "modified" or not factored:
+                self.cholesky(system).refactor(system.tangent_data(u, c, diag=M, v=v, c_v=c_v))
+                factored = True
+            a -= self._solver.solve(R)
+        worst = int(np.argmax(np.abs(R)))
+        raise ConvergenceError(
+            f"{self.name}: Newton did not converge at t = {s.t + dt:.6e} s (step of dt = {dt:.3e} s) "
+            f"after {self.max_iter} iterations: |R| = {rnorm:.3e} N, largest at particle "
+            f"{worst // system.dim} (dof {worst % system.dim}). Try a smaller dt, a looser rtol "
+            f"(now {self.rtol:g}), or check for near-void particles with huge stiffness-to-mass ratio."
+        )
+
+    def solve_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
+        """``K2^{-T} rhs`` exactly (to round-off), for the adjoint: ``K2 = M + beta dt^2 K(u)``, plus
+        ``gamma dt C(u, v)`` with velocity-dependent elements.
+
+        Preconditioned CG with ``M`` (K2 is SPD and within ~1e-3 of M here);
+        sparse Cholesky if CG does not reach round-off quickly (stiff cases,
+        or an indefinite exact-geometry tangent). A damped system is factorised
+        directly (Cholesky; LU of the transpose if a tangent is not symmetric).
+        """
+        c = self.beta * dt * dt
+        if system.velocity_dependent and v is not None:
+            data = system.tangent_data(u, c, diag=system.M, v=v, c_v=self.gamma * dt)
+            if not system.symmetric:
+                from scipy.sparse.linalg import splu
+
+                return splu(system.pattern.matrix(data).T.tocsc()).solve(rhs)
+            solver = self.cholesky(system)
+            solver.refactor(data)
+            return solver.solve(rhs)
+        if not self.implicit:
+            return rhs / system.M
+        if self.newton == "diagonal":
+            x = pcg(lambda w: system.M * w + c * system.stiffness_product(u, w), rhs, 1.0 / system.M)
+            if x is not None:
+                return x
+            self.fallbacks += 1
+        solver = self.cholesky(system)
+        solver.refactor(system.tangent_data(u, c, diag=system.M))
+        return solver.solve(rhs)

@@ -1,0 +1,200 @@
+"""Observers: what a run records. A run records only what is asked for.
+
+Each observer has ``start(system, n_steps, dt)``, ``record(n, state)`` (called
+at step 0 and after every step) and ``result() -> dict`` of arrays/numbers.
+Compiled explicit runs hand over blocks of steps: an observer may take them
+whole with ``record_block(block)`` (``integrators.base.Block``); otherwise it
+is fed the block's rows one by one. States are not to be kept without a copy.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class Observer:
+    every = 1
+
+    def start(self, system, n_steps: int, dt: float) -> None:
+        self.system, self.n_steps, self.dt = system, n_steps, dt
+
+    def record(self, n: int, state) -> None:
+        raise NotImplementedError
+
+    def result(self) -> dict:
+        raise NotImplementedError
+
+
+class EnergyDrift(Observer):
+    """Largest relative deviation of the total energy from its initial value.
+
+    With velocity-dependent elements (dampers) the energy they took out is added back: the
+    balance ``E(t) + W(t) = E(0)``, ``W`` the dissipated work (trapezoid rule over the steps of
+    the power ``v . D(u, v)``), whose deviation is then the drift; ``W`` is reported too.
+    """
+
+    def __init__(self, every: int = 1):
+        self.every = every
+
+    def start(self, system, n_steps, dt):
+        super().start(system, n_steps, dt)
+        self.E0 = None
+        self.max_dev = 0.0
+        self.dissipated, self._power = 0.0, None
+
+    def record(self, n, state):
+        E = self.system.total_energy(state.u, state.v)
+        if self.system.velocity_dependent:
+            P = self.system.damping_power(state.u, state.v)
+            if self._power is not None:
+                self.dissipated += 0.5 * self.dt * (self._power + P)
+            self._power = P
+            E += self.dissipated
+        if self.E0 is None:
+            self.E0 = E
+        self.max_dev = max(self.max_dev, abs(E - self.E0))
+
+    def record_block(self, blk):
+        if blk.pe is None or self.system.velocity_dependent:
+            for r in range(len(blk)):
+                self.record(blk.n0 + r, blk.state(r))
+            return
+        E = 0.5 * (blk.v * blk.v) @ self.system.M + blk.pe
+        if self.E0 is None:
+            self.E0 = float(E[0])
+        self.max_dev = max(self.max_dev, float(np.abs(E - self.E0).max()))
+
+    def result(self):
+        out = {"energy_drift": self.max_dev / self.E0 if self.E0 else 0.0, "initial_energy": self.E0}
+        if self.system.velocity_dependent:
+            out["dissipated_energy"] = self.dissipated
+        return out
+
+
+class _Sampled(Observer):
+    """Base for observers that store a value every ``every`` steps."""
+
+    def __init__(self, every: int = 1):
+        self.every = int(every)
+
+    def start(self, system, n_steps, dt):
+        super().start(system, n_steps, dt)
+        self.t, self.rows = [], []
+
+    def record(self, n, state):
+        if n % self.every == 0:
+            self.t.append(state.t)
+            self.rows.append(self.sample(state))
+
+    def sample(self, state):
+        raise NotImplementedError
+
+    #: Python/numpy overhead of one stored row (list slot, array header), for the memory estimate.
+    ROW_OVERHEAD = 128
+
+    def record_bytes(self, system) -> int:
+        """Bytes one record holds (``topopt_gran.solve.limits`` estimates a run's memory from it)."""
+        return self.ROW_OVERHEAD + 8 * self.values_per_record(system)
+
+    def values_per_record(self, system) -> int:
+        return 1
+
+
+class ProbeSignals(_Sampled):
+    """Displacement, velocity or acceleration of probe particles: ``(n_rec, n_probe, d)``."""
+
+    def __init__(self, particles, quantity: str = "a", every: int = 1):
+        super().__init__(every)
+        if quantity not in ("u", "v", "a"):
+            raise ValueError(f"probe quantity {quantity!r}: use 'u', 'v' or 'a'")
+        self.particles, self.quantity = np.asarray(particles), quantity
+
+    def sample(self, state):
+        return self.system.as_points(getattr(state, self.quantity))[self.particles].copy()
+
+    def values_per_record(self, system):
+        return self.particles.size * system.dim
+
+    def result(self):
+        return {"t": np.array(self.t), self.quantity: np.array(self.rows)}
+
+
+class GroupEnergy(_Sampled):
+    """Total energy carried by named particle groups over time: ``name -> (n_rec,)``."""
+
+    def __init__(self, groups: dict, every: int = 1):
+        super().__init__(every)
+        self.groups = {k: np.asarray(v) for k, v in groups.items()}
+
+    def sample(self, state):
+        e = self.system.particle_energy(state.u, state.v)
+        return [e[idx].sum() for idx in self.groups.values()]
+
+    def values_per_record(self, system):
+        return 4 * len(self.groups)  # numpy scalars in a list: ~32 bytes each
+
+    def result(self):
+        rows = np.array(self.rows).reshape(len(self.t), len(self.groups))
+        return {"t": np.array(self.t), **{k: rows[:, i] for i, k in enumerate(self.groups)}}
+
+
+class ElementEnergy(_Sampled):
+    """Summed potential energy of element subsets, e.g. of each wall: ``label -> (n_rec,)``.
+
+    ``subsets`` maps a label to ``(group name, element indices or None)``.
+    """
+
+    def __init__(self, subsets: dict, every: int = 1):
+        super().__init__(every)
+        self.subsets = subsets
+
+    def sample(self, state):
+        names = [bg.name for bg in self.system.groups]
+        en = self.system.element_energies(state.u)
+        out = []
+        for gname, idx in self.subsets.values():
+            e = en[names.index(gname)] if gname in names else np.zeros(0)
+            out.append(e.sum() if idx is None else e[idx].sum())
+        return out
+
+    def values_per_record(self, system):
+        return 4 * len(self.subsets)
+
+    def result(self):
+        rows = np.array(self.rows).reshape(len(self.t), len(self.subsets))
+        return {"t": np.array(self.t), **{k: rows[:, i] for i, k in enumerate(self.subsets)}}
+
+
+class PeakContactForce(Observer):
+    """Largest force of every element over the run, per element group."""
+
+    def start(self, system, n_steps, dt):
+        super().start(system, n_steps, dt)
+        self.peak = [np.zeros(len(bg.group)) for bg in system.groups]
+
+    def record(self, n, state):
+        for p, f in zip(self.peak, self.system.contact_forces(state.u, state.v)):
+            np.maximum(p, f, out=p)
+
+    def result(self):
+        return {bg.name: p for bg, p in zip(self.system.groups, self.peak)}
+
+
+class Snapshots(_Sampled):
+    """Full-state frames every ``every`` steps (for VTK time series)."""
+
+    def sample(self, state):
+        s = self.system
+        return (s.as_points(state.u).copy(), s.as_points(state.v).copy(),
+                s.particle_energy(state.u, state.v), s.contact_forces(state.u, state.v))
+
+    def values_per_record(self, system):
+        return 2 * system.ndof + system.n + sum(len(bg.group) for bg in system.groups) + 64
+
+    def result(self):
+        return {
+            "t": np.array(self.t),
+            "u": np.array([r[0] for r in self.rows]),
+            "v": np.array([r[1] for r in self.rows]),
+            "energy": np.array([r[2] for r in self.rows]),
+            "contact_force": [[r[3][g] for r in self.rows] for g in range(len(self.system.groups))],
+        }

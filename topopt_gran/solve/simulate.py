@@ -1,0 +1,251 @@
+"""Run a transient: build the system, step it, feed the observers, report."""
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from topopt_gran.solve.assembly import System
+from topopt_gran.errors import InputError, InstabilityError, TopoptGranWarning
+from topopt_gran.solve.integrators import make_integrator, steps_in_blocks
+from topopt_gran.solve.observers import EnergyDrift
+
+log = logging.getLogger(__name__)
+
+#: Default time step of each integrator (see docs/accuracy.md for the study behind them).
+DEFAULT_DT = {"newmark": 1e-6, "verlet": 5e-8, "rk4": 5e-8}
+
+#: Relative energy drift above which a run's result is marked (``warnings``) and a warning issued.
+#: The defaults keep it below ~2e-4 (docs/solvers.md); 1e-2 means the step is far too large.
+DRIFT_WARN = 1e-2
+
+
+@dataclass
+class RunResult:
+    steps: int
+    dt: float
+    t_end: float
+    integrator: str
+    wall_time_s: float
+    newton_iterations: int | None
+    energy_drift: float | None
+    outputs: list = field(default_factory=list)  # observer results, in the order given
+    final_state: object = None
+    warnings: list = field(default_factory=list)  # what the user must know about this result
+    dissipated_energy: float | None = None  # J taken out by velocity-dependent elements (None: none)
+
+    def summary(self) -> dict:
+        d = {"integrator": self.integrator, "dt": self.dt, "t_end": self.t_end, "steps": self.steps,
+             "wall_time_s": self.wall_time_s}
+        if self.newton_iterations is not None:
+            d["newton_iterations"] = self.newton_iterations
+        if self.energy_drift is not None:
+            d["energy_drift"] = self.energy_drift
+        if self.dissipated_energy is not None:
+            d["dissipated_energy"] = self.dissipated_energy
+        if self.warnings:
+            d["warnings"] = list(self.warnings)
+        return d
+
+
+def check_time(name: str, value, what: str = "time") -> float:
+    """``t_end`` / ``dt``: a positive finite number of seconds, as a float (else InputError)."""
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not (number and np.isfinite(value) and value > 0):
+        kind = "" if number or value is None else f" (a number, not a {type(value).__name__})"
+        raise InputError(f"{name}={value!r} must be a positive {what} in seconds{kind}")
+    return float(value)
+
+
+def step_count(t_end: float, dt: float) -> int:
+    """Steps of a run of ``t_end`` at ``dt``; refused past the bound of ``topopt_gran.solve.limits``."""
+    from topopt_gran.solve.limits import check_steps
+
+    t_end = check_time("t_end", t_end)
+    dt = check_time("dt", dt, "time step")
+    if dt > t_end:
+        raise InputError(f"dt={dt} is larger than t_end={t_end}; use dt <= t_end")
+    return check_steps(t_end, dt)
+
+
+def _record_bytes(observers, system, n_steps: int) -> float:
+    """Memory the observers will hold at the end of a run of ``n_steps`` (their estimate)."""
+    total = 0.0
+    for o in observers:
+        per = getattr(o, "record_bytes", None)
+        if per is not None:
+            total += per(system) * (n_steps // max(1, int(getattr(o, "every", 1))) + 1)
+    return total
+
+
+def _warn(run_warnings: list, message: str) -> None:
+    run_warnings.append(message)
+    warnings.warn(message, TopoptGranWarning, stacklevel=3)
+
+
+def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None = None,
+             observers=(), props=None, energy_drift: bool = True, progress: bool = False,
+             system: System | None = None, integrator_options: dict | None = None,
+             step_hook=None, integrator_instance=None, stability_check: str = "error",
+             recorder=None, preflight: bool = True) -> RunResult:
+    """Integrate ``scene`` from rest (striker at ``scene.velocity0``) up to ``t_end``.
+
+    ``observers`` record what the run needs; the energy drift is tracked unless
+    ``energy_drift=False``. ``step_hook(n, state)`` (optional) sees every state.
+    ``recorder`` (optional) is an object with ``record(n, state)`` and, optionally,
+    ``record_block(block)``: the adjoint's history. ``stability_check`` (``"error"``,
+    ``"warn"`` or ``"off"``): for an explicit integrator, compare ``dt`` with the
+    estimated stability limit before stepping (``topopt_gran.solve.stability``).
+    ``preflight``: estimate the run's time and memory (``topopt_gran.solve.limits``, refused
+    past the bounds) and warn if the impact is outside the Hertz model's validity;
+    the evaluations of an optimisation skip it (``ReducedProblem`` does it once).
+    A run whose energy drift exceeds ``DRIFT_WARN`` warns and lists it in ``warnings``.
+    """
+    dt = DEFAULT_DT.get(integrator, 1e-6) if dt is None else check_time("dt", dt, "time step")
+    n_steps = step_count(t_end, dt)
+    if system is None:
+        (scene if props is None else scene.with_props(props)).validate()  # a design's props too
+        system = System(scene, props)
+    integ = integrator_instance or make_integrator(integrator, **(integrator_options or {}))
+    if not getattr(integ, "implicit", False) and stability_check != "off":
+        from topopt_gran.solve.stability import check_explicit_dt
+
+        est = check_explicit_dt(system, getattr(integ, "name", integrator), dt, policy=stability_check)
+        if est is not None:
+            log.debug("%s: estimated stability limit dt_crit = %.3e s (omega_max = %.3e rad/s), dt = %.3e s",
+                      integrator, est.dt_crit, est.omega_max, dt)
+    obs = list(observers)
+    drift = EnergyDrift() if energy_drift else None
+    if drift is not None:
+        obs.append(drift)
+    run_warnings: list = []
+    if preflight:
+        from topopt_gran.solve.limits import check_run
+        from topopt_gran.solve.stability import hertz_validity_warning
+
+        check_run(system.n, n_steps, integrator, _record_bytes(obs, system, n_steps))
+        message = hertz_validity_warning(system)
+        if message:
+            _warn(run_warnings, message)
+    for o in obs:
+        o.start(system, n_steps, dt)
+
+    log.log(logging.INFO if preflight else logging.DEBUG,
+            "%s: %d steps of %.3e s to t_end = %.3e s, %d particles, %d element groups%s", integrator, n_steps, dt,
+            n_steps * dt, system.n, len(system.groups), " (velocity-dependent elements)"
+            if system.velocity_dependent else "")
+    t0 = time.perf_counter()
+    state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
+    _feed(obs, step_hook, recorder, 0, state)
+    bar = _progress(n_steps, progress, integrator)
+    if steps_in_blocks(integ, system):
+        state = _run_blocks(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
+    else:
+        state = _run_steps(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - t0
+
+    log.debug("%s: %d steps in %.3f s", integrator, n_steps, wall)
+    results = [o.result() for o in obs]
+    drift_value = results[-1]["energy_drift"] if drift is not None else None
+    dissipated = results[-1].get("dissipated_energy") if drift is not None else None
+    if drift_value is not None and drift_value > DRIFT_WARN:
+        _warn(run_warnings, f"{integrator}: the total energy drifted by {100 * drift_value:.3g} % of its initial "
+                            f"value (more than {100 * DRIFT_WARN:g} %) at dt = {dt:g} s: the step is too large for "
+                            "an accurate result; reduce dt")
+    return RunResult(
+        steps=n_steps, dt=dt, t_end=t_end, integrator=integrator, wall_time_s=wall,
+        newton_iterations=integ.newton_iterations if getattr(integ, "implicit", False) else None,
+        energy_drift=drift_value, outputs=results[: len(observers)], final_state=state,
+        warnings=run_warnings, dissipated_energy=dissipated,
+    )
+
+
+def _run_steps(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
+    """The Python step loop (implicit integrators, RK4, elements without compiled kernels)."""
+    chunk = max(1, n_steps // 100)
+    for n in range(1, n_steps + 1):
+        state = integ.step(system, state, dt)
+        if not math.isfinite(float(state.u @ state.u + state.v @ state.v)):
+            raise _instability(label, n, state.t, dt)
+        _feed(obs, hook, recorder, n, state)
+        if bar is not None and n % chunk == 0:
+            bar.update(chunk)
+    return state
+
+
+def block_rows(ndof: int) -> int:
+    """Steps per compiled block: ~4 MB per state array, between 8 and 256 rows."""
+    return max(8, min(256, 2**19 // max(ndof, 1)))
+
+
+def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
+    """Compiled blocks of steps; the observers see each block (or its rows) as it is done."""
+    from topopt_gran.solve.integrators.explicit import new_block
+
+    rows = min(block_rows(system.ndof), n_steps)
+    lend = getattr(recorder, "block_buffers", None)  # a history that keeps the blocks it lends
+    buffers = None if lend is not None else new_block(rows, system.ndof)
+    n = 0
+    while n < n_steps:
+        m = min(rows, n_steps - n)
+        buf = lend(m, system.ndof) if lend is not None else buffers
+        blk, state, n_ok = integ.step_block(system, state, dt, m, buf, n0=n)
+        if n_ok < m:  # the observers see the good rows, then the run stops at the bad one
+            _feed_block(obs, hook, recorder, blk.rows(0, n_ok), lend is not None)
+            raise _instability(label, n + n_ok + 1, state.t + dt, dt)
+        _feed_block(obs, hook, recorder, blk, lend is not None)
+        n += m
+        if bar is not None:
+            bar.update(m)
+    return state
+
+
+def _instability(label, n, t, dt):
+    return InstabilityError(
+        f"{label}: the state became NaN/inf at step {n} (t = {t:.6e} s, dt = {dt:.3e} s). "
+        f"For an explicit integrator dt is likely above its stability limit: reduce dt "
+        f"(see topopt_gran.solve.stability.explicit_dt_limit)."
+    )
+
+
+def _feed(observers, hook, recorder, n, state):
+    for o in observers:
+        o.record(n, state)
+    if recorder is not None:
+        recorder.record(n, state)
+    if hook is not None:
+        hook(n, state)
+
+
+def _feed_block(observers, hook, recorder, blk, lent=False):
+    """Each observer takes the block whole if it can (``record_block``), else row by row;
+    the recorder keeps the block without a copy if it ``lent`` the buffers."""
+    for o in observers:
+        if hasattr(o, "record_block"):
+            o.record_block(blk)
+        else:
+            for r in range(len(blk)):
+                o.record(blk.n0 + r, blk.state(r))
+    if recorder is not None:
+        if hasattr(recorder, "record_block"):
+            recorder.record_block(blk, copy=not lent)
+        else:
+            for r in range(len(blk)):
+                recorder.record(blk.n0 + r, blk.state(r))
+    if hook is not None:
+        for r in range(len(blk)):
+            hook(blk.n0 + r, blk.state(r))
+
+
+def _progress(n_steps, enabled, label):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=n_steps, desc=label, unit="step", leave=False)
