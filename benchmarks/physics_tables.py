@@ -22,7 +22,7 @@ import numpy as np
 
 from topopt_gran.analysis.collision_model import collision_model
 from topopt_gran.analysis.equipartition import run_equipartition
-from topopt_gran.analysis.independence import check_prescription, independence_study, line_run
+from topopt_gran.studies.independence import check_prescription, independence_study, line_run
 from topopt_gran.analysis.partition import TimedGroupEnergy
 from topopt_gran.analysis.solitary import adjacent_pulse, chain_pulse
 from topopt_gran.io.files import to_jsonable as _jsonable

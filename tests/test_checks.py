@@ -249,7 +249,7 @@ def test_wave_speed_that_cannot_be_measured_is_null_with_a_reason(tmp_path):
 
 def test_allow_large_lifts_the_step_bound_only_when_asked():
     from topopt_gran.errors import InputError
-    from topopt_gran.solve.limits import ALLOW_ENV, MAX_STEPS, check_steps
+    from topopt_gran.model.limits import ALLOW_ENV, MAX_STEPS, check_steps
 
     with pytest.raises(InputError, match="pass --allow-large"):
         check_steps(2.0, 1e-8)
@@ -264,7 +264,7 @@ def test_allow_large_lifts_the_step_bound_only_when_asked():
 
 
 def test_memory_estimate_refuses_what_the_machine_cannot_hold(monkeypatch):
-    import topopt_gran.solve.limits as lim
+    import topopt_gran.model.limits as lim
     from topopt_gran.errors import InputError
     from topopt_gran.solve.observers import ProbeSignals
     from topopt_gran.model.problem import build_problem

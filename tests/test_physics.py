@@ -14,7 +14,7 @@ from topopt_gran.cli import app as cli
 from topopt_gran.model import lattice
 from topopt_gran.analysis.collision_model import collision_fractions, collision_model, sphere_mass
 from topopt_gran.analysis.equipartition import equal_after, run_equipartition
-from topopt_gran.analysis.independence import check_prescription, independence_study, line_run, required_count
+from topopt_gran.studies.independence import check_prescription, independence_study, line_run, required_count
 from topopt_gran.analysis.solitary import FWHM_THEORY, adjacent_pulse, chain_pulse
 from topopt_gran.errors import InputError
 from topopt_gran.model.materials import BEAD_RADIUS, INTRUDER_RADIUS

@@ -3,7 +3,8 @@ still importable: a problem module or plugin written against them keeps working,
 ``DeprecationWarning`` naming the new path. Each old name is the *same* module object as
 its new one (no second copy, so classes and registries stay one). The old modules
 ``reduced``, ``responses``, ``batch`` and ``adjoint`` are now packages of the same name;
-the first three export the old public names themselves."""
+the first three export the old public names themselves. ``topopt_gran.export`` is now
+``topopt_gran.io.vtk`` and ``topopt_gran.io.render``."""
 from __future__ import annotations
 
 import importlib
@@ -17,11 +18,10 @@ MOVED = {
     "materials": "model.materials", "parameters": "model.parameters", "problem": "model.problem",
     "validation": "model.validation",
     "assembly": "solve.assembly", "compiled": "solve.compiled", "simulate": "solve.simulate",
-    "observers": "solve.observers", "stability": "solve.stability", "limits": "solve.limits",
+    "observers": "solve.observers", "stability": "solve.stability", "limits": "model.limits",
     "integrators": "solve.integrators",
-    "history": "adjoint.history", "adjoint_compiled": "adjoint.compiled_sweeps", "run": "studies.forward",
+    "history": "adjoint.history", "adjoint_compiled": "adjoint.compiled_sweeps", "run": "studies.forward", "analysis.independence": "studies.independence",
     "lock": "io.lock", "plots": "io.plots", "lammps": "io.lammps",
-    "export.vtk": "io.vtk", "export.render": "io.render",
     "cli_commands": "cli.commands", "cli_optimize": "cli.optimize",
     "cli_physics": "cli.physics", "cli_sweep": "cli.sweep",
 }

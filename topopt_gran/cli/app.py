@@ -124,7 +124,7 @@ def cmd_simulate(args):
     from topopt_gran.model.problem import build_problem, parse_set
     from topopt_gran.studies.forward import check_vtk_args, run_problem
     from topopt_gran.solve.simulate import check_time
-    from topopt_gran.model.validation import check_output_file
+    from topopt_gran.io.paths import check_output_file
 
     overrides = parse_set(args.set)
     # every flag is checked before the problem is built, outputs before the run
@@ -221,7 +221,7 @@ def _extra_commands():
 def add_common(p, allow_large: bool = True, progress: bool = True) -> None:
     """The options every command has: ``--quiet`` / ``--verbose`` (through ``logging``, see
     :func:`configure_logging`) and, where it runs transients, ``--allow-large`` (lift the bounds of
-    ``topopt_gran.solve.limits``: steps, particles, time, memory)."""
+    ``topopt_gran.model.limits``: steps, particles, time, memory)."""
     bars = "no progress bars and " if progress else ""
     p.add_argument("--quiet", "-q", action="store_true",
                    help=f"{bars}no info messages; warnings and errors still print")
@@ -312,7 +312,7 @@ def _debug_traceback() -> None:
 def _allow_large(on: bool):
     """``--allow-large`` as the environment variable (worker processes inherit it), for this command only."""
     from topopt_gran.batch.engines import _environ
-    from topopt_gran.solve.limits import ALLOW_ENV
+    from topopt_gran.model.limits import ALLOW_ENV
 
     return _environ({ALLOW_ENV: "1"}) if on else contextlib.nullcontext()
 

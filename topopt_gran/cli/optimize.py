@@ -386,7 +386,7 @@ def compare(problem: str, optimizers, overrides: dict | None = None, max_iter: i
     """
     from topopt_gran.io.lock import RunLock
     from topopt_gran.io.plots import plot_convergence
-    from topopt_gran.model.validation import check_output_dir
+    from topopt_gran.io.paths import check_output_dir
 
     if isinstance(optimizers, str):
         optimizers = [optimizers]
@@ -663,7 +663,7 @@ def cmd_gradcheck(args):
     from topopt_gran.cli.app import write_json
     from topopt_gran.io.files import to_jsonable
     from topopt_gran.model.problem import parse_set
-    from topopt_gran.model.validation import check_output_file
+    from topopt_gran.io.paths import check_output_file
 
     if args.json:
         check_output_file(args.json, "--json")  # before the analyses, not after

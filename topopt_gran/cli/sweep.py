@@ -344,7 +344,7 @@ class RowWriter:
 def cmd_sweep(args):
     from topopt_gran.io.lock import RunLock
     from topopt_gran.model.problem import parse_set
-    from topopt_gran.model.validation import check_output_dir, check_output_file
+    from topopt_gran.io.paths import check_output_dir, check_output_file
 
     axes = parse_axes(args.problem, args.set)
     fixed = parse_set(args.fix)

@@ -22,10 +22,9 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from topopt_gran.errors import InputError
-from topopt_gran.model.scene import ParticleProps
 from topopt_gran.design.laws import PROPS, Law
-
-X_MIN = 0.001
+from topopt_gran.model.parameters import X_MIN  # noqa: F401  (the design's lower bound, declared with the problems' x0)
+from topopt_gran.model.scene import ParticleProps
 GREY_TOL = 0.01
 
 

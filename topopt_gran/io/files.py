@@ -89,13 +89,13 @@ def atomic_write_text(path: str, text: str) -> None:
     A directory that cannot be made or written is an :class:`InputError`; a
     failed write (e.g. a full disk) an :class:`OutputError`, with ``path`` left as it was.
     """
-    from topopt_gran.model.validation import _reason, output_error
+    from topopt_gran.io.paths import os_reason, output_error
 
     d = os.path.dirname(os.path.abspath(path))
     try:
         os.makedirs(d, exist_ok=True)
     except OSError as exc:
-        raise InputError(f"cannot write to {d!r} ({_reason(path, exc)}); choose a writable output location") from None
+        raise InputError(f"cannot write to {d!r} ({os_reason(path, exc)}); choose a writable output location") from None
     if not os.access(d, os.W_OK):
         raise InputError(f"cannot write to {d!r} (not writable); choose a writable output location")
     try:

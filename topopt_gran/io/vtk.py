@@ -174,7 +174,7 @@ def _writing(path):
     try:
         yield
     except OSError as exc:
-        from topopt_gran.model.validation import output_error
+        from topopt_gran.io.paths import output_error
 
         raise output_error(path, exc, "the VTK file", "; make room or write elsewhere (--vtk DIR)") from exc
 

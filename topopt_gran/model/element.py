@@ -53,11 +53,14 @@ A new element type is one file in ``elements/`` plus one line in
 """
 from __future__ import annotations
 
+import importlib
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from topopt_gran.errors import InputError
+from topopt_gran.model.loader import load_module_file
 
 #: Per-particle properties an element parameter may depend on.
 PROPS = ("E", "nu", "rho", "R")
@@ -382,10 +385,6 @@ def load_element_file(path) -> list[str]:
     """Import a user's element module from a file (it defines ElementType subclasses and calls
     :func:`register`); returns the names it registered. A problem module that uses its own element
     type calls this with the element file's path, or defines and registers the type itself."""
-    import os
-
-    from topopt_gran.model.validation import load_module_file
-
     path = os.fspath(path)
     before = dict(_REGISTRY)
     stem = os.path.splitext(os.path.basename(path))[0]
@@ -429,7 +428,8 @@ def load_plugins(group: str = ELEMENT_ENTRY_POINTS) -> None:
 def element_types() -> dict[str, ElementType]:
     """Every known element type: the built-in ones (``elements/``), the installed plugins', and
     those registered from files."""
-    from topopt_gran import elements  # noqa: F401  (populates the registry)
+    importlib.import_module("topopt_gran.elements")  # the built-in types register themselves (found by name,
+    # like the entry points: the model depends on no element)
 
     load_plugins()
     return dict(_REGISTRY)

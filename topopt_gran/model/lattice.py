@@ -16,8 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from topopt_gran.model.element import ElementGroup
+from topopt_gran.checks import Param, check_arg
 from topopt_gran.errors import InputError
+from topopt_gran.model.element import ElementGroup
+from topopt_gran.model.limits import check_particles
 from topopt_gran.model.materials import BEAD_RADIUS, INTRUDER_RADIUS, get_material
 from topopt_gran.model.scene import Scene, scene_from_layout
 
@@ -52,16 +54,12 @@ class Layout:
 
 def _counts(**counts) -> None:
     """The bead counts of a builder are integers >= 1 (a str or a float is an InputError, not a TypeError)."""
-    from topopt_gran.checks import Param, check_arg
-
     for name, value in counts.items():
         check_arg(name, int(value) if isinstance(value, np.integer) else value, int, Param("a number of beads", "", 1))
 
 
 def _check_size(n: int, what: str) -> None:
-    """Refuse a layout too large to build, before a single particle is placed (``topopt_gran.solve.limits``)."""
-    from topopt_gran.solve.limits import check_particles
-
+    """Refuse a layout too large to build, before a single particle is placed (``topopt_gran.model.limits``)."""
     check_particles(n, what)
 
 
@@ -251,8 +249,6 @@ def wall_group(scene: Scene, walls: dict[str, Wall], material: str, exclude: set
 
 def _coefficient(c, n: int, what: str) -> np.ndarray:
     """A damping coefficient (N s/m): a finite number >= 0, or one per element."""
-    from topopt_gran.checks import Param, check_arg
-
     if np.ndim(c) == 0:
         check_arg(what, float(c) if isinstance(c, (int, np.integer)) and not isinstance(c, bool) else c, float,
                   Param("damping coefficient", "N s/m", 0.0, None), name="c")

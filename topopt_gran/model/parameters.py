@@ -20,23 +20,20 @@ from __future__ import annotations
 
 from topopt_gran.checks import Param, accepted_text, check_arg  # noqa: F401  (Param re-exported for problem modules)
 from topopt_gran.errors import InputError
+from topopt_gran.model.materials import MATERIALS
+
+#: The smallest value of a design variable (a bead never vanishes: its stiffness and mass stay
+#: positive). Declared here, in the model, because the problems' ``x0`` parameter is bounded by it;
+#: the design maps clamp to the same number (``topopt_gran.design.maps`` imports it).
+X_MIN = 0.001
+
 
 def _materials() -> tuple:
-    from topopt_gran.model.materials import MATERIALS
-
     return tuple(sorted(MATERIALS))
 
 
 def _ptfe_steel_ratio() -> float:
-    from topopt_gran.model.materials import MATERIALS
-
     return MATERIALS["ptfe"].E / MATERIALS["steel"].E
-
-
-def _x_min() -> float:
-    from topopt_gran.design.maps import X_MIN
-
-    return X_MIN
 
 
 #: Parameters shared by the registered problems (a module's ``PARAMETERS`` take precedence).
@@ -59,7 +56,7 @@ SHARED: dict[str, Param] = {
     "T": Param("p-norm exponent over time (8: ~max; 1: sum)", "", 1.0, 64.0),
     "w": Param("weight of the 0/1 penalty w sum (x (1 - x))^2; 0 = no penalty", "", 0.0, 1e6),
     "time": Param("time measure of the objective: sum over steps or integral", choices=("sum", "integral")),
-    "x0": Param("uniform start design", "", _x_min(), 1.0),
+    "x0": Param("uniform start design", "", X_MIN, 1.0),
     "n_max": Param("number of intruders allowed (volume and SRV constraints); 0 = unconstrained", "intruders",
                    0, 1_000_000),
     "srv": Param("with n_max > 0: add the SRV constraint that forces 0/1 designs (false: the relaxed problem, "

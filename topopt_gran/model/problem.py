@@ -14,7 +14,12 @@ import logging
 import os
 from dataclasses import dataclass, field
 
-from topopt_gran.errors import InputError
+import numpy as np
+
+from topopt_gran.errors import InputError, TopoptGranError
+from topopt_gran.model import element  # element.entry_points: one seam for every plugin lookup
+from topopt_gran.model.loader import DEBUG_ENV, load_module_file, where
+from topopt_gran.model.parameters import check_value, specs_of
 from topopt_gran.model.scene import Scene
 
 log = logging.getLogger(__name__)
@@ -62,12 +67,16 @@ class Analysis:
 PROBLEM_ENTRY_POINTS = "topopt_gran.problems"
 
 
+def registered_problems() -> dict[str, str]:
+    """Name -> module file of the problems in ``problems/`` (its ``PROBLEMS`` table). The model
+    finds its plugins by name, as it finds entry points: it depends on none of them."""
+    return importlib.import_module("topopt_gran.problems").PROBLEMS
+
+
 def known_problems() -> dict[str, str]:
     """Problem name -> module: the registered ones (``problems/``, module file name) and the
     installed packages' (entry points of :data:`PROBLEM_ENTRY_POINTS`, ``package:module``)."""
-    from topopt_gran.problems import PROBLEMS
-
-    out = dict(PROBLEMS)
+    out = dict(registered_problems())
     for name, ep in plugin_problems().items():
         out.setdefault(name, ep.value)
     return out
@@ -75,10 +84,8 @@ def known_problems() -> dict[str, str]:
 
 def plugin_problems() -> dict:
     """Name -> entry point of the problems installed packages contribute (a registered name wins)."""
-    from topopt_gran.model.element import entry_points
-    from topopt_gran.problems import PROBLEMS
-
-    return {ep.name: ep for ep in entry_points(PROBLEM_ENTRY_POINTS) if ep.name not in PROBLEMS}
+    registered = registered_problems()
+    return {ep.name: ep for ep in element.entry_points(PROBLEM_ENTRY_POINTS) if ep.name not in registered}
 
 
 def problem_origin(name: str) -> str:
@@ -103,15 +110,12 @@ def load_problem_module(name_or_path: str | os.PathLike):
     """A registered problem name, or a path (``str`` or ``pathlib.Path``) to a problem module file."""
     name_or_path = problem_label(name_or_path)
     if name_or_path.endswith(".py") or os.sep in name_or_path:
-        from topopt_gran.model.validation import load_module_file
-
         mod = load_module_file(
             name_or_path, "topopt_gran_user_problem_" + os.path.splitext(os.path.basename(name_or_path))[0])
     else:
-        from topopt_gran.problems import PROBLEMS
-
-        if name_or_path in PROBLEMS:
-            mod = importlib.import_module(f"topopt_gran.problems.{PROBLEMS[name_or_path]}")
+        registered = registered_problems()
+        if name_or_path in registered:
+            mod = importlib.import_module(f"topopt_gran.problems.{registered[name_or_path]}")
         else:
             plugins = plugin_problems()
             if name_or_path not in plugins:
@@ -197,8 +201,6 @@ def check_overrides(name_or_path, mod, overrides: dict | None, flag: str = "--se
     Strings (``--set`` text) are converted to the default's type first. Raises
     InputError naming the parameter, the value and the accepted range.
     """
-    from topopt_gran.model.parameters import check_value, specs_of
-
     params = problem_parameters(mod)
     specs = specs_of(mod)
     free = takes_any_parameter(mod)
@@ -225,8 +227,6 @@ def build_problem(name_or_path: str | os.PathLike, overrides: dict | None = None
     name_or_path = problem_label(name_or_path)
     mod = load_problem_module(name_or_path)
     kwargs = check_overrides(name_or_path, mod, overrides)
-    from topopt_gran.model.validation import call_build
-
     log.debug("building problem %s with %s", name_or_path, kwargs or "its defaults")
     prob = call_build(mod, name_or_path, kwargs)  # InputError if build raises or returns no Problem
     prob.params = {**problem_parameters(mod), **kwargs}
@@ -262,3 +262,35 @@ def parse_set(items, flag: str = "--set", convert=None) -> dict:
                              "give each key once")
         out[k], given[k] = (convert(v) if convert else v), item
     return out
+
+
+def call_build(mod, label: str, kwargs: dict):
+    """``mod.build(**kwargs)``, checked: an exception or a non-Problem result is an InputError."""
+    try:
+        prob = mod.build(**kwargs)
+    except TopoptGranError:
+        raise
+    except SystemExit as exc:
+        raise InputError(f"problem {label!r}: build() called sys.exit({exc.code!r})"
+                         f"{where(exc, getattr(mod, '__file__', None))}; a problem module must not exit: "
+                         "raise an exception instead") from None
+    except Exception as exc:
+        args = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
+        path = getattr(mod, "__file__", None)
+        raise InputError(f"problem {label!r}: build({args}) raised {type(exc).__name__}: {exc}"
+                         f"{where(exc, path)}; check the --set values or fix the problem module "
+                         f"(set {DEBUG_ENV}=1 for the traceback)") from exc
+    if not isinstance(prob, Problem):
+        raise InputError(f"problem {label!r}: build() returned {type(prob).__name__}, not a "
+                         "topopt_gran.model.problem.Problem; end build() with return Problem(name, scene, t_end, ...)")
+    if not isinstance(prob.scene, Scene):
+        raise InputError(f"problem {label!r}: Problem.scene is a {type(prob.scene).__name__}, not a "
+                         "topopt_gran.model.scene.Scene; build it with topopt_gran.model.lattice or Scene(...)")
+    try:
+        t_end = float(prob.t_end)
+    except (TypeError, ValueError):
+        t_end = float("nan")
+    if not (np.isfinite(t_end) and t_end > 0):
+        raise InputError(f"problem {label!r}: t_end={prob.t_end!r} must be a positive time in seconds; "
+                         "fix it (--set t_end=... if the problem has that parameter)")
+    return prob

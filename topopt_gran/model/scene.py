@@ -11,9 +11,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from topopt_gran.model.element import ElementGroup
 from topopt_gran.errors import InputError
+from topopt_gran.model.element import ElementGroup
 from topopt_gran.model.materials import get_material
+from topopt_gran.model.validation import check_scene_arrays
 
 
 @dataclass
@@ -101,8 +102,6 @@ class Scene:
 
     def validate(self, touch_tol: float = 1e-9) -> None:
         """Check the scene before any simulation; raise InputError naming the problem."""
-        from topopt_gran.model.validation import check_scene_arrays
-
         check_scene_arrays(self)  # types and shapes first (float64, indices in range)
         p = self.props
         for name in ("E", "nu", "rho", "R"):

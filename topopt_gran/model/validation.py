@@ -1,38 +1,19 @@
-"""Checks at the boundary: user input is refused before any simulation starts.
+"""Checks of a scene's arrays at the boundary: types and shapes of every array a compiled kernel
+will read, so that a list, a string, a wrong shape or an out-of-range index never reaches numba.
 
-Each check raises :class:`~topopt_gran.errors.InputError` (or
-:class:`~topopt_gran.errors.OutputError`) with a message that names the
-offending item and the fix; the CLI prints it as one line and exits with
-status 2. The checks are called from the entry points:
-
-- :func:`check_scene_arrays` from :meth:`Scene.validate` (types and shapes of
-  every array a compiled kernel will read, so that a list, a string, a wrong
-  shape or an out-of-range index never reaches numba);
-- :func:`load_module_file` and :func:`call_build` from
-  :func:`topopt_gran.model.problem.build_problem` (a user's problem module that does
-  not import, whose ``build`` raises, or returns something else than a
-  ``Problem``);
-- :func:`check_output_file` / :func:`check_output_dir` from the CLI commands
-  before the run (``--json``, ``--vtk``, ``--out``);
-- :func:`check_response` from :class:`topopt_gran.reduced.functional.ReducedProblem`
-  (targets of an objective).
-
-See docs/reliability.md for the full table of bad inputs and their messages.
+Each check raises :class:`~topopt_gran.errors.InputError` with a message that names the
+offending item and the fix; the CLI prints it as one line and exits with status 2.
+:func:`check_scene_arrays` is called from :meth:`Scene.validate`; :func:`real_array` and
+:func:`index_array` by every stage that takes arrays from a user. The other boundary checks:
+problem modules in :mod:`topopt_gran.model.loader` and :func:`topopt_gran.model.problem.build_problem`,
+output locations in :mod:`topopt_gran.io.paths`, response targets in
+:mod:`topopt_gran.responses.check`. See docs/reliability.md for the table of bad inputs.
 """
 from __future__ import annotations
 
-import errno
-import importlib.util
-import os
-import tempfile
-import traceback
-
 import numpy as np
 
-from topopt_gran.errors import InputError, OutputError, TopoptGranError
-
-DEBUG_ENV = "TOPOPT_GRAN_DEBUG"
-
+from topopt_gran.errors import InputError
 
 # ----------------------------------------------------------------------------- arrays
 def real_array(what: str, value, shape: tuple | None = None, per: str = "particle") -> np.ndarray:
@@ -157,171 +138,3 @@ def check_scene_arrays(scene) -> None:
         et.check_data(gname, g)  # the element type's own ranges (e.g. a damping coefficient >= 0)
         for tag, idx in list(g.tags.items()):
             g.tags[tag] = index_array(f"element group {gname!r} tag {tag!r}", idx, m, noun="element")
-
-
-# ----------------------------------------------------------------------------- problem modules
-def _where(exc: BaseException, path: str | None = None) -> str:
-    """``file:line`` of the innermost frame (in ``path`` if given) of ``exc``'s traceback."""
-    frames = traceback.extract_tb(exc.__traceback__)
-    if path is not None:
-        own = [f for f in frames if os.path.abspath(f.filename) == os.path.abspath(path)]
-        frames = own or frames
-    if not frames:
-        return ""
-    f = frames[-1]
-    return f" (at {f.filename}:{f.lineno})"
-
-
-def load_module_file(path: str, module_name: str, what: str = "problem module",
-                     defines: str = "defines build(**params)"):
-    """Import a problem module (or ``what``: an element module ...) from a file; a missing file or a
-    failing import is an InputError."""
-    if os.path.isdir(path):
-        raise InputError(f"{what} {path!r} is a directory; give the path to a .py file that {defines}")
-    if not os.path.isfile(path):
-        hint = ", or a registered name (see `topopt-gran list`)" if what == "problem module" else ""
-        raise InputError(f"{what} file {path!r} does not exist; give the path to a .py file that {defines}{hint}")
-    spec = importlib.util.spec_from_file_location(module_name, path)
-    if spec is None or spec.loader is None:
-        raise InputError(f"{what} {path!r} is not a Python file; give a .py file")
-    mod = importlib.util.module_from_spec(spec)
-    try:
-        spec.loader.exec_module(mod)
-    except TopoptGranError:
-        raise
-    except SystemExit as exc:
-        raise InputError(f"{what} {path!r} called sys.exit({exc.code!r}) while being imported"
-                         f"{_where(exc, path)}; a {what} must not exit: raise an exception instead") from None
-    except SyntaxError as exc:
-        raise InputError(f"{what} {path!r} has a syntax error at line {exc.lineno}: {exc.msg}; "
-                         "fix the module") from exc
-    except Exception as exc:
-        raise InputError(f"{what} {path!r} failed to import: {type(exc).__name__}: {exc}"
-                         f"{_where(exc, path)}; fix the module (set {DEBUG_ENV}=1 for the traceback)") from exc
-    return mod
-
-
-def call_build(mod, label: str, kwargs: dict):
-    """``mod.build(**kwargs)``, checked: an exception or a non-Problem result is an InputError."""
-    from topopt_gran.model.problem import Problem
-    from topopt_gran.model.scene import Scene
-
-    try:
-        prob = mod.build(**kwargs)
-    except TopoptGranError:
-        raise
-    except SystemExit as exc:
-        raise InputError(f"problem {label!r}: build() called sys.exit({exc.code!r})"
-                         f"{_where(exc, getattr(mod, '__file__', None))}; a problem module must not exit: "
-                         "raise an exception instead") from None
-    except Exception as exc:
-        args = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
-        path = getattr(mod, "__file__", None)
-        raise InputError(f"problem {label!r}: build({args}) raised {type(exc).__name__}: {exc}"
-                         f"{_where(exc, path)}; check the --set values or fix the problem module "
-                         f"(set {DEBUG_ENV}=1 for the traceback)") from exc
-    if not isinstance(prob, Problem):
-        raise InputError(f"problem {label!r}: build() returned {type(prob).__name__}, not a "
-                         "topopt_gran.model.problem.Problem; end build() with return Problem(name, scene, t_end, ...)")
-    if not isinstance(prob.scene, Scene):
-        raise InputError(f"problem {label!r}: Problem.scene is a {type(prob.scene).__name__}, not a "
-                         "topopt_gran.model.scene.Scene; build it with topopt_gran.model.lattice or Scene(...)")
-    try:
-        t_end = float(prob.t_end)
-    except (TypeError, ValueError):
-        t_end = float("nan")
-    if not (np.isfinite(t_end) and t_end > 0):
-        raise InputError(f"problem {label!r}: t_end={prob.t_end!r} must be a positive time in seconds; "
-                         "fix it (--set t_end=... if the problem has that parameter)")
-    return prob
-
-
-# ----------------------------------------------------------------------------- output locations
-def _reason(path: str, exc: OSError) -> str:
-    """Why ``path`` cannot be written, in words (a file in the way, read-only, full ...)."""
-    head = os.path.abspath(path)
-    while head and not os.path.exists(head):
-        parent = os.path.dirname(head)
-        if parent == head:
-            break
-        head = parent
-    if head and os.path.exists(head) and not os.path.isdir(head) and head != os.path.abspath(path):
-        return f"{head} is a file, not a directory"
-    if exc.errno == errno.ENOSPC:
-        return "no space left on the device"
-    return exc.strerror or str(exc)
-
-
-def check_output_dir(path, option: str = "--out") -> str:
-    """Create ``path`` if needed and prove it writable (a probe file), before any run.
-
-    InputError names the directory, why (e.g. a file in the way) and the option to change.
-    """
-    path = os.fspath(path)
-    try:
-        if os.path.exists(path) and not os.path.isdir(path):
-            raise NotADirectoryError(errno.ENOTDIR, "is a file, not a directory")
-        os.makedirs(path, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=path, prefix=".write_test_")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        why = "it is a file, not a directory" if os.path.isfile(path) else _reason(path, exc)
-        raise InputError(f"output directory {path!r} cannot be written ({why}); "
-                         f"choose a writable directory with {option}") from None
-    return path
-
-
-def check_output_file(path, option: str = "--json") -> str:
-    """Prove that the file ``path`` can be written (its directory is created if needed)."""
-    path = os.fspath(path)
-    if os.path.isdir(path):
-        raise InputError(f"output file {path!r} is a directory; give a file name with {option}")
-    parent = os.path.dirname(os.path.abspath(path))
-    try:
-        os.makedirs(parent, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=parent, prefix=".write_test_")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise InputError(f"output file {path!r} cannot be written ({_reason(path, exc)}); "
-                         f"choose a writable location with {option}") from None
-    return path
-
-
-def output_error(path, exc: OSError, what: str, keep: str = "") -> OutputError:
-    """An :class:`OutputError` for a failed write of ``what`` to ``path`` (e.g. a full disk)."""
-    why = _reason(os.fspath(path), exc)
-    return OutputError(f"cannot write {what} {os.fspath(path)!r} ({why}){keep}")
-
-
-# ----------------------------------------------------------------------------- responses
-def _quantities(resp):
-    """The target quantities (objects with ``idx``) inside a response, depth first."""
-    seen = []
-    stack = [resp]
-    while stack:
-        o = stack.pop()
-        if o is None:
-            continue
-        if hasattr(o, "idx"):
-            seen.append(o)
-        for attr in ("targets", "quantity", "quantities"):
-            sub = getattr(o, attr, None)
-            if isinstance(sub, (list, tuple)):
-                stack.extend(sub)
-            elif sub is not None:
-                stack.append(sub)
-    return seen
-
-
-def check_response(resp, scene, label: str = "objective") -> None:
-    """Particle targets of ``resp`` exist in ``scene`` (element targets are checked when bound)."""
-    for q in _quantities(resp):
-        if getattr(q, "group_name", None) is not None:  # element indices of a reaction target
-            continue
-        idx = np.asarray(q.idx)
-        if idx.size == 0:
-            raise InputError(f"{label}: an energy target has no particles; give the target group at "
-                             "least one particle")
-        index_array(f"{label}: target of {type(q).__name__}", idx, scene.n)

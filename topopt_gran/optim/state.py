@@ -36,7 +36,7 @@ import numpy as np
 
 from topopt_gran.io.files import to_jsonable, write_atomic  # noqa: F401  (to_jsonable re-exported)
 from topopt_gran.errors import InputError
-from topopt_gran.model.validation import _reason, output_error
+from topopt_gran.io.paths import os_reason, output_error
 
 STATE_FILE = "state.json"
 HISTORY_FILE = "history.csv"
@@ -90,7 +90,7 @@ def writable_dir(out_dir: Path | str) -> Path:
         (out / ".write_test").unlink()
     except OSError as exc:
         raise InputError(
-            f"output directory {out} cannot be written ({_reason(str(out), exc)}); "
+            f"output directory {out} cannot be written ({os_reason(str(out), exc)}); "
             "choose a writable directory with --out"
         ) from exc
     return out

@@ -22,7 +22,7 @@ from topopt_gran.solve.assembly import System
 from topopt_gran.errors import InputError
 from topopt_gran.adjoint.history import check_history
 from topopt_gran.solve.simulate import DEFAULT_DT, check_time, simulate, step_count
-from topopt_gran.model.validation import check_response
+from topopt_gran.responses.check import check_response
 
 
 @dataclass
@@ -119,9 +119,9 @@ class ReducedProblem:
 
     def _preflight(self, n_steps: int) -> None:
         """Before any evaluation: the transient's time and history memory within the bounds, and a
-        warning if the impact is outside the Hertz model's validity (``topopt_gran.solve.limits``)."""
+        warning if the impact is outside the Hertz model's validity (``topopt_gran.model.limits``)."""
         from topopt_gran.adjoint.history import resolve_history
-        from topopt_gran.solve.limits import check_run
+        from topopt_gran.model.limits import check_run
         from topopt_gran.solve.stability import hertz_validity_warning
 
         system = System(self.scene, self.props(self.x0))

@@ -92,7 +92,7 @@ class _Sampled(Observer):
     ROW_OVERHEAD = 128
 
     def record_bytes(self, system) -> int:
-        """Bytes one record holds (``topopt_gran.solve.limits`` estimates a run's memory from it)."""
+        """Bytes one record holds (``topopt_gran.model.limits`` estimates a run's memory from it)."""
         return self.ROW_OVERHEAD + 8 * self.values_per_record(system)
 
     def values_per_record(self, system) -> int:

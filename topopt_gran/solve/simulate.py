@@ -62,8 +62,8 @@ def check_time(name: str, value, what: str = "time") -> float:
 
 
 def step_count(t_end: float, dt: float) -> int:
-    """Steps of a run of ``t_end`` at ``dt``; refused past the bound of ``topopt_gran.solve.limits``."""
-    from topopt_gran.solve.limits import check_steps
+    """Steps of a run of ``t_end`` at ``dt``; refused past the bound of ``topopt_gran.model.limits``."""
+    from topopt_gran.model.limits import check_steps
 
     t_end = check_time("t_end", t_end)
     dt = check_time("dt", dt, "time step")
@@ -100,7 +100,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     ``record_block(block)``: the adjoint's history. ``stability_check`` (``"error"``,
     ``"warn"`` or ``"off"``): for an explicit integrator, compare ``dt`` with the
     estimated stability limit before stepping (``topopt_gran.solve.stability``).
-    ``preflight``: estimate the run's time and memory (``topopt_gran.solve.limits``, refused
+    ``preflight``: estimate the run's time and memory (``topopt_gran.model.limits``, refused
     past the bounds) and warn if the impact is outside the Hertz model's validity;
     the evaluations of an optimisation skip it (``ReducedProblem`` does it once).
     A run whose energy drift exceeds ``DRIFT_WARN`` warns and lists it in ``warnings``.
@@ -124,7 +124,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
         obs.append(drift)
     run_warnings: list = []
     if preflight:
-        from topopt_gran.solve.limits import check_run
+        from topopt_gran.model.limits import check_run
         from topopt_gran.solve.stability import hertz_validity_warning
 
         check_run(system.n, n_steps, integrator, _record_bytes(obs, system, n_steps))

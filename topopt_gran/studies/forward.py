@@ -11,7 +11,7 @@ from topopt_gran.solve.simulate import simulate
 def check_vtk_args(vtk_dir, vtk_every) -> None:
     """``vtk_every >= 1`` and a writable ``vtk_dir`` (if given), before the run (CLI: --vtk, --vtk-every)."""
     from topopt_gran.checks import Param, check_arg
-    from topopt_gran.model.validation import check_output_dir
+    from topopt_gran.io.paths import check_output_dir
 
     check_arg("--vtk-every", vtk_every, int, Param("steps between frames of the series", "steps", 1), sep=" ")
     if vtk_dir is not None:

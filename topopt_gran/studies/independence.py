@@ -19,14 +19,13 @@ from __future__ import annotations
 import math
 
 from topopt_gran.errors import InputError
+from topopt_gran.model.problem import build_problem
+from topopt_gran.studies.forward import run_problem
 
 
 def line_run(count: int, spacing: int = 10, integrator: str = "verlet", dt: float | None = None,
              **params) -> dict:
     """Outputs of ``two_intruders`` with ``count`` intruders in a line."""
-    from topopt_gran.model.problem import build_problem
-    from topopt_gran.studies.forward import run_problem
-
     prob = build_problem("two_intruders", {"layout": "line", "count": count, "spacing": spacing, **params})
     return run_problem(prob, integrator=integrator, dt=dt)
 
