@@ -44,10 +44,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from topopt_gran.errors import InputError
-from topopt_gran.solve.observers import ElementEnergy, ProbeSignals
-from topopt_gran.model.problem import Analysis
 from topopt_gran.analysis.partition import timed
+from topopt_gran.errors import InputError
+from topopt_gran.model.problem import Analysis
+from topopt_gran.model.problem import build_problem
+from topopt_gran.solve.observers import ElementEnergy, ProbeSignals
+from topopt_gran.solve.simulate import simulate
 
 TimedProbe, TimedElementEnergy = timed(ProbeSignals), timed(ElementEnergy)
 _trapezoid = getattr(np, "trapezoid", None) or np.trapz
@@ -160,9 +162,6 @@ def run_equipartition(layout: str = "monomer", dofs: str = "xy", damping: float 
                       t_end: float | None = None, **params) -> dict:
     """Build and run ``equipartition`` (optionally 1.5-D with damping ``lambda`` [kg/s]
     on the intruders) with velocity Verlet; returns the run summary and the outputs."""
-    from topopt_gran.model.problem import build_problem
-    from topopt_gran.solve.simulate import simulate
-
     prob = build_problem("equipartition", {"layout": layout, "dofs": dofs, "damping": damping, **params})
     obs = prob.observers()
     flat = [o for g in obs for o in g]

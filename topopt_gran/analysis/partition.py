@@ -38,8 +38,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from topopt_gran.solve.observers import ElementEnergy, GroupEnergy
 from topopt_gran.model.problem import Analysis
+from topopt_gran.solve.observers import ElementEnergy, GroupEnergy
 
 
 def timed(cls):

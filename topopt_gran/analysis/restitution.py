@@ -18,6 +18,11 @@ import math
 
 import numpy as np
 
+from topopt_gran.model import lattice
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.observers import ProbeSignals
+from topopt_gran.solve.simulate import simulate
+
 
 def linear_dashpot_restitution(k: float, c: float, m_eff: float) -> float:
     """``exp(-zeta pi / sqrt(1 - zeta^2))`` of a linear spring-dashpot collision (underdamped)."""
@@ -49,11 +54,6 @@ def collision_restitution(c: float = 5.0, v0: float = 0.2, material: str = "stee
     """Two touching beads of ``material``, one at ``v0``: Hertz contact plus a ``dashpot`` of ``c``
     (N s/m). The simulated restitution ``(v1 - v0) / v_impact`` at ``t_end``, the energy the dashpot
     took out, and the ODE's restitution and energy loss ``(1 - e^2) 1/2 m_eff v0^2``."""
-    from topopt_gran.model import lattice
-    from topopt_gran.solve.assembly import System
-    from topopt_gran.solve.observers import ProbeSignals
-    from topopt_gran.solve.simulate import simulate
-
     sc = lattice.build_scene(lattice.chain_layout(2, material=material))
     sc.velocity0[0, 0] = v0
     lattice.add_dashpots(sc, c)

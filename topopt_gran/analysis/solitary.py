@@ -34,9 +34,11 @@ import math
 
 import numpy as np
 
-from topopt_gran.errors import InputError
-from topopt_gran.solve.observers import ProbeSignals
 from topopt_gran.analysis.wave import peak_time
+from topopt_gran.errors import InputError
+from topopt_gran.model.problem import build_problem
+from topopt_gran.solve.observers import ProbeSignals
+from topopt_gran.solve.simulate import simulate
 
 WIDTH_K = math.sqrt(10.0) / 5.0  # times 1/a
 FWHM_THEORY = 2.0 * math.acos(2.0 ** -0.25) / WIDTH_K  # in bead diameters
@@ -114,9 +116,6 @@ def _chain_deltas(u, chain, X):
 def chain_pulse(n: int = 20, v0: float = 0.2, integrator: str = "verlet", dt: float | None = None,
                 every: int = 4) -> dict:
     """Run ``chain_1d`` and compare the pulse at its middle contacts with the profile."""
-    from topopt_gran.model.problem import build_problem
-    from topopt_gran.solve.simulate import simulate
-
     prob = build_problem("chain_1d", {"n": n, "v0": v0})
     sc = prob.scene
     chain = sc.group("chain")
@@ -138,9 +137,6 @@ def adjacent_pulse(intruder: str = "tc", integrator: str = "verlet", dt: float |
     """Run ``single_intruder`` and compare the pulse scattered into the adjacent
     chain (row below the impacted one, after the intruder) with the profile at
     its own amplitude; also returns the transmitted pulse's comparison."""
-    from topopt_gran.model.problem import build_problem
-    from topopt_gran.solve.simulate import simulate
-
     prob = build_problem("single_intruder", {"intruder": intruder})
     sc = prob.scene
     adj, tr = sc.group("adjacent"), sc.group("transmitted")

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from topopt_gran.solve.observers import PeakContactForce, ProbeSignals
 from topopt_gran.model.problem import Analysis
+from topopt_gran.solve.observers import PeakContactForce, ProbeSignals
 
 
 def nesterenko_speed(E: float, nu: float, rho: float, R: float, F_peak: float) -> float:

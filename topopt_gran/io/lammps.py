@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from topopt_gran.errors import InputError
+from topopt_gran.solve.assembly import System
 
 
 def lammps_binary() -> str | None:
@@ -178,8 +179,6 @@ def hertz_state(scene, x, props=None):
     Uses every touching pair of the scene's contact group (the contact set of
     the scenes compared here does not change: no new contacts form).
     """
-    from topopt_gran.solve.assembly import System
-
     p = props if props is not None else scene.props
     g = scene.elements["contacts"]
     i, j = g.nodes[:, 0], g.nodes[:, 1]

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from topopt_gran.errors import InputError
-from topopt_gran.model.materials import get_material
 from topopt_gran.io.vtk import target_mask
+from topopt_gran.model.materials import get_material
 
 BACKGROUND = (0.86, 0.89, 0.93)
 EDGE = (0.45, 0.45, 0.45)

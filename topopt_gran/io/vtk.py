@@ -37,7 +37,9 @@ from xml.sax.saxutils import quoteattr
 import meshio
 import numpy as np
 
+from topopt_gran.io.paths import output_error
 from topopt_gran.model.element import get_element_type
+from topopt_gran.model.element import element_types
 from topopt_gran.model.materials import MATERIALS
 
 #: Integer code of each material in the ``material`` point array.
@@ -84,8 +86,6 @@ def contact_prefactors(scene, props=None) -> np.ndarray:
 
 def element_type_codes() -> dict[str, int]:
     """Integer code of each known element type in the ``element_type`` cell array."""
-    from topopt_gran.model.element import element_types
-
     return {name: k for k, name in enumerate(sorted(element_types()))}
 
 
@@ -174,8 +174,6 @@ def _writing(path):
     try:
         yield
     except OSError as exc:
-        from topopt_gran.io.paths import output_error
-
         raise output_error(path, exc, "the VTK file", "; make room or write elsewhere (--vtk DIR)") from exc
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from topopt_gran.errors import InputError
+from topopt_gran.model.element import ElementGroup, get_element_type
 
 # ----------------------------------------------------------------------------- arrays
 def real_array(what: str, value, shape: tuple | None = None, per: str = "particle") -> np.ndarray:
@@ -67,8 +68,6 @@ def check_scene_arrays(scene) -> None:
     Called by :meth:`Scene.validate` before the physical checks, so that the
     compiled kernels only ever see float64 arrays of the right shapes.
     """
-    from topopt_gran.model.element import ElementGroup, get_element_type
-
     X = real_array("particle positions X", scene.X)
     if X.ndim != 2 or X.shape[0] == 0 or not 1 <= X.shape[1] <= 3:
         raise InputError(f"particle positions X have shape {X.shape}; expected (n, d) with n >= 1 "

@@ -3,16 +3,18 @@ from __future__ import annotations
 
 import os
 
+from topopt_gran.checks import Param, check_arg
 from topopt_gran.errors import InputError
+from topopt_gran.io.files import load_design
+from topopt_gran.io.paths import check_output_dir
+from topopt_gran.reduced.functional import start_design
+from topopt_gran.responses.pnorm import PeakValue
 from topopt_gran.solve.observers import Snapshots
 from topopt_gran.solve.simulate import simulate
 
 
 def check_vtk_args(vtk_dir, vtk_every) -> None:
     """``vtk_every >= 1`` and a writable ``vtk_dir`` (if given), before the run (CLI: --vtk, --vtk-every)."""
-    from topopt_gran.checks import Param, check_arg
-    from topopt_gran.io.paths import check_output_dir
-
     check_arg("--vtk-every", vtk_every, int, Param("steps between frames of the series", "steps", 1), sep=" ")
     if vtk_dir is not None:
         if not isinstance(vtk_dir, (str, os.PathLike)):
@@ -28,9 +30,6 @@ class DesignEvaluation:
     UNITS = {"energy": "J", "force": "N"}
 
     def __init__(self, problem, design=None, source: str | None = None):
-        from topopt_gran.io.files import load_design
-        from topopt_gran.reduced.functional import start_design
-
         spec = problem.optimization
         self.spec, self.param = spec, spec.parametrisation
         if design is None:
@@ -42,7 +41,6 @@ class DesignEvaluation:
         self.props = self.param.props(self.x, problem.scene.props)
         self.response = spec.objective()
         self.peak = spec.peak() if spec.peak is not None else None
-        from topopt_gran.responses.pnorm import PeakValue
 
         self.targets = [(t.name or f"target{k}", t.quantity.kind, PeakValue(t.quantity))
                         for k, t in enumerate(spec.objective().targets)]
@@ -92,7 +90,7 @@ def run_problem(problem, integrator: str = "newmark", dt: float | None = None, t
     if evaluation is not None:
         out.update(evaluation.result())
     if snaps is not None:
-        from topopt_gran.io.vtk import write_series
+        from topopt_gran.io.vtk import write_series  # meshio only when a VTK series is asked for
 
         frames = snaps.result()
         scene = problem.scene if props is None else problem.scene.with_props(props)
