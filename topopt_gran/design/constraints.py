@@ -87,6 +87,16 @@ def _count(map, field, N):
     return int(map.designed(field).sum()) if map is not None else None
 
 
+def _sites(what: str, map, field: str, N: int | None, n_max: int) -> int:
+    """The number of designed sites of a ``what`` constraint (from the map, or given), checked
+    against ``n_max``."""
+    N = _count(map, field, N)
+    if N is None:
+        raise InputError(f"{what} constraint: give the map or the number of sites N")
+    _check_n(n_max, N)
+    return N
+
+
 class Volume(Constraint):
     """Number of intruders: ``g1 = sum_i xi_i <= n_max + (N - n_max) x_min``.
 
@@ -99,10 +109,7 @@ class Volume(Constraint):
     def __init__(self, n_max: int, map: DesignMap | None = None, N: int | None = None,
                  equality: bool = False, x_min: float = X_MIN, field: str = "xi"):
         super().__init__(map, field)
-        N = _count(map, field, N)
-        if N is None:
-            raise InputError("Volume constraint: give the map or the number of sites N")
-        _check_n(n_max, N)
+        N = _sites("Volume", map, field, N, n_max)
         self.n_max, self.N = n_max, N
         self.upper = n_max + (N - n_max) * x_min
         self.lower = self.upper if equality else -np.inf
@@ -127,10 +134,7 @@ class SRV(Constraint):
     def __init__(self, n_max: int, map: DesignMap | None = None, N: int | None = None,
                  eta: float = SRV_ETA, x_min: float = X_MIN, field: str = "xi"):
         super().__init__(map, field)
-        N = _count(map, field, N)
-        if N is None:
-            raise InputError("SRV constraint: give the map or the number of sites N")
-        _check_n(n_max, N)
+        N = _sites("SRV", map, field, N, n_max)
         self.n_max, self.N, self.eta = n_max, N, float(eta)
         self.lower = (1.0 - eta) * (n_max + (N - n_max) / x_min)
         self.upper = np.inf

@@ -181,14 +181,18 @@ def save_run(out_dir: Path, state: Mapping[str, Any]) -> None:
     A failed write (e.g. a full disk) raises :class:`OutputError`; the previous
     ``state.json`` is intact (atomic writes), so the run can be resumed from it.
     """
-    for name, write, data in ((HISTORY_FILE, write_history_csv, state["history"]),
-                              (STATE_FILE, write_json_atomic, state)):
-        try:
-            write(out_dir / name, data)
-        except OSError as exc:
-            raise output_error(out_dir / name, exc, "the optimisation state",
-                               f"; the previous {STATE_FILE} in {out_dir} is intact: make room and continue "
-                               "with --resume (resume=True)") from exc
+    keep = f"; the previous {STATE_FILE} in {out_dir} is intact: make room and continue with --resume (resume=True)"
+    _write_or_report(out_dir / HISTORY_FILE, write_history_csv, state["history"], "the optimisation state", keep)
+    _write_or_report(out_dir / STATE_FILE, write_json_atomic, state, "the optimisation state", keep)
+
+
+def _write_or_report(path: Path, write, data, what: str, keep: str) -> None:
+    """``write(path, data)``; an OSError (a full disk ...) becomes one :class:`OutputError` that says
+    what was kept."""
+    try:
+        write(path, data)
+    except OSError as exc:
+        raise output_error(path, exc, what, keep) from exc
 
 
 def load_state(out_dir: Path | str) -> dict:
@@ -383,9 +387,6 @@ def check_resumable(state: Mapping[str, Any], optimizer: str, fingerprint: str,
 def write_failed_design(out_dir: Path | None, record: Mapping[str, Any]) -> None:
     """Save the design at which an evaluation raised, with its error message."""
     if out_dir is not None:
-        try:
-            write_json_atomic(out_dir / FAILED_FILE, record)
-        except OSError as exc:
-            raise output_error(out_dir / FAILED_FILE, exc, "the failed design",
-                               f" after: {record.get('error')}; the previous {STATE_FILE} is intact: "
-                               "make room and continue with --resume") from exc
+        _write_or_report(out_dir / FAILED_FILE, write_json_atomic, record, "the failed design",
+                         f" after: {record.get('error')}; the previous {STATE_FILE} is intact: "
+                         "make room and continue with --resume")
