@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from topopt_gran.errors import InputError
 from topopt_gran.model.element import CompiledKernels, ElementType, register
 
 from ._hertz import HertzContact, hertz_energy, hertz_force, hertz_stiffness, prefactor_and_grad
@@ -242,6 +243,22 @@ class HertzSphere(HertzContact):
         out = {p: np.stack(g[p], axis=1)[:, None, :] for p in g}
         out["rho"] = np.zeros((len(group), 1, 2))
         return out
+
+    def check(self, group, scene, tol):
+        """The particles of every contact touch in the reference configuration (both geometries)."""
+        i, j = group.nodes[:, 0], group.nodes[:, 1]
+        R = scene.props.R
+        # reference centres touch; a precompression is the separate delta0
+        gap = np.linalg.norm(scene.X[j] - scene.X[i], axis=1) - R[i] - R[j]
+        bad = np.abs(gap) > tol * (R[i] + R[j])
+        if np.any(bad):
+            k = int(np.flatnonzero(bad)[0])
+            what = "overlap" if gap[k] < 0 else "are detached"
+            raise InputError(
+                f"particles {i[k]} and {j[k]} are declared in contact but {what} by "
+                f"{abs(gap[k]):.3e} m; place them touching (centre distance R_i + R_j); "
+                f"a precompression goes in the contact's delta0, not in the geometry"
+            )
 
     # kinematics -----------------------------------------------------------
     def delta(self, u, X, group):

@@ -16,6 +16,7 @@ from topopt_gran.solve.integrators import make_integrator
 from topopt_gran.solve.integrators.newmark import NewmarkFamily
 from topopt_gran.solve.integrators.rk4 import RK4
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, ReactionForce, Target
+from topopt_gran.responses.quantities import Quantity
 from topopt_gran.solve.simulate import simulate
 
 from test_adjoint import DT, chain_scene, fd_check, hex_scene, precompress, reduced
@@ -102,12 +103,10 @@ def test_block_adjoint_equals_the_step_adjoint(monkeypatch, history, kind, mode,
 
 
 class _PlainEnergy(ParticleEnergy):
-    """A quantity with only the per-step contract (no ``values_block``/``vjp_block``)."""
+    """A quantity with only the per-step contract (the base's row-by-row block methods)."""
 
-    def __getattribute__(self, name):
-        if name in ("values_block", "vjp_block"):
-            raise AttributeError(name)
-        return super().__getattribute__(name)
+    values_block = Quantity.values_block
+    vjp_block = Quantity.vjp_block
 
 
 def test_quantity_without_block_methods_gives_the_same_gradient():
@@ -122,7 +121,7 @@ def test_quantity_without_block_methods_gives_the_same_gradient():
                                 x0=np.full(param.n_var, 0.6), integrator="verlet", dt=DT["verlet"])
         rp = ReducedProblem(Problem("t", sc, T_END, optimization=spec))
         g[name] = rp.grad(rp.x0)
-    assert not hasattr(_PlainEnergy(far), "vjp_block")
+    assert _PlainEnergy.vjp_block is Quantity.vjp_block is not ParticleEnergy.vjp_block
     assert np.abs(g["block"] - g["plain"]).max() <= 1e-12 * np.abs(g["plain"]).max()
 
 

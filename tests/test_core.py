@@ -50,48 +50,6 @@ def test_two_sphere_collision_matches_hertz(integrator, dt):
     assert abs(vel[0, 0]) / v < 1e-6
 
 
-def _fd_tangent(etype, u, X, group, params, h):
-    """Central differences of every element's local force, one global dof at a time."""
-    n, d = u.shape
-    ld = (group.nodes[:, :, None] * d + np.arange(d)).reshape(len(group), -1)
-    K = np.zeros((len(group), ld.shape[1], ld.shape[1]))
-    for i in np.unique(ld):
-        up, um = u.copy().ravel(), u.copy().ravel()
-        up[i] += h
-        um[i] -= h
-        df = (etype.local_force(up.reshape(n, d), X, group, params)
-              - etype.local_force(um.reshape(n, d), X, group, params)) / (2 * h)
-        k, a = np.nonzero(ld == i)
-        K[k, :, a] = df[k]
-    return K
-
-
-@pytest.mark.parametrize("geometry", ["linearised", "exact"])
-def test_tangents_match_finite_differences(geometry):
-    rng = np.random.default_rng(0)
-    pk = small_packing(3, 3, sites=[(0, 0), (1, 1)], geometry=geometry)
-    sys_ = System(pk.scene)
-    for trial in range(4):
-        # displacements ~ 1e-6 m: some contacts compressed, some open
-        u = rng.normal(scale=2e-6, size=(sys_.n, sys_.dim))
-        for bg in sys_.groups:
-            et, g = bg.etype, bg.group
-            delta = et.delta(u, sys_.X, g)
-            assert (delta > 0).any() and (delta < 0).any()
-            K = et.local_stiffness(u, sys_.X, g, bg.params)
-            Kfd = _fd_tangent(et, u, sys_.X, g, bg.params, 1e-11)
-            scale = np.abs(K).max()
-            # elements within h of contact onset are not differentiable there
-            safe = np.abs(delta) > 1e-9
-            assert np.abs(K - Kfd)[safe].max() <= 1e-6 * scale
-            # the fused force kernel equals the scatter of the local forces
-            out = np.zeros_like(u)
-            et.add_force(u, sys_.X, g, bg.params, out)
-            ref = np.zeros_like(u)
-            type(et).__mro__[-2].add_force(et, u, sys_.X, g, bg.params, ref)
-            assert np.allclose(out, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
-
-
 def test_internal_force_is_energy_gradient_and_global_tangent_symmetric():
     rng = np.random.default_rng(1)
     pk = small_packing(3, 3, sites=[(0, 0)])
@@ -159,32 +117,15 @@ def test_free_scene_conserves_momentum(integrator, dt):
 
 
 @pytest.mark.parametrize("geometry", ["linearised", "exact"])
-def test_fused_kernels_equal_their_generic_definitions(geometry):
-    """Each fused kernel against the base-class definition built from the FD-checked ones."""
-    from topopt_gran.model.element import ElementType
-
+def test_hertz_energy_is_two_fifths_force_times_compression(geometry):
+    """phi = 2/5 F delta for every Hertz contact of a packing (their derivatives and fused kernels
+    are checked for every registered element type in test_elements.py)."""
     rng = np.random.default_rng(7)
     pk = small_packing(3, 3, sites=[(0, 0), (1, 1)], geometry=geometry)
     s = System(pk.scene)
     u = rng.normal(scale=2e-6, size=(s.n, s.dim))
-    w_field = rng.normal(size=(s.n, s.dim))
     for bg in s.groups:
         et, g, p = bg.etype, bg.group, bg.params
-        w_el = rng.normal(size=len(g))
-        got, ref = np.zeros_like(u), np.zeros_like(u)
-        gA = et.energy_vjp(u, s.X, g, p, w_el, got)
-        gA_ref = ElementType.energy_vjp(et, u, s.X, g, p, w_el, ref)
-        assert np.allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
-        assert np.allclose(gA, gA_ref, rtol=1e-12, atol=0)
-        assert np.allclose(et.force_param_vjp(u, s.X, g, p, w_field),
-                           ElementType.force_param_vjp(et, u, s.X, g, p, w_field), rtol=1e-12, atol=0)
-        got, ref = np.zeros_like(u), np.zeros_like(u)
-        et.stiffness_product(u, s.X, g, p, w_field, got)
-        ElementType.stiffness_product(et, u, s.X, g, p, w_field, ref)
-        assert np.allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
-        both = np.zeros_like(u)
-        gA = et.adjoint_products(u, s.X, g, p, w_field, both)
-        assert np.allclose(both, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
-        assert np.allclose(gA, ElementType.force_param_vjp(et, u, s.X, g, p, w_field), rtol=1e-12, atol=0)
+        assert (et.delta(u, s.X, g) > 0).any()
         assert np.allclose(et.energy(u, s.X, g, p), 0.4 * et.force_magnitude(u, s.X, g, p)
                            * np.maximum(et.delta(u, s.X, g), 0), rtol=1e-12, atol=0)

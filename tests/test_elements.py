@@ -1,10 +1,13 @@
-"""Issue 16: the element contract completed -- velocity-dependent elements (dashpot, damper) with
-their adjoint terms, stability from each element's own tangent, elements of the user's own.
+"""The element contract: every registered element type's derivatives against central differences;
+velocity-dependent elements (dashpot, damper) with their adjoint terms, stability from each
+element's own tangent, elements of the user's own.
 
-The dashpot's adjoint is checked against central differences on a precompressed chain whose
-contacts stay closed (so the dashpots stay active and f is smooth), for every integrator; its
-energy loss against the closed-form coefficient of restitution of a linear spring-dashpot
-collision, and with Hertz's law against an independent high-accuracy ODE integration.
+``test_element_derivatives`` (scikit-fem's TestDerivatives) runs over the element registry, so a
+new element type is checked by registering it. The dashpot's adjoint is checked against central
+differences on a precompressed chain whose contacts stay closed (so the dashpots stay active and
+f is smooth), for every integrator; its energy loss against the closed-form coefficient of
+restitution of a linear spring-dashpot collision, and with Hertz's law against an independent
+high-accuracy ODE integration.
 """
 from __future__ import annotations
 
@@ -15,7 +18,8 @@ import pytest
 
 from topopt_gran.model import lattice
 from topopt_gran.design import TwoPhase, parametrise
-from topopt_gran.model.element import load_element_file
+from topopt_gran.model.element import ElementGroup, ElementType, element_types, load_element_file
+from topopt_gran.model.scene import ParticleProps
 from topopt_gran.solve.observers import Observer, ProbeSignals
 from topopt_gran.model.problem import Problem, build_problem
 from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
@@ -23,6 +27,7 @@ from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 from topopt_gran.solve.simulate import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
+LINEAR_SPRING = ROOT / "examples" / "linear_spring.py"
 DT = {"newmark": 2e-6, "verlet": 1e-7, "rk4": 2e-7}
 PRECOMPRESSION = 4e-6
 
@@ -73,6 +78,157 @@ def central(f, x, i, h):
     e = np.zeros_like(x)
     e[i] = h
     return (f(x + e) - f(x - e)) / (2 * h)
+
+
+# ------------------------------------------------------------------ every registered type's derivatives
+def registered_element_types() -> list[str]:
+    """The registry (built-in types, installed plugins) plus the user type of examples/."""
+    load_element_file(LINEAR_SPRING)
+    return sorted(element_types())
+
+
+def _unit(rng, shape):
+    x = rng.normal(size=shape)
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+#: displacement scales of the sample states: every built-in contact compressed (its delta0 and
+#: R_i + R_j >= 0.2 against relative motions ~0.03), or some apart (motions ~0.2)
+MOTION = {"compressed": 0.02, "mixed": 0.15}
+
+
+def element_sample(etype: ElementType, dim: int, motion: float, n_el: int = 6, seed: int = 0) -> dict:
+    """``n_el`` elements of ``etype``, each on nodes of its own: a type's static data from its
+    ``data_shapes`` (vectors unit, scalars in [0.2, 0.4]), an element's nodes 0.2 apart,
+    displacements ~``motion``, velocities ~1 (no element within the differences' step of a kink:
+    the seed is fixed)."""
+    rng = np.random.default_rng(seed)
+    k = etype.n_nodes
+    n = n_el * k
+    offsets = 0.2 * _unit(rng, (n_el, k, dim)) * (np.arange(k) > 0)[None, :, None]
+    X = (rng.normal(size=(n_el, 1, dim)) + offsets).reshape(n, dim)
+    data = {}
+    for key, shape in etype.data_shapes.items():
+        trail = tuple(dim if s == "d" else s for s in shape)
+        data[key] = _unit(rng, (n_el,) + trail) if trail == (dim,) else rng.uniform(0.2, 0.4, (n_el,) + trail)
+    group = ElementGroup(etype.name, np.arange(n).reshape(n_el, k), data)
+    props = ParticleProps(*(rng.uniform(0.2, 0.4, n) for _ in range(4)))
+    return {"group": group, "X": X, "props": props, "params": etype.parameters(group, props),
+            "u": motion * rng.normal(size=(n, dim)), "v": rng.normal(size=(n, dim))}
+
+
+def _provided(method, *args):
+    """``method(*args)``, or None where the type does not provide it (NotImplementedError)."""
+    try:
+        return method(*args)
+    except NotImplementedError:
+        return None
+
+
+def fd_local(f, x, h):
+    """Central differences of ``f`` (values with a leading element axis) with respect to every
+    column of ``x`` ``(n_el, ncol)``, all elements at once (each element has variables of its
+    own): ``f(x).shape + (ncol,)``."""
+    cols = []
+    for a in range(x.shape[1]):
+        step = np.zeros_like(x)
+        step[:, a] = h
+        cols.append((f(x + step) - f(x - step)) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def assert_derivative(analytic, fd, what):
+    if analytic is None:  # not provided by this type
+        return
+    scale = max(np.abs(fd).max(initial=0.0), np.abs(analytic).max(initial=0.0), 1e-300)
+    np.testing.assert_allclose(analytic, fd, rtol=1e-6, atol=1e-7 * scale, err_msg=what)
+
+
+@pytest.mark.parametrize("state", sorted(MOTION))
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("kind", registered_element_types())
+def test_element_derivatives(kind, dim, state):
+    """Force = dphi/du, tangent = dS/du, the scalar force's gradient, the parameter derivatives
+    (and d param / d prop), and for velocity-dependent types C = dD/dv, dD/du, dD/dp, all by
+    central differences; and the accumulating kernels equal their local definitions."""
+    from topopt_gran.model.element import get_element_type
+
+    et = get_element_type(kind)
+    smp = element_sample(et, dim, MOTION[state])
+    g, X, props, p, u, v = (smp[k] for k in ("group", "X", "props", "params", "u", "v"))
+    n_el, nd, h = len(g), g.nodes.shape[1] * dim, 1e-6
+    loaded = et.damping_force(u, v, X, g, p) if et.velocity_dependent else et.local_force(u, X, g, p)
+    assert np.abs(loaded).max() > 0, "the sample state loads the elements"
+
+    def at(x):  # element-local dof rows (n_el, nd) -> the field (n, d)
+        return x.reshape(u.shape)
+
+    ul, vl = u.reshape(n_el, nd), v.reshape(n_el, nd)
+    assert_derivative(et.local_force(u, X, g, p), fd_local(lambda x: et.energy(at(x), X, g, p), ul, h), "S = dphi/du")
+    assert_derivative(et.local_stiffness(u, X, g, p),
+                      fd_local(lambda x: et.local_force(at(x), X, g, p), ul, h), "K = dS/du")
+    assert_derivative(_provided(et.force_magnitude_grad, u, X, g, p),
+                      fd_local(lambda x: et.force_magnitude(at(x), X, g, p), ul, h), "dF/du")
+    hp = 1e-6 * np.abs(p).max(initial=1.0)
+    for name, f in (("dphi/dp", et.energy), ("dS/dp", et.local_force), ("dF/dp", et.force_magnitude)):
+        analytic = _provided({"dphi/dp": et.energy_param_grad, "dS/dp": et.force_param_grad,
+                              "dF/dp": et.force_magnitude_param_grad}[name], u, X, g, p)
+        fd = fd_local(lambda q, f=f: f(u, X, g, q), p, hp)
+        assert_derivative(None if analytic is None else np.moveaxis(analytic, 1, -1), fd, name)
+    for prop, analytic in et.param_prop_grad(g, props).items():  # (n_el, n_par, k)
+
+        def params_at(x, prop=prop):
+            return et.parameters(g, ParticleProps(**{**vars(props), prop: x.ravel()}))
+
+        base = getattr(props, prop).reshape(n_el, -1)
+        assert_derivative(analytic, fd_local(params_at, base, 1e-6 * np.abs(base).max()), f"dp/d{prop}")
+    if et.velocity_dependent:
+        assert_derivative(et.local_damping(u, v, X, g, p),
+                          fd_local(lambda x: et.damping_force(u, at(x), X, g, p), vl, h), "C = dD/dv")
+        assert_derivative(et.damping_stiffness(u, v, X, g, p),
+                          fd_local(lambda x: et.damping_force(at(x), v, X, g, p), ul, h), "dD/du")
+        assert_derivative(np.moveaxis(et.damping_param_grad(u, v, X, g, p), 1, -1),
+                          fd_local(lambda q: et.damping_force(u, v, X, g, q), p, hp), "dD/dp")
+    assert_kernels_match_their_definitions(et, smp)
+
+
+def _same(got, ref, what):
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max(initial=0.0), err_msg=what)
+
+
+def _accumulated(method, et, *args):
+    """``(returned, out)`` of an accumulating kernel ``method(et, *args, out)`` from zeros."""
+    out = np.zeros_like(args[0])
+    return method(et, *args, out), out
+
+
+def assert_kernels_match_their_definitions(et, smp):
+    """A type's own (fused) kernels give what the contract's defaults compute from its local
+    force, tangent and parameter derivatives (checked above by central differences)."""
+    g, X, p, u, v = (smp[k] for k in ("group", "X", "params", "u", "v"))
+    rng = np.random.default_rng(1)
+    w_el, lam = rng.normal(size=len(g)), rng.normal(size=u.shape)
+    pe, out = _accumulated(type(et).add_force, et, u, X, g, p)
+    _same(out, _accumulated(ElementType.add_force, et, u, X, g, p)[1], "add_force")
+    assert pe == pytest.approx(et.energy(u, X, g, p).sum(), rel=1e-12, abs=1e-300)
+    for name in ("energy_vjp", "stiffness_product", "adjoint_products"):
+        args = (u, X, g, p, w_el if name == "energy_vjp" else lam)
+        (mine, mine_out), (ref, ref_out) = (_accumulated(m, et, *args)
+                                            for m in (getattr(type(et), name), getattr(ElementType, name)))
+        _same(mine_out, ref_out, name)
+        if ref is not None:
+            _same(mine, ref, name + " (parameters)")
+    _same(et.force_param_vjp(u, X, g, p, lam), ElementType.force_param_vjp(et, u, X, g, p, lam), "force_param_vjp")
+    if et.velocity_dependent:
+        power, out = _accumulated(type(et).add_damping_force, et, u, v, X, g, p)
+        ref_power, ref = _accumulated(ElementType.add_damping_force, et, u, v, X, g, p)
+        _same(out, ref, "add_damping_force")
+        assert power == pytest.approx(ref_power, rel=1e-12)
+        outs = [np.zeros_like(u) for _ in range(4)]
+        gp = et.damping_adjoint_products(u, v, X, g, p, lam, outs[0], outs[1])
+        gp_ref = ElementType.damping_adjoint_products(et, u, v, X, g, p, lam, outs[2], outs[3])
+        for a, b, what in ((outs[0], outs[2], "dD/du^T lam"), (outs[1], outs[3], "C^T lam"), (gp, gp_ref, "dD/dp")):
+            _same(a, b, "damping_adjoint_products: " + what)
 
 
 @pytest.mark.parametrize("integrator", ["newmark", "verlet", "rk4"])

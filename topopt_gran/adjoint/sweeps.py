@@ -119,10 +119,9 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
 
 
 def _compiled_sweep(system, integ, response) -> bool:
-    """Whether the sweep can run compiled: the forward run was, every element type has
-    an adjoint kernel, and the response gives block partials."""
-    return (steps_in_blocks(integ, system) and system.compiled.adjoint is not None
-            and hasattr(response, "block_partials"))
+    """Whether the sweep can run compiled: the forward run was, and every element type has
+    an adjoint kernel (a response gives block partials: ``responses.Response``)."""
+    return steps_in_blocks(integ, system) and system.compiled.adjoint is not None
 
 
 def _newmark_family_adjoint(system, integ, history, response, dt) -> Sensitivity:

@@ -39,6 +39,10 @@ if it has a notion of compression, ``peak_compression`` (for the small-strain
 validity warning). The defaults find that state from the element's own
 ``energy`` and ``local_stiffness`` (no law assumed); a closed form is faster.
 
+Scene checks of the law's own (``check(group, scene, tol)``, called by
+``Scene.validate``; e.g. the Hertz spheres of a contact touch) and of its static
+data (``check_data``) belong to the element type; the scene knows no law.
+
 Optionally, ``compiled(group, params, X)`` returns numba kernels of the group
 (:class:`CompiledKernels`); when every group of a scene has them, explicit
 runs and their adjoint step in compiled loops instead of Python (same
@@ -53,6 +57,7 @@ A new element type is one file in ``elements/`` plus one line in
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -132,6 +137,12 @@ class ElementType:
     def check_data(self, name: str, group: ElementGroup) -> None:
         """Refuse static data outside the law's range with an InputError (called by
         ``Scene.validate`` after the shapes are checked); default: no further check."""
+
+    def check(self, group: ElementGroup, scene, tol: float) -> None:
+        """Refuse a scene in which the law does not hold for ``group`` (e.g. contacts whose
+        particles do not touch) with an InputError; called by ``Scene.validate`` after the
+        arrays and the particle properties are checked. ``tol``: the relative tolerance of
+        geometric conditions. Default: no check."""
 
     def nonnegative_data(self, name: str, group: ElementGroup, key: str, what: str) -> None:
         """``check_data`` helper: every element's ``data[key] >= 0``, else an InputError naming it."""
@@ -382,8 +393,7 @@ def load_element_file(path) -> list[str]:
     """Import a user's element module from a file (it defines ElementType subclasses and calls
     :func:`register`); returns the names it registered. A problem module that uses its own element
     type calls this with the element file's path, or defines and registers the type itself."""
-    import os
-
+    # not at the top: the module loader imports the problem and scene modules, which import this one
     from topopt_gran.model.validation import load_module_file
 
     path = os.fspath(path)
@@ -403,7 +413,7 @@ _PLUGINS_LOADED: set = set()
 
 def entry_points(group: str) -> list:
     """The installed packages' entry points of ``group`` (``importlib.metadata``)."""
-    from importlib.metadata import entry_points as eps
+    from importlib.metadata import entry_points as eps  # slow to import; only for plugin look-ups
 
     return list(eps(group=group))
 
@@ -429,6 +439,7 @@ def load_plugins(group: str = ELEMENT_ENTRY_POINTS) -> None:
 def element_types() -> dict[str, ElementType]:
     """Every known element type: the built-in ones (``elements/``), the installed plugins', and
     those registered from files."""
+    # the built-in types register themselves on import, through this module: imported on first use
     from topopt_gran import elements  # noqa: F401  (populates the registry)
 
     load_plugins()

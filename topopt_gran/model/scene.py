@@ -11,14 +11,16 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from topopt_gran.model.element import ElementGroup
 from topopt_gran.errors import InputError
+from topopt_gran.model.element import ElementGroup, get_element_type
 from topopt_gran.model.materials import get_material
+from topopt_gran.model.validation import check_scene_arrays
 
 
 @dataclass
 class ParticleProps:
-    """Per-particle properties, each an ``(n,)`` array."""
+    """Per-particle properties, each an ``(n,)`` array. The particles are spheres: their mass
+    and its derivatives with respect to the properties are here (the body model)."""
 
     E: np.ndarray
     nu: np.ndarray
@@ -33,6 +35,11 @@ class ParticleProps:
     def volume(self) -> np.ndarray:
         # point masses of spheres, whatever the space dimension
         return 4.0 / 3.0 * np.pi * self.R**3
+
+    def mass_vjp(self, g_mass: np.ndarray) -> dict[str, np.ndarray]:
+        """``g_mass . dm/dprop`` for the properties the mass depends on (a sphere's
+        ``m = rho 4/3 pi R^3``: ``dm/drho = V``, ``dm/dR = 3 m / R``)."""
+        return {"rho": g_mass * self.volume, "R": g_mass * 3.0 * self.mass / self.R}
 
     def copy(self) -> "ParticleProps":
         return ParticleProps(self.E.copy(), self.nu.copy(), self.rho.copy(), self.R.copy())
@@ -100,15 +107,14 @@ class Scene:
         return replace(self, free=free)
 
     def validate(self, touch_tol: float = 1e-9) -> None:
-        """Check the scene before any simulation; raise InputError naming the problem."""
-        from topopt_gran.model.validation import check_scene_arrays
+        """Check the scene before any simulation; raise InputError naming the problem.
 
-        check_scene_arrays(self)  # types and shapes first (float64, indices in range)
+        ``touch_tol``: the relative tolerance of the geometric checks (particles that touch,
+        overlap)."""
+        check_scene_arrays(self)  # types and shapes first (float64, shapes, indices in range)
         p = self.props
         for name in ("E", "nu", "rho", "R"):
             a = getattr(p, name)
-            if a.shape != (self.n,):
-                raise InputError(f"particle property {name} has shape {a.shape}, expected ({self.n},)")
             if not np.all(np.isfinite(a)):
                 i = int(np.flatnonzero(~np.isfinite(a))[0])
                 raise InputError(f"particle {i}: {name} is not finite ({a[i]})")
@@ -123,28 +129,12 @@ class Scene:
             i = int(np.flatnonzero((p.nu <= -1) | (p.nu >= 0.5))[0])
             raise InputError(f"particle {i}: Poisson ratio nu={p.nu[i]} must lie in (-1, 0.5); "
                              "fix its material or props.nu")
-        for gname, g in self.groups.items():
+        for gname, g in self.groups.items():  # (their indices are checked with the arrays)
             if len(g) == 0:
                 raise InputError(f"particle group {gname!r} is empty; give it at least one particle")
-            if np.any((g < 0) | (g >= self.n)):
-                raise InputError(f"particle group {gname!r} refers to particles outside 0..{self.n - 1}")
-        sph = [g for g in self.elements.values() if g.kind.startswith("hertz_sphere")]
-        for g in sph:
-            i, j = g.nodes[:, 0], g.nodes[:, 1]
-            # reference centres touch; a precompression is the separate delta0
-            gap = np.linalg.norm(self.X[j] - self.X[i], axis=1) - p.R[i] - p.R[j]
-            scale = p.R[i] + p.R[j]
-            bad = np.abs(gap) > touch_tol * scale
-            if np.any(bad):
-                k = int(np.flatnonzero(bad)[0])
-                what = "overlap" if gap[k] < 0 else "are detached"
-                raise InputError(
-                    f"particles {i[k]} and {j[k]} are declared in contact but {what} by "
-                    f"{abs(gap[k]):.3e} m; place them touching (centre distance R_i + R_j); "
-                    f"a precompression goes in the contact's delta0, not in the geometry"
-                )
+        for g in self.elements.values():
+            get_element_type(g.kind).check(g, self, touch_tol)  # the element law's own conditions
         self._check_no_overlap(touch_tol)
-
 
     def _check_no_overlap(self, touch_tol: float) -> None:
         """No two particles overlap (declared in contact or not): the model has no contact for

@@ -22,8 +22,9 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 
-from topopt_gran.model.element import ElementGroup, ElementType, get_element_type
+from topopt_gran.model.element import PROPS, ElementGroup, ElementType, get_element_type
 from topopt_gran.model.scene import ParticleProps, Scene
+from topopt_gran.solve.compiled import compile_system
 
 
 @dataclass
@@ -128,8 +129,6 @@ class System:
         """The groups' numba kernels fused (``topopt_gran.solve.compiled.CompiledSystem``),
         or None if some element type has none; built on first use."""
         if self._compiled is False:
-            from topopt_gran.solve.compiled import compile_system
-
             self._compiled = compile_system(self)
         return self._compiled
 
@@ -268,8 +267,8 @@ class System:
     def props_gradient(self, g_mass: np.ndarray, g_params: list[np.ndarray]) -> dict[str, np.ndarray]:
         """Chain ``d/d mass`` and ``d/d param`` to the particle properties E, nu, rho, R."""
         p = self.props
-        g = {"E": np.zeros(self.n), "nu": np.zeros(self.n),
-             "rho": g_mass * p.volume, "R": g_mass * 3.0 * p.mass / p.R}
+        g = {prop: np.zeros(self.n) for prop in PROPS}
+        g.update(p.mass_vjp(g_mass))  # the body model's dm/dprop
         for bg, gp in zip(self.groups, g_params):
             dpp = bg.etype.param_prop_grad(bg.group, p)  # prop -> (n_el, n_par, k)
             for prop, d in dpp.items():

@@ -1,17 +1,23 @@
 """Observers: what a run records. A run records only what is asked for.
 
-Each observer has ``start(system, n_steps, dt)``, ``record(n, state)`` (called
-at step 0 and after every step) and ``result() -> dict`` of arrays/numbers.
-Compiled explicit runs hand over blocks of steps: an observer may take them
-whole with ``record_block(block)`` (``integrators.base.Block``); otherwise it
-is fed the block's rows one by one. States are not to be kept without a copy.
+Each observer (a subclass of :class:`Observer`) has ``start(system, n_steps,
+dt)``, ``record(n, state)`` (called at step 0 and after every step) and
+``result() -> dict`` of arrays/numbers. Compiled explicit runs hand over
+blocks of steps (``integrators.base.Block``) to ``record_block(block)``,
+which by default feeds the block's rows to ``record`` one by one; an observer
+that can take a block whole overrides it. States are not to be kept without
+a copy.
 """
 from __future__ import annotations
+
+import enum
 
 import numpy as np
 
 
 class Observer:
+    """Base of the observers (see the module docstring)."""
+
     every = 1
 
     def start(self, system, n_steps: int, dt: float) -> None:
@@ -20,8 +26,18 @@ class Observer:
     def record(self, n: int, state) -> None:
         raise NotImplementedError
 
+    def record_block(self, blk) -> None:
+        """``record`` for every row of a block, in order."""
+        for r in range(len(blk)):
+            self.record(blk.n0 + r, blk.state(r))
+
     def result(self) -> dict:
         raise NotImplementedError
+
+    def record_bytes(self, system) -> int:
+        """Bytes one record keeps (``topopt_gran.solve.limits`` estimates a run's memory from
+        it, times the records of a run); 0: nothing kept per step."""
+        return 0
 
 
 class EnergyDrift(Observer):
@@ -54,9 +70,8 @@ class EnergyDrift(Observer):
         self.max_dev = max(self.max_dev, abs(E - self.E0))
 
     def record_block(self, blk):
-        if blk.pe is None or self.system.velocity_dependent:
-            for r in range(len(blk)):
-                self.record(blk.n0 + r, blk.state(r))
+        if blk.pe is None or self.system.velocity_dependent:  # no block energies, or a dissipated work to add
+            super().record_block(blk)
             return
         E = 0.5 * (blk.v * blk.v) @ self.system.M + blk.pe
         if self.E0 is None:
@@ -92,30 +107,41 @@ class _Sampled(Observer):
     ROW_OVERHEAD = 128
 
     def record_bytes(self, system) -> int:
-        """Bytes one record holds (``topopt_gran.solve.limits`` estimates a run's memory from it)."""
         return self.ROW_OVERHEAD + 8 * self.values_per_record(system)
 
     def values_per_record(self, system) -> int:
         return 1
 
 
-class ProbeSignals(_Sampled):
-    """Displacement, velocity or acceleration of probe particles: ``(n_rec, n_probe, d)``."""
+class StateField(enum.Enum):
+    """A field of the state a probe records; the value is the ``State`` attribute and the key
+    of the probe's result."""
 
-    def __init__(self, particles, quantity: str = "a", every: int = 1):
+    U = "u"  # displacement
+    V = "v"  # velocity
+    A = "a"  # acceleration
+
+
+class ProbeSignals(_Sampled):
+    """Displacement, velocity or acceleration of probe particles: ``(n_rec, n_probe, d)``;
+    ``quantity`` a :class:`StateField` or its string ``"u"``, ``"v"``, ``"a"``."""
+
+    def __init__(self, particles, quantity: StateField | str = StateField.A, every: int = 1):
         super().__init__(every)
-        if quantity not in ("u", "v", "a"):
-            raise ValueError(f"probe quantity {quantity!r}: use 'u', 'v' or 'a'")
-        self.particles, self.quantity = np.asarray(particles), quantity
+        try:
+            self.quantity = StateField(quantity)
+        except ValueError:
+            raise ValueError(f"probe quantity {quantity!r}: use 'u', 'v' or 'a'") from None
+        self.particles = np.asarray(particles)
 
     def sample(self, state):
-        return self.system.as_points(getattr(state, self.quantity))[self.particles].copy()
+        return self.system.as_points(getattr(state, self.quantity.value))[self.particles].copy()
 
     def values_per_record(self, system):
         return self.particles.size * system.dim
 
     def result(self):
-        return {"t": np.array(self.t), self.quantity: np.array(self.rows)}
+        return {"t": np.array(self.t), self.quantity.value: np.array(self.rows)}
 
 
 class GroupEnergy(_Sampled):

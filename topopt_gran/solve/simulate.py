@@ -224,20 +224,12 @@ def _feed(observers, hook, recorder, n, state):
 
 
 def _feed_block(observers, hook, recorder, blk, lent=False):
-    """Each observer takes the block whole if it can (``record_block``), else row by row;
+    """Each observer takes the block (``Observer.record_block``: whole, or row by row);
     the recorder keeps the block without a copy if it ``lent`` the buffers."""
     for o in observers:
-        if hasattr(o, "record_block"):
-            o.record_block(blk)
-        else:
-            for r in range(len(blk)):
-                o.record(blk.n0 + r, blk.state(r))
+        o.record_block(blk)
     if recorder is not None:
-        if hasattr(recorder, "record_block"):
-            recorder.record_block(blk, copy=not lent)
-        else:
-            for r in range(len(blk)):
-                recorder.record(blk.n0 + r, blk.state(r))
+        recorder.record_block(blk, copy=not lent)
     if hook is not None:
         for r in range(len(blk)):
             hook(blk.n0 + r, blk.state(r))
