@@ -22,7 +22,7 @@ nor overflow.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -55,6 +55,11 @@ def _parse(kind: type[enum.Enum], value, message: str):
         return kind(value)
     except ValueError:
         raise InputError(message) from None
+
+
+def _weighted_sum(w, rows: np.ndarray) -> np.ndarray:
+    """``w rows`` for one row and its weight, ``w @ rows`` for rows ``(r, m)`` and weights ``(r,)``."""
+    return w @ rows if isinstance(w, np.ndarray) else w * rows
 
 
 class Response(Observer):
@@ -96,7 +101,6 @@ class NestedPNorm(Response):
     mode: Aggregate = Aggregate.PNORM
     time: TimeMeasure = TimeMeasure.SUM
     ref: float | None = None
-    _acc: list = field(default_factory=list, repr=False)
 
     def __post_init__(self):
         self.mode = _parse(Aggregate, self.mode, f"objective mode {self.mode!r}: use 'pnorm' or 'average'")
@@ -142,32 +146,32 @@ class NestedPNorm(Response):
             s = t.quantity.values(state) / self.ref
             self._s[k].append(s)
             if w != 0.0:
-                self._accumulate(k, s[None], np.array([w]))
+                self._accumulate(k, s, s, w)
 
     def record_block(self, blk):
         """``record`` for every row of a block at once (same sums, in another order)."""
         w = self.weights(blk.n0, blk.n0 + len(blk))
+        on = w > 0
         for k, t in enumerate(self.targets):
             S = t.quantity.values_block(blk) / self.ref
             self._s[k].append(S)
-            self._accumulate(k, S, w)
+            if self._average:
+                self._accumulate(k, S, None, w)
+            elif on.any():
+                Sa = S[on]
+                self._accumulate(k, Sa, Sa.max(axis=0), w[on])
 
-    def _accumulate(self, k: int, S: np.ndarray, w: np.ndarray) -> None:
-        """Add rows ``S`` ``(r, m)`` of target k, weights ``w`` ``(r,)``, to its sums: ``w S``
-        (average), or ``w (S/M)^T`` with the running maximum ``M`` of the weighted rows
-        factored out (p-norm). One row and one weight is a step of ``record``, where the
-        products ``w @ X`` are exactly ``w X``."""
+    def _accumulate(self, k: int, s: np.ndarray, peak, w) -> None:
+        """Add to target k's sums one step ``s`` ``(m,)`` of weight ``w`` (a float), or rows
+        ``s`` ``(r, m)`` of weights ``w`` ``(r,)``: ``sum w s`` (average), or ``sum w (s/M)^T``
+        with the running maximum ``M`` factored out (p-norm; ``peak``: the rows' maximum)."""
         if self._average:
-            self.acc[k] += w @ S
+            self.acc[k] += _weighted_sum(w, s)
             return
-        on = w > 0
-        if not on.any():
-            return
-        Sa, wa = S[on], w[on]
         M_old = self.M[k]
-        M_new = np.maximum(M_old, Sa.max(axis=0))
+        M_new = np.maximum(M_old, peak)
         safe = np.where(M_new > 0, M_new, 1.0)
-        self.acc[k] = self.acc[k] * (M_old / safe) ** self.T + wa @ (Sa / safe) ** self.T
+        self.acc[k] = self.acc[k] * (M_old / safe) ** self.T + _weighted_sum(w, (s / safe) ** self.T)
         self.M[k] = M_new
 
     def result(self):
