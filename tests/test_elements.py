@@ -18,7 +18,8 @@ import pytest
 
 from topopt_gran.model import lattice
 from topopt_gran.design import TwoPhase, parametrise
-from topopt_gran.model.element import ElementGroup, ElementType, element_types, load_element_file
+from topopt_gran.model.element import (ElementGroup, ElementType, element_types, get_element_type,
+                                      load_element_file)
 from topopt_gran.model.scene import ParticleProps
 from topopt_gran.solve.observers import Observer, ProbeSignals
 from topopt_gran.model.problem import Problem, build_problem
@@ -151,45 +152,66 @@ def test_element_derivatives(kind, dim, state):
     """Force = dphi/du, tangent = dS/du, the scalar force's gradient, the parameter derivatives
     (and d param / d prop), and for velocity-dependent types C = dD/dv, dD/du, dD/dp, all by
     central differences; and the accumulating kernels equal their local definitions."""
-    from topopt_gran.model.element import get_element_type
-
     et = get_element_type(kind)
     smp = element_sample(et, dim, MOTION[state])
-    g, X, props, p, u, v = (smp[k] for k in ("group", "X", "props", "params", "u", "v"))
-    n_el, nd, h = len(g), g.nodes.shape[1] * dim, 1e-6
+    g, X, p, u, v = (smp[k] for k in ("group", "X", "params", "u", "v"))
     loaded = et.damping_force(u, v, X, g, p) if et.velocity_dependent else et.local_force(u, X, g, p)
     assert np.abs(loaded).max() > 0, "the sample state loads the elements"
+    assert_state_derivatives(et, smp)
+    assert_parameter_derivatives(et, smp)
+    if et.velocity_dependent:
+        assert_damping_derivatives(et, smp)
+    assert_kernels_match_their_definitions(et, smp)
 
-    def at(x):  # element-local dof rows (n_el, nd) -> the field (n, d)
-        return x.reshape(u.shape)
 
-    ul, vl = u.reshape(n_el, nd), v.reshape(n_el, nd)
-    assert_derivative(et.local_force(u, X, g, p), fd_local(lambda x: et.energy(at(x), X, g, p), ul, h), "S = dphi/du")
+H = 1e-6  # the differences' step in u and v (the sample's lengths are ~0.2)
+
+
+def _local_rows(smp, field):
+    """``field`` ``(n, d)`` as element-local dof rows ``(n_el, nd)`` (each element has nodes of its
+    own), and the map back."""
+    x = smp[field]
+    return x.reshape(len(smp["group"]), -1), lambda rows: rows.reshape(x.shape)
+
+
+def assert_state_derivatives(et, smp):
+    g, X, p, u = (smp[k] for k in ("group", "X", "params", "u"))
+    ul, at = _local_rows(smp, "u")
+    assert_derivative(et.local_force(u, X, g, p), fd_local(lambda x: et.energy(at(x), X, g, p), ul, H), "S = dphi/du")
     assert_derivative(et.local_stiffness(u, X, g, p),
-                      fd_local(lambda x: et.local_force(at(x), X, g, p), ul, h), "K = dS/du")
+                      fd_local(lambda x: et.local_force(at(x), X, g, p), ul, H), "K = dS/du")
     assert_derivative(_provided(et.force_magnitude_grad, u, X, g, p),
-                      fd_local(lambda x: et.force_magnitude(at(x), X, g, p), ul, h), "dF/du")
-    hp = 1e-6 * np.abs(p).max(initial=1.0)
-    for name, f in (("dphi/dp", et.energy), ("dS/dp", et.local_force), ("dF/dp", et.force_magnitude)):
-        analytic = _provided({"dphi/dp": et.energy_param_grad, "dS/dp": et.force_param_grad,
-                              "dF/dp": et.force_magnitude_param_grad}[name], u, X, g, p)
-        fd = fd_local(lambda q, f=f: f(u, X, g, q), p, hp)
-        assert_derivative(None if analytic is None else np.moveaxis(analytic, 1, -1), fd, name)
+                      fd_local(lambda x: et.force_magnitude(at(x), X, g, p), ul, H), "dF/du")
+
+
+def assert_parameter_derivatives(et, smp):
+    """d(phi, S, F)/dp, and dp/dprop of every node for each property the parameters depend on."""
+    g, X, props, p, u = (smp[k] for k in ("group", "X", "props", "params", "u"))
+    hp = H * np.abs(p).max(initial=1.0)
+    for what, f, grad in (("dphi/dp", et.energy, et.energy_param_grad), ("dS/dp", et.local_force, et.force_param_grad),
+                          ("dF/dp", et.force_magnitude, et.force_magnitude_param_grad)):
+        analytic = _provided(grad, u, X, g, p)  # (n_el, n_par, ...): the parameter axis last, as fd_local's
+        assert_derivative(None if analytic is None else np.moveaxis(analytic, 1, -1),
+                          fd_local(lambda q, f=f: f(u, X, g, q), p, hp), what)
     for prop, analytic in et.param_prop_grad(g, props).items():  # (n_el, n_par, k)
 
         def params_at(x, prop=prop):
             return et.parameters(g, ParticleProps(**{**vars(props), prop: x.ravel()}))
 
-        base = getattr(props, prop).reshape(n_el, -1)
-        assert_derivative(analytic, fd_local(params_at, base, 1e-6 * np.abs(base).max()), f"dp/d{prop}")
-    if et.velocity_dependent:
-        assert_derivative(et.local_damping(u, v, X, g, p),
-                          fd_local(lambda x: et.damping_force(u, at(x), X, g, p), vl, h), "C = dD/dv")
-        assert_derivative(et.damping_stiffness(u, v, X, g, p),
-                          fd_local(lambda x: et.damping_force(at(x), v, X, g, p), ul, h), "dD/du")
-        assert_derivative(np.moveaxis(et.damping_param_grad(u, v, X, g, p), 1, -1),
-                          fd_local(lambda q: et.damping_force(u, v, X, g, q), p, hp), "dD/dp")
-    assert_kernels_match_their_definitions(et, smp)
+        base = getattr(props, prop).reshape(len(g), -1)
+        assert_derivative(analytic, fd_local(params_at, base, H * np.abs(base).max()), f"dp/d{prop}")
+
+
+def assert_damping_derivatives(et, smp):
+    g, X, p, u, v = (smp[k] for k in ("group", "X", "params", "u", "v"))
+    (ul, at), (vl, _) = _local_rows(smp, "u"), _local_rows(smp, "v")
+    assert_derivative(et.local_damping(u, v, X, g, p),
+                      fd_local(lambda x: et.damping_force(u, at(x), X, g, p), vl, H), "C = dD/dv")
+    assert_derivative(et.damping_stiffness(u, v, X, g, p),
+                      fd_local(lambda x: et.damping_force(at(x), v, X, g, p), ul, H), "dD/du")
+    assert_derivative(np.moveaxis(et.damping_param_grad(u, v, X, g, p), 1, -1),
+                      fd_local(lambda q: et.damping_force(u, v, X, g, q), p, H * np.abs(p).max(initial=1.0)),
+                      "dD/dp")
 
 
 def _same(got, ref, what):
