@@ -5,17 +5,18 @@ import numpy as np
 
 from topopt_gran.errors import InputError
 from topopt_gran.model.validation import index_array
+from topopt_gran.responses.quantities import Quantity
 
 
 def _quantities(resp):
-    """The target quantities (objects with ``idx``) inside a response, depth first."""
+    """The target quantities inside a response, depth first."""
     seen = []
     stack = [resp]
     while stack:
         o = stack.pop()
         if o is None:
             continue
-        if hasattr(o, "idx"):
+        if isinstance(o, Quantity):
             seen.append(o)
         for attr in ("targets", "quantity", "quantities"):
             sub = getattr(o, attr, None)
