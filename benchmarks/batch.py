@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from topopt_gran.batch.engines import BatchEvaluator, ProblemSpec, problem_for
+from topopt_gran.batch import BatchEvaluator, ProblemSpec, problem_for
 from topopt_gran.optim.bga import discretise, initial_genes
 
 

@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from topopt_gran.cli.optimize import optimize, reduced_problem
+from topopt_gran.studies.optimize import optimize
+from topopt_gran.studies.prepare import reduced_problem
 from topopt_gran.io.files import to_jsonable
 
 PROBLEMS = {

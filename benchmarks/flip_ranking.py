@@ -22,7 +22,7 @@ import warnings
 import numpy as np
 from scipy.stats import spearmanr
 
-from topopt_gran.cli.optimize import reduced_problem
+from topopt_gran.studies.prepare import reduced_problem
 
 CASES = {
     "dispersion": ({"n_max": 20}, "empty"),

@@ -37,7 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from topopt_gran.cli.optimize import optimize  # noqa: E402
+from topopt_gran.studies.optimize import optimize  # noqa: E402
 from topopt_gran.model.problem import load_problem_module  # noqa: E402
 
 HEX = ("hex_min_end", "hex_min_center", "hex_max_sides")

@@ -21,7 +21,7 @@ HEX = {"k": 3, "t_end": 4e-4, "dt": 2e-6}
 
 
 def hex_runs(name: str, tmp: Path) -> dict:
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
     from topopt_gran.optim.state import load_state
 
     def run(out, max_iter, resume=False):
@@ -41,11 +41,11 @@ def hex_runs(name: str, tmp: Path) -> dict:
 
 
 def analytic_bytes_per_iteration(tmp: Path, n: int = 380, iters: int = 10) -> float:
-    from topopt_gran.optim import Constraint, CountingProblem, get_optimizer
+    from topopt_gran.optim import CountingProblem, FunctionConstraint, get_optimizer
 
     c = np.linspace(0.1, 0.9, n)
-    cons = [Constraint(lambda x: float(x.sum()), lambda x: np.ones(n), upper=0.3 * n, name="volume"),
-            Constraint(lambda x: float((1 / x).sum()), lambda x: -1 / x**2, lower=n, name="srv")]
+    cons = [FunctionConstraint(lambda x: float(x.sum()), lambda x: np.ones(n), upper=0.3 * n, name="volume"),
+            FunctionConstraint(lambda x: float((1 / x).sum()), lambda x: -1 / x**2, lower=n, name="srv")]
     prob = CountingProblem(lambda x: float(((x - c) ** 2).sum()), lambda x: 2 * (x - c), np.full(n, 0.001),
                            np.ones(n), np.full(n, 0.3), cons)
     get_optimizer("mma").run(prob, iters, out_dir=tmp / "analytic", progress=False)

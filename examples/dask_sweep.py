@@ -14,7 +14,8 @@ import argparse
 import contextlib
 import json
 
-from topopt_gran.cli.sweep import output, sweep, write_outputs
+from topopt_gran.studies.sweep import sweep
+from topopt_gran.studies.sweep_report import output, write_outputs
 
 
 def main(argv=None):

@@ -19,6 +19,7 @@ scene is also checked at one fixed h, without the filter, at 1e-4.
 import numpy as np
 import pytest
 
+from topopt_gran.batch.differences import central_difference
 from topopt_gran.model import lattice
 from topopt_gran.solve.assembly import System
 from topopt_gran.design import MaterialLaw, TwoPhase, parametrise
@@ -99,9 +100,7 @@ def reduced(scene, param, target, integrator, mode, kind, t_end=1.5e-4, history=
 
 
 def fd(rp, x, i, h):
-    e = np.zeros_like(x)
-    e[i] = h
-    return (rp.evaluate(x + e)["objective"] - rp.evaluate(x - e)["objective"]) / (2 * h)
+    return central_difference(lambda z: rp.evaluate(z)["objective"], x, i, h)
 
 
 def fd_check(rp, x, k=3, h=1e-5, filter_kinks=True):

@@ -1,4 +1,4 @@
-"""Batch evaluation (topopt_gran.batch.engines) and the sweep command.
+"""Batch evaluation (topopt_gran.batch) and the sweep command.
 
 Dask tests share one LocalCluster on loopback (2 workers, 1 thread each);
 the problem is the small hexagonal packing (k = 3, 11 design variables) over
@@ -11,8 +11,9 @@ import os
 import numpy as np
 import pytest
 
-from topopt_gran.batch.engines import (BatchEvaluator, ProblemSpec, attach_batch, central_differences, evaluate_many,
-                               problem_for, resolve_executor)
+from topopt_gran.batch import (BatchEvaluator, ProblemSpec, attach_batch, evaluate_many, problem_for,
+                               resolve_executor)
+from topopt_gran.batch.differences import central_difference, central_differences
 from topopt_gran.cli.app import main
 from topopt_gran.errors import InputError
 
@@ -188,10 +189,9 @@ def test_central_differences_in_one_batch(client):
     rp = SPEC.build()
     x = rp.x0.copy()
     h = 1e-4
-    want = [(rp.evaluate(x + h * np.eye(rp.n)[i])["objective"] - rp.evaluate(x - h * np.eye(rp.n)[i])["objective"])
-            / (2 * h) for i in (0, 5)]
+    want = [central_difference(lambda z: rp.evaluate(z)["objective"], x, i, h) for i in (0, 5)]  # one at a time
     with attach_batch(rp, scheduler=client):
-        got = central_differences(rp, x, [0, 5], h)
+        got = central_differences(rp.f_many, x, [0, 5], h)
     assert np.array_equal(got, want)
 
 
@@ -234,7 +234,7 @@ def test_sweep_cli_local_cluster_and_errors(tmp_path, capsys):
 def test_optimize_cli_scheduler_runs_the_ga_populations_on_workers(tmp_path):
     """`optimize --scheduler processes`: the same GA run as in-process (history, design, counts)."""
     from topopt_gran.cli.app import main
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
 
     common = dict(overrides={"k": 3, "t_end": 5e-4}, max_iter=2, seed=3, options={"population": 6},
                   progress=False, pictures=False)

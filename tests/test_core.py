@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from topopt_gran.batch.differences import central_difference
 from topopt_gran.solve.assembly import System
 from topopt_gran.model.element import get_element_type
 from topopt_gran.model.materials import BEAD_RADIUS, MATERIALS
@@ -55,12 +56,9 @@ def _fd_tangent(etype, u, X, group, params, h):
     n, d = u.shape
     ld = (group.nodes[:, :, None] * d + np.arange(d)).reshape(len(group), -1)
     K = np.zeros((len(group), ld.shape[1], ld.shape[1]))
+    force = lambda v: etype.local_force(v.reshape(n, d), X, group, params)  # noqa: E731
     for i in np.unique(ld):
-        up, um = u.copy().ravel(), u.copy().ravel()
-        up[i] += h
-        um[i] -= h
-        df = (etype.local_force(up.reshape(n, d), X, group, params)
-              - etype.local_force(um.reshape(n, d), X, group, params)) / (2 * h)
+        df = central_difference(force, u.ravel(), i, h)
         k, a = np.nonzero(ld == i)
         K[k, :, a] = df[k]
     return K
@@ -100,9 +98,7 @@ def test_internal_force_is_energy_gradient_and_global_tangent_symmetric():
     f = s.internal_force(u)
     h = 1e-11
     for i in rng.choice(s.ndof, 8, replace=False):
-        e = np.zeros(s.ndof)
-        e[i] = h
-        fd = (s.potential_energy(u + e) - s.potential_energy(u - e)) / (2 * h)
+        fd = central_difference(s.potential_energy, u, i, h)
         assert abs(fd - f[i]) <= 1e-5 * np.abs(f).max()
     K = s.tangent(u)
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from topopt_gran.batch.differences import central_difference, fd_derivative
 from topopt_gran.design import (
     SRV, X_MIN, DesignMap, MaterialLaw, ModulusLaw, Parametrisation, Penalty, ThreePhase, TwoPhase,
     Volume, greyness, local_frequency_ratio, mirror_pairs, parametrise, srv_constraints,
@@ -267,16 +268,8 @@ def test_props_grad_to_x_matches_fd(law):
     for x in [rng.uniform(0.05, 0.95, par.n_var), np.r_[np.full(par.n_var // 2, X_MIN), np.ones(par.n_var - par.n_var // 2)]]:
         g = par.props_grad_to_x(x, w)
         fd = np.empty(par.n_var)
-        for i in range(par.n_var):
-            h = 1e-6
-            e = np.zeros(par.n_var)
-            e[i] = 1.0
-            if x[i] - h < X_MIN:
-                fd[i] = (-3 * f(x) + 4 * f(x + h * e) - f(x + 2 * h * e)) / (2 * h)
-            elif x[i] + h > 1:
-                fd[i] = (3 * f(x) - 4 * f(x - h * e) + f(x - 2 * h * e)) / (2 * h)
-            else:
-                fd[i] = (f(x + h * e) - f(x - h * e)) / (2 * h)
+        for i in range(par.n_var):  # central inside the bounds, one-sided at X_MIN and 1
+            fd[i] = fd_derivative(f, x, i, 1e-6, np.full(par.n_var, X_MIN), np.ones(par.n_var))[1]
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6 * np.abs(g).max())
 
 
@@ -300,17 +293,15 @@ def test_x_validation():
 
 def test_greyness():
     x = np.array([X_MIN, 1.0, 0.005, 0.995, 0.5, 0.02])
-    assert greyness(x) == pytest.approx(2 / 6)
-    assert greyness(np.array([X_MIN, 1.0])) == 0.0
+    assert greyness(x, X_MIN, 1.0) == pytest.approx(2 / 6)
+    assert greyness(np.array([X_MIN, 1.0]), X_MIN, 1.0) == 0.0
 
 
 # --------------------------------------------------------------------------- constraints
 def fd_grad(fun, x, h=1e-7):
     g = np.empty_like(x)
     for i in range(len(x)):
-        e = np.zeros_like(x)
-        e[i] = h
-        g[i] = (fun(x + e) - fun(x - e)) / (2 * h)
+        g[i] = central_difference(fun, x, i, h)
     return g
 
 
@@ -355,7 +346,7 @@ def test_srv_largest_at_01_designs():
         for _ in range(100):  # rescale to the same sum, staying inside the bounds
             x = np.clip(X_MIN + (x - X_MIN) * (target - N * X_MIN) / (x.sum() - N * X_MIN), X_MIN, 1)
         assert x.sum() == pytest.approx(target, rel=1e-9)
-        if greyness(x) > 0:
+        if greyness(x, X_MIN, 1.0) > 0:
             assert s.value(x) < s.value(x01)
             assert s.violation(x) > 0
 

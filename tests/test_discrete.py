@@ -11,7 +11,8 @@ import json
 import numpy as np
 import pytest
 
-from topopt_gran.cli.optimize import optimize, reduced_problem
+from topopt_gran.studies.optimize import optimize
+from topopt_gran.studies.prepare import reduced_problem
 from topopt_gran.optim import CountingProblem, get_optimizer
 from topopt_gran.optim.binary import Archive
 from topopt_gran.responses.pnorm import ParticleEnergy, PeakValue
@@ -183,7 +184,7 @@ def test_optimize_default_returns_a_0_1_design_whose_peak_a_fresh_simulation_con
 
 
 def test_energy_picture_curve_peaks_at_the_reported_peak_2x(tmp_path):
-    from topopt_gran.cli.optimize import peak_trace
+    from topopt_gran.studies.postprocess import peak_trace
 
     prob, rp = reduced_problem("hex_min_end", HEX)
     tr = peak_trace(rp, rp.x0, 2 * rp.t_end, n_samples=37)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from topopt_gran.batch.differences import central_difference
 from topopt_gran.model import lattice
 from topopt_gran.design import TwoPhase, parametrise
 from topopt_gran.model.element import load_element_file
@@ -69,12 +70,6 @@ def reduced(scene, param, integrator, t_end=1.5e-4):
     return ReducedProblem(Problem("damped", scene, t_end, optimization=spec))
 
 
-def central(f, x, i, h):
-    e = np.zeros_like(x)
-    e[i] = h
-    return (f(x + e) - f(x - e)) / (2 * h)
-
-
 @pytest.mark.parametrize("integrator", ["newmark", "verlet", "rk4"])
 def test_damped_adjoint_matches_central_differences(integrator):
     """Dashpots in every contact and two dampers: the adjoint (with the C^T terms of docs/adjoint.md)
@@ -89,8 +84,8 @@ def test_damped_adjoint_matches_central_differences(integrator):
     f = lambda z: rp.evaluate(z)["objective"]  # noqa: E731
     worst = 0.0
     for i in np.argsort(-np.abs(g))[:3]:
-        d = central(f, x, i, 1e-5)
-        assert abs(central(f, x, i, 5e-6) - d) < 1e-7 * abs(d)  # FD itself converged
+        d = central_difference(f, x, i, 1e-5)
+        assert abs(central_difference(f, x, i, 5e-6) - d) < 1e-7 * abs(d)  # FD itself converged
         worst = max(worst, abs(d - g[i]) / abs(d))
     assert worst <= 1e-6, worst
     # the damping matters to the gradient: the undamped scene's differs by far more than 1e-6
@@ -127,7 +122,7 @@ def test_gradient_with_respect_to_the_damping_coefficients(integrator):
     for group, k in (("dashpots", 2), ("dampers", 1)):
         c = sc.elements[group].data["c"][k]
         h = 1e-4 * c
-        fd = (value(group, k, c + h) - value(group, k, c - h)) / (2 * h)
+        fd = central_difference(lambda cs: value(group, k, cs[0]), np.array([c]), 0, h)
         adj = res.sensitivity.g_params[names.index(group)][k, 0]
         assert adj == pytest.approx(fd, rel=1e-6), (group, adj, fd)
 

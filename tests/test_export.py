@@ -227,7 +227,8 @@ def test_design_picture_with_legend_shows_intruders_empty_sites_and_fixed_beads(
     """The optimisation picture: on the 4 x 4 packing of ``dispersion``, placed intruders in the
     intruder colour, empty sites pale, fixed steel beads neutral grey; a legend strip on the right
     of the packing holding a disc of each colour."""
-    from topopt_gran.cli.optimize import design_legend, design_values, reduced_problem
+    from topopt_gran.studies.postprocess import design_legend, design_values
+    from topopt_gran.studies.prepare import reduced_problem
     from topopt_gran.io.render import FIXED, LEGEND_WIDTH, PHASE_COLOURS
 
     prob, rp = reduced_problem("dispersion", {"rows": 4, "cols": 4, "t_end": 3e-4})

@@ -41,7 +41,7 @@ SEED = int(os.environ.get("TOPOPT_GRAN_FAULT_SEED", time.time_ns() % 2**31))
 DRIVER = '''
 """``topopt-gran`` with slowed evaluations and no pictures (test driver)."""
 import sys, time
-import topopt_gran.cli.optimize as co
+import topopt_gran.studies.optimize as so
 import topopt_gran.reduced.functional as red
 
 import topopt_gran.optim.context as ctx
@@ -56,7 +56,7 @@ for name in ("f", "grad", "evaluate"):
     setattr(red.ReducedProblem, name, slowed(getattr(red.ReducedProblem, name), 0.05))
 # every iteration takes a while, also a GA generation whose designs are all in the archive
 ctx.RunContext.record = slowed(ctx.RunContext.record, 0.1)
-co.write_pictures = lambda *a, **k: {}
+so.write_pictures = lambda *a, **k: {}
 from topopt_gran.cli.app import main
 
 sys.exit(main(sys.argv[1:]))
@@ -74,7 +74,7 @@ def argv(name: str, out: Path) -> list[str]:
 
 def run_here(name: str, out: Path, resume: bool = False) -> dict:
     """The run in this process (``optimize``), with the history of its state."""
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
     from topopt_gran.optim.state import load_state
 
     run = RUNS[name]
@@ -251,7 +251,8 @@ def test_bad_scheduler_refused_within_5_s_before_any_evaluation(tmp_path, schedu
 
 # ------------------------------------------------------------------ sweep outputs
 def test_sweep_writes_each_row_as_it_finishes(tmp_path):
-    from topopt_gran.cli.sweep import RowWriter, sweep, write_outputs
+    from topopt_gran.studies.sweep import RowWriter, sweep
+    from topopt_gran.studies.sweep_report import write_outputs
 
     out = tmp_path / "sweep"
     out.mkdir()

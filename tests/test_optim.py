@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from topopt_gran.errors import InputError
-from topopt_gran.optim import Constraint, CountingProblem, get_optimizer, optimizer_names
+from topopt_gran.optim import CountingProblem, FunctionConstraint, get_optimizer, optimizer_names
 from topopt_gran.optim.state import FAILED_FILE, HISTORY_FILE, STATE_FILE
 
 GRADIENT = ["ipopt", "mma", "ccsaq", "slsqp"]
@@ -22,7 +22,7 @@ C = np.array([1.0, 2.0, 3.0, 0.5])
 
 def quadratic(lower=-np.inf, upper=4.0, fingerprint="quadratic"):
     """min sum (x - C)^2, 0 <= x <= 2.5, lower <= sum x <= upper."""
-    total = Constraint(lambda x: float(x.sum()), lambda x: np.ones(x.size),
+    total = FunctionConstraint(lambda x: float(x.sum()), lambda x: np.ones(x.size),
                        lower=lower, upper=upper, name="sum")
     return CountingProblem(lambda x: float(np.sum((x - C) ** 2)), lambda x: 2.0 * (x - C),
                            np.zeros(4), np.full(4, 2.5), np.full(4, 0.5), [total],
@@ -104,7 +104,7 @@ def bits_problem(fail_when=None, fingerprint="bits"):
             raise RuntimeError("simulated Newton failure")
         return float(W @ x)
 
-    count = Constraint(lambda x: float(x.sum()), lambda x: np.ones(x.size), upper=K, name="n_max")
+    count = FunctionConstraint(lambda x: float(x.sum()), lambda x: np.ones(x.size), upper=K, name="n_max")
     return CountingProblem(f, lambda x: W.copy(), np.zeros(W.size), np.ones(W.size),
                            np.full(W.size, 0.5), [count], discrete_values=(0.0, 1.0),
                            fingerprint=fingerprint)

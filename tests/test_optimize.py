@@ -23,7 +23,11 @@ import numpy as np
 import pytest
 
 from topopt_gran.cli.app import main
-from topopt_gran.cli.optimize import compare, gradcheck, n_intruders, optimize, reduced_problem
+from topopt_gran.studies.compare import compare
+from topopt_gran.studies.gradcheck import gradcheck
+from topopt_gran.studies.optimize import optimize
+from topopt_gran.studies.postprocess import n_intruders
+from topopt_gran.studies.prepare import reduced_problem
 from topopt_gran.model.problem import build_problem
 
 GRID = {"rows": 4, "cols": 4, "t_end": 3e-4}

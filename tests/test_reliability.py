@@ -154,7 +154,7 @@ def make_fixtures(tmp: Path) -> dict:
     np.save(tmp / "x11.npy", np.full(11, 0.5))
     run = tmp / "run_hex_min_end"
     if not (run / "state.json").exists():
-        from topopt_gran.cli.optimize import optimize
+        from topopt_gran.studies.optimize import optimize
 
         optimize("hex_min_end", "bga", dict(HEX, t_end="1e-4"), max_iter=0, seed=0, out=run,
                  options={"population": 2}, progress=False, pictures=False)
@@ -183,7 +183,7 @@ BROKEN_STATES = {
 
 # ------------------------------------------------------------------ API cases
 def _rp():
-    from topopt_gran.cli.optimize import reduced_problem
+    from topopt_gran.studies.prepare import reduced_problem
 
     return reduced_problem("hex_min_end", HEX)[1]
 
@@ -674,7 +674,7 @@ GA = dict(population=6, max_iter=8, seed=3)
 DRIVER = '''
 """``topopt-gran`` with slowed evaluations and no pictures (test driver)."""
 import sys, time
-import topopt_gran.cli.optimize as co
+import topopt_gran.studies.optimize as so
 import topopt_gran.reduced.functional as red
 
 _evaluate = red.ReducedProblem.evaluate
@@ -686,7 +686,7 @@ def slow(self, x, **kw):
 
 
 red.ReducedProblem.evaluate = slow
-co.write_pictures = lambda *a, **k: {}
+so.write_pictures = lambda *a, **k: {}
 from topopt_gran.cli.app import main
 
 sys.exit(main(sys.argv[1:]))
@@ -700,7 +700,7 @@ def ga_argv(out) -> list[str]:
 
 
 def ga_run(out, resume=False, max_iter=None):
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
 
     return optimize("hex_min_end", "bga", HEX, max_iter=max_iter or GA["max_iter"], seed=GA["seed"],
                     out=out, resume=resume, options={"population": GA["population"]}, progress=False,
@@ -774,7 +774,7 @@ def test_killed_optimisation_resumes_to_the_uninterrupted_result(tmp_path, unint
 
 
 def _optimizer_run(out, name, max_iter, resume=False):
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
 
     return optimize("hex_min_end", name, HEX, max_iter=max_iter, out=out, progress=False, resume=resume,
                     pictures=False, seed=GA["seed"] if name == "bga" else None,

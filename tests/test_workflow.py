@@ -28,7 +28,9 @@ def test_optimize_a_problem_without_peak_writes_every_file_and_reports_no_peak(t
     """Was: ``ValueError: Unknown format code 'g' for object of type 'str'`` after the files were
     written (and ``Snapshots`` never started: no series). Now the run ends, result.json holds null
     peaks (no number the run did not compute), the summary prints none, the series is written."""
-    from topopt_gran.cli.optimize import compare_markdown, optimize, summary_text
+    from topopt_gran.cli.optimize import summary_text
+    from topopt_gran.studies.compare import compare_markdown
+    from topopt_gran.studies.optimize import optimize
 
     out = tmp_path / "run"
     r = optimize(str(no_peak_problem(tmp_path)), "discrete", {"n": 6, "t_end": 6e-4}, max_iter=2, out=out,
@@ -86,7 +88,7 @@ def test_gradcheck_of_a_0_1_design_checks_components_at_the_bounds_and_prints_st
 
 
 def test_gradcheck_one_sided_differences_are_second_order():
-    from topopt_gran.cli.optimize import fd_derivative
+    from topopt_gran.batch.differences import fd_derivative
 
     f = lambda x: float(np.exp(3 * x[0]))  # noqa: E731
     lo, hi = np.zeros(1), np.ones(1)
@@ -153,7 +155,7 @@ def test_simulate_a_design_reports_what_result_json_says_of_it(tmp_path):
     """``simulate PROBLEM --design result.json|x.npy`` runs that design and reports its objective,
     plain peak, constraints and target energies: the numbers optimize wrote, bit for bit; result.json
     says what each design variable controls."""
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
 
     r = optimize(str(EXAMPLE_PROBLEM), "discrete", {"n": 6, "t_end": 1e-3}, max_iter=2, out=tmp_path / "run",
                  progress=False, pictures=False)
@@ -331,7 +333,7 @@ def test_optimize_a_3d_problem_writes_everything_but_the_picture_and_says_why(tm
     2-D picture; design.png is not drawn (a warning says so), design.vtu keeps the three coordinates."""
     import meshio
 
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
     from topopt_gran.errors import TopoptGranWarning
 
     with pytest.warns(TopoptGranWarning, match="design.png is not drawn for a 3-D scene"):
@@ -374,7 +376,7 @@ def documented_keys(section: str) -> set:
 def test_every_result_json_and_simulate_key_is_documented(tmp_path):
     """Was: five result.json keys documented nowhere. Every key optimize and simulate write is in
     docs/outputs.md (a key added without its line fails here)."""
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
 
     r = optimize(str(EXAMPLE_PROBLEM), "discrete", {"n": 5, "t_end": 4e-4}, max_iter=1, out=tmp_path / "run",
                  progress=False)
@@ -391,7 +393,7 @@ def test_every_result_json_and_simulate_key_is_documented(tmp_path):
     documented = documented_keys("# `topopt-gran simulate` output")
     analyses_own = {"restitution", "restitution_closed_form", "zeta"}  # the example's own analysis
     assert set(simulated) - analyses_own <= documented, set(simulated) - analyses_own - documented
-    from topopt_gran.cli.optimize import gradcheck
+    from topopt_gran.studies.gradcheck import gradcheck
 
     g = gradcheck(str(EXAMPLE_PROBLEM), {"n": 5, "t_end": 4e-4}, n_check=1, taylor_halvings=1)
     assert set(g) <= documented_keys("# `topopt-gran gradcheck` output"), set(g)
@@ -399,7 +401,7 @@ def test_every_result_json_and_simulate_key_is_documented(tmp_path):
 
 def test_an_unseeded_ga_records_the_seed_it_drew_and_that_seed_repeats_the_run(tmp_path):
     """Was: unseeded GA runs differed and recorded ``"seed": null``."""
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
 
     kw = dict(overrides={"n": 5, "t_end": 4e-4}, max_iter=2, progress=False, pictures=False,
               options={"population": 4})

@@ -15,14 +15,10 @@ import sys
 import traceback
 import warnings
 
+from topopt_gran.cli import commands as cli_commands
+from topopt_gran.cli.common import SET_HELP, add_common
 from topopt_gran.errors import InputError, Terminated, TopoptGranError, TopoptGranWarning
-from topopt_gran.io.files import to_jsonable
-
-
-def write_json(path: str, data: dict) -> None:
-    from topopt_gran.io.files import atomic_write_text
-
-    atomic_write_text(path, json.dumps(to_jsonable(data), indent=2))
+from topopt_gran.io.files import to_jsonable, write_json
 
 
 def cmd_list(args):
@@ -170,10 +166,6 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"topopt-gran: error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
-#: ``--set`` help, shared by the commands that build a problem
-SET_HELP = "override a problem parameter (repeatable; default: the problem's values, see `list`)"
-
-
 def build_parser() -> argparse.ArgumentParser:
     from topopt_gran import __version__
 
@@ -213,23 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _extra_commands():
     """Sub-commands contributed by other modules (each adds its parser)."""
-    from topopt_gran.cli import commands as cli_commands
-
     return cli_commands.REGISTERED
-
-
-def add_common(p, allow_large: bool = True, progress: bool = True) -> None:
-    """The options every command has: ``--quiet`` / ``--verbose`` (through ``logging``, see
-    :func:`configure_logging`) and, where it runs transients, ``--allow-large`` (lift the bounds of
-    ``topopt_gran.solve.limits``: steps, particles, time, memory)."""
-    bars = "no progress bars and " if progress else ""
-    p.add_argument("--quiet", "-q", action="store_true",
-                   help=f"{bars}no info messages; warnings and errors still print")
-    p.add_argument("--verbose", "-v", action="count", default=0,
-                   help="-v: say what each step does (info), -vv: debug details (default: warnings only)")
-    if allow_large:
-        p.add_argument("--allow-large", action="store_true",
-                       help="run even past the bounds on steps (1e8), particles, estimated time and memory")
 
 
 def configure_logging(quiet: bool = False, verbose: int = 0) -> None:
@@ -311,10 +287,13 @@ def _debug_traceback() -> None:
 
 def _allow_large(on: bool):
     """``--allow-large`` as the environment variable (worker processes inherit it), for this command only."""
-    from topopt_gran.batch.engines import _environ
+    if not on:
+        return contextlib.nullcontext()
+    # lazy: a command without --allow-large loads neither the batch nor the solver stack for it
+    from topopt_gran.batch.environment import environ_defaults
     from topopt_gran.solve.limits import ALLOW_ENV
 
-    return _environ({ALLOW_ENV: "1"}) if on else contextlib.nullcontext()
+    return environ_defaults({ALLOW_ENV: "1"})
 
 
 @contextlib.contextmanager

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import json
 
+from topopt_gran.cli.common import add_common
+from topopt_gran.errors import InputError
+from topopt_gran.io.files import to_jsonable, write_json
+from topopt_gran.model.materials import BEAD_RADIUS, INTRUDER_RADIUS
+
 
 def cmd_collision_model(args):
-    from topopt_gran.analysis.collision_model import collision_model
-    from topopt_gran.cli.app import write_json
-    from topopt_gran.io.files import to_jsonable
-    from topopt_gran.errors import InputError
-    from topopt_gran.model.materials import BEAD_RADIUS, INTRUDER_RADIUS
+    from topopt_gran.analysis.collision_model import collision_model  # lazy: the analysis stack, not at --help
 
     R = BEAD_RADIUS if args.bead_radius is None else args.bead_radius
     r = INTRUDER_RADIUS / BEAD_RADIUS * R if args.intruder_radius is None else args.intruder_radius
@@ -36,7 +37,5 @@ def register(subparsers):
     p.add_argument("--intruder-radius", type=float, default=None,
                    help="intruder radius in m (default (sqrt 2 - 1) x bead radius)")
     p.add_argument("--json", metavar="FILE", help="also write the result to FILE (default: printed only)")
-    from topopt_gran.cli.app import add_common
-
     add_common(p, allow_large=False, progress=False)
     p.set_defaults(func=cmd_collision_model)

@@ -90,7 +90,7 @@ class Law:
     """Base of the interpolation laws (see the module docstring for the protocol).
 
     ``phases()``: ``[(design value, name), ...]`` of the pure phases on the picture scale of
-    ``topopt_gran.cli.optimize.design_values`` (0 = first phase ... 1 = last), for legends.
+    ``topopt_gran.studies.postprocess.design_values`` (0 = first phase ... 1 = last), for legends.
     """
 
     fields: tuple[str, ...] = ()

@@ -22,11 +22,11 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from topopt_gran.errors import InputError
+from topopt_gran.measures import GREY_TOL, greyness  # noqa: F401  (GREY_TOL re-exported by topopt_gran.design)
 from topopt_gran.model.scene import ParticleProps
 from topopt_gran.design.laws import PROPS, Law
 
 X_MIN = 0.001
-GREY_TOL = 0.01
 
 
 # --------------------------------------------------------------------------- symmetry
@@ -204,15 +204,6 @@ class DesignMap:
 
 
 # --------------------------------------------------------------------------- parametrisation
-def greyness(x, x_min: float = X_MIN, tol: float = GREY_TOL) -> float:
-    """Fraction of variables farther than ``tol`` from both ``x_min`` and 1."""
-    x = np.asarray(x, dtype=float)
-    if x.size == 0:
-        return 0.0
-    grey = (np.abs(x - x_min) > tol) & (np.abs(x - 1.0) > tol)
-    return float(np.mean(grey))
-
-
 class Parametrisation:
     """Map + law + the particles the entities stand for.
 
@@ -313,7 +304,7 @@ class Parametrisation:
         return self.map.transpose(g_fields)
 
     def greyness(self, x) -> float:
-        return greyness(self.check(x), self.x_min)
+        return greyness(self.check(x), self.x_min, 1.0)
 
     def particle_values(self, x, n: int) -> np.ndarray:
         """Grey value in [0, 1] of each of ``n`` particles for pictures and VTK files.

@@ -104,6 +104,11 @@ def atomic_write_text(path: str, text: str) -> None:
         raise output_error(path, exc, "the file", "; it was left as it was") from exc
 
 
+def write_json(path: str, data) -> None:
+    """``data`` as indented strict JSON (:func:`to_jsonable`) in a user-named output (:func:`atomic_write_text`)."""
+    atomic_write_text(path, json.dumps(to_jsonable(data), indent=2))
+
+
 def load_design(source, n: int, what: str = "--x0") -> np.ndarray:
     """A design vector from an array, a ``.npy`` file or a ``result.json`` (its ``x``), checked to
     have ``n`` finite entries."""

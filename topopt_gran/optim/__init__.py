@@ -14,7 +14,7 @@ import importlib
 from typing import Any
 
 from topopt_gran.errors import InputError
-from topopt_gran.optim.base import (Constraint, ConstraintLike, CountingProblem, EvaluationFailed,
+from topopt_gran.optim.base import (ConstraintLike, CountingProblem, EvaluationFailed, FunctionConstraint,
                    OptimizationProblem, OptimResult, Optimizer, greyness)
 
 OPTIMIZERS: dict[str, str] = {
@@ -54,6 +54,6 @@ def get_optimizer(name: str, **options: Any) -> Optimizer:
     return optimizer_class(name)(**options)
 
 
-__all__ = ["OPTIMIZERS", "Constraint", "ConstraintLike", "CountingProblem", "EvaluationFailed",
+__all__ = ["OPTIMIZERS", "ConstraintLike", "CountingProblem", "EvaluationFailed", "FunctionConstraint",
            "OptimizationProblem", "OptimResult", "Optimizer", "get_optimizer", "greyness",
            "optimizer_class", "optimizer_names"]

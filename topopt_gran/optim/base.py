@@ -27,15 +27,16 @@ import numpy as np
 from topopt_gran.checks import Param, check_arg
 from topopt_gran.errors import InputError
 from topopt_gran.io.lock import RunLock
+from topopt_gran.measures import GREY_TOL, greyness
 from topopt_gran.optim import state as st
 from topopt_gran.optim.context import EvaluationFailed, RunContext
 from topopt_gran.optim.options import check_options
-from topopt_gran.optim.problem import (FEAS_TOL, GREY_TOL, Constraint, ConstraintLike, CountingProblem,
-                      OptimizationProblem, default_fingerprint, greyness, max_violation,
+from topopt_gran.optim.problem import (FEAS_TOL, ConstraintLike, CountingProblem, FunctionConstraint,
+                      OptimizationProblem, default_fingerprint, max_violation,
                       validate_problem, violations)
 
-__all__ = ["FEAS_TOL", "GREY_TOL", "Constraint", "ConstraintLike", "CountingProblem",
-           "EvaluationFailed", "OptimResult", "OptimizationProblem", "Optimizer", "Outcome",
+__all__ = ["FEAS_TOL", "GREY_TOL", "ConstraintLike", "CountingProblem", "EvaluationFailed", "FunctionConstraint",
+           "OptimResult", "OptimizationProblem", "Optimizer", "Outcome",
            "RunContext", "default_fingerprint", "greyness", "max_violation",
            "validate_problem", "violations"]
 
@@ -72,10 +73,6 @@ class OptimResult:
     def success(self) -> bool:
         """True unless the run failed (budget exhaustion counts as success)."""
         return not self.status.startswith("failed")
-
-    def to_dict(self) -> dict:
-        """JSON-ready dictionary (for ``result.json``)."""
-        return st.to_jsonable(dataclasses.asdict(self))
 
 
 # ---------------------------------------------------------------- optimiser

@@ -16,8 +16,6 @@ import numpy as np
 
 from topopt_gran.errors import InputError
 
-#: Distance from a bound below which a variable counts as "at the bound" (greyness).
-GREY_TOL = 0.01
 #: Maximum constraint violation below which an iterate counts as feasible (best design).
 FEAS_TOL = 1e-6
 
@@ -41,8 +39,11 @@ class ConstraintLike(Protocol):
 
 
 @dataclass(frozen=True)
-class Constraint:
-    """A constraint built from two functions (satisfies :class:`ConstraintLike`)."""
+class FunctionConstraint:
+    """A constraint built from two functions (satisfies :class:`ConstraintLike`).
+
+    (Not :class:`topopt_gran.design.Constraint`, a design-side constraint on the parametrisation.)
+    """
 
     value: Callable[[np.ndarray], float]
     jacobian: Callable[[np.ndarray], np.ndarray]
@@ -138,15 +139,6 @@ class CountingProblem:
 
 
 # ------------------------------------------------------------- small helpers
-def greyness(x: np.ndarray, lower: np.ndarray, upper: np.ndarray, tol: float = GREY_TOL) -> float:
-    """Fraction of variables farther than ``tol`` from both of their bounds."""
-    x = np.asarray(x, dtype=float)
-    if x.size == 0:
-        return 0.0
-    grey = (np.abs(x - lower) > tol) & (np.abs(upper - x) > tol)
-    return float(np.mean(grey))
-
-
 def violations(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """Per-constraint violation ``max(0, lower - g, g - upper)``."""
     values = np.asarray(values, dtype=float)

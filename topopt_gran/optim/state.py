@@ -34,7 +34,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from topopt_gran.io.files import to_jsonable, write_atomic  # noqa: F401  (to_jsonable re-exported)
+from topopt_gran.io.files import to_jsonable, write_atomic
 from topopt_gran.errors import InputError
 from topopt_gran.model.validation import _reason, output_error
 
@@ -46,12 +46,9 @@ STATE_FORMAT = 1
 
 
 # ---------------------------------------------------------------- atomic I/O
-atomic_write_text = write_atomic  # the one implementation lives in topopt_gran.io.files
-
-
 def write_json_atomic(path: Path | str, obj: Any) -> None:
     """Serialise ``obj`` (numpy allowed) as strict JSON and write it atomically."""
-    atomic_write_text(path, json.dumps(to_jsonable(obj), indent=1, allow_nan=False) + "\n")
+    write_atomic(path, json.dumps(to_jsonable(obj), indent=1, allow_nan=False) + "\n")
 
 
 def as_float_array(values: Iterable) -> np.ndarray:
@@ -68,7 +65,7 @@ def write_history_csv(path: Path | str, rows: Sequence[Mapping[str, Any]]) -> No
     writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
+    write_atomic(path, buf.getvalue())
 
 
 # ------------------------------------------------------------- run directory
@@ -86,7 +83,7 @@ def writable_dir(out_dir: Path | str) -> Path:
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / ".write_test", "ok\n")
+        write_atomic(out / ".write_test", "ok\n")
         (out / ".write_test").unlink()
     except OSError as exc:
         raise InputError(
