@@ -98,6 +98,45 @@ def test_inprocess_objectives_gradients_and_failures():
     assert res.errors[2] == "MemoryError: injected"
 
 
+def test_one_record_shape_and_one_retry_policy_for_every_outcome():
+    """A task that returns, raises or loses its worker gives the same record; the one policy retries
+    only what may pass on another attempt (not a TopoptGranError), as long as retries are left."""
+    from topopt_gran.batch.results import lost_record
+    from topopt_gran.batch.retry import RetryPolicy
+    from topopt_gran.batch.worker import run_task
+
+    def refuse():
+        raise InputError("bad input")
+
+    ok = run_task(sum, ((1, 2),), None, 0, 1)
+    flaky = run_task(sum, ((1, 2),), raise_on, 2, 1)
+    wrong = run_task(refuse, (), None, 3, 1)
+    lost = lost_record(4, 1, OSError("gone"))
+    assert set(ok) == set(flaky) == set(wrong) == set(lost)
+    assert ok["status"] == "ok" and ok["value"] == 3 and ok["error"] is None
+    assert flaky["error"] == "MemoryError: injected" and wrong["error"] == "InputError: bad input"
+    assert lost["error"] == "lost worker: OSError: gone" and lost["worker"] is None
+    policy = RetryPolicy(retries=1)
+    assert not policy.again(ok, 1) and not policy.again(wrong, 1)
+    assert policy.again(flaky, 1) and policy.again(lost, 1)
+    assert not policy.again(flaky, 2) and not policy.again(lost, 2)  # the one retry is spent
+
+
+def test_central_differences_of_a_batch_equal_one_at_a_time():
+    f = lambda x: float(np.sin(x).sum() + x[0] * x[1])  # noqa: E731
+    x = np.array([0.3, -1.2, 2.0])
+    calls = []
+
+    def f_many(X):
+        calls.append(len(X))
+        return np.array([f(row) for row in X])
+
+    got = central_differences(f_many, x, [0, 2], 1e-4)
+    assert calls == [4]  # every point in one call
+    assert np.array_equal(got, [central_difference(f, x, i, 1e-4) for i in (0, 2)])
+    assert np.allclose(got, [np.cos(0.3) - 1.2, np.cos(2.0)], rtol=1e-7)
+
+
 # ----------------------------------------------------------------------------- processes
 def test_processes_identical_and_survive_a_killed_worker(tmp_path):
     X = designs(6)

@@ -23,12 +23,12 @@ import numpy as np
 import pytest
 
 from topopt_gran.cli.app import main
+from topopt_gran.model.problem import build_problem
 from topopt_gran.studies.compare import compare
 from topopt_gran.studies.gradcheck import gradcheck
 from topopt_gran.studies.optimize import optimize
 from topopt_gran.studies.postprocess import n_intruders
 from topopt_gran.studies.prepare import reduced_problem
-from topopt_gran.model.problem import build_problem
 
 GRID = {"rows": 4, "cols": 4, "t_end": 3e-4}
 HEX = {"k": 3, "t_end": 5e-4, "dt": 2e-6}
@@ -212,3 +212,17 @@ def test_srv_variant_admits_exactly_n_max_intruders_at_0_1_designs():
     # a grey design with the right volume is excluded by the SRV bound
     srv = rp.constraints[1]
     assert srv.violation(rp.x0) > 0
+
+
+def test_cli_parser_loads_no_solver_batch_or_study_stack():
+    """cli/ imports a command's study when the command runs (its function-local imports have that
+    one reason): building the parser, as ``topopt-gran --help`` does, loads none of them."""
+    import subprocess
+    import sys
+
+    heavy = ("topopt_gran.reduced", "topopt_gran.batch", "topopt_gran.studies.optimize",
+             "topopt_gran.studies.gradcheck", "topopt_gran.studies.sweep", "topopt_gran.analysis")
+    code = ("import sys; from topopt_gran.cli.app import build_parser; build_parser(); "
+            f"print(sorted(m for m in sys.modules if m.startswith({heavy!r})))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -407,7 +407,7 @@ BAD_INPUTS = [
     ("module_build_raises", "build() raises", ["simulate", "{tmp}/build_raises.py"],
      r"build\(\) raised ValueError: boom \(at .*build_raises\.py:2\)"),
     ("module_returns_none", "build() returns no Problem", ["simulate", "{tmp}/returns_none.py"],
-     r"build\(\) returned NoneType, not a topopt_gran\.problem\.Problem"),
+     r"build\(\) returned NoneType, not a topopt_gran\.model\.problem\.Problem"),
     ("nan_position", "NaN particle position", ["simulate", "{tmp}/bad_scene.py", "--set", "case=nan_position"],
      r"particle 0: position \[nan, 0\.0\] is not finite"),
     ("shape_props", "props array of the wrong length",

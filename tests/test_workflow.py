@@ -333,8 +333,8 @@ def test_optimize_a_3d_problem_writes_everything_but_the_picture_and_says_why(tm
     2-D picture; design.png is not drawn (a warning says so), design.vtu keeps the three coordinates."""
     import meshio
 
-    from topopt_gran.studies.optimize import optimize
     from topopt_gran.errors import TopoptGranWarning
+    from topopt_gran.studies.optimize import optimize
 
     with pytest.warns(TopoptGranWarning, match="design.png is not drawn for a 3-D scene"):
         r = optimize(str(ROOT / "tests" / "data" / "chain3d.py"), "discrete", max_iter=1, out=tmp_path, progress=False)

@@ -26,8 +26,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from topopt_gran.errors import InputError, TopoptGranWarning
-from topopt_gran.optim import state as st
 from topopt_gran.measures import greyness
+from topopt_gran.optim import state as st
 from topopt_gran.optim.problem import FEAS_TOL, max_violation
 from topopt_gran.optim.replay import Replay
 
