@@ -26,7 +26,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 #: The stages, first to last. A module in a stage may import modules of its own stage and of
 #: earlier ones. ``elements`` and ``problems`` are plugins: they see the model (and problems
 #: the design, responses and analysis a problem declares), never the solvers' internals.
-STAGES = ["errors", "checks", "model", "elements", "design", "solve", "responses", "analysis",
+STAGES = ["errors", "checks", "measures", "model", "elements", "design", "solve", "responses", "analysis",
           "adjoint", "reduced", "problems", "io", "optim", "batch", "studies", "cli"]
 
 #: Edges forbidden even where the stage order would allow them: (importer prefix, imported prefix).
@@ -204,3 +204,13 @@ def test_the_0_1_module_paths_still_import_as_the_same_modules():
     from topopt_gran.reduced import OptimizationSpec, ReducedProblem
     from topopt_gran.reduced.functional import OptimizationSpec as Spec, ReducedProblem as RP
     assert (OptimizationSpec, ReducedProblem) == (Spec, RP)  # an old module that became a package
+
+
+def test_every_package_is_installed():
+    """pyproject.toml lists the packages one by one (elements/ and problems/ are mapped into the
+    namespace), so a new folder must be added there or a wheel would leave it out."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    folders = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "topopt_gran").rglob("__init__.py")}
+    assert not folders - listed, f"packages missing from pyproject.toml: {sorted(folders - listed)}"

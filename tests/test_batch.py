@@ -1,4 +1,4 @@
-"""Batch evaluation (topopt_gran.batch.engines) and the sweep command.
+"""Batch evaluation (topopt_gran.batch) and the sweep command.
 
 Dask tests share one LocalCluster on loopback (2 workers, 1 thread each);
 the problem is the small hexagonal packing (k = 3, 11 design variables) over
@@ -11,8 +11,9 @@ import os
 import numpy as np
 import pytest
 
-from topopt_gran.batch.engines import (BatchEvaluator, ProblemSpec, attach_batch, central_differences, evaluate_many,
-                               problem_for, resolve_executor)
+from topopt_gran.batch import (BatchEvaluator, ProblemSpec, attach_batch, evaluate_many, problem_for,
+                               resolve_executor)
+from topopt_gran.batch.differences import central_difference, central_differences
 from topopt_gran.cli.app import main
 from topopt_gran.errors import InputError
 
@@ -95,6 +96,45 @@ def test_inprocess_objectives_gradients_and_failures():
     res = evaluate_many(SPEC, X[:3], before_task=raise_on, retries=2)
     assert res.status == ["ok", "ok", "failed"] and res.attempts[2] == 3
     assert res.errors[2] == "MemoryError: injected"
+
+
+def test_one_record_shape_and_one_retry_policy_for_every_outcome():
+    """A task that returns, raises or loses its worker gives the same record; the one policy retries
+    only what may pass on another attempt (not a TopoptGranError), as long as retries are left."""
+    from topopt_gran.batch.results import lost_record
+    from topopt_gran.batch.retry import RetryPolicy
+    from topopt_gran.batch.worker import run_task
+
+    def refuse():
+        raise InputError("bad input")
+
+    ok = run_task(sum, ((1, 2),), None, 0, 1)
+    flaky = run_task(sum, ((1, 2),), raise_on, 2, 1)
+    wrong = run_task(refuse, (), None, 3, 1)
+    lost = lost_record(4, 1, OSError("gone"))
+    assert set(ok) == set(flaky) == set(wrong) == set(lost)
+    assert ok["status"] == "ok" and ok["value"] == 3 and ok["error"] is None
+    assert flaky["error"] == "MemoryError: injected" and wrong["error"] == "InputError: bad input"
+    assert lost["error"] == "lost worker: OSError: gone" and lost["worker"] is None
+    policy = RetryPolicy(retries=1)
+    assert not policy.again(ok, 1) and not policy.again(wrong, 1)
+    assert policy.again(flaky, 1) and policy.again(lost, 1)
+    assert not policy.again(flaky, 2) and not policy.again(lost, 2)  # the one retry is spent
+
+
+def test_central_differences_of_a_batch_equal_one_at_a_time():
+    f = lambda x: float(np.sin(x).sum() + x[0] * x[1])  # noqa: E731
+    x = np.array([0.3, -1.2, 2.0])
+    calls = []
+
+    def f_many(X):
+        calls.append(len(X))
+        return np.array([f(row) for row in X])
+
+    got = central_differences(f_many, x, [0, 2], 1e-4)
+    assert calls == [4]  # every point in one call
+    assert np.array_equal(got, [central_difference(f, x, i, 1e-4) for i in (0, 2)])
+    assert np.allclose(got, [np.cos(0.3) - 1.2, np.cos(2.0)], rtol=1e-7)
 
 
 # ----------------------------------------------------------------------------- processes
@@ -188,10 +228,9 @@ def test_central_differences_in_one_batch(client):
     rp = SPEC.build()
     x = rp.x0.copy()
     h = 1e-4
-    want = [(rp.evaluate(x + h * np.eye(rp.n)[i])["objective"] - rp.evaluate(x - h * np.eye(rp.n)[i])["objective"])
-            / (2 * h) for i in (0, 5)]
+    want = [central_difference(lambda z: rp.evaluate(z)["objective"], x, i, h) for i in (0, 5)]  # one at a time
     with attach_batch(rp, scheduler=client):
-        got = central_differences(rp, x, [0, 5], h)
+        got = central_differences(rp.f_many, x, [0, 5], h)
     assert np.array_equal(got, want)
 
 
@@ -234,7 +273,7 @@ def test_sweep_cli_local_cluster_and_errors(tmp_path, capsys):
 def test_optimize_cli_scheduler_runs_the_ga_populations_on_workers(tmp_path):
     """`optimize --scheduler processes`: the same GA run as in-process (history, design, counts)."""
     from topopt_gran.cli.app import main
-    from topopt_gran.cli.optimize import optimize
+    from topopt_gran.studies.optimize import optimize
 
     common = dict(overrides={"k": 3, "t_end": 5e-4}, max_iter=2, seed=3, options={"population": 6},
                   progress=False, pictures=False)

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from topopt_gran.batch.differences import central_difference
 from topopt_gran.solve.assembly import System
 from topopt_gran.model.element import get_element_type
 from topopt_gran.model.materials import BEAD_RADIUS, MATERIALS
@@ -58,9 +59,7 @@ def test_internal_force_is_energy_gradient_and_global_tangent_symmetric():
     f = s.internal_force(u)
     h = 1e-11
     for i in rng.choice(s.ndof, 8, replace=False):
-        e = np.zeros(s.ndof)
-        e[i] = h
-        fd = (s.potential_energy(u + e) - s.potential_energy(u - e)) / (2 * h)
+        fd = central_difference(s.potential_energy, u, i, h)
         assert abs(fd - f[i]) <= 1e-5 * np.abs(f).max()
     K = s.tangent(u)
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()

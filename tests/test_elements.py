@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from topopt_gran.batch.differences import central_difference
 from topopt_gran.model import lattice
 from topopt_gran.design import TwoPhase, parametrise
 from topopt_gran.model.element import (ElementGroup, ElementType, element_types, get_element_type,
@@ -75,12 +76,6 @@ def reduced(scene, param, integrator, t_end=1.5e-4):
     return ReducedProblem(Problem("damped", scene, t_end, optimization=spec))
 
 
-def central(f, x, i, h):
-    e = np.zeros_like(x)
-    e[i] = h
-    return (f(x + e) - f(x - e)) / (2 * h)
-
-
 # ------------------------------------------------------------------ every registered type's derivatives
 def registered_element_types() -> list[str]:
     """The registry (built-in types, installed plugins) plus the user type of examples/."""
@@ -130,12 +125,7 @@ def fd_local(f, x, h):
     """Central differences of ``f`` (values with a leading element axis) with respect to every
     column of ``x`` ``(n_el, ncol)``, all elements at once (each element has variables of its
     own): ``f(x).shape + (ncol,)``."""
-    cols = []
-    for a in range(x.shape[1]):
-        step = np.zeros_like(x)
-        step[:, a] = h
-        cols.append((f(x + step) - f(x - step)) / (2 * h))
-    return np.stack(cols, axis=-1)
+    return np.stack([central_difference(f, x, (slice(None), a), h) for a in range(x.shape[1])], axis=-1)
 
 
 def assert_derivative(analytic, fd, what):
@@ -267,8 +257,8 @@ def test_damped_adjoint_matches_central_differences(integrator):
     f = lambda z: rp.evaluate(z)["objective"]  # noqa: E731
     worst = 0.0
     for i in np.argsort(-np.abs(g))[:3]:
-        d = central(f, x, i, 1e-5)
-        assert abs(central(f, x, i, 5e-6) - d) < 1e-7 * abs(d)  # FD itself converged
+        d = central_difference(f, x, i, 1e-5)
+        assert abs(central_difference(f, x, i, 5e-6) - d) < 1e-7 * abs(d)  # FD itself converged
         worst = max(worst, abs(d - g[i]) / abs(d))
     assert worst <= 1e-6, worst
     # the damping matters to the gradient: the undamped scene's differs by far more than 1e-6
@@ -305,7 +295,7 @@ def test_gradient_with_respect_to_the_damping_coefficients(integrator):
     for group, k in (("dashpots", 2), ("dampers", 1)):
         c = sc.elements[group].data["c"][k]
         h = 1e-4 * c
-        fd = (value(group, k, c + h) - value(group, k, c - h)) / (2 * h)
+        fd = central_difference(lambda cs: value(group, k, cs[0]), np.array([c]), 0, h)
         adj = res.sensitivity.g_params[names.index(group)][k, 0]
         assert adj == pytest.approx(fd, rel=1e-6), (group, adj, fd)
 

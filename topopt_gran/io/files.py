@@ -11,6 +11,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from topopt_gran.errors import InputError
+from topopt_gran.io.paths import os_reason, output_error
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -89,8 +90,6 @@ def atomic_write_text(path: str, text: str) -> None:
     A directory that cannot be made or written is an :class:`InputError`; a
     failed write (e.g. a full disk) an :class:`OutputError`, with ``path`` left as it was.
     """
-    from topopt_gran.io.paths import os_reason, output_error
-
     d = os.path.dirname(os.path.abspath(path))
     try:
         os.makedirs(d, exist_ok=True)
@@ -102,6 +101,11 @@ def atomic_write_text(path: str, text: str) -> None:
         write_atomic(path, text)
     except OSError as exc:
         raise output_error(path, exc, "the file", "; it was left as it was") from exc
+
+
+def write_json(path: str, data) -> None:
+    """``data`` as indented strict JSON (:func:`to_jsonable`) in a user-named output (:func:`atomic_write_text`)."""
+    atomic_write_text(path, json.dumps(to_jsonable(data), indent=2))
 
 
 def load_design(source, n: int, what: str = "--x0") -> np.ndarray:

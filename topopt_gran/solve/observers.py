@@ -35,7 +35,7 @@ class Observer:
         raise NotImplementedError
 
     def record_bytes(self, system) -> int:
-        """Bytes one record keeps (``topopt_gran.solve.limits`` estimates a run's memory from
+        """Bytes one record keeps (``topopt_gran.model.limits`` estimates a run's memory from
         it, times the records of a run); 0: nothing kept per step."""
         return 0
 
