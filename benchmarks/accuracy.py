@@ -46,7 +46,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from topopt_gran.model import lattice  # noqa: E402
-from topopt_gran.adjoint.sweeps import transient_gradient  # noqa: E402
+from topopt_gran.adjoint.gradient import transient_gradient  # noqa: E402
 from topopt_gran.errors import TopoptGranError  # noqa: E402
 from topopt_gran.solve.observers import PeakContactForce, ProbeSignals  # noqa: E402
 from topopt_gran.model.problem import build_problem  # noqa: E402

@@ -40,12 +40,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from topopt_gran.model import lattice  # noqa: E402
-from topopt_gran.adjoint.sweeps import transient_gradient  # noqa: E402
+from topopt_gran.adjoint.gradient import transient_gradient  # noqa: E402
 from topopt_gran.errors import ConvergenceError, InstabilityError, TopoptGranError  # noqa: E402
 from topopt_gran.model.materials import BEAD_RADIUS, get_material  # noqa: E402
 from topopt_gran.model.problem import build_problem  # noqa: E402
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target  # noqa: E402
-from topopt_gran.solve.simulate import DEFAULT_DT, simulate  # noqa: E402
+from topopt_gran.solve.integrators import default_dt  # noqa: E402
+from topopt_gran.solve.simulate import simulate  # noqa: E402
 from topopt_gran.solve.stability import explicit_dt_limit  # noqa: E402
 
 X_MIN = 1e-3
@@ -171,7 +172,7 @@ def matrix(quick, log):
         lim = {k: explicit_dt_limit(sc, k, props=props) for k in ("verlet", "rk4")}
         log(f"[{name}] n = {sc.n}, limits verlet {lim['verlet'].dt_crit:.2e}, rk4 {lim['rk4'].dt_crit:.2e}")
         for integ in SOLVERS:
-            dt = DEFAULT_DT[integ]
+            dt = default_dt(integ)
             rec = run_one(sc, props, integ, dt, t_end)
             if rec["status"] == "stopped by check":
                 # what would have happened, and the suggested step

@@ -184,7 +184,7 @@ def test_exact_geometry_steps_compiled_and_sweeps_back_in_python(monkeypatch):
 
 def _sweep(history_kind, pipeline, response_hook=None):
     """Forward run with a history, then the compiled sweep (pipelined or not)."""
-    from topopt_gran.adjoint.compiled_sweeps import explicit_newmark_adjoint
+    from topopt_gran.solve.integrators.explicit_adjoint import explicit_newmark_adjoint
     from topopt_gran.adjoint.history import make_history
 
     sc = hex_scene()[0]
@@ -232,7 +232,7 @@ def test_an_error_in_the_prefetch_thread_reaches_the_caller():
 def test_a_sweep_abandoned_midway_stops_its_prefetch_thread():
     import threading
 
-    from topopt_gran.adjoint.compiled_sweeps import _blocks_ahead
+    from topopt_gran.solve.integrators.explicit_adjoint import _blocks_ahead
     from topopt_gran.adjoint.history import make_history
 
     sc = hex_scene()[0]

@@ -280,7 +280,7 @@ def test_damped_adjoint_matches_central_differences(integrator):
 @pytest.mark.parametrize("integrator", ["newmark", "verlet", "rk4"])
 def test_gradient_with_respect_to_the_damping_coefficients(integrator):
     """df/dc of every dashpot and damper (the elements' own parameter) against central differences."""
-    from topopt_gran.adjoint.sweeps import transient_gradient
+    from topopt_gran.adjoint.gradient import transient_gradient
     from topopt_gran.solve.assembly import System
 
     sc, _ = damped_chain()

@@ -20,7 +20,7 @@ MOVED = {
     "assembly": "solve.assembly", "compiled": "solve.compiled", "simulate": "solve.simulate",
     "observers": "solve.observers", "stability": "solve.stability", "limits": "model.limits",
     "integrators": "solve.integrators",
-    "history": "adjoint.history", "adjoint_compiled": "adjoint.compiled_sweeps", "run": "studies.forward", "analysis.independence": "studies.independence",
+    "history": "adjoint.history", "adjoint_compiled": "solve.integrators.explicit_adjoint", "run": "studies.forward", "analysis.independence": "studies.independence",
     "lock": "io.lock", "plots": "io.plots", "lammps": "io.lammps",
     "cli_commands": "cli.commands", "cli_optimize": "cli.optimize",
     "cli_physics": "cli.physics", "cli_sweep": "cli.sweep",

@@ -1,2 +1,4 @@
-"""The transient discrete adjoint: history recorded in the forward run, the backward
-sweeps (Python and compiled) and the gradient with respect to the particle properties."""
+"""The transient discrete adjoint: the history the forward run records and the gradient with respect
+to the particle properties (forward run with history, the integrator's own backward sweep, df/dprops).
+
+The sweeps themselves belong to their integrators (``topopt_gran.solve.integrators``)."""

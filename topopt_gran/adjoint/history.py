@@ -22,7 +22,9 @@ import queue
 
 import numpy as np
 
+from topopt_gran.errors import InputError
 from topopt_gran.solve.integrators.base import Block, State
+from topopt_gran.solve.integrators.explicit import new_block
 
 
 def _copy(s: State) -> State:
@@ -46,8 +48,6 @@ class StoreAll:
 
     def block_buffers(self, rows: int, ndof: int) -> Block:
         """Buffers for the next compiled block (``record_block(..., copy=False)`` keeps them)."""
-        from topopt_gran.solve.integrators.explicit import new_block
-
         for i, b in enumerate(self.pool or ()):
             if b.u.shape == (rows, ndof):
                 return self.pool.pop(i)
@@ -143,8 +143,6 @@ class Checkpointed:
         buffers of ``k`` rows (a segment's length at most). With one buffer each block
         must be consumed before the next is asked for; with more, the generator may
         run ahead and waits for ``release`` before it reuses a buffer."""
-        from topopt_gran.solve.integrators.explicit import new_block
-
         free = queue.Queue()
         for _ in range(n_buffers):
             free.put(new_block(self.k, self.system.ndof))
@@ -184,8 +182,6 @@ HISTORY_KINDS = ("store", "checkpoint", "auto")
 
 def check_history(kind) -> str:
     if kind not in HISTORY_KINDS:
-        from topopt_gran.errors import InputError
-
         raise InputError(f"history={kind!r}: use 'store', 'checkpoint' or 'auto'")
     return kind
 

@@ -17,6 +17,7 @@ import warnings
 
 from topopt_gran.errors import InputError, Terminated, TopoptGranError, TopoptGranWarning
 from topopt_gran.io.files import to_jsonable
+from topopt_gran.solve.integrators import names as integrator_names
 
 
 def write_json(path: str, data: dict) -> None:
@@ -191,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
                                         "print its outputs")
     p.add_argument("problem", help="a problem name (see `list`) or a path to a problem module")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
-    p.add_argument("--integrator", default=None, choices=["newmark", "rk4", "verlet"],
+    p.add_argument("--integrator", default=None, choices=integrator_names(),
                    help="time integrator (default: the problem's, else newmark)")
     p.add_argument("--dt", type=float, default=None,
                    help="time step in s (default: the problem's for its integrator, else the integrator's)")

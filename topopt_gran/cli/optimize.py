@@ -35,6 +35,7 @@ import numpy as np
 from topopt_gran.checks import Param, check_arg
 from topopt_gran.errors import InputError
 from topopt_gran.io.files import load_design  # noqa: F401  (re-exported: --x0, gradcheck --x)
+from topopt_gran.solve.integrators import names as integrator_names
 
 log = logging.getLogger(__name__)
 
@@ -589,7 +590,7 @@ def _common(p, integrator=True):
     p.add_argument("problem", help="an optimisation problem (see `list`) or a path to a problem module")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     if integrator:
-        p.add_argument("--integrator", default=None, choices=["newmark", "verlet", "rk4"],
+        p.add_argument("--integrator", default=None, choices=integrator_names(),
                        help="time integrator (default: the problem's)")
 
 

@@ -35,6 +35,7 @@ import sys
 from pathlib import Path
 
 from topopt_gran.errors import InputError, RunFailed
+from topopt_gran.solve.integrators import names as integrator_names
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +112,7 @@ def check_sweep_args(problem, axes, integrator, dt, t_end, scheduler, n_workers,
     if not isinstance(axes, (list, tuple)) or not axes or not all(
             isinstance(a, (list, tuple)) and len(a) == 2 and isinstance(a[1], (list, tuple)) and a[1] for a in axes):
         raise InputError(f"axes={axes!r:.80}: give [(parameter, [values ...]), ...] (--set key=v1,v2,...)")
-    check_arg("integrator", integrator, str, Param("time integrator", choices=("newmark", "verlet", "rk4")))
+    check_arg("integrator", integrator, str, Param("time integrator", choices=integrator_names()))
     for name, value, what in (("dt", dt, "time step"), ("t_end", t_end, "time")):
         if value is not None:
             check_time(name, value, what)
@@ -385,7 +386,7 @@ def register(subparsers):
                    help="a swept parameter and its values (repeatable: the cartesian product is run)")
     p.add_argument("--fix", action="append", metavar="KEY=VALUE",
                    help="a parameter fixed for every row (repeatable; default: the problem's values)")
-    p.add_argument("--integrator", default="newmark", choices=["newmark", "rk4", "verlet"], help="time integrator")
+    p.add_argument("--integrator", default="newmark", choices=integrator_names(), help="time integrator")
     p.add_argument("--dt", type=float, default=None, help="time step in s (default: the integrator's)")
     p.add_argument("--t-end", type=float, default=None, help="end time in s (default: the problem's)")
     p.add_argument("--scheduler", default="inprocess", metavar="inprocess|processes|local|ADDRESS",

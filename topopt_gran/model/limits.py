@@ -26,10 +26,6 @@ HARD_MAX_STEPS = 10**12
 MAX_PARTICLES = 2 * 10**6
 MAX_HOURS = 24.0
 
-#: Measured wall time per particle and step (docs/solvers.md, 20 x 20 packing with 361 TC intruders,
-#: 762 bodies: Newmark 117 us/step, Verlet 18.4 us/step, RK4 59 us/step, compiled explicit loops).
-#: A rough scale for the estimate, not a promise: other scenes and machines differ by a few times.
-COST_PER_PARTICLE_STEP_S = {"newmark": 117e-6 / 762, "verlet": 18.4e-6 / 762, "rk4": 59e-6 / 762}
 
 _HOW = f"pass --allow-large (or set {ALLOW_ENV}=1) to run it anyway"
 
@@ -78,17 +74,20 @@ def check_particles(n: int, what: str) -> None:
                          f"make it smaller, or {_HOW}")
 
 
-def estimated_hours(n_particles: int, n_steps: int, integrator: str) -> float:
-    """Rough wall time of one transient, from :data:`COST_PER_PARTICLE_STEP_S`."""
-    cost = COST_PER_PARTICLE_STEP_S.get(integrator, max(COST_PER_PARTICLE_STEP_S.values()))
-    return n_particles * n_steps * cost / 3600.0
+def estimated_hours(n_particles: int, n_steps: int, cost_per_particle_step_s: float) -> float:
+    """Rough wall time of one transient: particles x steps x the integrator's measured wall time per
+    particle and step (a fact of the integrator, ``topopt_gran.solve.integrators.cost_per_particle_step``,
+    which this earlier stage is handed rather than asks)."""
+    return n_particles * n_steps * cost_per_particle_step_s / 3600.0
 
 
-def check_run(n_particles: int, n_steps: int, integrator: str, memory_bytes: float, what: str = "the run") -> None:
-    """Refuse a transient whose estimated wall time or memory exceeds the bounds."""
+def check_run(n_particles: int, n_steps: int, integrator: str, memory_bytes: float, what: str = "the run", *,
+              cost_per_particle_step_s: float) -> None:
+    """Refuse a transient of ``n_steps`` steps of ``integrator`` (its name, for the message) whose
+    estimated wall time (at ``cost_per_particle_step_s``) or memory exceeds the bounds."""
     if allowed():
         return
-    hours = estimated_hours(n_particles, n_steps, integrator)
+    hours = estimated_hours(n_particles, n_steps, cost_per_particle_step_s)
     if hours > MAX_HOURS:
         raise InputError(f"{what}: {n_steps} {integrator} steps of {n_particles} particles take about "
                          f"{hours:.3g} h (estimate), more than the bound of {MAX_HOURS:g} h; shorten t_end, "

@@ -41,7 +41,9 @@ SHARED: dict[str, Param] = {
     "v0": Param("striker speed (past the elastic Hertz regime a run warns)", "m/s", 0.0, 1000.0, low_open=True),
     "t_end": Param("end time of the transient", "s", 0.0, 10.0, low_open=True),
     "dt": Param("time step", "s", 0.0, 1e-3, low_open=True),
-    "integrator": Param("time integrator", choices=("newmark", "verlet", "rk4")),
+    # its choices are the integrator registry's names, published by topopt_gran.solve.integrators
+    # (a later stage, which this module may not import)
+    "integrator": Param("time integrator"),
     "geometry": Param("Hertz contact kinematics: linearised (reference) or exact", choices=("linearised", "exact")),
     "material": Param("bead material", choices=_materials()),
     "intruder": Param("intruder material", choices=_materials()),

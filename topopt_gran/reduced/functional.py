@@ -12,16 +12,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from topopt_gran.adjoint.sweeps import ADJOINTS, transient_gradient
+from topopt_gran.adjoint.gradient import ForwardWithHistory, transient_gradient
+from topopt_gran.solve import integrators
 from topopt_gran.solve.assembly import System
 from topopt_gran.errors import InputError
 from topopt_gran.adjoint.history import check_history
-from topopt_gran.solve.simulate import DEFAULT_DT, check_time, simulate, step_count
+from topopt_gran.solve.simulate import check_time, simulate, step_count
 from topopt_gran.responses.check import check_response
 
 
@@ -86,9 +86,11 @@ class ReducedProblem:
         self.scene = problem.scene
         self.param = spec.parametrisation
         self.integrator = integrator or spec.integrator
-        if not isinstance(self.integrator, str) or self.integrator not in ADJOINTS:
-            raise InputError(f"integrator {self.integrator!r} has no adjoint; use one of {', '.join(ADJOINTS)}")
-        self.dt = dt if dt is not None else (spec.dt if spec.dt is not None else DEFAULT_DT[self.integrator])
+        integ = integrators.find(self.integrator)
+        if integ is None or not integ.has_adjoint:
+            raise InputError(f"integrator {self.integrator!r} has no adjoint; use one of "
+                             f"{', '.join(integrators.names(lambda i: i.has_adjoint))}")
+        self.dt = dt if dt is not None else (spec.dt if spec.dt is not None else integ.default_dt)
         self.dt = check_time("dt", self.dt, "time step")
         self.history = check_history(history or spec.history)
         self.t_end = check_time("t_end", problem.t_end if t_end is None else t_end)
@@ -127,7 +129,8 @@ class ReducedProblem:
         system = System(self.scene, self.props(self.x0))
         kind = resolve_history(self.history, system.ndof, n_steps)
         history_bytes = 3 * 8 * system.ndof * (n_steps + 1) if kind == "store" else 0
-        check_run(system.n, n_steps, self.integrator, history_bytes, what=f"problem {self.problem.name!r}")
+        check_run(system.n, n_steps, self.integrator, history_bytes, what=f"problem {self.problem.name!r}",
+                  cost_per_particle_step_s=integrators.cost_per_particle_step(self.integrator))
         message = hertz_validity_warning(system)
         if message:
             import warnings
@@ -156,7 +159,7 @@ class ReducedProblem:
         previous = getattr(self, "_pending", None)
         if previous is not None and previous.hist is not None:
             previous.hist.recycle()  # its buffers go to the next run's history
-        self._pending = _PendingGradient(self, x)
+        self._pending = _forward_with_history(self, x)
         self.n_forward += 1
 
     def f(self, x) -> float:
@@ -261,34 +264,12 @@ def check_criterion(criterion, spec: OptimizationSpec, name: str) -> str:
     return criterion
 
 
-class _PendingGradient:
-    """A forward run with history, whose adjoint is run on demand."""
-
-    def __init__(self, rp: ReducedProblem, x):
-        from topopt_gran.adjoint.history import make_history, resolve_history
-        from topopt_gran.solve.integrators import make_integrator
-        from topopt_gran.solve.simulate import step_count
-
-        self.rp = rp
-        self.system = System(rp.scene, rp.props(x))
-        self.response = rp.spec.objective()
-        self.history_kind = resolve_history(rp.history, self.system.ndof, step_count(rp.t_end, rp.dt))
-        self.hist = make_history(self.history_kind, pool=rp.history_pool)
-        self.integ = make_integrator(rp.integrator)
-        self.hist.bind(self.system, self.integ, rp.dt, step_count(rp.t_end, rp.dt))
-        t0 = time.perf_counter()
-        simulate(rp.scene, rp.t_end, rp.integrator, rp.dt, observers=[self.response], system=self.system,
-                 recorder=self.hist, energy_drift=False, integrator_instance=self.integ)
-        self.forward_time_s = time.perf_counter() - t0
-        self.value = self.response.value()
-
-    def gradient(self) -> dict:
-        t0 = time.perf_counter()
-        self.response.prepare_adjoint()
-        sens = ADJOINTS[self.rp.integrator](self.system, self.integ, self.hist, self.response, self.rp.dt)
-        self.adjoint_time_s = time.perf_counter() - t0
-        self.hist = None  # free the history
-        return self.system.props_gradient(sens.g_mass, sens.g_params)
+def _forward_with_history(rp: ReducedProblem, x) -> ForwardWithHistory:
+    """A forward run at ``x`` with history, whose adjoint is run on demand (``gradient()``); the
+    history's buffers go round the problem's pool."""
+    props = rp.props(x)
+    return ForwardWithHistory(rp.scene, rp.spec.objective(), rp.t_end, rp.integrator, rp.dt, props, rp.history,
+                              pool=rp.history_pool)
 
 
 __all__ = ["OptimizationSpec", "ReducedProblem", "transient_gradient"]

@@ -9,7 +9,7 @@ groups' :class:`~topopt_gran.model.element.CompiledKernels`, one call per group:
 
 Both are compiled once per combination of element kernels (cached here for
 the process), and the time loops that call them (``integrators/explicit.py``,
-``adjoint_compiled.py``) are built around them as closures, memoised by
+``integrators/explicit_adjoint.py``) are built around them as closures, memoised by
 ``loop_factory``.
 """
 from __future__ import annotations

@@ -9,15 +9,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from topopt_gran.solve.assembly import System
 from topopt_gran.errors import InputError, InstabilityError, TopoptGranWarning
-from topopt_gran.solve.integrators import make_integrator, steps_in_blocks
+from topopt_gran.model.limits import check_run, check_steps
+from topopt_gran.solve import integrators
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.integrators.explicit import new_block
 from topopt_gran.solve.observers import EnergyDrift
+from topopt_gran.solve.stability import check_explicit_dt, hertz_validity_warning
 
 log = logging.getLogger(__name__)
-
-#: Default time step of each integrator (see docs/accuracy.md for the study behind them).
-DEFAULT_DT = {"newmark": 1e-6, "verlet": 5e-8, "rk4": 5e-8}
 
 #: Relative energy drift above which a run's result is marked (``warnings``) and a warning issued.
 #: The defaults keep it below ~2e-4 (docs/solvers.md); 1e-2 means the step is far too large.
@@ -63,8 +63,6 @@ def check_time(name: str, value, what: str = "time") -> float:
 
 def step_count(t_end: float, dt: float) -> int:
     """Steps of a run of ``t_end`` at ``dt``; refused past the bound of ``topopt_gran.model.limits``."""
-    from topopt_gran.model.limits import check_steps
-
     t_end = check_time("t_end", t_end)
     dt = check_time("dt", dt, "time step")
     if dt > t_end:
@@ -104,17 +102,19 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     past the bounds) and warn if the impact is outside the Hertz model's validity;
     the evaluations of an optimisation skip it (``ReducedProblem`` does it once).
     A run whose energy drift exceeds ``DRIFT_WARN`` warns and lists it in ``warnings``.
+    ``integrator`` names a registered integrator (``topopt_gran.solve.integrators``), whose
+    ``default_dt`` is the step when ``dt`` is None; ``integrator_instance`` (optional) is the
+    integrator object to step with instead (the adjoint's, which its history replays).
     """
-    dt = DEFAULT_DT.get(integrator, 1e-6) if dt is None else check_time("dt", dt, "time step")
+    dt = integrators.default_dt(integrator) if dt is None else check_time("dt", dt, "time step")
     n_steps = step_count(t_end, dt)
     if system is None:
         (scene if props is None else scene.with_props(props)).validate()  # a design's props too
         system = System(scene, props)
-    integ = integrator_instance or make_integrator(integrator, **(integrator_options or {}))
-    if not getattr(integ, "implicit", False) and stability_check != "off":
-        from topopt_gran.solve.stability import check_explicit_dt
-
-        est = check_explicit_dt(system, getattr(integ, "name", integrator), dt, policy=stability_check)
+    integ = (integrators.as_integrator(integrator_instance, integrator) if integrator_instance is not None
+             else integrators.make_integrator(integrator, **(integrator_options or {})))
+    if not integ.implicit and stability_check != "off":
+        est = check_explicit_dt(system, integ.name, dt, policy=stability_check)
         if est is not None:
             log.debug("%s: estimated stability limit dt_crit = %.3e s (omega_max = %.3e rad/s), dt = %.3e s",
                       integrator, est.dt_crit, est.omega_max, dt)
@@ -124,10 +124,8 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
         obs.append(drift)
     run_warnings: list = []
     if preflight:
-        from topopt_gran.model.limits import check_run
-        from topopt_gran.solve.stability import hertz_validity_warning
-
-        check_run(system.n, n_steps, integrator, _record_bytes(obs, system, n_steps))
+        check_run(system.n, n_steps, integrator, _record_bytes(obs, system, n_steps),
+                  cost_per_particle_step_s=integrators.cost_per_particle_step(integrator))
         message = hertz_validity_warning(system)
         if message:
             _warn(run_warnings, message)
@@ -142,10 +140,10 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
     _feed(obs, step_hook, recorder, 0, state)
     bar = _progress(n_steps, progress, integrator)
-    if steps_in_blocks(integ, system):
-        state = _run_blocks(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
+    if integ.blocked(system):
+        state, newton = _run_blocks(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
     else:
-        state = _run_steps(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
+        state, newton = _run_steps(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
@@ -160,23 +158,26 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
                             "an accurate result; reduce dt")
     return RunResult(
         steps=n_steps, dt=dt, t_end=t_end, integrator=integrator, wall_time_s=wall,
-        newton_iterations=integ.newton_iterations if getattr(integ, "implicit", False) else None,
+        newton_iterations=newton if integ.implicit else None,
         energy_drift=drift_value, outputs=results[: len(observers)], final_state=state,
         warnings=run_warnings, dissipated_energy=dissipated,
     )
 
 
 def _run_steps(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
-    """The Python step loop (implicit integrators, RK4, elements without compiled kernels)."""
+    """The Python step loop (implicit integrators, RK4, elements without compiled kernels):
+    ``(last state, Newton iterations over the run)``."""
     chunk = max(1, n_steps // 100)
+    newton = 0
     for n in range(1, n_steps + 1):
         state = integ.step(system, state, dt)
+        newton += state.newton_iterations
         if not math.isfinite(float(state.u @ state.u + state.v @ state.v)):
             raise _instability(label, n, state.t, dt)
         _feed(obs, hook, recorder, n, state)
         if bar is not None and n % chunk == 0:
             bar.update(chunk)
-    return state
+    return state, newton
 
 
 def block_rows(ndof: int) -> int:
@@ -185,9 +186,8 @@ def block_rows(ndof: int) -> int:
 
 
 def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
-    """Compiled blocks of steps; the observers see each block (or its rows) as it is done."""
-    from topopt_gran.solve.integrators.explicit import new_block
-
+    """Compiled blocks of steps; the observers see each block (or its rows) as it is done:
+    ``(last state, 0)`` (explicit: no Newton iterations)."""
     rows = min(block_rows(system.ndof), n_steps)
     lend = getattr(recorder, "block_buffers", None)  # a history that keeps the blocks it lends
     buffers = None if lend is not None else new_block(rows, system.ndof)
@@ -203,7 +203,7 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
         n += m
         if bar is not None:
             bar.update(m)
-    return state
+    return state, 0
 
 
 def _instability(label, n, t, dt):

@@ -6,7 +6,9 @@ the largest eigenvalue of ``M^-1 K(u)`` along the run and ``c = 2`` for
 Verlet, ``c = 2 sqrt(2) ~ 2.83`` for RK4 (where its stability region meets
 the imaginary axis). Contacts such as Hertz's stiffen with compression, so
 the limit depends on how hard the run hits. The core assumes no contact law:
-each element type says what tangent it reaches.
+each element type says what tangent it reaches. The constant ``c`` and the step it
+allows at ``omega_max`` are the integrator's own facts (``Integrator.stability_constant``,
+``Integrator.critical_dt``), asked of the registry by name.
 
 The estimate (cheap: one pass over the elements, no time stepping):
 
@@ -51,9 +53,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from topopt_gran.errors import InputError, InstabilityError
-
-#: ``dt_crit = STABILITY_CONSTANT[integrator] / omega_max``
-STABILITY_CONSTANT = {"verlet": 2.0, "rk4": 2.0 * math.sqrt(2.0)}
+from topopt_gran.solve import integrators
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.integrators.rk4 import RK4_LEFT_RADIUS, rk4_left_radius  # noqa: F401  (re-exported)
 
 #: Suggested step = ``SAFETY * dt_crit``.
 SAFETY = 0.5
@@ -82,8 +84,6 @@ class StabilityEstimate:
 
 
 def _system(system_or_scene, props=None):
-    from topopt_gran.solve.assembly import System
-
     if isinstance(system_or_scene, System):
         return system_or_scene
     return System(system_or_scene, props)
@@ -130,26 +130,6 @@ def peak_compressions(system, v_max: float | None = None, method: str = "energy"
     """Estimated peak compression of every element, per group (None for a type without one)."""
     return [bg.etype.peak_compression(bg.group, bg.params, e)
             for bg, e in zip(system.groups, element_budgets(system, v_max, method, rel_factor))]
-
-
-#: Radius of the largest half-disc of the left half-plane inside RK4's stability region
-#: (``|1 + z + z^2/2 + z^3/6 + z^4/24| <= 1``); ``rk4_left_radius()`` computes it.
-RK4_LEFT_RADIUS = 2.6155
-
-
-def rk4_left_radius(n: int = 2001) -> float:
-    """The smallest distance from 0 to the boundary of RK4's stability region over the directions of
-    the left half-plane (bisection along each ray)."""
-    def inside(z):
-        return np.abs(1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24) <= 1.0
-
-    theta = np.linspace(0.5 * np.pi, 1.5 * np.pi, n)
-    lo, hi = np.zeros(n), np.full(n, 4.0)
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        ok = inside(mid * np.exp(1j * theta))
-        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
-    return float(lo.min())
 
 
 def _gershgorin(system, mats: list) -> float:
@@ -203,19 +183,27 @@ def omega_max(system, v_max: float | None = None, method: str = "energy", rel_fa
 def explicit_dt_limit(system_or_scene, integrator: str = "verlet", v_max: float | None = None,
                       method: str = "energy", rel_factor: float = 2.0, props=None) -> StabilityEstimate:
     """Estimated largest stable step of an explicit integrator on this scene."""
-    if integrator not in STABILITY_CONSTANT:
+    integ = _explicit(integrator)
+    if integ is None:
         raise InputError(f"no explicit stability limit for integrator {integrator!r}; "
-                         f"known: {', '.join(STABILITY_CONSTANT)} (implicit Newmark is unconditionally stable)")
+                         f"known: {', '.join(integrators.names(_has_limit))} (implicit Newmark is "
+                         "unconditionally stable)")
     system = _system(system_or_scene, props)
     E0, vm = _energy_budget(system, v_max)
     w, best, c = omega_max(system, v_max, method, rel_factor, return_details=True)
-    if integrator == "rk4" and c > 0:  # explicit in the damping: the damped spectrum's radius
-        r = 0.5 * c + math.sqrt(0.25 * c * c + w * w)
-        dt_crit = RK4_LEFT_RADIUS / r
-    else:
-        dt_crit = STABILITY_CONSTANT[integrator] / w if w > 0 else math.inf
+    dt_crit = integ.critical_dt(w, c)
     return StabilityEstimate(integrator, dt_crit, w, E0, vm, method, best,
                              suggested_dt=_round_down(SAFETY * dt_crit), damping_rate=c)
+
+
+def _has_limit(integ) -> bool:
+    return integ.stability_constant is not None
+
+
+def _explicit(name):
+    """The registered integrator ``name`` if it has an explicit stability limit, else None."""
+    integ = integrators.find(name)
+    return integ if integ is not None and _has_limit(integ) else None
 
 
 def _round_down(x: float) -> float:
@@ -240,7 +228,7 @@ def check_explicit_dt(system_or_scene, integrator: str, dt: float, v_max: float 
     """
     if policy not in ("error", "warn", "off"):
         raise InputError(f"stability check policy={policy!r}: use 'error', 'warn' or 'off'")
-    if policy == "off" or integrator not in STABILITY_CONSTANT:
+    if policy == "off" or _explicit(integrator) is None:
         return None
     est = explicit_dt_limit(system_or_scene, integrator, v_max, method, props=props)
     if dt > est.dt_crit:
@@ -252,11 +240,16 @@ def check_explicit_dt(system_or_scene, integrator: str, dt: float, v_max: float 
                f"{est.v_max:.3g} m/s; stiffest contact: {b.get('group')} element {b.get('element')} "
                f"between particles {b.get('nodes')}, k = {b.get('k', 0):.3e} N/m{at}). Use dt <= "
                f"{est.suggested_dt:.1e} s, or the implicit "
-               f"'newmark' integrator; stability_check='warn' or 'off' overrides this check.")
+               f"{_implicit_names()} integrator; stability_check='warn' or 'off' overrides this check.")
         if policy == "error":
             raise InstabilityError(msg)
         warnings.warn(msg, StabilityWarning, stacklevel=3)
     return est
+
+
+def _implicit_names() -> str:
+    """``'newmark'``: the registered implicit integrators, quoted, for a message."""
+    return " or ".join(repr(n) for n in integrators.names(lambda integ: integ.implicit))
 
 
 #: Peak contact compression, relative to the smaller radius, beyond which the small-strain contact law

@@ -1,19 +1,28 @@
-"""State shared by the integrators."""
+"""What every time integrator is: the :class:`Integrator` base with its facts, and the state it steps."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from topopt_gran.errors import InputError
+
 
 @dataclass
 class State:
-    """Flat ``(n d,)`` displacement, velocity and acceleration at time ``t``."""
+    """Flat ``(n d,)`` displacement, velocity and acceleration at time ``t``.
+
+    ``newton_iterations``: what the step that reached this state cost its Newton solve (0 for
+    an explicit step and the initial state) -- a run statistic that ``simulate`` sums from the
+    states, so the integrator keeps no counter.
+    """
 
     t: float
     u: np.ndarray
     v: np.ndarray
     a: np.ndarray
+    newton_iterations: int = 0
 
 
 @dataclass
@@ -58,3 +67,68 @@ def acceleration(system, u: np.ndarray, v: np.ndarray | None = None) -> np.ndarr
     """``a = -M^{-1} (S(u) + D(u, v))`` (zero on constrained dofs, since S is); ``D`` only for a
     system with velocity-dependent elements and a given ``v``."""
     return -system.internal_force(u, v) / system.M
+
+
+class Integrator:
+    """A time integrator and its facts, asked by name through the registry
+    (``topopt_gran.solve.integrators``) by ``simulate``, the adjoint, the stability check, the
+    cost estimate and the command line.
+
+    Facts (class or instance attributes): ``name``; ``default_dt`` (s, docs/accuracy.md);
+    ``stability_constant`` ``c`` of the explicit limit ``dt omega_max < c`` (None: no limit, an
+    unconditionally stable implicit scheme); ``cost_per_particle_step_s``, the measured wall time
+    per particle and step (``topopt_gran.solve.limits``; None: unknown); ``implicit``.
+
+    Behaviour: ``init`` and ``step`` (required); ``blocked``/``step_block``, compiled block
+    stepping, and ``adjoint``, the backward sweep, are optional: the defaults here say "not
+    available", so callers ask, never sniff. An integrator holds its settings and at most the
+    workspace of the run it steps (a factorisation); statistics travel in the states.
+    """
+
+    name: str = ""
+    default_dt: float = 1e-6
+    stability_constant: float | None = None
+    cost_per_particle_step_s: float | None = None
+    implicit: bool = False
+    #: settings ``configured`` accepts (each an ``__init__`` keyword)
+    OPTIONS: tuple = ()
+
+    def configured(self, **options) -> "Integrator":
+        """A fresh integrator like this one with ``options`` changed (TypeError for an unknown one)."""
+        for key in options:
+            if key not in self.OPTIONS:
+                raise TypeError(f"{type(self).__name__}.__init__() got an unexpected keyword argument {key!r}")
+        return type(self)(**{**self.settings(), **options})
+
+    def settings(self) -> dict:
+        """The ``__init__`` keywords that rebuild this integrator (``configured``)."""
+        return {}
+
+    def init(self, system, u0, v0) -> State:
+        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0, v0))
+
+    def step(self, system, s: State, dt: float) -> State:
+        raise NotImplementedError(f"integrator {self.name!r} defines no step")
+
+    def blocked(self, system) -> bool:
+        """Whether runs on ``system`` step in compiled blocks (``step_block``); by default never."""
+        return False
+
+    def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
+        """``(block of steps n0+1 .. n0+n, last state, rows written)`` in one compiled call."""
+        raise NotImplementedError(f"integrator {self.name!r} has no compiled block stepping")
+
+    def critical_dt(self, omega_max: float, damping_rate: float) -> float:
+        """The largest stable step at the highest frequency ``omega_max`` (rad/s) and the damping
+        bound ``damping_rate`` (1/s) of ``topopt_gran.solve.stability``: ``c / omega_max``."""
+        return self.stability_constant / omega_max if omega_max > 0 else math.inf
+
+    @property
+    def has_adjoint(self) -> bool:
+        """Whether this integrator's class defines its backward sweep."""
+        return type(self).adjoint is not Integrator.adjoint
+
+    def adjoint(self, system, history, response, dt: float):
+        """The discrete adjoint of a run recorded in ``history`` (``topopt_gran.adjoint.history``):
+        a :class:`~topopt_gran.solve.integrators.sensitivity.Sensitivity` of ``response``."""
+        raise InputError(f"integrator {self.name!r} has no adjoint")

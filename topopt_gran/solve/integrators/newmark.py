@@ -14,17 +14,46 @@ With velocity-dependent elements the residual is
 ``K2 = M + gamma dt C + beta dt^2 K``; velocity Verlet then solves for
 ``a_{n+1}`` too (with ``K2 = M + dt/2 C``: for a linear damper it is the usual
 ``v_{n+1} = (v_p - dt/2 M^-1 S) / (1 + dt/2 M^-1 C)``), still explicit in ``u``.
+
+The family's discrete adjoint (MODEL.md section 7), going n = N .. 1 from
+``mu_{N+1} = nu_{N+1} = 0``:
+
+    nu_n  = dF/dv_n + dt mu_{n+1} + nu_{n+1}
+    K2_n lam_n = dF/da_n + beta dt^2 (dF/du_n + mu_{n+1}) + gamma dt nu_n
+                 + (1 - 2 beta) dt^2/2 mu_{n+1} + (1 - gamma) dt nu_{n+1}
+    mu_n  = dF/du_n - K_n lam_n + mu_{n+1}
+    df/dx = dF/dx - sum_n lam_n . (dM/dx a_n + dS/dx (u_n))
+
+and at n = 0 (u_0, v_0 given, ``M a_0 + S(u_0) = 0``):
+``M lam_0 = dF/da_0 + (1 - 2 beta) dt^2/2 mu_1 + (1 - gamma) dt nu_1``.
+
+With velocity-dependent elements (residual ``M a + S(u) + D(u, v)``, ``C_n = dD/dv``,
+``K_n`` including ``dD/du``) the velocity update's multiplier picks up ``-C_n^T lam_n``
+and ``K2`` its ``gamma dt C_n`` (stationarity of the Lagrangian in ``v_n`` and ``a_n``):
+
+    nu~_n = dF/dv_n + dt mu_{n+1} + nu_{n+1}
+    K2_n^T lam_n = dF/da_n + beta dt^2 (dF/du_n + mu_{n+1}) + gamma dt nu~_n + (carry as above),
+                   K2_n = M + gamma dt C_n + beta dt^2 K_n
+    mu_n  = dF/du_n - K_n^T lam_n + mu_{n+1},   nu_n = nu~_n - C_n^T lam_n
+
+(for ``C = 0`` the equations above). docs/adjoint.md derives it; the tests check it against
+central differences. An explicit run that stepped in compiled blocks sweeps back in
+compiled blocks too (``explicit_adjoint.py``), with the same arithmetic.
+
+The design enters through the lumped masses and the element parameters; the sweep
+returns the gradient with respect to them (a :class:`Sensitivity`).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from topopt_gran.errors import ConvergenceError
-from topopt_gran.solve.integrators.base import State, acceleration
+from topopt_gran.solve.integrators.base import Integrator, State, acceleration
 from topopt_gran.solve.integrators.linear import CholeskySolver, pcg
+from topopt_gran.solve.integrators.sensitivity import Sensitivity, or_zero, sweeps_compiled
 
 
-class NewmarkFamily:
+class NewmarkFamily(Integrator):
     """Newmark integrator with parameters ``beta``, ``gamma``.
 
     Newton options: ``rtol`` on ``|R| <= rtol |M a| + atol``, where
@@ -46,12 +75,19 @@ class NewmarkFamily:
     ``compiled`` (explicit only): step in compiled blocks when every element
     type has compiled kernels (``integrators/explicit.py``; the same states);
     ``False`` keeps the Python step loop, for comparison.
+
+    ``default_dt``, ``stability_constant``, ``cost_per_particle_step_s``: the facts of one
+    member of the family (``NEWMARK``, ``VERLET`` below); see :class:`Integrator`. The
+    workspace of a run (the Cholesky analysis, the Newton floor ``atol``) is kept here and
+    reset by ``init``; the Newton iterations of each step travel in its state.
     """
 
     NEWTON_MODES = ("diagonal", "full", "modified")
+    OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled")
 
     def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
-                 max_iter=30, newton="diagonal", compiled=True):
+                 max_iter=30, newton="diagonal", compiled=True, default_dt=1e-6, stability_constant=None,
+                 cost_per_particle_step_s=None):
         self.beta, self.gamma, self.name = float(beta), float(gamma), name
         self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
         if newton not in self.NEWTON_MODES:
@@ -59,16 +95,21 @@ class NewmarkFamily:
         self.newton = newton
         self.implicit = self.beta > 0.0
         self.compiled = bool(compiled)  # explicit: step in compiled blocks where the elements allow
-        self.newton_iterations = 0
-        self.fallbacks = 0  # steps where the diagonal iteration handed over to full Newton
+        self.default_dt, self.stability_constant = default_dt, stability_constant
+        self.cost_per_particle_step_s = cost_per_particle_step_s
         self._solver = None
         self._atol = None
 
+    def settings(self) -> dict:
+        return {"beta": self.beta, "gamma": self.gamma, "name": self.name, "rtol": self.rtol,
+                "atol_factor": self.atol_factor, "max_iter": self.max_iter, "newton": self.newton,
+                "compiled": self.compiled, "default_dt": self.default_dt,
+                "stability_constant": self.stability_constant,
+                "cost_per_particle_step_s": self.cost_per_particle_step_s}
+
     def init(self, system, u0, v0) -> State:
-        self.newton_iterations = 0
-        self.fallbacks = 0
         self._atol = None
-        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0, v0))
+        return super().init(system, u0, v0)
 
     def cholesky(self, system) -> CholeskySolver:
         if self._solver is None:
@@ -88,6 +129,7 @@ class NewmarkFamily:
 
     def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
         """``n`` steps in one compiled call (``integrators/explicit.py``); explicit only."""
+        # imported here, not above: numba stays out of the registry's import (fast ``--help``)
         from topopt_gran.solve.integrators.explicit import step_block
 
         return step_block(self, system, s, dt, n, buffers, n0)
@@ -97,12 +139,13 @@ class NewmarkFamily:
         if not self.implicit and not system.velocity_dependent:
             a = acceleration(system, u_p)
             return State(s.t + dt, u_p, v_p + self.gamma * dt * a, a)
-        a, u = self._newton(system, u_p, s, dt, v_p)
-        return State(s.t + dt, u, v_p + self.gamma * dt * a, a)
+        a, u, iterations = self._newton(system, u_p, s, dt, v_p)
+        return State(s.t + dt, u, v_p + self.gamma * dt * a, a, iterations)
 
     def _newton(self, system, u_p, s: State, dt: float, v_p=None):
-        """Converged ``a_{n+1}`` and the ``u_{n+1}`` its residual was evaluated at (with
-        velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt a_{n+1}`` too)."""
+        """Converged ``a_{n+1}``, the ``u_{n+1}`` its residual was evaluated at (with
+        velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt a_{n+1}`` too), and the
+        iterations it took."""
         c = self.beta * dt * dt
         c_v = self.gamma * dt if system.velocity_dependent else 0.0
         M = system.M
@@ -119,13 +162,11 @@ class NewmarkFamily:
             R = M * a + system.internal_force(u, v)
             rnorm = np.linalg.norm(R)
             if rnorm <= self.rtol * np.linalg.norm(M * a) + self._atol:
-                self.newton_iterations += it
-                return a, u
+                return a, u, it
             if it == self.max_iter:
                 break
             if diagonal and rnorm > 0.1 * previous:
                 diagonal = False  # contraction too slow for the diagonal Jacobian
-                self.fallbacks += 1
             previous = rnorm
             if diagonal:
                 a -= R / M
@@ -167,7 +208,50 @@ class NewmarkFamily:
             x = pcg(lambda w: system.M * w + c * system.stiffness_product(u, w), rhs, 1.0 / system.M)
             if x is not None:
                 return x
-            self.fallbacks += 1
         solver = self.cholesky(system)
         solver.refactor(system.tangent_data(u, c, diag=system.M))
         return solver.solve(rhs)
+
+    def adjoint(self, system, history, response, dt: float) -> Sensitivity:
+        """The compiled sweep where the forward run was compiled, else the step-by-step one."""
+        if sweeps_compiled(self, system):
+            # imported here, not above: numba stays out of the registry's import (fast ``--help``)
+            from topopt_gran.solve.integrators.explicit_adjoint import explicit_newmark_adjoint
+
+            return explicit_newmark_adjoint(system, self, history, response, dt)
+        return newmark_adjoint(system, self, history, response, dt)
+
+
+def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
+    """The recursion of the module docstring, step by step from ``history.backward()``."""
+    beta, gamma = integ.beta, integ.gamma
+    c = beta * dt * dt
+    M = system.M
+    sens = Sensitivity.zeros(system)
+    zero = np.zeros(system.ndof)
+    mu_next, nu_next = zero, zero
+    for n, s in history.backward():
+        P = response.step_partials(n, s)
+        sens.add_partials(P)
+        gu, gv, ga = or_zero(P.gu, zero), or_zero(P.gv, zero), or_zero(P.ga, zero)
+        carry = (0.5 - beta) * dt * dt * mu_next + (1.0 - gamma) * dt * nu_next
+        if n == 0:
+            lam = (ga + carry) / M
+            sens.add_residual_term(system, lam, s.u, s.a, s.v)
+            break
+        nu = gv + dt * mu_next + nu_next
+        rhs = ga + c * (gu + mu_next) + gamma * dt * nu + carry
+        lam = integ.solve_K2(system, s.u, dt, rhs, s.v)
+        Klam, Clam = sens.add_residual_term(system, lam, s.u, s.a, s.v)
+        mu = gu - Klam + mu_next
+        mu_next, nu_next = mu, (nu if Clam is None else nu - Clam)
+    return sens
+
+
+#: Implicit average acceleration (trapezoidal rule): unconditionally stable, one Newton solve a step.
+#: Default steps: docs/accuracy.md; costs: docs/solvers.md (20 x 20 packing, 762 bodies, 117 us/step).
+NEWMARK = NewmarkFamily(beta=0.25, gamma=0.5, name="newmark", default_dt=1e-6,
+                        cost_per_particle_step_s=117e-6 / 762)
+#: Velocity Verlet (central difference): explicit, ``dt omega_max < 2``; 18.4 us/step (compiled loop).
+VERLET = NewmarkFamily(beta=0.0, gamma=0.5, name="verlet", default_dt=5e-8, stability_constant=2.0,
+                       cost_per_particle_step_s=18.4e-6 / 762)

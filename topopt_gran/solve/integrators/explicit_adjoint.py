@@ -1,7 +1,7 @@
 """The compiled backward sweeps of the explicit integrators (MODEL.md section 7).
 
-The same recursions as ``adjoint.newmark_adjoint`` (beta = 0) and
-``adjoint.rk4_adjoint``, run block by block in numba around the system's
+The same recursions as ``newmark.newmark_adjoint`` (beta = 0) and
+``rk4.rk4_adjoint``, run block by block in numba around the system's
 fused adjoint kernel (``topopt_gran.solve.compiled``), for forward runs that
 stepped in compiled blocks (``integrators/explicit.py``). The response's
 partials of a whole block come from its ``block_partials``; a worker thread
@@ -18,8 +18,8 @@ import threading
 import numpy as np
 from numba import njit
 
-from topopt_gran.adjoint.sweeps import Sensitivity
 from topopt_gran.solve.compiled import loop_factory
+from topopt_gran.solve.integrators.sensitivity import Sensitivity
 
 
 @njit(cache=True)
