@@ -812,6 +812,7 @@ def test_crash_in_objective_stops_gradient_run_with_last_good_design(tmp_path, m
 
 
 def test_crash_in_objective_at_one_design_ga_goes_on(tmp_path, monkeypatch):
+    import topopt_gran.adjoint.gradient as gradient
     import topopt_gran.reduced.functional as red
 
     real = red.simulate
@@ -827,7 +828,8 @@ def test_crash_in_objective_at_one_design_ga_goes_on(tmp_path, monkeypatch):
             raise ConvergenceError("newmark: Newton did not converge (injected at one design)")
         return real(scene, *a, props=props, **kw)
 
-    monkeypatch.setattr(red, "simulate", fails_at_one_design)
+    monkeypatch.setattr(red, "simulate", fails_at_one_design)  # forward-only evaluations
+    monkeypatch.setattr(gradient, "simulate", fails_at_one_design)  # forward runs with the adjoint's history
     out = tmp_path / "ga"
     res = _optimizer_run(out, "bga", 4)
     assert res["status"] == "max_iter" and res["n_iter"] == 4 and np.isfinite(res["objective"])
