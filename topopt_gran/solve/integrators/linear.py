@@ -24,13 +24,11 @@ class CholeskySolver:
             warnings.simplefilter("ignore")
             self.factor = analyze(pat.matrix(data), ordering_method="best")
         self._lu = None
-        self.n_factorisations = 0
 
     def refactor(self, data: np.ndarray) -> None:
         from sksparse.cholmod import CholmodNotPositiveDefiniteError
 
         A = self.system.pattern.matrix(data)
-        self.n_factorisations += 1
         try:
             self.factor.cholesky_inplace(A)
             self._lu = None
