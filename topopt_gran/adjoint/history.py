@@ -186,12 +186,17 @@ def check_history(kind) -> str:
     return kind
 
 
+def stored_bytes(ndof: int, n_steps: int) -> int:
+    """Memory of a store-all history: the states (u, v, a) of steps 0 .. n_steps in float64."""
+    return 3 * 8 * ndof * (n_steps + 1)
+
+
 def resolve_history(kind: str, ndof: int, n_steps: int) -> str:
     """``"auto"`` -> ``"store"`` if all states (u, v, a) fit in ``STORE_LIMIT_BYTES``,
     else ``"checkpoint"``; other kinds unchanged."""
     if check_history(kind) != "auto":
         return kind
-    return "store" if 3 * 8 * ndof * (n_steps + 1) <= STORE_LIMIT_BYTES else "checkpoint"
+    return "store" if stored_bytes(ndof, n_steps) <= STORE_LIMIT_BYTES else "checkpoint"
 
 
 def make_history(kind: str = "store", every: int | None = None, pool: list | None = None):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,8 +20,10 @@ import numpy as np
 from topopt_gran.adjoint.gradient import ForwardWithHistory, transient_gradient
 from topopt_gran.solve import integrators
 from topopt_gran.solve.assembly import System
-from topopt_gran.errors import InputError
-from topopt_gran.adjoint.history import check_history
+from topopt_gran.errors import InputError, TopoptGranWarning
+from topopt_gran.adjoint.history import check_history, resolve_history, stored_bytes
+from topopt_gran.model.limits import check_run
+from topopt_gran.solve.stability import hertz_validity_warning
 from topopt_gran.solve.simulate import check_time, simulate, step_count
 from topopt_gran.responses.check import check_response
 
@@ -122,21 +125,13 @@ class ReducedProblem:
     def _preflight(self, n_steps: int) -> None:
         """Before any evaluation: the transient's time and history memory within the bounds, and a
         warning if the impact is outside the Hertz model's validity (``topopt_gran.model.limits``)."""
-        from topopt_gran.adjoint.history import resolve_history
-        from topopt_gran.model.limits import check_run
-        from topopt_gran.solve.stability import hertz_validity_warning
-
         system = System(self.scene, self.props(self.x0))
         kind = resolve_history(self.history, system.ndof, n_steps)
-        history_bytes = 3 * 8 * system.ndof * (n_steps + 1) if kind == "store" else 0
+        history_bytes = stored_bytes(system.ndof, n_steps) if kind == "store" else 0
         check_run(system.n, n_steps, self.integrator, history_bytes, what=f"problem {self.problem.name!r}",
                   cost_per_particle_step_s=integrators.cost_per_particle_step(self.integrator))
         message = hertz_validity_warning(system)
         if message:
-            import warnings
-
-            from topopt_gran.errors import TopoptGranWarning
-
             warnings.warn(f"problem {self.problem.name!r}: {message}", TopoptGranWarning, stacklevel=3)
 
     def _fingerprint(self) -> str:
