@@ -248,7 +248,7 @@ def check_explicit_dt(system_or_scene, integrator: str, dt: float, v_max: float 
 
 
 def _implicit_names() -> str:
-    """``'newmark'``: the registered implicit integrators, quoted, for a message."""
+    """The registered implicit integrators' names, quoted and joined by "or", for a message."""
     return " or ".join(repr(n) for n in integrators.names(lambda integ: integ.implicit))
 
 

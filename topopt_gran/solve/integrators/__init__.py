@@ -56,7 +56,6 @@ def unregister(name: str) -> None:
     _publish()
 
 
-
 def registered(where=None) -> tuple:
     """The registered integrators, in registration order; ``where(integrator)`` filters them."""
     return tuple(integ for integ in _REGISTRY.values() if where is None or where(integ))
