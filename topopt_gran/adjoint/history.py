@@ -22,14 +22,17 @@ import queue
 
 import numpy as np
 
+from topopt_gran.errors import InputError
 from topopt_gran.solve.integrators.base import Block, State
+from topopt_gran.solve.integrators.explicit import new_block
+from topopt_gran.solve.observers import Recorder
 
 
 def _copy(s: State) -> State:
     return State(s.t, s.u.copy(), s.v.copy(), s.a.copy())
 
 
-class StoreAll:
+class StoreAll(Recorder):
     """Every state. A compiled run writes its blocks straight into buffers lent by
     ``block_buffers``; with a ``pool`` (a list kept by the caller, e.g. a reduced
     problem) the buffers of one evaluation are reused by the next, since touching
@@ -46,8 +49,6 @@ class StoreAll:
 
     def block_buffers(self, rows: int, ndof: int) -> Block:
         """Buffers for the next compiled block (``record_block(..., copy=False)`` keeps them)."""
-        from topopt_gran.solve.integrators.explicit import new_block
-
         for i, b in enumerate(self.pool or ()):
             if b.u.shape == (rows, ndof):
                 return self.pool.pop(i)
@@ -98,7 +99,7 @@ class StoreAll:
         return self.count
 
 
-class Checkpointed:
+class Checkpointed(Recorder):
     name = "checkpoint"
 
     def __init__(self, every: int | None = None):
@@ -143,8 +144,6 @@ class Checkpointed:
         buffers of ``k`` rows (a segment's length at most). With one buffer each block
         must be consumed before the next is asked for; with more, the generator may
         run ahead and waits for ``release`` before it reuses a buffer."""
-        from topopt_gran.solve.integrators.explicit import new_block
-
         free = queue.Queue()
         for _ in range(n_buffers):
             free.put(new_block(self.k, self.system.ndof))
@@ -184,10 +183,13 @@ HISTORY_KINDS = ("store", "checkpoint", "auto")
 
 def check_history(kind) -> str:
     if kind not in HISTORY_KINDS:
-        from topopt_gran.errors import InputError
-
         raise InputError(f"history={kind!r}: use 'store', 'checkpoint' or 'auto'")
     return kind
+
+
+def stored_bytes(ndof: int, n_steps: int) -> int:
+    """Memory of a store-all history: the states (u, v, a) of steps 0 .. n_steps in float64."""
+    return 3 * 8 * ndof * (n_steps + 1)
 
 
 def resolve_history(kind: str, ndof: int, n_steps: int) -> str:
@@ -195,7 +197,7 @@ def resolve_history(kind: str, ndof: int, n_steps: int) -> str:
     else ``"checkpoint"``; other kinds unchanged."""
     if check_history(kind) != "auto":
         return kind
-    return "store" if 3 * 8 * ndof * (n_steps + 1) <= STORE_LIMIT_BYTES else "checkpoint"
+    return "store" if stored_bytes(ndof, n_steps) <= STORE_LIMIT_BYTES else "checkpoint"
 
 
 def make_history(kind: str = "store", every: int | None = None, pool: list | None = None):

@@ -19,6 +19,7 @@ from topopt_gran.cli import commands as cli_commands
 from topopt_gran.cli.common import SET_HELP, add_common
 from topopt_gran.errors import InputError, Terminated, TopoptGranError, TopoptGranWarning
 from topopt_gran.io.files import to_jsonable, write_json
+from topopt_gran.solve.integrators import names as integrator_names
 
 
 def cmd_list(args):
@@ -183,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
                                         "print its outputs")
     p.add_argument("problem", help="a problem name (see `list`) or a path to a problem module")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
-    p.add_argument("--integrator", default=None, choices=["newmark", "rk4", "verlet"],
+    p.add_argument("--integrator", default=None, choices=integrator_names(),
                    help="time integrator (default: the problem's, else newmark)")
     p.add_argument("--dt", type=float, default=None,
                    help="time step in s (default: the problem's for its integrator, else the integrator's)")

@@ -30,9 +30,10 @@ import sys
 from topopt_gran.cli.common import SET_HELP, add_common
 from topopt_gran.errors import InputError
 from topopt_gran.io.files import to_jsonable, write_json
-from topopt_gran.model.problem import parse_set
 from topopt_gran.io.paths import check_output_file
+from topopt_gran.model.problem import parse_set
 from topopt_gran.optim import optimizer_class, optimizer_names
+from topopt_gran.solve.integrators import names as integrator_names
 from topopt_gran.studies.defaults import DEFAULT_OPTIMIZER, GRADCHECK_H, GRADCHECK_TOL
 
 
@@ -58,7 +59,7 @@ def _common(p, integrator=True):
     p.add_argument("problem", help="an optimisation problem (see `list`) or a path to a problem module")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     if integrator:
-        p.add_argument("--integrator", default=None, choices=["newmark", "verlet", "rk4"],
+        p.add_argument("--integrator", default=None, choices=integrator_names(),
                        help="time integrator (default: the problem's)")
 
 

@@ -37,8 +37,9 @@ import sys
 from topopt_gran.cli.common import add_common
 from topopt_gran.errors import InputError, RunFailed
 from topopt_gran.io.lock import RunLock
-from topopt_gran.model.problem import parse_set
 from topopt_gran.io.paths import check_output_dir, check_output_file
+from topopt_gran.model.problem import parse_set
+from topopt_gran.solve.integrators import names as integrator_names
 
 
 def cmd_sweep(args):
@@ -83,7 +84,7 @@ def register(subparsers):
                    help="a swept parameter and its values (repeatable: the cartesian product is run)")
     p.add_argument("--fix", action="append", metavar="KEY=VALUE",
                    help="a parameter fixed for every row (repeatable; default: the problem's values)")
-    p.add_argument("--integrator", default="newmark", choices=["newmark", "rk4", "verlet"], help="time integrator")
+    p.add_argument("--integrator", default="newmark", choices=integrator_names(), help="time integrator")
     p.add_argument("--dt", type=float, default=None, help="time step in s (default: the integrator's)")
     p.add_argument("--t-end", type=float, default=None, help="end time in s (default: the problem's)")
     p.add_argument("--scheduler", default="inprocess", metavar="inprocess|processes|local|ADDRESS",

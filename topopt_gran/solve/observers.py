@@ -40,6 +40,15 @@ class Observer:
         return 0
 
 
+class Recorder:
+    """What the forward loop hands every step to for a backward sweep (``topopt_gran.adjoint.history``):
+    ``record(n, state)`` and ``record_block(block, copy)``. ``block_buffers(rows, ndof)``, where a
+    recorder has it, lends the buffers it keeps, so a compiled run writes its blocks straight into
+    them; ``None``: the run writes to its own buffer and the recorder copies."""
+
+    block_buffers = None
+
+
 class EnergyDrift(Observer):
     """Largest relative deviation of the total energy from its initial value.
 

@@ -24,6 +24,7 @@ from topopt_gran.io.files import to_jsonable, write_json
 from topopt_gran.model.parameters import check_value, specs_of
 from topopt_gran.model.problem import (build_problem, check_overrides, convert_value, load_problem_module,
                                        problem_label, problem_parameters)
+from topopt_gran.solve.integrators import names as integrator_names
 from topopt_gran.solve.simulate import check_time
 from topopt_gran.studies.forward import run_problem
 
@@ -86,7 +87,7 @@ def check_sweep_args(problem, axes, integrator, dt, t_end, scheduler, n_workers,
     if not isinstance(axes, (list, tuple)) or not axes or not all(
             isinstance(a, (list, tuple)) and len(a) == 2 and isinstance(a[1], (list, tuple)) and a[1] for a in axes):
         raise InputError(f"axes={axes!r:.80}: give [(parameter, [values ...]), ...] (--set key=v1,v2,...)")
-    check_arg("integrator", integrator, str, Param("time integrator", choices=("newmark", "verlet", "rk4")))
+    check_arg("integrator", integrator, str, Param("time integrator", choices=integrator_names()))
     for name, value, what in (("dt", dt, "time step"), ("t_end", t_end, "time")):
         if value is not None:
             check_time(name, value, what)
