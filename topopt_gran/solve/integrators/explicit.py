@@ -26,6 +26,16 @@ def _store(r, i, u, v, a, U, V, A):
     return u[i] * u[i] + v[i] * v[i]
 
 
+@njit(inline="always")
+def _kept(r, norm, pe, PE):
+    """Whether row r is finite (``norm``: the sum of ``_store``'s squares); if so its potential
+    energy ``pe`` is kept."""
+    if not np.isfinite(norm):
+        return False
+    PE[r] = pe
+    return True
+
+
 def _make_block_loop(force):
     @njit(nogil=True)  # the adjoint's prefetch thread recomputes segments while the sweep runs
     def run(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
@@ -45,9 +55,8 @@ def _make_block_loop(force):
                 a[i] = -(f[i] * free[i]) / M[i]
                 v[i] = v[i] + c_v1 * a[i]
                 norm += _store(r, i, u, v, a, U, V, A)
-            if not np.isfinite(norm):
+            if not _kept(r, norm, pe, PE):
                 return r
-            PE[r] = pe
         return U.shape[0]
 
     return run
@@ -123,9 +132,8 @@ def _make_rk4_block_loop(force):
             for i in range(n_dof):
                 a[i] = -(f[i] * free[i]) / M[i]
                 norm += _store(r, i, u, v, a, U, V, A)
-            if not np.isfinite(norm):
+            if not _kept(r, norm, pe, PE):
                 return r
-            PE[r] = pe
         return U.shape[0]
 
     return run
