@@ -1,4 +1,5 @@
-"""The element contract and the element-type registry.
+"""The element contract: what an element type computes for the assembly, and how a type is found
+by name (the registry). One job: the boundary between the generic core and every element.
 
 An element type is a family of small nonlinear elements (a Hertz contact, a
 wall contact, a dashpot ...) evaluated *vectorised over a whole group*. The
