@@ -33,8 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from topopt_gran.cli_optimize import optimize, reduced_problem
-from topopt_gran.io import to_jsonable
+from topopt_gran.studies.optimize import optimize
+from topopt_gran.studies.prepare import reduced_problem
+from topopt_gran.io.files import to_jsonable
 
 PROBLEMS = {
     "dispersion": {"n_max": 20},

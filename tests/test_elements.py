@@ -1,10 +1,13 @@
-"""Issue 16: the element contract completed -- velocity-dependent elements (dashpot, damper) with
-their adjoint terms, stability from each element's own tangent, elements of the user's own.
+"""The element contract: every registered element type's derivatives against central differences;
+velocity-dependent elements (dashpot, damper) with their adjoint terms, stability from each
+element's own tangent, elements of the user's own.
 
-The dashpot's adjoint is checked against central differences on a precompressed chain whose
-contacts stay closed (so the dashpots stay active and f is smooth), for every integrator; its
-energy loss against the closed-form coefficient of restitution of a linear spring-dashpot
-collision, and with Hertz's law against an independent high-accuracy ODE integration.
+``test_element_derivatives`` (scikit-fem's TestDerivatives) runs over the element registry, so a
+new element type is checked by registering it. The dashpot's adjoint is checked against central
+differences on a precompressed chain whose contacts stay closed (so the dashpots stay active and
+f is smooth), for every integrator; its energy loss against the closed-form coefficient of
+restitution of a linear spring-dashpot collision, and with Hertz's law against an independent
+high-accuracy ODE integration.
 """
 from __future__ import annotations
 
@@ -13,16 +16,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topopt_gran import lattice
+from topopt_gran.batch.differences import central_difference
+from topopt_gran.model import lattice
 from topopt_gran.design import TwoPhase, parametrise
-from topopt_gran.element import load_element_file
-from topopt_gran.observers import Observer, ProbeSignals
-from topopt_gran.problem import Problem, build_problem
-from topopt_gran.reduced import OptimizationSpec, ReducedProblem
-from topopt_gran.responses import NestedPNorm, ParticleEnergy, Target
-from topopt_gran.simulate import simulate
+from topopt_gran.model.element import (ElementGroup, ElementType, element_types, get_element_type,
+                                      load_element_file)
+from topopt_gran.model.scene import ParticleProps
+from topopt_gran.solve.observers import Observer, ProbeSignals
+from topopt_gran.model.problem import Problem, build_problem
+from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.solve.simulate import simulate
 
 ROOT = Path(__file__).resolve().parent.parent
+LINEAR_SPRING = ROOT / "examples" / "linear_spring.py"
 DT = {"newmark": 2e-6, "verlet": 1e-7, "rk4": 2e-7}
 PRECOMPRESSION = 4e-6
 
@@ -69,10 +76,171 @@ def reduced(scene, param, integrator, t_end=1.5e-4):
     return ReducedProblem(Problem("damped", scene, t_end, optimization=spec))
 
 
-def central(f, x, i, h):
-    e = np.zeros_like(x)
-    e[i] = h
-    return (f(x + e) - f(x - e)) / (2 * h)
+# ------------------------------------------------------------------ every registered type's derivatives
+def registered_element_types() -> list[str]:
+    """The registry (built-in types, installed plugins) plus the user type of examples/."""
+    load_element_file(LINEAR_SPRING)
+    return sorted(element_types())
+
+
+def _unit(rng, shape):
+    x = rng.normal(size=shape)
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+#: displacement scales of the sample states: every built-in contact compressed (its delta0 and
+#: R_i + R_j >= 0.2 against relative motions ~0.03), or some apart (motions ~0.2)
+MOTION = {"compressed": 0.02, "mixed": 0.15}
+
+
+def element_sample(etype: ElementType, dim: int, motion: float, n_el: int = 6, seed: int = 0) -> dict:
+    """``n_el`` elements of ``etype``, each on nodes of its own: a type's static data from its
+    ``data_shapes`` (vectors unit, scalars in [0.2, 0.4]), an element's nodes 0.2 apart,
+    displacements ~``motion``, velocities ~1 (no element within the differences' step of a kink:
+    the seed is fixed)."""
+    rng = np.random.default_rng(seed)
+    k = etype.n_nodes
+    n = n_el * k
+    offsets = 0.2 * _unit(rng, (n_el, k, dim)) * (np.arange(k) > 0)[None, :, None]
+    X = (rng.normal(size=(n_el, 1, dim)) + offsets).reshape(n, dim)
+    data = {}
+    for key, shape in etype.data_shapes.items():
+        trail = tuple(dim if s == "d" else s for s in shape)
+        data[key] = _unit(rng, (n_el,) + trail) if trail == (dim,) else rng.uniform(0.2, 0.4, (n_el,) + trail)
+    group = ElementGroup(etype.name, np.arange(n).reshape(n_el, k), data)
+    props = ParticleProps(*(rng.uniform(0.2, 0.4, n) for _ in range(4)))
+    return {"group": group, "X": X, "props": props, "params": etype.parameters(group, props),
+            "u": motion * rng.normal(size=(n, dim)), "v": rng.normal(size=(n, dim))}
+
+
+def _provided(method, *args):
+    """``method(*args)``, or None where the type does not provide it (NotImplementedError)."""
+    try:
+        return method(*args)
+    except NotImplementedError:
+        return None
+
+
+def fd_local(f, x, h):
+    """Central differences of ``f`` (values with a leading element axis) with respect to every
+    column of ``x`` ``(n_el, ncol)``, all elements at once (each element has variables of its
+    own): ``f(x).shape + (ncol,)``."""
+    return np.stack([central_difference(f, x, (slice(None), a), h) for a in range(x.shape[1])], axis=-1)
+
+
+def assert_derivative(analytic, fd, what):
+    if analytic is None:  # not provided by this type
+        return
+    scale = max(np.abs(fd).max(initial=0.0), np.abs(analytic).max(initial=0.0), 1e-300)
+    np.testing.assert_allclose(analytic, fd, rtol=1e-6, atol=1e-7 * scale, err_msg=what)
+
+
+@pytest.mark.parametrize("state", sorted(MOTION))
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("kind", registered_element_types())
+def test_element_derivatives(kind, dim, state):
+    """Force = dphi/du, tangent = dS/du, the scalar force's gradient, the parameter derivatives
+    (and d param / d prop), and for velocity-dependent types C = dD/dv, dD/du, dD/dp, all by
+    central differences; and the accumulating kernels equal their local definitions."""
+    et = get_element_type(kind)
+    smp = element_sample(et, dim, MOTION[state])
+    g, X, p, u, v = (smp[k] for k in ("group", "X", "params", "u", "v"))
+    loaded = et.damping_force(u, v, X, g, p) if et.velocity_dependent else et.local_force(u, X, g, p)
+    assert np.abs(loaded).max() > 0, "the sample state loads the elements"
+    assert_state_derivatives(et, smp)
+    assert_parameter_derivatives(et, smp)
+    if et.velocity_dependent:
+        assert_damping_derivatives(et, smp)
+    assert_kernels_match_their_definitions(et, smp)
+
+
+H = 1e-6  # the differences' step in u and v (the sample's lengths are ~0.2)
+
+
+def _local_rows(smp, field):
+    """``field`` ``(n, d)`` as element-local dof rows ``(n_el, nd)`` (each element has nodes of its
+    own), and the map back."""
+    x = smp[field]
+    return x.reshape(len(smp["group"]), -1), lambda rows: rows.reshape(x.shape)
+
+
+def assert_state_derivatives(et, smp):
+    g, X, p, u = (smp[k] for k in ("group", "X", "params", "u"))
+    ul, at = _local_rows(smp, "u")
+    assert_derivative(et.local_force(u, X, g, p), fd_local(lambda x: et.energy(at(x), X, g, p), ul, H), "S = dphi/du")
+    assert_derivative(et.local_stiffness(u, X, g, p),
+                      fd_local(lambda x: et.local_force(at(x), X, g, p), ul, H), "K = dS/du")
+    assert_derivative(_provided(et.force_magnitude_grad, u, X, g, p),
+                      fd_local(lambda x: et.force_magnitude(at(x), X, g, p), ul, H), "dF/du")
+
+
+def assert_parameter_derivatives(et, smp):
+    """d(phi, S, F)/dp, and dp/dprop of every node for each property the parameters depend on."""
+    g, X, props, p, u = (smp[k] for k in ("group", "X", "props", "params", "u"))
+    hp = H * np.abs(p).max(initial=1.0)
+    for what, f, grad in (("dphi/dp", et.energy, et.energy_param_grad), ("dS/dp", et.local_force, et.force_param_grad),
+                          ("dF/dp", et.force_magnitude, et.force_magnitude_param_grad)):
+        analytic = _provided(grad, u, X, g, p)  # (n_el, n_par, ...): the parameter axis last, as fd_local's
+        assert_derivative(None if analytic is None else np.moveaxis(analytic, 1, -1),
+                          fd_local(lambda q, f=f: f(u, X, g, q), p, hp), what)
+    for prop, analytic in et.param_prop_grad(g, props).items():  # (n_el, n_par, k)
+
+        def params_at(x, prop=prop):
+            return et.parameters(g, ParticleProps(**{**vars(props), prop: x.ravel()}))
+
+        base = getattr(props, prop).reshape(len(g), -1)
+        assert_derivative(analytic, fd_local(params_at, base, H * np.abs(base).max()), f"dp/d{prop}")
+
+
+def assert_damping_derivatives(et, smp):
+    g, X, p, u, v = (smp[k] for k in ("group", "X", "params", "u", "v"))
+    (ul, at), (vl, _) = _local_rows(smp, "u"), _local_rows(smp, "v")
+    assert_derivative(et.local_damping(u, v, X, g, p),
+                      fd_local(lambda x: et.damping_force(u, at(x), X, g, p), vl, H), "C = dD/dv")
+    assert_derivative(et.damping_stiffness(u, v, X, g, p),
+                      fd_local(lambda x: et.damping_force(at(x), v, X, g, p), ul, H), "dD/du")
+    assert_derivative(np.moveaxis(et.damping_param_grad(u, v, X, g, p), 1, -1),
+                      fd_local(lambda q: et.damping_force(u, v, X, g, q), p, H * np.abs(p).max(initial=1.0)),
+                      "dD/dp")
+
+
+def _same(got, ref, what):
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max(initial=0.0), err_msg=what)
+
+
+def _accumulated(method, et, *args):
+    """``(returned, out)`` of an accumulating kernel ``method(et, *args, out)`` from zeros."""
+    out = np.zeros_like(args[0])
+    return method(et, *args, out), out
+
+
+def assert_kernels_match_their_definitions(et, smp):
+    """A type's own (fused) kernels give what the contract's defaults compute from its local
+    force, tangent and parameter derivatives (checked above by central differences)."""
+    g, X, p, u, v = (smp[k] for k in ("group", "X", "params", "u", "v"))
+    rng = np.random.default_rng(1)
+    w_el, lam = rng.normal(size=len(g)), rng.normal(size=u.shape)
+    pe, out = _accumulated(type(et).add_force, et, u, X, g, p)
+    _same(out, _accumulated(ElementType.add_force, et, u, X, g, p)[1], "add_force")
+    assert pe == pytest.approx(et.energy(u, X, g, p).sum(), rel=1e-12, abs=1e-300)
+    for name in ("energy_vjp", "stiffness_product", "adjoint_products"):
+        args = (u, X, g, p, w_el if name == "energy_vjp" else lam)
+        (mine, mine_out), (ref, ref_out) = (_accumulated(m, et, *args)
+                                            for m in (getattr(type(et), name), getattr(ElementType, name)))
+        _same(mine_out, ref_out, name)
+        if ref is not None:
+            _same(mine, ref, name + " (parameters)")
+    _same(et.force_param_vjp(u, X, g, p, lam), ElementType.force_param_vjp(et, u, X, g, p, lam), "force_param_vjp")
+    if et.velocity_dependent:
+        power, out = _accumulated(type(et).add_damping_force, et, u, v, X, g, p)
+        ref_power, ref = _accumulated(ElementType.add_damping_force, et, u, v, X, g, p)
+        _same(out, ref, "add_damping_force")
+        assert power == pytest.approx(ref_power, rel=1e-12)
+        outs = [np.zeros_like(u) for _ in range(4)]
+        gp = et.damping_adjoint_products(u, v, X, g, p, lam, outs[0], outs[1])
+        gp_ref = ElementType.damping_adjoint_products(et, u, v, X, g, p, lam, outs[2], outs[3])
+        for a, b, what in ((outs[0], outs[2], "dD/du^T lam"), (outs[1], outs[3], "C^T lam"), (gp, gp_ref, "dD/dp")):
+            _same(a, b, "damping_adjoint_products: " + what)
 
 
 @pytest.mark.parametrize("integrator", ["newmark", "verlet", "rk4"])
@@ -89,8 +257,8 @@ def test_damped_adjoint_matches_central_differences(integrator):
     f = lambda z: rp.evaluate(z)["objective"]  # noqa: E731
     worst = 0.0
     for i in np.argsort(-np.abs(g))[:3]:
-        d = central(f, x, i, 1e-5)
-        assert abs(central(f, x, i, 5e-6) - d) < 1e-7 * abs(d)  # FD itself converged
+        d = central_difference(f, x, i, 1e-5)
+        assert abs(central_difference(f, x, i, 5e-6) - d) < 1e-7 * abs(d)  # FD itself converged
         worst = max(worst, abs(d - g[i]) / abs(d))
     assert worst <= 1e-6, worst
     # the damping matters to the gradient: the undamped scene's differs by far more than 1e-6
@@ -102,8 +270,8 @@ def test_damped_adjoint_matches_central_differences(integrator):
 @pytest.mark.parametrize("integrator", ["newmark", "verlet", "rk4"])
 def test_gradient_with_respect_to_the_damping_coefficients(integrator):
     """df/dc of every dashpot and damper (the elements' own parameter) against central differences."""
-    from topopt_gran.adjoint import transient_gradient
-    from topopt_gran.assembly import System
+    from topopt_gran.adjoint.gradient import transient_gradient
+    from topopt_gran.solve.assembly import System
 
     sc, _ = damped_chain()
     t_end = 1.5e-4
@@ -127,7 +295,7 @@ def test_gradient_with_respect_to_the_damping_coefficients(integrator):
     for group, k in (("dashpots", 2), ("dampers", 1)):
         c = sc.elements[group].data["c"][k]
         h = 1e-4 * c
-        fd = (value(group, k, c + h) - value(group, k, c - h)) / (2 * h)
+        fd = central_difference(lambda cs: value(group, k, cs[0]), np.array([c]), 0, h)
         adj = res.sensitivity.g_params[names.index(group)][k, 0]
         assert adj == pytest.approx(fd, rel=1e-6), (group, adj, fd)
 
@@ -145,7 +313,7 @@ def test_linear_spring_dashpot_collision_matches_the_closed_form_restitution(c):
     to zero); the energy the dashpot took out is (1 - e^2) of the relative kinetic energy. The
     dashpot switches on and off with the contact inside a step: a first-order error ~ c dt / m_eff
     (6e-5 of e at zeta = 0.3, dt = 1e-8 s), hence 1e-4."""
-    from topopt_gran.run import run_problem
+    from topopt_gran.studies.forward import run_problem
 
     prob = linear_spring_problem(c)
     out = run_problem(prob, integrator="verlet", dt=1e-8)
@@ -193,8 +361,8 @@ def test_a_user_element_runs_with_every_integrator_and_its_stability_limit_is_it
     import math
 
     from topopt_gran.errors import InstabilityError
-    from topopt_gran.run import run_problem
-    from topopt_gran.stability import explicit_dt_limit
+    from topopt_gran.studies.forward import run_problem
+    from topopt_gran.solve.stability import explicit_dt_limit
 
     prob = linear_spring_problem(0.0)
     m = prob.scene.props.mass[0]
@@ -212,8 +380,8 @@ def test_a_user_element_runs_with_every_integrator_and_its_stability_limit_is_it
 def test_default_peak_tangent_search_finds_the_hertz_closed_form(geometry, walls):
     """The contract's default (a search over the element's own energy and tangent) gives what the
     Hertz types compute in closed form."""
-    from topopt_gran.assembly import System
-    from topopt_gran.element import ElementType
+    from topopt_gran.solve.assembly import System
+    from topopt_gran.model.element import ElementType
 
     sc = build_problem("chain_1d", {"n": 5, "geometry": geometry, "walls": walls}).scene
     for bg in System(sc).groups:
@@ -228,7 +396,7 @@ def test_rk4_limit_with_damping_and_verlet_limit_without_it():
     """A free bead on a strong damper: RK4 is explicit in C (the real eigenvalue -c/m must stay in its
     region, which ends at -2.785), Verlet treats C implicitly (no limit from it)."""
     from topopt_gran.errors import InstabilityError
-    from topopt_gran.stability import RK4_LEFT_RADIUS, explicit_dt_limit, rk4_left_radius
+    from topopt_gran.solve.stability import RK4_LEFT_RADIUS, explicit_dt_limit, rk4_left_radius
 
     assert rk4_left_radius() == pytest.approx(RK4_LEFT_RADIUS, abs=1e-4) and RK4_LEFT_RADIUS < 2.785
     sc = lattice.build_scene(lattice.chain_layout(1))
@@ -255,7 +423,7 @@ def test_rk4_limit_with_damping_and_verlet_limit_without_it():
 
 # ------------------------------------------------------------------ elements of your own, and bad input
 def test_registering_element_types_refuses_what_would_go_wrong_silently(tmp_path):
-    from topopt_gran.element import ElementType, get_element_type, register
+    from topopt_gran.model.element import ElementType, get_element_type, register
     from topopt_gran.errors import InputError
 
     class Impostor(ElementType):
@@ -270,7 +438,7 @@ def test_registering_element_types_refuses_what_would_go_wrong_silently(tmp_path
 
     with pytest.raises(InputError, match="has no name"):
         register(Nameless())
-    with pytest.raises(InputError, match="instance of a topopt_gran.element.ElementType"):
+    with pytest.raises(InputError, match="instance of a topopt_gran.model.element.ElementType"):
         register(object())
     with pytest.raises(InputError, match="unknown element type 'nope'; known: .*dashpot.*entry point"):
         get_element_type("nope")
@@ -305,7 +473,7 @@ def test_vtk_writes_every_element_parameter_under_its_name_and_nan_where_absent(
     """Was: design.vtu wrote A = 0 for a user's element type."""
     import meshio
 
-    from topopt_gran.export.vtk import element_type_codes, write_design
+    from topopt_gran.io.vtk import element_type_codes, write_design
 
     prob = linear_spring_problem(30.0)
     mesh = meshio.read(write_design(tmp_path / "d.vtu", prob.scene))

@@ -16,7 +16,7 @@ Files in a run directory:
   value, one JSON line each, appended as they happen. ``state.json`` records
   how many bytes of it belong to the saved run (the commit point), so a
   resumed run replays exactly those calls (see :class:`EvaluationLog`).
-- ``run.lock``: the owner of the directory while a run writes it (``topopt_gran.lock``).
+- ``run.lock``: the owner of the directory while a run writes it (``topopt_gran.io.lock``).
 
 JSON is strict (no ``NaN``/``Infinity`` literals): non-finite floats are
 written as the strings ``"inf"``, ``"-inf"`` and ``"nan"`` and read back by
@@ -34,9 +34,9 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from ..io import to_jsonable, write_atomic  # noqa: F401  (to_jsonable re-exported)
-from ..errors import InputError
-from ..validation import _reason, output_error
+from topopt_gran.io.files import to_jsonable, write_atomic
+from topopt_gran.errors import InputError
+from topopt_gran.io.paths import os_reason, output_error
 
 STATE_FILE = "state.json"
 HISTORY_FILE = "history.csv"
@@ -46,12 +46,9 @@ STATE_FORMAT = 1
 
 
 # ---------------------------------------------------------------- atomic I/O
-atomic_write_text = write_atomic  # the one implementation lives in topopt_gran.io
-
-
 def write_json_atomic(path: Path | str, obj: Any) -> None:
     """Serialise ``obj`` (numpy allowed) as strict JSON and write it atomically."""
-    atomic_write_text(path, json.dumps(to_jsonable(obj), indent=1, allow_nan=False) + "\n")
+    write_atomic(path, json.dumps(to_jsonable(obj), indent=1, allow_nan=False) + "\n")
 
 
 def as_float_array(values: Iterable) -> np.ndarray:
@@ -68,7 +65,7 @@ def write_history_csv(path: Path | str, rows: Sequence[Mapping[str, Any]]) -> No
     writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
+    write_atomic(path, buf.getvalue())
 
 
 # ------------------------------------------------------------- run directory
@@ -86,11 +83,11 @@ def writable_dir(out_dir: Path | str) -> Path:
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / ".write_test", "ok\n")
+        write_atomic(out / ".write_test", "ok\n")
         (out / ".write_test").unlink()
     except OSError as exc:
         raise InputError(
-            f"output directory {out} cannot be written ({_reason(str(out), exc)}); "
+            f"output directory {out} cannot be written ({os_reason(str(out), exc)}); "
             "choose a writable directory with --out"
         ) from exc
     return out
@@ -181,14 +178,18 @@ def save_run(out_dir: Path, state: Mapping[str, Any]) -> None:
     A failed write (e.g. a full disk) raises :class:`OutputError`; the previous
     ``state.json`` is intact (atomic writes), so the run can be resumed from it.
     """
-    for name, write, data in ((HISTORY_FILE, write_history_csv, state["history"]),
-                              (STATE_FILE, write_json_atomic, state)):
-        try:
-            write(out_dir / name, data)
-        except OSError as exc:
-            raise output_error(out_dir / name, exc, "the optimisation state",
-                               f"; the previous {STATE_FILE} in {out_dir} is intact: make room and continue "
-                               "with --resume (resume=True)") from exc
+    keep = f"; the previous {STATE_FILE} in {out_dir} is intact: make room and continue with --resume (resume=True)"
+    _write_or_report(out_dir / HISTORY_FILE, write_history_csv, state["history"], "the optimisation state", keep)
+    _write_or_report(out_dir / STATE_FILE, write_json_atomic, state, "the optimisation state", keep)
+
+
+def _write_or_report(path: Path, write, data, what: str, keep: str) -> None:
+    """``write(path, data)``; an OSError (a full disk ...) becomes one :class:`OutputError` that says
+    what was kept."""
+    try:
+        write(path, data)
+    except OSError as exc:
+        raise output_error(path, exc, what, keep) from exc
 
 
 def load_state(out_dir: Path | str) -> dict:
@@ -383,9 +384,6 @@ def check_resumable(state: Mapping[str, Any], optimizer: str, fingerprint: str,
 def write_failed_design(out_dir: Path | None, record: Mapping[str, Any]) -> None:
     """Save the design at which an evaluation raised, with its error message."""
     if out_dir is not None:
-        try:
-            write_json_atomic(out_dir / FAILED_FILE, record)
-        except OSError as exc:
-            raise output_error(out_dir / FAILED_FILE, exc, "the failed design",
-                               f" after: {record.get('error')}; the previous {STATE_FILE} is intact: "
-                               "make room and continue with --resume") from exc
+        _write_or_report(out_dir / FAILED_FILE, write_json_atomic, record, "the failed design",
+                         f" after: {record.get('error')}; the previous {STATE_FILE} is intact: "
+                         "make room and continue with --resume")

@@ -1,0 +1,4 @@
+"""The transient discrete adjoint: the history the forward run records and the gradient with respect
+to the particle properties (forward run with history, the integrator's own backward sweep, df/dprops).
+
+The sweeps themselves belong to their integrators (``topopt_gran.solve.integrators``)."""

@@ -1,0 +1,305 @@
+"""Response functions of the transient: nested p-norm objectives (MODEL.md section 5).
+
+    f(x) = sum_k alpha_k [ sum_{j in target k} ( sum_n w_n fhat_{j,n}^T )^{S/T} ]^{1/S}
+
+with ``w_n = 1`` over steps ``n = 1..N`` (``time="sum"``, the reference
+definition; its value depends on dt) or the trapezoid weights ``dt/2, dt, ...,
+dt, dt/2`` over ``n = 0..N`` (``time="integral"``: a second-order time
+integral, comparable across time steps and solvers). ``mode="average"`` is ``S = T = 1`` divided by
+the number of terms (targets x steps, or targets x t_end for the integral).
+
+The ``fhat`` are the values of per-step quantities (``responses.quantities``).
+A response is an observer: it accumulates ``fhat`` during the forward run (no
+history) and hands the backward sweep the per-step partials (:class:`Response`).
+Plain peaks of a quantity (:class:`PeakValue`, :class:`PeakTrace`) are observers
+for reporting, not differentiated.
+
+Values are scaled by ``ref`` (default: the first target quantity's
+``reference``, the input energy for energies, 1 for forces) and accumulated
+with the running maximum factored out, so exponents up to 32 neither under-
+nor overflow.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from topopt_gran.errors import InputError
+from topopt_gran.responses.quantities import (BlockPartials, ParticleEnergy, Partials, Quantity,  # noqa: F401
+                                              ReactionForce, merge)
+from topopt_gran.solve.observers import Observer
+
+# ParticleEnergy and ReactionForce live in responses.quantities; imported here too for the
+# callers of ``topopt_gran.responses.pnorm`` (problem modules, benchmarks) that name them so.
+
+
+class Aggregate(enum.Enum):
+    """How the items and steps are combined (``NestedPNorm(mode=...)``)."""
+
+    PNORM = "pnorm"  # the nested p-norm
+    AVERAGE = "average"  # S = T = 1, divided by the number of terms
+
+
+class TimeMeasure(enum.Enum):
+    """The weights of the steps (``NestedPNorm(time=...)``)."""
+
+    SUM = "sum"  # 1 for every step after the first (the reference definition)
+    INTEGRAL = "integral"  # the trapezoid rule: a time integral, comparable across dt
+
+
+def _parse(kind: type[enum.Enum], value, message: str):
+    """``value`` (a member or its string) as a member of ``kind``, else InputError(message)."""
+    try:
+        return kind(value)
+    except ValueError:
+        raise InputError(message) from None
+
+
+def _weighted_sum(w, rows: np.ndarray) -> np.ndarray:
+    """``w rows`` for one row and its weight, ``w @ rows`` for rows ``(r, m)`` and weights ``(r,)``."""
+    return w @ rows if isinstance(w, np.ndarray) else w * rows
+
+
+class Response(Observer):
+    """An observer whose value the transient adjoint differentiates.
+
+    Forward: ``start / record / record_block / result`` (``Observer``). Backward:
+    ``prepare_adjoint()`` once, then ``step_partials(n, state)`` for the steps of a
+    step-by-step sweep, or ``block_partials(block)`` for the blocks of a compiled one
+    (here from the step partials, row by row).
+    """
+
+    def prepare_adjoint(self) -> None:
+        raise NotImplementedError
+
+    def step_partials(self, n: int, state) -> Partials:
+        raise NotImplementedError
+
+    def block_partials(self, blk) -> BlockPartials:
+        return BlockPartials.from_steps([self.step_partials(blk.n0 + r, blk.state(r)) for r in range(len(blk))],
+                                        blk.u.shape[1])
+
+
+# --- the nested p-norm -----------------------------------------------------------------
+@dataclass
+class Target:
+    quantity: Quantity  # ParticleEnergy | ReactionForce | ...
+    alpha: float = 1.0  # +1 minimise, -1 maximise
+    name: str = ""
+
+
+@dataclass
+class NestedPNorm(Response):
+    """The nested p-norm of the module docstring; ``mode`` and ``time`` take an
+    :class:`Aggregate` / :class:`TimeMeasure` or its string."""
+
+    targets: list
+    S: float = 8.0
+    T: float = 8.0
+    mode: Aggregate = Aggregate.PNORM
+    time: TimeMeasure = TimeMeasure.SUM
+    ref: float | None = None
+
+    def __post_init__(self):
+        self.mode = _parse(Aggregate, self.mode, f"objective mode {self.mode!r}: use 'pnorm' or 'average'")
+        self.time = _parse(TimeMeasure, self.time,
+                           f"objective time measure {self.time!r}: use 'sum' or 'integral'")
+        if not self.targets:
+            raise InputError("an objective needs at least one target")
+        if self.mode is Aggregate.PNORM and not (self.S >= 1 and self.T >= 1):
+            raise InputError(f"p-norm exponents S={self.S}, T={self.T} must be >= 1")
+
+    @property
+    def _average(self) -> bool:
+        return self.mode is Aggregate.AVERAGE
+
+    # forward --------------------------------------------------------------------
+    def start(self, system, n_steps: int, dt: float):
+        for t in self.targets:
+            t.quantity.bind(system)
+        if self.ref is None:
+            self.ref = self.targets[0].quantity.reference(system)
+        self.dt, self.n_steps = dt, n_steps
+        self._s = [[] for _ in self.targets]  # s at every step, for the backward sweep (small)
+        self.M = [np.zeros(len(t.quantity)) for t in self.targets]  # running max of s
+        self.acc = [np.zeros(len(t.quantity)) for t in self.targets]  # sum w (s/M)^T
+
+    def weight(self, n: int) -> float:
+        """Time weight of step n: 1 for n >= 1 (``sum``), or the trapezoid rule
+        ``dt/2, dt, ..., dt, dt/2`` over n = 0..N (``integral``, second order)."""
+        if self.time is TimeMeasure.SUM:
+            return 1.0 if n > 0 else 0.0
+        return 0.5 * self.dt if n in (0, self.n_steps) else self.dt
+
+    def weights(self, n0: int, n1: int) -> np.ndarray:
+        """``weight(n)`` for n = n0 .. n1 - 1."""
+        n = np.arange(n0, n1)
+        if self.time is TimeMeasure.SUM:
+            return (n > 0).astype(float)
+        return np.where((n == 0) | (n == self.n_steps), 0.5 * self.dt, self.dt)
+
+    def record(self, n: int, state):
+        w = self.weight(n)
+        for k, t in enumerate(self.targets):
+            s = t.quantity.values(state) / self.ref
+            self._s[k].append(s)
+            if w != 0.0:
+                self._accumulate(k, s, s, w)
+
+    def record_block(self, blk):
+        """``record`` for every row of a block at once (same sums, in another order)."""
+        w = self.weights(blk.n0, blk.n0 + len(blk))
+        on = w > 0
+        for k, t in enumerate(self.targets):
+            S = t.quantity.values_block(blk) / self.ref
+            self._s[k].append(S)
+            if self._average:
+                self._accumulate(k, S, None, w)
+            elif on.any():
+                Sa = S[on]
+                self._accumulate(k, Sa, Sa.max(axis=0), w[on])
+
+    def _accumulate(self, k: int, s: np.ndarray, peak, w) -> None:
+        """Add to target k's sums one step ``s`` ``(m,)`` of weight ``w`` (a float), or rows
+        ``s`` ``(r, m)`` of weights ``w`` ``(r,)``: ``sum w s`` (average), or ``sum w (s/M)^T``
+        with the running maximum ``M`` factored out (p-norm; ``peak``: the rows' maximum)."""
+        if self._average:
+            self.acc[k] += _weighted_sum(w, s)
+            return
+        M_old = self.M[k]
+        M_new = np.maximum(M_old, peak)
+        safe = np.where(M_new > 0, M_new, 1.0)
+        self.acc[k] = self.acc[k] * (M_old / safe) ** self.T + _weighted_sum(w, (s / safe) ** self.T)
+        self.M[k] = M_new
+
+    def result(self):
+        return {"objective": self.value(), "parts": self.parts()}
+
+    def _q(self, k):
+        """Per-item time norm ``q_j = (sum_n w s^T)^{1/T}``."""
+        return self.M[k] * self.acc[k] ** (1.0 / self.T)
+
+    def _f(self, k):
+        if self._average:
+            return float(self.acc[k].sum() / (len(self.acc[k]) * self._total_weight()))
+        q = self._q(k)
+        qm = q.max()
+        return 0.0 if qm == 0 else float(qm * np.sum((q / qm) ** self.S) ** (1.0 / self.S))
+
+    def _total_weight(self) -> float:
+        """Number of steps (``sum``) or t_end (``integral``): the average's denominator."""
+        return self.n_steps * (1.0 if self.time is TimeMeasure.SUM else self.dt)
+
+    def parts(self) -> dict:
+        return {t.name or f"target{k}": self._f(k) * self.ref for k, t in enumerate(self.targets)}
+
+    def value(self) -> float:
+        return float(sum(t.alpha * self._f(k) for k, t in enumerate(self.targets)) * self.ref)
+
+    # backward --------------------------------------------------------------------
+    def prepare_adjoint(self):
+        """Fix what the weights ``c_{j,n} = df/dfhat_{j,n}`` need from the forward run:
+        ``c_{j,n} = alpha w_n fac_j (s_{j,n} / q_j)^(T-1)``. The rows themselves are made
+        per block when the sweep asks (``weights_c``: on the compiled sweep's prefetch
+        thread), or all at once for a step-by-step sweep."""
+        self._w = self.weights(0, self.n_steps + 1)[:, None]
+        self._S, self._fac, self._qsafe = [], [], []
+        for k, t in enumerate(self.targets):
+            self._S.append(np.vstack(self._s[k]))  # (n_steps + 1, m): single steps and blocks
+            if self._average:
+                self._fac.append(np.ones(len(t.quantity)) / (len(t.quantity) * self._total_weight()))
+                self._qsafe.append(None)
+                continue
+            q, f = self._q(k), self._f(k)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                self._fac.append(np.where(q > 0, (q / f) ** (self.S - 1.0), 0.0) if f > 0 else np.zeros_like(q))
+            self._qsafe.append(np.where(q > 0, q, 1.0))
+        self._c = None  # all rows, made on the first step_partials
+
+    def weights_c(self, k: int, n0: int, n1: int) -> np.ndarray:
+        """``c_{j,n}`` of target k for steps n0 .. n1 - 1, ``(n1 - n0, m)``."""
+        aw = self.targets[k].alpha * self._w[n0:n1]
+        if self._average:
+            return aw * self._fac[k]
+        # where q_j = 0, fac_j = 0 (and q is replaced by 1): those items get c = 0
+        return aw * self._fac[k] * (self._S[k][n0:n1] / self._qsafe[k]) ** (self.T - 1.0)
+
+    def step_partials(self, n: int, state) -> Partials:
+        if self._c is None:
+            self._c = [self.weights_c(k, 0, self.n_steps + 1) for k in range(len(self.targets))]
+            self._active = [c.any(axis=1) for c in self._c]
+        out = Partials()
+        for k, t in enumerate(self.targets):
+            if self._active[k][n]:  # skips e.g. the steps before the wave reaches the targets
+                out = merge(out, t.quantity.vjp(state, self._c[k][n]))
+        return out
+
+    def block_partials(self, blk) -> BlockPartials:
+        """``step_partials`` of every row of a block (the compiled adjoint's input)."""
+        out = BlockPartials()
+        n0, n1 = blk.n0, blk.n0 + len(blk)
+        for k, t in enumerate(self.targets):
+            C = self.weights_c(k, n0, n1)
+            if C.any():  # not e.g. the steps before the wave reaches the targets
+                out += t.quantity.vjp_block(blk, C)
+        return out
+
+
+# --- plain peaks (reporting) -------------------------------------------------------------
+class PeakValue(Observer):
+    """Plain peak (max over time and items) of a quantity; for reporting, not differentiated."""
+
+    def __init__(self, quantity: Quantity):
+        self.quantity = quantity
+
+    def start(self, system, n_steps, dt):
+        self.quantity.bind(system)
+        self.peak = 0.0
+
+    def record(self, n, state):
+        self.peak = max(self.peak, float(self.quantity.values(state).max()))
+
+    def record_block(self, blk):
+        self.peak = max(self.peak, float(self.quantity.values_block(blk).max()))
+
+    def result(self):
+        return {"peak": self.peak}
+
+
+class PeakTrace(PeakValue):
+    """The curve behind a plain peak: the maximum over the items of a quantity, per window of
+    ``every`` steps (each point the largest value inside its window, stamped with the window's
+    last time, so no peak falls between samples). ``max(result()["max"]) == result()["peak"]``."""
+
+    def __init__(self, quantity: Quantity, every: int = 1):
+        super().__init__(quantity)
+        self.every = max(1, int(every))
+
+    def start(self, system, n_steps, dt):
+        super().start(system, n_steps, dt)
+        self.t, self.max, self._window, self._t_last = [], [], -np.inf, 0.0
+
+    def _add(self, n0: int, times, item_max) -> None:
+        """Maxima of steps ``n0, n0 + 1, ...``; a window closes at each multiple of ``every``."""
+        for k, (t, v) in enumerate(zip(np.atleast_1d(times), np.atleast_1d(item_max))):
+            self._window, self._t_last = max(self._window, float(v)), float(t)
+            if (n0 + k) % self.every == 0:
+                self.t.append(self._t_last)
+                self.max.append(self._window)
+                self._window = -np.inf
+        self.peak = max(self.peak, float(np.max(item_max)))
+
+    def record(self, n, state):
+        self._add(n, state.t, self.quantity.values(state).max())
+
+    def record_block(self, blk):
+        self._add(blk.n0, blk.t, self.quantity.values_block(blk).max(axis=1))
+
+    def result(self):
+        t, m = list(self.t), list(self.max)
+        if self._window > -np.inf:  # the last, unfinished window
+            t.append(self._t_last)
+            m.append(self._window)
+        return {"peak": self.peak, "t": np.array(t), "max": np.array(m)}

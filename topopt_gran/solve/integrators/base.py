@@ -1,0 +1,134 @@
+"""What every time integrator is: the :class:`Integrator` base with its facts, and the state it steps."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from topopt_gran.errors import InputError
+
+
+@dataclass
+class State:
+    """Flat ``(n d,)`` displacement, velocity and acceleration at time ``t``.
+
+    ``newton_iterations``: what the step that reached this state cost its Newton solve (0 for
+    an explicit step and the initial state) -- a run statistic that ``simulate`` sums from the
+    states, so the integrator keeps no counter.
+    """
+
+    t: float
+    u: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    newton_iterations: int = 0
+
+
+@dataclass
+class Block:
+    """Consecutive states ``n0 .. n0 + len - 1`` as the rows of ``(B, n d)`` arrays.
+
+    What a compiled time loop hands the observers in one go. The arrays may be
+    buffers the run reuses for its next block: an observer that keeps states
+    copies them (as it would a ``State``). ``pe`` is the potential energy of
+    each row, computed with the force (None if unknown).
+    """
+
+    n0: int
+    t: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    pe: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def state(self, r: int) -> State:
+        return State(float(self.t[r]), self.u[r], self.v[r], self.a[r])
+
+    def rows(self, start: int, stop: int) -> "Block":
+        pe = None if self.pe is None else self.pe[start:stop]
+        return Block(self.n0 + start, self.t[start:stop], self.u[start:stop], self.v[start:stop],
+                     self.a[start:stop], pe)
+
+    def copy(self) -> "Block":
+        return Block(self.n0, self.t.copy(), self.u.copy(), self.v.copy(), self.a.copy(),
+                     None if self.pe is None else self.pe.copy())
+
+    @classmethod
+    def of_states(cls, n0: int, states: list) -> "Block":
+        return cls(n0, np.array([s.t for s in states]), np.array([s.u for s in states]),
+                   np.array([s.v for s in states]), np.array([s.a for s in states]))
+
+
+def acceleration(system, u: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
+    """``a = -M^{-1} (S(u) + D(u, v))`` (zero on constrained dofs, since S is); ``D`` only for a
+    system with velocity-dependent elements and a given ``v``."""
+    return -system.internal_force(u, v) / system.M
+
+
+class Integrator:
+    """A time integrator and its facts, asked by name through the registry
+    (``topopt_gran.solve.integrators``) by ``simulate``, the adjoint, the stability check, the
+    cost estimate and the command line.
+
+    Facts (class or instance attributes): ``name``; ``default_dt`` (s, docs/accuracy.md);
+    ``stability_constant`` ``c`` of the explicit limit ``dt omega_max < c`` (None: no limit, an
+    unconditionally stable implicit scheme); ``cost_per_particle_step_s``, the measured wall time
+    per particle and step (``topopt_gran.solve.limits``; None: unknown); ``implicit``.
+
+    Behaviour: ``init`` and ``step`` (required); ``blocked``/``step_block``, compiled block
+    stepping, and ``adjoint``, the backward sweep, are optional: the defaults here say "not
+    available", so callers ask, never sniff. An integrator holds its settings and at most the
+    workspace of the run it steps (a factorisation); statistics travel in the states.
+    """
+
+    name: str = ""
+    default_dt: float = 1e-6
+    stability_constant: float | None = None
+    cost_per_particle_step_s: float | None = None
+    implicit: bool = False
+    #: settings ``configured`` accepts (each an ``__init__`` keyword)
+    OPTIONS: tuple = ()
+
+    def configured(self, **options) -> "Integrator":
+        """A fresh integrator like this one with ``options`` changed (TypeError for an unknown one)."""
+        for key in options:
+            if key not in self.OPTIONS:
+                raise TypeError(f"{type(self).__name__}.__init__() got an unexpected keyword argument {key!r}")
+        return type(self)(**{**self.settings(), **options})
+
+    def settings(self) -> dict:
+        """The ``__init__`` keywords that rebuild this integrator (``configured``)."""
+        return {}
+
+    def init(self, system, u0, v0) -> State:
+        return State(0.0, u0.copy(), v0.copy(), acceleration(system, u0, v0))
+
+    def step(self, system, s: State, dt: float) -> State:
+        raise NotImplementedError(f"integrator {self.name!r} defines no step")
+
+    def blocked(self, system) -> bool:
+        """Whether runs on ``system`` step in compiled blocks (``step_block``); by default never."""
+        return False
+
+    def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
+        """``(block of steps n0+1 .. n0+n, last state, rows written)`` in one compiled call."""
+        raise NotImplementedError(f"integrator {self.name!r} has no compiled block stepping")
+
+    def critical_dt(self, omega_max: float, damping_rate: float) -> float:
+        """The largest stable step at the highest frequency ``omega_max`` (rad/s) and the damping
+        bound ``damping_rate`` (1/s) of ``topopt_gran.solve.stability``: ``c / omega_max``."""
+        return self.stability_constant / omega_max if omega_max > 0 else math.inf
+
+    @property
+    def has_adjoint(self) -> bool:
+        """Whether this integrator's class defines its backward sweep."""
+        return type(self).adjoint is not Integrator.adjoint
+
+    def adjoint(self, system, history, response, dt: float):
+        """The discrete adjoint of a run recorded in ``history`` (``topopt_gran.adjoint.history``):
+        a :class:`~topopt_gran.solve.integrators.sensitivity.Sensitivity` of ``response``."""
+        raise InputError(f"integrator {self.name!r} has no adjoint")
