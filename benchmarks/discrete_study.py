@@ -136,6 +136,11 @@ def goals(problem, rows: dict) -> list[str]:
     if rec is None:
         return ["discrete run skipped: no goal evaluated"]
     total = rec["n_forward"] + rec["n_adjoint"]
+    rank = rec.get("info", {}).get("rank_correlation")
+    if rank is not None:  # what chose the passes (docs/optimisers.md, "Which passes")
+        rho = "null" if rank["spearman"] is None else f"{rank['spearman']:.3f}"
+        out.append(f"sensitivities' rank correlation over the first pass's {rank['moves']} verified moves: "
+                   f"{rho}; passes run: {'+'.join(rec['info']['passes'])}")
     if problem == "dispersion":
         out.append(f"plain peak {rec['peak']:.4g} J <= 7.88e-6 J: {rec['peak'] <= 7.88e-6}")
         out.append(f"transient analyses {rec['n_forward']} (+ {rec['n_adjoint']} adjoint) <= 500: "

@@ -108,6 +108,39 @@ def test_peak_criterion_has_no_gradient_and_its_f_is_the_plain_peak():
         rp.grad(x)
 
 
+# ------------------------------------------------------------------ passes
+def linear_problem(sign: float):
+    """12 bits, f = w . x: its gradient ranks every single flip exactly (sign = 1) or exactly
+    backwards (sign = -1, a deliberately wrong gradient)."""
+    w = np.linspace(-1.0, 1.0, 12)
+    return CountingProblem(lambda x: float(w @ x), lambda x: sign * w,
+                           np.zeros(12), np.ones(12), np.zeros(12), [], discrete_values=(0.0, 1.0))
+
+
+@pytest.mark.parametrize("sign,passes", [(1.0, ["small"]), (-1.0, ["small", "mixed"])])
+def test_auto_passes_hedge_only_when_the_sensitivities_rank_poorly(sign, passes):
+    res = get_optimizer("discrete").run(linear_problem(sign), progress=False)
+    rank = res.info["rank_correlation"]
+    # (not exactly +-1: a flip measured at several designs ties in its prediction, and its
+    # measured changes differ in the last bits, so the tie is broken at random)
+    assert rank["moves"] >= 12 and rank["spearman"] == pytest.approx(sign, abs=0.01)
+    assert res.info["passes"] == passes
+    assert res.objective == pytest.approx(np.linspace(-1, 1, 12)[:6].sum(), rel=1e-12)
+    both = get_optimizer("discrete", passes="small+mixed").run(linear_problem(sign), progress=False)
+    assert both.info["passes"] == ["small", "mixed"]  # an explicit setting runs both
+
+
+def test_auto_passes_say_why_no_rank_correlation_was_measured():
+    # 2 bits, 4 designs: fewer verified single flips than the rule needs, so it hedges (runs
+    # both passes)
+    w = np.array([-1.0, 0.5])
+    prob = CountingProblem(lambda x: float(w @ x), lambda x: w.copy(), np.zeros(2), np.ones(2),
+                           np.zeros(2), [], discrete_values=(0.0, 1.0))
+    res = get_optimizer("discrete").run(prob, progress=False)
+    assert res.info["rank_correlation"]["spearman"] is None and "fewer than" in res.info["rank_correlation"]["reason"]
+    assert res.info["passes"] == ["small", "mixed"] and res.objective == -1.0
+
+
 # ------------------------------------------------------------------ resume
 def test_discrete_search_resumes_to_the_uninterrupted_result(tmp_path):
     prob, rp = reduced_problem("dispersion", {**GRID, "n_max": 3}, criterion="peak")

@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, milp
+from scipy.stats import spearmanr
 
 from topopt_gran.checks import Param
 from topopt_gran.errors import InputError
@@ -57,8 +58,15 @@ from topopt_gran.optim.base import FEAS_TOL, Optimizer, Outcome, RunContext, vio
 from topopt_gran.optim.binary import Archive, discrete_values, flipped, is_high
 from topopt_gran.optim.options import Option
 
-#: The ``passes`` option: one search (``small`` moves only, or ``mixed`` with large moves) or both in turn.
-PASSES = ("small+mixed", "small", "mixed", "mixed+small")
+#: The ``passes`` option: one search (``small`` moves only, or ``mixed`` with large moves), both in
+#: turn, or ``auto``: ``small``, then ``mixed`` only if the sensitivities ranked the verified moves poorly.
+PASSES = ("auto", "small+mixed", "small", "mixed", "mixed+small")
+#: ``auto``: the rank correlation (Spearman) between the predicted and the measured changes of the
+#: first pass's verified moves at or above which the sensitivities count as ranking, so the
+#: hedging pass is not run (measured: docs/optimisers.md, "Which passes").
+RANKS_WELL = 0.5
+#: ``auto``: fewer verified moves than this cannot show that the sensitivities rank.
+MIN_RANKED = 8
 #: Relative improvement of ``f`` below which a verified move does not count as better.
 IMPROVE_TOL = 1e-12
 
@@ -82,7 +90,8 @@ class DiscreteSearch(Optimizer):
         no intruders, all material B).
         budget: stop before the forward analyses exceed this (0: no limit).
         large_moves, large_candidates: the large moves of a "mixed" pass (docs/optimisers.md).
-        passes: "small+mixed" (default), "small", "mixed" or "mixed+small".
+        passes: "auto" (default: "small", then "mixed" if the sensitivities ranked poorly),
+        "small+mixed", "small", "mixed" or "mixed+small".
         """
 
         candidates: int = 16
@@ -92,7 +101,7 @@ class DiscreteSearch(Optimizer):
         budget: int = 0
         large_moves: float = 0.25
         large_candidates: int = 8
-        passes: str = "small+mixed"
+        passes: str = "auto"
 
     option_specs = {  # types and ranges, checked when the optimiser is made (topopt_gran.optim.options)
         "candidates": Option(int, Param("designs verified per batch", "", 1, 100_000)),
@@ -136,13 +145,16 @@ class _Search:
         saved = ctx.optimizer_state if ctx.saved is not None else {}
         self.archive = Archive(saved.get("archive"))
         self.phase = saved.get("phase", "construct")
-        self.passes = self.o.passes.split("+")
+        self.auto = self.o.passes == "auto"
+        self.passes = ["small", "mixed"] if self.auto else self.o.passes.split("+")
         self.pass_index = int(saved.get("pass", 0))
         self.best_key = saved.get("best")  # best feasible design of the finished passes
         self.found = saved.get("found")  # (f, n_forward, n_adjoint) when the best iterate was reached
         self.k_construct = int(saved.get("k_construct", self.o.candidates))
         self.stale = dict(saved.get("stale", {}))  # flip -> exact change at the last construction step
         self.calibration = float(saved.get("calibration", 1.0))
+        #: (predicted, measured) change of every verified move of the first pass
+        self.ranked = [tuple(r) for r in saved.get("ranked", [])]
 
         #: design key -> flip sensitivities: a later pass through the same designs runs no adjoint
         self.s_cache = {k: np.asarray(v, float) for k, v in saved.get("sensitivities", {}).items()}
@@ -226,8 +238,12 @@ class _Search:
         return score
 
     def learn(self, high, f, trial, values, s) -> None:
-        """After a verification: the exact changes of the single flips in it (kept as stale gains)
-        and the least-squares factor between exact and predicted changes."""
+        """After a verification: the predicted and exact change of every verified move (the first
+        pass keeps them: do the sensitivities rank?), the exact changes of the single flips (kept
+        as stale gains) and the least-squares factor between their exact and predicted changes."""
+        if self.pass_index == 0:
+            self.ranked += [(float(s[t ^ high].sum()), float(v - f)) for t, v in zip(trial, values)
+                            if np.isfinite(v)]
         singles = [(int(np.flatnonzero(t ^ high)[0]), v) for t, v in zip(trial, values)
                    if np.count_nonzero(t ^ high) == 1 and np.isfinite(v)]
         if not singles:
@@ -376,7 +392,7 @@ class _Search:
     def state(self) -> dict:
         return {"archive": self.archive.to_state(), "phase": self.phase, "pass": self.pass_index,
                 "best": self.best_key, "sensitivities": self.s_cache, "k_construct": self.k_construct, "found": self.found,
-                "stale": self.stale, "calibration": self.calibration}
+                "stale": self.stale, "calibration": self.calibration, "ranked": self.ranked}
 
     def record(self, iteration: int, high: np.ndarray, f: float) -> None:
         viol = self.archive[Archive.key(high)][2]
@@ -407,6 +423,8 @@ class _Search:
             self.keep_best(high)
             if not status.startswith("converged") or self.pass_index == len(self.passes) - 1:
                 break
+            if self.auto and self.sensitivities_rank():
+                break
             self.pass_index += 1
             # the next pass constructs afresh (its own ranking; designs already run cost nothing)
             self.k_construct, self.stale, self.calibration = self.o.candidates, {}, 1.0
@@ -424,9 +442,28 @@ class _Search:
         f = self.archive[Archive.key(high)][0]
         info = {"distinct_designs": len(self.archive), "phase": self.phase,
                 "passes": self.passes[:self.pass_index + 1]}
+        rho = self.rank_correlation()
+        info["rank_correlation"] = {"spearman": rho, "moves": len(self.ranked)} if rho is not None else {
+            "spearman": None, "moves": len(self.ranked),
+            "reason": f"fewer than {MIN_RANKED} verified moves, or all of one predicted or measured value"}
         if self.found is not None:
             info["best_found_after"] = {"n_forward": int(self.found[1]), "n_adjoint": int(self.found[2])}
         return self.design(high), float(f), info
+
+    def rank_correlation(self) -> float | None:
+        """Spearman's rank correlation between the predicted and the measured changes of the first
+        pass's verified moves; None if too few (or all of one value) to say."""
+        if len(self.ranked) < MIN_RANKED:
+            return None
+        pred, true = np.array(self.ranked).T
+        if np.ptp(pred) == 0 or np.ptp(true) == 0:
+            return None
+        return float(spearmanr(pred, true)[0])
+
+    def sensitivities_rank(self) -> bool:
+        """``auto``: skip the hedging pass when the sensitivities ranked the first pass's flips."""
+        rho = self.rank_correlation()
+        return rho is not None and rho >= RANKS_WELL
 
     def one_pass(self, high, f, max_iter: int):
         """Moves from ``high`` until no verified move improves: ``(status, design, f)``."""
