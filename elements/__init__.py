@@ -8,5 +8,6 @@ its import below. (A type of your own needs no edit here: see
 """
 from . import damper  # noqa: F401
 from . import dashpot  # noqa: F401
+from . import dead_load  # noqa: F401
 from . import hertz_sphere  # noqa: F401
 from . import hertz_wall  # noqa: F401

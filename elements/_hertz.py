@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from topopt_gran.model.element import ElementType
+from topopt_gran.model.element import ElementGroup, ElementType
 
 
 @njit(cache=True, inline="always")
@@ -74,6 +74,14 @@ class HertzContact(ElementType):
 
     def gap_gradient(self, u, X, group) -> np.ndarray:
         raise NotImplementedError
+
+    def rebase(self, group, u, X):
+        """The compression at ``u`` becomes the contact's ``delta0`` (``delta0 + delta(u) - delta(0)``):
+        exact for the linearised geometry; the exact geometry keeps its reference direction, which
+        is the deformed one only for collinear contacts (a chain)."""
+        moved = self.delta(u, X, group) - self.delta(np.zeros_like(u), X, group)
+        data = {**group.data, "delta0": group.data["delta0"] + moved}
+        return ElementGroup(group.kind, group.nodes, data, dict(group.tags))
 
     def _compression(self, u, X, group):
         return np.maximum(self.delta(u, X, group), 0.0)

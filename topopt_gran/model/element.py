@@ -294,6 +294,15 @@ class ElementType:
         zero = np.zeros((local.nodes.size, Xl.shape[1]))
         return self.local_damping(zero, zero, Xl, local, params)
 
+    # --- starting a transient from a static state (topopt_gran.solve.static) ----------
+    def rebase(self, group: ElementGroup, u, X) -> ElementGroup:
+        """The group with the deformed state ``u`` ``(n, d)`` made its reference: at zero
+        displacement the returned group gives the force and tangent this one gives at ``u`` (its
+        energy up to a constant), so a transient from rest starts in that state. Default: refused
+        (a type that cannot say it)."""
+        raise InputError(f"element type {self.name!r} cannot start a transient from a static state (it has no "
+                         "rebase(group, u, X)); solve the static problem without it, or give the type a rebase")
+
     # --- velocity-dependent elements (velocity_dependent = True) ------------------
     #: True: the element adds a force ``D_e(u, v)`` (a dashpot, a damper): see the module docstring
     velocity_dependent: bool = False

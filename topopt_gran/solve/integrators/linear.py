@@ -6,29 +6,29 @@ import warnings
 import numpy as np
 
 
-class CholeskySolver:
-    """Sparse Cholesky (CHOLMOD): symbolic analysis once, numeric refactorisation on demand.
+class SparseCholesky:
+    """Sparse Cholesky (CHOLMOD) of matrices that share one sparsity pattern: the symbolic
+    analysis once, from a first matrix of that pattern; a numeric refactorisation per matrix.
 
-    Falls back to an LU factorisation (SuperLU) if ``K2`` is not positive
-    definite, which the exact-geometry tangent can make it.
+    Falls back to an LU factorisation (SuperLU) if a matrix is not positive definite, which the
+    exact-geometry tangent can make it; ``positive_definite`` says which one the last was.
     """
 
-    def __init__(self, system):
-        from sksparse.cholmod import analyze  # imported only by implicit runs
+    def __init__(self, pattern_matrix):
+        from sksparse.cholmod import analyze  # imported only by the solvers that factorise
 
-        self.system = system
-        pat = system.pattern
-        data = np.zeros(pat.nnz + 1)
-        data[pat.diag] = system.M  # any SPD matrix on the pattern will do for analysis
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            self.factor = analyze(pat.matrix(data), ordering_method="best")
+            self.factor = analyze(pattern_matrix, ordering_method="best")
         self._lu = None
 
-    def refactor(self, data: np.ndarray) -> None:
+    @property
+    def positive_definite(self) -> bool:
+        return self._lu is None
+
+    def refactor_matrix(self, A) -> None:
         from sksparse.cholmod import CholmodNotPositiveDefiniteError
 
-        A = self.system.pattern.matrix(data)
         try:
             self.factor.cholesky_inplace(A)
             self._lu = None
@@ -41,6 +41,20 @@ class CholeskySolver:
         if self._lu is not None:
             return self._lu.solve(b)
         return self.factor(b)
+
+
+class CholeskySolver(SparseCholesky):
+    """:class:`SparseCholesky` of ``K2 = M + c K`` on a system's fixed pattern (its CSC data)."""
+
+    def __init__(self, system):
+        self.system = system
+        pat = system.pattern
+        data = np.zeros(pat.nnz + 1)
+        data[pat.diag] = system.M  # any SPD matrix on the pattern will do for analysis
+        super().__init__(pat.matrix(data))
+
+    def refactor(self, data: np.ndarray) -> None:
+        self.refactor_matrix(self.system.pattern.matrix(data))
 
 
 def pcg(apply, b: np.ndarray, Minv: np.ndarray, rtol: float = 1e-14, max_iter: int = 40):
