@@ -16,7 +16,7 @@ from topopt_gran.solve.static import precompress
 
 PARAMETERS = {
     "F0": Param("static precompression: a force along +x on the first bead, held by the wall at the far end "
-                "(needs walls=true); 0 = none", "N", 0.0, 1e4),
+                "(needs walls=true); 0 = none", "N", 0.0, 1e4, low_open=True, auto=0.0),
 }
 
 

@@ -20,7 +20,8 @@ contract (forces, tangent, energy, the tangent at a stored energy, rebase); docs
 - **Linear solves**: CHOLMOD on the free dofs' block of the tangent, the symbolic analysis done once
   and reused by every Newton iteration of every load step (``integrators.linear.SparseCholesky``).
 - **Convergence**: ``|S(u)| <= rtol |S(0)|``, the residual relative to the load's initial
-  imbalance (``rtol = 1e-12``).
+  imbalance (``rtol = 1e-12``), or, below ``ROUNDOFF``, a full Newton step that lowers it no
+  further: the arithmetic allows no smaller residual (long chains).
 - **Errors that name the problem and the fix**: a free rigid-body mode (a particle or a group of
   them that nothing holds along some direction: the tangent at the solution or where Newton ran
   away has a null vector), a load that would need a contact to pull (the particles the load moves
@@ -62,6 +63,11 @@ MU_MIN, MU_MAX = 1e-12, 1e12
 #: Shift (relative to the tangent's largest diagonal) of the inverse iteration that looks for a
 #: free mode, and the Rayleigh quotient below which a vector is taken for one.
 MODE_SHIFT, MODE_TOL = 1e-10, 1e-8
+#: A full Newton step that lowers the residual no further, once it is below this fraction of
+#: ``|S(0)|``, meets round-off: the residual is as small as the arithmetic makes it (in a long chain
+#: the overlaps are differences of displacements ~n times larger, so the attainable relative
+#: residual grows with n: ~3e-12 for 1000 beads), where Newton, quadratic, would have gone on.
+ROUNDOFF = 1e-8
 
 
 @dataclass
@@ -74,6 +80,19 @@ class StaticState:
     residual: float  # |S(u)| / |S(0)| at full load
     iterations: list = field(default_factory=list)  # Newton iterations of each load step
     held: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # left out, then carried
+    system: System | None = None  # the static problem at full load (held particles out, ``dofs`` only)
+    _linear: object = None
+
+    @property
+    def free_dofs(self) -> np.ndarray:
+        """The dofs of the static problem (flat indices)."""
+        return self._linear.idx
+
+    def tangent(self, u: np.ndarray | None = None) -> sp.csc_matrix:
+        """The free dofs' block of the tangent Newton factorises, at ``u`` (flat; default: the
+        equilibrium)."""
+        u = self.u.ravel() if u is None else u
+        return self._linear.block(self.system.tangent_data(u))
 
     def summary(self) -> dict:
         return {"residual": self.residual, "load_steps": len(self.iterations), "newton_iterations": self.iterations,
@@ -113,7 +132,7 @@ def solve_static(scene: Scene, loads=(), hold=None, dofs: str | None = None, loa
     _carry(loaded, U, held)
     log.info("static solve: %d load steps, %s Newton iterations, |S(u)|/|S(0)| = %.2e", load_steps, iterations,
              residual)
-    return StaticState(_rebased(loaded, U), U, loaded, residual, iterations, held)
+    return StaticState(_rebased(loaded, U), U, loaded, residual, iterations, held, system, linear)
 
 
 def precompress(scene: Scene, loads, **options) -> Scene:
@@ -225,6 +244,9 @@ def _newton(system: System, linear: _FreeSolver, u: np.ndarray, rtol: float, max
         trial[idx] -= linear.solve(data, mu * s, r[idx])
         r_t = system.internal_force(trial)
         rn_t, pe_t = float(np.linalg.norm(r_t[idx])), system.potential_energy(trial)
+        if mu == MU_MIN and rn_t >= rn and rn <= ROUNDOFF * ref:
+            log.debug("static solve, %s: converged to round-off, |S(u)|/|S(0)| = %.2e", where, rn / ref)
+            return u, it + 1, rn / ref
         if rn_t < rn or pe_t < pe:
             u, r, rn, pe = trial, r_t, rn_t, pe_t
             mu = max(mu / 10.0, MU_MIN)
@@ -311,8 +333,7 @@ def _open_contacts(system: System, u: np.ndarray, moving: np.ndarray) -> list[st
         ins = inside[bg.group.nodes]
         links = ins.any(axis=1) & (~ins.all(axis=1) | (bg.group.nodes.shape[1] == 1))
         for k in np.flatnonzero(links & (force == 0.0)):
-            found.append(f"element {int(k)} of {bg.name!r} ({bg.etype.name}, particles "
-                         f"{bg.group.nodes[k].tolist()})")
+            found.append(f"the {bg.etype.name} element of group {bg.name!r} on particles {bg.group.nodes[k].tolist()}")
     return found
 
 
@@ -347,8 +368,8 @@ def _refuse_overlap(system: System, u: np.ndarray, limit: float) -> None:
         k = int(np.argmax(ratio))
         if ratio[k] > limit:
             raise InputError(
-                f"the load cannot be held within the elastic Hertz model: at equilibrium element {k} of "
-                f"{bg.name!r} (particles {bg.group.nodes[k].tolist()}) is compressed by {compression[k]:.3e} m, "
+                f"the load cannot be held within the elastic Hertz model: at equilibrium the {bg.etype.name} element "
+                f"of group {bg.name!r} on particles {bg.group.nodes[k].tolist()} is compressed by {compression[k]:.3e} m, "
                 f"{100 * ratio[k]:.3g} % of the smaller radius, past the small-strain limit of {100 * limit:g} %; "
                 "reduce the load")
 
