@@ -70,6 +70,17 @@ def test_wall_moved_into_a_chain_between_walls_compresses_every_contact_equally(
     assert state.u[0, 0] + state.u[-1, 0] == pytest.approx(-s, rel=1e-10)  # symmetric about the middle
 
 
+def test_a_striker_between_two_targets_is_placed_touching_the_squeezed_packing():
+    """A square packing squeezed by its right and top walls: the centred striker's two targets
+    move apart in y; carried to their mean it would overlap them, slid back it just touches."""
+    scene = lattice.square_packing(6, 6).scene
+    state = solve_static(scene, [WallMove("right", 1e-6), WallMove("top", 1e-6)])
+    g = state.scene.elements["contacts"]
+    mine = (g.nodes == scene.striker).any(axis=1)
+    assert mine.sum() == 2 and np.abs(g.data["delta0"][mine]).max() <= 1e-12 * g.data["delta0"].max()
+    assert g.data["delta0"][~mine].min() > 0.0  # the packing itself is compressed everywhere
+
+
 def test_residual_is_zero_and_newton_tangent_is_the_residual_derivative():
     state = solve_static(walled_chain(12), [Force(0, (F0, 0.0))], dofs="x", load_steps=3)
     system, idx = state.system, state.free_dofs

@@ -376,9 +376,11 @@ def _refuse_overlap(system: System, u: np.ndarray, limit: float) -> None:
 
 # --- the transient's starting scene --------------------------------------------------------------
 def _carry(scene: Scene, U: np.ndarray, held: np.ndarray) -> None:
-    """Move each held particle with the mean displacement of the particles it shares elements with."""
+    """Move each held particle with the mean displacement of the particles it shares elements with,
+    then along its initial velocity to where its elements just touch (:func:`_touching`)."""
     is_held = np.zeros(scene.n, dtype=bool)
     is_held[held] = True
+    system = System(scene) if held.size else None
     for h in held:
         neighbours = set()
         for g in scene.elements.values():
@@ -386,6 +388,34 @@ def _carry(scene: Scene, U: np.ndarray, held: np.ndarray) -> None:
             neighbours.update(int(i) for i in rows.ravel() if not is_held[i])
         if neighbours:
             U[h] = U[sorted(neighbours)].mean(axis=0)
+            _touching(system, U, int(h))
+
+
+def _touching(system: System, U: np.ndarray, h: int) -> None:
+    """Slide particle ``h`` along its initial velocity to the last position where none of its
+    elements carries a force (bisection): a striker carried between two targets that moved apart
+    overlaps them, one that trails its target stands off; placed so, it just touches."""
+    speed = np.linalg.norm(system.scene.velocity0[h])
+    if speed == 0.0:
+        return
+    direction = system.scene.velocity0[h] / speed
+    mine = [np.flatnonzero((bg.group.nodes == h).any(axis=1)) for bg in system.groups]
+    reach = 10.0 * float(np.abs(U).max()) or float(system.props.R[h])
+
+    def loaded(t: float) -> bool:
+        W = U.copy()
+        W[h] = U[h] + t * direction
+        return any(np.any(f[k] > 0.0) for f, k in zip(system.contact_forces(W.ravel()), mine))
+
+    lo, hi = (-reach, 0.0) if loaded(0.0) else (0.0, reach)
+    if loaded(lo) or not loaded(hi):
+        return  # nothing to touch along the way
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        lo, hi = (lo, mid) if loaded(mid) else (mid, hi)
+    U[h] += lo * direction
 
 
 def _rebased(scene: Scene, U: np.ndarray) -> Scene:
