@@ -5,8 +5,8 @@ contact, delta0 = (F0 / A)^(2/3) (bead-bead and bead-wall contacts each with the
 of a chain squeezed between two walls by a wall moved into it; the solve's residual and the
 tangent it factorises against central differences of the residual; the transient from the static
 state (at rest it stays there; a small pulse travels at the linear-regime sound speed
-c0 = 2R sqrt(k/m), k = 3/2 A^(2/3) F0^(1/3)); the errors of bad loads; ``chain_1d --set F0``
-checked like every parameter, and bitwise unchanged at F0 = 0.
+c0 = 2R sqrt(k/m), k = 3/2 A^(2/3) F0^(1/3); the adjoint with the dead load in it); the errors of
+bad loads; ``chain_1d --set F0`` checked like every parameter, and bitwise unchanged at F0 = 0.
 """
 from __future__ import annotations
 
@@ -14,10 +14,13 @@ import numpy as np
 import pytest
 
 from topopt_gran.batch.differences import central_difference
+from topopt_gran.design import TwoPhase, parametrise
 from topopt_gran.errors import ConvergenceError, InputError
 from topopt_gran.model import lattice
 from topopt_gran.model.loads import Force, WallMove
-from topopt_gran.model.problem import build_problem
+from topopt_gran.model.problem import Problem, build_problem
+from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.observers import ProbeSignals
 from topopt_gran.solve.simulate import simulate
@@ -149,6 +152,24 @@ def test_small_pulse_in_a_precompressed_chain_travels_at_the_linear_sound_speed(
     measured, c0 = sound_speed()
     print(f"sound speed: measured {measured:.3f} m/s, c0 = {c0:.3f} m/s, relative error {measured / c0 - 1:+.2e}")
     assert measured == pytest.approx(c0, rel=1e-2)
+
+
+@pytest.mark.parametrize("integrator", ["verlet", "newmark"])
+def test_adjoint_of_a_precompressed_transient_with_its_dead_load_matches_central_differences(integrator):
+    """The dead load's kernels in the backward sweep (compiled for Verlet, step by step for Newmark):
+    the gradient of a precompressed chain's far-bead energy with respect to a two-phase design, at
+    the rebased contacts (the adjoint through the static state itself is not done yet)."""
+    scene = walled_chain(6)
+    scene.velocity0[scene.striker, 0] = 0.01
+    scene = solve_static(scene, [Force(0, (F0, 0.0))], dofs="x").scene
+    param = parametrise(scene, TwoPhase("steel", p=3, q=1))
+    spec = OptimizationSpec(param, lambda: NestedPNorm([Target(ParticleEnergy(np.array([5])), 1.0)], S=8, T=8,
+                                                       time="integral"),
+                            integrator=integrator, dt={"verlet": 1e-7, "newmark": 2e-6}[integrator], history="store")
+    rp = ReducedProblem(Problem("precompressed", scene, 1.5e-4, optimization=spec))
+    x = np.random.default_rng(3).uniform(0.4, 0.9, param.n_var)
+    fd = np.array([central_difference(rp.f, x, i, 1e-6) for i in range(param.n_var)])
+    np.testing.assert_allclose(rp.grad(x), fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
 
 
 # ------------------------------------------------------------------ bad loads
