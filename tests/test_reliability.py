@@ -599,7 +599,7 @@ BAD_INPUTS = [
      r"element type name 'hertz_sphere' is taken by topopt_gran\.elements\.hertz_sphere\.HertzSphere"),
     ("element_kind_unknown", "an element group of an unknown kind", ["simulate", "{tmp}/bad_scene.py",
                                                                      "--set", "case=kind"],
-     r"unknown element type 'hertz_spere'; known: damper, dashpot, hertz_sphere"),
+     r"unknown element type 'hertz_spere'; known: damper, dashpot, dead_load, hertz_sphere"),
     ("force_target_on_dashpot", "a reaction-force target on a dashpot group (API)", force_target_on_dashpot,
      r"reaction-force target on 'dashpots': its element type 'dashpot' depends on velocities"),
 ]
