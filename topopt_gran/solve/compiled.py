@@ -1,4 +1,4 @@
-"""A system's element kernels fused into two numba functions, for compiled time loops.
+"""A system's element kernels fused, and the compiled time loops generated around them, cached on disk.
 
 The assembly knows no physics, and numba cannot loop over a list of
 different functions; so the system-level functions are generated from the
@@ -7,73 +7,282 @@ groups' :class:`~topopt_gran.model.element.CompiledKernels`, one call per group:
     force(U, datas, out) -> pe            # out += S(U), all groups
     adjoint(U, datas, lam, out, gs)       # out += K(U) lam, gs[i] -= lam . dS/dp_i
 
-Both are compiled once per combination of element kernels (cached here for
-the process), and the time loops that call them (``integrators/explicit.py``,
-``integrators/explicit_adjoint.py``) are built around them as closures, memoised by
-``loop_factory``.
+and the time loops (``integrators/explicit.py``, ``integrators/explicit_adjoint.py``)
+are *templates*: plain module-level functions that call ``force`` / ``adjoint``
+as globals. :func:`loop_factory` copies a template's source next to the fused
+functions of one set of element kernels into a generated module, compiled per
+kernel set. One source, so the arithmetic is the template's whichever way it is
+loaded:
+
+- **on disk** (the default): the module is a real file, ``loops_<key>.py`` in
+  :func:`cache_dir`, that imports every kernel by its module path and defines
+  everything at module level with ``njit(cache=True)``; numba's on-disk cache
+  then applies, so a new process loads the machine code instead of compiling it
+  (seconds: issue 18). ``<key>`` hashes the generated source, numba's and
+  Python's versions and the source files of every module the generated code
+  reaches (the kernels', their helpers', the templates'): a changed kernel or
+  template gives a new module, never a stale one;
+- **in memory** (kernels that cannot be imported by name -- defined in a
+  function or in ``__main__`` --, or ``TOPOPT_GRAN_CACHE_DIR=off``, or an
+  unwritable cache directory): the same source is executed in a namespace that
+  holds the kernel objects and compiled without cache, once per process.
 """
 from __future__ import annotations
 
+import hashlib
+import importlib.util
+import inspect
+import logging
+import os
+import sys
+import tempfile
+import textwrap
+import types
 from dataclasses import dataclass
+from pathlib import Path
 
+import numba
 from numba import njit
 from numba.core.errors import NumbaError
 
 from topopt_gran.errors import TopoptGranError
+
+log = logging.getLogger(__name__)
+
+#: Environment variable naming the directory of the generated loop modules (``off``: keep them in memory).
+CACHE_ENV = "TOPOPT_GRAN_CACHE_DIR"
 
 
 class ElementKernelError(TopoptGranError, TypeError):
     """An element type's compiled kernels do not fit the contract of the compiled loops."""
 
 
-_FUSED: dict = {}
-_KERNELS: dict = {}  # fused function -> the element kernels it calls (for error messages)
+def cache_dir() -> Path | None:
+    """Where generated loop modules (and numba's cache of them) are written: ``$TOPOPT_GRAN_CACHE_DIR``,
+    else ``$XDG_CACHE_HOME/topopt_gran/loops``, else ``~/.cache/topopt_gran/loops``; None if the
+    variable is ``off`` (generated in memory, compiled in every process)."""
+    chosen = os.environ.get(CACHE_ENV, "")
+    if chosen.lower() == "off":
+        return None
+    if chosen:
+        return Path(chosen).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "topopt_gran" / "loops"
 
 
-def _generate(name: str, args: str, call: str, kernels: tuple, returns: bool):
-    """``name(args)`` calling ``kernel_i(<call with {i}>)`` for every group."""
-    key = (name, kernels)
-    if key not in _FUSED:
-        ns = {f"kernel_{i}": k for i, k in enumerate(kernels)}
-        lines = [f"def {name}({args}):", "    total = 0.0"]
-        for i in range(len(kernels)):
-            expr = f"kernel_{i}({call.format(i=i)})"
-            lines.append(f"    total += {expr}" if returns else f"    {expr}")
-        lines.append("    return total")
-        exec("\n".join(lines), ns)  # noqa: S102  (source built above from fixed templates)
-        _FUSED[key] = njit(ns[name])
-        _KERNELS[_FUSED[key]] = kernels
-    return _FUSED[key]
+@dataclass(frozen=True)
+class KernelSet:
+    """The element kernels of a system's groups, in group order (``adjoint``: None if a group has none)."""
+
+    force: tuple
+    adjoint: tuple | None
+
+    def names(self) -> list[str]:
+        kernels = self.force + (self.adjoint or ())
+        return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in kernels})
 
 
-def loop_factory(make):
-    """Memoise ``make(*fused_functions) -> jitted loop`` per set of fused functions; the
-    loop is guarded so that kernels that do not fit the contract are named, not traced."""
+# --- the generated source ----------------------------------------------------------------
+def _py(obj):
+    """The Python function behind a numba dispatcher (the object itself otherwise)."""
+    return getattr(obj, "py_func", obj)
+
+
+def _fused_source(name: str, args: str, call: str, kernel: str, n: int, returns: bool) -> str:
+    """``name(args)`` calling ``<kernel>_i(<call with {i}>)`` for every group."""
+    lines = ["@_jit", f"def {name}({args}):", "    total = 0.0"]
+    for i in range(n):
+        expr = f"{kernel}_{i}({call.format(i=i)})"
+        lines.append(f"    total += {expr}" if returns else f"    {expr}")
+    lines.append("    return total")
+    return "\n".join(lines)
+
+
+def _template_source(template) -> str:
+    source = textwrap.dedent(inspect.getsource(template))
+    if not source.startswith("def "):
+        raise TypeError(f"loop template {template.__qualname__} must be an undecorated module-level function")
+    return "@_jit\n" + source
+
+
+def _code_names(code) -> set[str]:
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            names |= _code_names(const)
+    return names
+
+
+def _kernel_names(kernels: KernelSet) -> dict[str, object]:
+    names = {f"force_kernel_{i}": k for i, k in enumerate(kernels.force)}
+    names.update({f"adjoint_kernel_{i}": k for i, k in enumerate(kernels.adjoint or ())})
+    return names
+
+
+def _template_globals(templates: tuple) -> dict[str, object]:
+    """The globals the templates read (helpers, numpy), but for the fused functions and each other."""
+    defined = {t.__name__ for t in templates} | {"force", "adjoint"}
+    found = {}
+    for t in templates:
+        for name in sorted(_code_names(t.__code__) - defined):
+            if name in t.__globals__:
+                found[name] = t.__globals__[name]
+    return found
+
+
+def _body(kernels: KernelSet, templates: tuple) -> str:
+    """The fused functions and the templates, decorated with ``_jit`` (bound by the header)."""
+    parts = [_fused_source("force", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
+                           len(kernels.force), True)]
+    if kernels.adjoint is not None:
+        parts.append(_fused_source("adjoint", "U, datas, lam, out, gs", "U, *datas[{i}], lam, out, gs[{i}]",
+                                   "adjoint_kernel", len(kernels.adjoint), False))
+    parts += [_template_source(t) for t in templates]
+    return "\n\n\n".join(parts) + "\n"
+
+
+# --- importing by name -------------------------------------------------------------------
+def _import_line(name: str, obj) -> str | None:
+    """``import``/``from`` line binding ``name`` to ``obj`` in a fresh process, or None if ``obj``
+    cannot be found by its module path (defined in a function, in ``__main__``, ...)."""
+    if isinstance(obj, types.ModuleType):
+        return f"import {obj.__name__} as {name}"
+    func = _py(obj)
+    module_name, qualname = getattr(func, "__module__", None), getattr(func, "__qualname__", "")
+    module = sys.modules.get(module_name or "")
+    if module is None or module_name == "__main__" or not getattr(module, "__file__", None):
+        return None
+    if "." in qualname or "<" in qualname or getattr(module, qualname, None) is not obj:
+        return None
+    return f"from {module_name} import {qualname} as {name}"
+
+
+def _source_files(objects) -> list[str]:
+    """Files of the modules defining ``objects`` and, transitively, the numba functions they call:
+    what the generated code is compiled from (numba itself does not see edits of a callee)."""
+    files, seen, todo = set(), set(), list(objects)
+    while todo:
+        obj = todo.pop()
+        if id(obj) in seen or isinstance(obj, types.ModuleType):
+            continue
+        seen.add(id(obj))
+        func = _py(obj)
+        module = sys.modules.get(getattr(func, "__module__", None) or "")
+        if getattr(module, "__file__", None):
+            files.add(module.__file__)
+        if func is not obj and hasattr(func, "__code__"):  # a dispatcher: follow the ones it calls
+            todo += [func.__globals__[n] for n in _code_names(func.__code__)
+                     if hasattr(func.__globals__.get(n), "py_func")]
+    return sorted(files)
+
+
+def _key(source: str, objects) -> str:
+    h = hashlib.sha256(source.encode())
+    h.update(f"{numba.__version__} {sys.version}".encode())
+    for path in _source_files(objects):
+        h.update(Path(path).read_bytes())
+    return h.hexdigest()[:24]
+
+
+# --- loading -----------------------------------------------------------------------------
+def _write_once(path: Path, text: str) -> None:
+    """``text`` into ``path`` unless it is there: through a temporary file and ``os.replace``, so a
+    reader never sees half a file when two processes write it at once (same key, same text)."""
+    if path.exists():
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide the module from other users of a shared cache
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _from_file(directory: Path, header: str, body: str, objects) -> types.ModuleType:
+    key = _key(header + body, objects)
+    name = f"topopt_gran_loops_{key}"
+    if name in sys.modules:
+        return sys.modules[name]
+    path = directory / f"loops_{key}.py"
+    _write_once(path, f'"""Generated by topopt_gran.solve.compiled (key {key}); do not edit."""\n'
+                      f"{header}\n\n{body}")
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
+
+
+def _in_memory(body: str, names: dict) -> types.SimpleNamespace:
+    ns = {"_jit": njit(nogil=True), **names}
+    exec(compile(body, "<topopt_gran generated loops>", "exec"), ns)  # noqa: S102  (from fixed templates)
+    return types.SimpleNamespace(**ns)
+
+
+_GENERATED: dict = {}
+
+
+def generated(kernels: KernelSet, templates: tuple = ()):
+    """The module (or namespace) holding ``force``, ``adjoint`` and the ``templates`` compiled for
+    ``kernels``: from :func:`cache_dir` when every name is importable, else in memory."""
+    directory = cache_dir()
+    memo = (kernels, templates, directory)
+    if memo not in _GENERATED:
+        _GENERATED[memo] = _generate(kernels, templates, directory)
+    return _GENERATED[memo]
+
+
+def _generate(kernels: KernelSet, templates: tuple, directory: Path | None):
+    names = {**_template_globals(templates), **_kernel_names(kernels)}
+    body = _body(kernels, templates)
+    imports = [_import_line(n, obj) for n, obj in names.items()]
+    if directory is not None and None not in imports:
+        header = "\n".join(["from numba import njit", *imports, "", "_jit = njit(nogil=True, cache=True)"])
+        try:
+            return _from_file(directory, header, body, list(names.values()))
+        except (OSError, ImportError) as exc:  # e.g. a read-only home: compile in memory instead
+            log.warning("compiled loops not cached in %s (%s); compiling in memory", directory, exc)
+    return _in_memory(body, names)
+
+
+# --- what the integrators ask ------------------------------------------------------------
+def loop_factory(*templates):
+    """``get(compiled_system) -> loop``: the last of ``templates`` (the others: functions it calls)
+    compiled for the system's kernels, memoised; guarded so that kernels that do not fit the
+    contract are named, not traced."""
     cache: dict = {}
 
-    def get(*functions):
-        if functions not in cache:
-            cache[functions] = _guarded(make(*functions), functions)
-        return cache[functions]
+    def get(cs: CompiledSystem):
+        memo = (cs.kernels, cache_dir())
+        if memo not in cache:
+            loop = getattr(generated(cs.kernels, templates), templates[-1].__name__)
+            cache[memo] = _guarded(loop, cs.kernels)
+        return cache[memo]
 
     return get
 
 
-def _guarded(loop, functions):
+def _guarded(loop, kernels: KernelSet):
     def call(*args):
         try:
             return loop(*args)
         except NumbaError as exc:
-            names = sorted({f"{k.__module__}.{getattr(k, '__name__', k)}"
-                            for fn in functions for k in _KERNELS.get(fn, ())})
             first = _gist(str(exc))
             raise ElementKernelError(
-                f"the compiled element kernels {', '.join(names)} do not fit the compiled-loop contract "
-                f"(force(U, *data, out) -> float, adjoint(U, *data, lam, out, g); see "
+                f"the compiled element kernels {', '.join(kernels.names())} do not fit the compiled-loop "
+                f"contract (force(U, *data, out) -> float, adjoint(U, *data, lam, out, g); see "
                 f"topopt_gran.model.element.CompiledKernels): numba says: {first}. Fix the element type's "
                 f"compiled(), or let it return None (its scenes then step in Python)"
             ) from None
 
+    call.dispatcher = loop  # for its compile/cache statistics (tests/test_cold_start.py)
     return call
 
 
@@ -87,25 +296,29 @@ def _gist(message: str) -> str:
 
 @dataclass
 class CompiledSystem:
-    """The fused kernels of a system and the arrays they read (one tuple per group)."""
+    """The kernels of a system's groups and the arrays they read (one tuple per group)."""
 
-    force: object
-    adjoint: object  # None if some group has no compiled adjoint kernel
+    kernels: KernelSet
     datas: tuple
+
+    @property
+    def force(self):
+        """The fused ``force(U, datas, out) -> pe``."""
+        return generated(self.kernels).force
+
+    @property
+    def adjoint(self):
+        """The fused ``adjoint(U, datas, lam, out, gs)``; None if some group has no adjoint kernel."""
+        return None if self.kernels.adjoint is None else generated(self.kernels).adjoint
 
 
 def compile_system(system) -> CompiledSystem | None:
-    """Fuse the kernels of ``system``'s groups, or None if a group has none."""
+    """The kernels of ``system``'s groups, or None if a group has none."""
     if system.velocity_dependent:  # the compiled loops have no velocity argument
         return None
     parts = [bg.etype.compiled(bg.group, bg.params, system.X) for bg in system.groups]
     if not parts or any(p is None for p in parts):
         return None
-    forces = tuple(p.force for p in parts)
-    force = _generate("fused_force", "U, datas, out", "U, *datas[{i}], out", forces, True)
-    adjoint = None
-    if all(p.adjoint is not None for p in parts):
-        adjoints = tuple(p.adjoint for p in parts)
-        adjoint = _generate("fused_adjoint", "U, datas, lam, out, gs",
-                            "U, *datas[{i}], lam, out, gs[{i}]", adjoints, False)
-    return CompiledSystem(force, adjoint, tuple(p.data for p in parts))
+    adjoints = tuple(p.adjoint for p in parts)
+    kernels = KernelSet(tuple(p.force for p in parts), None if any(a is None for a in adjoints) else adjoints)
+    return CompiledSystem(kernels, tuple(p.data for p in parts))

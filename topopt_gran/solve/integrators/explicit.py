@@ -36,33 +36,33 @@ def _kept(r, norm, pe, PE):
     return True
 
 
-def _make_block_loop(force):
-    @njit(nogil=True)  # the adjoint's prefetch thread recomputes segments while the sweep runs
-    def run(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
-        """Advance ``U.shape[0]`` steps in place; return how many rows were written
-        before the state became non-finite (all of them, normally)."""
-        n_dof = u.shape[0]
-        f = out.reshape(n_dof)
-        Ux = u.reshape(out.shape)
-        for r in range(U.shape[0]):
-            for i in range(n_dof):
-                u[i] = (u[i] + dt * v[i]) + c_a * a[i]
-                v[i] = v[i] + c_v0 * a[i]
-                f[i] = 0.0
-            pe = force(Ux, datas, out)
-            norm = 0.0
-            for i in range(n_dof):
-                a[i] = -(f[i] * free[i]) / M[i]
-                v[i] = v[i] + c_v1 * a[i]
-                norm += _store(r, i, u, v, a, U, V, A)
-            if not _kept(r, norm, pe, PE):
-                return r
-        return U.shape[0]
+# The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
+# generated per set of element kernels, where ``force`` is the system's fused force, and compiled
+# there with ``njit(nogil=True, cache=True)`` (nogil: the adjoint's prefetch thread recomputes
+# segments while the sweep runs). They are never called as they stand.
+def verlet_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
+    """Advance ``U.shape[0]`` steps in place; return how many rows were written
+    before the state became non-finite (all of them, normally)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    for r in range(U.shape[0]):
+        for i in range(n_dof):
+            u[i] = (u[i] + dt * v[i]) + c_a * a[i]
+            v[i] = v[i] + c_v0 * a[i]
+            f[i] = 0.0
+        pe = force(Ux, datas, out)
+        norm = 0.0
+        for i in range(n_dof):
+            a[i] = -(f[i] * free[i]) / M[i]
+            v[i] = v[i] + c_v1 * a[i]
+            norm += _store(r, i, u, v, a, U, V, A)
+        if not _kept(r, norm, pe, PE):
+            return r
+    return U.shape[0]
 
-    return run
 
-
-block_loop = loop_factory(_make_block_loop)
+block_loop = loop_factory(verlet_block)
 
 
 def new_block(n_rows: int, ndof: int) -> Block:
@@ -85,66 +85,62 @@ def _advance(system, s: State, dt: float, n: int, buffers, n0: int, loop):
 def step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
     """``n`` explicit Newmark steps from ``s`` in one compiled call (see ``_advance``)."""
     cs = system.compiled
-    run = block_loop(cs.force)
+    run = block_loop(cs)
     c = ((0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt, dt)
     return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
         u, v, a, system.M, free, *c, cs.datas, out, b.u, b.v, b.a, b.pe))
 
 
 # --- RK4 -------------------------------------------------------------------------------
-def _make_rk4_block_loop(force):
-    @njit(nogil=True)
-    def run(u, v, a, M, free, dt, datas, out, U, V, A, PE):
-        """``RK4.step`` ``U.shape[0]`` times in place, operation for operation; rows as above."""
-        n_dof = u.shape[0]
-        f = out.reshape(n_dof)
-        shape = out.shape
-        h, c6 = 0.5 * dt, dt / 6.0
-        Us, k2u, k3u = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
-        k2v, k3v = np.empty(n_dof), np.empty(n_dof)
-        Ux = Us.reshape(shape)
-        for r in range(U.shape[0]):
-            for i in range(n_dof):
-                k2u[i] = v[i] + h * a[i]
-                Us[i] = u[i] + h * v[i]
-                f[i] = 0.0
-            force(Ux, datas, out)
-            for i in range(n_dof):
-                k2v[i] = -(f[i] * free[i]) / M[i]
-                k3u[i] = v[i] + h * k2v[i]
-                Us[i] = u[i] + h * k2u[i]
-                f[i] = 0.0
-            force(Ux, datas, out)
-            for i in range(n_dof):
-                k3v[i] = -(f[i] * free[i]) / M[i]
-                Us[i] = u[i] + dt * k3u[i]
-                f[i] = 0.0
-            force(Ux, datas, out)
-            for i in range(n_dof):
-                k4v = -(f[i] * free[i]) / M[i]
-                k4u = v[i] + dt * k3v[i]
-                un = u[i] + c6 * (((v[i] + 2.0 * k2u[i]) + 2.0 * k3u[i]) + k4u)
-                v[i] = v[i] + c6 * (((a[i] + 2.0 * k2v[i]) + 2.0 * k3v[i]) + k4v)
-                u[i] = un
-                f[i] = 0.0
-            pe = force(u.reshape(shape), datas, out)
-            norm = 0.0
-            for i in range(n_dof):
-                a[i] = -(f[i] * free[i]) / M[i]
-                norm += _store(r, i, u, v, a, U, V, A)
-            if not _kept(r, norm, pe, PE):
-                return r
-        return U.shape[0]
-
-    return run
+def rk4_block(u, v, a, M, free, dt, datas, out, U, V, A, PE):
+    """``RK4.step`` ``U.shape[0]`` times in place, operation for operation; rows as above."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    shape = out.shape
+    h, c6 = 0.5 * dt, dt / 6.0
+    Us, k2u, k3u = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
+    k2v, k3v = np.empty(n_dof), np.empty(n_dof)
+    Ux = Us.reshape(shape)
+    for r in range(U.shape[0]):
+        for i in range(n_dof):
+            k2u[i] = v[i] + h * a[i]
+            Us[i] = u[i] + h * v[i]
+            f[i] = 0.0
+        force(Ux, datas, out)
+        for i in range(n_dof):
+            k2v[i] = -(f[i] * free[i]) / M[i]
+            k3u[i] = v[i] + h * k2v[i]
+            Us[i] = u[i] + h * k2u[i]
+            f[i] = 0.0
+        force(Ux, datas, out)
+        for i in range(n_dof):
+            k3v[i] = -(f[i] * free[i]) / M[i]
+            Us[i] = u[i] + dt * k3u[i]
+            f[i] = 0.0
+        force(Ux, datas, out)
+        for i in range(n_dof):
+            k4v = -(f[i] * free[i]) / M[i]
+            k4u = v[i] + dt * k3v[i]
+            un = u[i] + c6 * (((v[i] + 2.0 * k2u[i]) + 2.0 * k3u[i]) + k4u)
+            v[i] = v[i] + c6 * (((a[i] + 2.0 * k2v[i]) + 2.0 * k3v[i]) + k4v)
+            u[i] = un
+            f[i] = 0.0
+        pe = force(u.reshape(shape), datas, out)
+        norm = 0.0
+        for i in range(n_dof):
+            a[i] = -(f[i] * free[i]) / M[i]
+            norm += _store(r, i, u, v, a, U, V, A)
+        if not _kept(r, norm, pe, PE):
+            return r
+    return U.shape[0]
 
 
-rk4_block_loop = loop_factory(_make_rk4_block_loop)
+rk4_block_loop = loop_factory(rk4_block)
 
 
 def rk4_step_block(system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
     """``n`` RK4 steps from ``s`` in one compiled call (see ``_advance``)."""
     cs = system.compiled
-    run = rk4_block_loop(cs.force)
+    run = rk4_block_loop(cs)
     return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
         u, v, a, system.M, free, dt, cs.datas, out, b.u, b.v, b.a, b.pe))

@@ -34,56 +34,55 @@ def _clear(idx, dense):
         dense[idx[k]] = 0.0
 
 
-def _make_backward_loop(adjoint):
-    @njit(nogil=True)
-    def run(U, A, iu, GU, iv, GV, ia, GA, free_over_M, free, c_a, c_v0, c_v1, dt, datas, out, lam, mu, nu,
-            g_mass_dof, gs, last_row):
-        """Rows ``B - 1 .. last_row`` of a block: ``newmark_adjoint``'s recursion with beta = 0
-        (``lam = rhs / M``, as a product with ``free / M``), in place on ``(mu, nu)``, the
-        accumulators and ``gs``. One pass over the dofs per row: row r's ``mu`` update and
-        row r-1's ``nu``, ``lam`` and mass term only read index i."""
-        n_dof = free.shape[0]
-        f = out.reshape(n_dof)
-        L = lam.reshape(out.shape)
-        gu, gv, ga = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
-        last = U.shape[0] - 1
-        if last < last_row:  # nothing to do (the block of step 0 alone)
-            return
-        _scatter_row(iv, GV, last, gv)
-        _scatter_row(ia, GA, last, ga)
-        for i in range(n_dof):  # lam of the block's last row, from the (mu, nu) carried in
-            carry = c_a * mu[i] + c_v0 * nu[i]
-            nu[i] = (gv[i] + dt * mu[i]) + nu[i]
-            lam[i] = ((ga[i] + c_v1 * nu[i]) + carry) * free_over_M[i]
-            g_mass_dof[i] += lam[i] * A[last, i]
-        _clear(iv, gv)
-        _clear(ia, ga)
-        for r in range(last, last_row - 1, -1):
-            adjoint(U[r].reshape(out.shape), datas, L, out, gs)
-            _scatter_row(iu, GU, r, gu)
-            if r > last_row:
-                _scatter_row(iv, GV, r - 1, gv)
-                _scatter_row(ia, GA, r - 1, ga)
-                for i in range(n_dof):
-                    m = (gu[i] - f[i] * free[i]) + mu[i]
-                    f[i] = 0.0  # ready for the next row
-                    carry = c_a * m + c_v0 * nu[i]
-                    nv = (gv[i] + dt * m) + nu[i]
-                    li = ((ga[i] + c_v1 * nv) + carry) * free_over_M[i]
-                    mu[i], nu[i], lam[i] = m, nv, li
-                    g_mass_dof[i] += li * A[r - 1, i]
-                _clear(iv, gv)
-                _clear(ia, ga)
-            else:
-                for i in range(n_dof):
-                    mu[i] = (gu[i] - f[i] * free[i]) + mu[i]
-                    f[i] = 0.0
-            _clear(iu, gu)
+# The sweeps below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
+# generated per set of element kernels, where ``force`` and ``adjoint`` are the system's fused
+# kernels, and compiled there with ``njit(nogil=True, cache=True)``. Never called as they stand.
+def verlet_backward(U, A, iu, GU, iv, GV, ia, GA, free_over_M, free, c_a, c_v0, c_v1, dt, datas, out, lam, mu,
+                    nu, g_mass_dof, gs, last_row):
+    """Rows ``B - 1 .. last_row`` of a block: ``newmark_adjoint``'s recursion with beta = 0
+    (``lam = rhs / M``, as a product with ``free / M``), in place on ``(mu, nu)``, the
+    accumulators and ``gs``. One pass over the dofs per row: row r's ``mu`` update and
+    row r-1's ``nu``, ``lam`` and mass term only read index i."""
+    n_dof = free.shape[0]
+    f = out.reshape(n_dof)
+    L = lam.reshape(out.shape)
+    gu, gv, ga = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
+    last = U.shape[0] - 1
+    if last < last_row:  # nothing to do (the block of step 0 alone)
+        return
+    _scatter_row(iv, GV, last, gv)
+    _scatter_row(ia, GA, last, ga)
+    for i in range(n_dof):  # lam of the block's last row, from the (mu, nu) carried in
+        carry = c_a * mu[i] + c_v0 * nu[i]
+        nu[i] = (gv[i] + dt * mu[i]) + nu[i]
+        lam[i] = ((ga[i] + c_v1 * nu[i]) + carry) * free_over_M[i]
+        g_mass_dof[i] += lam[i] * A[last, i]
+    _clear(iv, gv)
+    _clear(ia, ga)
+    for r in range(last, last_row - 1, -1):
+        adjoint(U[r].reshape(out.shape), datas, L, out, gs)
+        _scatter_row(iu, GU, r, gu)
+        if r > last_row:
+            _scatter_row(iv, GV, r - 1, gv)
+            _scatter_row(ia, GA, r - 1, ga)
+            for i in range(n_dof):
+                m = (gu[i] - f[i] * free[i]) + mu[i]
+                f[i] = 0.0  # ready for the next row
+                carry = c_a * m + c_v0 * nu[i]
+                nv = (gv[i] + dt * m) + nu[i]
+                li = ((ga[i] + c_v1 * nv) + carry) * free_over_M[i]
+                mu[i], nu[i], lam[i] = m, nv, li
+                g_mass_dof[i] += li * A[r - 1, i]
+            _clear(iv, gv)
+            _clear(ia, ga)
+        else:
+            for i in range(n_dof):
+                mu[i] = (gu[i] - f[i] * free[i]) + mu[i]
+                f[i] = 0.0
+        _clear(iu, gu)
 
-    return run
 
-
-backward_loop = loop_factory(_make_backward_loop)
+backward_loop = loop_factory(verlet_backward)
 
 
 def _blocks_ahead(history, response, pipeline: bool):
@@ -148,7 +147,7 @@ def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: boo
     free = system.free.astype(float)
     free_over_M = free / system.M
     c_a, c_v0, c_v1 = (0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt
-    run = backward_loop(cs.adjoint)
+    run = backward_loop(cs)
     gs = tuple(sens.g_params)
     for blk, P in _blocks_ahead(history, response, pipeline):
         sens.add_partials(P)
@@ -163,95 +162,91 @@ def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: boo
     return sens
 
 
-def _make_rk4_backward_loop(force, adjoint):
-    @njit
-    def reverse_stage(Us, As, p_next, c_next, pu, pv, nbu, nbv, yu, yv, w, M, free, datas, out, gs,
+def rk4_reverse_stage(Us, As, p_next, c_next, pu, pv, nbu, nbv, yu, yv, w, M, free, datas, out, gs,
                       g_mass_dof):
-        """Adjoint of one stage ``k = (V, acc(Us))`` with weights ``(nbu, nbv)``: its share
-        ``(-K w, nbu)`` of the state's adjoint into ``(yu, yv)``, its design term, and the
-        weights of the stage before (``p_next p + c_next (-K w, nbu)``), in place."""
-        n_dof = free.shape[0]
-        f = out.reshape(n_dof)
-        for i in range(n_dof):
-            w[i] = nbv[i] / M[i] * free[i]
-            g_mass_dof[i] += w[i] * As[i]  # d acc/dx = -M^{-1} (dS/dx + dM/dx acc)
-        adjoint(Us.reshape(out.shape), datas, w.reshape(out.shape), out, gs)
-        for i in range(n_dof):
-            Ub = -(f[i] * free[i])
-            Vb = nbu[i]
-            f[i] = 0.0
-            yu[i] += Ub
-            yv[i] += Vb
-            nbu[i] = p_next * pu[i] + c_next * Ub
-            nbv[i] = p_next * pv[i] + c_next * Vb
-
-    @njit(nogil=True)
-    def run(U, V, A, iu, GU, iv, GV, ia, GA, M, free, dt, datas, out, pu, pv, started, g_mass_dof, gs,
-            last_row):
-        """Rows ``B - 1 .. last_row`` of ``rk4_adjoint``: the stages of each step recomputed
-        from its stored state, then reversed (``pu, pv``: the adjoint of the next state)."""
-        n_dof = free.shape[0]
-        shape = out.shape
-        f = out.reshape(n_dof)
-        h = dt
-        gu, gv, ga = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
-        U2, U3, U4 = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
-        k2v, k3v, A4 = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
-        yu, yv, nbu, nbv, w = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
-        for r in range(U.shape[0] - 1, last_row - 1, -1):
-            u, v, a = U[r], V[r], A[r]
-            _scatter_row(iu, GU, r, gu)
-            _scatter_row(iv, GV, r, gv)
-            _scatter_row(ia, GA, r, ga)
-            if ia.shape[0] > 0:  # a_n = acc(u_n): fold dF/da into u and the design
-                for i in range(n_dof):
-                    w[i] = ga[i] / M[i] * free[i]
-                    g_mass_dof[i] += w[i] * a[i]
-                adjoint(u.reshape(shape), datas, w.reshape(shape), out, gs)
-                for i in range(n_dof):
-                    gu[i] = gu[i] - f[i] * free[i]
-                    f[i] = 0.0
-            if started[0] == 0:  # n = N
-                pu[:] = gu
-                pv[:] = gv
-                started[0] = 1
-            else:
-                # the stages of step n -> n + 1
-                for i in range(n_dof):
-                    U2[i] = u[i] + (0.5 * h) * v[i]
-                force(U2.reshape(shape), datas, out)
-                for i in range(n_dof):
-                    k2v[i] = -(f[i] * free[i]) / M[i]
-                    f[i] = 0.0
-                    U3[i] = u[i] + (0.5 * h) * (v[i] + (0.5 * h) * a[i])
-                force(U3.reshape(shape), datas, out)
-                for i in range(n_dof):
-                    k3v[i] = -(f[i] * free[i]) / M[i]
-                    f[i] = 0.0
-                    U4[i] = u[i] + h * (v[i] + (0.5 * h) * k2v[i])
-                force(U4.reshape(shape), datas, out)
-                for i in range(n_dof):
-                    A4[i] = -(f[i] * free[i]) / M[i]
-                    f[i] = 0.0
-                    yu[i], yv[i] = pu[i], pv[i]
-                    nbu[i], nbv[i] = h / 6 * pu[i], h / 6 * pv[i]
-                # reverse: stage 4 (weights h/6 p), 3 and 2 (h/3 p + ...), 1 (h/6 p + ...)
-                args = (pu, pv, nbu, nbv, yu, yv, w, M, free, datas, out, gs, g_mass_dof)
-                reverse_stage(U4, A4, h / 3, h, *args)
-                reverse_stage(U3, k3v, h / 3, 0.5 * h, *args)
-                reverse_stage(U2, k2v, h / 6, 0.5 * h, *args)
-                reverse_stage(u, a, h / 6, 0.5 * h, *args)  # the weights it leaves are not used
-                for i in range(n_dof):
-                    pu[i] = gu[i] + yu[i]
-                    pv[i] = gv[i] + yv[i]
-            _clear(iu, gu)
-            _clear(iv, gv)
-            _clear(ia, ga)
-
-    return run
+    """Adjoint of one stage ``k = (V, acc(Us))`` with weights ``(nbu, nbv)``: its share
+    ``(-K w, nbu)`` of the state's adjoint into ``(yu, yv)``, its design term, and the
+    weights of the stage before (``p_next p + c_next (-K w, nbu)``), in place."""
+    n_dof = free.shape[0]
+    f = out.reshape(n_dof)
+    for i in range(n_dof):
+        w[i] = nbv[i] / M[i] * free[i]
+        g_mass_dof[i] += w[i] * As[i]  # d acc/dx = -M^{-1} (dS/dx + dM/dx acc)
+    adjoint(Us.reshape(out.shape), datas, w.reshape(out.shape), out, gs)
+    for i in range(n_dof):
+        Ub = -(f[i] * free[i])
+        Vb = nbu[i]
+        f[i] = 0.0
+        yu[i] += Ub
+        yv[i] += Vb
+        nbu[i] = p_next * pu[i] + c_next * Ub
+        nbv[i] = p_next * pv[i] + c_next * Vb
 
 
-rk4_backward_loop = loop_factory(_make_rk4_backward_loop)
+def rk4_backward(U, V, A, iu, GU, iv, GV, ia, GA, M, free, dt, datas, out, pu, pv, started, g_mass_dof, gs,
+                 last_row):
+    """Rows ``B - 1 .. last_row`` of ``rk4_adjoint``: the stages of each step recomputed
+    from its stored state, then reversed (``pu, pv``: the adjoint of the next state)."""
+    n_dof = free.shape[0]
+    shape = out.shape
+    f = out.reshape(n_dof)
+    h = dt
+    gu, gv, ga = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
+    U2, U3, U4 = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
+    k2v, k3v, A4 = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
+    yu, yv, nbu, nbv, w = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
+    for r in range(U.shape[0] - 1, last_row - 1, -1):
+        u, v, a = U[r], V[r], A[r]
+        _scatter_row(iu, GU, r, gu)
+        _scatter_row(iv, GV, r, gv)
+        _scatter_row(ia, GA, r, ga)
+        if ia.shape[0] > 0:  # a_n = acc(u_n): fold dF/da into u and the design
+            for i in range(n_dof):
+                w[i] = ga[i] / M[i] * free[i]
+                g_mass_dof[i] += w[i] * a[i]
+            adjoint(u.reshape(shape), datas, w.reshape(shape), out, gs)
+            for i in range(n_dof):
+                gu[i] = gu[i] - f[i] * free[i]
+                f[i] = 0.0
+        if started[0] == 0:  # n = N
+            pu[:] = gu
+            pv[:] = gv
+            started[0] = 1
+        else:
+            # the stages of step n -> n + 1
+            for i in range(n_dof):
+                U2[i] = u[i] + (0.5 * h) * v[i]
+            force(U2.reshape(shape), datas, out)
+            for i in range(n_dof):
+                k2v[i] = -(f[i] * free[i]) / M[i]
+                f[i] = 0.0
+                U3[i] = u[i] + (0.5 * h) * (v[i] + (0.5 * h) * a[i])
+            force(U3.reshape(shape), datas, out)
+            for i in range(n_dof):
+                k3v[i] = -(f[i] * free[i]) / M[i]
+                f[i] = 0.0
+                U4[i] = u[i] + h * (v[i] + (0.5 * h) * k2v[i])
+            force(U4.reshape(shape), datas, out)
+            for i in range(n_dof):
+                A4[i] = -(f[i] * free[i]) / M[i]
+                f[i] = 0.0
+                yu[i], yv[i] = pu[i], pv[i]
+                nbu[i], nbv[i] = h / 6 * pu[i], h / 6 * pv[i]
+            # reverse: stage 4 (weights h/6 p), 3 and 2 (h/3 p + ...), 1 (h/6 p + ...)
+            args = (pu, pv, nbu, nbv, yu, yv, w, M, free, datas, out, gs, g_mass_dof)
+            rk4_reverse_stage(U4, A4, h / 3, h, *args)
+            rk4_reverse_stage(U3, k3v, h / 3, 0.5 * h, *args)
+            rk4_reverse_stage(U2, k2v, h / 6, 0.5 * h, *args)
+            rk4_reverse_stage(u, a, h / 6, 0.5 * h, *args)  # the weights it leaves are not used
+            for i in range(n_dof):
+                pu[i] = gu[i] + yu[i]
+                pv[i] = gv[i] + yv[i]
+        _clear(iu, gu)
+        _clear(iv, gv)
+        _clear(ia, ga)
+
+
+rk4_backward_loop = loop_factory(rk4_reverse_stage, rk4_backward)
 
 
 def rk4_compiled_adjoint(system, integ, history, response, dt, pipeline: bool = True) -> Sensitivity:
@@ -262,7 +257,7 @@ def rk4_compiled_adjoint(system, integ, history, response, dt, pipeline: bool = 
     pu, pv, started = np.zeros(n_dof), np.zeros(n_dof), np.zeros(1, dtype=np.int64)
     out = np.zeros((system.n, system.dim))
     free = system.free.astype(float)
-    run = rk4_backward_loop(cs.force, cs.adjoint)
+    run = rk4_backward_loop(cs)
     gs = tuple(sens.g_params)
     for blk, P in _blocks_ahead(history, response, pipeline):
         sens.add_partials(P)
