@@ -185,20 +185,22 @@ def test_an_unusable_cache_directory_falls_back_to_memory(tmp_path, monkeypatch,
 
 _PROCESS = """
 import json
+import sys
+
 from test_adjoint import hex_scene, reduced
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators import explicit, explicit_adjoint
 
 sc, param, target = hex_scene()
 grads = {}
-for integrator in ("verlet", "rk4"):
+for integrator in sys.argv[1:]:
     rp = reduced(sc, param, target, integrator, "pnorm", "energy", t_end=1.5e-4)
     rp.f(rp.x0)
     grads[integrator] = rp.grad(rp.x0).tolist()
 cs = System(sc).compiled
 loops = {"verlet": explicit.block_loop, "rk4": explicit.rk4_block_loop,
          "verlet adjoint": explicit_adjoint.backward_loop, "rk4 adjoint": explicit_adjoint.rk4_backward_loop}
-dispatchers = {name: get(cs).dispatcher for name, get in loops.items()}
+dispatchers = {name: get(cs).dispatcher for name, get in loops.items() if name.split()[0] in sys.argv[1:]}
 print(json.dumps({"grads": grads, "files": {k: d.py_func.__code__.co_filename for k, d in dispatchers.items()},
                   "hits": {k: sum(d.stats.cache_hits.values()) for k, d in dispatchers.items()},
                   "misses": {k: sum(d.stats.cache_misses.values()) for k, d in dispatchers.items()}}))
@@ -206,12 +208,13 @@ print(json.dumps({"grads": grads, "files": {k: d.py_func.__code__.co_filename fo
 
 
 def test_a_new_process_loads_the_loops_from_the_cache(tmp_path):
-    """Two processes start at once on an empty directory (both write it); a third compiles nothing."""
+    """Two processes start at once on an empty directory (both write the Verlet modules), a third
+    loads them and compiles RK4's, a fourth compiles nothing."""
     env = {**os.environ, CACHE_ENV: str(tmp_path), "PYTHONPATH": str(TESTS)}
-    env.pop("NUMBA_CACHE_DIR", None)
+    env.pop("NUMBA_CACHE_DIR", None)  # numba's index beside the modules
 
-    def start():
-        return subprocess.Popen([sys.executable, "-c", _PROCESS], env=env, cwd=tmp_path,
+    def start(*integrators):
+        return subprocess.Popen([sys.executable, "-c", _PROCESS, *integrators], env=env, cwd=tmp_path,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     def result(proc):
@@ -219,11 +222,15 @@ def test_a_new_process_loads_the_loops_from_the_cache(tmp_path):
         assert proc.returncode == 0, err
         return json.loads(out.strip().splitlines()[-1])
 
-    first = [result(p) for p in [start(), start()]]
-    assert all(sum(r["misses"].values()) > 0 for r in first), "an empty cache: compiled"
-    third = result(start())
-    assert all(n > 0 for n in third["hits"].values()), third
-    assert all(n == 0 for n in third["misses"].values()), third
-    assert first[0]["grads"] == first[1]["grads"] == third["grads"]
-    assert all(Path(f).parent == tmp_path for f in third["files"].values()), third["files"]
+    racing = [result(p) for p in [start("verlet"), start("verlet")]]
+    assert all(sum(r["misses"].values()) > 0 for r in racing), "an empty cache: compiled"
+    third = result(start("verlet", "rk4"))
+    assert third["hits"]["verlet"] > 0 and third["hits"]["verlet adjoint"] > 0, third
+    assert third["misses"]["verlet"] == third["misses"]["verlet adjoint"] == 0, third
+    fourth = result(start("verlet", "rk4"))
+    assert all(n > 0 for n in fourth["hits"].values()) and len(fourth["hits"]) == 4, fourth
+    assert all(n == 0 for n in fourth["misses"].values()), fourth
+    assert racing[0]["grads"] == racing[1]["grads"] == {"verlet": third["grads"]["verlet"]}
+    assert third["grads"] == fourth["grads"]
+    assert all(Path(f).parent == tmp_path for f in fourth["files"].values()), fourth["files"]
     assert not list(tmp_path.glob(".*.tmp"))
