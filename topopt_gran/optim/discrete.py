@@ -35,7 +35,10 @@ sensitivities, and the better end design is the answer: ``small`` trusts the
 sensitivities; ``mixed`` hedges against poor ones (its construction ranks by
 exact changes measured at earlier designs where it has them and verifies more
 while the ranking misses, the lazy greedy; its improvement adds the large
-moves).  docs/optimisers.md has the measurements behind each choice.
+moves).  By default (``passes="auto"``) the second pass runs only when the first
+pass's verified moves show that the sensitivities rank poorly (Spearman's rank
+correlation of predicted and measured changes below ``RANKS_WELL``).
+docs/optimisers.md has the measurements behind each choice.
 
 Every evaluated design is kept in an archive (saved with the state), so no
 design is run twice and a resumed run repeats the uninterrupted one exactly:
@@ -461,7 +464,7 @@ class _Search:
         return float(spearmanr(pred, true)[0])
 
     def sensitivities_rank(self) -> bool:
-        """``auto``: skip the hedging pass when the sensitivities ranked the first pass's flips."""
+        """``auto``: skip the hedging pass when the sensitivities ranked the first pass's moves."""
         rho = self.rank_correlation()
         return rho is not None and rho >= RANKS_WELL
 
