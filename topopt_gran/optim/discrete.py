@@ -117,7 +117,8 @@ class DiscreteSearch(Optimizer):
         "large_moves": Option(float, Param("largest large move as a fraction of the variables (0: none)", "",
                                            0.0, 1.0)),
         "large_candidates": Option(int, Param("designs verified per large-move limit", "", 1, 100_000)),
-        "passes": Option(str, Param("searches from the start, in turn: small moves, or with large moves too",
+        "passes": Option(str, Param("searches from the start: auto (small, then mixed where the sensitivities "
+                                    "rank poorly), or in turn: small moves, or with large moves too",
                                     choices=PASSES)),
     }
 
