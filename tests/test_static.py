@@ -10,6 +10,8 @@ bad loads; ``chain_1d --set F0`` checked like every parameter, and bitwise uncha
 """
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -198,7 +200,58 @@ def test_no_equilibrium_within_the_iterations_is_a_convergence_error():
         solve_static(walled_chain(30), [Force(0, (F0, 0.0))], dofs="x", load_steps=1, max_iter=1)
 
 
-@pytest.mark.parametrize("value", [float("nan"), float("inf"), -1.0, "strong", True])
+BAD_STATIC_INPUTS = {  # argument of solve_static -> (value, a word the message must name)
+    "Force vector nan": ({"loads": [Force(0, (float("nan"), 0.0))]}, "Force vector"),
+    "Force vector inf": ({"loads": [Force(0, (float("inf"), 0.0))]}, "Force vector"),
+    "Force vector text": ({"loads": [Force(0, "big")]}, "Force vector"),
+    "Force vector shape": ({"loads": [Force(0, (F0,))]}, "Force vector"),
+    "Force on negative": ({"loads": [Force(-1, (F0, 0.0))]}, "Force on"),
+    "Force on huge": ({"loads": [Force(10**9, (F0, 0.0))]}, "Force on"),
+    "Force on float": ({"loads": [Force(0.5, (F0, 0.0))]}, "Force on"),
+    "Force on empty": ({"loads": [Force([], (F0, 0.0))]}, "Force on"),
+    "Force on bool": ({"loads": [Force(True, (F0, 0.0))]}, "Force on"),
+    "Force on unknown group": ({"loads": [Force("nope", (F0, 0.0))]}, "no particle group 'nope'"),
+    "WallMove nan": ({"loads": [WallMove("right", float("nan"))]}, "WallMove amount"),
+    "WallMove inf": ({"loads": [WallMove("right", float("inf"))]}, "WallMove amount"),
+    "WallMove text": ({"loads": [WallMove("right", "far")]}, "WallMove amount"),
+    "WallMove huge": ({"loads": [WallMove("right", 1.0)]}, "elastic Hertz model"),
+    "WallMove unknown wall": ({"loads": [WallMove("left", 1e-6)]}, "no such wall"),
+    "not a load": ({"loads": [3.0]}, "Force or WallMove"),
+    "load_steps zero": ({"load_steps": 0}, "load_steps"),
+    "load_steps nan": ({"load_steps": float("nan")}, "load_steps"),
+    "load_steps huge": ({"load_steps": 10**7}, "load_steps"),
+    "load_steps text": ({"load_steps": "4"}, "load_steps"),
+    "rtol zero": ({"rtol": 0.0}, "rtol"),
+    "rtol negative": ({"rtol": -1e-12}, "rtol"),
+    "rtol nan": ({"rtol": float("nan")}, "rtol"),
+    "rtol huge": ({"rtol": 1.0}, "rtol"),
+    "rtol text": ({"rtol": "1e-12"}, "rtol"),
+    "max_iter zero": ({"max_iter": 0}, "max_iter"),
+    "max_iter negative": ({"max_iter": -3}, "max_iter"),
+    "max_iter text": ({"max_iter": "9"}, "max_iter"),
+    "hold negative": ({"hold": -1}, "hold"),
+    "hold huge": ({"hold": 10**6}, "hold"),
+    "hold float": ({"hold": 1.5}, "hold"),
+    "hold text": ({"hold": "striker"}, "hold"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_STATIC_INPUTS))
+def test_bad_static_input_is_an_input_error_that_names_it(case):
+    # the matrix of each argument x {nan, inf, negative, zero, huge, wrong type}, where it applies
+    kwargs, named = BAD_STATIC_INPUTS[case]
+    kwargs = {"loads": [Force(0, (F0, 0.0))], "dofs": "x", **kwargs}
+    with pytest.raises(InputError, match=re.escape(named)):
+        solve_static(walled_chain(5), **kwargs)
+
+
+def test_an_unholdable_force_is_a_convergence_error_that_says_so():
+    # 1e12 N on a 5-bead chain: far past anything Newton can reach from the Hertz start
+    with pytest.raises(ConvergenceError, match=r"no equilibrium found for this load.*smaller load"):
+        solve_static(walled_chain(5), [Force(0, (1e12, 0.0))], dofs="x")
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -1.0, 1e9, "strong", True])
 def test_F0_is_checked_like_every_parameter(value):
     with pytest.raises(InputError, match=r"F0"):
         build_problem("chain_1d", {"F0": value, "walls": True})

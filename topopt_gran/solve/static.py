@@ -48,6 +48,7 @@ from topopt_gran.errors import ConvergenceError, InputError
 from topopt_gran.model.element import get_element_type
 from topopt_gran.model.loads import apply_loads
 from topopt_gran.model.scene import Scene
+from topopt_gran.model.validation import index_array
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators.linear import SparseCholesky
 from topopt_gran.solve.stability import HERTZ_OVERLAP_LIMIT
@@ -153,10 +154,7 @@ def _held(scene: Scene, hold) -> np.ndarray:
         kinds = np.flatnonzero(np.asarray(scene.kind) == "striker")
         extra = [] if scene.striker is None else [scene.striker]
         return np.unique(np.concatenate([kinds, extra]).astype(np.int64))
-    idx = np.atleast_1d(np.asarray(hold, dtype=np.int64))
-    if idx.size and (idx.min() < 0 or idx.max() >= scene.n):
-        raise InputError(f"hold={hold!r}: give particle indices in [0, {scene.n})")
-    return np.unique(idx)
+    return np.unique(index_array(f"hold={hold!r}", np.atleast_1d(hold), scene.n))
 
 
 def _static_scene(scene: Scene, held: np.ndarray, dofs: str | None) -> Scene:
