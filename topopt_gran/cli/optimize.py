@@ -24,6 +24,7 @@ its study when it runs, not here: ``topopt-gran --help`` stays fast (no solver s
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
@@ -70,6 +71,10 @@ def _options(args) -> dict:
     return opts
 
 
+def _option_names(optimizer: str) -> set[str]:
+    return {f.name for f in dataclasses.fields(optimizer_class(optimizer).Options)}
+
+
 def cmd_optimize(args):
     from topopt_gran.studies.optimize import optimize  # lazy: see the module docstring
 
@@ -77,8 +82,8 @@ def cmd_optimize(args):
     optimizer = args.optimizer or DEFAULT_OPTIMIZER
     if args.population is not None and "population" in parse_options(args.option):
         raise InputError("--population and --option population=... both set the population; give one")
-    if "population" in opts and optimizer != "bga":
-        raise InputError("--population is an option of the genetic algorithm (--optimizer bga)")
+    if args.population is not None and "population" not in _option_names(optimizer):
+        raise InputError("--population is an option of the genetic algorithms (--optimizer bga or screened_bga)")
     r = optimize(args.problem, optimizer, parse_set(args.set), max_iter=args.max_iter, seed=args.seed,
                  out=args.out, resume=args.resume, integrator=args.integrator, options=opts,
                  progress=not args.quiet, overwrite=args.overwrite, scheduler=args.scheduler,

@@ -23,6 +23,7 @@ OPTIMIZERS: dict[str, str] = {
     "ccsaq": "topopt_gran.optim.nlopt_opt:CCSAQ",
     "slsqp": "topopt_gran.optim.nlopt_opt:SLSQP",
     "bga": "topopt_gran.optim.bga:BreederGA",
+    "screened_bga": "topopt_gran.optim.screened_bga:ScreenedGA",
     "discrete": "topopt_gran.optim.discrete:DiscreteSearch",
     "greedy_search": "topopt_gran.optim.greedy_search:GreedySearch",
     "flip_search": "topopt_gran.optim.flip_search:FlipSearch",

@@ -162,6 +162,8 @@ class BreederGA(Optimizer):
     default_max_iter = 200
     uses_seed = True
     evaluates_batches = True
+    #: the archive ``{key: (objective, violation sum, max)}`` of the last run (or saved answer)
+    last_archive: dict = {}
 
     @dataclass(frozen=True)
     class Options:
@@ -292,6 +294,7 @@ class BreederGA(Optimizer):
     def saved_answer(self, ctx: RunContext):
         x, f, _ = super().saved_answer(ctx)
         state = ctx.optimizer_state
+        self.last_archive = dict(state["archive"])
         return x, f, self._info(state["seed"], len(state["archive"]), int(state.get("duplicates", 0)))
 
     @staticmethod
@@ -316,6 +319,7 @@ class BreederGA(Optimizer):
             pop = self._breed(ctx, pop, rng, values, archive, tally)
             self._record(ctx, ctx.iteration + 1, pop, rng, seed, values, archive, tally)
         best = pop.best()
+        self.last_archive = archive.to_state()  # what a multi-fidelity search verifies (.screened_bga)
         info = self._info(seed, len(archive), tally["duplicates"])
         return Outcome(discretise(pop.genes[best], *values), float(pop.objective[best]),
                        "max_iter", f"{ctx.iteration} generations of {self.options.population}; "

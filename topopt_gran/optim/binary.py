@@ -70,16 +70,17 @@ class Archive:
     def to_state(self) -> dict:
         return {k: list(v) for k, v in self.table.items()}
 
-    def evaluate(self, ctx: RunContext, highs: np.ndarray, values) -> np.ndarray:
+    def evaluate(self, ctx: RunContext, highs: np.ndarray, values, f_many=None) -> np.ndarray:
         """``(m, 3)`` rows (objective, sum, max violation) of the designs ``highs``;
-        designs not yet in the archive are evaluated, in one ``f_many`` call."""
+        designs not yet in the archive are evaluated, in one ``f_many`` call (default ``ctx.f_many``:
+        the problem's; a screening model's for the archive of its values)."""
         highs = np.asarray(highs, dtype=bool).reshape(-1, values[0].size)
         keys = [self.key(h) for h in highs]
         new = list(dict.fromkeys(k for k in keys if k not in self))  # unique, in order
         if new:
             first = {k: i for i, k in reversed(list(enumerate(keys)))}
             designs = np.array([np.where(highs[first[k]], values[1], values[0]) for k in new])
-            objective = ctx.f_many(designs)
+            objective = (f_many or ctx.f_many)(designs)
             for key, x, f in zip(new, designs, objective):
                 self.table[key] = (float(f), *constraint_violation(ctx, x))
         return np.array([self.table[k] for k in keys]).reshape(len(keys), 3)

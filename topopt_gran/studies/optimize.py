@@ -19,7 +19,7 @@ from topopt_gran.solve.simulate import step_count
 from topopt_gran.studies.defaults import DEFAULT_OPTIMIZER
 from topopt_gran.studies.pictures import write_pictures
 from topopt_gran.studies.postprocess import postprocess
-from topopt_gran.studies.prepare import checked_optimizer, optimization_problem, population_workers, run_criterion
+from topopt_gran.studies.prepare import attach_screen, checked_optimizer, optimization_problem, population_workers, run_criterion
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,8 @@ def optimize(problem: str, optimizer: str | None = None, overrides: dict | None 
     rp = ReducedProblem(prob, integrator=integrator, criterion=run_criterion(prob, opt, criterion))
     if x0 is not None:
         rp.x0 = rp.param.check(load_design(x0, rp.n))
+    if getattr(opt, "needs_screen", False):
+        attach_screen(rp, prob, opt.options.screen_factor)
     out = writable_dir(out)
     with RunLock(out):
         return _optimize_locked(problem, prob, rp, opt, max_iter, seed, out, resume, progress, overwrite,

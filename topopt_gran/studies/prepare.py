@@ -6,10 +6,12 @@ import contextlib
 
 from topopt_gran.batch import attach_batch, check_scheduler
 from topopt_gran.checks import Param, check_arg
-from topopt_gran.errors import InputError
+from topopt_gran.errors import InputError, InstabilityError
 from topopt_gran.model.problem import build_problem, refuse_flag_and_set
 from topopt_gran.optim import get_optimizer
 from topopt_gran.reduced.functional import ReducedProblem
+from topopt_gran.solve.simulate import step_count
+from topopt_gran.solve.stability import check_explicit_dt
 
 
 def optimization_problem(problem: str, overrides: dict | None = None, integrator: str | None = None):
@@ -42,11 +44,32 @@ def run_criterion(prob, opt, criterion: str | None) -> str:
     return criterion
 
 
+def attach_screen(rp, prob, factor: float) -> None:
+    """Give ``rp`` the screening model a multi-fidelity optimiser asks for (``needs_screen``): the
+    same problem at a time step ``factor`` times larger (``rp.screen``), and the cost of one of its
+    analyses in analyses of ``rp`` (``rp.screen_cost``, the ratio of their time steps)."""
+    dt = rp.dt * factor
+    try:
+        check_explicit_dt(rp.scene, rp.integrator, dt)
+    except InstabilityError as exc:
+        raise InputError(f"--option screen_factor={factor:g}: the screening model's time step {dt:.3e} s is "
+                         f"unstable for the explicit integrator {rp.integrator!r}; choose a smaller "
+                         f"screen_factor or an implicit integrator ({exc})") from None
+    rp.screen = ReducedProblem(prob, integrator=rp.integrator, dt=dt, criterion=rp.criterion)
+    rp.screen_cost = step_count(rp.t_end, rp.screen.dt) / step_count(rp.t_end, rp.dt)
+
+
 def population_workers(rp, problem: str, scheduler: str | None, workers: int | None):
-    """``rp.f_many`` on a batch evaluator while the optimiser runs (docs/parallel.md)."""
+    """``rp.f_many`` (and its screening model's) on a batch evaluator while the optimiser runs
+    (docs/parallel.md)."""
     if scheduler in (None, "inprocess"):
         return contextlib.nullcontext()
-    return attach_batch(rp, scheduler=scheduler, n_workers=2 if workers is None else workers, name_or_path=problem)
+    stack = contextlib.ExitStack()
+    for model in (rp, getattr(rp, "screen", None)):
+        if model is not None:
+            stack.enter_context(attach_batch(model, scheduler=scheduler, n_workers=2 if workers is None else workers,
+                                             name_or_path=problem))
+    return stack
 
 
 def checked_optimizer(optimizer: str, options: dict | None, seed=None, scheduler=None, workers=None):
