@@ -13,4 +13,6 @@ PROBLEMS = {
     "dispersion": "dispersion",
     "deflection": "deflection",
     "layered": "layered",
+    "diatomic_chain": "diatomic_chain",
+    "chain_precompressed": "chain_precompressed",
 }
