@@ -11,7 +11,7 @@ From them (docs/precompression.md, "Linear regime"):
   :data:`RIGID_TOL` of the largest ``K_ii / M_ii``) are counted and returned as ``w = 0``;
 - :func:`bloch_dispersion`: ``w(q)`` of a periodic chain from one interior unit cell of a long
   finite one, ``D(q) = K_cc + K_cn e^{iqL} + K_cn^T e^{-iqL}`` (Bloch condition
-  ``u_{next cell} = e^{iqL} u_cell``), and :func:`long_wave_speed` its ``w / q`` as ``q -> 0``;
+  ``u_{next cell} = e^{iqL} u_cell``), and :func:`long_wave_speed` its ``w / q`` as ``q -> 0`` (extrapolated);
 - :func:`harmonic_response` / :func:`transmission`: the steady state of
   ``(K - w^2 M + i w C) U = F``, ``C = alpha M + beta K`` (Rayleigh), a unit force at one dof,
   solved sparse at each frequency, and ``|U_response / U_drive|``;
@@ -45,8 +45,8 @@ ZERO_STIFFNESS = 1e-12
 RIGID_TOL = 1e-10
 #: Below this many dofs, or when all but one eigenvalue are asked for, the dense solver is used.
 DENSE_LIMIT = 200
-#: ``q L`` of the long-wave limit in :func:`long_wave_speed` (the error of ``w/q`` is ~(qL)^2/24).
-LONG_WAVE_QL = 1e-4
+#: ``q L`` of the long-wave limit in :func:`long_wave_speed` (extrapolated: error ~(qL)^4 / 500).
+LONG_WAVE_QL = 1e-2
 
 
 @dataclass
@@ -232,10 +232,13 @@ def cell_period(model: LinearModel, cell, stride: int) -> float:
 
 
 def long_wave_speed(model: LinearModel, cell, stride: int) -> float:
-    """``w / q`` of the acoustic branch as ``q -> 0`` (at ``q L`` = :data:`LONG_WAVE_QL`)."""
+    """``w / q`` of the acoustic branch as ``q -> 0``: Richardson's extrapolation of ``w / q`` at
+    ``q L = h`` and ``2h`` (:data:`LONG_WAVE_QL`; ``w / q = c (1 - b (qL)^2 + O(qL)^4)``). A smaller
+    ``q`` would lose ``w^2 ~ (qL)^2 k`` to the round-off of ``K`` (``~1e-14 k``)."""
     L = cell_period(model, cell, stride)
-    q = LONG_WAVE_QL / L
-    return float(bloch_dispersion(model, cell, stride, [q])[0, 0] / q)
+    q = np.array([LONG_WAVE_QL, 2.0 * LONG_WAVE_QL]) / L
+    ratio = bloch_dispersion(model, cell, stride, q)[:, 0] / q
+    return float((4.0 * ratio[0] - ratio[1]) / 3.0)
 
 
 def _cell_dofs(model: LinearModel, cell, stride: int):

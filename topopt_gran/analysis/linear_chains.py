@@ -33,9 +33,11 @@ def nesterenko_precompressed_speed(E: float, nu: float, rho: float, R: float, F0
     (Daraio et al., PRE 73, 026610 (2006), eq. 4, with the static force inside the prefactor):
 
         V_s = C (4 E^2 F0 / (a^2 rho^3 (1 - nu^2)^2))^(1/6) h(f_r),  f_r = F_m / F0,  a = 2R,
-        h = sqrt((4/15) (3 + 2 f_r^(5/3) - 5 f_r^(2/3))) / (f_r^(2/3) - 1),
+        h = sqrt((4/15) (3 + 2 f_r^(5/3) - 5 f_r^(2/3))) / (f_r^(2/3) - 1)
+          = (2 / (x + 1)) sqrt((2 x^3 + 4 x^2 + 6 x + 3) / 15),  x = f_r^(1/3)
 
-    ``C = sqrt(9/pi) 3^(-1/3) 4^(-1/6) = 0.931455`` (0.9314 in the paper), which makes
+    (the second form, ``3 + 2x^5 - 5x^2 = (x - 1)^2 (2x^3 + 4x^2 + 6x + 3)``, has no cancellation
+    as ``f_r -> 1``). ``C = sqrt(9/pi) 3^(-1/3) 4^(-1/6) = 0.931455`` (0.9314 in the paper) makes
     ``f_r -> 1`` the sound speed ``c0 = 2R sqrt(k/m)`` exactly and ``f_r -> inf`` the uncompressed
     ``0.6802 (2E / (a rho^(3/2) (1 - nu^2)))^(1/3) F_m^(1/6)`` (MODEL.md section 9)."""
     if not (math.isfinite(F0) and math.isfinite(F_m) and F0 > 0.0 and F_m > F0):
@@ -44,10 +46,8 @@ def nesterenko_precompressed_speed(E: float, nu: float, rho: float, R: float, F0
     a = 2.0 * R
     c = math.sqrt(9.0 / math.pi) * 3.0 ** (-1.0 / 3.0) * 4.0 ** (-1.0 / 6.0)
     base = c * (4.0 * E**2 * F0 / (a**2 * rho**3 * (1.0 - nu**2) ** 2)) ** (1.0 / 6.0)
-    f = F_m / F0
-    f23 = f ** (2.0 / 3.0)
-    bracket = 3.0 + 2.0 * f ** (5.0 / 3.0) - 5.0 * f23
-    return base * math.sqrt(4.0 / 15.0 * max(bracket, 0.0)) / (f23 - 1.0)
+    x = (F_m / F0) ** (1.0 / 3.0)
+    return base * 2.0 / (x + 1.0) * math.sqrt((2.0 * x**3 + 4.0 * x**2 + 6.0 * x + 3.0) / 15.0)
 
 
 def chain_model(problem, chain: str = "chain"):
