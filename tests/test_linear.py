@@ -119,11 +119,16 @@ def test_diatomic_band_edges_from_the_finite_chain_and_the_bloch_cell_are_the_cl
     out = problem.analyse(None, problem.observers())
     edges = out["band_edges"]
     assert edges["k"] == pytest.approx(k, rel=1e-9)
-    for key, value in closed.items():
+    hz = {key: w / (2.0 * math.pi) for key, w in closed.items()}
+    for key, value in hz.items():
         assert edges["finite_chain"][key] == pytest.approx(value, rel=1e-3), key
         assert edges["bloch"][key] == pytest.approx(value, rel=1e-9), key
-    for w in edges["finite_chain"]["edge_modes"]:
-        assert closed["acoustic_top"] < w < closed["optical_bottom"]  # an end's mode, in the gap
+    print(f"\nm2/m1 = {mass_ratio}, {material2}: finite chain {out['finite_chain_error']:.2e}, Bloch cell "
+          f"{out['bloch_error']:.2e} (largest relative difference from the closed forms)")
+    assert out["finite_chain_error"] < 1e-3 and out["bloch_error"] < 1e-9
+    assert len(edges["edge_modes_hz"]) <= 2
+    for f in edges["edge_modes_hz"]:
+        assert hz["acoustic_top"] < f < hz["optical_bottom"]  # an end's mode, in the gap
 
 
 def test_diatomic_bloch_dispersion_is_the_closed_form_over_the_zone():
@@ -143,7 +148,7 @@ def test_transmission_in_the_gap_is_orders_of_magnitude_below_the_passband():
     problem, closed, _ = diatomic(20, 2.0)
     out = problem.analyse(None, problem.observers())
     T = np.array(out["transmission"]["ratio"])
-    w = 2.0 * math.pi * np.array(out["transmission"]["hz"])
+    w = 2.0 * math.pi * np.array(out["transmission"]["hz"])  # rad/s, as closed
     lo, hi = closed["acoustic_top"], closed["optical_bottom"]
     passband = T[w < 0.9 * lo]
     mid_gap = T[np.abs(w - 0.5 * (lo + hi)) <= 0.25 * (hi - lo)]

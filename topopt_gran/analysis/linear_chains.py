@@ -126,10 +126,11 @@ def measured_band_edges(model, modes, beads: np.ndarray) -> dict:
 class BandEdges(Analysis):
     """Band edges of a precompressed diatomic chain (beads alternating light, heavy), three ways:
     the finite chain's eigenfrequencies (bulk modes), the Bloch dispersion of an interior two-bead
-    cell (at ``q = pi / L``), and the closed forms at ``k`` and the two masses. Frequencies in Hz."""
+    cell (at ``q = pi / L``), and the closed forms at ``k`` and the two masses. Frequencies in Hz;
+    ``*_error``: the largest relative difference from the closed forms."""
 
-    outputs = ("acoustic_top_hz", "optical_bottom_hz", "optical_top_hz", "gap_hz", "band_edges",
-               "dispersion")
+    outputs = ("acoustic_top_hz", "optical_bottom_hz", "optical_top_hz", "gap_hz", "finite_chain_error",
+               "bloch_error", "band_edges", "dispersion")
 
     def __init__(self, chain: str = "chain"):
         self.chain = chain
@@ -139,21 +140,33 @@ class BandEdges(Analysis):
         cell = _interior_cell(beads)
         L = cell_period(model, cell, 2)
         k = contact_stiffness(model, cell[0], cell[1])
-        m = model.scene.props.mass
-        closed = diatomic_band_edges(k, float(m[cell[0]]), float(m[cell[1]]))
+        masses = [float(model.M[model.index(cell[0])]), float(model.M[model.index(cell[1])])]
+        closed = _hz(diatomic_band_edges(k, *masses))
         finite = measured_band_edges(model, eigenfrequencies(model, n=model.size), beads)
+        edge_modes = [w / TWO_PI for w in finite.pop("edge_modes")]
+        finite = _hz(finite)
         w = bloch_dispersion(model, cell, 2, [math.pi / L, 0.0])
-        bloch = {"acoustic_top": float(w[0, 0]), "optical_bottom": float(w[0, 1]), "optical_top": float(w[1, 1])}
+        bloch = _hz({"acoustic_top": w[0, 0], "optical_bottom": w[0, 1], "optical_top": w[1, 1]})
         q = np.linspace(0.0, math.pi / L, N_Q)
-        hz = 1.0 / (2.0 * math.pi)
         return {
-            "acoustic_top_hz": closed["acoustic_top"] * hz, "optical_bottom_hz": closed["optical_bottom"] * hz,
-            "optical_top_hz": closed["optical_top"] * hz,
-            "gap_hz": (closed["optical_bottom"] - closed["acoustic_top"]) * hz,
-            "band_edges": {"closed_form": closed, "finite_chain": finite, "bloch": bloch, "k": k, "cell_length": L,
-                           "masses": [float(m[cell[0]]), float(m[cell[1]])]},
-            "dispersion": {"q": q.tolist(), "omega": bloch_dispersion(model, cell, 2, q).tolist()},
+            **{f"{key}_hz": value for key, value in closed.items()},
+            "gap_hz": closed["optical_bottom"] - closed["acoustic_top"],
+            "finite_chain_error": _largest_error(finite, closed), "bloch_error": _largest_error(bloch, closed),
+            "band_edges": {"closed_form": closed, "finite_chain": finite, "bloch": bloch,
+                           "edge_modes_hz": edge_modes, "k": k, "cell_length": L, "masses": masses},
+            "dispersion": {"q": q.tolist(), "hz": (bloch_dispersion(model, cell, 2, q) / TWO_PI).tolist()},
         }
+
+
+TWO_PI = 2.0 * math.pi
+
+
+def _hz(edges: dict) -> dict:
+    return {key: float(w) / TWO_PI for key, w in edges.items()}
+
+
+def _largest_error(found: dict, closed: dict) -> float:
+    return max(abs(found[key] / closed[key] - 1.0) for key in closed)
 
 
 def _interior_cell(beads: np.ndarray) -> list[int]:
@@ -190,4 +203,4 @@ class TransmissionSpectrum(Analysis):
         gap_T = float(np.max(T[mid_gap])) if mid_gap.any() else (float(np.max(T[gap])) if gap.any() else None)
         contrast = pass_T / gap_T if pass_T and gap_T else None
         return {"transmission_pass": pass_T, "transmission_gap": gap_T, "transmission_contrast": contrast,
-                "transmission": {"hz": (w / (2 * math.pi)).tolist(), "ratio": T.tolist(), "zeta": self.zeta}}
+                "transmission": {"hz": (w / TWO_PI).tolist(), "ratio": T.tolist(), "zeta": self.zeta}}
