@@ -59,10 +59,15 @@ def test_monatomic_bloch_dispersion_is_the_closed_form():
     q = np.linspace(-math.pi / a, math.pi / a, 41)
     w = bloch_dispersion(model, [15], 1, q)[:, 0]
     k, m = hertz_k(F0, BEAD_RADIUS, BEAD_RADIUS), bead_mass(BEAD_RADIUS)
-    np.testing.assert_allclose(w, 2.0 * math.sqrt(k / m) * np.abs(np.sin(q * a / 2.0)), rtol=1e-9, atol=1e-9)
+    closed = 2.0 * math.sqrt(k / m) * np.abs(np.sin(q * a / 2.0))
+    np.testing.assert_allclose(w, closed, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(monatomic_dispersion(k, m, a, q), w, rtol=1e-9, atol=1e-9)
     c0 = a * math.sqrt(k / m)
-    assert long_wave_speed(model, [15], 1) == pytest.approx(c0, rel=1e-8)
+    c = long_wave_speed(model, [15], 1)
+    nonzero = closed > 0
+    print(f"\nmonatomic Bloch cell: max rel. difference {np.max(np.abs(w[nonzero] / closed[nonzero] - 1)):.1e}; "
+          f"long-wave speed {c:.6f} m/s, c0 = {c0:.6f} m/s ({c / c0 - 1:+.1e})")
+    assert c == pytest.approx(c0, rel=1e-8)
 
 
 def free_chain_model(n: int):
@@ -83,9 +88,10 @@ def test_free_free_chain_has_one_rigid_mode_and_the_closed_form_frequencies(n):
     modes = eigenfrequencies(model, n=6)
     assert modes.rigid == 1 and modes.omega[0] == 0.0
     k, m = hertz_k(force, BEAD_RADIUS, BEAD_RADIUS), bead_mass(BEAD_RADIUS)
-    j = np.arange(6)
-    np.testing.assert_allclose(modes.omega[1:], (2.0 * math.sqrt(k / m) * np.sin(j * math.pi / (2 * n)))[1:],
-                               rtol=1e-8)
+    closed = 2.0 * math.sqrt(k / m) * np.sin(np.arange(6) * math.pi / (2 * n))
+    print(f"\nfree-free chain of {n}: rigid modes {modes.rigid}, max rel. difference of modes 1-5 from the closed "
+          f"form {np.max(np.abs(modes.omega[1:] / closed[1:] - 1)):.1e}")
+    np.testing.assert_allclose(modes.omega[1:], closed[1:], rtol=1e-8)
     # the modes are M-orthonormal
     gram = modes.shapes.T @ (model.M[:, None] * modes.shapes)
     np.testing.assert_allclose(gram, np.eye(6), atol=1e-8)
@@ -99,6 +105,7 @@ def test_band_search_finds_every_mode_in_the_band():
     closed = w_max * np.sin(np.arange(300) * math.pi / 600)
     expected = closed[(closed >= band[0]) & (closed <= band[1])]
     assert len(found) == len(expected) > 16  # more than the first Lanczos request: the search widened
+    print(f"\nband search: {len(found)} modes, max rel. difference {np.max(np.abs(found / expected - 1)):.1e}")
     np.testing.assert_allclose(found, expected, rtol=1e-8)
 
 
