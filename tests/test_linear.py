@@ -25,7 +25,7 @@ from topopt_gran.analysis.linear_chains import nesterenko_precompressed_speed
 from topopt_gran.analysis.wave import nesterenko_speed
 from topopt_gran.errors import InputError
 from topopt_gran.model import lattice
-from topopt_gran.model.loads import WallMove
+from topopt_gran.model.loads import Force, WallMove
 from topopt_gran.model.materials import BEAD_RADIUS, get_material
 from topopt_gran.model.problem import build_problem
 from topopt_gran.solve.assembly import System
@@ -109,6 +109,24 @@ def test_band_search_finds_every_mode_in_the_band():
     np.testing.assert_allclose(found, expected, rtol=1e-8)
 
 
+def test_eigenfrequencies_of_a_squeezed_hexagonal_packing_solve_the_eigenproblem(monkeypatch):
+    """A 2-D packing (61 beads, 10 N on its left face): the shift-invert Lanczos modes are the dense
+    solver's, and each pair satisfies K phi = w^2 M phi."""
+    from topopt_gran.analysis import linear
+
+    packing = lattice.hex_packing(5)
+    model = linearise(solve_static(packing.scene, [Force(packing.faces["left"], (10.0, 0.0))]).scene)
+    dense = eigenfrequencies(model, n=8)  # 122 dofs: below DENSE_LIMIT
+    monkeypatch.setattr(linear, "DENSE_LIMIT", 0)
+    sparse = eigenfrequencies(model, n=8)
+    residual = model.K @ sparse.shapes - (sparse.omega**2) * (model.M[:, None] * sparse.shapes)
+    scale = model.rate_scale() * np.abs(model.M[:, None] * sparse.shapes).max()
+    print(f"\nhexagonal packing: eigsh against dense {np.max(np.abs(sparse.omega / dense.omega - 1)):.1e}, "
+          f"relative residual {np.abs(residual).max() / scale:.1e}")
+    np.testing.assert_allclose(sparse.omega, dense.omega, rtol=1e-9)
+    assert np.abs(residual).max() < 1e-9 * scale and sparse.rigid == 0
+
+
 # ------------------------------------------------------------------ the diatomic chain
 def diatomic(n_cells: int, mass_ratio: float, material2: str = "steel", F: float = F0):
     problem = build_problem("diatomic_chain", {"n_cells": n_cells, "mass_ratio": mass_ratio,
@@ -145,6 +163,9 @@ def test_diatomic_bloch_dispersion_is_the_closed_form_over_the_zone():
     q = np.linspace(0.0, math.pi / L, 25)
     m1, m2 = model.M[model.index(10)], model.M[model.index(11)]
     closed = diatomic_dispersion(k, m1, m2, L, q)
+    found = bloch_dispersion(model, [10, 11], 2, q)
+    print(f"\ndiatomic Bloch dispersion: max difference {np.abs(found - closed).max() / closed.max():.1e} of the "
+          "optical top")
     # atol: w = 0 at q = 0 comes out as sqrt(round-off of K) ~ 1e-8 of the optical top
     np.testing.assert_allclose(bloch_dispersion(model, [10, 11], 2, q), closed, rtol=1e-9, atol=1e-6 * closed.max())
 
@@ -174,10 +195,11 @@ def test_harmonic_response_is_reciprocal_and_solves_the_equation():
     w = np.array([0.5, 1.2]) * closed["acoustic_top"]
     i, j = model.index(0), model.index(15)
     Ui, Uj = harmonic_response(model, i, w, alpha=3.0, beta=1e-7), harmonic_response(model, j, w, alpha=3.0, beta=1e-7)
-    np.testing.assert_allclose(Ui[:, j], Uj[:, i], rtol=1e-10)  # K, M, C symmetric: Maxwell-Betti
     A = model.K.toarray() * (1 + 1j * w[0] * 1e-7) + np.diag(model.M) * (1j * w[0] * 3.0 - w[0] ** 2)
-    residual = A @ Ui[0] - np.eye(model.size)[i]
-    assert np.abs(residual).max() < 1e-9 * np.abs(A).max() * np.abs(Ui[0]).max()
+    residual = np.abs(A @ Ui[0] - np.eye(model.size)[i]).max() / (np.abs(A).max() * np.abs(Ui[0]).max())
+    print(f"\nreciprocity {np.max(np.abs(Ui[:, j] / Uj[:, i] - 1)):.1e}, relative residual {residual:.1e}")
+    np.testing.assert_allclose(Ui[:, j], Uj[:, i], rtol=1e-10)  # K, M, C symmetric: Maxwell-Betti
+    assert residual < 1e-9
     np.testing.assert_allclose(transmission(model, i, j, w, 3.0, 1e-7), np.abs(Ui[:, j] / Ui[:, i]), rtol=1e-12)
 
 
@@ -186,10 +208,13 @@ def test_nesterenko_with_precompression_has_the_sound_speed_and_the_uncompressed
     s = get_material("steel")
     R, a = BEAD_RADIUS, 2.0 * BEAD_RADIUS
     c0 = a * math.sqrt(hertz_k(F0, R, R) / bead_mass(R))
-    assert nesterenko_precompressed_speed(s.E, s.nu, s.rho, R, F0, F0 * (1 + 1e-6)) == pytest.approx(c0, rel=1e-5)
+    near = nesterenko_precompressed_speed(s.E, s.nu, s.rho, R, F0, F0 * (1 + 1e-6))
     F_m = 1e13 * F0
     uncompressed = nesterenko_speed(s.E, s.nu, s.rho, R, F_m)  # 0.6802 (...)^(1/3) F_m^(1/6), MODEL.md section 9
-    assert nesterenko_precompressed_speed(s.E, s.nu, s.rho, R, F0, F_m) == pytest.approx(uncompressed, rel=1e-4)
+    far = nesterenko_precompressed_speed(s.E, s.nu, s.rho, R, F0, F_m)
+    print(f"\nf_r = 1 + 1e-6: {near / c0 - 1:+.1e} from c0; f_r = 1e13: {far / uncompressed - 1:+.1e} from MODEL.md 9")
+    assert near == pytest.approx(c0, rel=1e-6)  # h = 1 + (f_r - 1)/18 + ...: 5.6e-8 here
+    assert far == pytest.approx(uncompressed, rel=1e-4)
 
 
 @pytest.mark.parametrize("v0,f_r", [(0.01, 3.6), (0.05, 20.0), (0.2, 107.0)])
