@@ -21,7 +21,8 @@ From them (docs/precompression.md, "Linear regime"):
 Dofs with no stiffness at all (a straight chain's lateral dofs, a striker that only touches, a
 scene without precompression) make ``K`` singular in a way no eigen-solver should guess at:
 :func:`linearise` refuses them with an InputError naming them; analyse fewer axes (``dofs="x"``)
-or ``exclude`` those particles (held fixed: their dofs dropped).
+or ``exclude`` those particles (held fixed: their dofs dropped). Velocity-dependent elements
+(dashpots, dampers) add nothing to ``K``; damping enters the harmonic response as ``alpha, beta``.
 """
 from __future__ import annotations
 
@@ -249,9 +250,12 @@ def _cell_dofs(model: LinearModel, cell, stride: int):
         raise InputError(f"cell={cell.tolist()}, stride={stride}: the cell needs a previous and a next cell "
                          f"inside the {n} particles; pick an interior cell of a long chain")
 
+    analysed = {int(d): i for i, d in enumerate(model.dofs)}
+    dim = model.scene.dim
+
     def dofs(particles):
-        return np.array([model.index(p, a) for p in particles for a in range(model.scene.dim)
-                         if p * model.scene.dim + a in set(model.dofs.tolist())])
+        return np.array([analysed[p * dim + a] for p in particles for a in range(dim) if p * dim + a in analysed],
+                        dtype=np.int64)
 
     c, nxt, prev = dofs(cell), dofs(cell + stride), dofs(cell - stride)
     if not (len(c) == len(nxt) == len(prev)) or len(c) == 0:
