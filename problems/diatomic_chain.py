@@ -19,7 +19,8 @@ from topopt_gran.model.problem import Problem
 from topopt_gran.solve.static import precompress
 
 PARAMETERS = {
-    "n_cells": Param("unit cells (a light and a heavy bead each)", "cells", 3, 5000),
+    "n_cells": Param("unit cells (a light and a heavy bead each; the band edges take every mode of the chain, "
+                     "dense)", "cells", 3, 1000),
     "F0": Param("static precompression: a force along +x on the first bead, held by the wall behind the last",
                 "N", 0.0, 1e3, low_open=True),
     "mass_ratio": Param("mass of the heavy bead over the light one, m2 / m1 (1: a monatomic chain, no gap)", "",

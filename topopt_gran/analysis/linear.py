@@ -46,6 +46,8 @@ ZERO_STIFFNESS = 1e-12
 RIGID_TOL = 1e-10
 #: Below this many dofs, or when all but one eigenvalue are asked for, the dense solver is used.
 DENSE_LIMIT = 200
+#: The dense solver stores ``K`` as bands when its bandwidth is below this fraction of its size.
+BANDED_FRACTION = 0.125
 #: ``q L`` of the long-wave limit in :func:`long_wave_speed` (extrapolated: error ~(qL)^4 / 500).
 LONG_WAVE_QL = 1e-2
 
@@ -167,9 +169,18 @@ def check_band(band) -> tuple[float, float]:
 
 
 def _dense(model: LinearModel):
-    """All eigenpairs, dense (``M^{-1/2} K M^{-1/2}``, symmetric)."""
+    """All eigenpairs of ``M^{-1/2} K M^{-1/2}`` (symmetric): banded storage where ``K`` is narrow
+    (a chain is tridiagonal: several times faster than a full matrix), else full."""
     s = 1.0 / np.sqrt(model.M)
-    lam, y = sla.eigh(s[:, None] * model.K.toarray() * s[None, :])
+    A = model.K.multiply(s[:, None]).multiply(s[None, :]).tocoo()
+    width = int(np.max(np.abs(A.row - A.col), initial=0))
+    if width + 1 < BANDED_FRACTION * model.size:
+        low = A.row >= A.col
+        bands = np.zeros((width + 1, model.size))
+        np.add.at(bands, ((A.row - A.col)[low], A.col[low]), A.data[low])
+        lam, y = sla.eig_banded(bands, lower=True)
+    else:
+        lam, y = sla.eigh(A.toarray())
     return lam, s[:, None] * y
 
 
@@ -179,7 +190,12 @@ def _lowest(model: LinearModel, n: int):
         return lam[:n], phi[:, :n]
     # a negative shift keeps K - sigma M positive definite, rigid modes included
     sigma = -1e-6 * model.rate_scale()
-    return spla.eigsh(model.K, k=n, M=sp.diags(model.M).tocsc(), sigma=sigma, which="LM")
+    return spla.eigsh(model.K, k=n, M=sp.diags(model.M).tocsc(), sigma=sigma, which="LM", v0=_start(model))
+
+
+def _start(model: LinearModel) -> np.ndarray:
+    """Lanczos' start vector, fixed so that a run repeats to the last digit (ARPACK's own is random)."""
+    return np.random.default_rng(0).normal(size=model.size)
 
 
 def _in_band(model: LinearModel, lo: float, hi: float):
@@ -190,7 +206,7 @@ def _in_band(model: LinearModel, lo: float, hi: float):
         if model.size <= DENSE_LIMIT or k >= m - 1:
             lam, phi = _dense(model)
             break
-        lam, phi = spla.eigsh(model.K, k=k, M=sp.diags(model.M).tocsc(), sigma=sigma, which="LM")
+        lam, phi = spla.eigsh(model.K, k=k, M=sp.diags(model.M).tocsc(), sigma=sigma, which="LM", v0=_start(model))
         if np.any((lam < lo) | (lam > hi)):
             break
         k *= 2
