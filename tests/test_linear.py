@@ -156,6 +156,19 @@ def test_diatomic_band_edges_from_the_finite_chain_and_the_bloch_cell_are_the_cl
         assert hz["acoustic_top"] < f < hz["optical_bottom"]  # an end's mode, in the gap
 
 
+@pytest.mark.parametrize("mass_ratio", [1.0, 1.01])
+def test_a_gap_narrower_than_the_mode_spacing_is_reported_not_invented(mass_ratio):
+    """m2/m1 = 1 has no gap, 1.01 one of 25 Hz against a mode spacing of ~100 Hz in 50 cells."""
+    problem, closed, _ = diatomic(50, mass_ratio)
+    out = problem.analyse(None, problem.observers())
+    assert out["finite_chain_error"] is None
+    assert all(v is None for v in out["band_edges"]["finite_chain"].values())
+    assert "resolves no gap" in out["band_edges"]["finite_chain_reason"]
+    assert out["acoustic_top_hz"] == pytest.approx(closed["acoustic_top"] / (2 * math.pi), rel=1e-9)
+    if mass_ratio == 1.0:
+        assert out["gap_hz"] == pytest.approx(0.0, abs=1e-9) and out["transmission_contrast"] is None
+
+
 def test_diatomic_bloch_dispersion_is_the_closed_form_over_the_zone():
     problem, _, k = diatomic(20, 2.0)
     model = linearise(problem.scene, dofs="x")

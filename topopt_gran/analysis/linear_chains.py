@@ -24,6 +24,8 @@ from topopt_gran.model.problem import Analysis
 #: last :data:`EDGE_FRACTION` of beads is an edge (surface) mode, not a bulk one.
 EDGE_ENERGY = 0.5
 EDGE_FRACTION = 0.1
+#: The finite chain's gap must be this many times wider than its next widest mode spacing.
+GAP_RESOLVED = 3.0
 #: Bloch wavenumbers sampled per branch for the dispersion curve.
 N_Q = 101
 
@@ -113,14 +115,24 @@ def edge_modes(model, modes, beads: np.ndarray) -> np.ndarray:
 
 def measured_band_edges(model, modes, beads: np.ndarray) -> dict:
     """Band edges of a finite diatomic chain from its eigenfrequencies: the widest gap between
-    consecutive bulk (not edge) modes, and the highest bulk mode."""
+    consecutive bulk (not edge) modes, and the highest bulk mode. The edges are None, with a
+    ``reason``, where that gap is not :data:`GAP_RESOLVED` times wider than the next widest
+    spacing: a gap narrower than the mode spacing (a short chain, a mass ratio near 1)."""
     edge = edge_modes(model, modes, beads)
     bulk = modes.omega[~edge]
+    out = {"edge_modes": modes.omega[edge].tolist()}
     if len(bulk) < 4:
         raise InputError(f"the chain has {len(bulk)} bulk modes: too few for band edges; use a longer chain")
-    k = int(np.argmax(np.diff(bulk)))
-    return {"acoustic_top": float(bulk[k]), "optical_bottom": float(bulk[k + 1]), "optical_top": float(bulk[-1]),
-            "edge_modes": modes.omega[edge].tolist()}
+    spacing = np.diff(bulk)
+    k = int(np.argmax(spacing))
+    second = float(np.max(np.delete(spacing, k)))
+    if spacing[k] < GAP_RESOLVED * second:
+        hz = TWO_PI
+        reason = (f"the finite chain resolves no gap: its widest mode spacing ({spacing[k] / hz:.4g} Hz) is not "
+                  f"{GAP_RESOLVED:g} times the next ({second / hz:.4g} Hz); use more cells or a larger mass ratio")
+        return {**out, "acoustic_top": None, "optical_bottom": None, "optical_top": None, "reason": reason}
+    return {**out, "acoustic_top": float(bulk[k]), "optical_bottom": float(bulk[k + 1]),
+            "optical_top": float(bulk[-1])}
 
 
 class BandEdges(Analysis):
@@ -144,6 +156,7 @@ class BandEdges(Analysis):
         closed = _hz(diatomic_band_edges(k, *masses))
         finite = measured_band_edges(model, eigenfrequencies(model, n=model.size), beads)
         edge_modes = [w / TWO_PI for w in finite.pop("edge_modes")]
+        reason = finite.pop("reason", None)
         finite = _hz(finite)
         w = bloch_dispersion(model, cell, 2, [math.pi / L, 0.0])
         bloch = _hz({"acoustic_top": w[0, 0], "optical_bottom": w[0, 1], "optical_top": w[1, 1]})
@@ -153,7 +166,8 @@ class BandEdges(Analysis):
             "gap_hz": closed["optical_bottom"] - closed["acoustic_top"],
             "finite_chain_error": _largest_error(finite, closed), "bloch_error": _largest_error(bloch, closed),
             "band_edges": {"closed_form": closed, "finite_chain": finite, "bloch": bloch,
-                           "edge_modes_hz": edge_modes, "k": k, "cell_length": L, "masses": masses},
+                           "edge_modes_hz": edge_modes, "k": k, "cell_length": L, "masses": masses,
+                           **({"finite_chain_reason": reason} if reason else {})},
             "dispersion": {"q": q.tolist(), "hz": (bloch_dispersion(model, cell, 2, q) / TWO_PI).tolist()},
         }
 
@@ -162,10 +176,12 @@ TWO_PI = 2.0 * math.pi
 
 
 def _hz(edges: dict) -> dict:
-    return {key: float(w) / TWO_PI for key, w in edges.items()}
+    return {key: None if w is None else float(w) / TWO_PI for key, w in edges.items()}
 
 
-def _largest_error(found: dict, closed: dict) -> float:
+def _largest_error(found: dict, closed: dict) -> float | None:
+    if any(found[key] is None for key in closed):
+        return None
     return max(abs(found[key] / closed[key] - 1.0) for key in closed)
 
 
@@ -196,11 +212,19 @@ class TransmissionSpectrum(Analysis):
         w = np.linspace(top * self.span / self.n_freq, top * self.span, self.n_freq)
         T = transmission(model, model.index(int(beads[0])), model.index(int(beads[-1])), w,
                          beta=2.0 * self.zeta / top)
-        passband, gap = w < edges["acoustic_top"], (w > edges["acoustic_top"]) & (w < edges["optical_bottom"])
-        mid_gap = np.abs(w - 0.5 * (edges["acoustic_top"] + edges["optical_bottom"])) <= 0.25 * (
-            edges["optical_bottom"] - edges["acoustic_top"])
-        pass_T = float(np.median(T[passband])) if passband.any() else None
-        gap_T = float(np.max(T[mid_gap])) if mid_gap.any() else (float(np.max(T[gap])) if gap.any() else None)
+        pass_T, gap_T = _pass_and_gap(w, T, edges["acoustic_top"], edges["optical_bottom"])
         contrast = pass_T / gap_T if pass_T and gap_T else None
         return {"transmission_pass": pass_T, "transmission_gap": gap_T, "transmission_contrast": contrast,
                 "transmission": {"hz": (w / TWO_PI).tolist(), "ratio": T.tolist(), "zeta": self.zeta}}
+
+
+def _pass_and_gap(w: np.ndarray, T: np.ndarray, top: float, bottom: float):
+    """The median transmission below the acoustic ``top`` and the largest in the middle half of the
+    gap up to the optical ``bottom`` (near the gap's edges the decay length diverges); None where
+    no frequency falls there (no gap at a mass ratio of 1)."""
+    passband = w < top
+    mid_gap = np.abs(w - 0.5 * (top + bottom)) <= 0.25 * (bottom - top)
+    mid_gap &= bottom > top
+    pass_T = float(np.median(T[passband])) if passband.any() else None
+    gap_T = float(np.max(T[mid_gap])) if mid_gap.any() else None
+    return pass_T, gap_T
