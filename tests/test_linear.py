@@ -158,9 +158,10 @@ def test_diatomic_band_edges_from_the_finite_chain_and_the_bloch_cell_are_the_cl
 
 @pytest.mark.parametrize("mass_ratio", [1.0, 1.01])
 def test_a_gap_narrower_than_the_mode_spacing_is_reported_not_invented(mass_ratio):
-    """m2/m1 = 1 has no gap, 1.01 one of 25 Hz against a mode spacing of ~100 Hz in 50 cells."""
+    """m2/m1 = 1 has no gap, 1.01 one of 25 Hz against a mode spacing of 110 Hz in 50 cells."""
     problem, closed, _ = diatomic(50, mass_ratio)
     out = problem.analyse(None, problem.observers())
+    print(f"\nm2/m1 = {mass_ratio}: gap {out['gap_hz']:.3g} Hz; {out['band_edges'].get('finite_chain_reason')}")
     assert out["finite_chain_error"] is None
     assert all(v is None for v in out["band_edges"]["finite_chain"].values())
     assert "resolves no gap" in out["band_edges"]["finite_chain_reason"]
