@@ -106,10 +106,20 @@ def summary_text(r: dict) -> str:
              + ("" if r["peak_2x"] is None else f" (over 2 t_end {fmt(r['peak_2x'])} {unit})")
              + f", greyness {r['greyness']:.3f}"
              + (f", {r['n_intruders']} intruders" if r.get("n_intruders") is not None else ""),
-             f"  {r['n_forward']} transient + {r['n_adjoint']} adjoint analyses, {r['wall_time_s']:.1f} s"]
+             f"  {r['n_forward']} transient + {r['n_adjoint']} adjoint analyses{_screened(r)}, "
+             f"{r['wall_time_s']:.1f} s"]
     for k, v in r["benchmarks"].items():
         lines.append(f"  benchmark {k}: objective {v:.6g}{peak(r['benchmarks_peak'][k])}")
     return "\n".join(lines)
+
+
+def _screened(r: dict) -> str:
+    """The screening model's share of a multi-fidelity run (screened_bga), else nothing."""
+    info = r.get("info") or {}
+    if "screen_analyses" not in info:
+        return ""
+    return (f" + {info['screen_analyses']} on the screening model (each {info['screen_cost']:.3g} of one): "
+            f"{info['equivalent_analyses']:.1f} equivalent")
 
 
 def cmd_compare(args):

@@ -62,7 +62,7 @@ class ScreenedGA(ArchiveSearch):
         population: int = 50
         verify: int = 10
         polish: int = 4
-        screen_factor: float = 10.0
+        screen_factor: float = 4.0
 
     option_specs = {
         "generations": Option(int, Param("GA generations on the screening model", "", 0, 100_000)),
