@@ -13,4 +13,5 @@ PROBLEMS = {
     "dispersion": "dispersion",
     "deflection": "deflection",
     "layered": "layered",
+    "cube_single_intruder": "cube_single_intruder",
 }

@@ -328,18 +328,19 @@ def test_sweep_selects_and_plots_nested_outputs_with_a_progress_bar(tmp_path, ca
 
 
 # ------------------------------------------------------------------ 3-D
-def test_optimize_a_3d_problem_writes_everything_but_the_picture_and_says_why(tmp_path):
-    """A 3-D user problem (and one without a peak): the run and its result.json are not lost to the
-    2-D picture; design.png is not drawn (a warning says so), design.vtu keeps the three coordinates."""
+def test_optimize_a_3d_problem_writes_everything_with_a_3d_picture(tmp_path):
+    """A 3-D user problem (and one without a peak): the run writes result.json, a 3-D design.png
+    (perspective view and cut, twice as wide as high: never the flattened 2-D picture) and a
+    design.vtu that keeps the three coordinates."""
     import meshio
+    from PIL import Image
 
-    from topopt_gran.errors import TopoptGranWarning
     from topopt_gran.studies.optimize import optimize
 
-    with pytest.warns(TopoptGranWarning, match="design.png is not drawn for a 3-D scene"):
-        r = optimize(str(ROOT / "tests" / "data" / "chain3d.py"), "discrete", max_iter=1, out=tmp_path, progress=False)
-    assert (tmp_path / "result.json").is_file() and not (tmp_path / "design.png").exists()
-    assert "png" not in r["files"] and r["peak"] is None
+    r = optimize(str(ROOT / "tests" / "data" / "chain3d.py"), "discrete", max_iter=1, out=tmp_path, progress=False)
+    assert (tmp_path / "result.json").is_file() and r["files"]["png"] == str(tmp_path / "design.png")
+    w, h = Image.open(tmp_path / "design.png").size
+    assert w >= 2 * h and r["peak"] is None
     pts = meshio.read(tmp_path / "design.vtu").points
     assert pts.shape[1] == 3 and np.ptp(pts[:, 0]) > 0
 

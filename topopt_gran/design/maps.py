@@ -19,6 +19,7 @@ from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from topopt_gran.errors import InputError
@@ -91,7 +92,8 @@ class DesignMap:
 
         ``design``: bool ``(n_ent,)`` mask or index array of the designed entities
         (default: all); the others are fixed. ``pairs``: ``(k, 2)`` mirrored
-        entity pairs that share a variable (from :func:`mirror_pairs`).
+        entity pairs that share a variable (from :func:`mirror_pairs`); pairs that chain (the orbits
+        of ``topopt_gran.model.lattice3d.symmetry_pairs``) share one variable.
         ``fixed``: field -> scalar or ``(n_ent,)`` value of the non-design
         entities (required for each field if any entity is fixed).
         ``ranges``: field -> ``(lo, hi)``: ``x`` in ``[x_min, 1]`` maps linearly
@@ -156,15 +158,16 @@ class DesignMap:
             pr = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
             if pr.size and (pr.min() < 0 or pr.max() >= n):
                 raise InputError(f"mirror pairs refer to entities outside 0..{n - 1}")
-            if np.unique(pr).size != pr.size:
-                raise InputError("an entity appears in more than one mirror pair; pairs must be disjoint")
             bad = np.flatnonzero(mask[pr[:, 0]] != mask[pr[:, 1]])
             if bad.size:
                 i, j = pr[bad[0]]
                 raise InputError(f"mirror pair ({i}, {j}): one is designed and the other fixed; make both the same")
-            lo = pr.min(axis=1)
-            rep[pr[:, 0]] = lo
-            rep[pr[:, 1]] = lo
+            # chained pairs (the orbit of a symmetry group, e.g. a four-fold rotation) share one variable
+            _, label = connected_components(sp.coo_matrix((np.ones(len(pr)), (pr[:, 0], pr[:, 1])), shape=(n, n)),
+                                            directed=False)
+            first = np.full(label.max() + 1, n)
+            np.minimum.at(first, label, np.arange(n))
+            rep = first[label]
         groups = np.full(n, -1, dtype=np.int64)
         reps = np.unique(rep[mask])
         groups[mask] = np.searchsorted(reps, rep[mask])

@@ -17,6 +17,12 @@ VTK wheel falls back to EGL or OSMesa without an X server);
 :func:`render_design_mpl` draws the same picture with matplotlib and is used
 when pyvista cannot render. pyvista is imported only inside the pyvista
 renderer.
+
+A 3-D scene (``scene.dim == 3``) is drawn by :func:`render_design_3d` instead, never flattened: two
+panels, a perspective view of the whole packing and a cut through the impact axis (the particles
+on and behind the plane through the striker's line, seen face-on), so the inner beads show.
+Particles are lit spheres in the same colours; targets carry an orange halo, the striker is red
+with an arrow, walls are blue outlines.
 """
 from __future__ import annotations
 
@@ -204,16 +210,24 @@ def render_design(path_png, scene, design_values=None, targets=(), size=(800, 80
     probed once in a subprocess, else matplotlib). ``legend``: colour by phase and name the
     phases, the targets and the striker on the right (see :class:`Legend`).
     """
+    if scene.dim == 3:
+        return render_design_3d(path_png, scene, design_values, targets, size, backend, legend)
     pic = picture(scene, design_values, targets, size, legend=legend)
+    backend = _backend(backend)
+    if backend == "pyvista":
+        return _render_pyvista(os.fspath(path_png), pic)
+    return _render_mpl(os.fspath(path_png), pic)
+
+
+def _backend(backend: str) -> str:
+    """``"pyvista"`` or ``"mpl"`` (``"auto"``: pyvista if it renders off-screen here, with a warning if not)."""
     if backend == "auto":
         backend = "pyvista" if pyvista_can_render() else "mpl"
         if backend == "mpl":
             warnings.warn("pyvista cannot render off-screen here; drawing with matplotlib")
-    if backend == "pyvista":
-        return _render_pyvista(os.fspath(path_png), pic)
-    if backend == "mpl":
-        return _render_mpl(os.fspath(path_png), pic)
-    raise ValueError(f"backend={backend!r}: use 'auto', 'pyvista' or 'mpl'")
+    if backend not in ("pyvista", "mpl"):
+        raise ValueError(f"backend={backend!r}: use 'auto', 'pyvista' or 'mpl'")
+    return backend
 
 
 def render_design_mpl(path_png, scene, design_values=None, targets=(), size=(800, 800),
@@ -246,21 +260,29 @@ def _circles(X, R, z, closed_faces: bool):
     return P, np.column_stack([np.full(len(X), N_SEG + 1), ids, ids[:, :1]]).ravel()
 
 
+def _plotter(pv, **kw):
+    """An off-screen plotter, its window made (VTK's "bad X server connection" silenced before EGL
+    takes over when there is no display)."""
+    from vtkmodules.vtkCommonCore import vtkLogger
+
+    cutoff = vtkLogger.GetCurrentVerbosityCutoff()
+    if not os.environ.get("DISPLAY"):
+        vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
+    try:
+        p = pv.Plotter(off_screen=True, **kw)
+        p.ren_win.Render()
+    finally:
+        vtkLogger.SetStderrVerbosity(cutoff)
+    return p
+
+
 def _render_pyvista(path, pic: Picture) -> str:
     import pyvista as pv
-    from vtkmodules.vtkCommonCore import vtkLogger
 
     view, (w, h) = pic.view, pic.view.size
     lw = max(1.0, h / 500)
     eps = 1e-3 * view.scale
-    cutoff = vtkLogger.GetCurrentVerbosityCutoff()
-    if not os.environ.get("DISPLAY"):  # silence VTK's "bad X server connection" before EGL takes over
-        vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
-    try:
-        p = pv.Plotter(off_screen=True, window_size=(w, h))
-        p.ren_win.Render()
-    finally:
-        vtkLogger.SetStderrVerbosity(cutoff)
+    p = _plotter(pv, window_size=(w, h))
     p.set_background(BACKGROUND)
     P, faces = _circles(pic.X, pic.R, 0.0, True)
     discs = pv.PolyData(P, faces=faces)
@@ -295,28 +317,28 @@ def _render_pyvista(path, pic: Picture) -> str:
         return path
     image = p.screenshot(None, return_img=True)
     p.close()
-    fig, ax = _legend_figure(pic)
+    fig, ax = _legend_figure(pic.view.size, _legend_rows(pic) if pic.legend else None)
     ax.imshow(image, extent=(0, 1, 0, 1), aspect="auto", interpolation="nearest")
     fig.savefig(path, dpi=100, facecolor=BACKGROUND)
     return path
 
 
-def _legend_figure(pic: Picture):
-    """A figure of the view's size plus ``LEGEND_WIDTH`` pixels on the right holding the legend;
-    returns it and the axes of the view (axis off)."""
+def _legend_figure(size, rows=None):
+    """A figure of ``size`` pixels plus ``LEGEND_WIDTH`` pixels on the right holding the legend
+    ``rows`` ``[(label, rgb), ...]`` (none: no legend); returns it and the axes of the view (axis off)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
-    (w, h), dpi = pic.view.size, 100
-    extra = LEGEND_WIDTH if pic.legend else 0
+    (w, h), dpi = size, 100
+    extra = LEGEND_WIDTH if rows else 0
     fig = Figure(figsize=((w + extra) / dpi, h / dpi), dpi=dpi, facecolor=BACKGROUND)
     FigureCanvasAgg(fig)
     ax = fig.add_axes((0, 0, w / (w + extra), 1))
     ax.set_axis_off()
-    if pic.legend:
+    if rows:
         handles = [Line2D([], [], ls="none", marker="o", ms=11, mfc=rgb, mec=EDGE, label=label)
-                   for label, rgb in _legend_rows(pic)]
+                   for label, rgb in rows]
         fig.legend(handles=handles, loc="center right", frameon=False, fontsize=10)
     return fig, ax
 
@@ -327,7 +349,7 @@ def _render_mpl(path, pic: Picture) -> str:
 
     view, h, dpi = pic.view, pic.view.size[1], 100
     lw = max(1.0, h / 500) * 72 / dpi  # pixels -> points
-    fig, ax = _legend_figure(pic)
+    fig, ax = _legend_figure(pic.view.size, _legend_rows(pic) if pic.legend else None)
     (cx, cy), hw = view.centre, view.half_width
     ax.set_xlim(cx - hw, cx + hw)
     ax.set_ylim(cy - view.scale, cy + view.scale)
@@ -358,3 +380,187 @@ def _legend_rows(pic: Picture) -> list:
     if pic.walls:
         rows.append(("wall (blue line)", WALL))
     return rows
+
+
+# --------------------------------------------------------------------------- 3-D scenes
+CUT_KEEP = 1.0  # the cut keeps particles whose centre is at most this many radii in front of its plane
+
+
+@dataclass
+class Picture3D:
+    """What a 3-D design picture draws, in world coordinates (shared by both renderers)."""
+
+    X: np.ndarray  # (n, 3) centres
+    R: np.ndarray  # (n,)
+    rgb: np.ndarray  # (n, 3)
+    targets: np.ndarray  # (n,) bool
+    striker: int | None
+    arrow: tuple[np.ndarray, np.ndarray] | None  # start, vector
+    walls: list  # closed outlines, (k, 3) corner points each
+    cut_point: np.ndarray  # a point of the cut plane (on the impact axis)
+    cut_normal: np.ndarray  # its unit normal: the cut keeps the side opposite to it, seen from it
+    up: np.ndarray  # the camera's up direction in the cut panel
+    size: tuple[int, int]  # pixels of each panel
+    legend: list = None
+
+    @property
+    def kept(self) -> np.ndarray:
+        """``(n,)`` bool: the particles the cut panel draws."""
+        return (self.X - self.cut_point) @ self.cut_normal <= CUT_KEEP * self.R * (1.0 + 1e-9)
+
+
+def _impact_frame(scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A point on the impact axis, its direction and the cut plane's normal (the coordinate axis
+    most perpendicular to the direction, z first, made exactly perpendicular)."""
+    X = scene.X
+    if scene.striker is not None and np.linalg.norm(scene.velocity0[scene.striker]) > 0:
+        p, d = X[scene.striker], scene.velocity0[scene.striker] / np.linalg.norm(scene.velocity0[scene.striker])
+    else:
+        p, d = X.mean(axis=0), np.array([1.0, 0.0, 0.0])
+    e = np.eye(3)[[2, 1, 0]][int(np.argmin(np.abs(np.eye(3)[[2, 1, 0]] @ d) > 0.9))]
+    n = e - (e @ d) * d
+    return p, d, n / np.linalg.norm(n)
+
+
+def wall_outlines(scene) -> list[np.ndarray]:
+    """One closed rectangle per planar wall (the wall contacts sharing a normal): the wall plane
+    through the contact points, as far as they reach along the plane's two axes (plus a radius)."""
+    out = []
+    for g in scene.elements.values():
+        if g.kind != "hertz_wall" or len(g) == 0:
+            continue
+        i, n = g.nodes[:, 0], g.data["n"]
+        for nrm in np.unique(np.round(n, 12), axis=0):
+            on = np.all(np.isclose(n, nrm), axis=1)
+            P = scene.X[i[on]] + scene.props.R[i[on], None] * nrm
+            axis = int(np.argmax(np.abs(nrm)))
+            a, b = [c for c in range(3) if c != axis]
+            r = float(scene.props.R[i[on]].max())
+            lo, hi = P.min(axis=0) - r, P.max(axis=0) + r
+            corners = []
+            for ua, ub in ((lo[a], lo[b]), (hi[a], lo[b]), (hi[a], hi[b]), (lo[a], hi[b]), (lo[a], lo[b])):
+                q = np.empty(3)
+                q[axis], q[a], q[b] = P[0, axis], ua, ub
+                corners.append(q)
+            out.append(np.array(corners))
+    return out
+
+
+def picture_3d(scene, design_values=None, targets=(), size=(800, 800), legend: Legend | None = None) -> Picture3D:
+    """Lay out a 3-D design picture (colours as :func:`picture`)."""
+    if scene.dim != 3:
+        raise InputError(f"picture_3d draws 3-D scenes; this scene is {scene.dim}-D (use picture)")
+    R = np.asarray(scene.props.R, dtype=float)
+    value = (material_value(scene) if design_values is None
+             else np.clip(np.asarray(design_values, dtype=float), 0.0, 1.0))
+    if value.shape != (scene.n,):
+        raise ValueError(f"design_values has shape {value.shape}; expected ({scene.n},)")
+    rgb = np.tile(1.0 - value[:, None], (1, 3)) if legend is None else legend.colours(value)
+    p, d, n = _impact_frame(scene)
+    arrow = None
+    if scene.striker is not None:
+        s = scene.striker
+        arrow = (scene.X[s] - 3.2 * R[s] * d, 1.9 * R[s] * d)
+    entries = None if legend is None else legend.entries(value)
+    return Picture3D(scene.X.copy(), R, rgb, target_mask(scene, targets), scene.striker, arrow, wall_outlines(scene),
+                     p, n, np.cross(n, d), (int(size[0]), int(size[1])), entries)
+
+
+def render_design_3d(path_png, scene, design_values=None, targets=(), size=(800, 800), backend="auto",
+                     legend: Legend | None = None) -> str:
+    """Draw a 3-D design to ``path_png`` as two panels of ``size`` pixels each: a perspective view and
+    the cut through the impact axis (module docstring); arguments as :func:`render_design`."""
+    pic = picture_3d(scene, design_values, targets, size, legend)
+    if _backend(backend) == "pyvista":
+        return _render3d_pyvista(os.fspath(path_png), pic)
+    return _render3d_mpl(os.fspath(path_png), pic)
+
+
+def _legend_rows_3d(pic: Picture3D) -> list:
+    rows = list(pic.legend or [])
+    if np.any(pic.targets):
+        rows.append(("target (orange halo)", TARGET))
+    if pic.striker is not None:
+        rows.append(("striker (red, arrow)", STRIKER))
+    if pic.walls:
+        rows.append(("wall (blue outline)", WALL))
+    rows.append(("right: cut through the impact axis", BACKGROUND))
+    return rows
+
+
+def _spheres(pv, X, R, rgb):
+    """One mesh of spheres of radii ``R`` coloured ``rgb`` (per point of the glyphs)."""
+    cloud = pv.PolyData(np.asarray(X, float))
+    cloud["scale"] = 2.0 * np.asarray(R, float)  # pv.Sphere() has radius 0.5
+    cloud["rgb"] = (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+    return cloud.glyph(scale="scale", orient=False, geom=pv.Sphere(theta_resolution=20, phi_resolution=20))
+
+
+def _panel_3d(pv, p, pic: Picture3D, mask: np.ndarray):
+    """Draw the particles ``mask``, the targets' halos, the striker, its arrow and the walls."""
+    p.set_background(BACKGROUND)
+    if np.any(mask):
+        p.add_mesh(_spheres(pv, pic.X[mask], pic.R[mask], pic.rgb[mask]), scalars="rgb", rgb=True,
+                   show_scalar_bar=False, smooth_shading=True)
+    halo = mask & pic.targets
+    if np.any(halo):
+        p.add_mesh(_spheres(pv, pic.X[halo], 1.12 * pic.R[halo], np.tile(TARGET, (int(halo.sum()), 1))),
+                   color=TARGET, opacity=0.35)
+    if pic.striker is not None and mask[pic.striker]:
+        p.add_mesh(_spheres(pv, pic.X[[pic.striker]], pic.R[[pic.striker]], np.array([STRIKER])), color=STRIKER)
+    if pic.arrow is not None:
+        start, vec = pic.arrow
+        L = float(np.linalg.norm(vec))
+        p.add_mesh(pv.Arrow(start=start, direction=vec, tip_length=0.35, tip_radius=0.18, shaft_radius=0.06,
+                            scale=L), color=STRIKER)
+    for w in pic.walls:
+        p.add_mesh(pv.lines_from_points(w), color=WALL, line_width=4)
+
+
+def _render3d_pyvista(path, pic: Picture3D) -> str:
+    import pyvista as pv
+
+    w, h = pic.size
+    p = _plotter(pv, window_size=(2 * w, h), shape=(1, 2), border=False)
+    centre = pic.X.mean(axis=0)
+    extent = float(np.ptp(pic.X, axis=0).max() + 2 * pic.R.max())
+    p.subplot(0, 0)
+    _panel_3d(pv, p, pic, np.ones(len(pic.R), bool))
+    eye = np.array([-1.1, 0.9, 1.6]) / np.linalg.norm([-1.1, 0.9, 1.6])
+    p.camera_position = [tuple(centre + 3.0 * extent * eye), tuple(centre), (0.0, 1.0, 0.0)]
+    p.reset_camera()
+    p.subplot(0, 1)
+    kept = pic.kept
+    _panel_3d(pv, p, pic, kept)
+    mid = pic.X[kept].mean(axis=0)
+    p.camera_position = [tuple(mid + 3.0 * extent * pic.cut_normal), tuple(mid), tuple(pic.up)]
+    p.camera.parallel_projection = True
+    p.reset_camera()
+    image = p.screenshot(None, return_img=True)
+    p.close()
+    fig, ax = _legend_figure((2 * w, h), _legend_rows_3d(pic) if pic.legend else None)
+    ax.imshow(image, extent=(0, 1, 0, 1), aspect="auto", interpolation="nearest")
+    fig.savefig(path, dpi=100, facecolor=BACKGROUND)
+    return path
+
+
+def _render3d_mpl(path, pic: Picture3D) -> str:
+    """The fallback: a 3-D scatter per panel (markers scaled by radius, depth-shaded by matplotlib)."""
+    w, h = pic.size
+    fig, _ = _legend_figure((2 * w, h), _legend_rows_3d(pic) if pic.legend else None)
+    frac = 2 * w / (2 * w + (LEGEND_WIDTH if pic.legend else 0))
+    for k, mask in enumerate((np.ones(len(pic.R), bool), pic.kept)):
+        ax = fig.add_axes((k * frac / 2, 0, frac / 2, 1), projection="3d", facecolor=BACKGROUND)
+        ax.set_axis_off()
+        X, rgb = pic.X[mask], np.clip(pic.rgb, 0, 1)
+        if pic.striker is not None:
+            rgb[pic.striker] = STRIKER
+        ax.scatter(X[:, 0], X[:, 1], X[:, 2], s=(pic.R[mask] / pic.R.max() * 0.45 * h / np.cbrt(len(X) + 1)) ** 2,
+                   c=rgb[mask], edgecolors=np.where(pic.targets[mask, None], TARGET, EDGE), depthshade=True)
+        if k == 1:  # face-on: the cut normal towards the viewer
+            n = pic.cut_normal
+            azim = -90.0 if abs(n[2]) > 0.99 else float(np.degrees(np.arctan2(n[1], n[0])))
+            ax.view_init(elev=float(np.degrees(np.arcsin(np.clip(n[2], -1, 1)))), azim=azim)
+        ax.set_box_aspect(np.ptp(pic.X, axis=0) + 1e-12)
+    fig.savefig(path, dpi=100, facecolor=BACKGROUND)
+    return path

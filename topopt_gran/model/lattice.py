@@ -121,11 +121,12 @@ def channel_layout(n: int, R: float = BEAD_RADIUS, material: str = "steel") -> L
 
 def planar(lay: Layout, what: str) -> None:
     """Refuse a layout that is not in the x-y plane for a builder that only builds there (it would
-    place particles and walls as if the scene were flat), until 3-D builders exist."""
+    place particles and walls as if the scene were flat; ``lattice3d`` builds in 3-D)."""
     d = lay.X[0].size if lay.X else 2
     if d != 2:
         raise InputError(f"{what} builds in the x-y plane; this layout is {d}-D. Place the striker and walls of a "
-                         f"{d}-D scene yourself (Layout.add, Wall(point, normal), build_scene)")
+                         f"{d}-D scene with topopt_gran.model.lattice3d (aim_striker, face_walls) or yourself "
+                         "(Layout.add, Wall(point, normal), build_scene)")
 
 
 def place_striker(lay: Layout, targets, R: float = BEAD_RADIUS, material: str = "steel") -> int:

@@ -4,7 +4,6 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
-from topopt_gran.errors import TopoptGranWarning
 from topopt_gran.io.plots import plot_convergence, plot_peak_traces
 from topopt_gran.io.render import render_design
 from topopt_gran.io.vtk import write_design, write_series
@@ -19,14 +18,11 @@ def write_pictures(out: Path, rp, x, history, result: dict, frames: dict) -> dic
     dv = design_values(rp, x)
     targets = ["targets"] if "targets" in rp.scene.groups else []
     files = {"vtu": write_design(out / "design.vtu", sc, design=dv, targets=targets)}
-    if sc.dim == 2:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "pyvista cannot render off-screen": matplotlib is fine
-            files["png"] = render_design(out / "design.png", sc, design_values=dv, targets=targets,
-                                         legend=design_legend(rp))
-    else:  # the picture would flatten the scene: say so, and write everything else
-        warnings.warn(f"design.png is not drawn for a {sc.dim}-D scene (a top view would hide beads behind "
-                      "each other); open design.vtu in ParaView", TopoptGranWarning, stacklevel=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "pyvista cannot render off-screen": matplotlib is fine
+        # a 3-D scene is drawn in perspective and cut through the impact axis (io/render.py), never flattened
+        files["png"] = render_design(out / "design.png", sc, design_values=dv, targets=targets,
+                                     legend=design_legend(rp))
     files["series"] = write_series(out / "series", sc, frames["t"], frames["u"], frames["v"], frames["energy"],
                                    frames["contact_force"], design=dv, targets=targets)
     cache = result["cache"]
