@@ -255,7 +255,11 @@ def test_design_picture_with_legend_shows_intruders_empty_sites_and_fixed_beads(
         assert np.min(np.abs(strip - 255 * np.array(rgb)).max(axis=1)) < 12, rgb
 
 
-def test_design_picture_refuses_a_3d_scene(tmp_path):
+def test_design_picture_of_a_3d_scene_is_the_3d_one_never_the_flat_one(tmp_path):
+    """render_design draws a 3-D scene in perspective and cut (two panels; tests/test_three_d.py has
+    its pixel test); the flat 2-D layout itself still refuses it."""
+    from PIL import Image
+
     lay = L.square_layout(2, 2)
     sc = L.build_scene(lay)
     X3 = np.column_stack([sc.X, np.zeros(sc.n)])
@@ -263,4 +267,6 @@ def test_design_picture_refuses_a_3d_scene(tmp_path):
     from topopt_gran.errors import InputError
 
     with pytest.raises(InputError, match="3-D"):
-        render_design(tmp_path / "d.png", sc3)
+        picture(sc3)
+    path = render_design(tmp_path / "d.png", sc3, size=(200, 200), backend="mpl")
+    assert Image.open(path).size == (400, 200)

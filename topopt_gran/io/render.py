@@ -171,8 +171,9 @@ def picture(scene, design_values=None, targets=(), size=(800, 800), margin=0.06,
     """Lay out the picture and fit the view to it (a legend is drawn in ``LEGEND_WIDTH`` more
     pixels on the right of the view)."""
     if scene.dim != 2:
-        raise InputError(f"the design picture draws 2-D scenes; this scene is {scene.dim}-D (a top view "
-                         "would hide the beads behind each other). Open design.vtu in ParaView instead")
+        raise InputError(f"the flat design picture draws 2-D scenes; this scene is {scene.dim}-D (a top view "
+                         "would hide the beads behind each other): render_design draws a 3-D scene in perspective "
+                         "and cut (picture_3d); or open design.vtu in ParaView")
     X, R = scene.X[:, :2], np.asarray(scene.props.R, dtype=float)
     value = (material_value(scene) if design_values is None
              else np.clip(np.asarray(design_values, dtype=float), 0.0, 1.0))
