@@ -1,6 +1,6 @@
-"""``cube_single_intruder``: one intruder at a cube centre of an n x n x n simple-cubic steel packing: how
-much of the striker's energy goes on along the impacted line and how much is deflected (the 3-D
-``single_intruder``; docs/problems/cube_single_intruder.md).
+"""``cube_single_intruder``: n x n x n simple-cubic steel packing, one intruder at a cube centre: the energy transmitted along the impacted line vs deflected (the 3-D single_intruder).
+
+docs/problems/cube_single_intruder.md has the measurements.
 
 The striker hits bead ``(0, c, c)``, ``c = n // 2``, along [100] through an opening of the left
 wall (walls on all six faces). The intruder, radius ``(sqrt 3 - 1) R`` (touching its 8 corners),

@@ -258,7 +258,7 @@ def test_the_100_impact_of_a_simple_cubic_packing_stays_on_the_impacted_line():
     assert run.outputs[-1]["off_axis"].max() < 1e-12 * sc.input_energy()
 
 
-@pytest.mark.parametrize("integrator, dt", [("newmark", 1e-6), ("verlet", 5e-8)])
+@pytest.mark.parametrize("integrator, dt", [("newmark", 1e-6), ("verlet", 5e-8), ("rk4", 1e-7)])
 def test_adjoint_of_cube_single_intruder_matches_central_differences(integrator, dt):
     prob = build_problem("cube_single_intruder", {"n": 5, "design_cells": 2, "symmetry": "mirror_y",
                                                   "t_end": 1.2e-4})

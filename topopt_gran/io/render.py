@@ -371,15 +371,15 @@ def _render_mpl(path, pic: Picture) -> str:
     return path
 
 
-def _legend_rows(pic: Picture) -> list:
-    """The phase entries, then the rings and the arrow."""
-    rows = list(pic.legend)
+def _legend_rows(pic, marks=("orange ring", "red ring, arrow", "blue line")) -> list:
+    """The phase entries, then how targets, the striker and walls are marked (``marks``)."""
+    rows = list(pic.legend or [])
     if np.any(pic.targets):
-        rows.append(("target (orange ring)", TARGET))
+        rows.append((f"target ({marks[0]})", TARGET))
     if pic.striker is not None:
-        rows.append(("striker (red ring, arrow)", STRIKER))
+        rows.append((f"striker ({marks[1]})", STRIKER))
     if pic.walls:
-        rows.append(("wall (blue line)", WALL))
+        rows.append((f"wall ({marks[2]})", WALL))
     return rows
 
 
@@ -478,15 +478,8 @@ def render_design_3d(path_png, scene, design_values=None, targets=(), size=(800,
 
 
 def _legend_rows_3d(pic: Picture3D) -> list:
-    rows = list(pic.legend or [])
-    if np.any(pic.targets):
-        rows.append(("target (orange halo)", TARGET))
-    if pic.striker is not None:
-        rows.append(("striker (red, arrow)", STRIKER))
-    if pic.walls:
-        rows.append(("wall (blue outline)", WALL))
-    rows.append(("right: cut through the impact axis", BACKGROUND))
-    return rows
+    return _legend_rows(pic, ("orange halo", "red, arrow", "blue outline")) + [
+        ("right: cut through the impact axis", BACKGROUND)]
 
 
 def _spheres(pv, X, R, rgb):
