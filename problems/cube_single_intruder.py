@@ -75,7 +75,10 @@ def build(n: int = 9, intruder: str = "tc", v0: float = 0.19, t_end: float = 0.0
     sc = pk.scene
     cr = pk.crystal
     last = i0 + max(design_cells, 1)  # first impacted-line bead past the designed cells
-    line = lambda j, k, lo, hi: np.array([cr.bead(i, j, k) for i in range(lo, hi)], dtype=np.int64)  # noqa: E731
+
+    def line(j, k, lo, hi):  # beads lo..hi-1 of the x-line (j, k)
+        return np.array([cr.bead(i, j, k) for i in range(lo, hi)], dtype=np.int64)
+
     sc.groups.update({"reflected": np.append(line(c, c, 0, i0 + 1), sc.striker),
                       "transmitted": line(c, c, last, n)})
     if last > i0 + 1:

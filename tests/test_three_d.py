@@ -375,6 +375,13 @@ BAD_BUILDER_INPUTS = {  # case -> (call, a word the message must name)
     "v0 text": (lambda: L.crystal_packing("sc", 3, aim=("bead", (0, 1, 1)), v0="fast"), "v0="),
     "material unknown": (lambda: L.crystal_packing("sc", 3, aim=("bead", (0, 1, 1)), material="cheese"), "cheese"),
     "symmetry operation": (lambda: L.symmetry_pairs(np.zeros((2, 3)), ["mirror"]), "Mirror(axis, at)"),
+    "symmetry axis": (lambda: L.symmetry_pairs(np.zeros((2, 3)), [L.Mirror(3, 0.0)]), "axis 0, 1 or 2"),
+    "symmetry plane nan": (lambda: L.symmetry_pairs(np.zeros((2, 3)), [L.Mirror(1, float("nan"))]), "finite at"),
+    "symmetry centre short": (lambda: L.symmetry_pairs(np.zeros((2, 3)), [L.Rotation4(0, (0.0, 0.0))]),
+                              "through a point"),
+    "symmetry 2-D points": (lambda: L.symmetry_pairs(np.zeros((2, 2)), [L.Mirror(1, 0.0)]), "3-D points"),
+    "counts two": (lambda: L.crystal_packing("sc", (3, 3)), "counts=(3, 3)"),
+    "face as text": (lambda: L.face_walls(np.zeros((1, 3)), R, "side"), "face='side'"),
     "layers axis": (lambda: L.layers(np.zeros((2, 3)), 3, R), "axis=3"),
 }
 

@@ -384,7 +384,7 @@ def _legend_rows(pic, marks=("orange ring", "red ring, arrow", "blue line")) -> 
 
 
 # --------------------------------------------------------------------------- 3-D scenes
-CUT_KEEP = 1.0  # the cut keeps particles whose centre is at most this many radii in front of its plane
+CUT_KEEP = 1.0  # the cut keeps particles whose centre is at most this many largest radii in front of its plane
 
 
 @dataclass
@@ -407,7 +407,8 @@ class Picture3D:
     @property
     def kept(self) -> np.ndarray:
         """``(n,)`` bool: the particles the cut panel draws."""
-        return (self.X - self.cut_point) @ self.cut_normal <= CUT_KEEP * self.R * (1.0 + 1e-9)
+        # the next plane of beads (2 R in front) goes; intruders between it and the cut plane stay
+        return (self.X - self.cut_point) @ self.cut_normal <= CUT_KEEP * self.R.max() * (1.0 + 1e-9)
 
 
 def _impact_frame(scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

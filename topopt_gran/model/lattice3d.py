@@ -70,7 +70,15 @@ def _count(name: str, value) -> int:
 
 
 def _radius(R, name: str = "R") -> float:
-    return check_arg(name, float(R) if isinstance(R, np.floating) else R, float, RADIUS)
+    return float(check_arg(name, float(R) if isinstance(R, np.floating) else R, float, RADIUS))
+
+
+def _counts3(counts) -> tuple:
+    """``n`` or ``(n_x, n_y, n_z)``."""
+    c = tuple(counts) if isinstance(counts, (tuple, list, np.ndarray)) else (counts,) * 3
+    if len(c) != 3:
+        raise InputError(f"counts={counts!r}: give one number of beads per edge or three (n_x, n_y, n_z)")
+    return c
 
 
 def lattice_direction(direction) -> np.ndarray:
@@ -251,7 +259,7 @@ def face_walls(X, R, faces=tuple(FACES)) -> dict[str, Wall]:
     the particles that reach furthest along its outward normal."""
     X, R = np.asarray(X, float), np.broadcast_to(np.asarray(R, float), (len(X),))
     walls = {}
-    for name in faces:
+    for name in (faces,) if isinstance(faces, str) else faces:
         axis, side = FACES[_choice("face", name, tuple(FACES))]
         n = np.zeros(3)
         n[axis] = side
@@ -352,12 +360,16 @@ def symmetry_pairs(points, operations, tol: float | None = None) -> np.ndarray:
     X = np.atleast_2d(np.asarray(points, float))
     if len(X) == 0:
         return np.zeros((0, 2), dtype=np.int64)
+    if X.shape[1] != 3:
+        raise InputError(f"symmetry_pairs takes 3-D points, got {X.shape[1]} coordinates each")
     tol = 1e-9 * max(float(np.ptp(X, axis=0).max()), 1e-300) if tol is None else tol
     tree, out = cKDTree(X), []
     for op in operations:
-        if not isinstance(op, (Mirror, Rotation4)) or op.axis not in (0, 1, 2):
+        where = np.asarray(getattr(op, "at", getattr(op, "through", np.nan)), float).ravel()
+        if (not isinstance(op, (Mirror, Rotation4)) or op.axis not in (0, 1, 2)
+                or where.size != (1 if isinstance(op, Mirror) else 3) or not np.all(np.isfinite(where))):
             raise InputError(f"symmetry operation {op!r}: use Mirror(axis, at) or Rotation4(axis, through), "
-                             "axis 0, 1 or 2")
+                             "axis 0, 1 or 2, a finite at, through a point (x, y, z)")
         dist, j = tree.query(op(X), distance_upper_bound=tol)
         lost = np.flatnonzero(~np.isfinite(dist))
         if lost.size:
@@ -395,7 +407,7 @@ def crystal_packing(lattice: str = "sc", counts=(5, 5, 5), *, R: float = BEAD_RA
     Scene groups: ``face_<name>`` (the beads of each face), ``impact_axis`` (the particles on the
     line through the striker along ``direction``, the striker first) and ``intruders``.
     """
-    cr = crystal(lattice, *np.broadcast_to(np.asarray(counts, dtype=object), (3,)), R)
+    cr = crystal(lattice, *_counts3(counts), R)
     v0 = check_arg("v0", float(v0) if isinstance(v0, (int, np.integer)) and not isinstance(v0, bool) else v0,
                    float, Param("striker speed", "m/s", 0.0, 1000.0))
     get_material(material), get_material(intruder_material)
