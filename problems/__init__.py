@@ -15,4 +15,5 @@ PROBLEMS = {
     "layered": "layered",
     "diatomic_chain": "diatomic_chain",
     "chain_precompressed": "chain_precompressed",
+    "cube_single_intruder": "cube_single_intruder",
 }
