@@ -6,7 +6,9 @@
 for ``grad f``). The backward sweeps are the integrators' own (``Integrator.adjoint``, see
 ``topopt_gran.solve.integrators`` for why they live there); the history is ``history.py``.
 The result is the gradient with respect to the particle properties (E, nu, rho, R), which
-a design parametrisation maps on to ``x``.
+a design parametrisation maps on to ``x``. A precompressed scene (``scene.precompression``) is solved
+again at the run's properties (``solve.static.at_design``) and its gradient includes the static
+problem's adjoint (``static.py``).
 """
 from __future__ import annotations
 
@@ -14,10 +16,12 @@ import time
 from dataclasses import dataclass
 
 from topopt_gran.adjoint.history import make_history, resolve_history
+from topopt_gran.adjoint.static import StaticGradient, static_gradient
 from topopt_gran.solve import integrators
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators.sensitivity import Sensitivity
 from topopt_gran.solve.simulate import simulate, step_count
+from topopt_gran.solve.static import at_design
 
 
 class ForwardWithHistory:
@@ -25,12 +29,18 @@ class ForwardWithHistory:
 
     ``history``: ``"store"``, ``"checkpoint"`` (every ``every`` steps) or ``"auto"``;
     ``pool``: a list through which store-all history lends its buffers on to the next run.
-    ``sweep()`` runs the integrator's backward sweep once and frees the history.
+    ``sweep()`` runs the integrator's backward sweep once and frees the history. A precompressed
+    scene starts from its static state at ``props`` (``static``); its gradient adds the static term
+    (``static_gradient``, kept after ``props_gradient``).
     """
 
     def __init__(self, scene, response, t_end, integrator: str, dt: float, props=None, history: str = "auto",
                  every: int | None = None, pool: list | None = None, extra_observers=(),
                  integrator_options: dict | None = None):
+        self.static = at_design(scene, props)
+        if self.static is not None:
+            scene = self.static.scene
+        self.static_gradient: StaticGradient | None = None
         self.system = System(scene, props)
         self.response, self.dt = response, dt
         n_steps = step_count(t_end, dt)
@@ -57,8 +67,13 @@ class ForwardWithHistory:
         return sens
 
     def props_gradient(self, sens: Sensitivity) -> dict:
-        """``df/d(E, nu, rho, R)`` per particle from the sweep's ``sens``."""
-        return self.system.props_gradient(sens.g_mass, sens.g_params)
+        """``df/d(E, nu, rho, R)`` per particle from the sweep's ``sens``, through the static state
+        too for a precompressed scene."""
+        g = self.system.props_gradient(sens.g_mass, sens.g_params)
+        if self.static is None:
+            return g
+        self.static_gradient = static_gradient(self.static, self.system, sens, self.response)
+        return {prop: g[prop] + self.static_gradient.props[prop] for prop in g}
 
     def gradient(self) -> dict:
         """``df/d(E, nu, rho, R)`` per particle (one sweep)."""
@@ -74,6 +89,7 @@ class GradientResult:
     adjoint_time_s: float
     run: object
     n_stored_states: int
+    static: StaticGradient | None = None  # a precompressed scene's static term (included in grad_props)
 
 
 def transient_gradient(scene, response, t_end, integrator="newmark", dt=None, props=None,
@@ -85,7 +101,8 @@ def transient_gradient(scene, response, t_end, integrator="newmark", dt=None, pr
                              extra_observers=extra_observers, integrator_options=integrator_options)
     sens = fwd.sweep()
     return GradientResult(response.value(), fwd.props_gradient(sens), sens,
-                          fwd.forward_time_s, fwd.adjoint_time_s, fwd.run, fwd.n_stored_states)
+                          fwd.forward_time_s, fwd.adjoint_time_s, fwd.run, fwd.n_stored_states,
+                          fwd.static_gradient)
 
 
-__all__ = ["ForwardWithHistory", "GradientResult", "Sensitivity", "transient_gradient"]
+__all__ = ["ForwardWithHistory", "GradientResult", "Sensitivity", "StaticGradient", "transient_gradient"]

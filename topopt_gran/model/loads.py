@@ -89,3 +89,21 @@ def apply_loads(scene: Scene, loads, fraction: float = 1.0) -> Scene:
             raise InputError(f"load {load!r}: give topopt_gran.model.loads.Force or WallMove objects")
         scene = load.apply(scene, fraction)
     return scene
+
+
+@dataclass(frozen=True)
+class Precompression:
+    """How a precompressed scene was made: the unloaded ``base`` scene, its ``loads`` and the static
+    solve's ``options`` (``solve.static.solve_static``'s keywords). A precompressed scene carries it
+    (``Scene.precompression``) because its equilibrium depends on the particle properties (the Hertz
+    constants): a run at another design solves the static problem again from ``base``
+    (``solve.static.at_design``), and the gradient adds the static problem's adjoint
+    (``adjoint.static``)."""
+
+    base: Scene
+    loads: tuple
+    options: dict
+
+    def forces(self) -> list[Force]:
+        """The :class:`Force` loads, in the order their ``dead_load`` elements were added."""
+        return [load for load in self.loads if isinstance(load, Force)]

@@ -60,6 +60,8 @@ class Scene:
     striker: int | None = None
     kind: np.ndarray | None = None  # (n,) labels: "bead", "intruder", "striker"
     sites: np.ndarray | None = None  # (n_sites,) particle index at each design site, -1 if none
+    # how a precompressed scene was made (``model.loads.Precompression``): a design's run solves it again
+    precompression: object | None = None
 
     def __post_init__(self):
         self.X = np.atleast_2d(np.asarray(self.X, dtype=float))

@@ -16,6 +16,7 @@ from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators.explicit import new_block
 from topopt_gran.solve.observers import EnergyDrift
 from topopt_gran.solve.stability import check_explicit_dt, hertz_validity_warning
+from topopt_gran.solve.static import at_design
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +100,8 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     ``preflight``: estimate the run's time and memory (``topopt_gran.model.limits``, refused
     past the bounds) and warn if the impact is outside the Hertz model's validity;
     the evaluations of an optimisation skip it (``ReducedProblem`` does it once).
+    A precompressed scene (``scene.precompression``) run at other ``props`` starts from the static
+    state of those props, solved again (``solve.static.at_design``): its equilibrium is the design's.
     A run whose energy drift exceeds ``DRIFT_WARN`` warns and lists it in ``warnings``.
     ``integrator`` names a registered integrator (``topopt_gran.solve.integrators``), whose
     ``default_dt`` is the step when ``dt`` is None; ``integrator_instance`` (optional) is the
@@ -106,6 +109,8 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
     """
     dt = integrators.default_dt(integrator) if dt is None else check_time("dt", dt, "time step")
     n_steps = step_count(t_end, dt)
+    if system is None and props is not None and getattr(scene, "precompression", None) is not None:
+        scene = at_design(scene, props).scene
     if system is None:
         (scene if props is None else scene.with_props(props)).validate()  # a design's props too
         system = System(scene, props)

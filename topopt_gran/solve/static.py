@@ -46,7 +46,7 @@ import scipy.sparse as sp
 from topopt_gran.checks import Param, check_arg
 from topopt_gran.errors import ConvergenceError, InputError
 from topopt_gran.model.element import get_element_type
-from topopt_gran.model.loads import apply_loads
+from topopt_gran.model.loads import Precompression, apply_loads
 from topopt_gran.model.scene import Scene
 from topopt_gran.model.validation import index_array
 from topopt_gran.solve.assembly import System
@@ -62,7 +62,8 @@ START_STRAIN = 1e-4
 #: tangent factorisable), the largest before the step is declared failed.
 MU_MIN, MU_MAX = 1e-12, 1e12
 #: Shift (relative to the tangent's largest diagonal) of the inverse iteration that looks for a
-#: free mode, and the Rayleigh quotient below which a vector is taken for one.
+#: free mode, and the Rayleigh quotient (relative to the diagonal of the dofs it moves) below which
+#: a vector is taken for one.
 MODE_SHIFT, MODE_TOL = 1e-10, 1e-8
 #: A full Newton step that lowers the residual no further, once it is below this fraction of
 #: ``|S(0)|``, meets round-off: the residual is as small as the arithmetic makes it (in a long chain
@@ -83,6 +84,7 @@ class StaticState:
     held: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # left out, then carried
     system: System | None = None  # the static problem at full load (held particles out, ``dofs`` only)
     _linear: object = None
+    props: object = None  # the particle properties it was solved with (None: the scene's)
 
     @property
     def free_dofs(self) -> np.ndarray:
@@ -95,29 +97,41 @@ class StaticState:
         u = self.u.ravel() if u is None else u
         return self._linear.block(self.system.tangent_data(u))
 
+    def solve_tangent(self, rhs: np.ndarray) -> np.ndarray:
+        """``K_T(u)^{-1} rhs`` on the free dofs, ``K_T`` the tangent at the equilibrium (symmetric: the
+        static problem's adjoint). CHOLMOD refactors it numerically with the static solve's symbolic
+        analysis: the last factor Newton made is at the iterate before ``u``, with its damping."""
+        self._linear.cholesky.refactor_matrix(self.tangent())
+        return self._linear.cholesky.solve(rhs)
+
     def summary(self) -> dict:
         return {"residual": self.residual, "load_steps": len(self.iterations), "newton_iterations": self.iterations,
                 "held": self.held.tolist()}
 
 
 def solve_static(scene: Scene, loads=(), hold=None, dofs: str | None = None, load_steps: int = 4,
-                 rtol: float = 1e-12, max_iter: int = 100, max_overlap: float = HERTZ_OVERLAP_LIMIT) -> StaticState:
+                 rtol: float = 1e-12, max_iter: int = 100, max_overlap: float = HERTZ_OVERLAP_LIMIT,
+                 props=None) -> StaticState:
     """The equilibrium of ``scene`` under ``loads`` (``Force``, ``WallMove``); see the module docstring.
 
     ``hold``: particles left out of the static problem (default: the striker), carried along with
     their neighbours afterwards. ``dofs``: the axes the static problem moves along (``"x"`` for a
     straight chain, whose beads have no lateral stiffness; default: every free dof), the transient's
     scene keeps its own. ``max_overlap``: the largest compression, relative to the smaller
-    radius of a contact, accepted at equilibrium (an InputError past it).
+    radius of a contact, accepted at equilibrium (an InputError past it). ``props``: the particle
+    properties of a design (default: the scene's). The returned ``scene`` carries
+    :class:`~topopt_gran.model.loads.Precompression`, so a run at another design solves again.
     """
     _check_options(load_steps, rtol, max_iter)
+    options = {"hold": hold, "dofs": dofs, "load_steps": load_steps, "rtol": rtol, "max_iter": max_iter,
+               "max_overlap": max_overlap}
     held = _held(scene, hold)
     loaded = apply_loads(scene, loads)
     statics = [_static_scene(apply_loads(scene, loads, (j + 1) / load_steps), held, dofs) for j in range(load_steps)]
     u = np.zeros(scene.n * scene.dim)
     iterations, residual, linear, system = [], 0.0, None, None
     for j, static in enumerate(statics):
-        system = System(static)
+        system = System(static, props)
         if linear is None:
             linear = _FreeSolver(system)
         else:
@@ -130,15 +144,26 @@ def solve_static(scene: Scene, loads=(), hold=None, dofs: str | None = None, loa
     if np.any(u):  # a load moved something: the equilibrium must be unique and in the model
         _refuse_free_mode(system, linear, u)
         _refuse_overlap(system, u, max_overlap)
-    _carry(loaded, U, held)
+    _carry(loaded, U, held, props)
     log.info("static solve: %d load steps, %s Newton iterations, |S(u)|/|S(0)| = %.2e", load_steps, iterations,
              residual)
-    return StaticState(_rebased(loaded, U), U, loaded, residual, iterations, held, system, linear)
+    start = replace(_rebased(loaded, U), precompression=Precompression(scene, tuple(loads), options))
+    return StaticState(start, U, loaded, residual, iterations, held, system, linear, props)
 
 
 def precompress(scene: Scene, loads, **options) -> Scene:
     """The scene a transient from rest starts in equilibrium under ``loads`` (``solve_static(...).scene``)."""
     return solve_static(scene, loads, **options).scene
+
+
+def at_design(scene: Scene, props) -> StaticState | None:
+    """A precompressed scene's static state at the particle properties ``props`` (its equilibrium
+    moves with the Hertz constants; ``StaticState.scene`` is where that design's transient starts),
+    or None for a scene without precompression."""
+    pre = scene.precompression
+    if pre is None:
+        return None
+    return solve_static(pre.base, pre.loads, props=props, **pre.options)
 
 
 # --- setting up --------------------------------------------------------------------------------
@@ -275,7 +300,10 @@ def _free_mode(system: System, linear: _FreeSolver, u: np.ndarray, rhs: np.ndarr
         y = linear.solve(data, MODE_SHIFT * s, y / max(np.linalg.norm(y), 1e-300))
     full = np.zeros(system.ndof)
     full[linear.idx] = y
-    rayleigh = float(full @ system.stiffness_product(u, full)) / (s * float(full @ full))
+    # relative to the stiffness of the dofs the vector moves, not the stiffest ones: a particle
+    # that is held, if only weakly (a void intruder, 1e-9 times softer than steel), is not free
+    local = float(y**2 @ np.maximum(np.abs(data[linear.diag]), MODE_SHIFT * s))
+    rayleigh = float(full @ system.stiffness_product(u, full)) / local
     return full if rayleigh < MODE_TOL else None
 
 
@@ -373,12 +401,12 @@ def _refuse_overlap(system: System, u: np.ndarray, limit: float) -> None:
 
 
 # --- the transient's starting scene --------------------------------------------------------------
-def _carry(scene: Scene, U: np.ndarray, held: np.ndarray) -> None:
+def _carry(scene: Scene, U: np.ndarray, held: np.ndarray, props=None) -> None:
     """Move each held particle with the mean displacement of the particles it shares elements with,
     then along its initial velocity to where its elements just touch (:func:`_touching`)."""
     is_held = np.zeros(scene.n, dtype=bool)
     is_held[held] = True
-    system = System(scene) if held.size else None
+    system = System(scene, props) if held.size else None
     for h in held:
         neighbours = set()
         for g in scene.elements.values():

@@ -158,7 +158,8 @@ def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: boo
         if blk.n0 == 0:
             carry = c_a * mu + c_v0 * nu
             lam0 = (P.row_dense("ga", 0, n_dof) + carry) / system.M
-            sens.add_residual_term(system, lam0, blk.u[0], blk.a[0])
+            Klam0, _ = sens.add_residual_term(system, lam0, blk.u[0], blk.a[0])
+            sens.g_u0 = P.row_dense("gu", 0, n_dof) - Klam0 + mu  # mu: mu_1 here
     return sens
 
 
@@ -263,4 +264,5 @@ def rk4_compiled_adjoint(system, integ, history, response, dt, pipeline: bool = 
         sens.add_partials(P)
         run(blk.u, blk.v, blk.a, *P.field("gu", len(blk)), *P.field("gv", len(blk)), *P.field("ga", len(blk)),
             system.M, free, dt, cs.datas, out, pu, pv, started, sens.g_mass_dof, gs, 0)
+    sens.g_u0 = pu.copy()  # the adjoint of the state at step 0
     return sens

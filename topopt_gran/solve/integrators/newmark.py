@@ -237,7 +237,8 @@ def newmark_adjoint(system, integ, history, response, dt) -> Sensitivity:
         carry = (0.5 - beta) * dt * dt * mu_next + (1.0 - gamma) * dt * nu_next
         if n == 0:
             lam = (ga + carry) / M
-            sens.add_residual_term(system, lam, s.u, s.a, s.v)
+            Klam, _ = sens.add_residual_term(system, lam, s.u, s.a, s.v)
+            sens.g_u0 = gu - Klam + mu_next
             break
         nu = gv + dt * mu_next + nu_next
         rhs = ga + c * (gu + mu_next) + gamma * dt * nu + carry

@@ -153,6 +153,7 @@ def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
         Ub, Vb = stage_reverse(U1, V1, s.a, k1bu, k1bv)
         yu += Ub; yv += Vb
         if n == 0:
+            sens.g_u0 = gu + yu
             break
         pu_next, pv_next = gu + yu, gv + yv
     return sens

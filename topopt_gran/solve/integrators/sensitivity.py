@@ -23,6 +23,10 @@ class Sensitivity:
     g_mass_direct: np.ndarray
     g_params: list
     g_mass_dof: np.ndarray
+    #: ``df/du_0`` (flat): the response's sensitivity to the initial displacement, ``v_0`` held and
+    #: ``a_0`` following ``u_0`` (``M a_0 + S(u_0) = 0``); what the gradient through a static
+    #: precompression needs (``topopt_gran.adjoint.static``). None if a sweep does not give it.
+    g_u0: np.ndarray | None = None
 
     @classmethod
     def zeros(cls, system):
