@@ -24,6 +24,12 @@ Conventions fixed here (documented in docs/problems/):
   side at column ``c0 + K`` between the arm ends. ``K = 5`` (20 intruders,
   the ``n_max = 20`` budget), ``c0 = 2``; smaller packings use the largest
   ``K`` and ``c0`` that fit.
+- **Precompression** (``F0``, N, default 0 = none; docs/precompression.md): every bead of the left
+  (impact) face is pushed along +x by ``F0`` and every bead of the top face along -y by ``F0``,
+  against the right and bottom walls, so each row and each column of beads is a chain carrying
+  ``F0`` (a load along x alone leaves the rows free to slide along y where the sites are void).
+  The loads stay on in the transient (dead loads), the striker hits the squeezed packing, and each
+  design's run solves the static problem again (the gradient includes its adjoint).
 """
 from __future__ import annotations
 
@@ -32,10 +38,12 @@ import numpy as np
 from topopt_gran.model import lattice
 from topopt_gran.design import X_MIN, Penalty, ThreePhase, TwoPhase, Volume, parametrise, srv_constraints
 from topopt_gran.errors import InputError
+from topopt_gran.model.loads import Force
 from topopt_gran.model.parameters import Param
 from topopt_gran.model.problem import Problem
 from topopt_gran.reduced.functional import OptimizationSpec
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, PeakValue, ReactionForce, Target
+from topopt_gran.solve.static import precompress
 
 
 #: ``x0`` of the intruder problems: 0 picks the start from the volume budget (module docstring).
@@ -43,13 +51,37 @@ X0_AUTO = Param("uniform start design; 0 = automatic (0.5, or the uniform design
                 "", X_MIN, 1.0, auto=0.0)
 
 
-def packing(rows: int, cols: int, v0: float, geometry: str = "linearised"):
-    """The square packing with an intruder particle at every site (``scene.sites`` set)."""
+#: ``F0`` of the square packings (module docstring, "Precompression").
+F0_SQUARE = Param("static precompression: a force along +x on every bead of the left face and along -y on every "
+                  "bead of the top face, held by the right and bottom walls; 0 = none", "N", 0.0, 1e4,
+                  low_open=True, auto=0.0)
+
+
+def packing(rows: int, cols: int, v0: float, geometry: str = "linearised", F0: float = 0.0):
+    """The square packing with an intruder particle at every site (``scene.sites`` set), precompressed
+    by ``F0`` (``pk.scene`` is then the squeezed one)."""
     if rows % 2 or rows < 4 or cols < 3:
         raise InputError(f"rows={rows}, cols={cols}: need an even rows >= 4 (centred striker) and cols >= 3")
     sites = [(r, c) for r in range(rows - 1) for c in range(cols - 1)]
     pk = lattice.square_packing(rows, cols, sites, "tc", striker="centre", v0=v0, geometry=geometry)
+    pk.scene = precompress_square(pk, F0)
     return pk, sites
+
+
+def precompress_square(pk, F0: float):
+    """``pk.scene`` in equilibrium under ``F0`` on each bead of the left face (+x) and of the top face
+    (-y), against the right and bottom walls (module docstring); ``pk.scene`` itself at ``F0 = 0``."""
+    if F0 == 0:
+        return pk.scene
+    walls = pk.scene.elements.get("walls")
+    missing = {"right", "bottom"} - set({} if walls is None else walls.tags)
+    if missing:
+        raise InputError(f"F0={F0:g} N presses the packing against its right and bottom walls, and it has no "
+                         f"{' or '.join(sorted(missing))} wall: build it with walls (lattice.square_packing("
+                         "walls=True)) or use F0=0")
+    left = [pk.bead(r, 0) for r in range(pk.rows)]
+    top = [pk.bead(0, c) for c in range(pk.cols)]
+    return precompress(pk.scene, [Force(left, (F0 * len(left), 0.0)), Force(top, (0.0, -F0 * len(top)))])
 
 
 def axis_y(pk) -> float:
@@ -97,12 +129,12 @@ def hertz_peak_force(scene, i: int, j: int) -> float:
 def energy_problem(name: str, targets: dict, alpha: float, *, rows: int, cols: int, v0: float, t_end: float,
                    n_max: int, S: float, T: float, mode: str, p: float, q: float, x0: float, w: float,
                    guess_k: int, integrator: str, dt: float, time: str, description: str,
-                   srv: bool = True) -> Problem:
+                   srv: bool = True, F0: float = 0.0) -> Problem:
     """``dispersion`` / ``deflection``: TwoPhase('tc') at every site, an energy objective.
 
     ``targets``: ``{group name: bead indices}`` (pooled into one target of sign ``alpha``).
     """
-    pk, sites = packing(rows, cols, v0)
+    pk, sites = packing(rows, cols, v0, F0=F0)
     sc = pk.scene
     law = TwoPhase("tc", p=p, q=q)
     param = parametrise(sc, law, mirror_y=axis_y(pk))
@@ -139,17 +171,17 @@ def energy_problem(name: str, targets: dict, alpha: float, *, rows: int, cols: i
         criterion="peak" if mode == "pnorm" else "objective", peak_sign=alpha,
     )
     sc.groups["educated_guess"] = np.array([pk.site_particle[s] for s in guess], dtype=np.int64)
-    prob = Problem(name, sc, t_end, optimization=spec, description=description)
+    prob = Problem(name, sc, t_end, optimization=spec, description=description + _precompressed(F0))
     prob.packing, prob.sites = pk, sites
     return prob
 
 
 def layered_problem(name: str, *, rows: int, cols: int, v0: float, t_end: float, variant: str, S: float, T: float,
                     mode: str, p: float, q: float, x0: float, w: float, integrator: str, dt: float,
-                    time: str) -> Problem:
+                    time: str, F0: float = 0.0) -> Problem:
     """``layered``: reaction forces on the walls; three-phase (empty/steel/brass) or two-phase
     (left-half sites TC, right-half brass)."""
-    pk, sites = packing(rows, cols, v0)
+    pk, sites = packing(rows, cols, v0, F0=F0)
     sc = pk.scene
     walls = sc.elements["walls"]
     ya = axis_y(pk)
@@ -196,9 +228,13 @@ def layered_problem(name: str, *, rows: int, cols: int, v0: float, t_end: float,
     )
     desc = ("square packing, wall reaction forces: max top+bottom, min end; "
             + ("each site empty/steel/brass" if variant == "three_phase" else "left sites TC, right sites brass"))
-    prob = Problem(name, sc, t_end, optimization=spec, description=desc)
+    prob = Problem(name, sc, t_end, optimization=spec, description=desc + _precompressed(F0))
     prob.packing, prob.sites, prob.force_ref = pk, sites, f_ref
     return prob
+
+
+def _precompressed(F0: float) -> str:
+    return f", precompressed by F0 = {F0:g} N" if F0 else ""
 
 
 def central(n: int, k: int = 8) -> np.ndarray:
@@ -208,5 +244,5 @@ def central(n: int, k: int = 8) -> np.ndarray:
     return np.arange(s, s + k)
 
 
-__all__ = ["axis_y", "central", "energy_problem", "hertz_peak_force", "layered_problem",
-           "packing", "site_design", "triangle_sites"]
+__all__ = ["F0_SQUARE", "axis_y", "central", "energy_problem", "hertz_peak_force", "layered_problem",
+           "packing", "precompress_square", "site_design", "triangle_sites"]

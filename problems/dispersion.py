@@ -7,16 +7,17 @@ alone (the relaxed problem, e.g. for MMA with ``--option equalities=upper``). Be
 site, and the educated guess (a 20-intruder triangle pointing at the striker,
 see ``problems/_grid.py``).
 """
-from ._grid import X0_AUTO, energy_problem
+from ._grid import F0_SQUARE, X0_AUTO, energy_problem
 
-PARAMETERS = {"x0": X0_AUTO}
+PARAMETERS = {"x0": X0_AUTO, "F0": F0_SQUARE}
 
 
 def build(rows: int = 20, cols: int = 20, v0: float = 0.095, t_end: float = 1.5e-3, n_max: int = 0,
           S: float = 8.0, T: float = 8.0, p: float = 3.0, q: float = 1.0, x0: float = 0.0, w: float = 0.0,
-          guess_k: int = 5, srv: bool = True, integrator: str = "newmark", dt: float = 1e-6, time: str = "sum"):
+          guess_k: int = 5, srv: bool = True, integrator: str = "newmark", dt: float = 1e-6, time: str = "sum",
+          F0: float = 0.0):
     last = [r * cols + cols - 1 for r in range(rows)]
     return energy_problem("dispersion", {"last_column": last}, 1.0, rows=rows, cols=cols, v0=v0, t_end=t_end,
                           n_max=n_max, S=S, T=T, mode="pnorm", p=p, q=q, x0=x0, w=w, guess_k=guess_k, srv=srv,
-                          integrator=integrator, dt=dt, time=time,
+                          integrator=integrator, dt=dt, time=time, F0=F0,
                           description="square packing, TC intruders: minimise the peak energy of the last column")
