@@ -36,7 +36,9 @@ ZERO_MEANS = {(p, "w") for p in ("hex_min_end", "hex_min_center", "hex_max_sides
                                  "layered")} | {
     ("dispersion", "n_max"), ("deflection", "n_max"), ("dispersion", "x0"), ("deflection", "x0"),
     ("equipartition", "v0"), ("equipartition", "t_end"), ("equipartition", "damping"), ("two_intruders", "cols"),
-    ("two_intruders", "t_end"), ("chain_1d", "F0")}
+    ("two_intruders", "t_end"), ("chain_1d", "F0")} | {
+    (p, "F0") for p in ("dispersion", "deflection", "layered", "single_intruder", "hex_min_end", "hex_min_center",
+                        "hex_max_sides")}
 
 
 def assert_refused(argv: list[str], names: str) -> None:

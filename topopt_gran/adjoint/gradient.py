@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 
 from topopt_gran.adjoint.history import make_history, resolve_history
-from topopt_gran.adjoint.static import StaticGradient, static_gradient
+from topopt_gran.adjoint.static import StaticGradient, require_linear, static_gradient
 from topopt_gran.solve import integrators
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators.sensitivity import Sensitivity
@@ -39,6 +39,7 @@ class ForwardWithHistory:
                  integrator_options: dict | None = None):
         self.static = at_design(scene, props)
         if self.static is not None:
+            require_linear(self.static)  # before the run: its gradient would not be exact otherwise
             scene = self.static.scene
         self.static_gradient: StaticGradient | None = None
         self.system = System(scene, props)

@@ -54,7 +54,7 @@ class StaticGradient:
 def static_gradient(state, system, sens, response) -> StaticGradient:
     """The static term of the gradient of ``response`` (swept: ``sens``) for a transient of ``system``
     that started from ``state`` (``solve.static.StaticState``)."""
-    _require_linear(state)
+    require_linear(state)
     if sens.g_u0 is None:
         raise InputError("the gradient through a static precompression needs the sweep's sensitivity to the "
                          "initial displacement (Sensitivity.g_u0), which this integrator's adjoint does not give; "
@@ -69,7 +69,7 @@ def static_gradient(state, system, sens, response) -> StaticGradient:
     return StaticGradient(props, _load_gradients(state, system, sens, lam), lam, du)
 
 
-def _require_linear(state) -> None:
+def require_linear(state) -> None:
     """An InputError unless every element group's rebase is affine in the displacement (then a run
     rebased on ``u* + du`` is one rebased on ``u*`` started from ``du``)."""
     U = state.u
@@ -190,4 +190,4 @@ def _load_gradients(state, system, sens, lam: np.ndarray) -> np.ndarray:
     return out
 
 
-__all__ = ["StaticGradient", "static_gradient"]
+__all__ = ["StaticGradient", "require_linear", "static_gradient"]
