@@ -81,14 +81,13 @@ def design_gradients(integrator):
 
 @pytest.mark.parametrize("integrator", ["verlet", "newmark", "rk4"])
 def test_gradient_through_the_static_state_matches_central_differences(integrator):
-    g, _, fd = design_gradients(integrator)
-    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
-
-
-def test_without_the_static_term_the_gradient_is_wrong():
-    g, static, fd = design_gradients("verlet")
-    assert np.abs(g - fd).max() <= 1e-6 * np.abs(fd).max()
-    assert np.abs(g - static - fd).max() > 0.1 * np.abs(fd).max()  # measured: 0.89 of the largest
+    """And without the static term it is wrong by O(1) (printed with -s)."""
+    g, static, fd = design_gradients(integrator)
+    scale = np.abs(fd).max()
+    print(f"\n{integrator}: max |adjoint - FD| / max |FD| = {np.abs(g - fd).max() / scale:.1e}; without the "
+          f"static term {np.abs(g - static - fd).max() / scale:.2f}")
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6 * scale)
+    assert np.abs(g - static - fd).max() > 0.1 * scale
 
 
 def test_df_dF0_matches_central_differences():
@@ -96,11 +95,13 @@ def test_df_dF0_matches_central_differences():
     res = transient_gradient(scene, energy_of(TARGETS), T_END, "verlet", DT["verlet"], history="store")
     h = 1e-4 * F0
     fd = (value(chain(F=F0 + h), "verlet") - value(chain(F=F0 - h), "verlet")) / (2 * h)
-    assert res.static.loads.shape == (1,)
-    assert abs(res.static.loads[0] - fd) <= 1e-6 * abs(fd)
     # the load's entry into the transient alone (u* held) misses how the load moves u*
     loads = [bg.name for bg in System(scene).groups].index("loads")
     explicit = res.sensitivity.g_params[loads][0, 0]
+    print(f"\ndf/dF0: adjoint {res.static.loads[0]:.6e}, FD {fd:.6e}, rel. difference "
+          f"{abs(res.static.loads[0] / fd - 1):.1e}; u* held: {explicit:.3e}")
+    assert res.static.loads.shape == (1,)
+    assert abs(res.static.loads[0] - fd) <= 1e-6 * abs(fd)
     assert abs(explicit - fd) > 1e-2 * abs(fd)
 
 
