@@ -159,8 +159,8 @@ def test_small_pulse_in_a_precompressed_chain_travels_at_the_linear_sound_speed(
 @pytest.mark.parametrize("integrator", ["verlet", "newmark"])
 def test_adjoint_of_a_precompressed_transient_with_its_dead_load_matches_central_differences(integrator):
     """The dead load's kernels in the backward sweep (compiled for Verlet, step by step for Newmark):
-    the gradient of a precompressed chain's far-bead energy with respect to a two-phase design, at
-    the rebased contacts (the adjoint through the static state itself is not done yet)."""
+    the gradient of a precompressed chain's far-bead energy with respect to a two-phase design, each
+    design solved again and the static adjoint included (tests/test_static_adjoint.py has more)."""
     scene = walled_chain(6)
     scene.velocity0[scene.striker, 0] = 0.01
     scene = solve_static(scene, [Force(0, (F0, 0.0))], dofs="x").scene

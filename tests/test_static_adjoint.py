@@ -130,9 +130,11 @@ def test_a_precompressed_packing_at_rest_stays_in_its_static_state(problem):
     scene.velocity0[:] = 0.0
     run = simulate(scene, 1e-4, integrator="verlet")
     delta0 = scene.elements["contacts"].data["delta0"].max()
+    u, v = np.abs(run.final_state.u).max(), np.abs(run.final_state.v).max()
+    print(f"\n{problem}: max |u| = {u:.1e} m, max |v| = {v:.1e} m/s after 1e-4 s; largest overlap {delta0:.1e} m")
     assert delta0 > 1e-7
-    assert np.abs(run.final_state.u).max() <= 1e-12 * delta0
-    assert np.abs(run.final_state.v).max() <= 1e-12
+    assert u <= 1e-12 * delta0
+    assert v <= 1e-12
 
 
 def todays_scene(problem):
