@@ -173,14 +173,16 @@ def _touching_contact(rows, U, X, h: int, R_h: float):
 def _load_gradients(state, system, sens, lam: np.ndarray) -> np.ndarray:
     """``df/d|F|`` of each ``Force`` of the precompression: per dead load ``(df/dF_k at fixed u*) +
     lam_i . n_k``, averaged over the particles a Force shares its magnitude among."""
-    forces = state.scene.precompression.forces()
+    pre = state.scene.precompression
+    forces = pre.forces()
     gi = next((i for i, bg in enumerate(system.groups) if bg.name == LOAD_GROUP), None)
     if gi is None:
         return np.zeros(len(forces))
     bg = system.groups[gi]
     L = lam.reshape(system.n, system.dim)
     per_element = sens.g_params[gi][:, 0] + np.einsum("kc,kc->k", L[bg.group.nodes[:, 0]], bg.group.data["n"])
-    out, start = np.zeros(len(forces)), 0
+    before = pre.base.elements.get(LOAD_GROUP)  # dead loads the scene had already come first
+    out, start = np.zeros(len(forces)), 0 if before is None else len(before)
     for i, force in enumerate(forces):
         if not np.any(force.vector):
             continue  # a zero force adds no element
