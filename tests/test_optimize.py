@@ -93,6 +93,19 @@ def test_problem_module_gradient_matches_fd(name, ov):
     assert r["max_rel_error"] < 1e-4, r["fd_steps"]
 
 
+def test_gradcheck_does_not_judge_components_below_the_differences_resolution():
+    """Was: small `layered` FAILed with relative error 1.0 on variables the wave had not reached
+    (adjoint ~1e-17, difference exactly 0: both rounding)."""
+    ov = {"rows": 4, "cols": 4, "t_end": 5e-5, "dt": 2e-8}
+    r = gradcheck("layered", ov, integrator="verlet", n_check=6, h=1e-5, taylor_halvings=1)
+    unjudged = [s for s in r["fd_steps"] if s["rel_error"] is None]
+    judged = [s for s in r["fd_steps"] if s["rel_error"] is not None]
+    assert unjudged and judged and r["verdict"] == "PASS" and r["max_rel_error"] < 1e-6
+    resolution = 100 * np.finfo(float).eps * abs(r["f"]) / r["h"]
+    assert all(max(abs(s["adjoint"]), abs(s["fd"])) < resolution and "resolution" in s["reason"] for s in unjudged)
+    assert all(abs(s["adjoint"]) > resolution for s in judged)
+
+
 # ------------------------------------------------------------------ solver comparison
 @pytest.fixture(scope="module")
 def comparison(tmp_path_factory):

@@ -52,8 +52,11 @@ def parse_options(items) -> dict:
 
 def verdict_line(r: dict) -> str:
     """``gradcheck``'s one-line verdict."""
-    return (f"gradcheck {r['problem']}: {r['verdict']}: largest relative error {r['max_rel_error']:.2e} "
-            f"over {r['n_checked']} component(s) (tolerance {r['tol']:g}, h = {r['h']:g})")
+    err = "none" if r["max_rel_error"] is None else f"{r['max_rel_error']:.2e}"
+    unresolved = sum(s["rel_error"] is None for s in r["fd_steps"])
+    below = f", {unresolved} below the differences' resolution" if unresolved else ""
+    return (f"gradcheck {r['problem']}: {r['verdict']}: largest relative error {err} "
+            f"over {r['n_checked']} component(s){below} (tolerance {r['tol']:g}, h = {r['h']:g})")
 
 
 def _common(p, integrator=True):

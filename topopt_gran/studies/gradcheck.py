@@ -51,9 +51,10 @@ def gradcheck(problem: str, overrides: dict | None = None, integrator: str | Non
     bar = tqdm(total=n_check + taylor_halvings + 1, desc="gradcheck: finite differences, Taylor test",
                unit="check", disable=not progress, leave=False, mininterval=0)
     objective = lambda xs: rp.evaluate(xs)["objective"]  # noqa: E731  (forward only, no history)
-    steps = _fd_steps(objective, rp, x, g, n_check, h, bar)
+    steps = _fd_steps(objective, rp, x, g, n_check, h, bar, resolution=FD_NOISE * abs(f0) / h)
     t_fd = time.perf_counter() - t0
-    max_err = max(s["rel_error"] for s in steps)
+    errors = [s["rel_error"] for s in steps if s["rel_error"] is not None]
+    max_err = max(errors) if errors else None
     verdict, run_warnings = _verdict(steps, max_err, tol)
     bar.total = len(steps) + taylor_halvings + 1
     taylor, rates = _taylor_test(objective, rp, x, f0, g, taylor_eps, taylor_halvings, seed, bar)
@@ -79,9 +80,15 @@ def _check_settings(n_check, h, tol, taylor_eps, taylor_halvings, seed) -> None:
         check_arg(label, value, kind, spec)
 
 
-def _fd_steps(objective, rp, x, g, n_check: int, h: float, bar) -> list[dict]:
+#: A difference of f at step h cannot resolve a derivative below ~eps |f| / h (f's own rounding);
+#: components whose gradient and difference are both below FD_NOISE times that are not judged.
+FD_NOISE = 100 * np.finfo(float).eps
+
+
+def _fd_steps(objective, rp, x, g, n_check: int, h: float, bar, resolution: float = 0.0) -> list[dict]:
     """The finite difference of each of the ``n_check`` largest-|g| components that has room for
-    a stencil between its bounds, against the adjoint's; InputError if none has."""
+    a stencil between its bounds, against the adjoint's; InputError if none has. A component whose
+    adjoint and difference are both below ``resolution`` gets ``rel_error`` None and the reason."""
     steps = []
     for i in np.argsort(-np.abs(g)):
         if len(steps) >= n_check:
@@ -90,10 +97,15 @@ def _fd_steps(objective, rp, x, g, n_check: int, h: float, bar) -> list[dict]:
         if scheme is None:
             continue
         den = max(abs(g[i]), abs(fd))
-        steps.append({"index": int(i), "x": float(x[i]), "scheme": scheme, "adjoint": float(g[i]),
-                      "fd": float(fd), "rel_error": float(abs(g[i] - fd) / den) if den > 0 else 0.0})
-        log.info("gradcheck: x[%d] = %g: adjoint %.10g, %s difference %.10g, relative error %.2e", i, x[i],
-                 g[i], scheme, fd, steps[-1]["rel_error"])
+        step = {"index": int(i), "x": float(x[i]), "scheme": scheme, "adjoint": float(g[i]), "fd": float(fd),
+                "rel_error": float(abs(g[i] - fd) / den) if den > 0 else 0.0}
+        if 0 < den < resolution:
+            step["rel_error"] = None
+            step["reason"] = (f"|adjoint| and |fd| below the differences' resolution 100 eps |f| / h = "
+                              f"{resolution:.2e}: not judged")
+        steps.append(step)
+        log.info("gradcheck: x[%d] = %g: adjoint %.10g, %s difference %.10g, relative error %s", i, x[i],
+                 g[i], scheme, fd, step["rel_error"])
         bar.update(1)
     if not steps:
         raise InputError(f"gradcheck checked no component: no design variable has room for a step of 2 h = "
@@ -103,13 +115,14 @@ def _fd_steps(objective, rp, x, g, n_check: int, h: float, bar) -> list[dict]:
 
 def _verdict(steps: list[dict], max_err: float, tol: float) -> tuple[str, list[str]]:
     """``PASS`` / ``FAIL`` against ``tol``, or ``INCONCLUSIVE`` (warned) if every checked component is zero."""
-    if all(s["adjoint"] == 0.0 and s["fd"] == 0.0 for s in steps):
+    if all(s["rel_error"] is None or (s["adjoint"] == 0.0 and s["fd"] == 0.0) for s in steps):
         message = (f"gradcheck: the gradient and the finite differences are zero at all {len(steps)} "
-                   "checked components, which checks nothing (does the wave reach the targets by "
+                   "checked components (or below the differences' resolution), which checks nothing "
+                   "(does the wave reach the targets by "
                    "t_end?); check another design (--x) or a longer t_end")
         warnings.warn(message, TopoptGranWarning, stacklevel=3)  # at gradcheck's caller
         return "INCONCLUSIVE", [message]
-    return ("PASS" if max_err <= tol else "FAIL"), []
+    return ("PASS" if max_err is not None and max_err <= tol else "FAIL"), []
 
 
 def _taylor_test(objective, rp, x, f0: float, g, taylor_eps: float, taylor_halvings: int, seed: int, bar):
