@@ -1,10 +1,14 @@
-"""0/1 designs: the recommended discrete search against the baselines a reviewer would try first.
+"""0/1 designs: the recommended optimisers against the baselines a reviewer would try first.
 
 For each problem it runs (or, with the run directories of an earlier run, reloads: each run
 resumes from its saved state, so a finished run costs nothing but its post-processing):
 
-- ``discrete``: ``topopt-gran optimize PROBLEM`` with no ``--optimizer`` (the default: the
-  adjoint-ranked discrete search, docs/optimisers.md);
+- ``discrete``: the adjoint-ranked discrete search (``topopt-gran optimize PROBLEM`` with no
+  ``--optimizer`` on the square packings, docs/optimisers.md);
+- on the hexagonal problems ``screened_bga`` (their recommended optimiser, so ``topopt-gran
+  optimize PROBLEM --seed 0``: the GA on the transient at a 4x larger time step, verified on the
+  problem), with its default 40 generations and with 17 (within a tenth of the GA's analyses
+  counted one by one);
 - ``greedy_search`` (square packings with ``n_max``) or ``flip_search`` (material problems);
 - ``bga``, the breeder GA at the thesis budget (population 50; 200 generations, 9,850 distinct
   designs, on the hexagonal problems; 102 generations, 5,048 designs, on the square packings);
@@ -58,14 +62,22 @@ N_STARTS = 4  # extra random starts for dispersion
 GA_GENERATIONS = {"dispersion": 102, "deflection": 102}
 
 
+#: the optimiser each problem recommends (``OptimizationSpec.optimizer``; ``optimize``'s default)
+RECOMMENDED = {p: "screened_bga" if p.startswith("hex_") else "discrete" for p in PROBLEMS}
+SEEDED = ("bga", "screened_bga")  # the ones that draw random numbers (a seed is refused by the others)
+#: the screened GA within a tenth of the GA's analyses counted one by one (17 generations: 850 + 50
+#: screened designs and ~15 on the problem)
+STRICT = {"generations": 17}
+
+
 def command(problem, overrides, method, out, extra=()):
     """The CLI command that makes a row."""
     parts = ["topopt-gran", "optimize", problem]
     for k, v in overrides.items():
         parts += ["--set", f"{k}={v}"]
-    if method != "discrete":  # the default optimiser
+    if method != RECOMMENDED[problem]:  # the problem's default optimiser needs no --optimizer
         parts += ["--optimizer", method]
-    if method == "bga":  # the only one that draws random numbers (a seed is refused by the others)
+    if method in SEEDED:
         parts += ["--seed", "0"]
     parts += [*extra, "--out", str(out)]
     return " ".join(shlex.quote(p) for p in parts)
@@ -83,15 +95,16 @@ def random_start(problem, overrides, seed: int) -> np.ndarray:
     return x
 
 
-def run(problem, overrides, method, out: Path, args, x0=None, extra=()):
+def run(problem, overrides, method, out: Path, args, x0=None, extra=(), options=None):
     resume = (out / "state.json").exists()
     max_iter = GA_GENERATIONS.get(problem) if method == "bga" else None
     if max_iter is not None:
         extra = ("--max-iter", str(max_iter), *extra)
-    r = optimize(problem, method, overrides, max_iter=max_iter, seed=0 if method == "bga" else None, out=out,
+    extra = (*extra, *(a for k, v in (options or {}).items() for a in ("--option", f"{k}={v}")))
+    r = optimize(problem, method, overrides, max_iter=max_iter, seed=0 if method in SEEDED else None, out=out,
                  resume=resume, progress=not args.quiet, scheduler=args.scheduler,
                  workers=None if args.scheduler == "inprocess" else args.workers,
-                 pictures=not args.no_pictures, x0=x0)
+                 pictures=not args.no_pictures, x0=x0, options=options)
     r["command"] = command(problem, overrides, method, out, extra)
     return r
 
@@ -100,11 +113,14 @@ def study(problem, args) -> dict:
     overrides = PROBLEMS[problem]
     base = Path(args.out) / problem / VARIANT[problem]
     rows = {}
-    methods = ["discrete", BASELINE[problem], "bga"]
+    methods = list(dict.fromkeys([RECOMMENDED[problem], "discrete", BASELINE[problem], "bga"]))
     for method in methods:
         if method in args.skip:
             continue
         rows[method] = run(problem, overrides, method, base / method, args)
+    if RECOMMENDED[problem] == "screened_bga" and "screened_bga" not in args.skip:
+        rows["screened_bga, 17 generations"] = run(problem, overrides, "screened_bga", base / "screened_bga_g17",
+                                                   args, options=STRICT)
     if problem == "dispersion" and "starts" not in args.skip:
         for seed in range(1, N_STARTS + 1):
             path = base / f"start{seed}.npy"
@@ -135,7 +151,6 @@ def goals(problem, rows: dict) -> list[str]:
     rec, out = rows.get("discrete"), []
     if rec is None:
         return ["discrete run skipped: no goal evaluated"]
-    total = rec["n_forward"] + rec["n_adjoint"]
     rank = rec.get("info", {}).get("rank_correlation")
     if rank is not None:  # what chose the passes (docs/optimisers.md, "Which passes")
         rho = "null" if rank["spearman"] is None else f"{rank['spearman']:.3f}"
@@ -164,13 +179,33 @@ def goals(problem, rows: dict) -> list[str]:
         if ga is None:
             out.append("GA skipped: the GA goal is not evaluated")
         else:
-            rel = (rec["objective"] - ga["objective"]) / abs(ga["objective"])
-            out.append(f"objective {rec['objective']:.6g} vs the GA's {ga['objective']:.6g}: {rel:+.1%} "
-                       f"(goal <= +5%): {rel <= 0.05}")
-            out.append(f"analyses {rec['n_forward']} transient + {rec['n_adjoint']} adjoint = {total} vs the GA's "
-                       f"{ga['n_forward']}: {total / ga['n_forward']:.3f} (goal <= 0.1, counting adjoints too): "
-                       f"{total <= 0.1 * ga['n_forward']}")
+            for name, r in rows.items():
+                if name != "bga" and name != BASELINE[problem]:
+                    out += ga_goal(name, r, ga)
     return out
+
+
+def ga_goal(name: str, r: dict, ga: dict) -> list[str]:
+    """The hexagonal goal for one row: objective within 5 % of the GA's, at <= 1/10 of its analyses
+    (adjoints counted; a screened run's analyses both in equivalents and one by one)."""
+    rel = (r["objective"] - ga["objective"]) / abs(ga["objective"])
+    lines = [f"{name}: objective {r['objective']:.6g} vs the GA's {ga['objective']:.6g}: {rel:+.1%} "
+             f"(goal <= +5%): {rel <= 0.05}"]
+    info = r.get("info", {})
+    total = r["n_forward"] + r["n_adjoint"]
+    if "screen_analyses" in info:
+        counted = total + info["screen_analyses"]
+        eq = info["equivalent_analyses"] + r["n_adjoint"]
+        lines.append(f"{name}: {r['n_forward']} transients on the problem + {info['screen_analyses']} on the "
+                     f"screening model ({info['screen_cost']:g} of one each) = {eq:.1f} equivalent: "
+                     f"{eq / ga['n_forward']:.3f} of the GA's {ga['n_forward']} (goal <= 0.1): "
+                     f"{eq <= 0.1 * ga['n_forward']}; counted one by one {counted}: {counted / ga['n_forward']:.3f}: "
+                     f"{counted <= 0.1 * ga['n_forward']}")
+    else:
+        lines.append(f"{name}: analyses {r['n_forward']} transient + {r['n_adjoint']} adjoint = {total} vs the GA's "
+                     f"{ga['n_forward']}: {total / ga['n_forward']:.3f} (goal <= 0.1, counting adjoints too): "
+                     f"{total <= 0.1 * ga['n_forward']}")
+    return lines
 
 
 def main(argv=None):

@@ -72,6 +72,7 @@ def hex_problem(name: str, targets: list[tuple[str, float]], k: int, v0: float, 
         penalty=Penalty(w) if w > 0 else None, x0=x0,
         benchmarks={"uniform steel": np.ones(param.n_var), "uniform PTFE": param.lower.copy()},
         integrator=integrator, dt=dt, objective_scale=1.0 / sc.input_energy(),
+        optimizer="screened_bga",  # the adjoint ranks steel/PTFE flips poorly here (docs/optimisers.md)
         peak_sign=1.0 if all(alpha > 0 for alpha in tgt) else -1.0,
     )
     return Problem(name, sc, t_end, optimization=spec,

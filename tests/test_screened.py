@@ -122,3 +122,16 @@ def test_an_unstable_screen_for_an_explicit_integrator_is_refused():
     prob, rp = reduced_problem("dispersion", {"rows": 4, "cols": 4, "t_end": 4e-4}, integrator="verlet")
     with pytest.raises(InputError, match="screen_factor"):
         attach_screen(rp, prob, 1e4)
+
+
+def test_the_hexagonal_problems_recommend_it_and_optimize_runs_it_when_none_is_named(tmp_path):
+    from topopt_gran.studies.optimize import optimize
+
+    tiny = {"k": 3, "t_end": 3e-4, "dt": 2e-6}
+    r = optimize("hex_min_end", None, tiny, max_iter=1, seed=0, out=tmp_path, progress=False, pictures=False,
+                 options={"generations": 1, "population": 4, "verify": 2})
+    assert r["optimizer"] == "screened_bga" and r["greyness"] == 0.0
+    assert r["info"]["screen_analyses"] >= 4 and r["info"]["screen_cost"] == pytest.approx(0.25, rel=0.02)
+    assert (tmp_path / "screen" / "state.json").exists()
+    assert optimize("dispersion", None, {"rows": 4, "cols": 4, "t_end": 4e-4, "n_max": 3}, max_iter=1,
+                    out=tmp_path / "d", progress=False, pictures=False)["optimizer"] == "discrete"

@@ -166,8 +166,9 @@ def register(sub):
     p = sub.add_parser("optimize", help="optimise a problem's design; writes result.json, history, pictures, VTK")
     _common(p)
     p.add_argument("--optimizer", default=None, choices=optimizer_names(),
-                   help=f"optimiser (default {DEFAULT_OPTIMIZER}: the adjoint-ranked discrete search, "
-                        "a 0/1 design; docs/optimisers.md compares them)")
+                   help=f"optimiser (default: the problem's recommended one, else {DEFAULT_OPTIMIZER}, the "
+                        "adjoint-ranked discrete search; the hexagonal problems recommend screened_bga; both "
+                        "give 0/1 designs; docs/optimisers.md compares them)")
     p.add_argument("--criterion", default=None, choices=["objective", "peak"],
                    help="what the run minimises (default: the problem's goal quantity for the discrete "
                         "search, the GA and the baseline searches; the objective for gradient optimisers)")

@@ -63,6 +63,9 @@ class OptimizationSpec:
     peak_sign: float = 1.0
     peak_label: str = "target-bead energy, max over the targets"  # what ``peak()`` measures
     peak_unit: str = "J"
+    #: the optimiser ``optimize`` runs when none is named, where this problem's measurements
+    #: recommend another than the default (docs/optimisers.md); None: the default
+    optimizer: str | None = None
 
 
 def start_design(spec: OptimizationSpec) -> np.ndarray:

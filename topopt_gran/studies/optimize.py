@@ -30,8 +30,9 @@ def optimize(problem: str, optimizer: str | None = None, overrides: dict | None 
              progress: bool = True, overwrite: bool = False, pictures: bool = True, _cache: dict | None = None,
              scheduler: str | None = None, workers: int | None = None, criterion: str | None = None,
              x0=None) -> dict:
-    """Run ``optimizer`` (default :data:`DEFAULT_OPTIMIZER`) on ``problem``, write the run directory,
-    return ``result.json``'s content.
+    """Run ``optimizer`` (default: the one the problem recommends, ``OptimizationSpec.optimizer``,
+    else :data:`DEFAULT_OPTIMIZER`) on ``problem``, write the run directory, return ``result.json``'s
+    content.
 
     ``criterion``: what the run minimises (:func:`run_criterion`). ``x0``: the start design (an
     array, a ``.npy`` file or a ``result.json``) instead of the problem's. ``_cache``: a dict shared
@@ -42,10 +43,11 @@ def optimize(problem: str, optimizer: str | None = None, overrides: dict | None 
     the problem built (nothing evaluated) before the run directory is made and locked
     (``topopt_gran.io.lock``); result.json and the pictures are written under the lock.
     """
-    opt = checked_optimizer(optimizer or DEFAULT_OPTIMIZER, options, seed, scheduler, workers)
+    prob = optimization_problem(problem, overrides, integrator)
+    opt = checked_optimizer(optimizer or prob.optimization.optimizer or DEFAULT_OPTIMIZER, options, seed,
+                            scheduler, workers)
     opt.check_max_iter(max_iter)
     opt.check_seed(seed)
-    prob = optimization_problem(problem, overrides, integrator)
     rp = ReducedProblem(prob, integrator=integrator, criterion=run_criterion(prob, opt, criterion))
     if x0 is not None:
         rp.x0 = rp.param.check(load_design(x0, rp.n))
