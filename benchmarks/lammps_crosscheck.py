@@ -3,8 +3,11 @@
     .venv/bin/python benchmarks/lammps_crosscheck.py           # ~2 min
     .venv/bin/python benchmarks/lammps_crosscheck.py --quick
 
-The same 1-D chain (20 steel beads, striker at 0.2 m/s) and a 20 x 20 steel
-packing without walls (centred striker, 0.1 m/s), Hertz normal contact with
+The same 1-D chain (20 steel beads, striker at 0.2 m/s), a 20 x 20 steel
+packing without walls (centred striker, 0.1 m/s) and, in 3-D (no
+``enforce2d``), an 8 x 8 x 8 simple-cubic and a 9 x 9 x 9 FCC steel packing
+without walls, struck at the centre of the left face along [100] at
+0.1 m/s (issue 19); Hertz normal contact with
 exact geometry, no damping, no friction, velocity Verlet at the same dt in
 both codes. Compared: wave arrival times (first time a particle's speed
 exceeds 10 % of the striker's), peak contact forces (from the positions at
@@ -31,7 +34,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from topopt_gran.model import lattice  # noqa: E402
+from topopt_gran.model import lattice, lattice3d  # noqa: E402
 from topopt_gran.io.lammps import estar, hertz_state, lammps_binary, run_lammps  # noqa: E402
 from topopt_gran.solve.observers import Snapshots  # noqa: E402
 from topopt_gran.model.problem import build_problem  # noqa: E402
@@ -47,6 +50,30 @@ def packing():
     pk = lattice.square_packing(20, 20, [], striker="centre", v0=0.1, walls=False, geometry="exact")
     probes = np.array([pk.bead(9, 5), pk.bead(9, 10), pk.bead(9, 15), pk.bead(9, 19), pk.bead(0, 10)])
     return pk.scene, probes, None
+
+
+def crystal(kind, n):
+    """A 3-D packing without walls, struck at the centre bead of the left face along [100]; probes on
+    the impact axis and one bead off it."""
+    c = n // 2 if kind == "sc" else 2 * (n // 4)  # an FCC bead needs i + j + k even
+    pk = lattice3d.crystal_packing(kind, n, aim=("bead", (0, c, c)), direction="[100]", v0=0.1, walls=(),
+                                   geometry="exact")
+    axis = pk.scene.groups["impact_axis"]
+    probes = np.array([*axis[1::max(1, (len(axis) - 1) // 4)][:4], pk.crystal.bead(0, c + (2 if kind == "fcc" else 1), c)])
+    return pk.scene, probes, None
+
+
+def sc_packing():
+    return crystal("sc", 8)
+
+
+def fcc_packing():
+    return crystal("fcc", 9)
+
+
+SCENES = (("chain_1d (20 steel beads, 0.2 m/s)", chain), ("20x20 steel packing, no walls, 0.1 m/s", packing),
+          ("3-D: 8x8x8 simple-cubic steel packing, no walls, 0.1 m/s", sc_packing),
+          ("3-D: 9x9x9 FCC steel packing, no walls, 0.1 m/s", fcc_packing))
 
 
 def arrival(t, speed, thr):
@@ -127,24 +154,30 @@ def report(results, path, version, total):
          f"({time.strftime('%Y-%m-%d')}, {version}, {platform.machine()}, {os.cpu_count()} cores, "
          f"{total:.0f} s). LAMMPS is optional (Debian package `lammps`, binary `lmp`, or "
          "`TOPOPT_GRAN_LMP=/path/to/lmp`); without it the benchmark says so and "
-         "`tests/test_numerics.py::test_lammps_chain_agrees_with_verlet` is skipped.", "",
+         "`tests/test_numerics.py::test_lammps_chain_agrees_with_verlet` and the 3-D cross-checks of "
+         "`tests/test_three_d_lammps.py` are skipped.", "",
          "## Parameter mapping", "",
          "`pair_style granular` with the `hertz` normal model computes `F = k_n sqrt(R_eff delta) delta`. "
          "Ours is `F = A_ij delta^{3/2}` with `A_ij = 4/3 sqrt(R_eff) E*_ij`, so", "",
          "    k_n = A_ij / sqrt(R_eff) = 4/3 E*_ij,   1/E*_ij = (1 - nu_i^2)/E_i + (1 - nu_j^2)/E_j", "",
          f"in Pa, independent of the radii (steel-steel: k_n = {4 / 3 * estar(193e9, 0.3, 193e9, 0.3):.4e} Pa). "
          "Passing `A` itself makes steel about 14x too soft. `topopt_gran.io.lammps.write_input` writes:", "",
-         "- `units si`, `dimension 2`, `atom_style sphere`, data file with diameter `2R` and density `rho` "
-         "(LAMMPS's mass is `rho 4/3 pi R^3` even in 2-D: checked, the dumped masses match ours exactly);",
+         "- `units si`, `dimension 2` (`boundary f f p`, one slab in z) or, for a 3-D scene, `dimension 3` "
+         "(`boundary f f f`, the box padded by 4 radii on every side), `atom_style sphere`, data file with "
+         "diameter `2R` and density `rho` (LAMMPS's mass is `rho 4/3 pi R^3` even in 2-D: checked, the dumped "
+         "masses match ours exactly);",
          "- one atom type per distinct (E, nu) and an explicit `pair_coeff i j hertz k_n 0.0 tangential "
          "linear_nohistory 0.0 0.0 damping velocity` for **every** pair of types (automatic mixing of "
          "unlike pairs silently becomes a linear spring in the 2021 build);",
-         "- `comm_modify vel yes`, `fix nve/sphere` (velocity Verlet), `fix enforce2d`, `timestep dt`;",
-         "- `dump custom ... id mass x y vx vy fx fy` with `format float %.17g`: LAMMPS reports zero "
+         "- `comm_modify vel yes`, `fix nve/sphere` (velocity Verlet), `fix enforce2d` (2-D only), `timestep dt`;",
+         "- `dump custom ... id mass x y [z] vx vy [vz] fx fy [fz]` with `format float %.17g`: LAMMPS reports zero "
          "potential energy for `pair_style granular`, so the Hertz potential is computed from the dumped "
          "positions (`topopt_gran.io.lammps.hertz_state`).", "",
          "LAMMPS has exact geometry and dynamic contact detection, so the comparison uses our "
-         "`hertz_sphere_exact` contacts and scenes without walls; both codes use velocity Verlet at the same dt.", "",
+         "`hertz_sphere_exact` contacts and scenes without walls (3-D: `lattice3d.crystal_packing(..., walls=())`); "
+         "both codes use velocity Verlet at the same dt. The 3-D packings are struck at the centre bead of the left "
+         "face along [100] (FCC: bead `(0, 4, 4)`, `i + j + k` even); their probes are beads of the impact axis and "
+         "one bead of the left face off it.", "",
          "## Results", "",
          "| scene | n | contacts | dt (s) | t_end (s) | frames | position err | probe accel. L2 err | peak-force err | energy drift LAMMPS / ours |",
          "|---|---|---|---|---|---|---|---|---|---|"]
@@ -196,7 +229,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     T = 3e-4 if args.quick else 1e-3
     results = []
-    for name, build in (("chain_1d (20 steel beads, 0.2 m/s)", chain), ("20x20 steel packing, no walls, 0.1 m/s", packing)):
+    for name, build in SCENES:
         sc, probes, _ = build()
         results.append(compare(name, sc, probes, T, 5e-8, 40, print))
     total = time.perf_counter() - t0

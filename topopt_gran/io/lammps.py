@@ -13,6 +13,8 @@ positions (written with 17 significant digits).
 
 LAMMPS has exact geometry (contacts follow the motion and are detected
 dynamically): compare it with ``hertz_sphere_exact`` scenes, without walls.
+2-D scenes run with ``dimension 2`` and ``fix enforce2d`` (z periodic, one
+slab); 3-D scenes with ``dimension 3``, a fixed 3-D box and no ``enforce2d``.
 Integration is velocity Verlet (``fix nve/sphere``), the same scheme as our
 ``verlet`` integrator, so at the same ``dt`` the two agree to round-off
 wherever the contact sets agree.
@@ -46,9 +48,9 @@ def estar(E1, nu1, E2, nu2):
 @dataclass
 class LammpsRun:
     t: np.ndarray  # (n_frames,)
-    x: np.ndarray  # (n_frames, n, 2) positions
-    v: np.ndarray  # (n_frames, n, 2) velocities
-    f: np.ndarray  # (n_frames, n, 2) forces
+    x: np.ndarray  # (n_frames, n, d) positions
+    v: np.ndarray  # (n_frames, n, d) velocities
+    f: np.ndarray  # (n_frames, n, d) forces
     mass: np.ndarray  # (n,) masses as LAMMPS computed them
     loop_time_s: float  # LAMMPS "Loop time" (time stepping only)
     wall_time_s: float  # whole process
@@ -65,34 +67,50 @@ def _types(props):
     return np.array([index[k] for k in keys]), uniq
 
 
-def write_input(scene, t_end: float, dt: float, every: int, workdir: str, props=None,
-                dump: bool = True) -> str:
-    """Write ``data.gran`` and ``in.gran`` for ``scene`` into ``workdir``; return the input text."""
-    if scene.dim != 2:
-        raise InputError("the LAMMPS export handles 2-D scenes (dimension 2)")
+AXES = "xyz"
+
+
+def _check_scene(scene) -> int:
+    """The scene's dimension, after refusing what the export cannot map."""
+    if scene.dim not in (2, 3):
+        raise InputError(f"the LAMMPS export handles 2-D and 3-D scenes; this one has dimension {scene.dim}")
     if any(g.kind == "hertz_wall" and len(g) for g in scene.elements.values()):
-        raise InputError("the LAMMPS cross-check is for scenes without walls (build with walls=False)")
-    p = props if props is not None else scene.props
-    n = scene.n
-    types, uniq = _types(p)
+        raise InputError("the LAMMPS cross-check is for scenes without walls (build with walls=False, "
+                         "or walls=() for a 3-D packing)")
+    return scene.dim
+
+
+def _data_file(scene, p, types, n_types: int) -> str:
+    """The ``data.gran`` text: box (padded by 4 radii), spheres (diameter, density, position), velocities."""
+    d = scene.dim
     pad = 4.0 * p.R.max()
     lo, hi = scene.X.min(axis=0) - pad, scene.X.max(axis=0) + pad
-    lines = ["topopt_gran scene", "", f"{n} atoms", f"{len(uniq)} atom types", "",
-             f"{lo[0]:.17g} {hi[0]:.17g} xlo xhi", f"{lo[1]:.17g} {hi[1]:.17g} ylo yhi",
-             f"{-pad:.17g} {pad:.17g} zlo zhi", "", "Atoms # sphere", ""]
-    for i in range(n):
-        lines.append(f"{i + 1} {types[i]} {2 * p.R[i]:.17g} {p.rho[i]:.17g} "
-                     f"{scene.X[i, 0]:.17g} {scene.X[i, 1]:.17g} 0")
+    if d == 2:  # one periodic slab in z
+        lo, hi = np.append(lo, -pad), np.append(hi, pad)
+    X = np.hstack([scene.X, np.zeros((scene.n, 3 - d))])
+    V = np.hstack([scene.velocity0, np.zeros((scene.n, 3 - d))])
+    lines = ["topopt_gran scene", "", f"{scene.n} atoms", f"{n_types} atom types", ""]
+    lines += [f"{lo[a]:.17g} {hi[a]:.17g} {c}lo {c}hi" for a, c in enumerate(AXES)]
+    lines += ["", "Atoms # sphere", ""]
+    lines += [f"{i + 1} {types[i]} {2 * p.R[i]:.17g} {p.rho[i]:.17g} " + " ".join(f"{c:.17g}" for c in X[i])
+              for i in range(scene.n)]
     lines += ["", "Velocities", ""]
-    v0 = scene.velocity0
-    for i in range(n):
-        lines.append(f"{i + 1} {v0[i, 0]:.17g} {v0[i, 1]:.17g} 0 0 0 0")
+    lines += [f"{i + 1} " + " ".join(f"{c:.17g}" for c in V[i]) + " 0 0 0" for i in range(scene.n)]
+    return "\n".join(lines) + "\n"
+
+
+def write_input(scene, t_end: float, dt: float, every: int, workdir: str, props=None,
+                dump: bool = True) -> str:
+    """Write ``data.gran`` and ``in.gran`` for ``scene`` (2-D or 3-D) into ``workdir``; return the input text."""
+    d = _check_scene(scene)
+    p = props if props is not None else scene.props
+    types, uniq = _types(p)
     with open(os.path.join(workdir, "data.gran"), "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+        fh.write(_data_file(scene, p, types, len(uniq)))
 
     steps = int(round(t_end / dt))
-    inp = ["units si", "dimension 2", "boundary f f p", "atom_style sphere", "atom_modify map array",
-           "comm_modify vel yes", "newton off", "read_data data.gran",
+    inp = ["units si", f"dimension {d}", "boundary f f p" if d == 2 else "boundary f f f", "atom_style sphere",
+           "atom_modify map array", "comm_modify vel yes", "newton off", "read_data data.gran",
            f"neighbor {0.05 * p.R.min():.6g} bin", "neigh_modify delay 0 every 1 check yes",
            "pair_style granular"]
     for a in range(len(uniq)):
@@ -101,10 +119,13 @@ def write_input(scene, t_end: float, dt: float, every: int, workdir: str, props=
             kn = 4.0 / 3.0 * estar(Ea, nua, Eb, nub)
             inp.append(f"pair_coeff {a + 1} {b + 1} hertz {kn:.17g} 0.0 "
                        f"tangential linear_nohistory 0.0 0.0 damping velocity")
-    inp += ["fix integ all nve/sphere", "fix twod all enforce2d", f"timestep {dt:.17g}",
-            "thermo_style custom step time ke", f"thermo {max(steps, 1)}"]
+    inp.append("fix integ all nve/sphere")
+    if d == 2:
+        inp.append("fix twod all enforce2d")
+    inp += [f"timestep {dt:.17g}", "thermo_style custom step time ke", f"thermo {max(steps, 1)}"]
     if dump:
-        inp += [f"dump d all custom {every} dump.gran id mass x y vx vy fx fy",
+        cols = " ".join(f"{q}{c}" for q in ("", "v", "f") for c in AXES[:d])
+        inp += [f"dump d all custom {every} dump.gran id mass {cols}",
                 "dump_modify d sort id format float %.17g"]
     inp.append(f"run {steps}")
     text = "\n".join(inp) + "\n"
@@ -114,7 +135,7 @@ def write_input(scene, t_end: float, dt: float, every: int, workdir: str, props=
 
 
 def read_dump(path: str, n: int):
-    """Frames of a ``dump custom id mass x y vx vy fx fy`` file (sorted by id)."""
+    """Frames of a ``dump custom id mass x y [z] vx vy [vz] fx fy [fz]`` file (sorted by id)."""
     steps, frames = [], []
     with open(path) as fh:
         lines = fh.read().split("\n")
@@ -129,7 +150,7 @@ def read_dump(path: str, n: int):
             k += 1 + n
         else:
             k += 1
-    arr = np.array(frames)  # (n_frames, n, 8)
+    arr = np.array(frames)  # (n_frames, n, 2 + 3 d)
     return np.array(steps), arr
 
 
@@ -162,11 +183,12 @@ def run_lammps(scene, t_end: float, dt: float, every: int = 1, props=None, dump:
             st, arr = read_dump(os.path.join(wd, "dump.gran"), scene.n)
             t = st * dt
             mass = arr[0, :, 1]
-            x, v, f = arr[:, :, 2:4], arr[:, :, 4:6], arr[:, :, 6:8]
+            d = scene.dim
+            x, v, f = (arr[:, :, 2 + k * d:2 + (k + 1) * d] for k in range(3))
         else:
             t = np.zeros(0)
             mass = np.zeros(scene.n)
-            x = v = f = np.zeros((0, scene.n, 2))
+            x = v = f = np.zeros((0, scene.n, scene.dim))
         return LammpsRun(t, x, v, f, mass, loop, wall, cpu, steps, text)
     finally:
         if own:
@@ -174,7 +196,7 @@ def run_lammps(scene, t_end: float, dt: float, every: int = 1, props=None, dump:
 
 
 def hertz_state(scene, x, props=None):
-    """Contact forces and Hertz potential of the scene's contact pairs at positions ``x`` ``(n, 2)``.
+    """Contact forces and Hertz potential of the scene's contact pairs at positions ``x`` ``(n, d)``.
 
     Uses every touching pair of the scene's contact group (the contact set of
     the scenes compared here does not change: no new contacts form).
