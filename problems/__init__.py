@@ -16,4 +16,6 @@ PROBLEMS = {
     "diatomic_chain": "diatomic_chain",
     "chain_precompressed": "chain_precompressed",
     "cube_single_intruder": "cube_single_intruder",
+    "cube_dispersion": "cube_dispersion",
+    "fcc_material": "fcc_material",
 }

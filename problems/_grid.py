@@ -108,11 +108,28 @@ def energy_problem(name: str, targets: dict, alpha: float, *, rows: int, cols: i
     param = parametrise(sc, law, mirror_y=axis_y(pk))
     for g, idx in targets.items():
         sc.groups[g] = np.asarray(idx, dtype=np.int64)
+    guess = triangle_sites(rows, cols, K=guess_k)
+    spec = energy_spec(sc, param, name, targets, alpha, n_max=n_max, srv=srv, x0=x0, S=S, T=T, mode=mode,
+                       time=time, w=w, integrator=integrator, dt=dt, where=f"this {rows} x {cols} packing",
+                       benchmarks={f"educated guess ({len(guess)})": site_design(param, pk, sites, guess)})
+    sc.groups["educated_guess"] = np.array([pk.site_particle[s] for s in guess], dtype=np.int64)
+    prob = Problem(name, sc, t_end, optimization=spec, description=description)
+    prob.packing, prob.sites = pk, sites
+    return prob
+
+
+def energy_spec(sc, param, name: str, targets: dict, alpha: float, *, n_max: int, srv: bool, x0: float, S: float,
+                T: float, mode: str, time: str, w: float, integrator: str, dt: float, where: str,
+                benchmarks: dict | None = None) -> OptimizationSpec:
+    """The energy objective of an intruder problem on ``param``'s sites: the nested p-norm of the
+    energy of the pooled ``targets`` beads (sign ``alpha``), the ``n_max`` volume (+ SRV) budget and
+    the automatic start; benchmarks: no intruders, every site, plus ``benchmarks``. Sets the
+    scene's ``targets`` group. ``where`` names the packing in the ``n_max`` error."""
     tgt = np.unique(np.concatenate([np.asarray(v) for v in targets.values()]))
     sc.groups["targets"] = tgt
     N = int(param.map.designed("xi").sum())
     if n_max > N:
-        raise InputError(f"--set n_max={n_max} is out of range: this {rows} x {cols} packing has {N} designed "
+        raise InputError(f"--set n_max={n_max} is out of range: {where} has {N} designed "
                          f"sites; give 0 (unconstrained) .. {N}")
     constraints = (srv_constraints(n_max, param.map) if srv else [Volume(n_max, param.map, equality=True)]) \
         if n_max > 0 else []
@@ -127,21 +144,15 @@ def energy_problem(name: str, targets: dict, alpha: float, *, rows: int, cols: i
         return PeakValue(ParticleEnergy(tgt))
 
     scale = (len(tgt) if mode == "average" else 1.0) / sc.input_energy()
-    guess = triangle_sites(rows, cols, K=guess_k)
-    spec = OptimizationSpec(
+    return OptimizationSpec(
         parametrisation=param, objective=objective, peak=peak, constraints=constraints,
         penalty=Penalty(w) if w > 0 else None, x0=x_start,
-        benchmarks={"no intruders": param.lower.copy(), "all sites": np.ones(param.n_var),
-                    f"educated guess ({len(guess)})": site_design(param, pk, sites, guess)},
+        benchmarks={"no intruders": param.lower.copy(), "all sites": np.ones(param.n_var), **(benchmarks or {})},
         integrator=integrator, dt=dt, objective_scale=scale,
         # the goal of a peak problem is the plain peak (PROBLEMS.md's baselines are stated in it);
         # an average objective is its own goal
         criterion="peak" if mode == "pnorm" else "objective", peak_sign=alpha,
     )
-    sc.groups["educated_guess"] = np.array([pk.site_particle[s] for s in guess], dtype=np.int64)
-    prob = Problem(name, sc, t_end, optimization=spec, description=description)
-    prob.packing, prob.sites = pk, sites
-    return prob
 
 
 def layered_problem(name: str, *, rows: int, cols: int, v0: float, t_end: float, variant: str, S: float, T: float,
@@ -208,5 +219,5 @@ def central(n: int, k: int = 8) -> np.ndarray:
     return np.arange(s, s + k)
 
 
-__all__ = ["axis_y", "central", "energy_problem", "hertz_peak_force", "layered_problem",
+__all__ = ["axis_y", "central", "energy_problem", "energy_spec", "hertz_peak_force", "layered_problem",
            "packing", "site_design", "triangle_sites"]

@@ -41,6 +41,18 @@ def hex_problem(name: str, targets: list[tuple[str, float]], k: int, v0: float, 
     for face, alpha in targets:
         pooled.setdefault(alpha, []).append(hx.faces[face])
     tgt = {alpha: np.unique(np.concatenate(parts)) for alpha, parts in pooled.items()}
+    spec = material_spec(sc, param, tgt, w=w, E0_ratio=E0_ratio, S=S, T=T, mode=mode, integrator=integrator,
+                         dt=dt, time=time)
+    return Problem(name, sc, t_end, optimization=spec,
+                   description=f"hexagonal packing (k = {k}), steel/PTFE material design")
+
+
+def material_spec(sc, param, tgt: dict, *, w: float, E0_ratio: float, S: float, T: float, mode: str,
+                  integrator: str, dt: float, time: str) -> OptimizationSpec:
+    """The steel/PTFE energy objective: ``tgt`` maps a sign ``alpha`` to its target beads (one
+    nested p-norm target each, scaled by the input energy); start: every bead at ``E0_ratio`` of
+    steel's modulus; benchmarks: uniform steel, uniform PTFE. Sets the scene's ``targets`` group."""
+    law = param.law
     sc.groups["targets"] = np.unique(np.concatenate(list(tgt.values())))
 
     def objective():
@@ -52,13 +64,10 @@ def hex_problem(name: str, targets: list[tuple[str, float]], k: int, v0: float, 
 
     # x0: the phase whose modulus is E0_ratio * E_steel (the thesis's E = 1/4 E_steel)
     phi0 = phi_for_modulus(law, E0_ratio * law({"phi": np.array([1.0])})["E"][0])
-    x0 = param.map.x_for({"phi": phi0})
-    spec = OptimizationSpec(
+    return OptimizationSpec(
         parametrisation=param, objective=objective, peak=peak,
-        penalty=Penalty(w) if w > 0 else None, x0=x0,
+        penalty=Penalty(w) if w > 0 else None, x0=param.map.x_for({"phi": phi0}),
         benchmarks={"uniform steel": np.ones(param.n_var), "uniform PTFE": param.lower.copy()},
         integrator=integrator, dt=dt, objective_scale=1.0 / sc.input_energy(),
         peak_sign=1.0 if all(alpha > 0 for alpha in tgt) else -1.0,
     )
-    return Problem(name, sc, t_end, optimization=spec,
-                   description=f"hexagonal packing (k = {k}), steel/PTFE material design")

@@ -37,7 +37,8 @@ ZERO_MEANS = {(p, "w") for p in ("hex_min_end", "hex_min_center", "hex_max_sides
     ("dispersion", "n_max"), ("deflection", "n_max"), ("dispersion", "x0"), ("deflection", "x0"),
     ("equipartition", "v0"), ("equipartition", "t_end"), ("equipartition", "damping"), ("two_intruders", "cols"),
     ("two_intruders", "t_end"), ("chain_1d", "F0"), ("cube_single_intruder", "t_end"), ("cube_single_intruder", "x0"),
-    ("cube_single_intruder", "design_cells")}
+    ("cube_single_intruder", "design_cells"), ("cube_dispersion", "t_end"), ("cube_dispersion", "x0"),
+    ("cube_dispersion", "n_max"), ("cube_dispersion", "w"), ("fcc_material", "w")}
 
 
 def assert_refused(argv: list[str], names: str) -> None:
