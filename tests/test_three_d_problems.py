@@ -145,3 +145,18 @@ def test_simulate_a_3d_design_problem_from_the_cli(name, sets, tmp_path):
     out = json.loads((tmp_path / "s.json").read_text())
     assert out["problem"] == name and out["steps"] == 100
     assert 0 < out["objective"] < np.inf and out["peak"] > 0  # the start design's objective and peak
+
+
+@pytest.mark.slow  # ~20 s: the post-processing runs over 2 t_end and the 3-D picture
+def test_optimize_cube_dispersion_from_the_cli_keeps_the_intruder_budget(tmp_path):
+    import json
+
+    from helpers import cli
+
+    out = tmp_path / "opt"
+    rc, err = cli(["optimize", "cube_dispersion", "--set", "n=4", "--set", "t_end=2e-4", "--set", "n_max=4",
+                   "--max-iter", "3", "--out", str(out), "--quiet"])
+    assert rc == 0, err
+    result = json.loads((out / "result.json").read_text())
+    assert result["n_intruders"] == 4 and len(result["x"]) == 9 and (out / "design.png").is_file()
+    assert result["peak"] < result["benchmarks_peak"]["no intruders"]
