@@ -82,10 +82,10 @@ def cmd_optimize(args):
     from topopt_gran.studies.optimize import optimize  # lazy: see the module docstring
 
     opts = _options(args)
-    optimizer = args.optimizer or DEFAULT_OPTIMIZER
+    optimizer = args.optimizer  # None: the problem's recommended one (optimize resolves it)
     if args.population is not None and "population" in parse_options(args.option):
         raise InputError("--population and --option population=... both set the population; give one")
-    if args.population is not None and "population" not in _option_names(optimizer):
+    if args.population is not None and optimizer is not None and "population" not in _option_names(optimizer):
         raise InputError("--population is an option of the genetic algorithms (--optimizer bga or screened_bga)")
     r = optimize(args.problem, optimizer, parse_set(args.set), max_iter=args.max_iter, seed=args.seed,
                  out=args.out, resume=args.resume, integrator=args.integrator, options=opts,
