@@ -185,15 +185,16 @@ def block_rows(ndof: int) -> int:
 
 def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
     """Compiled blocks of steps; the observers see each block (or its rows) as it is done:
-    ``(last state, 0)`` (explicit: no Newton iterations)."""
+    ``(last state, Newton iterations over the run)`` (a block's last state carries its own)."""
     rows = min(block_rows(system.ndof), n_steps)
     lend = None if recorder is None else recorder.block_buffers  # a history that keeps the blocks it lends
     buffers = None if lend is not None else new_block(rows, system.ndof)
-    n = 0
+    n = newton = 0
     while n < n_steps:
         m = min(rows, n_steps - n)
         buf = lend(m, system.ndof) if lend is not None else buffers
         blk, state, n_ok = integ.step_block(system, state, dt, m, buf, n0=n)
+        newton += state.newton_iterations
         if n_ok < m:  # the observers see the good rows, then the run stops at the bad one
             _feed_block(obs, hook, recorder, blk.rows(0, n_ok), lend is not None)
             raise _instability(label, n + n_ok + 1, state.t + dt, dt)
@@ -201,7 +202,7 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
         n += m
         if bar is not None:
             bar.update(m)
-    return state, 0
+    return state, newton
 
 
 def _instability(label, n, t, dt):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+import scipy.sparse as sp
 
 
 class SparseCholesky:
@@ -44,20 +45,48 @@ class SparseCholesky:
 
 
 class CholeskySolver(SparseCholesky):
-    """:class:`SparseCholesky` of ``K2 = M + c K`` on a system's fixed pattern (its CSC data)."""
+    """:class:`SparseCholesky` of ``K2 = M + c K`` on a system's fixed pattern (its CSC data).
+
+    The pattern drops the rows and columns of constrained dofs, their diagonal included, so with
+    constrained dofs (e.g. ``Scene.restrict_dofs``) the free dofs' block is factorised, and a
+    constrained dof's entry of the solution is ``rhs / M``: ``K2`` is ``M`` there.
+    """
 
     def __init__(self, system):
         self.system = system
         pat = system.pattern
+        self.free = None if system.all_free else np.flatnonzero(system.free)
+        if self.free is not None:
+            marker = pat.matrix(np.arange(1.0, pat.nnz + 2.0))  # each block entry's place in the data
+            block = marker.tocsr()[self.free][:, self.free].tocsc()
+            block.sort_indices()
+            self._where, self._shape = block.data.astype(np.int64) - 1, (block.indices, block.indptr)
         data = np.zeros(pat.nnz + 1)
         data[pat.diag] = system.M  # any SPD matrix on the pattern will do for analysis
-        super().__init__(pat.matrix(data))
+        super().__init__(self._matrix(data))
+
+    def _matrix(self, data: np.ndarray):
+        if self.free is None:
+            return self.system.pattern.matrix(data)
+        m = len(self.free)
+        return sp.csc_matrix((data[self._where], *self._shape), shape=(m, m))
 
     def refactor(self, data: np.ndarray) -> None:
-        self.refactor_matrix(self.system.pattern.matrix(data))
+        self.refactor_matrix(self._matrix(data))
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        if self.free is None:
+            return super().solve(b)
+        x = b / self.system.M
+        x[self.free] = super().solve(b[self.free])
+        return x
 
 
-def pcg(apply, b: np.ndarray, Minv: np.ndarray, rtol: float = 1e-14, max_iter: int = 40):
+#: ``pcg``'s defaults, which the compiled Newmark sweep uses too (``newmark_compiled.k2_solve``)
+PCG_RTOL, PCG_MAX_ITER = 1e-14, 40
+
+
+def pcg(apply, b: np.ndarray, Minv: np.ndarray, rtol: float = PCG_RTOL, max_iter: int = PCG_MAX_ITER):
     """Preconditioned conjugate gradients for an SPD operator; ``None`` if not
     converged to ``|r| <= rtol |b|`` within ``max_iter`` iterations."""
     bnorm = np.linalg.norm(b)

@@ -123,16 +123,35 @@ class NewmarkFamily(Integrator):
         return u_p, v_p
 
     def blocked(self, system) -> bool:
-        """Whether runs of this integrator on ``system`` step in compiled blocks
-        (explicit, and every element type has compiled kernels)."""
-        return self.compiled and not self.implicit and system.compiled is not None
+        """Whether runs of this integrator on ``system`` step in compiled blocks: every element
+        type has compiled kernels, and the scheme is explicit or implicit with the diagonal Newton
+        (``newmark_compiled.py``; ``full`` and ``modified`` factorise every step in Python)."""
+        return (self.compiled and system.compiled is not None
+                and (not self.implicit or self.newton == "diagonal"))
 
     def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
-        """``n`` steps in one compiled call (``integrators/explicit.py``); explicit only."""
+        """``n`` steps in one compiled call (``integrators/explicit.py``, implicit:
+        ``integrators/newmark_compiled.py``)."""
         # imported here, not above: numba stays out of the registry's import (fast ``--help``)
+        if self.implicit:
+            from topopt_gran.solve.integrators.newmark_compiled import newmark_step_block
+
+            return newmark_step_block(self, system, s, dt, n, buffers, n0)
         from topopt_gran.solve.integrators.explicit import step_block
 
         return step_block(self, system, s, dt, n, buffers, n0)
+
+    def newton_floor(self, system, s: State, dt: float) -> float:
+        """The run's Newton floor ``atol`` (N), set from the state of its first step: ``atol_factor``
+        times the larger of the inertial force scale ``m_max v_max / dt`` and the largest element
+        force. The second keeps a floor above round-off in a scene entirely at rest under a static
+        load, where the first is zero and ``|R|`` never gets below the round-off of its forces."""
+        if self._atol is None:
+            vmax = max(np.abs(s.v).max(), 1e-30)
+            inertial = system.mass.max() * vmax / dt
+            loaded = max((float(np.abs(f).max(initial=0.0)) for f in system.contact_forces(s.u, s.v)), default=0.0)
+            self._atol = self.atol_factor * max(inertial, loaded)
+        return self._atol
 
     def step(self, system, s: State, dt: float) -> State:
         u_p, v_p = self.predictor(s, dt)
@@ -149,9 +168,7 @@ class NewmarkFamily(Integrator):
         c = self.beta * dt * dt
         c_v = self.gamma * dt if system.velocity_dependent else 0.0
         M = system.M
-        if self._atol is None:
-            vmax = max(np.abs(s.v).max(), 1e-30)
-            self._atol = self.atol_factor * system.mass.max() * vmax / dt
+        atol = self.newton_floor(system, s, dt)
         a = s.a.copy()
         diagonal = self.newton == "diagonal"
         factored = False
@@ -161,7 +178,7 @@ class NewmarkFamily(Integrator):
             v = v_p + c_v * a if c_v else None
             R = M * a + system.internal_force(u, v)
             rnorm = np.linalg.norm(R)
-            if rnorm <= self.rtol * np.linalg.norm(M * a) + self._atol:
+            if rnorm <= self.rtol * np.linalg.norm(M * a) + atol:
                 return a, u, it
             if it == self.max_iter:
                 break
@@ -208,14 +225,22 @@ class NewmarkFamily(Integrator):
             x = pcg(lambda w: system.M * w + c * system.stiffness_product(u, w), rhs, 1.0 / system.M)
             if x is not None:
                 return x
+        return self.cholesky_K2(system, u, dt, rhs)
+
+    def cholesky_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray) -> np.ndarray:
+        """``(M + beta dt^2 K(u))^{-1} rhs`` by sparse Cholesky (no velocity-dependent elements)."""
         solver = self.cholesky(system)
-        solver.refactor(system.tangent_data(u, c, diag=system.M))
+        solver.refactor(system.tangent_data(u, self.beta * dt * dt, diag=system.M))
         return solver.solve(rhs)
 
     def adjoint(self, system, history, response, dt: float) -> Sensitivity:
         """The compiled sweep where the forward run was compiled, else the step-by-step one."""
         if sweeps_compiled(self, system):
             # imported here, not above: numba stays out of the registry's import (fast ``--help``)
+            if self.implicit:
+                from topopt_gran.solve.integrators.newmark_compiled import newmark_compiled_adjoint
+
+                return newmark_compiled_adjoint(system, self, history, response, dt)
             from topopt_gran.solve.integrators.explicit_adjoint import explicit_newmark_adjoint
 
             return explicit_newmark_adjoint(system, self, history, response, dt)

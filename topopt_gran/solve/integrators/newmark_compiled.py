@@ -1,0 +1,266 @@
+"""Compiled block stepping of implicit Newmark and its compiled backward sweep.
+
+The forward template runs ``NewmarkFamily.step`` with the diagonal Newton
+(``newton="diagonal"``) operation for operation inside numba, around the
+system's fused force (``topopt_gran.solve.compiled``): predictor, Newton
+iterations ``a -= R / M`` to ``|R| <= rtol |M a| + atol``, corrector. A step
+the diagonal Jacobian cannot finish (its residual falls by less than 10x in
+an iteration, or ``max_iter`` is reached) is handed back: the loop returns
+its row, the driver redoes that step with the Python ``step`` (which switches
+to CHOLMOD, or raises ``ConvergenceError`` with its message) and resumes the
+loop at the next row. The element-wise arithmetic is the Python step's; only
+the two norms of the convergence test are summed in another order (numba
+loop against BLAS), so the states are the Python loop's unless a residual
+lands within round-off of the tolerance (tests/test_newmark_compiled.py
+checks 1e-12 relative and the iteration counts).
+
+The backward template is ``newmark.newmark_adjoint``'s recursion (module
+docstring of ``newmark.py``) with ``K2 lam = rhs`` solved by conjugate
+gradients preconditioned with ``M`` (as ``NewmarkFamily.solve_K2``); a row
+where CG does not reach round-off is handed back to CHOLMOD in Python and the
+loop resumes at it with the ``lam`` given. The ``K w`` products of CG come
+from the element's adjoint kernel (the contract has no other stiffness
+product), its design term going to a scratch accumulator.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from topopt_gran.solve.compiled import loop_factory
+from topopt_gran.solve.integrators.base import Block, State
+from topopt_gran.solve.integrators.explicit import _kept, _store, new_block
+from topopt_gran.solve.integrators.explicit_adjoint import _blocks_ahead, _clear, _scatter_row
+from topopt_gran.solve.integrators.linear import PCG_MAX_ITER, PCG_RTOL
+from topopt_gran.solve.integrators.sensitivity import Sensitivity
+
+#: what ``newmark_block`` returns in ``status`` for the row it stopped at
+DONE, FALLBACK, NONFINITE = 0, 1, 2
+
+
+# The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
+# generated per set of element kernels, where ``force`` and ``adjoint`` are the system's fused
+# kernels, and compiled there with ``njit(nogil=True, cache=True)``. Never called as they stand.
+def newmark_block(u, v, a, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, dt, datas, out, up, vp, R,
+                  U, V, A, PE, ITER, r0, status):
+    """Rows ``r0 ..`` of a block in place from ``(u, v, a)``; returns the row it stopped at
+    (``U.shape[0]``: all done) with ``status[0]`` saying why (``DONE``, ``FALLBACK``: the diagonal
+    Newton gives up on this row, ``NONFINITE``)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    for r in range(r0, U.shape[0]):
+        for i in range(n_dof):
+            up[i] = (u[i] + dt * v[i]) + c_a * a[i]
+            vp[i] = v[i] + c_v0 * a[i]
+        previous = np.inf
+        it = 0
+        while True:
+            for i in range(n_dof):
+                u[i] = up[i] + c * a[i]
+                f[i] = 0.0
+            pe = force(Ux, datas, out)
+            rr, mm = 0.0, 0.0
+            for i in range(n_dof):
+                ma = M[i] * a[i]
+                R[i] = ma + f[i] * free[i]
+                rr += R[i] * R[i]
+                mm += ma * ma
+            rnorm = np.sqrt(rr)
+            if rnorm <= rtol * np.sqrt(mm) + atol:
+                break
+            if it == max_iter or rnorm > 0.1 * previous:  # the Python step takes over (CHOLMOD)
+                status[0] = 1
+                return r
+            previous = rnorm
+            for i in range(n_dof):
+                a[i] -= R[i] / M[i]
+            it += 1
+        norm = 0.0
+        for i in range(n_dof):
+            v[i] = vp[i] + c_v1 * a[i]
+            norm += _store(r, i, u, v, a, U, V, A)
+        ITER[r] = it
+        if not _kept(r, norm, pe, PE):
+            status[0] = 2
+            return r
+    status[0] = 0
+    return U.shape[0]
+
+
+newmark_block_loop = loop_factory(newmark_block)
+
+
+def _coefficients(integ, dt: float) -> tuple:
+    """The step's scalars, computed as ``NewmarkFamily.predictor``/``step``/``_newton`` do."""
+    return ((0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt, integ.beta * dt * dt)
+
+
+def _write_row(blk: Block, r: int, s: State, pe: float) -> None:
+    blk.u[r], blk.v[r], blk.a[r], blk.pe[r] = s.u, s.v, s.a, pe
+
+
+def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
+    """``n`` implicit Newmark steps from ``s``: ``(block of steps n0+1 .. n0+n, last state, rows
+    written)``, as ``explicit.step_block``; the last state carries the block's Newton iterations."""
+    cs = system.compiled
+    run = newmark_block_loop(cs)
+    blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
+    blk.t[:] = np.cumsum(np.concatenate([[s.t], np.full(n, dt)]))[1:]
+    blk.n0 = n0 + 1
+    atol = integ.newton_floor(system, s, dt)
+    u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
+    free, out = system.free.astype(float), np.zeros((system.n, system.dim))
+    up, vp, R = np.empty(system.ndof), np.empty(system.ndof), np.empty(system.ndof)
+    iters, status = np.zeros(n, dtype=np.int64), np.zeros(1, dtype=np.int64)
+    consts = (*_coefficients(integ, dt), integ.rtol, atol, integ.max_iter, dt)
+    r = 0
+    while True:
+        r = run(u, v, a, system.M, free, *consts, cs.datas, out, up, vp, R, blk.u, blk.v, blk.a, blk.pe, iters,
+                r, status)
+        if status[0] != 1:
+            break
+        before = s if r == 0 else State(float(blk.t[r - 1]), blk.u[r - 1].copy(), blk.v[r - 1].copy(),
+                                        blk.a[r - 1].copy())
+        after = integ.step(system, before, dt)  # CHOLMOD, or the ConvergenceError of the Python step
+        _write_row(blk, r, after, system.potential_energy(after.u))
+        iters[r] = after.newton_iterations
+        u[:], v[:], a[:] = after.u, after.v, after.a
+        r += 1
+    n_ok = r if status[0] == 2 else n
+    last = State(float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a, int(iters[:n_ok].sum()))
+    return blk, last, n_ok
+
+
+# --- the backward sweep -------------------------------------------------------------------
+def k2_product(Ux, w, M, free, c, datas, out, scratch, wf, y):
+    """``y = (M + c K(u)) w`` with ``K``'s constrained rows and columns dropped, as
+    ``System.stiffness_product`` (``K`` from the adjoint kernel; its design term goes to
+    ``scratch``; ``wf`` is a work vector); ``out`` is left zeroed."""
+    n_dof = w.shape[0]
+    f = out.reshape(n_dof)
+    for i in range(n_dof):
+        wf[i] = w[i] * free[i]
+    adjoint(Ux, datas, wf.reshape(out.shape), out, scratch)
+    for i in range(n_dof):
+        y[i] = M[i] * w[i] + c * (f[i] * free[i])
+        f[i] = 0.0
+
+
+def k2_solve(Ux, b, M, Minv, free, c, datas, out, scratch, x, r, z, p, q, wf, rtol, max_iter):
+    """``newmark.linear.pcg`` on ``K2 = M + c K``: ``x`` with ``|b - K2 x| <= rtol |b|``; False if CG
+    does not get there in ``max_iter`` iterations (within 10x of it, as ``pcg`` accepts)."""
+    n_dof = b.shape[0]
+    bb = 0.0
+    for i in range(n_dof):
+        bb += b[i] * b[i]
+    bnorm = np.sqrt(bb)
+    if bnorm == 0.0:
+        x[:] = 0.0
+        return True
+    for i in range(n_dof):
+        x[i] = Minv[i] * b[i]
+    k2_product(Ux, x, M, free, c, datas, out, scratch, wf, q)
+    rz = 0.0
+    for i in range(n_dof):
+        r[i] = b[i] - q[i]
+        z[i] = Minv[i] * r[i]
+        p[i] = z[i]
+        rz += r[i] * z[i]
+    for _ in range(max_iter):
+        rn = 0.0
+        for i in range(n_dof):
+            rn += r[i] * r[i]
+        if np.sqrt(rn) <= rtol * bnorm:
+            return True
+        k2_product(Ux, p, M, free, c, datas, out, scratch, wf, q)
+        pq = 0.0
+        for i in range(n_dof):
+            pq += p[i] * q[i]
+        alpha = rz / pq
+        rz_new = 0.0
+        for i in range(n_dof):
+            x[i] += alpha * p[i]
+            r[i] -= alpha * q[i]
+            z[i] = Minv[i] * r[i]
+            rz_new += r[i] * z[i]
+        beta = rz_new / rz
+        for i in range(n_dof):
+            p[i] = z[i] + beta * p[i]
+        rz = rz_new
+    rn = 0.0
+    for i in range(n_dof):
+        rn += r[i] * r[i]
+    return np.sqrt(rn) <= 10.0 * rtol * bnorm
+
+
+def newmark_backward(U, A, iu, GU, iv, GV, ia, GA, M, Minv, free, c_a, c_v0, c_v1, c, dt, datas, out, lam, mu, nu,
+                     rhs, nu_new, work, g_mass_dof, gs, scratch, cg_rtol, cg_iter, start_row, lam_given, last_row):
+    """Rows ``start_row .. last_row`` (descending) of ``newmark_adjoint``, in place on ``(mu, nu)``,
+    the accumulators and ``gs``. Returns -1 when done, or the row whose ``K2 lam = rhs`` CG could not
+    solve (``rhs``, ``nu_new`` hold that row's; call again from it with ``lam_given``)."""
+    n_dof = free.shape[0]
+    f = out.reshape(n_dof)
+    gu, gv, ga = np.zeros(n_dof), np.zeros(n_dof), np.zeros(n_dof)
+    x, r_, z, p, q, wf = work[0], work[1], work[2], work[3], work[4], work[5]
+    for r in range(start_row, last_row - 1, -1):
+        Ux = U[r].reshape(out.shape)
+        _scatter_row(iu, GU, r, gu)
+        if not (lam_given and r == start_row):
+            _scatter_row(iv, GV, r, gv)
+            _scatter_row(ia, GA, r, ga)
+            for i in range(n_dof):
+                carry = c_a * mu[i] + c_v0 * nu[i]
+                nu_new[i] = (gv[i] + dt * mu[i]) + nu[i]
+                rhs[i] = ((ga[i] + c * (gu[i] + mu[i])) + c_v1 * nu_new[i]) + carry
+            _clear(iv, gv)
+            _clear(ia, ga)
+            if not k2_solve(Ux, rhs, M, Minv, free, c, datas, out, scratch, x, r_, z, p, q, wf, cg_rtol, cg_iter):
+                _clear(iu, gu)
+                return r
+            for i in range(n_dof):
+                lam[i] = x[i]
+        for i in range(n_dof):
+            g_mass_dof[i] += lam[i] * A[r, i]
+            z[i] = lam[i] * free[i]
+        adjoint(Ux, datas, z.reshape(out.shape), out, gs)
+        for i in range(n_dof):
+            mu[i] = (gu[i] - f[i] * free[i]) + mu[i]
+            nu[i] = nu_new[i]
+            f[i] = 0.0
+        _clear(iu, gu)
+    return -1
+
+
+newmark_backward_loop = loop_factory(k2_product, k2_solve, newmark_backward)
+
+
+def newmark_compiled_adjoint(system, integ, history, response, dt, pipeline: bool = True) -> Sensitivity:
+    """``newmark_adjoint`` block by block in compiled code (blocks prepared ahead as for Verlet);
+    step 0 (``M lam_0 = dF/da_0 + carry``) and CHOLMOD fallbacks are done here."""
+    cs = system.compiled
+    sens = Sensitivity.zeros(system)
+    n_dof = system.ndof
+    mu, nu, lam, rhs, nu_new = (np.zeros(n_dof) for _ in range(5))
+    work = np.zeros((6, n_dof))
+    out = np.zeros((system.n, system.dim))
+    free = system.free.astype(float)
+    c_a, c_v0, c_v1, c = _coefficients(integ, dt)
+    run = newmark_backward_loop(cs)
+    gs, scratch = tuple(sens.g_params), tuple(np.zeros_like(g) for g in sens.g_params)
+    for blk, P in _blocks_ahead(history, response, pipeline):
+        sens.add_partials(P)
+        fields = (*P.field("gu", len(blk)), *P.field("gv", len(blk)), *P.field("ga", len(blk)))
+        row, given = len(blk) - 1, False
+        while True:
+            row = run(blk.u, blk.a, *fields, system.M, 1.0 / system.M, free, c_a, c_v0, c_v1, c, dt, cs.datas, out, lam, mu, nu,
+                      rhs, nu_new, work, sens.g_mass_dof, gs, scratch, PCG_RTOL, PCG_MAX_ITER, row, given,
+                      1 if blk.n0 == 0 else 0)
+            if row < 0:
+                break
+            lam[:] = integ.cholesky_K2(system, blk.u[row], dt, rhs)
+            given = True
+        if blk.n0 == 0:
+            carry = c_a * mu + c_v0 * nu
+            lam0 = (P.row_dense("ga", 0, n_dof) + carry) / system.M
+            sens.add_residual_term(system, lam0, blk.u[0], blk.a[0])
+    return sens
