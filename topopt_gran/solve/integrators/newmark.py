@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from topopt_gran.errors import ConvergenceError
+from topopt_gran.errors import ConvergenceError, InputError
 from topopt_gran.solve.integrators.base import Integrator, State, acceleration
 from topopt_gran.solve.integrators.linear import CholeskySolver, pcg
 from topopt_gran.solve.integrators.sensitivity import Sensitivity, or_zero, sweeps_compiled
@@ -72,44 +72,78 @@ class NewmarkFamily(Integrator):
     All three converge to the same tolerance, so they give the same solution
     to within it; benchmarks/solvers.py measures their cost.
 
-    ``compiled`` (explicit only): step in compiled blocks when every element
-    type has compiled kernels (``integrators/explicit.py``; the same states);
-    ``False`` keeps the Python step loop, for comparison.
+    ``guess``: where Newton starts ``a_{n+1}``: ``"previous"`` (default) at ``a_n``;
+    ``"extrapolated"`` at ``3 a_n - 3 a_{n-1} + a_{n-2}`` when the run continues from the state
+    this integrator returned last (``a_n`` otherwise, e.g. the first two steps, or a
+    checkpointed segment's recomputation). Both converge to the same tolerance; the
+    extrapolation saves about one diagonal iteration a step (docs/solvers.md).
+
+    ``compiled``: step in compiled blocks when every element type has compiled kernels
+    (``integrators/explicit.py``, implicit with the diagonal Newton:
+    ``integrators/newmark_compiled.py``; the same states); ``False`` keeps the Python step
+    loop, for comparison.
 
     ``default_dt``, ``stability_constant``, ``cost_per_particle_step_s``: the facts of one
     member of the family (``NEWMARK``, ``VERLET`` below); see :class:`Integrator`. The
-    workspace of a run (the Cholesky analysis, the Newton floor ``atol``) is kept here and
-    reset by ``init``; the Newton iterations of each step travel in its state.
+    workspace of a run (the Cholesky analysis, the Newton floor ``atol``, the accelerations the
+    extrapolated guess needs) is kept here and reset by ``init``; the Newton iterations of each
+    step travel in its state.
     """
 
     NEWTON_MODES = ("diagonal", "full", "modified")
-    OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled")
+    GUESSES = ("previous", "extrapolated")
+    OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled", "guess")
 
     def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
                  max_iter=30, newton="diagonal", compiled=True, default_dt=1e-6, stability_constant=None,
-                 cost_per_particle_step_s=None):
+                 cost_per_particle_step_s=None, guess="previous"):
         self.beta, self.gamma, self.name = float(beta), float(gamma), name
         self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
         if newton not in self.NEWTON_MODES:
             raise ValueError(f"newton={newton!r}: use one of {', '.join(self.NEWTON_MODES)}")
         self.newton = newton
+        if not isinstance(guess, str) or guess not in self.GUESSES:
+            raise InputError(f"guess={guess!r}: use previous (Newton starts a_(n+1) at a_n) or extrapolated "
+                             "(at the quadratic extrapolation of the last three accelerations)")
+        self.guess = guess
         self.implicit = self.beta > 0.0
         self.compiled = bool(compiled)  # explicit: step in compiled blocks where the elements allow
         self.default_dt, self.stability_constant = default_dt, stability_constant
         self.cost_per_particle_step_s = cost_per_particle_step_s
         self._solver = None
         self._atol = None
+        self._recent = None  # (the state returned last, the accelerations before its own, newest first)
 
     def settings(self) -> dict:
         return {"beta": self.beta, "gamma": self.gamma, "name": self.name, "rtol": self.rtol,
                 "atol_factor": self.atol_factor, "max_iter": self.max_iter, "newton": self.newton,
                 "compiled": self.compiled, "default_dt": self.default_dt,
                 "stability_constant": self.stability_constant,
-                "cost_per_particle_step_s": self.cost_per_particle_step_s}
+                "cost_per_particle_step_s": self.cost_per_particle_step_s, "guess": self.guess}
 
     def init(self, system, u0, v0) -> State:
         self._atol = None
+        self._recent = None
         return super().init(system, u0, v0)
+
+    def recent_accelerations(self, s: State) -> list:
+        """``[a_{n-1}, a_{n-2}]`` (as far as known) before state ``s``'s ``a_n`` for the extrapolated
+        guess: only if ``s`` is the state this integrator returned last; else ``[]``."""
+        if self.guess != "extrapolated" or self._recent is None or self._recent[0] is not s:
+            return []
+        return self._recent[1]
+
+    def remember(self, new: State, accelerations: list) -> None:
+        """``new`` is the state returned last, ``accelerations`` the ones before its own."""
+        if self.guess == "extrapolated":
+            self._recent = (new, accelerations[:2])
+
+    @staticmethod
+    def start_guess(a: np.ndarray, before: list) -> np.ndarray:
+        """Newton's start for ``a_{n+1}``: ``3 a_n - 3 a_{n-1} + a_{n-2}`` if both are known, else ``a_n``."""
+        if len(before) < 2:
+            return a.copy()
+        return 3.0 * a - 3.0 * before[0] + before[1]
 
     def cholesky(self, system) -> CholeskySolver:
         if self._solver is None:
@@ -154,22 +188,29 @@ class NewmarkFamily(Integrator):
         return self._atol
 
     def step(self, system, s: State, dt: float) -> State:
-        u_p, v_p = self.predictor(s, dt)
         if not self.implicit and not system.velocity_dependent:
+            u_p, v_p = self.predictor(s, dt)
             a = acceleration(system, u_p)
             return State(s.t + dt, u_p, v_p + self.gamma * dt * a, a)
-        a, u, iterations = self._newton(system, u_p, s, dt, v_p)
+        before = self.recent_accelerations(s)
+        new = self.newton_step(system, s, dt, self.start_guess(s.a, before))
+        self.remember(new, [s.a, *before])
+        return new
+
+    def newton_step(self, system, s: State, dt: float, a_start: np.ndarray) -> State:
+        """The implicit step from ``s`` with Newton started at ``a_start`` (overwritten)."""
+        u_p, v_p = self.predictor(s, dt)
+        a, u, iterations = self._newton(system, u_p, s, dt, v_p, a_start)
         return State(s.t + dt, u, v_p + self.gamma * dt * a, a, iterations)
 
-    def _newton(self, system, u_p, s: State, dt: float, v_p=None):
-        """Converged ``a_{n+1}``, the ``u_{n+1}`` its residual was evaluated at (with
-        velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt a_{n+1}`` too), and the
-        iterations it took."""
+    def _newton(self, system, u_p, s: State, dt: float, v_p, a):
+        """Converged ``a_{n+1}`` from the start ``a`` (updated in place), the ``u_{n+1}`` its
+        residual was evaluated at (with velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt
+        a_{n+1}`` too), and the iterations it took."""
         c = self.beta * dt * dt
         c_v = self.gamma * dt if system.velocity_dependent else 0.0
         M = system.M
         atol = self.newton_floor(system, s, dt)
-        a = s.a.copy()
         diagonal = self.newton == "diagonal"
         factored = False
         previous = np.inf

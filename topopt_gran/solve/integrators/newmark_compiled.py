@@ -40,29 +40,40 @@ DONE, FALLBACK, NONFINITE = 0, 1, 2
 # The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
 # generated per set of element kernels, where ``force`` and ``adjoint`` are the system's fused
 # kernels, and compiled there with ``njit(nogil=True, cache=True)``. Never called as they stand.
-def newmark_block(u, v, a, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, dt, datas, out, up, vp, R,
-                  U, V, A, PE, ITER, r0, status):
+def newmark_block(u, v, a, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, dt, datas, out,
+                  up, vp, a0, R, U, V, A, PE, ITER, r0, status):
     """Rows ``r0 ..`` of a block in place from ``(u, v, a)``; returns the row it stopped at
     (``U.shape[0]``: all done) with ``status[0]`` saying why (``DONE``, ``FALLBACK``: the diagonal
-    Newton gives up on this row, ``NONFINITE``)."""
+    Newton gives up on this row, whose start is left in ``a0``; ``NONFINITE``). ``a1, a2``: the
+    accelerations before ``a``, ``known[0]`` how many of them are (-1: the guess is ``previous``).
+    ``out`` must come in zeroed and is left so."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
     for r in range(r0, U.shape[0]):
-        for i in range(n_dof):
+        extrapolate = known[0] >= 2
+        for i in range(n_dof):  # predictor and Newton's start, as ``step``/``start_guess``
             up[i] = (u[i] + dt * v[i]) + c_a * a[i]
             vp[i] = v[i] + c_v0 * a[i]
+            ai = a[i]
+            if extrapolate:
+                a[i] = (3.0 * ai - 3.0 * a1[i]) + a2[i]
+            a0[i] = a[i]
+            u[i] = up[i] + c * a[i]
+            if known[0] >= 0:
+                a2[i] = a1[i]
+                a1[i] = ai
+        if 0 <= known[0] < 2:
+            known[0] += 1
         previous = np.inf
         it = 0
         while True:
-            for i in range(n_dof):
-                u[i] = up[i] + c * a[i]
-                f[i] = 0.0
             pe = force(Ux, datas, out)
             rr, mm = 0.0, 0.0
             for i in range(n_dof):
                 ma = M[i] * a[i]
                 R[i] = ma + f[i] * free[i]
+                f[i] = 0.0
                 rr += R[i] * R[i]
                 mm += ma * ma
             rnorm = np.sqrt(rr)
@@ -74,9 +85,10 @@ def newmark_block(u, v, a, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, dt
             previous = rnorm
             for i in range(n_dof):
                 a[i] -= R[i] / M[i]
+                u[i] = up[i] + c * a[i]
             it += 1
         norm = 0.0
-        for i in range(n_dof):
+        for i in range(n_dof):  # corrector
             v[i] = vp[i] + c_v1 * a[i]
             norm += _store(r, i, u, v, a, U, V, A)
         ITER[r] = it
@@ -107,27 +119,33 @@ def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Bloc
     blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
     blk.t[:] = np.cumsum(np.concatenate([[s.t], np.full(n, dt)]))[1:]
     blk.n0 = n0 + 1
-    atol = integ.newton_floor(system, s, dt)
+    consts = (*_coefficients(integ, dt), integ.rtol, integ.newton_floor(system, s, dt), integ.max_iter, dt)
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
+    before = integ.recent_accelerations(s)
+    a12 = np.zeros((2, system.ndof))
+    for k, acc in enumerate(before):
+        a12[k] = acc
+    known = np.array([len(before) if integ.guess == "extrapolated" else -1])
     free, out = system.free.astype(float), np.zeros((system.n, system.dim))
-    up, vp, R = np.empty(system.ndof), np.empty(system.ndof), np.empty(system.ndof)
+    up, vp, a0, R = (np.empty(system.ndof) for _ in range(4))
     iters, status = np.zeros(n, dtype=np.int64), np.zeros(1, dtype=np.int64)
-    consts = (*_coefficients(integ, dt), integ.rtol, atol, integ.max_iter, dt)
     r = 0
     while True:
-        r = run(u, v, a, system.M, free, *consts, cs.datas, out, up, vp, R, blk.u, blk.v, blk.a, blk.pe, iters,
-                r, status)
-        if status[0] != 1:
+        r = run(u, v, a, a12[0], a12[1], known, system.M, free, *consts, cs.datas, out, up, vp, a0, R,
+                blk.u, blk.v, blk.a, blk.pe, iters, r, status)
+        if status[0] != FALLBACK:
             break
-        before = s if r == 0 else State(float(blk.t[r - 1]), blk.u[r - 1].copy(), blk.v[r - 1].copy(),
-                                        blk.a[r - 1].copy())
-        after = integ.step(system, before, dt)  # CHOLMOD, or the ConvergenceError of the Python step
+        start = s if r == 0 else State(float(blk.t[r - 1]), blk.u[r - 1].copy(), blk.v[r - 1].copy(),
+                                       blk.a[r - 1].copy())
+        after = integ.newton_step(system, start, dt, a0.copy())  # CHOLMOD, or its ConvergenceError
         _write_row(blk, r, after, system.potential_energy(after.u))
         iters[r] = after.newton_iterations
         u[:], v[:], a[:] = after.u, after.v, after.a
+        out[:] = 0.0
         r += 1
-    n_ok = r if status[0] == 2 else n
+    n_ok = r if status[0] == NONFINITE else n
     last = State(float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a, int(iters[:n_ok].sum()))
+    integ.remember(last, list(a12[: max(known[0], 0)].copy()))
     return blk, last, n_ok
 
 

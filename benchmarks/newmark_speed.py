@@ -1,0 +1,124 @@
+"""Implicit Newmark against velocity Verlet per step, and the Newmark gradient against its forward run.
+
+Issue 18, item 4: a compiled Newmark step should cost <= 3 Verlet steps. Scene: the
+`dispersion` scene (20 x 20 packing, TC intruders in all 361 sites at x = 0.5, centred
+striker at 0.095 m/s: 762 bodies, 2284 contacts), as in benchmarks/adjoint.py. Measured side
+by side in one run, each value the minimum over ``--repeat`` interleaved rounds (the machine is
+shared: the minimum is the least disturbed run):
+
+- the forward run (``simulate``, no observers) of Newmark at dt = 1e-6 s over ``--t-end``,
+  compiled and in the Python step loop (``compiled=False``), and of Verlet at dt = 5e-8 s over
+  the same time in compiled blocks: microseconds per step, Newton iterations per step, and the
+  ratio Newmark step / Verlet step;
+- the reduced problem's gradient (``f`` + ``grad``, store-all history, next gradient at another
+  x) against its forward evaluation (``evaluate``), compiled and in Python.
+
+    .venv/bin/python benchmarks/newmark_speed.py [--t-end 1.5e-3] [--repeat 3]
+"""
+import argparse
+import contextlib
+import time
+
+import numpy as np
+
+from topopt_gran.design import TwoPhase, parametrise
+from topopt_gran.model import lattice
+from topopt_gran.model.problem import Problem
+from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.solve.integrators.newmark import NewmarkFamily
+from topopt_gran.solve.simulate import simulate
+
+DT = {"newmark": 1e-6, "verlet": 5e-8}
+GOAL = 3.0  # Verlet steps per Newmark step
+
+
+@contextlib.contextmanager
+def stepping(compiled):
+    """Runs inside step compiled (the default) or in the Python loops (``blocked`` says no: the
+    reduced problem has no integrator options)."""
+    if compiled:
+        yield
+        return
+    blocked = NewmarkFamily.blocked
+    NewmarkFamily.blocked = lambda self, system: False
+    try:
+        yield
+    finally:
+        NewmarkFamily.blocked = blocked
+
+
+def problem(t_end, integrator):
+    sites = [(r, c) for r in range(19) for c in range(19)]
+    pk = lattice.square_packing(20, 20, sites, "tc", striker="centre", v0=0.095)
+    sc = pk.scene
+    last = np.array([pk.bead(r, 19) for r in range(20)])
+    param = parametrise(sc, TwoPhase("tc"), mirror_y=sc.X[pk.bead(9, 0), 1] - lattice.BEAD_RADIUS)
+    spec = OptimizationSpec(param, lambda: NestedPNorm([Target(ParticleEnergy(last))], S=8, T=8),
+                            x0=np.full(param.n_var, 0.5), integrator=integrator, dt=DT[integrator],
+                            history="store")
+    return ReducedProblem(Problem("newmark_speed", sc, t_end, optimization=spec))
+
+
+def forward(rp, integrator, compiled):
+    """``(wall time, steps, Newton iterations)`` of a bare forward run at the design x0."""
+    run = simulate(rp.problem.scene, rp.t_end, integrator, DT[integrator], props=rp.props(rp.x0),
+                   energy_drift=False, integrator_options={"compiled": compiled}, preflight=False)
+    return run.wall_time_s, run.steps, run.newton_iterations
+
+
+def gradient(rp, k):
+    """``(forward evaluation, next gradient)`` wall times at a design not seen before."""
+    x = (0.98 - 0.01 * k) * rp.x0
+    t0 = time.perf_counter()
+    rp.evaluate(x)
+    fwd = time.perf_counter() - t0
+    x = (0.97 - 0.01 * k) * rp.x0
+    t0 = time.perf_counter()
+    rp.f(x)
+    rp.grad(x)
+    return fwd, time.perf_counter() - t0
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--t-end", type=float, default=1.5e-3, help="simulated time per run, s (default 1.5e-3)")
+    ap.add_argument("--repeat", type=int, default=3, help="interleaved rounds; the minimum counts (default 3)")
+    args = ap.parse_args()
+    cases = {"newmark compiled": ("newmark", True), "newmark python": ("newmark", False),
+             "verlet compiled": ("verlet", True)}
+    rps = {name: problem(args.t_end, integ) for name, (integ, compiled) in cases.items()}
+    for name, (integ, compiled) in cases.items():  # compile (or load) the loops outside the timings
+        warm = problem(40 * DT[integ], integ)
+        with stepping(compiled):
+            warm.f(warm.x0)
+            warm.grad(warm.x0)
+    walls = {name: [] for name in cases}
+    grads = {name: [] for name in cases if name.startswith("newmark")}
+    facts = {}
+    for k in range(args.repeat):
+        for name, (integ, compiled) in cases.items():
+            wall, steps, newton = forward(rps[name], integ, compiled)
+            walls[name].append(wall)
+            facts[name] = (steps, newton)
+            if name in grads:
+                with stepping(compiled):
+                    grads[name].append(gradient(rps[name], k))
+    us = {}
+    print(f"dispersion scene, t_end = {args.t_end:g} s, minimum of {args.repeat} rounds")
+    for name in cases:
+        steps, newton = facts[name]
+        us[name] = 1e6 * min(walls[name]) / steps
+        iters = f", {newton / steps:.2f} Newton iterations/step" if newton is not None else ""
+        print(f"{name:17s} forward: {min(walls[name]):.3f} s, {steps} steps, {us[name]:.1f} us/step{iters}")
+    for name, rows in grads.items():
+        fwd, grad = min(r[0] for r in rows), min(r[1] for r in rows)
+        print(f"{name:17s} gradient {grad:.3f} s / forward {fwd:.3f} s = {grad / fwd:.2f}")
+    for name in ("newmark compiled", "newmark python"):
+        ratio = us[name] / us["verlet compiled"]
+        print(f"{name} step / verlet step = {ratio:.2f} (goal <= {GOAL:g})")
+    print(f"newmark python step / compiled step = {us['newmark python'] / us['newmark compiled']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
