@@ -6,10 +6,11 @@ striker at 0.095 m/s: 762 bodies, 2284 contacts), as in benchmarks/adjoint.py. M
 by side in one run, each value the minimum over ``--repeat`` interleaved rounds (the machine is
 shared: the minimum is the least disturbed run):
 
-- the forward run (``simulate``, no observers) of Newmark at dt = 1e-6 s over ``--t-end``,
-  compiled and in the Python step loop (``compiled=False``), and of Verlet at dt = 5e-8 s over
-  the same time in compiled blocks: microseconds per step, Newton iterations per step, and the
-  ratio Newmark step / Verlet step;
+- the forward run (``simulate``, no observers) of Newmark at dt = 1e-6 s over ``--t-end``:
+  compiled with Newton started at ``a_n`` (``guess="previous"``, the default) and at the
+  extrapolated acceleration (``guess="extrapolated"``), and in the Python step loop; and of
+  Verlet at dt = 5e-8 s over the same time in compiled blocks: microseconds per step, Newton
+  iterations per step, and the ratio Newmark step / Verlet step;
 - the reduced problem's gradient (``f`` + ``grad``, store-all history, next gradient at another
   x) against its forward evaluation (``evaluate``), compiled and in Python.
 
@@ -26,6 +27,7 @@ from topopt_gran.model import lattice
 from topopt_gran.model.problem import Problem
 from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.solve import integrators
 from topopt_gran.solve.integrators.newmark import NewmarkFamily
 from topopt_gran.solve.simulate import simulate
 
@@ -34,18 +36,19 @@ GOAL = 3.0  # Verlet steps per Newmark step
 
 
 @contextlib.contextmanager
-def stepping(compiled):
-    """Runs inside step compiled (the default) or in the Python loops (``blocked`` says no: the
-    reduced problem has no integrator options)."""
-    if compiled:
-        yield
-        return
-    blocked = NewmarkFamily.blocked
-    NewmarkFamily.blocked = lambda self, system: False
+def stepping(compiled, guess="previous"):
+    """Runs inside step compiled (or in the Python loops: ``blocked`` says no) with Newton's
+    ``guess``, set on the registered integrator that every run's integrator is configured from
+    (the reduced problem takes no integrator options)."""
+    registered = integrators.get("newmark")
+    blocked, default = NewmarkFamily.blocked, registered.guess
+    if not compiled:
+        NewmarkFamily.blocked = lambda self, system: False
+    registered.guess = guess
     try:
         yield
     finally:
-        NewmarkFamily.blocked = blocked
+        NewmarkFamily.blocked, registered.guess = blocked, default
 
 
 def problem(t_end, integrator):
@@ -60,10 +63,10 @@ def problem(t_end, integrator):
     return ReducedProblem(Problem("newmark_speed", sc, t_end, optimization=spec))
 
 
-def forward(rp, integrator, compiled):
+def forward(rp, integrator):
     """``(wall time, steps, Newton iterations)`` of a bare forward run at the design x0."""
     run = simulate(rp.problem.scene, rp.t_end, integrator, DT[integrator], props=rp.props(rp.x0),
-                   energy_drift=False, integrator_options={"compiled": compiled}, preflight=False)
+                   energy_drift=False, preflight=False)
     return run.wall_time_s, run.steps, run.newton_iterations
 
 
@@ -85,25 +88,27 @@ def main():
     ap.add_argument("--t-end", type=float, default=1.5e-3, help="simulated time per run, s (default 1.5e-3)")
     ap.add_argument("--repeat", type=int, default=3, help="interleaved rounds; the minimum counts (default 3)")
     args = ap.parse_args()
-    cases = {"newmark compiled": ("newmark", True), "newmark python": ("newmark", False),
-             "verlet compiled": ("verlet", True)}
-    rps = {name: problem(args.t_end, integ) for name, (integ, compiled) in cases.items()}
-    for name, (integ, compiled) in cases.items():  # compile (or load) the loops outside the timings
+    cases = {"newmark compiled": ("newmark", True, "previous"),
+             "newmark extrap.": ("newmark", True, "extrapolated"),
+             "newmark python": ("newmark", False, "previous"),
+             "verlet compiled": ("verlet", True, "previous")}
+    rps = {name: problem(args.t_end, case[0]) for name, case in cases.items()}
+    for integ, compiled, guess in cases.values():  # compile (or load) the loops outside the timings
         warm = problem(40 * DT[integ], integ)
-        with stepping(compiled):
+        with stepping(compiled, guess):
             warm.f(warm.x0)
             warm.grad(warm.x0)
     walls = {name: [] for name in cases}
     grads = {name: [] for name in cases if name.startswith("newmark")}
     facts = {}
     for k in range(args.repeat):
-        for name, (integ, compiled) in cases.items():
-            wall, steps, newton = forward(rps[name], integ, compiled)
+        for name, (integ, compiled, guess) in cases.items():
+            with stepping(compiled, guess):
+                wall, steps, newton = forward(rps[name], integ)
+                if name in grads:
+                    grads[name].append(gradient(rps[name], k))
             walls[name].append(wall)
             facts[name] = (steps, newton)
-            if name in grads:
-                with stepping(compiled):
-                    grads[name].append(gradient(rps[name], k))
     us = {}
     print(f"dispersion scene, t_end = {args.t_end:g} s, minimum of {args.repeat} rounds")
     for name in cases:
@@ -114,7 +119,7 @@ def main():
     for name, rows in grads.items():
         fwd, grad = min(r[0] for r in rows), min(r[1] for r in rows)
         print(f"{name:17s} gradient {grad:.3f} s / forward {fwd:.3f} s = {grad / fwd:.2f}")
-    for name in ("newmark compiled", "newmark python"):
+    for name in ("newmark compiled", "newmark extrap.", "newmark python"):
         ratio = us[name] / us["verlet compiled"]
         print(f"{name} step / verlet step = {ratio:.2f} (goal <= {GOAL:g})")
     print(f"newmark python step / compiled step = {us['newmark python'] / us['newmark compiled']:.2f}")

@@ -1,0 +1,228 @@
+"""Implicit Newmark in compiled blocks and its compiled backward sweep, against the Python paths;
+and the two faults of the implicit integrator (restricted dofs, a scene at rest).
+
+The compiled forward loop does the element-wise arithmetic of ``NewmarkFamily.step`` (diagonal
+Newton) operation for operation and hands the steps the diagonal Newton gives up on to the
+Python step (CHOLMOD), so its states must be bitwise the Python loop's, with the same Newton
+iterations; only its two convergence norms are summed in another order, which could flip a
+decision within round-off of the tolerance (none does in these runs). The compiled sweep solves
+``K2 lam = rhs`` by the same CG but sums its dot products in another order: its gradient must
+agree with the step-by-step sweep to 1e-12 relative. The gradients themselves are checked
+against central differences here and in test_adjoint.py (which runs Newmark through these loops).
+"""
+import numpy as np
+import pytest
+
+from topopt_gran.errors import ConvergenceError, InputError
+from topopt_gran.model.problem import build_problem
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.compiled import CACHE_ENV
+from topopt_gran.solve import integrators
+from topopt_gran.solve.integrators import make_integrator, newmark_compiled
+from topopt_gran.solve.integrators.newmark import NewmarkFamily
+from topopt_gran.solve.simulate import simulate
+
+from test_adjoint import DT, chain_scene, fd_check, hex_scene, precompress, reduced
+from test_compiled import chain_x_only
+
+T_END = 3e-4
+DT_N = DT["newmark"]
+GRADIENT_RTOL = 1e-12  # compiled sweep vs step-by-step sweep: CG's dot products summed in another order
+
+
+def precompressed_chain():
+    sc, param, target = chain_scene()
+    return precompress(sc), param, target
+
+
+SCENES = {"chain": precompressed_chain, "chain_x_only": chain_x_only, "hex": hex_scene}
+
+
+def _python_loop(monkeypatch):
+    """Every Newmark run (including inside ReducedProblem) steps and sweeps in Python."""
+    monkeypatch.setattr(NewmarkFamily, "blocked", lambda self, system: False)
+
+
+def _runs(scene, dt=DT_N, t_end=T_END, **options):
+    fast = simulate(scene, t_end, "newmark", dt, integrator_options=options, stability_check="off")
+    slow = simulate(scene, t_end, "newmark", dt, integrator_options={**options, "compiled": False})
+    return fast, slow
+
+
+def _assert_same_states(fast, slow):
+    for f in ("u", "v", "a"):
+        np.testing.assert_array_equal(getattr(fast.final_state, f), getattr(slow.final_state, f), err_msg=f)
+    assert fast.final_state.t == slow.final_state.t
+    assert fast.newton_iterations == slow.newton_iterations > 0
+
+
+@pytest.mark.parametrize("guess", ["previous", "extrapolated"])
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_compiled_newmark_is_bitwise_the_python_loop(scene, guess):
+    sc = SCENES[scene]()[0]
+    assert make_integrator("newmark").blocked(System(sc)), "the Hertz elements step Newmark compiled"
+    fast, slow = _runs(sc, guess=guess)
+    _assert_same_states(fast, slow)
+    # the block energy sums are ordered differently: round-off only
+    assert abs(fast.energy_drift - slow.energy_drift) <= 1e-9 * slow.energy_drift + 1e-15
+
+
+def test_the_extrapolated_guess_saves_iterations_and_converges_to_the_same_states():
+    """Both starts converge to |R| <= rtol |M a| + atol: the same trajectory to ~rtol."""
+    sc = precompressed_chain()[0]
+    runs = {g: simulate(sc, T_END, "newmark", DT_N, integrator_options={"guess": g})
+            for g in ("previous", "extrapolated")}
+    old, new = runs["previous"], runs["extrapolated"]
+    assert new.newton_iterations < 0.9 * old.newton_iterations
+    for f in ("u", "v"):
+        ref = getattr(old.final_state, f)
+        assert np.abs(getattr(new.final_state, f) - ref).max() <= 1e-8 * np.abs(ref).max(), f
+
+
+def test_steps_the_diagonal_newton_gives_up_on_go_to_cholmod_with_the_same_states(monkeypatch):
+    """At dt = 2e-5 s the diagonal iteration contracts too slowly on some steps: those are redone
+    by the Python step (full Newton), the others stay compiled; the states are the Python loop's."""
+    fallbacks = []
+    real = NewmarkFamily.newton_step
+    monkeypatch.setattr(NewmarkFamily, "newton_step", lambda self, *a: fallbacks.append(1) or real(self, *a))
+    sc = precompressed_chain()[0]
+    with pytest.warns(Warning, match="drifted"):
+        fast = simulate(sc, 2e-3, "newmark", 2e-5)
+    n_fallbacks = len(fallbacks)
+    assert 0 < n_fallbacks < fast.steps / 2
+    with pytest.warns(Warning, match="drifted"):
+        slow = simulate(sc, 2e-3, "newmark", 2e-5, integrator_options={"compiled": False})
+    assert len(fallbacks) - n_fallbacks == slow.steps  # the Python loop: every step
+    _assert_same_states(fast, slow)
+
+
+def test_a_step_that_does_not_converge_raises_the_python_steps_error():
+    sc = precompressed_chain()[0]
+    for compiled in (True, False):
+        with pytest.raises(ConvergenceError, match=r"newmark: Newton did not converge at t = 2\.000000e-06 s .* "
+                                                   r"after 1 iterations"):
+            simulate(sc, T_END, "newmark", DT_N, integrator_options={"max_iter": 1, "compiled": compiled})
+
+
+# --- the compiled sweep -----------------------------------------------------------------------
+def _gradients(monkeypatch, scene, history):
+    sc, param, target = SCENES[scene]()
+    g = {}
+    for path in ("compiled", "python"):
+        if path == "python":
+            _python_loop(monkeypatch)
+        rp = reduced(sc, param, target, "newmark", "pnorm", "energy", t_end=T_END, history=history)
+        g[path] = rp.grad(rp.x0)
+    return g["compiled"], g["python"]
+
+
+@pytest.mark.parametrize("history", ["store", "checkpoint"])
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_compiled_sweep_gives_the_step_by_step_gradient(monkeypatch, scene, history):
+    fast, slow = _gradients(monkeypatch, scene, history)
+    assert np.abs(slow).max() > 0
+    assert np.abs(fast - slow).max() <= GRADIENT_RTOL * np.abs(slow).max()
+
+
+def test_rows_cg_cannot_solve_go_to_cholmod(monkeypatch):
+    """With no CG iteration allowed every row's ``K2 lam = rhs`` is CHOLMOD's (on the restricted
+    scene: the free block): the gradient is still the step-by-step sweep's."""
+    monkeypatch.setattr(newmark_compiled, "PCG_MAX_ITER", 0)
+    solved = []
+    real = NewmarkFamily.cholesky_K2
+    monkeypatch.setattr(NewmarkFamily, "cholesky_K2", lambda self, *a: solved.append(1) or real(self, *a))
+    fast, slow = _gradients(monkeypatch, "chain_x_only", "store")
+    assert len(solved) == round(T_END / DT_N)  # every step but n = 0 (whose matrix is M)
+    assert np.abs(fast - slow).max() <= 1e-10 * np.abs(slow).max()  # CHOLMOD against CG: round-off
+
+
+@pytest.mark.parametrize("guess", ["previous", "extrapolated"])
+def test_compiled_newmark_gradient_matches_central_differences_on_restricted_dofs(guess, monkeypatch):
+    # the reduced problem takes no integrator options: its integrator is configured from the registered one
+    monkeypatch.setattr(integrators.get("newmark"), "guess", guess)
+    assert make_integrator("newmark").guess == guess
+    rp = reduced(*chain_x_only(), "newmark", "pnorm", "energy")
+    err, g = fd_check(rp, rp.x0)
+    assert np.abs(g).max() > 0
+    assert err <= 1e-6, err
+
+
+@pytest.mark.slow  # compiles the forward loop and the sweep twice, on disk and in memory (~50 s)
+def test_the_cached_newmark_loops_are_bitwise_the_in_memory_ones(tmp_path, monkeypatch):
+    """One source: the loops loaded from the cache directory and those compiled in memory
+    (``TOPOPT_GRAN_CACHE_DIR=off``) give bitwise the same states and gradient."""
+    sc, param, target = hex_scene()
+    results = {}
+    for where in (str(tmp_path), "off"):
+        monkeypatch.setenv(CACHE_ENV, where)
+        state = simulate(sc, T_END, "newmark", DT_N).final_state
+        rp = reduced(sc, param, target, "newmark", "pnorm", "energy", t_end=T_END)
+        results[where] = (state, rp.grad(rp.x0))
+        origin = newmark_compiled.newmark_block_loop(System(sc).compiled).dispatcher.py_func.__code__.co_filename
+        assert origin.startswith("<") == (where == "off"), origin
+    (s_disk, g_disk), (s_mem, g_mem) = results.values()
+    for f in ("u", "v", "a"):
+        np.testing.assert_array_equal(getattr(s_disk, f), getattr(s_mem, f))
+    np.testing.assert_array_equal(g_disk, g_mem)
+
+
+# --- the faults -------------------------------------------------------------------------------
+@pytest.mark.parametrize("newton", ["full", "modified"])
+def test_cholmod_newton_runs_a_restricted_dof_scene(newton):
+    """The tangent pattern drops the constrained dofs' rows and columns, diagonal included
+    ("Factor is exactly singular" before): CHOLMOD now factorises the free block. Full and
+    modified Newton converge to the diagonal one's states, and the constrained dofs stay put."""
+    sc = chain_x_only()[0]
+    assert not sc.free.all()
+    ref = simulate(sc, T_END, "newmark", DT_N).final_state
+    run = simulate(sc, T_END, "newmark", DT_N, integrator_options={"newton": newton})
+    assert run.newton_iterations > 0
+    fixed = ~sc.free.ravel()
+    assert np.all(run.final_state.u[fixed] == 0.0) and np.all(run.final_state.v[fixed] == 0.0)
+    for f in ("u", "v"):
+        assert np.abs(getattr(run.final_state, f) - getattr(ref, f)).max() <= 1e-8 * np.abs(getattr(ref, f)).max()
+
+
+def test_cholesky_solver_on_restricted_dofs_solves_k2():
+    """``K2 x = b`` with ``K2 = M + c K`` on the free block and ``M`` on the constrained dofs,
+    against a dense solve of the same matrix."""
+    sc = chain_x_only()[0]
+    system = System(sc)
+    integ = make_integrator("newmark")
+    u = np.random.default_rng(0).normal(0, 1e-7, system.ndof) * system.free
+    b = np.random.default_rng(1).normal(0, 1.0, system.ndof)
+    x = integ.cholesky_K2(system, u, DT_N, b)
+    K = system.tangent(u).toarray()
+    K2 = np.diag(system.M) + 0.25 * DT_N**2 * K
+    np.testing.assert_allclose(K2 @ x, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_precompressed_chain_at_rest_stays_in_its_static_state_under_newmark(compiled):
+    """No striker: the Newton floor follows the largest element force (zero speed gave a zero floor,
+    which round-off never met: ConvergenceError)."""
+    prob = build_problem("chain_1d", {"n": 20, "F0": 10.0, "walls": True, "t_end": 2e-4})
+    prob.scene.velocity0[:] = 0.0
+    assert make_integrator("newmark", compiled=compiled).blocked(System(prob.scene)) == compiled
+    run = simulate(prob.scene, prob.t_end, "newmark", integrator_options={"compiled": compiled})
+    delta0 = prob.scene.elements["contacts"].data["delta0"].max()
+    assert delta0 > 1e-7
+    assert np.abs(run.final_state.u).max() <= 1e-12 * delta0
+    assert np.abs(run.final_state.v).max() <= 1e-9
+
+
+def test_a_scene_at_rest_with_no_load_takes_no_newton_iteration():
+    sc = chain_scene()[0]
+    sc.velocity0[:] = 0.0
+    for compiled in (True, False):
+        run = simulate(sc, T_END, "newmark", DT_N, integrator_options={"compiled": compiled})
+        assert run.newton_iterations == 0
+        assert not run.final_state.u.any() and not run.final_state.v.any()
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -1.0, 0, 1e300, None, 1, ["previous"], "quadratic", ""])
+def test_a_bad_guess_is_refused_with_the_choices(bad):
+    with pytest.raises(InputError, match=r"guess=.*: use previous .* or extrapolated"):
+        make_integrator("newmark", guess=bad)
+    with pytest.raises(InputError, match=r"guess="):
+        simulate(chain_scene()[0], T_END, "newmark", DT_N, integrator_options={"guess": bad})
