@@ -20,18 +20,12 @@ import argparse
 import contextlib
 import time
 
-import numpy as np
-
-from topopt_gran.design import TwoPhase, parametrise
-from topopt_gran.model import lattice
-from topopt_gran.model.problem import Problem
-from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
-from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
+from adjoint import problem as adjoint_problem  # benchmarks/adjoint.py, beside this file
 from topopt_gran.solve import integrators
 from topopt_gran.solve.integrators.newmark import NewmarkFamily
 from topopt_gran.solve.simulate import simulate
 
-DT = {"newmark": 1e-6, "verlet": 5e-8}
+DT = {"newmark": 1e-6, "verlet": 5e-8}  # as benchmarks/adjoint.py's
 GOAL = 3.0  # Verlet steps per Newmark step
 
 
@@ -52,15 +46,8 @@ def stepping(compiled, guess="previous"):
 
 
 def problem(t_end, integrator):
-    sites = [(r, c) for r in range(19) for c in range(19)]
-    pk = lattice.square_packing(20, 20, sites, "tc", striker="centre", v0=0.095)
-    sc = pk.scene
-    last = np.array([pk.bead(r, 19) for r in range(20)])
-    param = parametrise(sc, TwoPhase("tc"), mirror_y=sc.X[pk.bead(9, 0), 1] - lattice.BEAD_RADIUS)
-    spec = OptimizationSpec(param, lambda: NestedPNorm([Target(ParticleEnergy(last))], S=8, T=8),
-                            x0=np.full(param.n_var, 0.5), integrator=integrator, dt=DT[integrator],
-                            history="store")
-    return ReducedProblem(Problem("newmark_speed", sc, t_end, optimization=spec))
+    """The reduced `dispersion` problem of benchmarks/adjoint.py at x = 0.5, store-all history."""
+    return adjoint_problem(t_end, integrator, "store")
 
 
 def forward(rp, integrator):

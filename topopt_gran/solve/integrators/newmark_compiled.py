@@ -2,17 +2,18 @@
 
 The forward template runs ``NewmarkFamily.step`` with the diagonal Newton
 (``newton="diagonal"``) operation for operation inside numba, around the
-system's fused force (``topopt_gran.solve.compiled``): predictor, Newton
-iterations ``a -= R / M`` to ``|R| <= rtol |M a| + atol``, corrector. A step
-the diagonal Jacobian cannot finish (its residual falls by less than 10x in
-an iteration, or ``max_iter`` is reached) is handed back: the loop returns
-its row, the driver redoes that step with the Python ``step`` (which switches
-to CHOLMOD, or raises ``ConvergenceError`` with its message) and resumes the
-loop at the next row. The element-wise arithmetic is the Python step's; only
-the two norms of the convergence test are summed in another order (numba
-loop against BLAS), so the states are the Python loop's unless a residual
-lands within round-off of the tolerance (tests/test_newmark_compiled.py
-checks 1e-12 relative and the iteration counts).
+system's fused force (``topopt_gran.solve.compiled``): predictor, Newton's
+start (``guess``), iterations ``a -= R / M`` to ``|R| <= rtol |M a| + atol``,
+corrector. A step the diagonal Jacobian cannot finish (its residual falls by
+less than 10x in an iteration, or ``max_iter`` is reached) is handed back:
+the loop returns its row, the driver redoes that step from the same start
+with ``NewmarkFamily.newton_step`` (which switches to CHOLMOD, or raises
+``ConvergenceError`` with its message) and resumes the loop at the next row.
+The element-wise arithmetic is the Python step's; only the two norms of the
+convergence test are summed in another order (numba loop against BLAS), so
+the states are the Python loop's unless a residual lands within round-off of
+the tolerance (tests/test_newmark_compiled.py: bitwise, with the same Newton
+iterations, on every scene it runs).
 
 The backward template is ``newmark.newmark_adjoint``'s recursion (module
 docstring of ``newmark.py``) with ``K2 lam = rhs`` solved by conjugate
@@ -80,7 +81,7 @@ def newmark_block(u, v, a, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, ato
             if rnorm <= rtol * np.sqrt(mm) + atol:
                 break
             if it == max_iter or rnorm > 0.1 * previous:  # the Python step takes over (CHOLMOD)
-                status[0] = 1
+                status[0] = 1  # FALLBACK (a literal: the generated module imports functions only)
                 return r
             previous = rnorm
             for i in range(n_dof):
@@ -93,9 +94,9 @@ def newmark_block(u, v, a, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, ato
             norm += _store(r, i, u, v, a, U, V, A)
         ITER[r] = it
         if not _kept(r, norm, pe, PE):
-            status[0] = 2
+            status[0] = 2  # NONFINITE
             return r
-    status[0] = 0
+    status[0] = 0  # DONE
     return U.shape[0]
 
 
