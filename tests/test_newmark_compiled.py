@@ -79,6 +79,17 @@ def test_the_extrapolated_guess_saves_iterations_and_converges_to_the_same_state
         assert np.abs(getattr(new.final_state, f) - ref).max() <= 1e-8 * np.abs(ref).max(), f
 
 
+def test_with_the_extrapolated_guess_checkpointed_gradients_agree_to_the_newton_tolerance(monkeypatch):
+    """A checkpointed segment's recomputation restarts the extrapolation at its checkpoint, so it
+    reproduces the stored states only to the Newton tolerance (the default guess: bitwise,
+    test_adjoint.py::test_checkpointed_gradient_equals_store_all)."""
+    monkeypatch.setattr(integrators.get("newmark"), "guess", "extrapolated")
+    sc, param, target = hex_scene()
+    g = {h: reduced(sc, param, target, "newmark", "pnorm", "energy", history=h) for h in ("store", "checkpoint")}
+    g = {h: rp.grad(rp.x0) for h, rp in g.items()}
+    assert np.abs(g["store"] - g["checkpoint"]).max() <= 1e-8 * np.abs(g["store"]).max()
+
+
 def test_steps_the_diagonal_newton_gives_up_on_go_to_cholmod_with_the_same_states(monkeypatch):
     """At dt = 2e-5 s the diagonal iteration contracts too slowly on some steps: those are redone
     by the Python step (full Newton), the others stay compiled; the states are the Python loop's."""

@@ -37,8 +37,9 @@ and ``K2`` its ``gamma dt C_n`` (stationarity of the Lagrangian in ``v_n`` and `
     mu_n  = dF/du_n - K_n^T lam_n + mu_{n+1},   nu_n = nu~_n - C_n^T lam_n
 
 (for ``C = 0`` the equations above). docs/adjoint.md derives it; the tests check it against
-central differences. An explicit run that stepped in compiled blocks sweeps back in
-compiled blocks too (``explicit_adjoint.py``), with the same arithmetic.
+central differences. A run that stepped in compiled blocks sweeps back in compiled blocks
+too, with the same arithmetic: explicit in ``explicit_adjoint.py``, implicit (diagonal
+Newton; its forward blocks and CHOLMOD fallbacks) in ``newmark_compiled.py``.
 
 The design enters through the lumped masses and the element parameters; the sweep
 returns the gradient with respect to them (a :class:`Sensitivity`).
