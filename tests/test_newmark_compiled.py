@@ -13,6 +13,7 @@ against central differences here and in test_adjoint.py (which runs Newmark thro
 import numpy as np
 import pytest
 
+from topopt_gran.design import TwoPhase, parametrise
 from topopt_gran.errors import ConvergenceError, InputError
 from topopt_gran.model.problem import build_problem
 from topopt_gran.solve.assembly import System
@@ -23,7 +24,7 @@ from topopt_gran.solve.integrators.newmark import NewmarkFamily
 from topopt_gran.solve.simulate import simulate
 
 from test_adjoint import DT, chain_scene, fd_check, hex_scene, precompress, reduced
-from test_compiled import chain_x_only
+from test_compiled import _in_3d, chain_x_only
 
 T_END = 3e-4
 DT_N = DT["newmark"]
@@ -35,7 +36,14 @@ def precompressed_chain():
     return precompress(sc), param, target
 
 
-SCENES = {"chain": precompressed_chain, "chain_x_only": chain_x_only, "hex": hex_scene}
+def chain_3d():
+    """The precompressed chain in d = 3 (the general, not the d = 2 unrolled, kernels)."""
+    sc2, _, target = chain_scene()
+    sc = _in_3d(precompress(sc2))
+    return sc, parametrise(sc, TwoPhase("steel", p=3, q=1)), target
+
+
+SCENES = {"chain": precompressed_chain, "chain_x_only": chain_x_only, "hex": hex_scene, "chain_3d": chain_3d}
 
 
 def _python_loop(monkeypatch):
@@ -117,13 +125,15 @@ def test_a_step_that_does_not_converge_raises_the_python_steps_error():
 
 # --- the compiled sweep -----------------------------------------------------------------------
 def _gradients(monkeypatch, scene, history):
+    """The gradient of the compiled and of the Python sweep; their objectives must agree."""
     sc, param, target = SCENES[scene]()
-    g = {}
+    g, f = {}, {}
     for path in ("compiled", "python"):
         if path == "python":
             _python_loop(monkeypatch)
         rp = reduced(sc, param, target, "newmark", "pnorm", "energy", t_end=T_END, history=history)
-        g[path] = rp.grad(rp.x0)
+        f[path], g[path] = rp.f(rp.x0), rp.grad(rp.x0)
+    assert abs(f["compiled"] - f["python"]) <= 1e-12 * abs(f["python"])  # block response sums: round-off
     return g["compiled"], g["python"]
 
 
