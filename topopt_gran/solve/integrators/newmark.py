@@ -58,7 +58,8 @@ class NewmarkFamily(Integrator):
     """Newmark integrator with parameters ``beta``, ``gamma``.
 
     Newton options: ``rtol`` on ``|R| <= rtol |M a| + atol``, where
-    ``atol = atol_factor * m_max v_max / dt`` is a floor in force units;
+    ``atol = atol_factor * max(m_max v_max / dt, largest element force)`` (of the first step's
+    state) is a floor in force units (``newton_floor``);
     ``max_iter`` iterations per step; ``newton`` picks the Jacobian used:
 
     - ``"diagonal"`` (default): ``da = -R / M``. Since ``beta dt^2 K`` is
@@ -108,7 +109,7 @@ class NewmarkFamily(Integrator):
                              "(at the quadratic extrapolation of the last three accelerations)")
         self.guess = guess
         self.implicit = self.beta > 0.0
-        self.compiled = bool(compiled)  # explicit: step in compiled blocks where the elements allow
+        self.compiled = bool(compiled)  # step in compiled blocks where the elements (and ``newton``) allow
         self.default_dt, self.stability_constant = default_dt, stability_constant
         self.cost_per_particle_step_s = cost_per_particle_step_s
         self._solver = None
