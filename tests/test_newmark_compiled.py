@@ -218,6 +218,24 @@ def test_cholesky_solver_on_restricted_dofs_solves_k2():
     np.testing.assert_allclose(K2 @ x, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
 
 
+def test_the_transposed_lu_solve_on_restricted_dofs_solves_k2_transposed():
+    """The adjoint's solve for a tangent that is not symmetric (LU of ``K2^T``) on the free block:
+    a non-symmetric perturbation of ``K2``'s data, against a dense solve of the same matrix."""
+    sc = chain_x_only()[0]
+    system = System(sc)
+    solver = make_integrator("newmark").cholesky(system)
+    u = np.random.default_rng(0).normal(0, 1e-7, system.ndof) * system.free
+    data = system.tangent_data(u, 0.25 * DT_N**2, diag=system.M)
+    data[: system.pattern.nnz] *= np.random.default_rng(2).uniform(0.9, 1.1, system.pattern.nnz)
+    A = system.pattern.matrix(data).toarray()
+    fixed = np.flatnonzero(~system.free)
+    A[fixed, fixed] = system.M[fixed]  # K2 is M on the constrained dofs
+    assert np.abs(A - A.T).max() > 0, "the test matrix is not symmetric"
+    b = np.random.default_rng(1).normal(0, 1.0, system.ndof)
+    x = solver.transposed_lu_solve(data, b)
+    np.testing.assert_allclose(A.T @ x, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
+
+
 @pytest.mark.parametrize("compiled", [True, False])
 def test_a_precompressed_chain_at_rest_stays_in_its_static_state_under_newmark(compiled):
     """No striker: the Newton floor follows the largest element force (zero speed gave a zero floor,

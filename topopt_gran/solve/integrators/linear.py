@@ -75,10 +75,21 @@ class CholeskySolver(SparseCholesky):
         self.refactor_matrix(self._matrix(data))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
+        return self._on_free(super().solve, b)
+
+    def transposed_lu_solve(self, data: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``K2^{-T} b`` by LU (SuperLU) of the matrix with CSC ``data``, for a tangent that is not
+        symmetric (no Cholesky); on the free block like ``solve``."""
+        from scipy.sparse.linalg import splu
+
+        return self._on_free(splu(self._matrix(data).T.tocsc()).solve, b)
+
+    def _on_free(self, solve, b: np.ndarray) -> np.ndarray:
+        """``solve`` on the factorised dofs; ``b / M`` on the constrained ones."""
         if self.free is None:
-            return super().solve(b)
+            return solve(b)
         x = b / self.system.M
-        x[self.free] = super().solve(b[self.free])
+        x[self.free] = solve(b[self.free])
         return x
 
 

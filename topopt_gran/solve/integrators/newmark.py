@@ -255,11 +255,9 @@ class NewmarkFamily(Integrator):
         c = self.beta * dt * dt
         if system.velocity_dependent and v is not None:
             data = system.tangent_data(u, c, diag=system.M, v=v, c_v=self.gamma * dt)
-            if not system.symmetric:
-                from scipy.sparse.linalg import splu
-
-                return splu(system.pattern.matrix(data).T.tocsc()).solve(rhs)
             solver = self.cholesky(system)
+            if not system.symmetric:
+                return solver.transposed_lu_solve(data, rhs)
             solver.refactor(data)
             return solver.solve(rhs)
         if not self.implicit:
