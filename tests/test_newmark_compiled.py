@@ -151,9 +151,11 @@ def test_rows_cg_cannot_solve_go_to_cholmod(monkeypatch):
     monkeypatch.setattr(newmark_compiled, "PCG_MAX_ITER", 0)
     solved = []
     real = NewmarkFamily.cholesky_K2
-    monkeypatch.setattr(NewmarkFamily, "cholesky_K2", lambda self, *a: solved.append(1) or real(self, *a))
-    fast, slow = _gradients(monkeypatch, "chain_x_only", "store")
+    monkeypatch.setattr(NewmarkFamily, "cholesky_K2", lambda self, *a: solved.append((self, a)) or real(self, *a))
+    fast, slow = _gradients(monkeypatch, "chain_x_only", "checkpoint")
     assert len(solved) == round(T_END / DT_N)  # every step but n = 0 (whose matrix is M)
+    # not the run's factor, which a checkpointed segment recomputed on the prefetch thread may use
+    assert all(a[-1] is not None and a[-1] is not integ._solver for integ, a in solved)
     assert np.abs(fast - slow).max() <= 1e-10 * np.abs(slow).max()  # CHOLMOD against CG: round-off
 
 

@@ -268,9 +268,12 @@ class NewmarkFamily(Integrator):
                 return x
         return self.cholesky_K2(system, u, dt, rhs)
 
-    def cholesky_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray) -> np.ndarray:
-        """``(M + beta dt^2 K(u))^{-1} rhs`` by sparse Cholesky (no velocity-dependent elements)."""
-        solver = self.cholesky(system)
+    def cholesky_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray,
+                    solver: CholeskySolver | None = None) -> np.ndarray:
+        """``(M + beta dt^2 K(u))^{-1} rhs`` by sparse Cholesky (no velocity-dependent elements), with
+        ``solver`` (default: the run's; a sweep whose segments are recomputed on another thread
+        passes its own, since a forward step there may refactorise the run's at the same time)."""
+        solver = solver or self.cholesky(system)
         solver.refactor(system.tangent_data(u, self.beta * dt * dt, diag=system.M))
         return solver.solve(rhs)
 

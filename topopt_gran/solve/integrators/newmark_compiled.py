@@ -31,7 +31,7 @@ from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators.base import Block, State
 from topopt_gran.solve.integrators.explicit import _kept, _store, new_block
 from topopt_gran.solve.integrators.explicit_adjoint import _blocks_ahead, _clear, _scatter_row
-from topopt_gran.solve.integrators.linear import PCG_MAX_ITER, PCG_RTOL
+from topopt_gran.solve.integrators.linear import PCG_MAX_ITER, PCG_RTOL, CholeskySolver
 from topopt_gran.solve.integrators.sensitivity import Sensitivity
 
 #: what ``newmark_block`` returns in ``status`` for the row it stopped at
@@ -266,6 +266,7 @@ def newmark_compiled_adjoint(system, integ, history, response, dt, pipeline: boo
     c_a, c_v0, c_v1, c = _coefficients(integ, dt)
     run = newmark_backward_loop(cs)
     gs, scratch = tuple(sens.g_params), tuple(np.zeros_like(g) for g in sens.g_params)
+    own = None  # the sweep's CHOLMOD: a checkpointed recomputation may refactorise the run's meanwhile
     for blk, P in _blocks_ahead(history, response, pipeline):
         sens.add_partials(P)
         fields = (*P.field("gu", len(blk)), *P.field("gv", len(blk)), *P.field("ga", len(blk)))
@@ -276,7 +277,8 @@ def newmark_compiled_adjoint(system, integ, history, response, dt, pipeline: boo
                       1 if blk.n0 == 0 else 0)
             if row < 0:
                 break
-            lam[:] = integ.cholesky_K2(system, blk.u[row], dt, rhs)
+            own = own or CholeskySolver(system)
+            lam[:] = integ.cholesky_K2(system, blk.u[row], dt, rhs, own)
             given = True
         if blk.n0 == 0:
             carry = c_a * mu + c_v0 * nu
