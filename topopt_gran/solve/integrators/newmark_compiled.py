@@ -26,6 +26,7 @@ product), its design term going to a scratch accumulator.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators.base import Block, State
@@ -38,19 +39,27 @@ from topopt_gran.solve.integrators.sensitivity import Sensitivity
 DONE, FALLBACK, NONFINITE = 0, 1, 2
 
 
+@njit(inline="always")
+def _hand_back(u, a, u_in, a_in):
+    """The state into the caller's arrays (the loop's iterate may sit in its work vectors)."""
+    for i in range(u.shape[0]):
+        u_in[i] = u[i]
+        a_in[i] = a[i]
+
+
 # The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
 # generated per set of element kernels, where ``force`` and ``adjoint`` are the system's fused
 # kernels, and compiled there with ``njit(nogil=True, cache=True)``. Never called as they stand.
-def newmark_block(u, v, a, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, dt, datas, out,
-                  up, vp, a0, R, U, V, A, PE, ITER, r0, status):
-    """Rows ``r0 ..`` of a block in place from ``(u, v, a)``; returns the row it stopped at
-    (``U.shape[0]``: all done) with ``status[0]`` saying why (``DONE``, ``FALLBACK``: the diagonal
-    Newton gives up on this row, whose start is left in ``a0``; ``NONFINITE``). ``a1, a2``: the
-    accelerations before ``a``, ``known[0]`` how many of them are (-1: the guess is ``previous``).
-    ``out`` must come in zeroed and is left so."""
-    n_dof = u.shape[0]
+def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, dt, datas,
+                  out, up, vp, a0, u_alt, a_alt, U, V, A, PE, ITER, r0, status):
+    """Rows ``r0 ..`` of a block from the state ``(u_in, v, a_in)``, left updated; returns the row it
+    stopped at (``U.shape[0]``: all done) with ``status[0]`` saying why (``DONE``, ``FALLBACK``: the
+    diagonal Newton gives up on this row, whose start is left in ``a0``; ``NONFINITE``). ``a1, a2``:
+    the accelerations before ``a_in``, ``known[0]`` how many of them are (-1: the guess is
+    ``previous``). ``out`` must come in zeroed and is left so; ``u_alt, a_alt`` are work vectors."""
+    n_dof = v.shape[0]
     f = out.reshape(n_dof)
-    Ux = u.reshape(out.shape)
+    u, a, un, an = u_in, a_in, u_alt, a_alt  # the iterate and the next one, swapped per iteration
     for r in range(r0, U.shape[0]):
         extrapolate = known[0] >= 2
         for i in range(n_dof):  # predictor and Newton's start, as ``step``/``start_guess``
@@ -69,14 +78,16 @@ def newmark_block(u, v, a, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, ato
         previous = np.inf
         it = 0
         while True:
-            pe = force(Ux, datas, out)
+            pe = force(u.reshape(out.shape), datas, out)
             rr, mm = 0.0, 0.0
-            for i in range(n_dof):
+            for i in range(n_dof):  # the residual, its norms and (in case) the next iterate, in one pass
                 ma = M[i] * a[i]
-                R[i] = ma + f[i] * free[i]
+                Ri = ma + f[i] * free[i]
                 f[i] = 0.0
-                rr += R[i] * R[i]
+                rr += Ri * Ri
                 mm += ma * ma
+                an[i] = a[i] - Ri / M[i]
+                un[i] = up[i] + c * an[i]
             rnorm = np.sqrt(rr)
             if rnorm <= rtol * np.sqrt(mm) + atol:
                 break
@@ -84,9 +95,7 @@ def newmark_block(u, v, a, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, ato
                 status[0] = 1  # FALLBACK (a literal: the generated module imports functions only)
                 return r
             previous = rnorm
-            for i in range(n_dof):
-                a[i] -= R[i] / M[i]
-                u[i] = up[i] + c * a[i]
+            u, un, a, an = un, u, an, a
             it += 1
         norm = 0.0
         for i in range(n_dof):  # corrector
@@ -95,8 +104,10 @@ def newmark_block(u, v, a, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, ato
         ITER[r] = it
         if not _kept(r, norm, pe, PE):
             status[0] = 2  # NONFINITE
+            _hand_back(u, a, u_in, a_in)
             return r
     status[0] = 0  # DONE
+    _hand_back(u, a, u_in, a_in)
     return U.shape[0]
 
 
@@ -128,11 +139,11 @@ def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Bloc
         a12[k] = acc
     known = np.array([len(before) if integ.guess == "extrapolated" else -1])
     free, out = system.free.astype(float), np.zeros((system.n, system.dim))
-    up, vp, a0, R = (np.empty(system.ndof) for _ in range(4))
+    up, vp, a0, u_alt, a_alt = (np.empty(system.ndof) for _ in range(5))
     iters, status = np.zeros(n, dtype=np.int64), np.zeros(1, dtype=np.int64)
     r = 0
     while True:
-        r = run(u, v, a, a12[0], a12[1], known, system.M, free, *consts, cs.datas, out, up, vp, a0, R,
+        r = run(u, v, a, a12[0], a12[1], known, system.M, free, *consts, cs.datas, out, up, vp, a0, u_alt, a_alt,
                 blk.u, blk.v, blk.a, blk.pe, iters, r, status)
         if status[0] != FALLBACK:
             break
