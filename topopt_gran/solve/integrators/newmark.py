@@ -37,8 +37,9 @@ and ``K2`` its ``gamma dt C_n`` (stationarity of the Lagrangian in ``v_n`` and `
     mu_n  = dF/du_n - K_n^T lam_n + mu_{n+1},   nu_n = nu~_n - C_n^T lam_n
 
 (for ``C = 0`` the equations above). docs/adjoint.md derives it; the tests check it against
-central differences. An explicit run that stepped in compiled blocks sweeps back in
-compiled blocks too (``explicit_adjoint.py``), with the same arithmetic.
+central differences. A run that stepped in compiled blocks sweeps back in compiled blocks
+too, with the same arithmetic: explicit in ``explicit_adjoint.py``, implicit (diagonal
+Newton; its forward blocks and CHOLMOD fallbacks) in ``newmark_compiled.py``.
 
 The design enters through the lumped masses and the element parameters; the sweep
 returns the gradient with respect to them (a :class:`Sensitivity`).
@@ -47,7 +48,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from topopt_gran.errors import ConvergenceError
+from topopt_gran.errors import ConvergenceError, InputError
 from topopt_gran.solve.integrators.base import Integrator, State, acceleration
 from topopt_gran.solve.integrators.linear import CholeskySolver, pcg
 from topopt_gran.solve.integrators.sensitivity import Sensitivity, or_zero, sweeps_compiled
@@ -57,7 +58,8 @@ class NewmarkFamily(Integrator):
     """Newmark integrator with parameters ``beta``, ``gamma``.
 
     Newton options: ``rtol`` on ``|R| <= rtol |M a| + atol``, where
-    ``atol = atol_factor * m_max v_max / dt`` is a floor in force units;
+    ``atol = atol_factor * max(m_max v_max / dt, largest element force)`` (of the first step's
+    state) is a floor in force units (``newton_floor``);
     ``max_iter`` iterations per step; ``newton`` picks the Jacobian used:
 
     - ``"diagonal"`` (default): ``da = -R / M``. Since ``beta dt^2 K`` is
@@ -72,44 +74,78 @@ class NewmarkFamily(Integrator):
     All three converge to the same tolerance, so they give the same solution
     to within it; benchmarks/solvers.py measures their cost.
 
-    ``compiled`` (explicit only): step in compiled blocks when every element
-    type has compiled kernels (``integrators/explicit.py``; the same states);
-    ``False`` keeps the Python step loop, for comparison.
+    ``guess``: where Newton starts ``a_{n+1}``: ``"previous"`` (default) at ``a_n``;
+    ``"extrapolated"`` at ``3 a_n - 3 a_{n-1} + a_{n-2}`` when the run continues from the state
+    this integrator returned last (``a_n`` otherwise, e.g. the first two steps, or a
+    checkpointed segment's recomputation). Both converge to the same tolerance; the
+    extrapolation saves about one diagonal iteration a step (docs/solvers.md).
+
+    ``compiled``: step in compiled blocks when every element type has compiled kernels
+    (``integrators/explicit.py``, implicit with the diagonal Newton:
+    ``integrators/newmark_compiled.py``; the same states); ``False`` keeps the Python step
+    loop, for comparison.
 
     ``default_dt``, ``stability_constant``, ``cost_per_particle_step_s``: the facts of one
     member of the family (``NEWMARK``, ``VERLET`` below); see :class:`Integrator`. The
-    workspace of a run (the Cholesky analysis, the Newton floor ``atol``) is kept here and
-    reset by ``init``; the Newton iterations of each step travel in its state.
+    workspace of a run (the Cholesky analysis, the Newton floor ``atol``, the accelerations the
+    extrapolated guess needs) is kept here and reset by ``init``; the Newton iterations of each
+    step travel in its state.
     """
 
     NEWTON_MODES = ("diagonal", "full", "modified")
-    OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled")
+    GUESSES = ("previous", "extrapolated")
+    OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled", "guess")
 
     def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
                  max_iter=30, newton="diagonal", compiled=True, default_dt=1e-6, stability_constant=None,
-                 cost_per_particle_step_s=None):
+                 cost_per_particle_step_s=None, guess="previous"):
         self.beta, self.gamma, self.name = float(beta), float(gamma), name
         self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
         if newton not in self.NEWTON_MODES:
             raise ValueError(f"newton={newton!r}: use one of {', '.join(self.NEWTON_MODES)}")
         self.newton = newton
+        if not isinstance(guess, str) or guess not in self.GUESSES:
+            raise InputError(f"guess={guess!r}: use previous (Newton starts a_(n+1) at a_n) or extrapolated "
+                             "(at the quadratic extrapolation of the last three accelerations)")
+        self.guess = guess
         self.implicit = self.beta > 0.0
-        self.compiled = bool(compiled)  # explicit: step in compiled blocks where the elements allow
+        self.compiled = bool(compiled)  # step in compiled blocks where the elements (and ``newton``) allow
         self.default_dt, self.stability_constant = default_dt, stability_constant
         self.cost_per_particle_step_s = cost_per_particle_step_s
         self._solver = None
         self._atol = None
+        self._recent = None  # (the state returned last, the accelerations before its own, newest first)
 
     def settings(self) -> dict:
         return {"beta": self.beta, "gamma": self.gamma, "name": self.name, "rtol": self.rtol,
                 "atol_factor": self.atol_factor, "max_iter": self.max_iter, "newton": self.newton,
                 "compiled": self.compiled, "default_dt": self.default_dt,
                 "stability_constant": self.stability_constant,
-                "cost_per_particle_step_s": self.cost_per_particle_step_s}
+                "cost_per_particle_step_s": self.cost_per_particle_step_s, "guess": self.guess}
 
     def init(self, system, u0, v0) -> State:
         self._atol = None
+        self._recent = None
         return super().init(system, u0, v0)
+
+    def recent_accelerations(self, s: State) -> list:
+        """``[a_{n-1}, a_{n-2}]`` (as far as known) before state ``s``'s ``a_n`` for the extrapolated
+        guess: only if ``s`` is the state this integrator returned last; else ``[]``."""
+        if self.guess != "extrapolated" or self._recent is None or self._recent[0] is not s:
+            return []
+        return self._recent[1]
+
+    def remember(self, new: State, accelerations: list) -> None:
+        """``new`` is the state returned last, ``accelerations`` the ones before its own."""
+        if self.guess == "extrapolated":
+            self._recent = (new, accelerations[:2])
+
+    @staticmethod
+    def start_guess(a: np.ndarray, before: list) -> np.ndarray:
+        """Newton's start for ``a_{n+1}``: ``3 a_n - 3 a_{n-1} + a_{n-2}`` if both are known, else ``a_n``."""
+        if len(before) < 2:
+            return a.copy()
+        return 3.0 * a - 3.0 * before[0] + before[1]
 
     def cholesky(self, system) -> CholeskySolver:
         if self._solver is None:
@@ -123,36 +159,60 @@ class NewmarkFamily(Integrator):
         return u_p, v_p
 
     def blocked(self, system) -> bool:
-        """Whether runs of this integrator on ``system`` step in compiled blocks
-        (explicit, and every element type has compiled kernels)."""
-        return self.compiled and not self.implicit and system.compiled is not None
+        """Whether runs of this integrator on ``system`` step in compiled blocks: every element
+        type has compiled kernels, and the scheme is explicit or implicit with the diagonal Newton
+        (``newmark_compiled.py``; ``full`` and ``modified`` factorise every step in Python)."""
+        return (self.compiled and system.compiled is not None
+                and (not self.implicit or self.newton == "diagonal"))
 
     def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
-        """``n`` steps in one compiled call (``integrators/explicit.py``); explicit only."""
+        """``n`` steps in one compiled call (``integrators/explicit.py``, implicit:
+        ``integrators/newmark_compiled.py``)."""
         # imported here, not above: numba stays out of the registry's import (fast ``--help``)
+        if self.implicit:
+            from topopt_gran.solve.integrators.newmark_compiled import newmark_step_block
+
+            return newmark_step_block(self, system, s, dt, n, buffers, n0)
         from topopt_gran.solve.integrators.explicit import step_block
 
         return step_block(self, system, s, dt, n, buffers, n0)
 
+    def newton_floor(self, system, s: State, dt: float) -> float:
+        """The run's Newton floor ``atol`` (N), set from the state of its first step: ``atol_factor``
+        times the larger of the inertial force scale ``m_max v_max / dt`` and the largest element
+        force. The second keeps a floor above round-off in a scene entirely at rest under a static
+        load, where the first is zero and ``|R|`` never gets below the round-off of its forces."""
+        if self._atol is None:
+            vmax = max(np.abs(s.v).max(), 1e-30)
+            inertial = system.mass.max() * vmax / dt
+            loaded = max((float(np.abs(f).max(initial=0.0)) for f in system.contact_forces(s.u, s.v)), default=0.0)
+            self._atol = self.atol_factor * max(inertial, loaded)
+        return self._atol
+
     def step(self, system, s: State, dt: float) -> State:
-        u_p, v_p = self.predictor(s, dt)
         if not self.implicit and not system.velocity_dependent:
+            u_p, v_p = self.predictor(s, dt)
             a = acceleration(system, u_p)
             return State(s.t + dt, u_p, v_p + self.gamma * dt * a, a)
-        a, u, iterations = self._newton(system, u_p, s, dt, v_p)
+        before = self.recent_accelerations(s)
+        new = self.newton_step(system, s, dt, self.start_guess(s.a, before))
+        self.remember(new, [s.a, *before])
+        return new
+
+    def newton_step(self, system, s: State, dt: float, a_start: np.ndarray) -> State:
+        """The implicit step from ``s`` with Newton started at ``a_start`` (overwritten)."""
+        u_p, v_p = self.predictor(s, dt)
+        a, u, iterations = self._newton(system, u_p, s, dt, v_p, a_start)
         return State(s.t + dt, u, v_p + self.gamma * dt * a, a, iterations)
 
-    def _newton(self, system, u_p, s: State, dt: float, v_p=None):
-        """Converged ``a_{n+1}``, the ``u_{n+1}`` its residual was evaluated at (with
-        velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt a_{n+1}`` too), and the
-        iterations it took."""
+    def _newton(self, system, u_p, s: State, dt: float, v_p, a):
+        """Converged ``a_{n+1}`` from the start ``a`` (updated in place), the ``u_{n+1}`` its
+        residual was evaluated at (with velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt
+        a_{n+1}`` too), and the iterations it took."""
         c = self.beta * dt * dt
         c_v = self.gamma * dt if system.velocity_dependent else 0.0
         M = system.M
-        if self._atol is None:
-            vmax = max(np.abs(s.v).max(), 1e-30)
-            self._atol = self.atol_factor * system.mass.max() * vmax / dt
-        a = s.a.copy()
+        atol = self.newton_floor(system, s, dt)
         diagonal = self.newton == "diagonal"
         factored = False
         previous = np.inf
@@ -161,7 +221,7 @@ class NewmarkFamily(Integrator):
             v = v_p + c_v * a if c_v else None
             R = M * a + system.internal_force(u, v)
             rnorm = np.linalg.norm(R)
-            if rnorm <= self.rtol * np.linalg.norm(M * a) + self._atol:
+            if rnorm <= self.rtol * np.linalg.norm(M * a) + atol:
                 return a, u, it
             if it == self.max_iter:
                 break
@@ -195,11 +255,9 @@ class NewmarkFamily(Integrator):
         c = self.beta * dt * dt
         if system.velocity_dependent and v is not None:
             data = system.tangent_data(u, c, diag=system.M, v=v, c_v=self.gamma * dt)
-            if not system.symmetric:
-                from scipy.sparse.linalg import splu
-
-                return splu(system.pattern.matrix(data).T.tocsc()).solve(rhs)
             solver = self.cholesky(system)
+            if not system.symmetric:
+                return solver.transposed_lu_solve(data, rhs)
             solver.refactor(data)
             return solver.solve(rhs)
         if not self.implicit:
@@ -208,14 +266,25 @@ class NewmarkFamily(Integrator):
             x = pcg(lambda w: system.M * w + c * system.stiffness_product(u, w), rhs, 1.0 / system.M)
             if x is not None:
                 return x
-        solver = self.cholesky(system)
-        solver.refactor(system.tangent_data(u, c, diag=system.M))
+        return self.cholesky_K2(system, u, dt, rhs)
+
+    def cholesky_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray,
+                    solver: CholeskySolver | None = None) -> np.ndarray:
+        """``(M + beta dt^2 K(u))^{-1} rhs`` by sparse Cholesky (no velocity-dependent elements), with
+        ``solver`` (default: the run's; a sweep whose segments are recomputed on another thread
+        passes its own, since a forward step there may refactorise the run's at the same time)."""
+        solver = solver or self.cholesky(system)
+        solver.refactor(system.tangent_data(u, self.beta * dt * dt, diag=system.M))
         return solver.solve(rhs)
 
     def adjoint(self, system, history, response, dt: float) -> Sensitivity:
         """The compiled sweep where the forward run was compiled, else the step-by-step one."""
         if sweeps_compiled(self, system):
             # imported here, not above: numba stays out of the registry's import (fast ``--help``)
+            if self.implicit:
+                from topopt_gran.solve.integrators.newmark_compiled import newmark_compiled_adjoint
+
+                return newmark_compiled_adjoint(system, self, history, response, dt)
             from topopt_gran.solve.integrators.explicit_adjoint import explicit_newmark_adjoint
 
             return explicit_newmark_adjoint(system, self, history, response, dt)
