@@ -294,5 +294,6 @@ def newmark_compiled_adjoint(system, integ, history, response, dt, pipeline: boo
         if blk.n0 == 0:
             carry = c_a * mu + c_v0 * nu
             lam0 = (P.row_dense("ga", 0, n_dof) + carry) / system.M
-            sens.add_residual_term(system, lam0, blk.u[0], blk.a[0])
+            Klam, _ = sens.add_residual_term(system, lam0, blk.u[0], blk.a[0])
+            sens.g_u0 = P.row_dense("gu", 0, n_dof) - Klam + mu  # df/du_0 (the static state's adjoint)
     return sens
