@@ -135,3 +135,14 @@ def test_the_hexagonal_problems_recommend_it_and_optimize_runs_it_when_none_is_n
     assert (tmp_path / "screen" / "state.json").exists()
     assert optimize("dispersion", None, {"rows": 4, "cols": 4, "t_end": 4e-4, "n_max": 3}, max_iter=1,
                     out=tmp_path / "d", progress=False, pictures=False)["optimizer"] == "discrete"
+
+
+def test_the_command_line_runs_the_recommended_optimiser_with_its_options(tmp_path, capsys):
+    from topopt_gran.cli.app import main
+
+    args = ["optimize", "hex_min_end", "--set", "k=3", "--set", "t_end=3e-4", "--set", "dt=2e-6", "--seed", "0",
+            "--option", "generations=1", "--option", "population=4", "--option", "verify=2", "--max-iter", "1",
+            "--out", str(tmp_path / "run"), "--quiet"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "hex_min_end with screened_bga" in out and "on the screening model (each 0.25" in out
