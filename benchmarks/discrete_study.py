@@ -7,7 +7,7 @@ resumes from its saved state, so a finished run costs nothing but its post-proce
   ``--optimizer`` on the square packings, docs/optimisers.md);
 - on the hexagonal problems ``screened_bga`` (their recommended optimiser, so ``topopt-gran
   optimize PROBLEM --seed 0``: the GA on the transient at a 4x larger time step, verified on the
-  problem), with its default 40 generations and with 17 (within a tenth of the GA's analyses
+  problem), with its default 40 generations and with 15 (within a tenth of the GA's analyses
   counted one by one);
 - ``greedy_search`` (square packings with ``n_max``) or ``flip_search`` (material problems);
 - ``bga``, the breeder GA at the thesis budget (population 50; 200 generations, 9,850 distinct
@@ -65,9 +65,9 @@ GA_GENERATIONS = {"dispersion": 102, "deflection": 102}
 #: the optimiser each problem recommends (``OptimizationSpec.optimizer``; ``optimize``'s default)
 RECOMMENDED = {p: "screened_bga" if p.startswith("hex_") else "discrete" for p in PROBLEMS}
 SEEDED = ("bga", "screened_bga")  # the ones that draw random numbers (a seed is refused by the others)
-#: the screened GA within a tenth of the GA's analyses counted one by one (17 generations: 850 + 50
-#: screened designs and ~15 on the problem)
-STRICT = {"generations": 17}
+#: the screened GA within a tenth of the GA's analyses counted one by one (15 generations: 50 + 15 x 49
+#: = 785 screened designs, ~90 more screened by the polish and ~20 run on the problem)
+STRICT = {"generations": 15}
 
 
 def command(problem, overrides, method, out, extra=()):
@@ -119,7 +119,7 @@ def study(problem, args) -> dict:
             continue
         rows[method] = run(problem, overrides, method, base / method, args)
     if RECOMMENDED[problem] == "screened_bga" and "screened_bga" not in args.skip:
-        rows["screened_bga, 17 generations"] = run(problem, overrides, "screened_bga", base / "screened_bga_g17",
+        rows["screened_bga, 15 generations"] = run(problem, overrides, "screened_bga", base / "screened_bga_g15",
                                                    args, options=STRICT)
     if problem == "dispersion" and "starts" not in args.skip:
         for seed in range(1, N_STARTS + 1):

@@ -114,6 +114,9 @@ def test_the_screening_model_is_the_problem_at_a_larger_time_step():
     attach_screen(rp, prob, 4.0)
     assert rp.screen.dt == pytest.approx(4 * rp.dt, rel=1e-12) and rp.screen.n == rp.n
     assert rp.screen_cost == pytest.approx(0.25, rel=1e-3)
+    rp.x0 = np.linspace(0.0, 1.0, rp.n)
+    attach_screen(rp, prob, 4.0)
+    np.testing.assert_array_equal(rp.screen.x0, rp.x0)  # a run's --x0 starts the screening GA too
     coarse = reduced_problem("hex_min_end", {"k": 3, "t_end": 2e-3, "dt": 8e-6})[1]
     assert rp.screen.f(x) == pytest.approx(coarse.f(x), rel=1e-12)  # what --set dt=8e-6 computes
 

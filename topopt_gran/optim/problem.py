@@ -69,6 +69,9 @@ class OptimizationProblem(Protocol):
       default ``(lower, upper)``.
     - ``n_forward``, ``n_adjoint``: cumulative transient / adjoint analyses.
       Without them the optimiser counts its own distinct evaluations.
+    - ``screen``, ``screen_cost``: a cheaper model of the same design problem (this
+      interface again) and the cost of one of its analyses in analyses of this one
+      (the multi-fidelity GA, ``screened_bga``).
     - ``fingerprint``: a string identifying problem and settings (resume check).
     - ``name``: used in messages.
     """

@@ -16,9 +16,11 @@ of its own (``topopt-gran optimize`` builds it as the same transient at a time s
    is the next iterate, until none does (or ``max_iter`` iterations).
 
 A coarse model ranks designs well where the fine and coarse transients differ smoothly with the
-design (measured Spearman 0.9997 on ``hex_min_end`` at a tenth of the steps, 0.97 on
-``hex_min_center``, docs/optimisers.md); the verification and the polish judge designs only by
-the problem's own analyses, so a screening error costs analyses, never a wrong answer.
+design (Spearman over archived designs at a quarter of the steps: 0.9999 on ``hex_min_end``,
+0.9988 on ``hex_min_center``, where the adjoint's flip sensitivities rank them with -0.03 and
+0.07; ``benchmarks/screen_fidelity.py``, docs/optimisers.md); the verification and the polish
+judge designs only by the problem's own analyses, so a screening error costs analyses, never a
+wrong answer.
 
 ``info``: ``screen_analyses`` (distinct designs run on the screening model), ``screen_cost``,
 ``equivalent_analyses`` (``n_forward + screen_cost * screen_analyses``: the cost in analyses of

@@ -56,6 +56,7 @@ def attach_screen(rp, prob, factor: float) -> None:
                          f"unstable for the explicit integrator {rp.integrator!r}; choose a smaller "
                          f"screen_factor or an implicit integrator ({exc})") from None
     rp.screen = ReducedProblem(prob, integrator=rp.integrator, dt=dt, criterion=rp.criterion)
+    rp.screen.x0 = rp.x0.copy()  # a start given to the run (--x0) is the screen's start too
     rp.screen_cost = step_count(rp.t_end, rp.screen.dt) / step_count(rp.t_end, rp.dt)
 
 
