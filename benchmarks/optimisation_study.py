@@ -1,10 +1,11 @@
 """Optimisation study: every optimisation problem of PROBLEMS.md solved, one docs page each.
 
-For each problem (and variant) the design is optimised with the default
-optimiser (``discrete``: the adjoint-ranked discrete search, a 0/1 design)
-and with Ipopt (the continuous relaxation the gradient method reaches); the
-hexagonal problems are also solved with the breeder GA (population 50, 200
-generations: the thesis's budget) for the gradient-vs-genetic comparison.
+For each problem (and variant) the design is optimised with the adjoint-ranked
+discrete search (``discrete``, a 0/1 design) and with Ipopt (the continuous
+relaxation the gradient method reaches); the hexagonal problems are also solved
+with their recommended ``screened_bga`` (the GA on a coarser transient, verified
+on the problem) and with the breeder GA (population 50, 200 generations: the
+thesis's budget) for the gradient-vs-genetic comparison.
 Every run is seeded (``--seed``, default 0) and deterministic, so a rerun
 gives the same numbers; each table row is printed with the command that
 produces it. ``benchmarks/discrete_study.py`` shares these run directories
@@ -58,14 +59,14 @@ QUICK = {  # reduced scenes for --quick
 }
 
 
-METHODS = ("discrete", "ipopt", "bga")
+METHODS = ("screened_bga", "discrete", "ipopt", "bga")
+SEEDED = ("bga", "screened_bga")  # the ones that draw random numbers (a seed is refused by the others)
 
 
 def command(problem, ov, method, opts, budget, seed, out) -> str:
     """The ``topopt-gran optimize`` command that makes a run."""
     parts = ["topopt-gran", "optimize", problem] + [a for k, v in ov.items() for a in ("--set", f"{k}={v}")]
-    if method != "discrete":  # the default optimiser
-        parts += ["--optimizer", method]
+    parts += ["--optimizer", method]  # named: the default differs between problems
     if budget is not None:
         parts += ["--max-iter", str(budget)]
     parts += [a for k, v in opts.items() for a in ("--option", f"{k}={v}")]
@@ -96,6 +97,8 @@ def run_all(args):
             runs = {}
             base = out / page / slug(label)
             methods = []
+            if problem in HEX and not args.ga_only:  # their recommended optimiser (docs/optimisers.md)
+                methods.append(("screened_bga", {}, None))
             if not args.ga_only:
                 methods.append(("discrete", {}, None))
                 methods.append(("ipopt", {}, args.ipopt_iter))
@@ -106,7 +109,7 @@ def run_all(args):
                 resume = (d / "state.json").exists()
                 t0 = time.perf_counter()
                 print(f"[{page} / {label}] {method} (budget {budget}){' resumed' if resume else ''} ...", flush=True)
-                seed = args.seed if method == "bga" else None  # the others draw no random numbers
+                seed = args.seed if method in SEEDED else None
                 r = optimize(problem, method, ov, max_iter=budget, seed=seed, out=d, resume=resume,
                              options=opts, progress=not args.no_progress)
                 r["command"] = command(problem, ov, method, opts, budget, seed, d)
@@ -211,14 +214,20 @@ def write_page(docs: Path, page: str, sections, quick: bool):
                       "|---|---|---|---|---|---|---|---|---|"]
             for m, r in runs.items():
                 gap = (r["objective"] - ga["objective"]) / abs(ga["objective"]) if ga["objective"] else float("nan")
-                used = (r["n_forward"] + r["n_adjoint"]) / ga["n_forward"] if ga["n_forward"] else float("nan")
+                # a screened run's cost: its screening analyses count screen_cost each
+                cost = r.get("info", {}).get("equivalent_analyses", r["n_forward"]) + r["n_adjoint"]
+                used = cost / ga["n_forward"] if ga["n_forward"] else float("nan")
                 lines.append(f"| {m} | {fmt(r['objective'], '.6g')} | {fmt(r['objective_rounded'], '.6g')} | "
                              f"{r['greyness']:.3f} | {r['n_forward']} | {r['n_adjoint']} | {r['wall_time_s']:.0f} | "
                              f"{100 * gap:+.1f} % | {used:.3f} |")
+            screened = runs.get("screened_bga", {}).get("info", {})
+            note = (f" screened_bga's transient analyses are those on the problem; its "
+                    f"{screened['screen_analyses']} on the screening model count {screened['screen_cost']:g} each in "
+                    f"*analyses / GA's* ({screened['equivalent_analyses']:.1f} equivalent)." if screened else "")
             lines += ["", "*vs GA*: objective relative to the GA's (negative = better); *analyses / GA's*: transient "
                       "plus adjoint analyses over the GA's transient analyses (goal of issue 14 for the 0/1 design: "
                       "within 5 % at no more than 0.1). The GA breeds only new designs (docs/optimisers.md), so its "
-                      f"{ga['n_forward']} analyses are {ga['n_forward']} distinct designs.", ""]
+                      f"{ga['n_forward']} analyses are {ga['n_forward']} distinct designs." + note, ""]
     (docs / f"{page}.md").write_text("\n".join(lines) + "\n")
 
 
