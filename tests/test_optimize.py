@@ -184,6 +184,32 @@ def test_optimize_cli_user_errors_are_plain_messages(tmp_path, capsys):
     assert "no parameter 'nope'" in capsys.readouterr().err
 
 
+def _pretend_saved_before(run, param: str) -> None:
+    """Make ``run``'s state look as if it was saved before the problem had ``param``."""
+    path = run / "state.json"
+    state = json.loads(path.read_text())
+    del state["problem_info"]["params"][param]
+    state["problem_info"].pop("defaults")
+    state["fingerprint"] = "0123456789abcdef"  # what the older parameter set hashed to
+    path.write_text(json.dumps(state))
+
+
+@pytest.mark.parametrize("w,resumes", [(None, True), ("0.0", True), ("0.5", False)])
+def test_a_run_saved_before_a_parameter_was_added_resumes_only_at_its_default(tmp_path, w, resumes, capsys):
+    """Was: adding F0 to the problems made every earlier run directory unresumable (a new parameter
+    changes the fingerprint), though its default reproduces the earlier runs bitwise."""
+    common = ["optimize", "dispersion", *_set_args(GRID), "--optimizer", "bga", "--population", "4",
+              "--seed", "3", "--quiet", "--out", str(tmp_path / "run")]
+    assert main([*common, "--max-iter", "1"]) == 0
+    _pretend_saved_before(tmp_path / "run", "w")
+    later = [*common, "--max-iter", "2", "--resume"] + ([] if w is None else ["--set", f"w={w}"])
+    assert main(later) == (0 if resumes else 2)
+    if resumes:
+        assert json.loads((tmp_path / "run" / "result.json").read_text())["n_iter"] == 2
+    else:
+        assert "params.w: saved None vs now '0.5'" in capsys.readouterr().err
+
+
 def test_resume_continues_an_interrupted_ga_run(tmp_path):
     common = ["optimize", "dispersion", *_set_args(GRID), "--optimizer", "bga", "--population", "8",
               "--seed", "3", "--quiet"]

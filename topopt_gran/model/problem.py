@@ -229,7 +229,8 @@ def build_problem(name_or_path: str | os.PathLike, overrides: dict | None = None
     kwargs = check_overrides(name_or_path, mod, overrides)
     log.debug("building problem %s with %s", name_or_path, kwargs or "its defaults")
     prob = call_build(mod, name_or_path, kwargs)  # InputError if build raises or returns no Problem
-    prob.params = {**problem_parameters(mod), **kwargs}
+    prob.param_defaults = problem_parameters(mod)  # a run saved before a parameter existed ran at its default
+    prob.params = {**prob.param_defaults, **kwargs}
     return prob
 
 

@@ -346,10 +346,29 @@ def _info_diff(saved: Mapping[str, Any] | None, current: Mapping[str, Any] | Non
                 out[f"{prefix}{k}"] = v
         return out
 
-    a, b = flat(saved), flat(to_jsonable(dict(current)))
+    a, b = flat(_without_defaults(saved)), flat(to_jsonable(_without_defaults(current)))
     diffs = [f"{k}: saved {a.get(k)!r} vs now {b.get(k)!r}" for k in sorted(set(a) | set(b))
              if a.get(k) != b.get(k)]
     return f" ({', '.join(diffs)})" if diffs else ""
+
+
+def _without_defaults(info: Mapping[str, Any]) -> dict:
+    return {k: v for k, v in info.items() if k != "defaults"}
+
+
+def only_new_parameters_at_default(saved: Mapping[str, Any] | None, current: Mapping[str, Any] | None) -> bool:
+    """True if the saved problem and this one differ only by parameters the saved run did not have,
+    each at its default here: the saved run predates them, and a parameter's default reproduces the
+    behaviour from before it was added (every added parameter is tested so)."""
+    if not saved or not current or "params" not in saved or "params" not in current:
+        return False
+    old, new, defaults = saved["params"], current["params"], current.get("defaults", {})
+    added = set(new) - set(old)
+    if not added or set(old) - set(new) or any(new[k] != defaults.get(k) for k in added):
+        return False
+    rest = lambda info: {k: v for k, v in _without_defaults(info).items() if k != "params"}  # noqa: E731
+    return (to_jsonable(rest(saved)) == to_jsonable(rest(current))
+            and all(old[k] == new[k] for k in old))
 
 
 def check_resumable(state: Mapping[str, Any], optimizer: str, fingerprint: str,
@@ -364,7 +383,7 @@ def check_resumable(state: Mapping[str, Any], optimizer: str, fingerprint: str,
             f"cannot resume {path}: it was written by optimiser {state['optimizer']!r}, "
             f"not {optimizer!r}; resume with --optimizer {state['optimizer']} or use another --out"
         )
-    if state["fingerprint"] != fingerprint:
+    if state["fingerprint"] != fingerprint and not only_new_parameters_at_default(state.get("problem_info"), info):
         raise InputError(
             f"cannot resume {path}: it belongs to problem {state['fingerprint']!r}, "
             f"but this problem is {fingerprint!r}{_info_diff(state.get('problem_info'), info)}; "

@@ -142,8 +142,12 @@ class ReducedProblem:
              "integrator": self.integrator, "dt": self.dt, "t_end": self.t_end, "n": self.n}
         if self.criterion != "objective":  # (absent for the objective: fingerprints of earlier runs hold)
             d["criterion"] = self.criterion
-        self.fingerprint_info = d  # saved with the state: a refused resume names what differs
-        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+        digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+        # saved with the state: a refused resume names what differs; the defaults (not hashed) let a
+        # run saved before a parameter was added continue at that parameter's default
+        defaults = getattr(self.problem, "param_defaults", {})
+        self.fingerprint_info = {**d, "defaults": {k: repr(v) for k, v in defaults.items()}}
+        return digest
 
     # --- evaluation ------------------------------------------------------------------
     def props(self, x):
