@@ -14,7 +14,8 @@ Objective, budget and start as in ``dispersion`` (problems/_grid.py): the nested
 total energy of the far-face beads (``far_face``: the n^2 beads of the right face) scaled by the
 input energy; ``n_max = 0`` unconstrained, ``n_max > 0`` the volume equality plus SRV (``srv =
 False``: volume alone); ``x0 = 0`` starts at 0.5 or on the budget. Benchmarks: no intruders,
-intruders at every site.
+intruders at every site. ``F0``: the precompression of ``cube_single_intruder`` (the left, top and
+front faces pushed against the right, bottom and back walls).
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from topopt_gran.model.parameters import Param
 from topopt_gran.model.problem import Problem
 
 from ._grid import X0_AUTO, energy_spec
-from .cube_single_intruder import cell_site, symmetry_operations
+from .cube_single_intruder import F0_CRYSTAL, cell_site, precompress_crystal, precompressed, symmetry_operations
 
 SYMMETRIES = ("c4_mirror", "c4", "none")
 SECONDS_PER_BEAD = 1.5e-4  # automatic t_end per bead along x: the slowest benchmark (every site filled) has
@@ -37,14 +38,16 @@ PARAMETERS = {
     "symmetry": Param("sites tied to one variable: the orbits of the rotation about the impact axis and the "
                       "mirror y = y_axis, of the rotation alone, or none", choices=SYMMETRIES),
     "x0": X0_AUTO,
+    "F0": F0_CRYSTAL,
 }
 
 
 def build(n: int = 10, v0: float = 0.095, t_end: float = 0.0, n_max: int = 0, symmetry: str = "c4_mirror",
           S: float = 8.0, T: float = 8.0, p: float = 3.0, q: float = 1.0, x0: float = 0.0, w: float = 0.0,
-          srv: bool = True, integrator: str = "newmark", dt: float = 1e-6, time: str = "sum") -> Problem:
+          srv: bool = True, integrator: str = "newmark", dt: float = 1e-6, time: str = "sum",
+          F0: float = 0.0) -> Problem:
     pk = packing(n, v0)
-    sc = pk.scene
+    sc = pk.scene = precompress_crystal(pk, F0)
     law = TwoPhase("tc", p=p, q=q)
     pairs = lattice3d.symmetry_pairs(sc.X[sc.sites], operations(pk, symmetry))
     param = Parametrisation(DesignMap.build(len(sc.sites), law.fields, pairs=pairs), law, sc.sites)
@@ -55,7 +58,7 @@ def build(n: int = 10, v0: float = 0.095, t_end: float = 0.0, n_max: int = 0, sy
                        where=f"this {n} x {n} x {n} packing ({symmetry})")
     prob = Problem("cube_dispersion", sc, t_end if t_end > 0 else SECONDS_PER_BEAD * n, optimization=spec,
                    description=f"{n} x {n} x {n} simple-cubic packing, TC intruders at the {len(sc.sites)} cube "
-                               f"sites ({symmetry}): minimise the peak energy of the far face")
+                               f"sites ({symmetry}): minimise the peak energy of the far face" + precompressed(F0))
     prob.packing = pk
     return prob
 

@@ -27,6 +27,14 @@ four-fold rotation about the impact axis, one variable per cell; ``mirror_y``: t
 ``y = y_axis``, two; ``none``: four). Objective: minimise the peak total energy of the
 ``transmitted`` beads (nested p-norm, scaled by the input energy); benchmarks: no intruders, all
 design sites.
+
+Precompression (``F0``, N, default 0 = none; docs/three_d.md, "Precompression"): every bead of the
+left (impact) face is pushed along +x, of the top face along -y and of the front face along -z by
+``F0``, against the right, bottom and back walls (``lattice3d.SQUEEZE``: one load per axis, or the
+beads are free sideways), so every x-, y- and z-line of beads is a chain carrying ``F0``. The loads
+stay on in the transient, the striker hits the squeezed packing, and each design's run solves the
+static problem again (the gradient includes its adjoint). The same ``F0`` on ``cube_dispersion``
+and ``fcc_material``.
 """
 from __future__ import annotations
 
@@ -40,10 +48,15 @@ from topopt_gran.model.parameters import Param
 from topopt_gran.model.problem import Problem
 from topopt_gran.reduced.functional import OptimizationSpec
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, PeakValue, Target
+from topopt_gran.solve.static import precompress
 
 SIDE_CHAINS = {"side_y": (1, 0), "side_z": (0, 1), "diagonal": (1, 1)}
 SYMMETRIES = ("c4", "mirror_y", "none")
 SECONDS_PER_BEAD = 6e-5  # automatic t_end per bead along x (single_intruder: 1.2e-3 s for 20 columns)
+#: ``F0`` of the 3-D problems (module docstring, "Precompression").
+F0_CRYSTAL = Param("static precompression: a force on every bead of the left face along +x, of the top face "
+                   "along -y and of the front face along -z, held by the right, bottom and back walls; 0 = none",
+                   "N", 0.0, 1e4, low_open=True, auto=0.0)
 
 PARAMETERS = {
     "n": Param("beads per edge of the cube (odd: the impacted line is the centre line)", "beads", 5, 41),
@@ -53,13 +66,14 @@ PARAMETERS = {
     "symmetry": Param("symmetry of the sites of a designed cell", choices=SYMMETRIES),
     "x0": Param("uniform start design; 0 = automatic (1, the intruder as built, for design_cells = 0; else 0.5)",
                 "", X_MIN, 1.0, auto=0.0),
+    "F0": F0_CRYSTAL,
 }
 
 
 def build(n: int = 9, intruder: str = "tc", v0: float = 0.19, t_end: float = 0.0, geometry: str = "linearised",
           design_cells: int = 0, symmetry: str = "c4", S: float = 8.0, T: float = 8.0, p: float = 3.0,
           q: float = 1.0, x0: float = 0.0, integrator: str = "newmark", dt: float = 1e-6,
-          time: str = "sum") -> Problem:
+          time: str = "sum", F0: float = 0.0) -> Problem:
     if n % 2 == 0:
         raise InputError(f"--set n={n}: needs an odd n (the impacted line is the centre line); try {n + 1}")
     c = n // 2
@@ -72,7 +86,7 @@ def build(n: int = 9, intruder: str = "tc", v0: float = 0.19, t_end: float = 0.0
     pk = lattice3d.crystal_packing("sc", (n, n, n), site_kind="cube", intruders=[cell_site(n, *m) for m in cells],
                                    intruder_material=intruder, aim=("bead", (0, c, c)), direction="[100]", v0=v0,
                                    geometry=geometry)
-    sc = pk.scene
+    sc = pk.scene = precompress_crystal(pk, F0)
     cr = pk.crystal
     last = i0 + max(design_cells, 1)  # first impacted-line bead past the designed cells
 
@@ -95,7 +109,21 @@ def build(n: int = 9, intruder: str = "tc", v0: float = 0.19, t_end: float = 0.0
     what = "one intruder" if design_cells == 0 else f"{len(cells)} design sites ({symmetry})"
     return Problem("cube_single_intruder", sc, t_end if t_end > 0 else SECONDS_PER_BEAD * n,
                    analyses=[EnergyPartition(chains, trigger_walls=("right",))], optimization=spec,
-                   description=f"{n} x {n} x {n} simple-cubic steel packing, {intruder} intruder sites: {what}")
+                   description=f"{n} x {n} x {n} simple-cubic steel packing, {intruder} intruder sites: {what}"
+                               + precompressed(F0))
+
+
+def precompress_crystal(pk, F0: float):
+    """``pk.scene`` in equilibrium under ``F0`` on the left, top and front faces, against the right,
+    bottom and back walls (module docstring); ``pk.scene`` itself at ``F0 = 0``."""
+    if F0 == 0:
+        return pk.scene
+    return precompress(pk.scene, lattice3d.squeeze_loads(pk.scene, F0))
+
+
+def precompressed(F0: float) -> str:
+    """What a problem's description adds for ``F0``."""
+    return f", precompressed by F0 = {F0:g} N" if F0 else ""
 
 
 def cell_site(n: int, i: int, j: int, k: int) -> int:

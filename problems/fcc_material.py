@@ -13,7 +13,9 @@ Design and objective as in the hexagonal problems (problems/_hex.py): ``Material
 'ptfe')`` on every bead (field phi: 1 = steel, x_min -> PTFE), start at ``E0_ratio`` of steel's
 modulus; the nested p-norm of the total energy of the target beads over the input energy.
 ``target``: ``far_face`` (the beads of the right face) or ``centre`` (the beads within 2R of the
-packing's centre: the centre bead and its 12 neighbours). Benchmarks: uniform steel, uniform PTFE.
+packing's centre: the centre bead and its 12 neighbours). Benchmarks: uniform steel, uniform PTFE. ``F0``: the precompression of ``cube_single_intruder`` (the
+left, top and front faces pushed against the right, bottom and back walls; in FCC every contact
+has a component along two axes, so each load spreads into the others).
 """
 from __future__ import annotations
 
@@ -27,24 +29,26 @@ from topopt_gran.model.problem import Problem
 
 from ._hex import material_spec
 from .cube_dispersion import operations
+from .cube_single_intruder import F0_CRYSTAL, precompress_crystal, precompressed
 
 TARGETS = ("far_face", "centre")
 
 PARAMETERS = {
     "n": Param("beads per edge of the cube (n = 1 mod 4: the impact axis is a four-fold axis)", "beads", 5, 41),
     "target": Param("the region whose peak energy is minimised", choices=TARGETS),
+    "F0": F0_CRYSTAL,
 }
 
 
 def build(n: int = 9, target: str = "far_face", v0: float = 0.155, t_end: float = 3e-3, w: float = 0.0,
           E0_ratio: float = 0.25, p: float = 3.0, S: float = 8.0, T: float = 8.0, integrator: str = "newmark",
-          dt: float = 1e-6, time: str = "sum") -> Problem:
+          dt: float = 1e-6, time: str = "sum", F0: float = 0.0) -> Problem:
     if n % 4 != 1:
         raise InputError(f"--set n={n}: needs n = 1 (mod 4) (the centre bead of the left face on a four-fold "
                          f"axis); try {n + (1 - n) % 4}")
     m = (n - 1) // 2
     pk = lattice3d.crystal_packing("fcc", (n, n, n), aim=("bead", (0, m, m)), direction="[100]", v0=v0)
-    sc = pk.scene
+    sc = pk.scene = precompress_crystal(pk, F0)
     beads = np.flatnonzero(np.asarray(sc.kind) == "bead")
     law = MaterialLaw("steel", "ptfe", p=p)
     pairs = lattice3d.symmetry_pairs(sc.X[beads], operations(pk, "c4_mirror"))
@@ -57,4 +61,4 @@ def build(n: int = 9, target: str = "far_face", v0: float = 0.155, t_end: float 
                          integrator=integrator, dt=dt, time=time)
     return Problem("fcc_material", sc, t_end, optimization=spec,
                    description=f"{n} x {n} x {n} FCC packing ({len(beads)} beads), steel/PTFE material design: "
-                               f"minimise the peak energy of the {target.replace('_', ' ')}")
+                               f"minimise the peak energy of the {target.replace('_', ' ')}" + precompressed(F0))

@@ -38,6 +38,7 @@ from topopt_gran.checks import Param, check_arg
 from topopt_gran.errors import InputError
 from topopt_gran.model.lattice import Layout, Wall, build_scene
 from topopt_gran.model.limits import check_particles
+from topopt_gran.model.loads import WALL_GROUP, Force
 from topopt_gran.model.materials import BEAD_RADIUS, get_material
 from topopt_gran.model.scene import Scene
 
@@ -322,6 +323,33 @@ def aim_striker(lay: Layout, aim, direction, R: float = BEAD_RADIUS, material: s
     return lay.add(centre, R, material, kind="striker"), targets
 
 
+# --------------------------------------------------------------------------- precompression
+#: The loads of a precompressed packing (docs/three_d.md, "Precompression"): ``(loaded face, unit
+#: direction, holding wall)``. Every bead of the face is pushed along the direction, against the
+#: wall of the opposite face; one load per axis, because a load along x alone leaves the beads free
+#: sideways (a Hertz contact has no stiffness across its normal, and the x-lines of a simple-cubic
+#: packing touch each other only through y and z contacts).
+SQUEEZE = (("left", (1.0, 0.0, 0.0), "right"), ("top", (0.0, -1.0, 0.0), "bottom"),
+           ("front", (0.0, 0.0, -1.0), "back"))
+
+
+def squeeze_loads(scene: Scene, F0: float) -> list[Force]:
+    """``F0`` (N) on every bead of each loaded face of :data:`SQUEEZE` (the scene's ``face_<name>``
+    groups), along its direction; refuses a scene without the holding walls, naming them."""
+    walls = scene.elements.get(WALL_GROUP)
+    holding = [wall for _, _, wall in SQUEEZE]
+    missing = sorted(set(holding) - set({} if walls is None else walls.tags))
+    if missing:
+        raise InputError(f"F0={F0:g} N presses the packing against its {', '.join(holding)} walls, and it has "
+                         f"no {', '.join(missing)} wall: build it with walls on those faces "
+                         "(lattice3d.crystal_packing(walls=...)) or use F0=0")
+    loads = []
+    for face, direction, _ in SQUEEZE:
+        beads = scene.group(f"face_{face}")
+        loads.append(Force(beads, tuple(F0 * len(beads) * np.asarray(direction))))
+    return loads
+
+
 # --------------------------------------------------------------------------- design symmetry
 @dataclass(frozen=True)
 class Mirror:
@@ -456,7 +484,7 @@ def _aim_point(cr: Crystal, sites: Sites | None, aim) -> np.ndarray:
     return p
 
 
-__all__ = ["COORDINATION", "FACES", "LATTICES", "SITE_KINDS", "SITE_RADIUS", "SITE_SHELL", "Crystal",
+__all__ = ["COORDINATION", "FACES", "LATTICES", "SITE_KINDS", "SITE_RADIUS", "SITE_SHELL", "SQUEEZE", "Crystal",
            "CrystalPacking", "Mirror", "Rotation4", "Sites", "aim_striker", "crystal", "crystal_packing",
            "face_groups", "face_walls", "interstitial_sites", "lattice_direction", "layers", "line_group",
-           "site_radius", "symmetry_pairs"]
+           "site_radius", "squeeze_loads", "symmetry_pairs"]
