@@ -130,14 +130,17 @@ def cmd_simulate(args):
             check_time(name, value, what)
     if args.vtk_every is not None and not args.vtk:
         raise InputError(f"--vtk-every {args.vtk_every} has no effect without --vtk DIR; add --vtk or drop it")
+    if args.frames is not None and not args.vtk:
+        raise InputError(f"--frames {args.frames} writes its pictures next to the series: add --vtk DIR or drop it")
     vtk_every = 10 if args.vtk_every is None else args.vtk_every
     if args.json:
         check_output_file(args.json, "--json")
-    check_vtk_args(args.vtk, vtk_every)
+    check_vtk_args(args.vtk, vtk_every, args.frames)
     prob = build_problem(args.problem, overrides)
     integrator, dt = resolve_run_settings(prob, overrides, args.integrator, args.dt, args.t_end)
     out = run_problem(prob, integrator=integrator, dt=dt, t_end=args.t_end,
-                      progress=not args.quiet, vtk_dir=args.vtk, vtk_every=vtk_every, design=args.design)
+                      progress=not args.quiet, vtk_dir=args.vtk, vtk_every=vtk_every, design=args.design,
+                      frame_pictures=args.frames)
     text = json.dumps(to_jsonable(out), indent=2)
     if args.json:
         write_json(args.json, out)
@@ -192,6 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="also write the outputs to FILE (default: printed only)")
     p.add_argument("--vtk", metavar="DIR", help="write a ParaView time series to DIR (default: none)")
     p.add_argument("--vtk-every", type=int, default=None, help="write every k-th step to the series (default 10)")
+    p.add_argument("--frames", type=int, default=None, metavar="N",
+                   help="with --vtk: also draw N frames of the series, evenly spaced in time, as DIR/frame_*.png "
+                        "(particles coloured by energy, log scale; 3-D: perspective and cut; default: none)")
     p.add_argument("--design", metavar="FILE", default=None,
                    help="an optimisation problem's design to run: a result.json (its x) or a .npy file "
                         "(default: the problem's start design); reports its objective, peak, constraints "

@@ -480,7 +480,7 @@ def render_design_3d(path_png, scene, design_values=None, targets=(), size=(800,
 
 def _legend_rows_3d(pic: Picture3D) -> list:
     return _legend_rows(pic, ("orange halo", "red, arrow", "blue outline")) + [
-        ("right: cut through the impact axis", BACKGROUND)]
+        ("right: cut (impact axis)", BACKGROUND)]
 
 
 def _spheres(pv, X, R, rgb):
@@ -559,3 +559,65 @@ def _render3d_mpl(path, pic: Picture3D) -> str:
         ax.set_box_aspect(np.ptp(pic.X, axis=0) + 1e-12)
     fig.savefig(path, dpi=100, facecolor=BACKGROUND)
     return path
+
+
+# --------------------------------------------------------------------------- transient frames
+FRAME_DECADES = 6  # the energy colour scale spans this many decades below its top
+FRAME_CMAP = "inferno"  # dark (no energy) to bright yellow (the top of the scale)
+
+
+def energy_colours(energy, top: float, decades: int = FRAME_DECADES) -> np.ndarray:
+    """``(n, 3)`` RGB of particle energies on a log scale: ``top`` the brightest, ``decades`` below
+    it (and no energy) the darkest."""
+    from matplotlib import colormaps
+
+    e = np.asarray(energy, dtype=float)
+    level = np.log10(np.maximum(e, top * 10.0 ** -decades) / top) / decades + 1.0  # 0 .. 1
+    return colormaps[FRAME_CMAP](np.clip(level, 0.0, 1.0))[:, :3]
+
+
+def _frame_legend(t: float, top: float, decades: int) -> list:
+    """The legend of a frame: its time, then the colour of every second decade of the scale."""
+    rows = [(f"t = {t:.3e} s", BACKGROUND), ("particle energy (log):", BACKGROUND)]
+    for k in range(0, decades + 1, 2):
+        rows.append((f"{top * 10.0 ** -k:.1e} J" + (" or less" if k == decades else ""),
+                     tuple(energy_colours([top * 10.0 ** -k], top, decades)[0])))
+    return rows
+
+
+def render_frame(path_png, scene, u, energy, t: float, top: float | None = None, size=(800, 800),
+                 backend="auto", decades: int = FRAME_DECADES) -> str:
+    """Draw the state of a run at time ``t``: the particles at ``X + u`` (``u`` ``(n, d)``) coloured by
+    ``energy`` ``(n,)`` (J, log scale from ``top``, default the largest, down ``decades``), the time
+    and the scale in a legend. A 3-D scene is drawn as its design picture is (perspective and the cut
+    through the impact axis, :func:`render_design_3d`), a 2-D one top-down; the striker is coloured
+    by its energy like the rest. Returns the path."""
+    energy = np.asarray(energy, dtype=float)
+    if energy.shape != (scene.n,) or np.shape(u) != scene.X.shape:
+        raise ValueError(f"a frame needs energy ({scene.n},) and u {scene.X.shape}; got {energy.shape}, "
+                         f"{np.shape(u)}")
+    top = float(energy.max()) if top is None else float(top)
+    top = top if np.isfinite(top) and top > 0 else 1.0  # a scene at rest: everything at the bottom
+    pic = picture_3d(scene, size=size) if scene.dim == 3 else picture(scene, size=size)
+    pic.X = pic.X + np.asarray(u, dtype=float)[:, :pic.X.shape[1]]
+    pic.rgb, pic.striker, pic.arrow = energy_colours(energy, top, decades), None, None
+    pic.legend = _frame_legend(t, top, decades)
+    path, backend = os.fspath(path_png), _backend(backend)
+    if scene.dim == 3:
+        return _render3d_pyvista(path, pic) if backend == "pyvista" else _render3d_mpl(path, pic)
+    return _render_pyvista(path, pic) if backend == "pyvista" else _render_mpl(path, pic)
+
+
+def render_frames(directory, scene, frames: dict, count: int, backend="auto") -> list[str]:
+    """``count`` frames of a recorded run (``solve.observers.Snapshots.result()``) evenly spaced in
+    time, the last the run's end, as ``directory/frame_<k>.png``, on one colour scale (its top: the
+    largest particle energy of the frames drawn); returns the paths."""
+    times = np.asarray(frames["t"])
+    picks = np.unique(np.round(np.linspace(0, len(times) - 1, count + 1)[1:]).astype(int))
+    top = float(np.max(np.asarray(frames["energy"])[picks]))
+    os.makedirs(directory, exist_ok=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "pyvista cannot render off-screen": matplotlib is fine
+        return [render_frame(os.path.join(os.fspath(directory), f"frame_{k:03d}.png"), scene, frames["u"][i],
+                             frames["energy"][i], float(times[i]), top=top, backend=backend)
+                for k, i in enumerate(picks)]

@@ -13,9 +13,12 @@ from topopt_gran.solve.observers import Snapshots
 from topopt_gran.solve.simulate import simulate
 
 
-def check_vtk_args(vtk_dir, vtk_every) -> None:
-    """``vtk_every >= 1`` and a writable ``vtk_dir`` (if given), before the run (CLI: --vtk, --vtk-every)."""
+def check_vtk_args(vtk_dir, vtk_every, frames=None) -> None:
+    """``vtk_every >= 1``, ``frames >= 1`` (if given) and a writable ``vtk_dir`` (if given), before the
+    run (CLI: --vtk, --vtk-every, --frames)."""
     check_arg("--vtk-every", vtk_every, int, Param("steps between frames of the series", "steps", 1), sep=" ")
+    if frames is not None:
+        check_arg("--frames", frames, int, Param("frame pictures of the series", "frames", 1, 1000), sep=" ")
     if vtk_dir is not None:
         if not isinstance(vtk_dir, (str, os.PathLike)):
             raise InputError(f"vtk_dir={vtk_dir!r} is a {type(vtk_dir).__name__}; give a path (str or pathlib.Path)")
@@ -67,13 +70,14 @@ class DesignEvaluation:
 
 def run_problem(problem, integrator: str = "newmark", dt: float | None = None, t_end: float | None = None,
                 progress: bool = False, vtk_dir: str | None = None, vtk_every: int = 10,
-                integrator_options: dict | None = None, design=None) -> dict:
+                integrator_options: dict | None = None, design=None, frame_pictures: int | None = None) -> dict:
     """Simulate ``problem`` and return the run summary merged with the analyses' outputs.
 
     An optimisation problem runs at ``design`` (an array, a ``.npy`` file or a ``result.json``;
-    default its start design) and reports what :class:`DesignEvaluation` says of it.
+    default its start design) and reports what :class:`DesignEvaluation` says of it. ``frame_pictures``:
+    also draw that many frames of the VTK series (``io.render.render_frames``).
     """
-    check_vtk_args(vtk_dir, vtk_every)
+    check_vtk_args(vtk_dir, vtk_every, frame_pictures)
     if design is not None and problem.optimization is None:
         raise InputError(f"--design: problem {problem.name!r} declares no design (no OptimizationSpec), so a "
                          "design vector means nothing to it; drop --design")
@@ -97,4 +101,8 @@ def run_problem(problem, integrator: str = "newmark", dt: float | None = None, t
         values = None if evaluation is None else evaluation.param.particle_values(evaluation.x, scene.n)
         out["vtk"] = write_series(vtk_dir, scene, frames["t"], frames["u"], frames["v"],
                                   frames["energy"], frames["contact_force"], design=values)
+        if frame_pictures:
+            from topopt_gran.io.render import render_frames  # matplotlib / pyvista only when asked
+
+            out["frames"] = render_frames(vtk_dir, scene, frames, frame_pictures)
     return out
