@@ -55,6 +55,7 @@ def test_every_contact_of_a_squeezed_simple_cubic_packing_has_the_closed_form_ov
     beads = state.scene.elements["contacts"].data["delta0"][~held]
     closed = (F0 / hertz_A("steel", "steel", R / 2)) ** (2.0 / 3.0)
     assert len(beads) == 3 * 4 * 4 * 3  # every bead-bead contact of the 4^3 packing
+    print(f"\n{len(beads)} bead contacts: max |delta0 / (F0 / A)^(2/3) - 1| = {np.abs(beads / closed - 1).max():.1e}")
     np.testing.assert_allclose(beads, closed, rtol=1e-10, atol=0.0)
     walls = state.scene.elements["walls"]
     for wall in ("right", "bottom", "back"):  # the holding walls carry F0 per bead
