@@ -32,6 +32,22 @@ def mirror_pairs(X, y0=None, tol=1e-9):
     return j
 
 
+def assert_stays_at_rest(scene, label: str, t_end: float = 1e-4) -> None:
+    """A precompressed ``scene`` with its striker stopped stays in its static state under the
+    transient (Verlet, every dof, wall and contact): ``max |u| <= 1e-12`` of the largest overlap
+    (at least 1e-7 m: a real load), ``max |v| <= 1e-12`` m/s (printed with -s)."""
+    from topopt_gran.solve.simulate import simulate
+
+    scene.velocity0[:] = 0.0
+    run = simulate(scene, t_end, integrator="verlet")
+    delta0 = scene.elements["contacts"].data["delta0"].max()
+    u, v = np.abs(run.final_state.u).max(), np.abs(run.final_state.v).max()
+    print(f"\n{label}: max |u| = {u:.1e} m, max |v| = {v:.1e} m/s after {t_end:g} s; largest overlap {delta0:.1e} m")
+    assert delta0 > 1e-7
+    assert u <= 1e-12 * delta0
+    assert v <= 1e-12
+
+
 def cli(argv: list[str]) -> tuple[int, str]:
     """``topopt-gran ARGV`` in this process: (exit status, what it wrote on stderr)."""
     from topopt_gran.cli.app import main

@@ -17,6 +17,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from helpers import assert_stays_at_rest
 from topopt_gran.adjoint.gradient import transient_gradient
 from topopt_gran.batch.differences import central_difference
 from topopt_gran.design import TwoPhase, parametrise
@@ -126,15 +127,7 @@ def test_optimisation_problems_with_F0_have_exact_gradients(problem):
 def test_a_precompressed_packing_at_rest_stays_in_its_static_state(problem):
     """The load on two faces (square) or one (hex) with every wall and contact: an equilibrium of
     the 2-D transient, not only of the static problem's dofs."""
-    scene = build_problem(problem, {**SMALL[problem], "F0": 1.0, "t_end": 1e-4}).scene
-    scene.velocity0[:] = 0.0
-    run = simulate(scene, 1e-4, integrator="verlet")
-    delta0 = scene.elements["contacts"].data["delta0"].max()
-    u, v = np.abs(run.final_state.u).max(), np.abs(run.final_state.v).max()
-    print(f"\n{problem}: max |u| = {u:.1e} m, max |v| = {v:.1e} m/s after 1e-4 s; largest overlap {delta0:.1e} m")
-    assert delta0 > 1e-7
-    assert u <= 1e-12 * delta0
-    assert v <= 1e-12
+    assert_stays_at_rest(build_problem(problem, {**SMALL[problem], "F0": 1.0, "t_end": 1e-4}).scene, problem)
 
 
 def todays_scene(problem):

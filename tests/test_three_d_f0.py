@@ -17,6 +17,7 @@ import math
 import numpy as np
 import pytest
 
+from helpers import assert_stays_at_rest
 from topopt_gran.batch.differences import central_difference
 from topopt_gran.errors import InputError
 from topopt_gran.model import lattice3d
@@ -77,15 +78,7 @@ def test_a_load_along_x_alone_leaves_the_beads_free_sideways():
 def test_a_precompressed_3d_packing_at_rest_stays_in_its_static_state(problem):
     """The static state is an equilibrium of the 3-D transient (every dof, wall and contact), not
     only of the static problem: no motion without the striker."""
-    scene = build_problem(problem, {**SMALL[problem], "F0": F0}).scene
-    scene.velocity0[:] = 0.0
-    run = simulate(scene, 1e-4, integrator="verlet")
-    delta0 = scene.elements["contacts"].data["delta0"].max()
-    u, v = np.abs(run.final_state.u).max(), np.abs(run.final_state.v).max()
-    print(f"\n{problem}: max |u| = {u:.1e} m, max |v| = {v:.1e} m/s after 1e-4 s; largest overlap {delta0:.1e} m")
-    assert delta0 > 1e-7
-    assert u <= 1e-12 * delta0
-    assert v <= 1e-12
+    assert_stays_at_rest(build_problem(problem, {**SMALL[problem], "F0": F0}).scene, problem)
 
 
 @pytest.mark.parametrize("problem", list(SMALL))
@@ -149,7 +142,8 @@ def test_a_3d_packing_without_its_holding_walls_cannot_be_precompressed(walls):
 def test_a_huge_F0_is_refused_as_past_the_hertz_regime():
     """In range for the parameter, but the overlap it makes is past the small-strain regime: the
     static solve names it instead of running."""
-    with pytest.raises(InputError, match=r"cannot be held within the elastic Hertz model.*past the small-strain limit.*reduce the load"):
+    with pytest.raises(InputError, match=r"cannot be held within the elastic Hertz model.*past the small-strain "
+                                         r"limit.*reduce the load"):
         build_problem("cube_dispersion", {"n": 4, "F0": 9e3})
 
 

@@ -121,3 +121,26 @@ def test_bad_frames_are_refused_before_the_run(tmp_path, value):
 def test_frames_without_vtk_are_refused():
     rc, msg = cli(["simulate", "chain_1d", "--set", "n=5", "--frames", "2"])
     assert rc == 2 and re.search(r"--frames 2 writes its pictures next to the series: add --vtk DIR", msg), msg
+
+
+def test_a_2d_frame_colours_each_bead_by_its_energy(tmp_path):
+    """The top-down frame of a 2-D packing, whose view maps world to pixels exactly (matplotlib:
+    flat colours): the pixel at each bead's centre has that bead's colour on the scale."""
+    from PIL import Image
+
+    from topopt_gran.io.render import picture
+    from topopt_gran.model import lattice
+
+    pk = lattice.square_packing(4, 6, [], striker="centre", v0=0.1)
+    snaps = Snapshots(250)
+    simulate(pk.scene, 5e-5, integrator="verlet", dt=1e-7, observers=[snaps])
+    fr = snaps.result()
+    u, e = fr["u"][-1], fr["energy"][-1]
+    path = render_frame(tmp_path / "f.png", pk.scene, u, e, fr["t"][-1], size=(400, 400), backend="mpl")
+    image = np.asarray(Image.open(path).convert("RGB")).astype(float) / 255
+    beads = [pk.bead(r, c) for r in (1, 2) for c in range(6)]  # the two struck rows, near to far
+    view = picture(pk.scene, size=(400, 400)).view
+    col, row = np.round(view.to_pixel(pk.scene.X[beads] + u[beads])).astype(int).T
+    want = energy_colours(e[beads], e.max())
+    assert e[beads[0]] > 1e3 * e[beads[5]]  # the pulse is near the striker
+    np.testing.assert_allclose(image[row, col], want, atol=3 / 255)
