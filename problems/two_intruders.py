@@ -34,6 +34,9 @@ by the top/bottom walls return to the first intruder after about 24 bead
 transit times; for ``(count - 1) * spacing + 10`` larger than about 20, only
 ``transmitted`` (and ``reflected``) stay uncontaminated by that return --
 raise ``rows`` if the other chains matter.
+
+``F0 > 0`` precompresses the packing as the other square problems do (``problems/_grid.py``,
+docs/precompression.md).
 """
 import numpy as np
 
@@ -42,6 +45,8 @@ from topopt_gran.analysis import EnergyPartition
 from topopt_gran.errors import InputError
 from topopt_gran.model.parameters import Param
 from topopt_gran.model.problem import Problem
+
+from ._grid import F0_SQUARE, precompress_square
 
 LAYOUTS = ("diagonal", "line")
 
@@ -52,6 +57,7 @@ PARAMETERS = {
     "rows": Param("rows of beads (even)", "beads", 6, 1000),
     "cols": Param("columns of beads; 0 = long enough for the layout", "beads", 3, 1000, auto=0),
     "t_end": Param("end time; 0 = 4.5e-5 s per column (cols + 6)", "s", 0.0, 10.0, low_open=True, auto=0.0),
+    "F0": F0_SQUARE,
 }
 BEAD_TRANSIT = 4.5e-5  # s per bead of travel at v0 ~ 0.19 m/s (generous; sets the auto t_end)
 
@@ -62,7 +68,7 @@ def _suffix(k: int) -> str:
 
 def build(layout: str = "diagonal", intruder: str = "tc", spacing: int = 10, count: int = 2,
           v0: float = 0.19, rows: int = 20, cols: int = 0, t_end: float = 0.0,
-          geometry: str = "linearised") -> Problem:
+          geometry: str = "linearised", F0: float = 0.0) -> Problem:
     if layout not in LAYOUTS:
         raise InputError(f"layout={layout!r}: use one of {', '.join(LAYOUTS)}")
     if rows < 6 or rows % 2:
@@ -86,7 +92,7 @@ def build(layout: str = "diagonal", intruder: str = "tc", spacing: int = 10, cou
                              f"(or cols=0 for the automatic length)")
     t_end = t_end or BEAD_TRANSIT * (cols + 6)
     pk = lattice.square_packing(rows, cols, sites, intruder, striker=("row", r), v0=v0, geometry=geometry)
-    sc, b = pk.scene, pk.bead
+    sc, b = precompress_square(pk, F0), pk.bead
     row = lambda i, j0, j1: [b(i, j) for j in range(j0, j1)]  # noqa: E731
     col = lambda j, i0, i1: [b(i, j) for i in range(i0, i1)]  # noqa: E731
     g = {"reflected": row(r, 0, c + 1) + [sc.striker]}
@@ -121,5 +127,6 @@ def build(layout: str = "diagonal", intruder: str = "tc", spacing: int = 10, cou
     trigger = ("right",) if layout == "line" else None
     desc = (f"{rows} x {cols} steel packing, two {intruder} intruders on a diagonal" if layout == "diagonal"
             else f"{rows} x {cols} steel packing, {count} {intruder} intruders in a line, {spacing} apart")
+    desc += f", precompressed by F0 = {F0:g} N" if F0 else ""
     return Problem("two_intruders", sc, t_end, analyses=[EnergyPartition(chains, trigger_walls=trigger)],
                    description=desc)

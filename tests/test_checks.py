@@ -40,7 +40,7 @@ ZERO_MEANS = {(p, "w") for p in ("hex_min_end", "hex_min_center", "hex_max_sides
     ("cube_single_intruder", "design_cells"), ("cube_dispersion", "t_end"), ("cube_dispersion", "x0"),
     ("cube_dispersion", "n_max"), ("cube_dispersion", "w"), ("fcc_material", "w")} | {
     (p, "F0") for p in ("dispersion", "deflection", "layered", "single_intruder", "hex_min_end", "hex_min_center",
-                        "hex_max_sides", "cube_single_intruder", "cube_dispersion", "fcc_material")}
+                        "hex_max_sides", "cube_single_intruder", "cube_dispersion", "fcc_material", "two_intruders")}
 
 
 def assert_refused(argv: list[str], names: str) -> None:

@@ -123,11 +123,14 @@ def test_optimisation_problems_with_F0_have_exact_gradients(problem):
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
 
 
-@pytest.mark.parametrize("problem", ["dispersion", "hex_min_end"])
+AT_REST = {**SMALL, "two_intruders": {"rows": 6, "cols": 14}}
+
+
+@pytest.mark.parametrize("problem", ["dispersion", "hex_min_end", "two_intruders"])
 def test_a_precompressed_packing_at_rest_stays_in_its_static_state(problem):
     """The load on two faces (square) or one (hex) with every wall and contact: an equilibrium of
     the 2-D transient, not only of the static problem's dofs."""
-    assert_stays_at_rest(build_problem(problem, {**SMALL[problem], "F0": 1.0, "t_end": 1e-4}).scene, problem)
+    assert_stays_at_rest(build_problem(problem, {**AT_REST[problem], "F0": 1.0, "t_end": 1e-4}).scene, problem)
 
 
 def todays_scene(problem):
@@ -135,12 +138,14 @@ def todays_scene(problem):
     if problem == "dispersion":
         sites = [(r, c) for r in range(3) for c in range(3)]
         return lattice.square_packing(4, 4, sites, "tc", striker="centre", v0=0.095).scene
+    if problem == "two_intruders":
+        return lattice.square_packing(6, 14, [(2, 9), (3, 10)], "tc", striker=("row", 2), v0=0.19).scene
     return lattice.hex_packing(3, v0=0.155).scene
 
 
-@pytest.mark.parametrize("problem", ["dispersion", "hex_min_end"])
+@pytest.mark.parametrize("problem", ["dispersion", "hex_min_end", "two_intruders"])
 def test_F0_zero_leaves_the_problems_bitwise_unchanged(problem):
-    new = build_problem(problem, {**SMALL[problem], "F0": 0.0}).scene
+    new = build_problem(problem, {**AT_REST[problem], "F0": 0.0}).scene
     old = todays_scene(problem)
     assert new.precompression is None and sorted(new.elements) == sorted(old.elements)
     runs = [simulate(sc, 5e-5, integrator="verlet", observers=[ProbeSignals(np.arange(old.n), "u")])
