@@ -97,6 +97,11 @@ def test_a_resumed_run_ends_where_the_uninterrupted_one_does(tmp_path):
     # the GA's finished run is not repeated: the resumed run screens only the polish's new flips
     ga_archive = json.loads((out / "screen" / "state.json").read_text())["optimizer_state"]["archive"]
     assert len(screen_seen) == resumed.info["screen_analyses"] - len(ga_archive)
+    # a finished run resumed runs nothing and reports the same counts
+    p, fine_seen, screen_seen = problem()
+    again = get_optimizer("screened_bga", **OPTS).run(p, out_dir=out, resume=True, progress=False)
+    assert not fine_seen and not screen_seen
+    assert (again.n_forward, again.info, again.objective) == (straight.n_forward, straight.info, straight.objective)
 
 
 def test_without_a_screening_model_it_says_how_to_get_one():

@@ -111,6 +111,9 @@ class ScreenedGA(ArchiveSearch):
             high, row = move
             f = row[0]
             self._record(ctx, ctx.iteration + 1, high, row, values, fine, coarse, seed)
+        # the last polish step ran designs after the last record: keep them with the final state, so a
+        # resumed finished run finds them (and runs nothing again)
+        ctx.optimizer_state = {"seed": seed, "archive": fine.to_state(), "screen_archive": coarse.to_state()}
         return Outcome(np.where(high, values[1], values[0]), float(f), status,
                        f"{len(ga_archive)} designs screened by the GA, {len(fine)} run on the problem",
                        self._info(problem, ctx, seed, fine, coarse))
