@@ -130,6 +130,18 @@ def test_auto_passes_hedge_only_when_the_sensitivities_rank_poorly(sign, passes)
     assert both.info["passes"] == ["small", "mixed"]  # an explicit setting runs both
 
 
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_finished_search_resumed_runs_nothing_again(tmp_path, sign):
+    """Was: the last step's verified designs were not in the saved state, so resuming a finished
+    run re-ran them (hex_min_end: 506 analyses fresh, 568 after a resume)."""
+    first = get_optimizer("discrete").run(linear_problem(sign), out_dir=tmp_path / "run", progress=False)
+    p = linear_problem(sign)
+    again = get_optimizer("discrete").run(p, out_dir=tmp_path / "run", resume=True, progress=False)
+    assert p.n_forward == 0 and p.n_adjoint == 0
+    assert (again.n_forward, again.n_adjoint, again.objective) == (first.n_forward, first.n_adjoint, first.objective)
+    np.testing.assert_array_equal(again.x, first.x)
+
+
 def test_auto_passes_say_why_no_rank_correlation_was_measured():
     # 2 bits, 4 designs: fewer verified single flips than the rule needs, so it hedges (runs
     # both passes)

@@ -434,6 +434,9 @@ class _Search:
             self.k_construct, self.stale, self.calibration = self.o.candidates, {}, 1.0
             high = self.start()
             f = float(self.evaluate([high])[0, 0])
+        # the last step verified designs after the last record: keep them with the final state, so a
+        # resumed finished run finds them (and runs nothing again)
+        self.ctx.optimizer_state = self.state()
         x, f, info = self.answer(high)
         return Outcome(x, f, status, f"{self.ctx.iteration} moves in {self.pass_index + 1} pass(es), "
                        f"{len(self.archive)} distinct designs verified", info)
