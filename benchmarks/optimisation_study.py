@@ -72,7 +72,8 @@ def command(problem, ov, method, opts, budget, seed, out) -> str:
     parts += [a for k, v in opts.items() for a in ("--option", f"{k}={v}")]
     if seed is not None:
         parts += ["--seed", str(seed)]
-    parts += ["--out", str(out)]
+    out = Path(out)
+    parts += ["--out", str(out.relative_to(ROOT) if out.is_relative_to(ROOT) else out)]  # as typed in the repo
     return " ".join(parts)
 
 
