@@ -74,6 +74,8 @@ def test_square_cell_along_x_is_the_chain_bloch_dispersion(square_packing_cell):
     qx = np.linspace(0.0, math.pi / A_SQ, 15)
     w1 = bloch_dispersion(model, [15], 1, qx)[:, 0]
     w2 = dispersion(square_packing_cell, np.stack([qx, np.zeros_like(qx)], axis=1))[:, 1]
+    print(f"\nsquare cell along x vs the chain's bloch_dispersion: max |w2 - w1| / w_max = "
+          f"{np.max(np.abs(w2 - w1)) / w1.max():.1e}")
     np.testing.assert_allclose(w2, w1, rtol=1e-10, atol=1e-9 * w1.max())
 
 
@@ -88,7 +90,10 @@ def test_hex_cell_is_the_closed_form_at_m_and_k_and_in_the_long_wave_limit():
     ratio = dispersion(cell, [[h, 0.0], [2 * h, 0.0]]) / np.array([[h], [2 * h]])
     cT, cL = (4.0 * ratio[0] - ratio[1]) / 3.0
     cL0, cT0 = math.sqrt(9.0 / 8.0 * k * a * a / m), math.sqrt(3.0 / 8.0 * k * a * a / m)
-    print(f"\nhex cell: c_L = {cL:.6f} m/s vs sqrt(9/8 k a^2/m) = {cL0:.6f} ({cL / cL0 - 1:+.1e}); "
+    errM = np.max(np.abs(wM ** 2 / [2.0 * k / m, 6.0 * k / m] - 1))
+    errK = np.max(np.abs(wK ** 2 / (4.5 * k / m) - 1))
+    print(f"\nhex cell: w^2 at M vs (2k/m, 6k/m) {errM:.1e}, at K vs 9k/2m {errK:.1e}; "
+          f"c_L = {cL:.6f} m/s vs sqrt(9/8 k a^2/m) = {cL0:.6f} ({cL / cL0 - 1:+.1e}); "
           f"c_T = {cT:.6f} vs sqrt(3/8 k a^2/m) = {cT0:.6f} ({cT / cT0 - 1:+.1e})")
     assert cL == pytest.approx(cL0, rel=1e-8) and cT == pytest.approx(cT0, rel=1e-8)
 
