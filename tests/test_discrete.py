@@ -142,6 +142,16 @@ def test_a_finished_search_resumed_runs_nothing_again(tmp_path, sign):
     np.testing.assert_array_equal(again.x, first.x)
 
 
+@pytest.mark.parametrize("name", ["flip_search", "greedy_search"])
+def test_a_finished_baseline_search_resumed_runs_nothing_again(tmp_path, name):
+    """The baselines' last sweep (the one that found no improving move) is in the final state too."""
+    first = get_optimizer(name).run(linear_problem(1.0), out_dir=tmp_path / "run", progress=False)
+    p = linear_problem(1.0)
+    again = get_optimizer(name).run(p, out_dir=tmp_path / "run", resume=True, progress=False)
+    assert p.n_forward == 0
+    assert (again.n_forward, again.objective) == (first.n_forward, first.objective)
+
+
 def test_auto_passes_say_why_no_rank_correlation_was_measured():
     # 2 bits, 4 designs: fewer verified single flips than the rule needs, so it hedges (runs
     # both passes)

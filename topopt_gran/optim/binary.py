@@ -133,6 +133,9 @@ class ArchiveSearch(Optimizer):
                    optimizer_state={"archive": archive.to_state()})
 
     @staticmethod
-    def finish(high, f: float, values, archive: Archive, status: str, message: str) -> Outcome:
+    def finish(ctx: RunContext, high, f: float, values, archive: Archive, status: str, message: str) -> Outcome:
+        # the last sweep ran designs after the last record (none of them improved): keep them with the
+        # final state, so a resumed finished run finds them and runs nothing again
+        ctx.optimizer_state = {**ctx.optimizer_state, "archive": archive.to_state()}
         return Outcome(np.where(high, values[1], values[0]), float(f), status, message,
                        {"distinct_designs": len(archive)})

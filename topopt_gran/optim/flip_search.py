@@ -36,7 +36,7 @@ class FlipSearch(ArchiveSearch):
             high, row = move
             f = row[0]
             self.record(ctx, ctx.iteration + 1, high, row, values, archive)
-        return self.finish(high, f, values, archive, status, f"{len(archive)} distinct designs run")
+        return self.finish(ctx, high, f, values, archive, status, f"{len(archive)} distinct designs run")
 
     @staticmethod
     def _best_move(ctx, archive, values, high, f):

@@ -48,5 +48,5 @@ class GreedySearch(ArchiveSearch):
             if total_violation(ctx, high, values) <= FEAS_TOL and ctx.constraints:
                 status = "converged: feasible"
                 break
-        return self.finish(high, f, values, archive, status,
+        return self.finish(ctx, high, f, values, archive, status,
                            f"{int(high.sum())} units high, {len(archive)} distinct designs run")
