@@ -107,6 +107,28 @@ def test_cube_dispersion_targets_the_far_face_and_budgets_intruders():
     np.testing.assert_allclose(spec.x0, (5 + (N - 5) * X_MIN) / N, rtol=1e-15)
 
 
+@pytest.mark.parametrize("n, K", [(10, 3), (8, 2), (6, 2)])
+def test_cube_dispersion_educated_guess_is_a_symmetric_pyramid_pointing_at_the_striker(n, K):
+    prob = build_problem("cube_dispersion", {"n": n, "guess_k": K})
+    sc = prob.scene
+    idx = sc.groups["educated_guess"]
+    X, axis = sc.X[idx], sc.X[sc.striker]
+    assert len(idx) == 8 * K - 2
+    for op in (L.Rotation4(0, tuple(axis)), L.Mirror(1, float(axis[1]))):  # the guess maps onto itself
+        d = np.linalg.norm(op(X)[:, None] - X[None], axis=2)
+        assert d.min(axis=1).max() < 1e-9 * np.abs(X).max()
+    on_axis = np.linalg.norm(X[:, 1:] - axis[1:], axis=1) < 1e-9
+    apex = X[np.argmin(X[:, 0])]
+    assert on_axis[np.argmin(X[:, 0])] and np.sum(np.isclose(X[:, 0], apex[0])) == 1  # one apex, on the axis
+    assert apex[0] > axis[0]  # in front of the striker
+    assert on_axis.sum() == 2  # the apex and the centre of the back side
+    spec = prob.optimization
+    x = spec.benchmarks[f"educated guess ({8 * K - 2})"]
+    placed = sc.sites[spec.parametrisation.map.P["xi"] @ x > 0.5]  # the design holds exactly these sites
+    np.testing.assert_array_equal(np.sort(placed), np.sort(idx))
+    assert set(np.unique(x)) <= {1.0, X_MIN}
+
+
 def test_fcc_material_centre_is_the_centre_bead_and_its_12_neighbours():
     prob = build_problem("fcc_material", {"n": 5, "target": "centre"})
     sc = prob.scene
