@@ -114,6 +114,20 @@ def test_walls_touch_each_face_and_leave_the_opening_for_the_striker():
     assert axis[0] == sc.striker and list(axis[1:]) == [pk.crystal.bead(i, 2, 2) for i in range(n)]
 
 
+@pytest.mark.parametrize("direction, opened", [("[100]", {"left"}), ("[111]", {"left", "bottom", "back"})])
+def test_the_opening_is_only_in_the_walls_the_striker_comes_through(direction, opened):
+    """A corner bead struck along [100] keeps its contacts with the bottom and back walls (was: the
+    struck bead lost its contact with every wall); along [111] the striker passes all three."""
+    n = 4
+    pk = L.crystal_packing("sc", (n, n, n), aim=("bead", (0, 0, 0)), direction=direction, v0=0.1)
+    walls, corner = pk.scene.elements["walls"], pk.crystal.bead(0, 0, 0)
+    assert pk.targets == [corner]
+    for face, idx in walls.tags.items():
+        touching = corner in walls.nodes[idx, 0]
+        assert touching == (face in ("bottom", "back") and face not in opened), face
+        assert len(idx) == n * n - (face in opened and face in ("left", "bottom", "back"))
+
+
 def test_a_striker_aimed_at_a_site_touches_the_four_beads_around_it():
     cr = L.crystal("sc", 4, 4, 4, R)
     pk = L.crystal_packing("sc", (4, 4, 4), site_kind="cube", aim=("site", 0), direction="[100]")

@@ -196,7 +196,8 @@ def build_scene(lay: Layout, walls: dict[str, Wall] | None = None, wall_material
                 no_wall_contact=(), geometry: str = "linearised", touch_tol: float = 1e-9) -> Scene:
     """Turn a layout into a scene: every touching pair becomes a Hertz contact,
     every particle touching a wall a wall contact (except ``no_wall_contact``,
-    e.g. the bead behind the striker's opening)."""
+    e.g. the bead behind the striker's opening: particles, left out of every wall, or
+    ``{wall name: particles}``, left out of those walls only)."""
     if geometry not in GEOMETRIES:
         raise InputError(f"geometry={geometry!r}: use one of {', '.join(GEOMETRIES)}")
     scene = scene_from_layout(np.array(lay.X), lay.R, lay.material, kind=np.array(lay.kind, dtype=object))
@@ -209,7 +210,9 @@ def build_scene(lay: Layout, walls: dict[str, Wall] | None = None, wall_material
         data={"e": e, "delta0": np.zeros(len(pairs)), "Rsum": R[pairs[:, 0]] + R[pairs[:, 1]]},
     )
     if walls:
-        scene.elements["walls"] = wall_group(scene, walls, wall_material, set(no_wall_contact), touch_tol)
+        exclude = ({k: set(v) for k, v in no_wall_contact.items()} if isinstance(no_wall_contact, dict)
+                   else set(no_wall_contact))
+        scene.elements["walls"] = wall_group(scene, walls, wall_material, exclude, touch_tol)
     striker = [i for i, k in enumerate(lay.kind) if k == "striker"]
     scene.striker = striker[0] if striker else None
     return scene
@@ -228,14 +231,15 @@ def touching_pairs(X: np.ndarray, R: np.ndarray, tol: float = 1e-9) -> np.ndarra
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))].astype(np.int64)
 
 
-def wall_group(scene: Scene, walls: dict[str, Wall], material: str, exclude: set, tol: float) -> ElementGroup:
+def wall_group(scene: Scene, walls: dict[str, Wall], material: str, exclude: set | dict, tol: float) -> ElementGroup:
     mat = get_material(material)
     nodes, normals, tags = [], [], {}
     for name, w in walls.items():
         nrm = w.normal / np.linalg.norm(w.normal)
         dist = (w.point - scene.X) @ nrm  # centre-to-wall distance
         touch = np.flatnonzero(np.abs(dist - scene.props.R) <= tol * scene.props.R)
-        touch = [int(i) for i in touch if i not in exclude]
+        skip = exclude.get(name, ()) if isinstance(exclude, dict) else exclude
+        touch = [int(i) for i in touch if i not in skip]
         tags[name] = np.arange(len(nodes), len(nodes) + len(touch))
         nodes += touch
         normals += [nrm] * len(touch)

@@ -423,12 +423,25 @@ class CrystalPacking:
     targets: list
 
 
+def opening(walls: dict | None, lay: Layout, striker: int, targets) -> dict:
+    """What the walls leave out, ``{wall name: particles}``: the striker's opening -- its targets, in
+    the walls it comes through (its centre within its radius of the wall's plane, or beyond it) --
+    and the striker itself, which is outside the container (aimed at an edge bead it would touch
+    the side walls' planes). The targets keep their contacts with every other wall: a corner bead
+    struck along [100] still rests on its side walls."""
+    c, r = np.asarray(lay.X[striker], float), float(lay.R[striker])
+    crossed = {k for k, w in (walls or {}).items()
+               if (np.asarray(w.point) - c) @ (w.normal / np.linalg.norm(w.normal)) < r}
+    return {k: {striker} | (set(targets) if k in crossed else set()) for k in (walls or {})}
+
+
 def crystal_packing(lattice: str = "sc", counts=(5, 5, 5), *, R: float = BEAD_RADIUS, material: str = "steel",
                     site_kind: str | None = None, intruders=(), intruder_material: str = "tc",
                     aim=("bead", (0, 2, 2)), direction="[100]", v0: float = 0.1, walls=tuple(FACES),
                     wall_material: str = "delrin", geometry: str = "linearised") -> CrystalPacking:
     """A crystal with intruders at the ``site_kind`` sites ``intruders`` (site indices), a striker and
-    walls on the faces ``walls`` (the striker's targets get no wall contact: the opening).
+    walls on the faces ``walls`` (the striker's targets get no contact with the wall it comes through:
+    the opening, ``opening``).
 
     ``aim``: ``("bead", (i, j, k))`` (a bead label), ``("site", m)`` (a site index; needs
     ``site_kind``) or a point ``(x, y, z)``; the striker moves along ``direction`` at ``v0``.
@@ -447,7 +460,8 @@ def crystal_packing(lattice: str = "sc", counts=(5, 5, 5), *, R: float = BEAD_RA
     d = lattice_direction(direction)
     striker, targets = aim_striker(lay, _aim_point(cr, sites, aim), d, cr.R, material)
     wall_set = face_walls(cr.X, cr.R, walls) if walls else None
-    scene = build_scene(lay, wall_set, wall_material, no_wall_contact=targets, geometry=geometry)
+    scene = build_scene(lay, wall_set, wall_material, no_wall_contact=opening(wall_set, lay, striker, targets),
+                        geometry=geometry)
     scene.velocity0[striker] = v0 * d
     scene.groups.update({f"face_{k}": v for k, v in face_groups(cr.X, cr.R).items()})
     scene.groups["impact_axis"] = line_group(scene.X, scene.X[striker], d, cr.R)
