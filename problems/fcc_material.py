@@ -16,6 +16,11 @@ modulus; the nested p-norm of the total energy of the target beads over the inpu
 packing's centre: the centre bead and its 12 neighbours). Benchmarks: uniform steel, uniform PTFE. ``F0``: the precompression of ``cube_single_intruder`` (the
 left, top and front faces pushed against the right, bottom and back walls; in FCC every contact
 has a component along two axes, so each load spreads into the others).
+
+Recommended optimiser (what ``optimize`` runs when none is named): ``screened_bga``, as for the
+hexagonal problems: the adjoint's flip sensitivities do not rank steel/PTFE flips here (Spearman
+0.010 over 352 moves) while the transient at 4x the step ranks archived designs with 0.9996; at
+about the same cost it ends 15 % below the discrete search (docs/problems/fcc_material.md).
 """
 from __future__ import annotations
 
@@ -58,7 +63,7 @@ def build(n: int = 9, target: str = "far_face", v0: float = 0.155, t_end: float 
     sc.groups["far_face"] = sc.groups["face_right"]
     sc.groups["centre"] = beads[np.linalg.norm(sc.X[beads] - centre, axis=1) <= 2 * pk.crystal.R * (1 + 1e-9)]
     spec = material_spec(sc, param, {1.0: sc.groups[target]}, w=w, E0_ratio=E0_ratio, S=S, T=T, mode="pnorm",
-                         integrator=integrator, dt=dt, time=time)
+                         integrator=integrator, dt=dt, time=time, optimizer="screened_bga")
     return Problem("fcc_material", sc, t_end, optimization=spec,
                    description=f"{n} x {n} x {n} FCC packing ({len(beads)} beads), steel/PTFE material design: "
                                f"minimise the peak energy of the {target.replace('_', ' ')}" + precompressed(F0))

@@ -145,6 +145,17 @@ def test_the_hexagonal_problems_recommend_it_and_optimize_runs_it_when_none_is_n
                     out=tmp_path / "d", progress=False, pictures=False)["optimizer"] == "discrete"
 
 
+@pytest.mark.parametrize("name", ["hex_min_end", "hex_min_center", "hex_max_sides", "fcc_material"])
+def test_the_material_problems_recommend_it(name):
+    """The steel/PTFE problems, whose flips the adjoint does not rank (docs/optimisers.md); the
+    intruder problems keep the discrete search."""
+    from topopt_gran.model.problem import build_problem
+
+    assert build_problem(name).optimization.optimizer == "screened_bga"
+    for other in ("dispersion", "deflection", "cube_dispersion"):
+        assert build_problem(other).optimization.optimizer in (None, "discrete")
+
+
 def test_the_command_line_runs_the_recommended_optimiser_with_its_options(tmp_path, capsys):
     from topopt_gran.cli.app import main
 
