@@ -1,0 +1,341 @@
+"""Speed of the explicit forward run from 20 x 20 to 200 x 200 square packings, against a plain numba loop (issue 18).
+
+Scenes: square packings (steel beads, Delrin walls, centred striker at 0.095 m/s, linearised
+Hertz contacts), each with no intruder (``none``) and with a TC intruder in every site (``all``,
+the `dispersion` scene with every site on). Per scene, in one run:
+
+- ``bare``: velocity Verlet at dt = 5e-8 s through ``simulate`` (no observer, no energy drift):
+  us/step, particle-steps/s and contact updates/s (contacts x steps / s);
+- ``obs``: the same with the `dispersion` response recorded (the nested p-norm of the
+  last-column beads' energy, an observer): its cost relative to ``bare`` (goal <= 10 %);
+- ``naive``: the same steps by the straightforward numba loop written below (one loop over the
+  contacts with a branch and a scatter-add, the state updated in place, nothing recorded):
+  ``bare`` / ``naive`` speed-up (goal >= 3);
+- ``newmark``: the compiled Newmark step (dt = 1e-6 s) in Verlet steps (goal <= 3);
+- ``gradient``: the Verlet gradient of the response (``transient_gradient``, history ``auto``)
+  over its forward run with the response (goal <= 2), and its peak traced memory (tracemalloc:
+  numpy's and Python's allocations) against the forward run's;
+- ``lammps``: LAMMPS (``pair_style granular``, Hertz, no damping; ``topopt_gran.io.lammps``, one
+  rank) over ours on the same packing without walls and with exact geometry (what the export
+  maps), LAMMPS's ``Loop time`` / our stepping time; null if ``lmp`` is not on PATH;
+- the rate at each size relative to the smallest (goal >= 90 % at 200 x 200).
+
+Then cold vs warm for the first transient in a new process (20 x 20, all sites; the subprocess
+jobs of ``benchmarks/cold_start.py``). Every time is the minimum over ``--repeat`` rounds of the
+measures interleaved (the machine is shared: the minimum is the least disturbed run), and the
+ratios come from the same run. A quick run (``--sizes 20,50 --updates 1e7 --repeat 2``) takes
+about a minute; the default about five.
+
+    .venv/bin/python benchmarks/speed.py [--sizes 20,50,100,200] [--kinds none,all] [--updates 5e7]
+        [--repeat 3] [--no-gradient] [--no-newmark] [--no-cold]
+"""
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+import tracemalloc
+
+import numpy as np
+from numba import njit
+
+from cold_start import _run as cold_start_child  # benchmarks/cold_start.py, beside this file
+from topopt_gran.adjoint.gradient import transient_gradient
+from topopt_gran.io.lammps import lammps_binary, run_lammps
+from topopt_gran.model import lattice
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.simulate import simulate
+
+DT = {"verlet": 5e-8, "newmark": 1e-6}
+GOALS = {"updates/s": 5e8, "naive ratio": 3.0, "obs cost": 0.10, "newmark steps": 3.0,
+         "gradient ratio": 2.0, "rate kept": 0.90}
+
+
+# --- the scenes --------------------------------------------------------------------------
+def packing(n: int, kind: str, **options):
+    """``n x n`` packing with no intruder (``none``) or one in every site (``all``)."""
+    sites = [(r, c) for r in range(n - 1) for c in range(n - 1)] if kind == "all" else []
+    return lattice.square_packing(n, n, sites, "tc", striker="centre", v0=0.095, **options)
+
+
+def response(pk):
+    """The `dispersion` objective: the peak (S = T = 8) energy of the last-column beads."""
+    last = np.array([pk.bead(r, pk.cols - 1) for r in range(pk.rows)])
+    return NestedPNorm([Target(ParticleEnergy(last))], S=8, T=8)
+
+
+def n_contacts(system) -> int:
+    return sum(len(bg.group) for bg in system.groups)
+
+
+# --- the straightforward loop ------------------------------------------------------------
+@njit(cache=True)
+def _naive_force(u, si, sj, se, sd, sA, wi, wn, wd, wA, f):
+    """One loop over the sphere contacts and one over the wall contacts, branch and scatter-add."""
+    for k in range(si.shape[0]):
+        i, j = si[k], sj[k]
+        s = sd[k] + (u[i, 0] - u[j, 0]) * se[k, 0] + (u[i, 1] - u[j, 1]) * se[k, 1]
+        if s > 0.0:
+            F = sA[k] * s * np.sqrt(s)
+            f[i, 0] += F * se[k, 0]
+            f[i, 1] += F * se[k, 1]
+            f[j, 0] -= F * se[k, 0]
+            f[j, 1] -= F * se[k, 1]
+    for k in range(wi.shape[0]):
+        i = wi[k]
+        s = wd[k] + u[i, 0] * wn[k, 0] + u[i, 1] * wn[k, 1]
+        if s > 0.0:
+            F = wA[k] * s * np.sqrt(s)
+            f[i, 0] += F * wn[k, 0]
+            f[i, 1] += F * wn[k, 1]
+
+
+@njit(cache=True)
+def _naive_verlet(u, v, a, minv, dt, steps, si, sj, se, sd, sA, wi, wn, wd, wA):
+    """``steps`` velocity-Verlet steps in place (``minv``: free / M per dof)."""
+    f = np.zeros_like(u)
+    for _ in range(steps):
+        for i in range(u.shape[0]):
+            for c in range(2):
+                v[i, c] += 0.5 * dt * a[i, c]
+                u[i, c] += dt * v[i, c]
+                f[i, c] = 0.0
+        _naive_force(u, si, sj, se, sd, sA, wi, wn, wd, wA, f)
+        for i in range(u.shape[0]):
+            for c in range(2):
+                a[i, c] = -f[i, c] * minv[i, c]
+                v[i, c] += 0.5 * dt * a[i, c]
+
+
+def naive_data(system):
+    """The contact arrays of the 2-D sphere and wall groups, in the user's numbering."""
+    by_type = {"hertz_sphere": None, "hertz_wall": None}
+    for bg in system.groups:
+        if bg.etype.name not in by_type or by_type[bg.etype.name] is not None:
+            raise SystemExit(f"naive loop: unexpected element group {bg.etype.name}")
+        g = bg.group
+        axis = g.data["e"] if bg.etype.name == "hertz_sphere" else g.data["n"]
+        by_type[bg.etype.name] = (g.nodes, np.ascontiguousarray(axis, float), g.data["delta0"].astype(float),
+                                  np.ascontiguousarray(bg.params[:, 0]))
+    (sn, se, sd, sA), (wn, wax, wd, wA) = by_type["hertz_sphere"], by_type["hertz_wall"]
+    return (sn[:, 0].copy(), sn[:, 1].copy(), se, sd, sA, wn[:, 0].copy(), wax, wd, wA)
+
+
+def naive_run(system, scene, steps: int) -> float:
+    """Wall time of ``steps`` Verlet steps of the straightforward loop from the scene's start."""
+    n, d = system.n, system.dim
+    u, v = np.zeros((n, d)), scene.velocity0.astype(float).reshape(n, d).copy()
+    data = naive_data(system)
+    f = np.zeros((n, d))
+    _naive_force(u, *data, f)
+    minv = (system.free / system.M).reshape(n, d)
+    a = -f * minv
+    t0 = time.perf_counter()
+    _naive_verlet(u, v, a, minv, DT["verlet"], steps, *data)
+    return time.perf_counter() - t0
+
+
+# --- the measures ------------------------------------------------------------------------
+def forward(system, scene, steps: int, observers=(), integrator="verlet") -> float:
+    run = simulate(scene, steps * DT[integrator], integrator, DT[integrator], observers=observers, system=system,
+                   energy_drift=False, stability_check="off", preflight=False)
+    return run.wall_time_s
+
+
+def gradient(system, pk, steps: int):
+    """``(gradient wall time, its peak traced bytes, forward-with-response peak traced bytes)``."""
+    t_end = steps * DT["verlet"]
+    t0 = time.perf_counter()
+    transient_gradient(pk.scene, response(pk), t_end, "verlet", DT["verlet"])
+    wall = time.perf_counter() - t0
+    peaks = []
+    for job in (lambda: transient_gradient(pk.scene, response(pk), t_end, "verlet", DT["verlet"]),
+                lambda: forward(system, pk.scene, steps, [response(pk)])):
+        tracemalloc.start()
+        job()
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+    return wall, peaks[0], peaks[1]
+
+
+def warm_up(system, pk, args):
+    """Short runs of every job: compile (or load) the loops outside the timings."""
+    forward(system, pk.scene, 20)
+    forward(system, pk.scene, 20, [response(pk)])
+    naive_run(system, pk.scene, 20)
+    if args.newmark:
+        forward(system, pk.scene, 5, integrator="newmark")
+    if args.gradient:
+        transient_gradient(pk.scene, response(pk), 20 * DT["verlet"], "verlet", DT["verlet"])
+
+
+def measure_scene(n: int, kind: str, args) -> dict:
+    pk = packing(n, kind)
+    system = System(pk.scene)
+    contacts = n_contacts(system)
+    steps = max(20, int(args.updates / contacts))
+    jobs = {"bare": lambda: forward(system, pk.scene, steps),
+            "obs": lambda: forward(system, pk.scene, steps, [response(pk)]),
+            "naive": lambda: naive_run(system, pk.scene, steps)}
+    nm_steps = max(5, steps // 50)
+    if args.newmark:
+        jobs["newmark"] = lambda: forward(system, pk.scene, nm_steps, integrator="newmark")
+    gsteps = max(20, steps // 4)
+    if args.gradient:
+        jobs["fwd+resp"] = lambda: forward(system, pk.scene, gsteps, [response(pk)])
+        jobs["gradient"] = lambda: gradient(system, pk, gsteps)[0]
+    warm_up(system, pk, args)
+    best = {name: float("inf") for name in jobs}
+    for _ in range(args.repeat):
+        for name, job in jobs.items():
+            best[name] = min(best[name], job())
+    row = {"n": n, "kind": kind, "bodies": system.n, "contacts": contacts, "steps": steps,
+           **{f"{k} s": v for k, v in best.items()}}
+    row["bare us/step"] = 1e6 * best["bare"] / steps
+    row["particle-steps/s"] = system.n * steps / best["bare"]
+    row["updates/s"] = contacts * steps / best["bare"]
+    row["naive updates/s"] = contacts * steps / best["naive"]
+    row["naive ratio"] = best["naive"] / best["bare"]
+    row["obs cost"] = best["obs"] / best["bare"] - 1.0
+    if args.newmark:
+        row["newmark steps"] = (best["newmark"] / nm_steps) / (best["bare"] / steps)
+    if args.gradient:
+        _, peak_grad, peak_fwd = gradient(system, pk, gsteps)
+        row["gradient ratio"] = best["gradient"] / best["fwd+resp"]
+        row["gradient MB"], row["forward MB"] = peak_grad / 1e6, peak_fwd / 1e6
+        row["gradient steps"] = gsteps
+    row["lammps"] = lammps_ratio(n, kind, steps, args.repeat) if lammps_binary() else None
+    return row
+
+
+def lammps_ratio(n: int, kind: str, steps: int, repeat: int) -> float:
+    """LAMMPS's loop time over ours, same wall-less exact-geometry packing, same steps and dt."""
+    sc = packing(n, kind, walls=False, geometry="exact").scene
+    system = System(sc)
+    forward(system, sc, 20)
+    ours = min(forward(system, sc, steps) for _ in range(repeat))
+    theirs = min(run_lammps(sc, steps * DT["verlet"], DT["verlet"], dump=False).loop_time_s for _ in range(repeat))
+    return theirs / ours
+
+
+def lammps_note() -> str:
+    found = lammps_binary()
+    if found is None:
+        return "lammps: null (no `lmp` on PATH, nor $TOPOPT_GRAN_LMP: LAMMPS is not installed)"
+    return (f"lammps ({found}, one rank): its loop time / ours on the same packing without walls, exact "
+            "geometry (> 1: ours faster)")
+
+
+def cold_vs_warm(steps: int) -> dict:
+    """First transient in a new process on an empty and on a filled loop cache, and warm, for the
+    Verlet forward run and gradient (the child jobs of benchmarks/cold_start.py)."""
+    out = {}
+    for job in ("forward", "gradient"):
+        with tempfile.TemporaryDirectory(prefix="topopt_gran_loops_") as cache:
+            args = ["--child", "verlet", job, "--steps", str(steps), "--warm", "2"]
+            cold, cached = cold_start_child(args, cache), cold_start_child(args, cache)
+        out[job] = (cold["first"], cached["first"], min(cold["warm"], cached["warm"]))
+    return out
+
+
+# --- the report --------------------------------------------------------------------------
+def _verdict(value, goal, larger_is_better: bool) -> str:
+    return "met" if (value >= goal if larger_is_better else value <= goal) else "missed"
+
+
+def report(rows, args):
+    print(f"explicit speed, minimum of {args.repeat} rounds; load average at the start: "
+          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    head = (f"{'scene':>12} {'bodies':>7} {'contacts':>8} {'steps':>6} {'us/step':>8} {'part-st/s':>9} "
+            f"{'updates/s':>9} {'vs naive':>8} {'obs cost':>8} {'newmark':>7} {'grad/fwd':>8} "
+            f"{'grad MB':>7} {'fwd MB':>6} {'lammps':>6}")
+    print(head)
+    for r in rows:
+        def opt(key, fmt):
+            return format(r[key], fmt) if key in r else "-"
+        print(f"{str(r['n']) + 'x' + str(r['n']) + ' ' + r['kind']:>12} {r['bodies']:>7} {r['contacts']:>8} "
+              f"{r['steps']:>6} {r['bare us/step']:>8.2f} {r['particle-steps/s']:>9.3g} {r['updates/s']:>9.3g} "
+              f"{r['naive ratio']:>8.2f} {100 * r['obs cost']:>7.1f}% {opt('newmark steps', '7.2f'):>7} "
+              f"{opt('gradient ratio', '8.2f'):>8} {opt('gradient MB', '7.1f'):>7} {opt('forward MB', '6.1f'):>6} "
+              f"{'null' if r['lammps'] is None else format(r['lammps'], '.2f'):>6}")
+    print("us/step, part-st/s (particle-steps/s), updates/s (contact updates/s): the bare Verlet forward; "
+          "vs naive: the straightforward numba loop's time / ours; obs cost: the `dispersion` response's "
+          "extra time; newmark: a Newmark step (dt 1e-6) in Verlet steps; grad/fwd: Verlet gradient / "
+          "forward with the response (grad MB, fwd MB: their peak traced memory)")
+    print(lammps_note())
+    _rate_kept(rows)
+    _goals(rows)
+
+
+def _rate_kept(rows):
+    for kind in sorted({r["kind"] for r in rows}):
+        mine = [r for r in rows if r["kind"] == kind]
+        if len(mine) > 1:
+            first = mine[0]
+            kept = ", ".join(f"{r['n']}x{r['n']} {r['updates/s'] / first['updates/s']:.0%}" for r in mine[1:])
+            print(f"rate ({kind}) relative to {first['n']}x{first['n']}: {kept}")
+
+
+def _goals(rows):
+    big = [r for r in rows if r["kind"] == "all"] or rows
+    checks = [("bare forward >= 5e8 contact updates/s (all sites)", min(r["updates/s"] for r in big),
+               GOALS["updates/s"], True),
+              (">= 3x the straightforward loop (all sites)", min(r["naive ratio"] for r in big),
+               GOALS["naive ratio"], True),
+              ("observers <= 10 % of a bare run", max(r["obs cost"] for r in rows), GOALS["obs cost"], False)]
+    if all("newmark steps" in r for r in rows):
+        checks.append(("Newmark step <= 3 Verlet steps", max(r["newmark steps"] for r in rows),
+                       GOALS["newmark steps"], False))
+    if all("gradient ratio" in r for r in rows):
+        checks.append(("Verlet gradient <= 2x forward", max(r["gradient ratio"] for r in rows),
+                       GOALS["gradient ratio"], False))
+    for kind in sorted({r["kind"] for r in rows}):
+        mine = [r for r in rows if r["kind"] == kind]
+        if len(mine) > 1:
+            checks.append((f"rate at {mine[-1]['n']}x{mine[-1]['n']} >= 90 % of {mine[0]['n']}x{mine[0]['n']} "
+                           f"({kind})", mine[-1]["updates/s"] / mine[0]["updates/s"], GOALS["rate kept"], True))
+    for name, value, goal, larger in checks:
+        print(f"goal: {name}: worst {value:.3g} -> {_verdict(value, goal, larger)}")
+
+
+def report_cold(cold, steps):
+    print(f"cold vs warm, 20x20 all sites, {steps} Verlet steps, seconds (first transient in a new process)")
+    for job, (no_cache, cached, warm) in cold.items():
+        extra = cached - warm
+        print(f"  {job:<8} cold, no cache {no_cache:.3f}  cold, cached {cached:.3f}  warm {warm:.3f}  "
+              f"cached - warm {extra:.3f} -> {_verdict(extra, 0.3, False)} (goal <= 0.3 s)")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="20,50,100,200", help="packing sizes n (n x n beads), comma-separated")
+    ap.add_argument("--kinds", default="none,all", help="none (no intruder) and/or all (every site filled)")
+    ap.add_argument("--updates", type=float, default=5e7,
+                    help="contact updates per timed run: sets the steps per scene (default 5e7)")
+    ap.add_argument("--repeat", type=int, default=3, help="interleaved rounds; the minimum counts (default 3)")
+    ap.add_argument("--no-gradient", dest="gradient", action="store_false", help="skip the gradient columns")
+    ap.add_argument("--no-newmark", dest="newmark", action="store_false", help="skip the Newmark column")
+    ap.add_argument("--no-cold", dest="cold", action="store_false", help="skip cold vs warm")
+    ap.add_argument("--json", help="also write the rows to this file")
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    kinds = args.kinds.split(",")
+    if any(n % 2 or n < 4 for n in sizes) or set(kinds) - {"none", "all"}:
+        ap.error("sizes must be even numbers >= 4 (centred striker); kinds: none, all")
+    rows = []
+    for kind in kinds:
+        for n in sizes:
+            rows.append(measure_scene(n, kind, args))
+            print(f"{n}x{n} {kind} done", file=sys.stderr)
+    report(rows, args)
+    if args.cold:
+        report_cold(cold_vs_warm(200), 200)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
