@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from topopt_gran.errors import InputError
 from topopt_gran.model.element import ElementGroup, ElementType
 
 
@@ -29,6 +30,20 @@ def hertz_stiffness(A, delta):
 @njit(cache=True, inline="always")
 def hertz_energy(A, delta):
     return 0.4 * A * delta * delta * np.sqrt(delta) if delta > 0.0 else 0.0
+
+
+#: Node indices the compiled kernels take: unsigned, so numba indexes with no negative-index
+#: wraparound test (1.3-1.4x the contact rate of int64 indices, benchmarks/speed.py); 32 bits
+#: halve the connectivity's memory traffic. The arithmetic is the same, so are the results.
+KERNEL_INDEX = np.uint32
+
+
+def kernel_nodes(nodes: np.ndarray) -> np.ndarray:
+    """``nodes`` as the compiled kernels' contiguous unsigned indices (``KERNEL_INDEX``)."""
+    if nodes.size and int(nodes.max()) >= np.iinfo(KERNEL_INDEX).max:
+        raise InputError(f"{int(nodes.max()) + 1} particles: the compiled contact kernels index at most "
+                         f"{np.iinfo(KERNEL_INDEX).max} particles; split the scene")
+    return np.ascontiguousarray(nodes, dtype=KERNEL_INDEX)
 
 
 def prefactor_and_grad(Ei, nui, Ri, Ej, nuj, Rj):

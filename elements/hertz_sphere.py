@@ -18,7 +18,7 @@ from numba import njit
 from topopt_gran.errors import InputError
 from topopt_gran.model.element import CompiledKernels, ElementType, register
 
-from ._hertz import HertzContact, hertz_energy, hertz_force, hertz_stiffness, prefactor_and_grad
+from ._hertz import HertzContact, hertz_energy, hertz_force, hertz_stiffness, kernel_nodes, prefactor_and_grad
 
 
 # ---------------------------------------------------------------------------
@@ -297,7 +297,7 @@ class HertzSphere(HertzContact):
         kernel(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, out)
 
     def compiled(self, group, params, X):
-        data = (group.nodes, np.ascontiguousarray(group.data["e"], dtype=float),
+        data = (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["e"], dtype=float),
                 np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
         if X.shape[1] == 2:
             return CompiledKernels(_lin_add_force_2d, _lin_adjoint_acc_2d, data)
@@ -411,7 +411,8 @@ class HertzSphereExact(HertzSphere):
     def compiled(self, group, params, X):
         """The force kernel only: explicit runs step compiled, the adjoint sweeps in Python."""
         Rsum, d0 = self._static(group)
-        data = (np.ascontiguousarray(X, dtype=float), group.nodes, np.ascontiguousarray(Rsum, dtype=float),
+        data = (np.ascontiguousarray(X, dtype=float), kernel_nodes(group.nodes),
+                np.ascontiguousarray(Rsum, dtype=float),
                 np.ascontiguousarray(d0, dtype=float), np.ascontiguousarray(params[:, 0]))
         return CompiledKernels(_exact_add_force, None, data)
 

@@ -15,7 +15,7 @@ from numba import njit
 
 from topopt_gran.model.element import CompiledKernels, register
 
-from ._hertz import HertzContact, hertz_energy, hertz_stiffness, prefactor_and_grad
+from ._hertz import HertzContact, hertz_energy, hertz_stiffness, kernel_nodes, prefactor_and_grad
 
 
 @njit(cache=True, inline="always")
@@ -154,7 +154,7 @@ class HertzWall(HertzContact):
         _wall_stiffness_product(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], w, out)
 
     def compiled(self, group, params, X):
-        data = (group.nodes, np.ascontiguousarray(group.data["n"], dtype=float),
+        data = (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["n"], dtype=float),
                 np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
         return CompiledKernels(_wall_add_force, _wall_adjoint_acc, data)
 

@@ -188,9 +188,37 @@ def block_rows(ndof: int) -> int:
     return max(8, min(256, 2**19 // max(ndof, 1)))
 
 
+#: Steps per compiled call of a run nobody observes (no rows kept: the size only sets how often
+#: the progress bar moves and how much a NaN/inf costs to locate).
+BARE_STEPS = 4096
+
+
+def _run_bare(integ, system, state, dt, n_steps, bar, label):
+    """A run with no observer, recorder or hook, by ``integ.advance`` (no states kept): the last
+    state, or None (and nothing stepped) if the integrator has no such loop."""
+    n = 0
+    while n < n_steps:
+        m = min(BARE_STEPS, n_steps - n)
+        done = integ.advance(system, state, dt, m)
+        if done is None:
+            return None
+        state, n_ok = done
+        if n_ok < m:
+            raise _instability(label, n + n_ok + 1, state.t + dt, dt)
+        n += m
+        if bar is not None:
+            bar.update(m)
+    return state
+
+
 def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
     """Compiled blocks of steps; the observers see each block (or its rows) as it is done:
-    ``(last state, Newton iterations over the run)`` (a block's last state carries its own)."""
+    ``(last state, Newton iterations over the run)`` (a block's last state carries its own).
+    A run that nobody reads steps without keeping states (``_run_bare``)."""
+    if not obs and hook is None and recorder is None:
+        last = _run_bare(integ, system, state, dt, n_steps, bar, label)
+        if last is not None:
+            return last, 0
     rows = min(block_rows(system.ndof), n_steps)
     lend = None if recorder is None else recorder.block_buffers  # a history that keeps the blocks it lends
     buffers = None if lend is not None else new_block(rows, system.ndof)

@@ -80,8 +80,8 @@ class Integrator:
     per particle and step (``topopt_gran.solve.limits``; None: unknown); ``implicit``.
 
     Behaviour: ``init`` and ``step`` (required); ``blocked``/``step_block``, compiled block
-    stepping, and ``adjoint``, the backward sweep, are optional: the defaults here say "not
-    available", so callers ask, never sniff. An integrator holds its settings and at most the
+    stepping, ``advance``, compiled stepping that keeps no states, and ``adjoint``, the backward
+    sweep, are optional: the defaults here say "not available", so callers ask, never sniff. An integrator holds its settings and at most the
     workspace of the run it steps (a factorisation); statistics travel in the states.
     """
 
@@ -117,6 +117,12 @@ class Integrator:
     def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
         """``(block of steps n0+1 .. n0+n, last state, rows written)`` in one compiled call."""
         raise NotImplementedError(f"integrator {self.name!r} has no compiled block stepping")
+
+    def advance(self, system, s: State, dt: float, n: int):
+        """``n`` steps from ``s`` in one compiled call keeping only the last state (a run nobody
+        observes): ``(last state, steps done)``, fewer than ``n`` if the state became NaN/inf at
+        the next one; None if this integrator has no such loop (the run then uses ``step_block``)."""
+        return None
 
     def critical_dt(self, omega_max: float, damping_rate: float) -> float:
         """The largest stable step at the highest frequency ``omega_max`` (rad/s) and the damping

@@ -36,6 +36,22 @@ def _kept(r, norm, pe, PE):
     return True
 
 
+@njit(inline="always")
+def _verlet_predict(u, v, a, f, c_a, c_v0, dt):
+    """The half of a Verlet step before the force: ``u``, the first half of ``v``; ``f`` cleared."""
+    for i in range(u.shape[0]):
+        u[i] = (u[i] + dt * v[i]) + c_a * a[i]
+        v[i] = v[i] + c_v0 * a[i]
+        f[i] = 0.0
+
+
+@njit(inline="always")
+def _verlet_correct(i, v, a, f, M, free, c_v1):
+    """Dof i of the half after the force: ``a`` from ``f``, the second half of ``v``."""
+    a[i] = -(f[i] * free[i]) / M[i]
+    v[i] = v[i] + c_v1 * a[i]
+
+
 # The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
 # generated per set of element kernels, where ``force`` is the system's fused force, and compiled
 # there with ``njit(nogil=True, cache=True)`` (nogil: the adjoint's prefetch thread recomputes
@@ -47,22 +63,32 @@ def verlet_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE)
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
     for r in range(U.shape[0]):
-        for i in range(n_dof):
-            u[i] = (u[i] + dt * v[i]) + c_a * a[i]
-            v[i] = v[i] + c_v0 * a[i]
-            f[i] = 0.0
+        _verlet_predict(u, v, a, f, c_a, c_v0, dt)
         pe = force(Ux, datas, out)
         norm = 0.0
         for i in range(n_dof):
-            a[i] = -(f[i] * free[i]) / M[i]
-            v[i] = v[i] + c_v1 * a[i]
+            _verlet_correct(i, v, a, f, M, free, c_v1)
             norm += _store(r, i, u, v, a, U, V, A)
         if not _kept(r, norm, pe, PE):
             return r
     return U.shape[0]
 
 
+def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
+    """``verlet_block``'s arithmetic for ``n_steps`` steps with nothing kept but the last state
+    (no rows, no per-step check: NaN/inf persist, so the caller checks the end)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    for _ in range(n_steps):
+        _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+        force(Ux, datas, out)
+        for i in range(n_dof):
+            _verlet_correct(i, v, a, f, M, free, c_v1)
+
+
 block_loop = loop_factory(verlet_block)
+bare_loop = loop_factory(verlet_bare)
 
 
 def new_block(n_rows: int, ndof: int) -> Block:
@@ -82,13 +108,38 @@ def _advance(system, s: State, dt: float, n: int, buffers, n0: int, loop):
     return blk, State(float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a), n_ok
 
 
+def _coefficients(integ, dt: float) -> tuple:
+    """``(c_a, c_v0, c_v1, dt)`` of the explicit Newmark step (beta = 0: Verlet)."""
+    return (0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt, dt
+
+
 def step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
     """``n`` explicit Newmark steps from ``s`` in one compiled call (see ``_advance``)."""
     cs = system.compiled
     run = block_loop(cs)
-    c = ((0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt, dt)
+    c = _coefficients(integ, dt)
     return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
         u, v, a, system.M, free, *c, cs.datas, out, b.u, b.v, b.a, b.pe))
+
+
+def _end_time(t0: float, dt: float, n: int) -> float:
+    """The time after ``n`` steps, summed step by step as ``_advance`` does (the same float)."""
+    return float(np.cumsum(np.concatenate([[t0], np.full(n, dt)]))[-1])
+
+
+def advance_bare(integ, system, s: State, dt: float, n: int):
+    """``n`` explicit Newmark steps from ``s`` keeping nothing but the last state, for a run that no
+    observer, recorder or hook reads: ``(last state, steps done)``, the states of ``step_block``
+    bit for bit. A block that ends NaN/inf is stepped again by ``step_block`` to find its first bad
+    step (the rare path costs one block twice)."""
+    cs = system.compiled
+    u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
+    bare_loop(cs)(u, v, a, system.M, system.free.astype(float), *_coefficients(integ, dt), cs.datas,
+                  np.zeros((system.n, system.dim)), n)
+    if np.isfinite(u).all() and np.isfinite(v).all():
+        return State(_end_time(s.t, dt, n), u, v, a), n
+    _, last, n_ok = step_block(integ, system, s, dt, n)
+    return last, n_ok
 
 
 # --- RK4 -------------------------------------------------------------------------------

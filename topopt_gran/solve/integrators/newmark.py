@@ -177,6 +177,15 @@ class NewmarkFamily(Integrator):
 
         return step_block(self, system, s, dt, n, buffers, n0)
 
+    def advance(self, system, s: State, dt: float, n: int):
+        """The explicit member's compiled steps keeping only the last state (``explicit.advance_bare``);
+        None for the implicit ones."""
+        if self.implicit or not self.blocked(system):
+            return None
+        from topopt_gran.solve.integrators.explicit import advance_bare  # numba kept out of the registry's import
+
+        return advance_bare(self, system, s, dt, n)
+
     def newton_floor(self, system, s: State, dt: float) -> float:
         """The run's Newton floor ``atol`` (N), set from the state of its first step: ``atol_factor``
         times the larger of the inertial force scale ``m_max v_max / dt`` and the largest element
