@@ -1,0 +1,142 @@
+"""The explicit fast path (issue 18, item 1) against the reference paths.
+
+A run that nobody reads (no observer, recorder or hook) steps without writing state rows
+(``Integrator.advance``): its states must be bitwise those of the observed compiled run and of
+the Python step loop, since the arithmetic is the same, operation for operation. The compiled
+kernels index with unsigned 32-bit connectivity (``elements/_hertz.kernel_nodes``): the same
+arithmetic again, so the same forces and adjoint products bit for bit, in 2-D and 3-D, with walls
+and intruders.
+"""
+import numpy as np
+import pytest
+
+from topopt_gran.errors import InputError, InstabilityError
+from topopt_gran.model import lattice3d
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.integrators import explicit
+from topopt_gran.solve.observers import Observer
+from topopt_gran.solve.simulate import simulate
+from topopt_gran.elements._hertz import KERNEL_INDEX, kernel_nodes
+
+from helpers import small_packing
+
+DT = 5e-8
+T_END = 4e-5  # 800 steps: the wave crosses a 6 x 6 packing and reaches its walls
+
+
+class Reads(Observer):
+    """An observer that reads every block: the run must keep its rows."""
+
+    def start(self, system, n_steps, dt):
+        self.rows = 0
+
+    def record(self, n, state):
+        self.rows += 1
+
+    def record_block(self, blk):
+        self.rows += len(blk)
+
+    def result(self):
+        return {"rows": self.rows}
+
+
+def packing_2d(geometry="linearised"):
+    sites = [(r, c) for r in range(5) for c in range(5)]
+    return small_packing(6, 6, sites, striker="centre", v0=0.5, geometry=geometry).scene
+
+
+def crystal_3d():
+    return lattice3d.crystal_packing("sc", (4, 4, 4), aim=("bead", (0, 1, 1)), v0=0.5).scene
+
+
+SCENES = {"2-D, walls and intruders": packing_2d, "2-D exact geometry": lambda: packing_2d("exact"),
+          "3-D, walls": crystal_3d}
+
+
+def _run(scene, integrator="verlet", dt=DT, **kw):
+    return simulate(scene, T_END, integrator, dt, energy_drift=False, **kw)
+
+
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
+@pytest.mark.parametrize("name", list(SCENES))
+def test_a_run_nobody_reads_gives_the_states_of_the_observed_and_the_python_runs(monkeypatch, name, integrator):
+    scene = SCENES[name]()
+    assert System(scene).compiled is not None
+    calls = []
+    real = explicit.advance_bare
+    monkeypatch.setattr(explicit, "advance_bare", lambda *a: calls.append(a[-1]) or real(*a))
+    bare = _run(scene, integrator).final_state
+    assert sum(calls) == (round(T_END / DT) if integrator == "verlet" else 0)  # RK4 keeps its rows loop
+    reads = Reads()
+    observed = _run(scene, integrator, observers=[reads])
+    python = _run(scene, integrator, integrator_options={"compiled": False}).final_state
+    assert observed.outputs[0]["rows"] == observed.steps + 1  # the observer saw every state
+    assert np.abs(bare.u).max() > 1e-9, "the wave moved the packing"
+    for other in (observed.final_state, python):
+        for field in ("u", "v", "a"):
+            assert np.array_equal(getattr(bare, field), getattr(other, field)), (name, field)
+        assert bare.t == other.t
+
+
+@pytest.mark.parametrize("bare_steps", [8, 4096])
+def test_a_bare_run_that_blows_up_stops_at_the_observed_runs_step(monkeypatch, bare_steps):
+    """No per-step check in the bare loop: the block that ends NaN/inf is stepped again with rows,
+    so the error names the same first bad step as the observed run's (in the third block of 8, or
+    in the first and only one)."""
+    from topopt_gran.solve import simulate as simulate_module
+
+    monkeypatch.setattr(simulate_module, "BARE_STEPS", bare_steps)
+    scene = packing_2d()
+    messages = []
+    for observers in ((), (Reads(),)):
+        with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
+            simulate(scene, 4e-2, "verlet", 2e-5, observers=observers, energy_drift=False, stability_check="off")
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] and "at step 1 " not in messages[0]
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_compiled_kernels_take_unsigned_connectivity_and_give_the_reference_force(name):
+    scene = SCENES[name]()
+    system = System(scene)
+    cs = system.compiled
+    for data in cs.datas:
+        nodes = [a for a in data if a.dtype.kind in "iu"]
+        assert nodes and all(a.dtype == KERNEL_INDEX for a in nodes)
+    rng = np.random.default_rng(1)
+    u = 1e-6 * rng.standard_normal((system.n, system.dim))  # about half the contacts compressed
+    out = np.zeros_like(u)
+    pe = cs.force(u, cs.datas, out)
+    ref = np.zeros_like(u)
+    ref_pe = sum(bg.etype.add_force(u, system.X, bg.group, bg.params, ref) for bg in system.groups)
+    assert np.abs(ref).max() > 0
+    assert np.array_equal(out, ref) and pe == ref_pe
+
+
+def test_compiled_adjoint_products_are_the_reference_ones():
+    scene = packing_2d()
+    system = System(scene)
+    cs = system.compiled
+    rng = np.random.default_rng(2)
+    u = 1e-6 * rng.standard_normal((system.n, 2))
+    lam = rng.standard_normal((system.n, 2))
+    out = np.zeros_like(u)
+    gs = tuple(np.zeros((len(bg.group), bg.params.shape[1])) for bg in system.groups)
+    cs.adjoint(u, cs.datas, lam, out, gs)
+    ref = np.zeros_like(u)
+    for bg, g in zip(system.groups, gs):
+        g_ref = bg.etype.adjoint_products(u, system.X, bg.group, bg.params, lam, ref)
+        assert np.allclose(-g, g_ref, rtol=1e-14, atol=0)
+    assert np.abs(ref).max() > 0 and np.allclose(out, ref, rtol=1e-14, atol=1e-14 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("bad", [np.array([[0, 2**32 - 1]]), np.array([[0, 2**40]])])
+def test_more_particles_than_the_kernels_index_are_refused(bad):
+    with pytest.raises(InputError, match="split the scene"):
+        kernel_nodes(bad)
+
+
+def test_kernel_nodes_keeps_the_indices():
+    nodes = np.array([[0, 5], [7, 2**31]])
+    out = kernel_nodes(nodes)
+    assert out.dtype == KERNEL_INDEX and out.flags.c_contiguous and np.array_equal(out.astype(np.int64), nodes)
