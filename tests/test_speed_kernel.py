@@ -1,8 +1,10 @@
 """The explicit fast path (issue 18, item 1) against the reference paths.
 
 A run that nobody reads (no observer, recorder or hook) steps without writing state rows
-(``Integrator.advance``): its states must be bitwise those of the observed compiled run and of
-the Python step loop, since the arithmetic is the same, operation for operation. The compiled
+(``Integrator.advance``), and a run whose observers read a few columns (``Observer.columns``)
+keeps only those: the states must be bitwise those of the observed compiled run and of the
+Python step loop, since the arithmetic is the same, operation for operation; the responses
+agree with the step-by-step ones to round-off (sums in another order, 1e-12 relative). The compiled
 kernels index with unsigned 32-bit connectivity (``elements/_hertz.kernel_nodes``): the same
 arithmetic again, so the same forces and adjoint products bit for bit, in 2-D and 3-D, with walls
 and intruders.
@@ -12,6 +14,7 @@ import pytest
 
 from topopt_gran.errors import InputError, InstabilityError
 from topopt_gran.model import lattice3d
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, ReactionForce, Target
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators import explicit
 from topopt_gran.solve.observers import Observer
@@ -140,3 +143,53 @@ def test_kernel_nodes_keeps_the_indices():
     nodes = np.array([[0, 5], [7, 2**31]])
     out = kernel_nodes(nodes)
     assert out.dtype == KERNEL_INDEX and out.flags.c_contiguous and np.array_equal(out.astype(np.int64), nodes)
+
+
+# --- observers that read a few columns (issue 18, item 2, first part) -------------------------
+def _dispersion_response(scene):
+    """The `dispersion` objective on the 6 x 6 packing: energy of the last column's beads."""
+    last = [r * 6 + 5 for r in range(6)]
+    return NestedPNorm([Target(ParticleEnergy(last))], S=8, T=8)
+
+
+def _reaction_response(scene):
+    walls = scene.elements["walls"]
+    return NestedPNorm([Target(ReactionForce("walls", walls.tags["right"]))], S=4, T=4)
+
+
+@pytest.mark.parametrize("make", [_dispersion_response, _reaction_response])
+def test_a_response_reading_a_few_columns_gives_the_whole_row_and_step_values(monkeypatch, make):
+    scene = packing_2d()
+    calls = []
+    real = explicit.step_columns
+    monkeypatch.setattr(explicit, "step_columns", lambda *a, **k: calls.append(a[4]) or real(*a, **k))
+    cols = _run(scene, observers=[make(scene)])
+    assert sum(calls) == round(T_END / DT), "the run kept only the response's columns"
+    whole = _run(scene, observers=[make(scene), Reads()])  # Reads needs whole rows
+    steps = _run(scene, observers=[make(scene)], integrator_options={"compiled": False})
+    f_cols, f_whole, f_steps = (r.outputs[0]["objective"] for r in (cols, whole, steps))
+    assert f_steps > 0
+    assert abs(f_cols - f_steps) <= 1e-12 * f_steps and abs(f_whole - f_steps) <= 1e-12 * f_steps
+    for field in ("u", "v", "a"):
+        assert np.array_equal(getattr(cols.final_state, field), getattr(steps.final_state, field)), field
+
+
+def test_a_column_run_that_blows_up_stops_at_the_whole_row_runs_step():
+    scene = packing_2d()
+    messages = []
+    for extra in ((), (Reads(),)):
+        with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
+            simulate(scene, 4e-2, "verlet", 2e-5, observers=[_dispersion_response(scene), *extra],
+                     energy_drift=False, stability_check="off")
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] and "at step 1 " not in messages[0]
+
+
+def test_a_block_of_columns_maps_dofs_and_has_no_whole_states():
+    blk = explicit.new_column_block(3, np.array([1, 4, 7]))
+    assert np.array_equal(blk.at(np.array([7, 1])), [2, 0])
+    assert blk.rows(1, 2).cols is blk.cols and blk.copy().cols is blk.cols
+    with pytest.raises(TypeError, match="Block.at"):
+        blk.state(0)
+    whole = explicit.new_block(3, 9)
+    assert np.array_equal(whole.at(np.array([7, 1])), [7, 1])

@@ -161,6 +161,11 @@ class NestedPNorm(Response):
                 Sa = S[on]
                 self._accumulate(k, Sa, Sa.max(axis=0), w[on])
 
+    def columns(self):
+        """The dofs the targets' quantities read, or None if one of them needs whole states."""
+        cols = [t.quantity.columns() for t in self.targets]
+        return None if any(c is None for c in cols) else np.unique(np.concatenate(cols))
+
     def _accumulate(self, k: int, s: np.ndarray, peak, w) -> None:
         """Add to target k's sums one step ``s`` ``(m,)`` of weight ``w`` (a float), or rows
         ``s`` ``(r, m)`` of weights ``w`` ``(r,)``: ``sum w s`` (average), or ``sum w (s/M)^T``

@@ -145,6 +145,10 @@ class Quantity:
         """``values`` at every row of a block: ``(B, m)``."""
         return np.array([self.values(blk.state(r)) for r in range(len(blk))])
 
+    def columns(self) -> np.ndarray | None:
+        """The dofs ``values_block`` reads (``Observer.columns``); None: whole states."""
+        return None
+
     def vjp_block(self, blk, C) -> BlockPartials:
         """``vjp`` at every row, weights ``C`` ``(B, m)``."""
         return BlockPartials.from_steps([self.vjp(blk.state(r), C[r]) for r in range(len(blk))],
@@ -181,17 +185,19 @@ class _Stacked:
             self._replicas[B] = (ElementGroup(sub.kind, nodes, data), X, np.tile(self.params, (B, 1)))
         return self._replicas[B]
 
-    def _u(self, U):
-        return np.ascontiguousarray(U[:, self.dofs]).reshape(-1, self.system.dim)
+    def _u(self, U, at=None):
+        """The subgroup's displacements in ``U``'s rows (``at``: where its dofs are, if not whole rows)."""
+        return np.ascontiguousarray(U[:, self.dofs if at is None else at]).reshape(-1, self.system.dim)
 
-    def energy(self, U) -> np.ndarray:
-        """``(B, n_el)`` element energies at the block's displacements ``U`` ``(B, n d)``."""
+    def energy(self, U, at=None) -> np.ndarray:
+        """``(B, n_el)`` element energies at the block's displacements ``U`` ``(B, n d)``, or at
+        the columns ``at`` of a block of selected columns."""
         group, X, params = self._replica(len(U))
-        return self.etype.energy(self._u(U), X, group, params).reshape(len(U), -1)
+        return self.etype.energy(self._u(U, at), X, group, params).reshape(len(U), -1)
 
-    def force_magnitude(self, U) -> np.ndarray:
+    def force_magnitude(self, U, at=None) -> np.ndarray:
         group, X, params = self._replica(len(U))
-        return self.etype.force_magnitude(self._u(U), X, group, params).reshape(len(U), -1)
+        return self.etype.force_magnitude(self._u(U, at), X, group, params).reshape(len(U), -1)
 
     def energy_vjp(self, U, W):
         """For weights ``W`` ``(B, n_el)``: ``(sum_e W dphi_e/du`` at ``self.dofs`` ``(B, k)``,
@@ -311,11 +317,15 @@ class ParticleEnergy(Quantity):
     # rows: Newmark gradients were 19 % slower through it), so the per-step pair stays.
     def values_block(self, blk) -> np.ndarray:
         """``values`` at every row of a block: ``(B, m)``."""
-        V = blk.v[:, self.dofs].reshape(len(blk), len(self.idx), self.system.dim)
+        V = blk.v[:, blk.at(self.dofs)].reshape(len(blk), len(self.idx), self.system.dim)
         e = 0.5 * self.mass * np.sum(V * V, axis=2)
         for (gi, sel, sub, share), st in zip(self.sub, self.stacks):
-            e += (share @ st.energy(blk.u).T).T
+            e += (share @ st.energy(blk.u, blk.at(st.dofs)).T).T
         return e
+
+    def columns(self) -> np.ndarray:
+        """The targets' velocities and the displacements of their elements' nodes."""
+        return np.unique(np.concatenate([self.dofs, *(st.dofs for st in self.stacks)]))
 
     def vjp_block(self, blk, C) -> BlockPartials:
         """``vjp`` at every row, weights ``C`` ``(B, m)``."""
@@ -375,7 +385,10 @@ class ReactionForce(Quantity):
         return Partials(gu=_scatter_local(s, self.ldofs, f), g_params=[(self.gi, self.idx, gp)])
 
     def values_block(self, blk) -> np.ndarray:
-        return self.stack.force_magnitude(blk.u)
+        return self.stack.force_magnitude(blk.u, blk.at(self.stack.dofs))
+
+    def columns(self) -> np.ndarray:
+        return self.stack.dofs
 
     def vjp_block(self, blk, C) -> BlockPartials:
         gu, gp = self.stack.force_magnitude_vjp(blk.u, C)

@@ -34,6 +34,11 @@ class Observer:
     def result(self) -> dict:
         raise NotImplementedError
 
+    def columns(self) -> np.ndarray | None:
+        """The dofs whose columns ``record_block`` reads (after ``start``; through ``Block.at``),
+        so that a compiled run may keep only those; None (the default): whole rows and states."""
+        return None
+
     def record_bytes(self, system) -> int:
         """Bytes one record keeps (``topopt_gran.model.limits`` estimates a run's memory from
         it, times the records of a run); 0: nothing kept per step."""

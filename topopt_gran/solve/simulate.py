@@ -13,7 +13,7 @@ from topopt_gran.errors import InputError, InstabilityError, TopoptGranWarning
 from topopt_gran.model.limits import check_run, check_steps
 from topopt_gran.solve import integrators
 from topopt_gran.solve.assembly import System
-from topopt_gran.solve.integrators.explicit import new_block
+from topopt_gran.solve.integrators.explicit import new_block, new_column_block
 from topopt_gran.solve.observers import EnergyDrift
 from topopt_gran.solve.stability import check_explicit_dt, hertz_validity_warning
 from topopt_gran.solve.static import at_design
@@ -183,9 +183,25 @@ def _run_steps(integ, system, state, dt, n_steps, obs, hook, recorder, bar, labe
     return state, newton
 
 
-def block_rows(ndof: int) -> int:
-    """Steps per compiled block: ~4 MB per state array, between 8 and 256 rows."""
-    return max(8, min(256, 2**19 // max(ndof, 1)))
+def block_rows(ndof: int, most: int = 256) -> int:
+    """Steps per compiled block: ~4 MB per state array, between 8 and ``most`` rows (more rows
+    only for blocks of a few columns: their observers' per-block overhead is then spread thin)."""
+    return max(8, min(most, 2**19 // max(ndof, 1)))
+
+
+#: Most rows of a block of selected columns (``_observed_columns``).
+COLUMN_ROWS = 4096
+
+
+def _observed_columns(obs, hook, recorder):
+    """The sorted dofs every observer reads, if all say (``Observer.columns``) and no hook or
+    recorder needs whole states; else None."""
+    if hook is not None or recorder is not None or not obs:
+        return None
+    cols = [o.columns() for o in obs]
+    if any(c is None for c in cols):
+        return None
+    return np.unique(np.concatenate(cols)).astype(np.int64)
 
 
 #: Steps per compiled call of a run nobody observes (no rows kept: the size only sets how often
@@ -219,6 +235,11 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
         last = _run_bare(integ, system, state, dt, n_steps, bar, label)
         if last is not None:
             return last, 0
+    cols = _observed_columns(obs, hook, recorder)
+    if cols is not None:
+        done = _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label)
+        if done is not None:
+            return done, 0
     rows = min(block_rows(system.ndof), n_steps)
     lend = None if recorder is None else recorder.block_buffers  # a history that keeps the blocks it lends
     buffers = None if lend is not None else new_block(rows, system.ndof)
@@ -236,6 +257,27 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
         if bar is not None:
             bar.update(m)
     return state, newton
+
+
+def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label):
+    """Blocks of the columns ``cols`` only (``Integrator.step_columns``) for observers that read
+    only those: the last state, or None (and nothing stepped) if the integrator has no such loop."""
+    rows = min(block_rows(len(cols), COLUMN_ROWS), n_steps)
+    buffers = new_column_block(rows, cols)
+    n = 0
+    while n < n_steps:
+        m = min(rows, n_steps - n)
+        done = integ.step_columns(system, state, dt, m, buffers, n0=n)
+        if done is None:
+            return None
+        blk, state, n_ok = done
+        _feed_block(obs, None, None, blk.rows(0, n_ok))
+        if n_ok < m:
+            raise _instability(label, n + n_ok + 1, state.t + dt, dt)
+        n += m
+        if bar is not None:
+            bar.update(m)
+    return state
 
 
 def _instability(label, n, t, dt):

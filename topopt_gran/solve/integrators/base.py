@@ -41,21 +41,30 @@ class Block:
     v: np.ndarray
     a: np.ndarray
     pe: np.ndarray | None = None
+    #: None: whole rows; else the dofs (sorted) of the columns kept, for observers that read only
+    #: those (``Observer.columns``): ``u[:, at(dofs)]`` is then dofs' displacements
+    cols: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
 
+    def at(self, dofs: np.ndarray) -> np.ndarray:
+        """Where the columns of ``dofs`` are in ``u``, ``v``, ``a`` (``dofs`` itself for whole rows)."""
+        return dofs if self.cols is None else np.searchsorted(self.cols, dofs)
+
     def state(self, r: int) -> State:
+        if self.cols is not None:
+            raise TypeError("a block of selected columns has no whole states: read it with Block.at")
         return State(float(self.t[r]), self.u[r], self.v[r], self.a[r])
 
     def rows(self, start: int, stop: int) -> "Block":
         pe = None if self.pe is None else self.pe[start:stop]
         return Block(self.n0 + start, self.t[start:stop], self.u[start:stop], self.v[start:stop],
-                     self.a[start:stop], pe)
+                     self.a[start:stop], pe, self.cols)
 
     def copy(self) -> "Block":
         return Block(self.n0, self.t.copy(), self.u.copy(), self.v.copy(), self.a.copy(),
-                     None if self.pe is None else self.pe.copy())
+                     None if self.pe is None else self.pe.copy(), self.cols)
 
     @classmethod
     def of_states(cls, n0: int, states: list) -> "Block":
@@ -122,6 +131,12 @@ class Integrator:
         """``n`` steps from ``s`` in one compiled call keeping only the last state (a run nobody
         observes): ``(last state, steps done)``, fewer than ``n`` if the state became NaN/inf at
         the next one; None if this integrator has no such loop (the run then uses ``step_block``)."""
+        return None
+
+    def step_columns(self, system, s: State, dt: float, n: int, buffers, n0: int = 0):
+        """``step_block`` keeping only the columns ``buffers.cols`` of the rows (a run whose
+        observers read only those): the same result triple; None if this integrator has no such
+        loop (the run then keeps whole rows)."""
         return None
 
     def critical_dt(self, omega_max: float, damping_rate: float) -> float:

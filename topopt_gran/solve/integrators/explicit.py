@@ -37,12 +37,17 @@ def _kept(r, norm, pe, PE):
 
 
 @njit(inline="always")
+def _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt):
+    """Dof i of the half of a Verlet step before the force: ``u``, the first half of ``v``; ``f`` cleared."""
+    u[i] = (u[i] + dt * v[i]) + c_a * a[i]
+    v[i] = v[i] + c_v0 * a[i]
+    f[i] = 0.0
+
+
+@njit(inline="always")
 def _verlet_predict(u, v, a, f, c_a, c_v0, dt):
-    """The half of a Verlet step before the force: ``u``, the first half of ``v``; ``f`` cleared."""
     for i in range(u.shape[0]):
-        u[i] = (u[i] + dt * v[i]) + c_a * a[i]
-        v[i] = v[i] + c_v0 * a[i]
-        f[i] = 0.0
+        _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
 
 
 @njit(inline="always")
@@ -80,15 +85,41 @@ def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
-    for _ in range(n_steps):
-        _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    if n_steps == 0:
+        return
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_steps):
         force(Ux, datas, out)
+        if r == n_steps - 1:
+            for i in range(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+        else:  # this step's end and the next one's start in one pass over the dofs (each reads dof i only)
+            for i in range(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+                _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+
+
+def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
+    """``verlet_block`` keeping the columns ``cols`` of the rows only (and every row's energy);
+    no per-step check, as ``verlet_bare``."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    for r in range(U.shape[0]):
+        _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+        PE[r] = force(Ux, datas, out)
         for i in range(n_dof):
             _verlet_correct(i, v, a, f, M, free, c_v1)
+        for q in range(cols.shape[0]):
+            U[r, q] = u[cols[q]]
+            V[r, q] = v[cols[q]]
+            A[r, q] = a[cols[q]]
+    return U.shape[0]
 
 
 block_loop = loop_factory(verlet_block)
 bare_loop = loop_factory(verlet_bare)
+columns_loop = loop_factory(verlet_columns)
 
 
 def new_block(n_rows: int, ndof: int) -> Block:
@@ -122,6 +153,30 @@ def step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None
         u, v, a, system.M, free, *c, cs.datas, out, b.u, b.v, b.a, b.pe))
 
 
+def _finite(s: State) -> bool:
+    """Whether ``s`` is finite: NaN/inf in ``u`` or ``v`` persist, so the end of a block tells."""
+    return bool(np.isfinite(s.u).all() and np.isfinite(s.v).all())
+
+
+def step_columns(integ, system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
+    """``step_block`` writing only the columns ``buffers.cols`` of the rows (for observers that
+    read only those): the same states bit for bit. A block that ends NaN/inf is stepped again by
+    ``step_block`` with whole rows, which locates its first bad step."""
+    cs = system.compiled
+    run = columns_loop(cs)
+    c = _coefficients(integ, dt)
+    blk, last, n_ok = _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
+        u, v, a, system.M, free, *c, cs.datas, out, b.cols, b.u, b.v, b.a, b.pe))
+    return (blk, last, n_ok) if _finite(last) else step_block(integ, system, s, dt, n, None, n0)
+
+
+def new_column_block(n_rows: int, cols: np.ndarray) -> Block:
+    """A block of ``n_rows`` rows of the columns ``cols`` (sorted dofs)."""
+    blk = new_block(n_rows, len(cols))
+    blk.cols = cols
+    return blk
+
+
 def _end_time(t0: float, dt: float, n: int) -> float:
     """The time after ``n`` steps, summed step by step as ``_advance`` does (the same float)."""
     return float(np.cumsum(np.concatenate([[t0], np.full(n, dt)]))[-1])
@@ -136,8 +191,9 @@ def advance_bare(integ, system, s: State, dt: float, n: int):
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
     bare_loop(cs)(u, v, a, system.M, system.free.astype(float), *_coefficients(integ, dt), cs.datas,
                   np.zeros((system.n, system.dim)), n)
-    if np.isfinite(u).all() and np.isfinite(v).all():
-        return State(_end_time(s.t, dt, n), u, v, a), n
+    last = State(_end_time(s.t, dt, n), u, v, a)
+    if _finite(last):
+        return last, n
     _, last, n_ok = step_block(integ, system, s, dt, n)
     return last, n_ok
 

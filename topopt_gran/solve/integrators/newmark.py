@@ -186,6 +186,15 @@ class NewmarkFamily(Integrator):
 
         return advance_bare(self, system, s, dt, n)
 
+    def step_columns(self, system, s: State, dt: float, n: int, buffers, n0: int = 0):
+        """The explicit member's compiled blocks of selected columns (``explicit.step_columns``);
+        None for the implicit ones."""
+        if self.implicit or not self.blocked(system):
+            return None
+        from topopt_gran.solve.integrators.explicit import step_columns  # numba kept out of the registry's import
+
+        return step_columns(self, system, s, dt, n, buffers, n0)
+
     def newton_floor(self, system, s: State, dt: float) -> float:
         """The run's Newton floor ``atol`` (N), set from the state of its first step: ``atol_factor``
         times the larger of the inertial force scale ``m_max v_max / dt`` and the largest element
