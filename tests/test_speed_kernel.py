@@ -66,10 +66,11 @@ def test_a_run_nobody_reads_gives_the_states_of_the_observed_and_the_python_runs
     scene = SCENES[name]()
     assert System(scene).compiled is not None
     calls = []
-    real = explicit.advance_bare
-    monkeypatch.setattr(explicit, "advance_bare", lambda *a: calls.append(a[-1]) or real(*a))
+    name_bare = "advance_bare" if integrator == "verlet" else "rk4_advance_bare"
+    real = getattr(explicit, name_bare)
+    monkeypatch.setattr(explicit, name_bare, lambda *a: calls.append(a[-1]) or real(*a))
     bare = _run(scene, integrator).final_state
-    assert sum(calls) == (round(T_END / DT) if integrator == "verlet" else 0)  # RK4 keeps its rows loop
+    assert sum(calls) == round(T_END / DT), "the run took the bare loop"
     reads = Reads()
     observed = _run(scene, integrator, observers=[reads])
     python = _run(scene, integrator, integrator_options={"compiled": False}).final_state
@@ -157,16 +158,18 @@ def _reaction_response(scene):
     return NestedPNorm([Target(ReactionForce("walls", walls.tags["right"]))], S=4, T=4)
 
 
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
 @pytest.mark.parametrize("make", [_dispersion_response, _reaction_response])
-def test_a_response_reading_a_few_columns_gives_the_whole_row_and_step_values(monkeypatch, make):
+def test_a_response_reading_a_few_columns_gives_the_whole_row_and_step_values(monkeypatch, make, integrator):
     scene = packing_2d()
     calls = []
-    real = explicit.step_columns
-    monkeypatch.setattr(explicit, "step_columns", lambda *a, **k: calls.append(a[4]) or real(*a, **k))
-    cols = _run(scene, observers=[make(scene)])
+    name, n_arg = ("step_columns", 4) if integrator == "verlet" else ("rk4_step_columns", 3)
+    real = getattr(explicit, name)
+    monkeypatch.setattr(explicit, name, lambda *a, **k: calls.append(a[n_arg]) or real(*a, **k))
+    cols = _run(scene, integrator, observers=[make(scene)])
     assert sum(calls) == round(T_END / DT), "the run kept only the response's columns"
-    whole = _run(scene, observers=[make(scene), Reads()])  # Reads needs whole rows
-    steps = _run(scene, observers=[make(scene)], integrator_options={"compiled": False})
+    whole = _run(scene, integrator, observers=[make(scene), Reads()])  # Reads needs whole rows
+    steps = _run(scene, integrator, observers=[make(scene)], integrator_options={"compiled": False})
     f_cols, f_whole, f_steps = (r.outputs[0]["objective"] for r in (cols, whole, steps))
     assert f_steps > 0
     assert abs(f_cols - f_steps) <= 1e-12 * f_steps and abs(f_whole - f_steps) <= 1e-12 * f_steps

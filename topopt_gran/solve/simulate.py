@@ -209,13 +209,13 @@ def _observed_columns(obs, hook, recorder):
 BARE_STEPS = 4096
 
 
-def _run_bare(integ, system, state, dt, n_steps, bar, label):
-    """A run with no observer, recorder or hook, by ``integ.advance`` (no states kept): the last
-    state, or None (and nothing stepped) if the integrator has no such loop."""
+def _run_chunks(state, dt, n_steps, rows, step, bar, label):
+    """Steps ``rows`` at a time by ``step(state, m, n) -> (last state, steps done)``, or None if
+    the integrator has no such loop: the last state, or None (and nothing stepped)."""
     n = 0
     while n < n_steps:
-        m = min(BARE_STEPS, n_steps - n)
-        done = integ.advance(system, state, dt, m)
+        m = min(rows, n_steps - n)
+        done = step(state, m, n)
         if done is None:
             return None
         state, n_ok = done
@@ -225,6 +225,28 @@ def _run_bare(integ, system, state, dt, n_steps, bar, label):
         if bar is not None:
             bar.update(m)
     return state
+
+
+def _run_bare(integ, system, state, dt, n_steps, bar, label):
+    """A run with no observer, recorder or hook, by ``integ.advance`` (no states kept)."""
+    return _run_chunks(state, dt, n_steps, BARE_STEPS, lambda st, m, n: integ.advance(system, st, dt, m),
+                       bar, label)
+
+
+def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label):
+    """Blocks of the columns ``cols`` only (``Integrator.step_columns``) for observers that read
+    only those."""
+    buffers = new_column_block(min(block_rows(len(cols), COLUMN_ROWS), n_steps), cols)
+
+    def step(st, m, n):
+        done = integ.step_columns(system, st, dt, m, buffers, n0=n)
+        if done is None:
+            return None
+        blk, last, n_ok = done
+        _feed_block(obs, None, None, blk.rows(0, n_ok))
+        return last, n_ok
+
+    return _run_chunks(state, dt, n_steps, len(buffers), step, bar, label)
 
 
 def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
@@ -257,27 +279,6 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
         if bar is not None:
             bar.update(m)
     return state, newton
-
-
-def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label):
-    """Blocks of the columns ``cols`` only (``Integrator.step_columns``) for observers that read
-    only those: the last state, or None (and nothing stepped) if the integrator has no such loop."""
-    rows = min(block_rows(len(cols), COLUMN_ROWS), n_steps)
-    buffers = new_column_block(rows, cols)
-    n = 0
-    while n < n_steps:
-        m = min(rows, n_steps - n)
-        done = integ.step_columns(system, state, dt, m, buffers, n0=n)
-        if done is None:
-            return None
-        blk, state, n_ok = done
-        _feed_block(obs, None, None, blk.rows(0, n_ok))
-        if n_ok < m:
-            raise _instability(label, n + n_ok + 1, state.t + dt, dt)
-        n += m
-        if bar is not None:
-            bar.update(m)
-    return state
 
 
 def _instability(label, n, t, dt):

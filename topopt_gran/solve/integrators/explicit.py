@@ -27,6 +27,15 @@ def _store(r, i, u, v, a, U, V, A):
 
 
 @njit(inline="always")
+def _store_columns(r, cols, u, v, a, U, V, A):
+    """Row r of a block of the columns ``cols``."""
+    for q in range(cols.shape[0]):
+        U[r, q] = u[cols[q]]
+        V[r, q] = v[cols[q]]
+        A[r, q] = a[cols[q]]
+
+
+@njit(inline="always")
 def _kept(r, norm, pe, PE):
     """Whether row r is finite (``norm``: the sum of ``_store``'s squares); if so its potential
     energy ``pe`` is kept."""
@@ -110,10 +119,7 @@ def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V
         PE[r] = force(Ux, datas, out)
         for i in range(n_dof):
             _verlet_correct(i, v, a, f, M, free, c_v1)
-        for q in range(cols.shape[0]):
-            U[r, q] = u[cols[q]]
-            V[r, q] = v[cols[q]]
-            A[r, q] = a[cols[q]]
+        _store_columns(r, cols, u, v, a, U, V, A)
     return U.shape[0]
 
 
@@ -158,16 +164,22 @@ def _finite(s: State) -> bool:
     return bool(np.isfinite(s.u).all() and np.isfinite(s.v).all())
 
 
+def _columns(system, s: State, dt: float, n: int, buffers: Block, n0: int, loop, consts, fallback):
+    """``loop`` (a columns template) over ``n`` rows of the columns ``buffers.cols``, as
+    ``_advance``; a block that ends NaN/inf is stepped again by ``fallback()`` (whole rows), which
+    locates its first bad step."""
+    cs = system.compiled
+    run = loop(cs)
+    blk, last, n_ok = _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
+        u, v, a, system.M, free, *consts, cs.datas, out, b.cols, b.u, b.v, b.a, b.pe))
+    return (blk, last, n_ok) if _finite(last) else fallback()
+
+
 def step_columns(integ, system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
     """``step_block`` writing only the columns ``buffers.cols`` of the rows (for observers that
-    read only those): the same states bit for bit. A block that ends NaN/inf is stepped again by
-    ``step_block`` with whole rows, which locates its first bad step."""
-    cs = system.compiled
-    run = columns_loop(cs)
-    c = _coefficients(integ, dt)
-    blk, last, n_ok = _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
-        u, v, a, system.M, free, *c, cs.datas, out, b.cols, b.u, b.v, b.a, b.pe))
-    return (blk, last, n_ok) if _finite(last) else step_block(integ, system, s, dt, n, None, n0)
+    read only those): the same states bit for bit."""
+    return _columns(system, s, dt, n, buffers, n0, columns_loop, _coefficients(integ, dt),
+                    lambda: step_block(integ, system, s, dt, n, None, n0))
 
 
 def new_column_block(n_rows: int, cols: np.ndarray) -> Block:
@@ -182,57 +194,69 @@ def _end_time(t0: float, dt: float, n: int) -> float:
     return float(np.cumsum(np.concatenate([[t0], np.full(n, dt)]))[-1])
 
 
-def advance_bare(integ, system, s: State, dt: float, n: int):
-    """``n`` explicit Newmark steps from ``s`` keeping nothing but the last state, for a run that no
-    observer, recorder or hook reads: ``(last state, steps done)``, the states of ``step_block``
-    bit for bit. A block that ends NaN/inf is stepped again by ``step_block`` to find its first bad
-    step (the rare path costs one block twice)."""
+def _bare(system, s: State, dt: float, n: int, loop, consts, fallback):
+    """``loop`` (a bare template) for ``n`` steps from ``s``: ``(last state, steps done)``; a run
+    that ends NaN/inf is stepped again by ``fallback()`` (whole rows) to find its first bad step
+    (the rare path costs the steps twice)."""
     cs = system.compiled
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
-    bare_loop(cs)(u, v, a, system.M, system.free.astype(float), *_coefficients(integ, dt), cs.datas,
-                  np.zeros((system.n, system.dim)), n)
+    loop(cs)(u, v, a, system.M, system.free.astype(float), *consts, cs.datas, np.zeros((system.n, system.dim)), n)
     last = State(_end_time(s.t, dt, n), u, v, a)
     if _finite(last):
         return last, n
-    _, last, n_ok = step_block(integ, system, s, dt, n)
+    _, last, n_ok = fallback()
     return last, n_ok
 
 
+def advance_bare(integ, system, s: State, dt: float, n: int):
+    """``n`` explicit Newmark steps from ``s`` keeping nothing but the last state, for a run that no
+    observer, recorder or hook reads: ``(last state, steps done)``, the states of ``step_block``
+    bit for bit."""
+    return _bare(system, s, dt, n, bare_loop, _coefficients(integ, dt), lambda: step_block(integ, system, s, dt, n))
+
+
 # --- RK4 -------------------------------------------------------------------------------
-def rk4_block(u, v, a, M, free, dt, datas, out, U, V, A, PE):
-    """``RK4.step`` ``U.shape[0]`` times in place, operation for operation; rows as above."""
+def rk4_stages(u, v, a, M, free, dt, datas, out, Us, k2u, k3u, k2v, k3v):
+    """One ``RK4.step`` in place, operation for operation, up to the new state's force (in
+    ``out``, its energy returned): the caller sets ``a`` from it. ``Us``, ``k*``: work arrays."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     shape = out.shape
     h, c6 = 0.5 * dt, dt / 6.0
-    Us, k2u, k3u = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
-    k2v, k3v = np.empty(n_dof), np.empty(n_dof)
     Ux = Us.reshape(shape)
+    for i in range(n_dof):
+        k2u[i] = v[i] + h * a[i]
+        Us[i] = u[i] + h * v[i]
+        f[i] = 0.0
+    force(Ux, datas, out)
+    for i in range(n_dof):
+        k2v[i] = -(f[i] * free[i]) / M[i]
+        k3u[i] = v[i] + h * k2v[i]
+        Us[i] = u[i] + h * k2u[i]
+        f[i] = 0.0
+    force(Ux, datas, out)
+    for i in range(n_dof):
+        k3v[i] = -(f[i] * free[i]) / M[i]
+        Us[i] = u[i] + dt * k3u[i]
+        f[i] = 0.0
+    force(Ux, datas, out)
+    for i in range(n_dof):
+        k4v = -(f[i] * free[i]) / M[i]
+        k4u = v[i] + dt * k3v[i]
+        un = u[i] + c6 * (((v[i] + 2.0 * k2u[i]) + 2.0 * k3u[i]) + k4u)
+        v[i] = v[i] + c6 * (((a[i] + 2.0 * k2v[i]) + 2.0 * k3v[i]) + k4v)
+        u[i] = un
+        f[i] = 0.0
+    return force(u.reshape(shape), datas, out)
+
+
+def rk4_block(u, v, a, M, free, dt, datas, out, U, V, A, PE):
+    """``RK4.step`` ``U.shape[0]`` times in place (``rk4_stages``); rows as above."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    work = np.empty((5, n_dof))
     for r in range(U.shape[0]):
-        for i in range(n_dof):
-            k2u[i] = v[i] + h * a[i]
-            Us[i] = u[i] + h * v[i]
-            f[i] = 0.0
-        force(Ux, datas, out)
-        for i in range(n_dof):
-            k2v[i] = -(f[i] * free[i]) / M[i]
-            k3u[i] = v[i] + h * k2v[i]
-            Us[i] = u[i] + h * k2u[i]
-            f[i] = 0.0
-        force(Ux, datas, out)
-        for i in range(n_dof):
-            k3v[i] = -(f[i] * free[i]) / M[i]
-            Us[i] = u[i] + dt * k3u[i]
-            f[i] = 0.0
-        force(Ux, datas, out)
-        for i in range(n_dof):
-            k4v = -(f[i] * free[i]) / M[i]
-            k4u = v[i] + dt * k3v[i]
-            un = u[i] + c6 * (((v[i] + 2.0 * k2u[i]) + 2.0 * k3u[i]) + k4u)
-            v[i] = v[i] + c6 * (((a[i] + 2.0 * k2v[i]) + 2.0 * k3v[i]) + k4v)
-            u[i] = un
-            f[i] = 0.0
-        pe = force(u.reshape(shape), datas, out)
+        pe = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
         norm = 0.0
         for i in range(n_dof):
             a[i] = -(f[i] * free[i]) / M[i]
@@ -242,7 +266,33 @@ def rk4_block(u, v, a, M, free, dt, datas, out, U, V, A, PE):
     return U.shape[0]
 
 
-rk4_block_loop = loop_factory(rk4_block)
+def rk4_bare(u, v, a, M, free, dt, datas, out, n_steps):
+    """``rk4_block`` keeping nothing but the last state (as ``verlet_bare``)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    work = np.empty((5, n_dof))
+    for _ in range(n_steps):
+        rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
+        for i in range(n_dof):
+            a[i] = -(f[i] * free[i]) / M[i]
+
+
+def rk4_columns(u, v, a, M, free, dt, datas, out, cols, U, V, A, PE):
+    """``rk4_block`` keeping the columns ``cols`` of the rows only (as ``verlet_columns``)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    work = np.empty((5, n_dof))
+    for r in range(U.shape[0]):
+        PE[r] = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
+        for i in range(n_dof):
+            a[i] = -(f[i] * free[i]) / M[i]
+        _store_columns(r, cols, u, v, a, U, V, A)
+    return U.shape[0]
+
+
+rk4_block_loop = loop_factory(rk4_stages, rk4_block)
+rk4_bare_loop = loop_factory(rk4_stages, rk4_bare)
+rk4_columns_loop = loop_factory(rk4_stages, rk4_columns)
 
 
 def rk4_step_block(system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
@@ -251,3 +301,14 @@ def rk4_step_block(system, s: State, dt: float, n: int, buffers: Block | None = 
     run = rk4_block_loop(cs)
     return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
         u, v, a, system.M, free, dt, cs.datas, out, b.u, b.v, b.a, b.pe))
+
+
+def rk4_advance_bare(system, s: State, dt: float, n: int):
+    """``n`` RK4 steps keeping nothing but the last state (see ``advance_bare``)."""
+    return _bare(system, s, dt, n, rk4_bare_loop, (dt,), lambda: rk4_step_block(system, s, dt, n))
+
+
+def rk4_step_columns(system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
+    """``rk4_step_block`` writing only the columns ``buffers.cols`` (see ``step_columns``)."""
+    return _columns(system, s, dt, n, buffers, n0, rk4_columns_loop, (dt,),
+                    lambda: rk4_step_block(system, s, dt, n, None, n0))

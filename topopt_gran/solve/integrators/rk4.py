@@ -65,6 +65,20 @@ class RK4(Integrator):
 
         return rk4_step_block(system, s, dt, n, buffers, n0)
 
+    def advance(self, system, s: State, dt: float, n: int):
+        if not self.blocked(system):
+            return None
+        from topopt_gran.solve.integrators.explicit import rk4_advance_bare  # numba kept out of the registry's import
+
+        return rk4_advance_bare(system, s, dt, n)
+
+    def step_columns(self, system, s: State, dt: float, n: int, buffers, n0: int = 0):
+        if not self.blocked(system):
+            return None
+        from topopt_gran.solve.integrators.explicit import rk4_step_columns  # numba kept out of the registry's import
+
+        return rk4_step_columns(system, s, dt, n, buffers, n0)
+
     def step(self, system, s: State, dt: float) -> State:
         h = 0.5 * dt
         k1u, k1v = s.v, s.a
