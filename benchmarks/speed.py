@@ -5,7 +5,9 @@ Hertz contacts), each with no intruder (``none``) and with a TC intruder in ever
 the `dispersion` scene with every site on). Per scene, in one run:
 
 - ``bare``: velocity Verlet at dt = 5e-8 s through ``simulate`` (no observer, no energy drift):
-  us/step, particle-steps/s and contact updates/s (contacts x steps / s);
+  us/step, particle-steps/s and contact updates/s (contacts x steps / s); and ``force us``, one
+  call of the fused compiled force alone at the state the run ends in (what the step costs
+  besides it: the body updates);
 - ``obs``: the same with the `dispersion` response recorded (the nested p-norm of the
   last-column beads' energy, an observer): its cost relative to ``bare`` (goal <= 10 %);
 - ``naive``: the same steps by the straightforward numba loop written below (one loop over the
@@ -138,10 +140,31 @@ def naive_run(system, scene, steps: int) -> float:
 
 
 # --- the measures ------------------------------------------------------------------------
+def _simulate(system, scene, steps: int, observers=(), integrator="verlet"):
+    return simulate(scene, steps * DT[integrator], integrator, DT[integrator], observers=observers, system=system,
+                    energy_drift=False, stability_check="off", preflight=False)
+
+
 def forward(system, scene, steps: int, observers=(), integrator="verlet") -> float:
-    run = simulate(scene, steps * DT[integrator], integrator, DT[integrator], observers=observers, system=system,
-                   energy_drift=False, stability_check="off", preflight=False)
-    return run.wall_time_s
+    return _simulate(system, scene, steps, observers, integrator).wall_time_s
+
+
+@njit
+def _repeat_force(force, u, datas, out, calls):
+    """``calls`` evaluations of ``force`` inside numba (a call from Python unboxes every array)."""
+    pe = 0.0
+    for _ in range(calls):
+        pe += force(u, datas, out)
+    return pe
+
+
+def force_pass(system, u: np.ndarray, calls: int) -> float:
+    """Seconds per evaluation of the system's fused compiled force at ``u``, the force alone."""
+    cs = system.compiled
+    U, out = u.reshape(system.n, system.dim), np.zeros((system.n, system.dim))
+    t0 = time.perf_counter()
+    _repeat_force(cs.force, U, cs.datas, out, calls)
+    return (time.perf_counter() - t0) / calls
 
 
 def gradient(system, pk, steps: int):
@@ -187,6 +210,9 @@ def measure_scene(n: int, kind: str, args) -> dict:
         jobs["fwd+resp"] = lambda: forward(system, pk.scene, gsteps, [response(pk)])
         jobs["gradient"] = lambda: gradient(system, pk, gsteps)[0]
     warm_up(system, pk, args)
+    u_end = _simulate(system, pk.scene, steps).final_state.u  # the state a bare run ends in
+    force_pass(system, u_end, 1)  # compile (or load) the fused force for a call from Python
+    jobs["force"] = lambda: force_pass(system, u_end, steps) * steps
     best = {name: float("inf") for name in jobs}
     for _ in range(args.repeat):
         for name, job in jobs.items():
@@ -197,6 +223,7 @@ def measure_scene(n: int, kind: str, args) -> dict:
     row["particle-steps/s"] = system.n * steps / best["bare"]
     row["updates/s"] = contacts * steps / best["bare"]
     row["naive updates/s"] = contacts * steps / best["naive"]
+    row["force us"] = 1e6 * best["force"] / steps
     row["naive ratio"] = best["naive"] / best["bare"]
     row["obs cost"] = best["obs"] / best["bare"] - 1.0
     if args.newmark:
@@ -249,7 +276,7 @@ def report(rows, args):
     print(f"explicit speed, minimum of {args.repeat} rounds; load average at the start: "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     head = (f"{'scene':>12} {'bodies':>7} {'contacts':>8} {'steps':>6} {'us/step':>8} {'part-st/s':>9} "
-            f"{'updates/s':>9} {'vs naive':>8} {'obs cost':>8} {'newmark':>7} {'grad/fwd':>8} "
+            f"{'updates/s':>9} {'force us':>8} {'vs naive':>8} {'obs cost':>8} {'newmark':>7} {'grad/fwd':>8} "
             f"{'grad MB':>7} {'fwd MB':>6} {'lammps':>6}")
     print(head)
     for r in rows:
@@ -257,10 +284,11 @@ def report(rows, args):
             return format(r[key], fmt) if key in r else "-"
         print(f"{str(r['n']) + 'x' + str(r['n']) + ' ' + r['kind']:>12} {r['bodies']:>7} {r['contacts']:>8} "
               f"{r['steps']:>6} {r['bare us/step']:>8.2f} {r['particle-steps/s']:>9.3g} {r['updates/s']:>9.3g} "
-              f"{r['naive ratio']:>8.2f} {100 * r['obs cost']:>7.1f}% {opt('newmark steps', '7.2f'):>7} "
+              f"{r['force us']:>8.2f} {r['naive ratio']:>8.2f} {100 * r['obs cost']:>7.1f}% {opt('newmark steps', '7.2f'):>7} "
               f"{opt('gradient ratio', '8.2f'):>8} {opt('gradient MB', '7.1f'):>7} {opt('forward MB', '6.1f'):>6} "
               f"{'null' if r['lammps'] is None else format(r['lammps'], '.2f'):>6}")
     print("us/step, part-st/s (particle-steps/s), updates/s (contact updates/s): the bare Verlet forward; "
+          "force us: the fused force alone at the state the run ends in; "
           "vs naive: the straightforward numba loop's time / ours; obs cost: the `dispersion` response's "
           "extra time; newmark: a Newmark step (dt 1e-6) in Verlet steps; grad/fwd: Verlet gradient / "
           "forward with the response (grad MB, fwd MB: their peak traced memory)")

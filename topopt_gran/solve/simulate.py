@@ -183,14 +183,11 @@ def _run_steps(integ, system, state, dt, n_steps, obs, hook, recorder, bar, labe
     return state, newton
 
 
-def block_rows(ndof: int, most: int = 256) -> int:
-    """Steps per compiled block: ~4 MB per state array, between 8 and ``most`` rows (more rows
-    only for blocks of a few columns: their observers' per-block overhead is then spread thin)."""
-    return max(8, min(most, 2**19 // max(ndof, 1)))
-
-
-#: Most rows of a block of selected columns (``_observed_columns``).
-COLUMN_ROWS = 4096
+def block_rows(ndof: int) -> int:
+    """Steps per compiled block: ~4 MB per state array, between 8 and 256 rows (blocks of a few
+    columns too: 1024 or 4096 rows measured slower, the observers' per-block arrays outgrowing
+    the caches)."""
+    return max(8, min(256, 2**19 // max(ndof, 1)))
 
 
 def _observed_columns(obs, hook, recorder):
@@ -236,7 +233,7 @@ def _run_bare(integ, system, state, dt, n_steps, bar, label):
 def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label):
     """Blocks of the columns ``cols`` only (``Integrator.step_columns``) for observers that read
     only those."""
-    buffers = new_column_block(min(block_rows(len(cols), COLUMN_ROWS), n_steps), cols)
+    buffers = new_column_block(min(block_rows(len(cols)), n_steps), cols)
 
     def step(st, m, n):
         done = integ.step_columns(system, st, dt, m, buffers, n0=n)
