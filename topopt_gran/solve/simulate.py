@@ -13,7 +13,7 @@ from topopt_gran.errors import InputError, InstabilityError, TopoptGranWarning
 from topopt_gran.model.limits import check_run, check_steps
 from topopt_gran.solve import integrators
 from topopt_gran.solve.assembly import System
-from topopt_gran.solve.integrators.explicit import new_block
+from topopt_gran.solve.integrators.explicit import new_block, new_column_block
 from topopt_gran.solve.observers import EnergyDrift
 from topopt_gran.solve.stability import check_explicit_dt, hertz_validity_warning
 from topopt_gran.solve.static import at_design
@@ -184,13 +184,81 @@ def _run_steps(integ, system, state, dt, n_steps, obs, hook, recorder, bar, labe
 
 
 def block_rows(ndof: int) -> int:
-    """Steps per compiled block: ~4 MB per state array, between 8 and 256 rows."""
+    """Steps per compiled block: ~4 MB per state array, between 8 and 256 rows (blocks of a few
+    columns too: 1024 or 4096 rows measured slower, the observers' per-block arrays outgrowing
+    the caches)."""
     return max(8, min(256, 2**19 // max(ndof, 1)))
+
+
+def _observed_columns(obs, hook, recorder):
+    """The sorted dofs every observer reads, if all say (``Observer.columns``) and no hook or
+    recorder needs whole states; else None."""
+    if hook is not None or recorder is not None or not obs:
+        return None
+    cols = [o.columns() for o in obs]
+    if any(c is None for c in cols):
+        return None
+    return np.unique(np.concatenate(cols)).astype(np.int64)
+
+
+#: Steps per compiled call of a run nobody observes (no rows kept: the size only sets how often
+#: the progress bar moves and how much a NaN/inf costs to locate).
+BARE_STEPS = 4096
+
+
+def _run_chunks(state, dt, n_steps, rows, step, bar, label):
+    """Steps ``rows`` at a time by ``step(state, m, n) -> (last state, steps done)``, or None if
+    the integrator has no such loop: the last state, or None (and nothing stepped)."""
+    n = 0
+    while n < n_steps:
+        m = min(rows, n_steps - n)
+        done = step(state, m, n)
+        if done is None:
+            return None
+        state, n_ok = done
+        if n_ok < m:
+            raise _instability(label, n + n_ok + 1, state.t + dt, dt)
+        n += m
+        if bar is not None:
+            bar.update(m)
+    return state
+
+
+def _run_bare(integ, system, state, dt, n_steps, bar, label):
+    """A run with no observer, recorder or hook, by ``integ.advance`` (no states kept)."""
+    return _run_chunks(state, dt, n_steps, BARE_STEPS, lambda st, m, n: integ.advance(system, st, dt, m),
+                       bar, label)
+
+
+def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label):
+    """Blocks of the columns ``cols`` only (``Integrator.step_columns``) for observers that read
+    only those."""
+    buffers = new_column_block(min(block_rows(len(cols)), n_steps), cols)
+
+    def step(st, m, n):
+        done = integ.step_columns(system, st, dt, m, buffers, n0=n)
+        if done is None:
+            return None
+        blk, last, n_ok = done
+        _feed_block(obs, None, None, blk.rows(0, n_ok))
+        return last, n_ok
+
+    return _run_chunks(state, dt, n_steps, len(buffers), step, bar, label)
 
 
 def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
     """Compiled blocks of steps; the observers see each block (or its rows) as it is done:
-    ``(last state, Newton iterations over the run)`` (a block's last state carries its own)."""
+    ``(last state, Newton iterations over the run)`` (a block's last state carries its own).
+    A run that nobody reads steps without keeping states (``_run_bare``)."""
+    if not obs and hook is None and recorder is None:
+        last = _run_bare(integ, system, state, dt, n_steps, bar, label)
+        if last is not None:
+            return last, 0
+    cols = _observed_columns(obs, hook, recorder)
+    if cols is not None:
+        done = _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label)
+        if done is not None:
+            return done, 0
     rows = min(block_rows(system.ndof), n_steps)
     lend = None if recorder is None else recorder.block_buffers  # a history that keeps the blocks it lends
     buffers = None if lend is not None else new_block(rows, system.ndof)

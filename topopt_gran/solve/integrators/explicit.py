@@ -27,6 +27,15 @@ def _store(r, i, u, v, a, U, V, A):
 
 
 @njit(inline="always")
+def _store_columns(r, cols, u, v, a, U, V, A):
+    """Row r of a block of the columns ``cols``."""
+    for q in range(cols.shape[0]):
+        U[r, q] = u[cols[q]]
+        V[r, q] = v[cols[q]]
+        A[r, q] = a[cols[q]]
+
+
+@njit(inline="always")
 def _kept(r, norm, pe, PE):
     """Whether row r is finite (``norm``: the sum of ``_store``'s squares); if so its potential
     energy ``pe`` is kept."""
@@ -34,6 +43,27 @@ def _kept(r, norm, pe, PE):
         return False
     PE[r] = pe
     return True
+
+
+@njit(inline="always")
+def _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt):
+    """Dof i of the half of a Verlet step before the force: ``u``, the first half of ``v``; ``f`` cleared."""
+    u[i] = (u[i] + dt * v[i]) + c_a * a[i]
+    v[i] = v[i] + c_v0 * a[i]
+    f[i] = 0.0
+
+
+@njit(inline="always")
+def _verlet_predict(u, v, a, f, c_a, c_v0, dt):
+    for i in range(u.shape[0]):
+        _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+
+
+@njit(inline="always")
+def _verlet_correct(i, v, a, f, M, free, c_v1):
+    """Dof i of the half after the force: ``a`` from ``f``, the second half of ``v``."""
+    a[i] = -(f[i] * free[i]) / M[i]
+    v[i] = v[i] + c_v1 * a[i]
 
 
 # The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
@@ -47,22 +77,55 @@ def verlet_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE)
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
     for r in range(U.shape[0]):
-        for i in range(n_dof):
-            u[i] = (u[i] + dt * v[i]) + c_a * a[i]
-            v[i] = v[i] + c_v0 * a[i]
-            f[i] = 0.0
+        _verlet_predict(u, v, a, f, c_a, c_v0, dt)
         pe = force(Ux, datas, out)
         norm = 0.0
         for i in range(n_dof):
-            a[i] = -(f[i] * free[i]) / M[i]
-            v[i] = v[i] + c_v1 * a[i]
+            _verlet_correct(i, v, a, f, M, free, c_v1)
             norm += _store(r, i, u, v, a, U, V, A)
         if not _kept(r, norm, pe, PE):
             return r
     return U.shape[0]
 
 
+def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
+    """``verlet_block``'s arithmetic for ``n_steps`` steps with nothing kept but the last state
+    (no rows, no per-step check: NaN/inf persist, so the caller checks the end)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    if n_steps == 0:
+        return
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_steps):
+        force(Ux, datas, out)
+        if r == n_steps - 1:
+            for i in range(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+        else:  # this step's end and the next one's start in one pass over the dofs (each reads dof i only)
+            for i in range(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+                _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+
+
+def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
+    """``verlet_block`` keeping the columns ``cols`` of the rows only (and every row's energy);
+    no per-step check, as ``verlet_bare``."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    for r in range(U.shape[0]):
+        _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+        PE[r] = force(Ux, datas, out)
+        for i in range(n_dof):
+            _verlet_correct(i, v, a, f, M, free, c_v1)
+        _store_columns(r, cols, u, v, a, U, V, A)
+    return U.shape[0]
+
+
 block_loop = loop_factory(verlet_block)
+bare_loop = loop_factory(verlet_bare)
+columns_loop = loop_factory(verlet_columns)
 
 
 def new_block(n_rows: int, ndof: int) -> Block:
@@ -82,50 +145,118 @@ def _advance(system, s: State, dt: float, n: int, buffers, n0: int, loop):
     return blk, State(float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a), n_ok
 
 
+def _coefficients(integ, dt: float) -> tuple:
+    """``(c_a, c_v0, c_v1, dt)`` of the explicit Newmark step (beta = 0: Verlet)."""
+    return (0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt, dt
+
+
 def step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
     """``n`` explicit Newmark steps from ``s`` in one compiled call (see ``_advance``)."""
     cs = system.compiled
     run = block_loop(cs)
-    c = ((0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt, dt)
+    c = _coefficients(integ, dt)
     return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
         u, v, a, system.M, free, *c, cs.datas, out, b.u, b.v, b.a, b.pe))
 
 
+def _finite(s: State) -> bool:
+    """Whether ``s`` is finite: NaN/inf in ``u`` or ``v`` persist, so the end of a block tells."""
+    return bool(np.isfinite(s.u).all() and np.isfinite(s.v).all())
+
+
+def _columns(system, s: State, dt: float, n: int, buffers: Block, n0: int, loop, consts, fallback):
+    """``loop`` (a columns template) over ``n`` rows of the columns ``buffers.cols``, as
+    ``_advance``; a block that ends NaN/inf is stepped again by ``fallback()`` (whole rows), which
+    locates its first bad step."""
+    cs = system.compiled
+    run = loop(cs)
+    blk, last, n_ok = _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
+        u, v, a, system.M, free, *consts, cs.datas, out, b.cols, b.u, b.v, b.a, b.pe))
+    return (blk, last, n_ok) if _finite(last) else fallback()
+
+
+def step_columns(integ, system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
+    """``step_block`` writing only the columns ``buffers.cols`` of the rows (for observers that
+    read only those): the same states bit for bit."""
+    return _columns(system, s, dt, n, buffers, n0, columns_loop, _coefficients(integ, dt),
+                    lambda: step_block(integ, system, s, dt, n, None, n0))
+
+
+def new_column_block(n_rows: int, cols: np.ndarray) -> Block:
+    """A block of ``n_rows`` rows of the columns ``cols`` (sorted dofs)."""
+    blk = new_block(n_rows, len(cols))
+    blk.cols = cols
+    return blk
+
+
+def _end_time(t0: float, dt: float, n: int) -> float:
+    """The time after ``n`` steps, summed step by step as ``_advance`` does (the same float)."""
+    return float(np.cumsum(np.concatenate([[t0], np.full(n, dt)]))[-1])
+
+
+def _bare(system, s: State, dt: float, n: int, loop, consts, fallback):
+    """``loop`` (a bare template) for ``n`` steps from ``s``: ``(last state, steps done)``; a run
+    that ends NaN/inf is stepped again by ``fallback()`` (whole rows) to find its first bad step
+    (the rare path costs the steps twice)."""
+    cs = system.compiled
+    u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
+    loop(cs)(u, v, a, system.M, system.free.astype(float), *consts, cs.datas, np.zeros((system.n, system.dim)), n)
+    last = State(_end_time(s.t, dt, n), u, v, a)
+    if _finite(last):
+        return last, n
+    _, last, n_ok = fallback()
+    return last, n_ok
+
+
+def advance_bare(integ, system, s: State, dt: float, n: int):
+    """``n`` explicit Newmark steps from ``s`` keeping nothing but the last state, for a run that no
+    observer, recorder or hook reads: ``(last state, steps done)``, the states of ``step_block``
+    bit for bit."""
+    return _bare(system, s, dt, n, bare_loop, _coefficients(integ, dt), lambda: step_block(integ, system, s, dt, n))
+
+
 # --- RK4 -------------------------------------------------------------------------------
-def rk4_block(u, v, a, M, free, dt, datas, out, U, V, A, PE):
-    """``RK4.step`` ``U.shape[0]`` times in place, operation for operation; rows as above."""
+def rk4_stages(u, v, a, M, free, dt, datas, out, Us, k2u, k3u, k2v, k3v):
+    """One ``RK4.step`` in place, operation for operation, up to the new state's force (in
+    ``out``, its energy returned): the caller sets ``a`` from it. ``Us``, ``k*``: work arrays."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     shape = out.shape
     h, c6 = 0.5 * dt, dt / 6.0
-    Us, k2u, k3u = np.empty(n_dof), np.empty(n_dof), np.empty(n_dof)
-    k2v, k3v = np.empty(n_dof), np.empty(n_dof)
     Ux = Us.reshape(shape)
+    for i in range(n_dof):
+        k2u[i] = v[i] + h * a[i]
+        Us[i] = u[i] + h * v[i]
+        f[i] = 0.0
+    force(Ux, datas, out)
+    for i in range(n_dof):
+        k2v[i] = -(f[i] * free[i]) / M[i]
+        k3u[i] = v[i] + h * k2v[i]
+        Us[i] = u[i] + h * k2u[i]
+        f[i] = 0.0
+    force(Ux, datas, out)
+    for i in range(n_dof):
+        k3v[i] = -(f[i] * free[i]) / M[i]
+        Us[i] = u[i] + dt * k3u[i]
+        f[i] = 0.0
+    force(Ux, datas, out)
+    for i in range(n_dof):
+        k4v = -(f[i] * free[i]) / M[i]
+        k4u = v[i] + dt * k3v[i]
+        un = u[i] + c6 * (((v[i] + 2.0 * k2u[i]) + 2.0 * k3u[i]) + k4u)
+        v[i] = v[i] + c6 * (((a[i] + 2.0 * k2v[i]) + 2.0 * k3v[i]) + k4v)
+        u[i] = un
+        f[i] = 0.0
+    return force(u.reshape(shape), datas, out)
+
+
+def rk4_block(u, v, a, M, free, dt, datas, out, U, V, A, PE):
+    """``RK4.step`` ``U.shape[0]`` times in place (``rk4_stages``); rows as above."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    work = np.empty((5, n_dof))
     for r in range(U.shape[0]):
-        for i in range(n_dof):
-            k2u[i] = v[i] + h * a[i]
-            Us[i] = u[i] + h * v[i]
-            f[i] = 0.0
-        force(Ux, datas, out)
-        for i in range(n_dof):
-            k2v[i] = -(f[i] * free[i]) / M[i]
-            k3u[i] = v[i] + h * k2v[i]
-            Us[i] = u[i] + h * k2u[i]
-            f[i] = 0.0
-        force(Ux, datas, out)
-        for i in range(n_dof):
-            k3v[i] = -(f[i] * free[i]) / M[i]
-            Us[i] = u[i] + dt * k3u[i]
-            f[i] = 0.0
-        force(Ux, datas, out)
-        for i in range(n_dof):
-            k4v = -(f[i] * free[i]) / M[i]
-            k4u = v[i] + dt * k3v[i]
-            un = u[i] + c6 * (((v[i] + 2.0 * k2u[i]) + 2.0 * k3u[i]) + k4u)
-            v[i] = v[i] + c6 * (((a[i] + 2.0 * k2v[i]) + 2.0 * k3v[i]) + k4v)
-            u[i] = un
-            f[i] = 0.0
-        pe = force(u.reshape(shape), datas, out)
+        pe = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
         norm = 0.0
         for i in range(n_dof):
             a[i] = -(f[i] * free[i]) / M[i]
@@ -135,7 +266,33 @@ def rk4_block(u, v, a, M, free, dt, datas, out, U, V, A, PE):
     return U.shape[0]
 
 
-rk4_block_loop = loop_factory(rk4_block)
+def rk4_bare(u, v, a, M, free, dt, datas, out, n_steps):
+    """``rk4_block`` keeping nothing but the last state (as ``verlet_bare``)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    work = np.empty((5, n_dof))
+    for _ in range(n_steps):
+        rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
+        for i in range(n_dof):
+            a[i] = -(f[i] * free[i]) / M[i]
+
+
+def rk4_columns(u, v, a, M, free, dt, datas, out, cols, U, V, A, PE):
+    """``rk4_block`` keeping the columns ``cols`` of the rows only (as ``verlet_columns``)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    work = np.empty((5, n_dof))
+    for r in range(U.shape[0]):
+        PE[r] = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
+        for i in range(n_dof):
+            a[i] = -(f[i] * free[i]) / M[i]
+        _store_columns(r, cols, u, v, a, U, V, A)
+    return U.shape[0]
+
+
+rk4_block_loop = loop_factory(rk4_stages, rk4_block)
+rk4_bare_loop = loop_factory(rk4_stages, rk4_bare)
+rk4_columns_loop = loop_factory(rk4_stages, rk4_columns)
 
 
 def rk4_step_block(system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
@@ -144,3 +301,14 @@ def rk4_step_block(system, s: State, dt: float, n: int, buffers: Block | None = 
     run = rk4_block_loop(cs)
     return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
         u, v, a, system.M, free, dt, cs.datas, out, b.u, b.v, b.a, b.pe))
+
+
+def rk4_advance_bare(system, s: State, dt: float, n: int):
+    """``n`` RK4 steps keeping nothing but the last state (see ``advance_bare``)."""
+    return _bare(system, s, dt, n, rk4_bare_loop, (dt,), lambda: rk4_step_block(system, s, dt, n))
+
+
+def rk4_step_columns(system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
+    """``rk4_step_block`` writing only the columns ``buffers.cols`` (see ``step_columns``)."""
+    return _columns(system, s, dt, n, buffers, n0, rk4_columns_loop, (dt,),
+                    lambda: rk4_step_block(system, s, dt, n, None, n0))
