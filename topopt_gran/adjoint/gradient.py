@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from topopt_gran.adjoint.history import make_history, resolve_history
+from topopt_gran.adjoint.history import DEFAULT_MEMORY_MB, make_history, plan_history
 from topopt_gran.adjoint.static import StaticGradient, require_linear, static_gradient
 from topopt_gran.solve import integrators
 from topopt_gran.solve.assembly import System
@@ -27,7 +27,9 @@ from topopt_gran.solve.static import at_design
 class ForwardWithHistory:
     """A forward run of ``response`` (and ``extra_observers``) that recorded the adjoint's history.
 
-    ``history``: ``"store"``, ``"checkpoint"`` (every ``every`` steps) or ``"auto"``;
+    ``history``: ``"store"``, ``"checkpoint"`` (every ``every`` steps) or ``"auto"``, within
+    ``memory_mb`` MB (``history.plan_history``: ``"auto"`` stores all states if they fit, else
+    checkpoints at the interval of least memory; a budget too small is an ``InputError``);
     ``pool``: a list through which store-all history lends its buffers on to the next run.
     ``sweep()`` runs the integrator's backward sweep once and frees the history. A precompressed
     scene starts from its static state at ``props`` (``static``); its gradient adds the static term
@@ -36,7 +38,7 @@ class ForwardWithHistory:
 
     def __init__(self, scene, response, t_end, integrator: str, dt: float, props=None, history: str = "auto",
                  every: int | None = None, pool: list | None = None, extra_observers=(),
-                 integrator_options: dict | None = None):
+                 integrator_options: dict | None = None, memory_mb=DEFAULT_MEMORY_MB):
         self.static = at_design(scene, props)
         if self.static is not None:
             require_linear(self.static)  # before the run: its gradient would not be exact otherwise
@@ -45,7 +47,7 @@ class ForwardWithHistory:
         self.system = System(scene, props)
         self.response, self.dt = response, dt
         n_steps = step_count(t_end, dt)
-        self.history_kind = resolve_history(history, self.system.ndof, n_steps)
+        self.history_kind, every = plan_history(history, self.system.ndof, n_steps, memory_mb, every)
         self.hist = make_history(self.history_kind, every, pool=pool)
         self.integ = integrators.make_integrator(integrator, **(integrator_options or {}))
         self.hist.bind(self.system, self.integ, dt, n_steps)
@@ -95,11 +97,13 @@ class GradientResult:
 
 def transient_gradient(scene, response, t_end, integrator="newmark", dt=None, props=None,
                        history="auto", checkpoint_every=None, extra_observers=(),
-                       integrator_options=None) -> GradientResult:
-    """Forward run recording the response and a history, then the adjoint sweep."""
+                       integrator_options=None, memory_mb=DEFAULT_MEMORY_MB) -> GradientResult:
+    """Forward run recording the response and a history (within ``memory_mb`` MB, see
+    ``ForwardWithHistory``), then the adjoint sweep."""
     dt = integrators.default_dt(integrator) if dt is None else dt
     fwd = ForwardWithHistory(scene, response, t_end, integrator, dt, props, history, checkpoint_every,
-                             extra_observers=extra_observers, integrator_options=integrator_options)
+                             extra_observers=extra_observers, integrator_options=integrator_options,
+                             memory_mb=memory_mb)
     sens = fwd.sweep()
     return GradientResult(response.value(), fwd.props_gradient(sens), sens,
                           fwd.forward_time_s, fwd.adjoint_time_s, fwd.run, fwd.n_stored_states,

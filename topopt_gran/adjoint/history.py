@@ -11,9 +11,11 @@ each block back with ``release(block)`` when done with it.
 - ``StoreAll``: keeps every state (memory ~ N states).
 - ``Checkpointed(every=k)``: keeps every k-th state and recomputes each
   segment forward, from its checkpoint, when the sweep reaches it (memory
-  ~ N/k + k states, one extra forward run). ``k = None`` picks ``sqrt(N)``.
+  ~ N/k + 2 k states, one extra forward run). ``k = None`` picks the ``k`` of
+  least memory (``checkpoint_interval``, ~ ``sqrt(N/2)``).
 - ``"auto"`` (the default of an optimisation spec): store-all while the
-  states fit in ``STORE_LIMIT_BYTES`` (256 MB), checkpointed beyond.
+  states fit in the memory budget (``memory_mb``, default ``DEFAULT_MEMORY_MB``
+  = 58 MB), checkpointed beyond (``plan_history``).
 """
 from __future__ import annotations
 
@@ -22,10 +24,12 @@ import queue
 
 import numpy as np
 
+from topopt_gran.checks import Param, check_arg
 from topopt_gran.errors import InputError
 from topopt_gran.solve.integrators.base import Block, State
 from topopt_gran.solve.integrators.explicit import new_block
 from topopt_gran.solve.observers import Recorder
+from topopt_gran.solve.simulate import block_rows
 
 
 def _copy(s: State) -> State:
@@ -107,7 +111,7 @@ class Checkpointed(Recorder):
 
     def bind(self, system, integrator, dt, n_steps):
         self.system, self.integrator, self.dt = system, integrator, dt
-        self.k = self.every or max(1, int(math.isqrt(max(n_steps, 1))))
+        self.k = self.every or checkpoint_interval(system.ndof, n_steps)
         self.checkpoints = {}
         self.last = -1
         self.max_stored = 0
@@ -174,8 +178,21 @@ class Checkpointed(Recorder):
         self.checkpoints = {}
 
 
-#: ``history="auto"``: store every state up to this much memory, checkpoint beyond
-STORE_LIMIT_BYTES = 256 * 2**20
+#: the default memory budget of a gradient's history, in MB (10**6 bytes): issue 18's goal for the
+#: 30 000-step Verlet gradient of the 20 x 20 all-sites packing (docs/adjoint.md, "Speed and memory")
+DEFAULT_MEMORY_MB = 58.0
+#: ``history="auto"`` with the default budget: store every state up to this much memory, checkpoint beyond
+STORE_LIMIT_BYTES = int(DEFAULT_MEMORY_MB * 10**6)
+#: budgets are refused above this (1 TB): beyond any machine this runs on, i.e. a unit mistake
+MAX_MEMORY_MB = 1e6
+#: checkpointed recomputation buffers (the sweep's block and the one the prefetch thread fills)
+N_BUFFERS = 2
+#: the share of the budget left for what the plan does not count (the response's block partials,
+#: the sweep's work vectors)
+PLAN_MARGIN = 0.1
+
+MEMORY_PARAM = Param("memory budget of the gradient's history (checkpoints and recomputation buffers)", "MB",
+                     low=0.0, high=MAX_MEMORY_MB, low_open=True)
 
 
 HISTORY_KINDS = ("store", "checkpoint", "auto")
@@ -187,17 +204,64 @@ def check_history(kind) -> str:
     return kind
 
 
+def check_memory_mb(memory_mb) -> float:
+    """``memory_mb`` as a float, or an ``InputError`` naming it (nan, inf, <= 0, > 1 TB, not a number)."""
+    return float(check_arg("memory_mb", memory_mb, float, MEMORY_PARAM, default=DEFAULT_MEMORY_MB))
+
+
 def stored_bytes(ndof: int, n_steps: int) -> int:
     """Memory of a store-all history: the states (u, v, a) of steps 0 .. n_steps in float64."""
     return 3 * 8 * ndof * (n_steps + 1)
 
 
-def resolve_history(kind: str, ndof: int, n_steps: int) -> str:
-    """``"auto"`` -> ``"store"`` if all states (u, v, a) fit in ``STORE_LIMIT_BYTES``,
-    else ``"checkpoint"``; other kinds unchanged."""
+def _row_bytes(ndof: int) -> int:
+    """One row of a compiled block: ``t``, ``u``, ``v``, ``a`` and ``pe``."""
+    return 8 * (3 * ndof + 2)
+
+
+def checkpointed_bytes(ndof: int, n_steps: int, every: int) -> int:
+    """Memory of a checkpointed history with interval ``every``: the checkpoints, the sweep's
+    recomputation buffers, and the block the forward run writes its rows into."""
+    checkpoints = (n_steps // every + 1) * stored_bytes(ndof, 0)
+    forward_block = min(block_rows(ndof), max(n_steps, 1)) * _row_bytes(ndof)
+    return checkpoints + N_BUFFERS * every * _row_bytes(ndof) + forward_block
+
+
+def checkpoint_interval(ndof: int, n_steps: int) -> int:
+    """The interval of least memory: ``N/k`` checkpoints against ``N_BUFFERS k`` rows, at
+    ``k ~ sqrt(N / N_BUFFERS)``. Every interval recomputes each segment once, so the budget
+    buys no speed beyond this one (a longer segment outgrows the caches: docs/adjoint.md)."""
+    k = math.sqrt(max(n_steps, 1) * stored_bytes(ndof, 0) / (N_BUFFERS * _row_bytes(ndof)))
+    return max(1, min(int(round(k)), max(n_steps, 1)))
+
+
+def plan_history(kind: str, ndof: int, n_steps: int, memory_mb=DEFAULT_MEMORY_MB,
+                 every: int | None = None) -> tuple[str, int | None]:
+    """``(kind, every)`` for a run of ``n_steps`` steps of ``ndof`` dofs within ``memory_mb``.
+
+    ``"auto"``: store-all if its states fit, else checkpointed at the interval of least memory.
+    ``"checkpoint"``: at ``every`` or that interval. ``"store"``: as asked (the budget is not
+    applied). A checkpointed history that cannot fit is refused with the budget it needs."""
+    budget = check_memory_mb(memory_mb) * 10**6
+    kind = check_history(kind)
+    if kind == "store" or (kind == "auto" and stored_bytes(ndof, n_steps) <= budget):
+        return "store", None
+    k = every or checkpoint_interval(ndof, n_steps)
+    need = checkpointed_bytes(ndof, n_steps, k) / (1.0 - PLAN_MARGIN)
+    if need > budget:
+        raise InputError(
+            f"memory_mb={memory_mb!r}: the checkpointed history of this run ({n_steps} steps of {ndof} dofs, "
+            f"a checkpoint every {k} steps) needs about {need / 1e6:.3g} MB; raise memory_mb to at least "
+            f"{math.ceil(need / 1e6)}, shorten t_end, or use history='store'")
+    return "checkpoint", k
+
+
+def resolve_history(kind: str, ndof: int, n_steps: int, memory_mb=DEFAULT_MEMORY_MB) -> str:
+    """``"auto"`` -> ``"store"`` if all states (u, v, a) fit in ``memory_mb`` (default
+    ``DEFAULT_MEMORY_MB``), else ``"checkpoint"``; other kinds unchanged."""
     if check_history(kind) != "auto":
         return kind
-    return "store" if stored_bytes(ndof, n_steps) <= STORE_LIMIT_BYTES else "checkpoint"
+    return "store" if stored_bytes(ndof, n_steps) <= check_memory_mb(memory_mb) * 10**6 else "checkpoint"
 
 
 def make_history(kind: str = "store", every: int | None = None, pool: list | None = None):
