@@ -1,5 +1,14 @@
 """Gradient cost and memory on the 20 x 20 packing with TC intruders in all 361 sites at x = 0.5.
 
+The default run is issue 18's reference case (item 5): the Verlet gradient of the `dispersion`
+response over 30 000 steps (t_end 1.5e-3 s, dt 5e-8 s), 361 design variables (one per site),
+on 1 core and on 2 (the process's CPU affinity), in one run: forward with the response
+(``evaluate``), the gradient (``f`` + ``grad``, each history: the default ``auto`` within
+58 MB, store-all with its buffers reused, checkpointed with the prefetch thread off), their
+ratios, where a gradient's time goes (forward with history, recomputation of the checkpointed
+segments, the response's block partials, the sweep's compiled kernel, the parameter vjp) and
+the traced peak memory of each history. ``--table`` prints the older per-solver table below.
+
 `dispersion` settings: centred striker at 0.095 m/s, 1.5 ms, objective the
 peak (S = T = 8) total energy of the last-column beads. Per solver: forward
 time (forward only, no history), gradient time (forward recording the
@@ -15,15 +24,21 @@ The last line compares the Verlet gradient (30 000 steps at the default
 t_end) with the JAX reference quoted in issue #3 (2 s, 0.6 GB). Ratios come
 from one run.
 
-    .venv/bin/python benchmarks/adjoint.py [--t-end 1.5e-3] [--solvers newmark,verlet,rk4]
+    .venv/bin/python benchmarks/adjoint.py [--repeat 3]                # the reference case
+    .venv/bin/python benchmarks/adjoint.py --table [--t-end 1.5e-3] [--solvers newmark,verlet,rk4]
 """
 import argparse
+import os
 import time
 import tracemalloc
 
 import numpy as np
 
+from topopt_gran.adjoint.gradient import ForwardWithHistory
+from topopt_gran.adjoint.history import DEFAULT_MEMORY_MB
 from topopt_gran.model import lattice
+from topopt_gran.solve.integrators import explicit_adjoint
+from topopt_gran.solve.integrators.explicit_adjoint import explicit_newmark_adjoint
 from topopt_gran.design import TwoPhase, parametrise
 from topopt_gran.model.problem import Problem
 from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
@@ -32,12 +47,14 @@ from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 DT = {"newmark": 1e-6, "verlet": 5e-8, "rk4": 5e-8}
 
 
-def problem(t_end, integrator, history):
+def problem(t_end, integrator, history, mirror=True):
+    """The reduced problem of the all-sites packing: 190 variables (mirror symmetry) or 361."""
     sites = [(r, c) for r in range(19) for c in range(19)]
     pk = lattice.square_packing(20, 20, sites, "tc", striker="centre", v0=0.095)
     sc = pk.scene
     last = np.array([pk.bead(r, 19) for r in range(20)])
-    param = parametrise(sc, TwoPhase("tc"), mirror_y=sc.X[pk.bead(9, 0), 1] - lattice.BEAD_RADIUS)
+    mirror_y = sc.X[pk.bead(9, 0), 1] - lattice.BEAD_RADIUS if mirror else None
+    param = parametrise(sc, TwoPhase("tc"), mirror_y=mirror_y)
 
     def objective():
         return NestedPNorm([Target(ParticleEnergy(last))], S=8, T=8)
@@ -78,12 +95,121 @@ def measure(t_end, integrator, history, repeat):
     return fwd, times, peak, g_first
 
 
+# --- issue 18's reference case ------------------------------------------------------------
+REF_T_END = 1.5e-3
+
+
+def _best(job, repeat):
+    """The minimum wall time of ``repeat`` calls of ``job``."""
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        job()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def _gradient_job(rp, count):
+    """``f`` + ``grad`` at a new design each call (no cached transient)."""
+    def job():
+        count[0] += 1
+        x = (0.98 - 0.003 * count[0]) * rp.x0
+        rp.f(x)
+        rp.grad(x)
+    return job
+
+
+def split(rp, history):
+    """Seconds of each part of one gradient with ``history``, its parts run one after another:
+    forward with history, recomputation, block partials, sweep kernel, parameter vjp."""
+    x = rp.x0
+    props, sc, dt = rp.props(x), rp.scene, DT["verlet"]
+
+    def forward():
+        return ForwardWithHistory(sc, rp.spec.objective(), rp.t_end, "verlet", dt, props, history,
+                                  pool=rp.history_pool)
+    fwd = forward()
+    fwd.response.prepare_adjoint()
+    t0, partials = time.perf_counter(), 0.0
+    for blk in fwd.hist.backward_blocks():  # the recomputation (none for store-all) and the partials
+        t1 = time.perf_counter()
+        fwd.response.block_partials(blk)
+        partials += time.perf_counter() - t1
+    recompute = time.perf_counter() - t0 - partials
+    fwd = forward()
+    fwd.response.prepare_adjoint()
+    t0 = time.perf_counter()
+    sens = explicit_newmark_adjoint(fwd.system, fwd.integ, fwd.hist, fwd.response, dt, pipeline=False)
+    kernel = time.perf_counter() - t0 - recompute - partials
+    t0 = time.perf_counter()
+    rp.param.props_grad_to_x(x, fwd.props_gradient(sens))
+    return {"forward+history": fwd.forward_time_s, "recompute": recompute, "partials": partials,
+            "kernel": kernel, "param vjp": time.perf_counter() - t0}
+
+
+def traced_peak(rp) -> int:
+    """Peak traced bytes (tracemalloc) of one ``f`` + ``grad`` of ``rp``."""
+    tracemalloc.start()
+    _gradient_job(rp, [100])()
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return peak
+
+
+def reference(repeat, t_end=REF_T_END):
+    """Issue 18 item 5, on 1 and 2 cores in one run (ratios within the same core count)."""
+    rps = {h: problem(t_end, "verlet", h, mirror=False) for h in ("auto", "store")}
+    for h, rp in rps.items():  # compile the loops; the store-all pool fills
+        warm = problem(40 * DT["verlet"], "verlet", h, mirror=False)
+        _gradient_job(warm, [0])()
+    _gradient_job(rps["store"], [0])()
+    no_pipe = problem(t_end, "verlet", "auto", mirror=False)
+    print(f"issue 18 reference: 20 x 20, all 361 sites, Verlet, {round(t_end / DT['verlet'])} steps, "
+          f"{rps['auto'].n} design variables; "
+          f"load average at the start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(f"{'cores':>5} {'forward s':>9} {'auto s':>7} {'auto/fwd':>8} {'store s':>7} {'store/fwd':>9} "
+          f"{'auto no-prefetch/fwd':>20}   split of a gradient (parts one after another), s")
+    full, count = os.sched_getaffinity(0), [0]  # count: a new design for every gradient
+    for cores in (1, 2):
+        os.sched_setaffinity(0, set(sorted(full)[:cores]))
+        fwd = _best(lambda: rps["auto"].evaluate(rps["auto"].x0), repeat)
+        auto = _best(_gradient_job(rps["auto"], count), repeat)
+        store = _best(_gradient_job(rps["store"], count), repeat)
+        serial = _best(_patched_no_prefetch(no_pipe, count), repeat)
+        parts = {h: split(rps[h], h) for h in ("auto", "store")}
+        text = "; ".join(f"{h}: " + ", ".join(f"{k} {v:.3f}" for k, v in p.items()) for h, p in parts.items())
+        print(f"{cores:5d} {fwd:9.3f} {auto:7.3f} {auto / fwd:8.2f} {store:7.3f} {store / fwd:9.2f} "
+              f"{serial / fwd:20.2f}   {text}")
+    os.sched_setaffinity(0, full)
+    peaks = {h: traced_peak(problem(t_end, "verlet", h, mirror=False)) / 1e6 for h in ("auto", "store")}
+    print(f"peak traced memory of a gradient: auto (budget {DEFAULT_MEMORY_MB:g} MB) {peaks['auto']:.1f} MB, "
+          f"store-all {peaks['store']:.1f} MB; load average at the end {os.getloadavg()[0]:.2f}")
+
+
+def _patched_no_prefetch(rp, count):
+    """A gradient job whose sweep runs without the prefetch thread (as on one CPU)."""
+    job = _gradient_job(rp, count)
+
+    def serial():
+        real = explicit_adjoint.prefetch_pays
+        explicit_adjoint.prefetch_pays = lambda: False
+        try:
+            job()
+        finally:
+            explicit_adjoint.prefetch_pays = real
+    return serial
+
+
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--table", action="store_true", help="the per-solver table instead of the reference case")
     ap.add_argument("--t-end", type=float, default=1.5e-3)
     ap.add_argument("--solvers", default="newmark,verlet,rk4")
     ap.add_argument("--repeat", type=int, default=3, help="forward and next-gradient runs (minimum taken)")
     args = ap.parse_args()
+    if not args.table:
+        reference(args.repeat, args.t_end)
+        return
     print(f"20 x 20 packing, 361 TC sites at x = 0.5, t_end = {args.t_end:g} s, 190 design variables")
     print(f"{'solver':8s} {'history':10s} {'forward s':>9s} {'grad 1st s':>10s} {'grad next s':>11s} "
           f"{'1st/fwd':>7s} {'next/fwd':>8s} {'peak MB':>8s}")

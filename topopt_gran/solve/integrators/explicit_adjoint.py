@@ -7,11 +7,14 @@ stepped in compiled blocks (``integrators/explicit.py``). The response's
 partials of a whole block come from its ``block_partials``; a worker thread
 prepares the next block (a checkpointed segment's recomputation, those
 partials) while the current one is swept (``_blocks_ahead``): the loops
-release the GIL, so on two cores the two overlap. The results equal the
+release the GIL, so on two cores the two overlap; on one (the process's CPU
+affinity) the thread is not started, since the two would take turns and the
+handoffs are pure cost (``prefetch_pays``). The results equal the
 step-by-step sweeps to round-off (tests/test_compiled.py).
 """
 from __future__ import annotations
 
+import os
 import queue
 import threading
 
@@ -85,11 +88,19 @@ def verlet_backward(U, A, iu, GU, iv, GV, ia, GA, free_over_M, free, c_a, c_v0, 
 backward_loop = loop_factory(verlet_backward)
 
 
-def _blocks_ahead(history, response, pipeline: bool):
+def prefetch_pays() -> bool:
+    """Whether the prefetch thread can run beside the sweep: the process may use a second CPU."""
+    return len(os.sched_getaffinity(0)) > 1
+
+
+def _blocks_ahead(history, response, pipeline: bool | None):
     """``(block, its partials)``, last block first. With ``pipeline`` a worker thread
     prepares the next pair (a checkpointed segment's recomputation, the response's
     partials) while the caller sweeps the current one: the compiled loops release
-    the GIL, so on two cores the two overlap."""
+    the GIL, so on two cores the two overlap. ``None``: with a worker thread where it pays
+    (``prefetch_pays``)."""
+    if pipeline is None:
+        pipeline = prefetch_pays()
     if not pipeline:
         for blk in history.backward_blocks():
             yield blk, response.block_partials(blk)
@@ -131,12 +142,12 @@ def _blocks_ahead(history, response, pipeline: bool):
         worker.join()
 
 
-def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: bool = True) -> Sensitivity:
+def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: bool | None = None) -> Sensitivity:
     """``newmark_adjoint`` for beta = 0, block by block in compiled code.
 
     The response's partials of a whole block come from its ``block_partials``
     (vectorised over the rows), prepared one block ahead on a worker thread
-    (``pipeline``; the result is the same either way); step 0
+    (``pipeline``, by default where a second CPU can run it; the result is the same either way); step 0
     (``M lam_0 = dF/da_0 + carry``) is done here.
     """
     cs = system.compiled
@@ -250,7 +261,7 @@ def rk4_backward(U, V, A, iu, GU, iv, GV, ia, GA, M, free, dt, datas, out, pu, p
 rk4_backward_loop = loop_factory(rk4_reverse_stage, rk4_backward)
 
 
-def rk4_compiled_adjoint(system, integ, history, response, dt, pipeline: bool = True) -> Sensitivity:
+def rk4_compiled_adjoint(system, integ, history, response, dt, pipeline: bool | None = None) -> Sensitivity:
     """``rk4_adjoint`` block by block in compiled code (blocks prepared ahead as for Verlet)."""
     cs = system.compiled
     sens = Sensitivity.zeros(system)
