@@ -148,3 +148,33 @@ def test_a_bad_budget_is_refused_by_name(case):
         transient_gradient(scene, resp, 1e-6, "verlet", 1e-7, memory_mb=BAD_BUDGETS[case])
     with pytest.raises(InputError, match=r"memory_mb="):
         history.check_memory_mb(BAD_BUDGETS[case])
+
+
+@pytest.mark.parametrize("kind", ["store", "checkpoint"])
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
+def test_prefetched_sweeps_are_bitwise_the_sequential_ones(integrator, kind):
+    # checkpointed: the worker recomputes and the sweep's side takes the partials; store-all:
+    # the worker takes the partials. Either way the same numbers in the same order.
+    from topopt_gran.adjoint.gradient import ForwardWithHistory
+    from topopt_gran.solve.integrators.explicit_adjoint import explicit_newmark_adjoint, rk4_compiled_adjoint
+
+    sweep = {"verlet": explicit_newmark_adjoint, "rk4": rk4_compiled_adjoint}[integrator]
+    scene = packing_2d()
+    out = []
+    for pipeline in (True, False):
+        fwd = ForwardWithHistory(scene, energy_of_far_beads(scene), T_END, integrator, DT[integrator],
+                                 history=kind, every=37)
+        fwd.response.prepare_adjoint()
+        sens = sweep(fwd.system, fwd.integ, fwd.hist, fwd.response, DT[integrator], pipeline=pipeline)
+        out.append(np.concatenate([sens.g_mass, sens.g_u0, *[g.ravel() for g in sens.g_params]]))
+    assert np.abs(out[1]).max() > 0
+    assert np.array_equal(out[0], out[1])
+
+
+def test_the_prefetch_thread_runs_only_with_a_second_cpu(monkeypatch):
+    from topopt_gran.solve.integrators import explicit_adjoint
+
+    monkeypatch.setattr(explicit_adjoint.os, "sched_getaffinity", lambda pid: {0})
+    assert not explicit_adjoint.prefetch_pays()
+    monkeypatch.setattr(explicit_adjoint.os, "sched_getaffinity", lambda pid: {0, 1})
+    assert explicit_adjoint.prefetch_pays()

@@ -43,6 +43,7 @@ class StoreAll(Recorder):
     fresh memory costs more here than the steps that fill it (docs/adjoint.md)."""
 
     name = "store"
+    recomputes = False  # its sweep only reads the blocks
 
     def __init__(self, pool: list | None = None):
         self.pool = pool
@@ -105,6 +106,7 @@ class StoreAll(Recorder):
 
 class Checkpointed(Recorder):
     name = "checkpoint"
+    recomputes = True  # its sweep recomputes every segment (one more forward run)
 
     def __init__(self, every: int | None = None):
         self.every = every

@@ -14,6 +14,7 @@ step-by-step sweeps to round-off (tests/test_compiled.py).
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import threading
@@ -95,22 +96,33 @@ def prefetch_pays() -> bool:
 
 def _blocks_ahead(history, response, pipeline: bool | None):
     """``(block, its partials)``, last block first. With ``pipeline`` a worker thread
-    prepares the next pair (a checkpointed segment's recomputation, the response's
-    partials) while the caller sweeps the current one: the compiled loops release
-    the GIL, so on two cores the two overlap. ``None``: with a worker thread where it pays
-    (``prefetch_pays``)."""
+    prepares the next block while the caller sweeps the current one: the compiled loops
+    release the GIL, so on two cores the two overlap. ``None``: with a worker thread where
+    it pays (``prefetch_pays``). The worker computes the response's partials too, unless
+    the history recomputes its blocks: the recomputation then costs more than the sweep,
+    so the partials go to the sweep's side to balance the two (docs/adjoint.md)."""
     if pipeline is None:
         pipeline = prefetch_pays()
     if not pipeline:
         for blk in history.backward_blocks():
             yield blk, response.block_partials(blk)
         return
+    partials_ahead = not getattr(history, "recomputes", False)
+    with contextlib.closing(_prefetched(history, response if partials_ahead else None)) as blocks:
+        for blk, P in blocks:  # closing: an abandoned sweep stops the worker at once
+            yield blk, (P if partials_ahead else response.block_partials(blk))
+
+
+def _prefetched(history, response):
+    """``(block, its partials or None)`` from a worker thread running one block ahead
+    (the partials if ``response`` is given); each block is released once the caller asks
+    for the next."""
     handoff, stop = queue.Queue(maxsize=1), threading.Event()
 
     def produce():
         try:
             for blk in history.backward_blocks(n_buffers=2):
-                item = (blk, response.block_partials(blk))
+                item = (blk, None if response is None else response.block_partials(blk))
                 while not stop.is_set():
                     try:
                         handoff.put(item, timeout=0.1)
