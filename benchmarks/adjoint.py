@@ -4,8 +4,8 @@ The default run is issue 18's reference case (item 5): the Verlet gradient of th
 response over 30 000 steps (t_end 1.5e-3 s, dt 5e-8 s), 361 design variables (one per site),
 on 1 core and on 2 (the process's CPU affinity), in one run: forward with the response
 (``evaluate``), the gradient (``f`` + ``grad``, each history: the default ``auto`` within
-58 MB, store-all with its buffers reused, checkpointed with the prefetch thread off), their
-ratios, where a gradient's time goes (forward with history, recomputation of the checkpointed
+58 MB, with the prefetch thread where ``prefetch_pays`` chooses it, forced on and forced off;
+store-all with its buffers reused), their ratios, where a gradient's time goes (forward with history, recomputation of the checkpointed
 segments, the response's block partials, the sweep's compiled kernel, the parameter vjp) and
 the traced peak memory of each history. ``--table`` prints the older per-solver table below.
 
@@ -163,41 +163,42 @@ def reference(repeat, t_end=REF_T_END):
         warm = problem(40 * DT["verlet"], "verlet", h, mirror=False)
         _gradient_job(warm, [0])()
     _gradient_job(rps["store"], [0])()
-    no_pipe = problem(t_end, "verlet", "auto", mirror=False)
     print(f"issue 18 reference: 20 x 20, all 361 sites, Verlet, {round(t_end / DT['verlet'])} steps, "
           f"{rps['auto'].n} design variables; "
           f"load average at the start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    print(f"{'cores':>5} {'forward s':>9} {'auto s':>7} {'auto/fwd':>8} {'store s':>7} {'store/fwd':>9} "
-          f"{'auto no-prefetch/fwd':>20}   split of a gradient (parts one after another), s")
+    print(f"{'cores':>5} {'forward s':>9} {'auto s':>7} {'auto/fwd':>8} {'prefetch':>8} {'on/fwd':>6} "
+          f"{'off/fwd':>7} {'store s':>7} {'store/fwd':>9}   split of a gradient (parts one after another), s")
     full, count = os.sched_getaffinity(0), [0]  # count: a new design for every gradient
     for cores in (1, 2):
         os.sched_setaffinity(0, set(sorted(full)[:cores]))
         fwd = _best(lambda: rps["auto"].evaluate(rps["auto"].x0), repeat)
         auto = _best(_gradient_job(rps["auto"], count), repeat)
         store = _best(_gradient_job(rps["store"], count), repeat)
-        serial = _best(_patched_no_prefetch(no_pipe, count), repeat)
+        chosen = "on" if explicit_adjoint.prefetch_pays() else "off"
+        forced = {on: _best(_prefetch_forced(rps["auto"], count, on), repeat) for on in (True, False)}
         parts = {h: split(rps[h], h) for h in ("auto", "store")}
         text = "; ".join(f"{h}: " + ", ".join(f"{k} {v:.3f}" for k, v in p.items()) for h, p in parts.items())
-        print(f"{cores:5d} {fwd:9.3f} {auto:7.3f} {auto / fwd:8.2f} {store:7.3f} {store / fwd:9.2f} "
-              f"{serial / fwd:20.2f}   {text}")
+        print(f"{cores:5d} {fwd:9.3f} {auto:7.3f} {auto / fwd:8.2f} {chosen:>8} {forced[True] / fwd:6.2f} "
+              f"{forced[False] / fwd:7.2f} {store:7.3f} {store / fwd:9.2f}   {text}")
     os.sched_setaffinity(0, full)
     peaks = {h: traced_peak(problem(t_end, "verlet", h, mirror=False)) / 1e6 for h in ("auto", "store")}
     print(f"peak traced memory of a gradient: auto (budget {DEFAULT_MEMORY_MB:g} MB) {peaks['auto']:.1f} MB, "
           f"store-all {peaks['store']:.1f} MB; load average at the end {os.getloadavg()[0]:.2f}")
 
 
-def _patched_no_prefetch(rp, count):
-    """A gradient job whose sweep runs without the prefetch thread (as on one CPU)."""
+def _prefetch_forced(rp, count, on: bool):
+    """A gradient job whose sweep runs with the prefetch thread (``on``) or without, whatever
+    ``prefetch_pays`` would choose."""
     job = _gradient_job(rp, count)
 
-    def serial():
+    def forced():
         real = explicit_adjoint.prefetch_pays
-        explicit_adjoint.prefetch_pays = lambda: False
+        explicit_adjoint.prefetch_pays = lambda: on
         try:
             job()
         finally:
             explicit_adjoint.prefetch_pays = real
-    return serial
+    return forced
 
 
 def main():

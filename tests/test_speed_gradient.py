@@ -171,10 +171,15 @@ def test_prefetched_sweeps_are_bitwise_the_sequential_ones(integrator, kind):
     assert np.array_equal(out[0], out[1])
 
 
-def test_the_prefetch_thread_runs_only_with_a_second_cpu(monkeypatch):
+def test_the_prefetch_thread_runs_only_with_an_idle_second_cpu(monkeypatch):
     from topopt_gran.solve.integrators import explicit_adjoint
 
-    monkeypatch.setattr(explicit_adjoint.os, "sched_getaffinity", lambda pid: {0})
-    assert not explicit_adjoint.prefetch_pays()
-    monkeypatch.setattr(explicit_adjoint.os, "sched_getaffinity", lambda pid: {0, 1})
-    assert explicit_adjoint.prefetch_pays()
+    def machine(cpus, load):
+        monkeypatch.setattr(explicit_adjoint.os, "sched_getaffinity", lambda pid: set(range(cpus)))
+        monkeypatch.setattr(explicit_adjoint.os, "getloadavg", lambda: (load, load, load))
+        return explicit_adjoint.prefetch_pays()
+
+    assert not machine(1, 0.0)  # one CPU: the two threads would take turns
+    assert machine(2, 1.0)  # this process alone on two CPUs
+    assert not machine(2, 2.7)  # the other CPU busy with other work
+    assert machine(4, 2.7)

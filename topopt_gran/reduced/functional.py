@@ -56,7 +56,7 @@ class OptimizationSpec:
     peak: object = None  # () -> PeakValue
     integrator: str = "newmark"
     dt: float | None = None
-    history: str = "auto"  # "store", "checkpoint", or "auto" (store while it fits in 256 MB)
+    history: str = "auto"  # "store", "checkpoint", or "auto" (store while it fits in 58 MB: adjoint.history)
     objective_scale: float = 1.0
     discrete_values: tuple = (None, 1.0)  # GA: (x_min, 1) unless given
     criterion: str = "objective"
