@@ -119,32 +119,46 @@ def _gradient_job(rp, count):
     return job
 
 
-def split(rp, history):
-    """Seconds of each part of one gradient with ``history``, its parts run one after another:
-    forward with history, recomputation, block partials, sweep kernel, parameter vjp."""
-    x = rp.x0
-    props, sc, dt = rp.props(x), rp.scene, DT["verlet"]
+def _timed(fn, clock, key):
+    """``fn`` whose calls add their seconds to ``clock[key]``."""
+    def timed(*args):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            clock[key] += time.perf_counter() - t0
+    return timed
 
-    def forward():
-        return ForwardWithHistory(sc, rp.spec.objective(), rp.t_end, "verlet", dt, props, history,
-                                  pool=rp.history_pool)
-    fwd = forward()
+
+def _timed_blocks(history, clock):
+    """``history.backward_blocks`` whose own time (a segment's recomputation) goes to the clock."""
+    blocks = history.backward_blocks
+
+    def timed(n_buffers=1):
+        it = blocks(n_buffers)
+        while (blk := _timed(next, clock, "recompute")(it, None)) is not None:
+            yield blk
+    return timed
+
+
+def split(rp, history):
+    """Seconds of each part of one gradient with ``history``, measured in one sweep without the
+    prefetch thread: forward with history, recomputation, block partials, sweep kernel (the
+    rest of the sweep), parameter vjp."""
+    x = rp.x0
+    fwd = ForwardWithHistory(rp.scene, rp.spec.objective(), rp.t_end, "verlet", DT["verlet"], rp.props(x),
+                             history, pool=rp.history_pool)
     fwd.response.prepare_adjoint()
-    t0, partials = time.perf_counter(), 0.0
-    for blk in fwd.hist.backward_blocks():  # the recomputation (none for store-all) and the partials
-        t1 = time.perf_counter()
-        fwd.response.block_partials(blk)
-        partials += time.perf_counter() - t1
-    recompute = time.perf_counter() - t0 - partials
-    fwd = forward()
-    fwd.response.prepare_adjoint()
+    clock = {"recompute": 0.0, "partials": 0.0}
+    fwd.hist.backward_blocks = _timed_blocks(fwd.hist, clock)
+    fwd.response.block_partials = _timed(fwd.response.block_partials, clock, "partials")
     t0 = time.perf_counter()
-    sens = explicit_newmark_adjoint(fwd.system, fwd.integ, fwd.hist, fwd.response, dt, pipeline=False)
-    kernel = time.perf_counter() - t0 - recompute - partials
+    sens = explicit_newmark_adjoint(fwd.system, fwd.integ, fwd.hist, fwd.response, DT["verlet"], pipeline=False)
+    sweep = time.perf_counter() - t0
     t0 = time.perf_counter()
     rp.param.props_grad_to_x(x, fwd.props_gradient(sens))
-    return {"forward+history": fwd.forward_time_s, "recompute": recompute, "partials": partials,
-            "kernel": kernel, "param vjp": time.perf_counter() - t0}
+    return {"forward+history": fwd.forward_time_s, **clock, "kernel": sweep - clock["recompute"] - clock["partials"],
+            "param vjp": time.perf_counter() - t0}
 
 
 def traced_peak(rp) -> int:
@@ -167,19 +181,26 @@ def reference(repeat, t_end=REF_T_END):
           f"{rps['auto'].n} design variables; "
           f"load average at the start {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"{'cores':>5} {'forward s':>9} {'auto s':>7} {'auto/fwd':>8} {'prefetch':>8} {'on/fwd':>6} "
-          f"{'off/fwd':>7} {'store s':>7} {'store/fwd':>9}   split of a gradient (parts one after another), s")
+          f"{'off/fwd':>7} {'store s':>7} {'store/fwd':>9}   split of a gradient (one sweep, no prefetch), s")
     full, count = os.sched_getaffinity(0), [0]  # count: a new design for every gradient
     for cores in (1, 2):
         os.sched_setaffinity(0, set(sorted(full)[:cores]))
-        fwd = _best(lambda: rps["auto"].evaluate(rps["auto"].x0), repeat)
-        auto = _best(_gradient_job(rps["auto"], count), repeat)
-        store = _best(_gradient_job(rps["store"], count), repeat)
         chosen = "on" if explicit_adjoint.prefetch_pays() else "off"
-        forced = {on: _best(_prefetch_forced(rps["auto"], count, on), repeat) for on in (True, False)}
-        parts = {h: split(rps[h], h) for h in ("auto", "store")}
+        jobs = {"forward": lambda: rps["auto"].evaluate(rps["auto"].x0), "auto": _gradient_job(rps["auto"], count),
+                "on": _prefetch_forced(rps["auto"], count, True), "off": _prefetch_forced(rps["auto"], count, False),
+                "store": _gradient_job(rps["store"], count)}
+        best = {name: float("inf") for name in jobs}
+        parts = {h: {} for h in ("auto", "store")}
+        for _ in range(repeat):  # the jobs interleaved, the minimum of each
+            for name, job in jobs.items():
+                best[name] = min(best[name], _best(job, 1))
+            for h in parts:
+                for k, v in split(rps[h], h).items():
+                    parts[h][k] = min(parts[h].get(k, float("inf")), v)
+        fwd = best["forward"]
         text = "; ".join(f"{h}: " + ", ".join(f"{k} {v:.3f}" for k, v in p.items()) for h, p in parts.items())
-        print(f"{cores:5d} {fwd:9.3f} {auto:7.3f} {auto / fwd:8.2f} {chosen:>8} {forced[True] / fwd:6.2f} "
-              f"{forced[False] / fwd:7.2f} {store:7.3f} {store / fwd:9.2f}   {text}")
+        print(f"{cores:5d} {fwd:9.3f} {best['auto']:7.3f} {best['auto'] / fwd:8.2f} {chosen:>8} {best['on'] / fwd:6.2f} "
+              f"{best['off'] / fwd:7.2f} {best['store']:7.3f} {best['store'] / fwd:9.2f}   {text}")
     os.sched_setaffinity(0, full)
     peaks = {h: traced_peak(problem(t_end, "verlet", h, mirror=False)) / 1e6 for h in ("auto", "store")}
     print(f"peak traced memory of a gradient: auto (budget {DEFAULT_MEMORY_MB:g} MB) {peaks['auto']:.1f} MB, "
