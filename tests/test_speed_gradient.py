@@ -128,16 +128,27 @@ def test_auto_stores_what_fits_and_checkpoints_at_the_interval_of_least_memory()
     assert history.plan_history("checkpoint", ndof, n_steps, every=300) == ("checkpoint", 300)
 
 
+def test_the_default_budget_is_a_target_and_a_given_one_a_bound():
+    # 52 steps of the 200 x 200 all-sites packing: neither history fits in 58 MB
+    ndof, n_steps = 159204, 52
+    lean = history.checkpointed_bytes(ndof, n_steps, history.checkpoint_interval(ndof, n_steps))
+    assert lean < history.stored_bytes(ndof, n_steps) and lean > 0.9 * history.STORE_LIMIT_BYTES
+    assert history.plan_history("auto", ndof, n_steps)[0] == "checkpoint"  # the leaner one, no error
+    assert history.plan_history("auto", ndof, 3) == ("store", None)  # 4 states fit
+    with pytest.raises(InputError, match=r"memory_mb=58"):
+        history.plan_history("auto", ndof, n_steps, memory_mb=58)
+
+
 def test_a_budget_too_small_names_the_budget_it_needs():
     with pytest.raises(InputError, match=r"memory_mb=1.0: .*30000 steps of 1524 dofs.*needs about 30.3 MB; "
                                          r"raise memory_mb to at least 31"):
         history.plan_history("auto", 1524, 30000, memory_mb=1.0)
     with pytest.raises(InputError, match=r"a checkpoint every 3000 steps"):
-        history.plan_history("checkpoint", 1524, 30000, every=3000)  # 2 x 3000 rows: > 58 MB
+        history.plan_history("checkpoint", 1524, 30000, memory_mb=58.0, every=3000)  # 2 x 3000 rows
 
 
 BAD_BUDGETS = {"nan": float("nan"), "inf": float("inf"), "negative": -5.0, "zero": 0.0, "huge": 1e9,
-               "text": "58", "bool": True, "none": None, "list": [58.0]}
+               "text": "58", "bool": True, "list": [58.0]}  # None is the default budget
 
 
 @pytest.mark.parametrize("case", list(BAD_BUDGETS))

@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from topopt_gran.adjoint.history import DEFAULT_MEMORY_MB, make_history, plan_history
+from topopt_gran.adjoint.history import make_history, plan_history
 from topopt_gran.adjoint.static import StaticGradient, require_linear, static_gradient
 from topopt_gran.solve import integrators
 from topopt_gran.solve.assembly import System
@@ -29,7 +29,8 @@ class ForwardWithHistory:
 
     ``history``: ``"store"``, ``"checkpoint"`` (every ``every`` steps) or ``"auto"``, within
     ``memory_mb`` MB (``history.plan_history``: ``"auto"`` stores all states if they fit, else
-    checkpoints at the interval of least memory; a budget too small is an ``InputError``);
+    checkpoints at the interval of least memory; ``None``: the default budget, 58 MB, as a
+    target; a budget given that cannot be met is an ``InputError``);
     ``pool``: a list through which store-all history lends its buffers on to the next run.
     ``sweep()`` runs the integrator's backward sweep once and frees the history. A precompressed
     scene starts from its static state at ``props`` (``static``); its gradient adds the static term
@@ -38,7 +39,7 @@ class ForwardWithHistory:
 
     def __init__(self, scene, response, t_end, integrator: str, dt: float, props=None, history: str = "auto",
                  every: int | None = None, pool: list | None = None, extra_observers=(),
-                 integrator_options: dict | None = None, memory_mb=DEFAULT_MEMORY_MB):
+                 integrator_options: dict | None = None, memory_mb=None):
         self.static = at_design(scene, props)
         if self.static is not None:
             require_linear(self.static)  # before the run: its gradient would not be exact otherwise
@@ -97,7 +98,7 @@ class GradientResult:
 
 def transient_gradient(scene, response, t_end, integrator="newmark", dt=None, props=None,
                        history="auto", checkpoint_every=None, extra_observers=(),
-                       integrator_options=None, memory_mb=DEFAULT_MEMORY_MB) -> GradientResult:
+                       integrator_options=None, memory_mb=None) -> GradientResult:
     """Forward run recording the response and a history (within ``memory_mb`` MB, see
     ``ForwardWithHistory``), then the adjoint sweep."""
     dt = integrators.default_dt(integrator) if dt is None else dt

@@ -237,33 +237,37 @@ def checkpoint_interval(ndof: int, n_steps: int) -> int:
     return max(1, min(int(round(k)), max(n_steps, 1)))
 
 
-def plan_history(kind: str, ndof: int, n_steps: int, memory_mb=DEFAULT_MEMORY_MB,
+def plan_history(kind: str, ndof: int, n_steps: int, memory_mb=None,
                  every: int | None = None) -> tuple[str, int | None]:
-    """``(kind, every)`` for a run of ``n_steps`` steps of ``ndof`` dofs within ``memory_mb``.
+    """``(kind, every)`` for a run of ``n_steps`` steps of ``ndof`` dofs within ``memory_mb`` MB.
 
     ``"auto"``: store-all if its states fit, else checkpointed at the interval of least memory.
     ``"checkpoint"``: at ``every`` or that interval. ``"store"``: as asked (the budget is not
-    applied). A checkpointed history that cannot fit is refused with the budget it needs."""
-    budget = check_memory_mb(memory_mb) * 10**6
+    applied). ``memory_mb=None`` is the default budget ``DEFAULT_MEMORY_MB``, a target: a run
+    that cannot meet it gets the leaner of the two histories. A budget given is a bound: a
+    checkpointed history that cannot fit in it is refused with the budget it needs."""
+    given = memory_mb is not None
+    budget = check_memory_mb(memory_mb if given else DEFAULT_MEMORY_MB) * 10**6
     kind = check_history(kind)
-    if kind == "store" or (kind == "auto" and stored_bytes(ndof, n_steps) <= budget):
+    store = stored_bytes(ndof, n_steps)
+    if kind == "store" or (kind == "auto" and store <= budget):
         return "store", None
     k = every or checkpoint_interval(ndof, n_steps)
     need = checkpointed_bytes(ndof, n_steps, k) / (1.0 - PLAN_MARGIN)
-    if need > budget:
-        raise InputError(
-            f"memory_mb={memory_mb!r}: the checkpointed history of this run ({n_steps} steps of {ndof} dofs, "
-            f"a checkpoint every {k} steps) needs about {need / 1e6:.3g} MB; raise memory_mb to at least "
-            f"{math.ceil(need / 1e6)}, shorten t_end, or use history='store'")
-    return "checkpoint", k
+    if need <= budget:
+        return "checkpoint", k
+    if not given:  # the default budget: the leaner history
+        return ("store", None) if kind == "auto" and store <= need else ("checkpoint", k)
+    raise InputError(
+        f"memory_mb={memory_mb!r}: the checkpointed history of this run ({n_steps} steps of {ndof} dofs, "
+        f"a checkpoint every {k} steps) needs about {need / 1e6:.3g} MB; raise memory_mb to at least "
+        f"{math.ceil(need / 1e6)}, shorten t_end, or use history='store'")
 
 
-def resolve_history(kind: str, ndof: int, n_steps: int, memory_mb=DEFAULT_MEMORY_MB) -> str:
-    """``"auto"`` -> ``"store"`` if all states (u, v, a) fit in ``memory_mb`` (default
-    ``DEFAULT_MEMORY_MB``), else ``"checkpoint"``; other kinds unchanged."""
-    if check_history(kind) != "auto":
-        return kind
-    return "store" if stored_bytes(ndof, n_steps) <= check_memory_mb(memory_mb) * 10**6 else "checkpoint"
+def resolve_history(kind: str, ndof: int, n_steps: int, memory_mb=None) -> str:
+    """The kind ``plan_history`` chooses: ``"auto"`` -> ``"store"`` if all states (u, v, a) fit
+    in ``memory_mb`` (default ``DEFAULT_MEMORY_MB``), else ``"checkpoint"``; other kinds unchanged."""
+    return plan_history(kind, ndof, n_steps, memory_mb)[0]
 
 
 def make_history(kind: str = "store", every: int | None = None, pool: list | None = None):
