@@ -182,15 +182,12 @@ def test_prefetched_sweeps_are_bitwise_the_sequential_ones(integrator, kind):
     assert np.array_equal(out[0], out[1])
 
 
-def test_the_prefetch_thread_runs_only_with_an_idle_second_cpu(monkeypatch):
+def test_the_prefetch_thread_runs_only_with_a_second_cpu(monkeypatch):
     from topopt_gran.solve.integrators import explicit_adjoint
 
-    def machine(cpus, load):
+    def machine(cpus):
         monkeypatch.setattr(explicit_adjoint.os, "sched_getaffinity", lambda pid: set(range(cpus)))
-        monkeypatch.setattr(explicit_adjoint.os, "getloadavg", lambda: (load, load, load))
         return explicit_adjoint.prefetch_pays()
 
-    assert not machine(1, 0.0)  # one CPU: the two threads would take turns
-    assert machine(2, 1.0)  # this process alone on two CPUs
-    assert not machine(2, 2.7)  # the other CPU busy with other work
-    assert machine(4, 2.7)
+    assert not machine(1)  # one CPU: the two threads would take turns
+    assert machine(2)

@@ -7,9 +7,9 @@ stepped in compiled blocks (``integrators/explicit.py``). The response's
 partials of a whole block come from its ``block_partials``; a worker thread
 prepares the next block (a checkpointed segment's recomputation, those
 partials) while the current one is swept (``_blocks_ahead``): the loops
-release the GIL, so on two cores the two overlap; with no idle second CPU (the
-process's affinity, the load average) the thread is not started, since the two
-would take turns and the handoffs are pure cost (``prefetch_pays``). The results equal the
+release the GIL, so on two cores the two overlap; on one (the process's CPU
+affinity) the thread is not started, since the two would take turns and the
+handoffs are pure cost (``prefetch_pays``). The results equal the
 step-by-step sweeps to round-off (tests/test_compiled.py).
 """
 from __future__ import annotations
@@ -91,11 +91,9 @@ backward_loop = loop_factory(verlet_backward)
 
 def prefetch_pays() -> bool:
     """Whether the prefetch thread can run beside the sweep: the process may use a second CPU
-    and one is idle (the 1-minute load average, which counts this process's own thread, is
-    below the CPUs less a half). On a machine whose other CPUs are busy the worker only takes
-    turns with the sweep: measured slower than no worker (docs/adjoint.md)."""
-    cpus = len(os.sched_getaffinity(0))
-    return cpus > 1 and os.getloadavg()[0] < cpus - 0.5
+    (its affinity). On one CPU the worker only takes turns with the sweep, and the handoffs cost
+    time (measured: benchmarks/adjoint.py, the ``on``/``off`` columns of the 1-core row)."""
+    return len(os.sched_getaffinity(0)) > 1
 
 
 def _blocks_ahead(history, response, pipeline: bool | None):
@@ -163,7 +161,7 @@ def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: boo
 
     The response's partials of a whole block come from its ``block_partials``
     (vectorised over the rows), prepared one block ahead on a worker thread
-    (``pipeline``, by default where an idle second CPU can run it; the result is the same either way); step 0
+    (``pipeline``, by default where a second CPU can run it; the result is the same either way); step 0
     (``M lam_0 = dF/da_0 + carry``) is done here.
     """
     cs = system.compiled
