@@ -123,20 +123,20 @@ def test_auto_stores_what_fits_and_checkpoints_at_the_interval_of_least_memory()
     memory = [history.checkpointed_bytes(ndof, n_steps, j) for j in range(1, 2000)]
     best = 1 + int(np.argmin(memory))
     assert abs(k - best) <= 1  # the closed form is the brute-force minimum
-    assert history.checkpointed_bytes(ndof, n_steps, k) <= 0.9 * history.DEFAULT_MEMORY_MB * 1e6
+    assert history.checkpointed_bytes(ndof, n_steps, k) <= 0.9 * 58e6  # issue 18's goal for this case
     assert history.plan_history("store", ndof, n_steps) == ("store", None)  # as asked
     assert history.plan_history("checkpoint", ndof, n_steps, every=300) == ("checkpoint", 300)
 
 
 def test_the_default_budget_is_a_target_and_a_given_one_a_bound():
-    # 52 steps of the 200 x 200 all-sites packing: neither history fits in 58 MB
-    ndof, n_steps = 159204, 52
+    # 800 steps of the 200 x 200 all-sites packing: neither history fits in the default 256 MB
+    ndof, n_steps = 159204, 800
     lean = history.checkpointed_bytes(ndof, n_steps, history.checkpoint_interval(ndof, n_steps))
     assert lean < history.stored_bytes(ndof, n_steps) and lean > 0.9 * history.STORE_LIMIT_BYTES
     assert history.plan_history("auto", ndof, n_steps)[0] == "checkpoint"  # the leaner one, no error
     assert history.plan_history("auto", ndof, 3) == ("store", None)  # 4 states fit
-    with pytest.raises(InputError, match=r"memory_mb=58"):
-        history.plan_history("auto", ndof, n_steps, memory_mb=58)
+    with pytest.raises(InputError, match=r"memory_mb=256"):
+        history.plan_history("auto", ndof, n_steps, memory_mb=256)
 
 
 def test_a_budget_too_small_names_the_budget_it_needs():

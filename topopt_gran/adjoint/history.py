@@ -15,7 +15,7 @@ each block back with ``release(block)`` when done with it.
   least memory (``checkpoint_interval``, ~ ``sqrt(N/2)``).
 - ``"auto"`` (the default of an optimisation spec): store-all while the
   states fit in the memory budget (``memory_mb``, default ``DEFAULT_MEMORY_MB``
-  = 58 MB), checkpointed beyond (``plan_history``).
+  = 256 MB), checkpointed beyond (``plan_history``).
 """
 from __future__ import annotations
 
@@ -180,9 +180,12 @@ class Checkpointed(Recorder):
         self.checkpoints = {}
 
 
-#: the default memory budget of a gradient's history, in MB (10**6 bytes): issue 18's goal for the
-#: 30 000-step Verlet gradient of the 20 x 20 all-sites packing (docs/adjoint.md, "Speed and memory")
-DEFAULT_MEMORY_MB = 58.0
+#: the default memory budget of a gradient's history, in MB (10**6 bytes): a history that fits is
+#: stored whole (the fastest gradient: the 3-D and large Newmark problems, 60-250 MB, would
+#: otherwise recompute every segment); one that does not is checkpointed at the interval of least
+#: memory, which puts issue 18's 30 000-step Verlet reference case at 32.6 MB, under its 58 MB goal
+#: (docs/adjoint.md, "Speed and memory")
+DEFAULT_MEMORY_MB = 256.0
 #: ``history="auto"`` with the default budget: store every state up to this much memory, checkpoint beyond
 STORE_LIMIT_BYTES = int(DEFAULT_MEMORY_MB * 10**6)
 #: budgets are refused above this (1 TB): beyond any machine this runs on, i.e. a unit mistake
