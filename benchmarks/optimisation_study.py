@@ -16,6 +16,11 @@ curves of the design against the benchmarks and the numbers (objective, peak,
 peak over 2 t_end, benchmarks, transient analyses, wall time), plus, for the
 hexagonal problems, a table of gradient vs GA fitness and analyses.
 
+The discrete search on the unconstrained square packings (dispersion, deflection: every
+site free, 190 variables) stops after ``BUDGET`` = 2,000 transient analyses (``--option
+budget=2000``, printed in its command); left alone it was still improving after 93 moves and
+1,982 analyses. Every other run stops by its own rule.
+
 Runs are resumed when their directory holds a state, so an interrupted study
 continues where it stopped; a finished run is only post-processed again.
 
@@ -52,6 +57,12 @@ RUNS = {
     "deflection": [("unconstrained", "deflection", {}), ("n_max = 20, SRV", "deflection", {"n_max": 20})],
     "layered": [("three-phase", "layered", {}), ("two-phase", "layered", {"variant": "two_phase"})],
 }
+
+#: (page, run label) -> method -> options: a budget where the search would otherwise run for hours
+#: (the unconstrained square packings: the discrete search was still improving after 93 moves and
+#: 1,982 analyses on dispersion); the page prints the command with it
+BUDGET = 2000
+OPTIONS = {(page, "unconstrained"): {"discrete": {"budget": BUDGET}} for page in ("dispersion", "deflection")}
 
 QUICK = {  # reduced scenes for --quick
     "hex": {"k": 3, "t_end": 2e-3, "dt": 2e-6},
@@ -101,7 +112,7 @@ def run_all(args):
             if problem in HEX and not args.ga_only:  # their recommended optimiser (docs/optimisers.md)
                 methods.append(("screened_bga", {}, None))
             if not args.ga_only:
-                methods.append(("discrete", {}, None))
+                methods.append(("discrete", OPTIONS.get((page, label), {}).get("discrete", {}), None))
                 methods.append(("ipopt", {}, args.ipopt_iter))
             if problem in HEX and not args.no_ga:
                 methods.append(("bga", {"population": args.population}, args.ga_generations))
@@ -118,7 +129,9 @@ def run_all(args):
                 print(f"    objective {r['objective']:.6g}, benchmarks "
                       + ", ".join(f"{k} {v:.6g}" for k, v in r["benchmarks"].items())
                       + f"; {r['n_forward']} transient / {r['n_adjoint']} adjoint, {r['wall_time_s']:.0f} s "
-                      f"(+{time.perf_counter() - t0 - r['wall_time_s']:.0f} s post-processing)", flush=True)
+                      # a resumed run's wall time includes its earlier sessions: only this call's is known
+                      + (f"(this call {time.perf_counter() - t0:.0f} s)" if resume else
+                         f"(+{time.perf_counter() - t0 - r['wall_time_s']:.0f} s post-processing)"), flush=True)
                 runs[method] = r
             for method in METHODS:  # a method not run now but present on disk
                 if method not in runs and (base / method / "result.json").exists():
