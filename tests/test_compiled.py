@@ -179,7 +179,9 @@ def test_exact_geometry_steps_compiled_and_sweeps_back_in_python(monkeypatch):
         rp = reduced(sc, param, target, "verlet", "pnorm", "energy", t_end=T_END, history="checkpoint")
         g[name] = rp.grad(rp.x0)
     assert np.abs(g["python"]).max() > 0
-    assert np.array_equal(g["compiled forward"], g["python"])
+    # the compiled forward records its blocks through responses.kernels, whose sums run in another
+    # order than the step-by-step ones: the same gradient to round-off (tests/test_speed_observers.py)
+    assert np.abs(g["compiled forward"] - g["python"]).max() <= 1e-12 * np.abs(g["python"]).max()
 
 
 def _sweep(history_kind, pipeline, response_hook=None):

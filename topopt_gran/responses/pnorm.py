@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from topopt_gran.errors import InputError
+from topopt_gran.responses.kernels import average_accumulate, pnorm_accumulate, power_exponent
 from topopt_gran.responses.quantities import (BlockPartials, ParticleEnergy, Partials, Quantity,  # noqa: F401
                                               ReactionForce, merge)
 from topopt_gran.solve.observers import Observer
@@ -55,11 +56,6 @@ def _parse(kind: type[enum.Enum], value, message: str):
         return kind(value)
     except ValueError:
         raise InputError(message) from None
-
-
-def _weighted_sum(w, rows: np.ndarray) -> np.ndarray:
-    """``w rows`` for one row and its weight, ``w @ rows`` for rows ``(r, m)`` and weights ``(r,)``."""
-    return w @ rows if isinstance(w, np.ndarray) else w * rows
 
 
 class Response(Observer):
@@ -146,37 +142,36 @@ class NestedPNorm(Response):
             s = t.quantity.values(state) / self.ref
             self._s[k].append(s)
             if w != 0.0:
-                self._accumulate(k, s, s, w)
+                self._accumulate(k, s, w)
 
     def record_block(self, blk):
-        """``record`` for every row of a block at once (same sums, in another order)."""
+        """``record`` for every row of a block at once (same sums, in another order), the sums
+        compiled (``responses.kernels``)."""
         w = self.weights(blk.n0, blk.n0 + len(blk))
-        on = w > 0
         for k, t in enumerate(self.targets):
             S = t.quantity.values_block(blk) / self.ref
             self._s[k].append(S)
             if self._average:
-                self._accumulate(k, S, None, w)
-            elif on.any():
-                Sa = S[on]
-                self._accumulate(k, Sa, Sa.max(axis=0), w[on])
+                average_accumulate(S, w, self.acc[k])
+            else:
+                pnorm_accumulate(S, w, power_exponent(self.T), self.M[k], self.acc[k])
 
     def columns(self):
         """The dofs the targets' quantities read, or None if one of them needs whole states."""
         cols = [t.quantity.columns() for t in self.targets]
         return None if any(c is None for c in cols) else np.unique(np.concatenate(cols))
 
-    def _accumulate(self, k: int, s: np.ndarray, peak, w) -> None:
-        """Add to target k's sums one step ``s`` ``(m,)`` of weight ``w`` (a float), or rows
-        ``s`` ``(r, m)`` of weights ``w`` ``(r,)``: ``sum w s`` (average), or ``sum w (s/M)^T``
-        with the running maximum ``M`` factored out (p-norm; ``peak``: the rows' maximum)."""
+    def _accumulate(self, k: int, s: np.ndarray, w: float) -> None:
+        """Add to target k's sums one step ``s`` ``(m,)`` of weight ``w``: ``w s`` (average), or
+        ``w (s/M)^T`` with the running maximum ``M`` factored out (p-norm). The step-by-step
+        twin of ``responses.kernels``' block sums."""
         if self._average:
-            self.acc[k] += _weighted_sum(w, s)
+            self.acc[k] += w * s
             return
         M_old = self.M[k]
-        M_new = np.maximum(M_old, peak)
+        M_new = np.maximum(M_old, s)
         safe = np.where(M_new > 0, M_new, 1.0)
-        self.acc[k] = self.acc[k] * (M_old / safe) ** self.T + _weighted_sum(w, (s / safe) ** self.T)
+        self.acc[k] = self.acc[k] * (M_old / safe) ** self.T + w * (s / safe) ** self.T
         self.M[k] = M_new
 
     def result(self):

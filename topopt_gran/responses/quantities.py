@@ -18,6 +18,7 @@ import scipy.sparse as sp
 
 from topopt_gran.errors import InputError
 from topopt_gran.model.element import ElementGroup
+from topopt_gran.responses.kernels import gather_columns, kinetic_rows, share_pairs, share_rows
 from topopt_gran.solve.assembly import _scatter_add
 
 
@@ -187,7 +188,7 @@ class _Stacked:
 
     def _u(self, U, at=None):
         """The subgroup's displacements in ``U``'s rows (``at``: where its dofs are, if not whole rows)."""
-        return np.ascontiguousarray(U[:, self.dofs if at is None else at]).reshape(-1, self.system.dim)
+        return gather_columns(U, self.dofs if at is None else at).reshape(-1, self.system.dim)
 
     def energy(self, U, at=None) -> np.ndarray:
         """``(B, n_el)`` element energies at the block's displacements ``U`` ``(B, n d)``, or at
@@ -274,6 +275,9 @@ class ParticleEnergy(Quantity):
                 self.sub.append((gi, sel, sub, _share_matrix(pos[sub.nodes], len(self.idx),
                                                              bg.etype.energy_share)))
         self.stacks = [_Stacked(system, system.groups[gi], sel) for gi, sel, _, _ in self.sub]
+        # for the compiled block values: the (element, target) pairs of each stack, and the share
+        self.block_shares = [(share_pairs(pos, st.sub.nodes), float(system.groups[gi].etype.energy_share))
+                             for (gi, _, _, _), st in zip(self.sub, self.stacks)]
         self.free_dofs = system.free[self.dofs]
         return self
 
@@ -316,11 +320,12 @@ class ParticleEnergy(Quantity):
     # but ~2x the per-step cost (the stacking's numpy overhead pays off only over many
     # rows: Newmark gradients were 19 % slower through it), so the per-step pair stays.
     def values_block(self, blk) -> np.ndarray:
-        """``values`` at every row of a block: ``(B, m)``."""
-        V = blk.v[:, blk.at(self.dofs)].reshape(len(blk), len(self.idx), self.system.dim)
-        e = 0.5 * self.mass * np.sum(V * V, axis=2)
-        for (gi, sel, sub, share), st in zip(self.sub, self.stacks):
-            e += (share @ st.energy(blk.u, blk.at(st.dofs)).T).T
+        """``values`` at every row of a block: ``(B, m)``; the kinetic energies and the sharing
+        out of the element energies compiled (``responses.kernels``: no matrix product)."""
+        e = np.empty((len(blk), len(self.idx)))
+        kinetic_rows(blk.v, blk.at(self.dofs), self.mass, self.system.dim, e)
+        for st, (pairs, share) in zip(self.stacks, self.block_shares):
+            share_rows(st.energy(blk.u, blk.at(st.dofs)), pairs, share, e)
         return e
 
     def columns(self) -> np.ndarray:

@@ -1,0 +1,93 @@
+"""Compiled recording of the responses: a block's per-item energies and its p-norm sums, in numba.
+
+What a compiled run's observers do per block of steps (``Observer.record_block``), taken out of
+numpy: on blocks of a few hundred rows and a few dozen items the numpy form paid more in call
+overhead and in small matrix products (OpenBLAS threads on a loaded machine: 8-16 ms for one
+product that takes ~1 ms on one thread) than in arithmetic (docs/solvers.md, "Speed: the
+explicit fast path"). These kernels know no physics: the element energies come from the element
+types (``_Stacked.energy``), the kinetic energy is ``m v^2 / 2`` of the block's columns. No BLAS
+call, no temporary array per row.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def kinetic_rows(V, at, mass, dim, out):
+    """``out[b, j] = (m_j / 2) |v_j|^2`` at every row ``b`` of ``V``: item ``j``'s ``dim``
+    velocities are the columns ``at[j dim : (j + 1) dim]`` (the order of numpy's
+    ``0.5 * mass * sum(V * V)``, so the values are its bit for bit)."""
+    for b in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            squares = 0.0
+            for c in range(dim):
+                x = V[b, at[j * dim + c]]
+                squares += x * x
+            out[b, j] = (0.5 * mass[j]) * squares
+
+
+@njit(cache=True)
+def gather_columns(U, at):
+    """``U[:, at]`` as a new C-contiguous array (numpy's fancy indexing along the second axis is
+    ~10x slower on a block's few hundred rows)."""
+    out = np.empty((U.shape[0], at.shape[0]))
+    for b in range(U.shape[0]):
+        for q in range(at.shape[0]):
+            out[b, q] = U[b, at[q]]
+    return out
+
+
+@njit(cache=True)
+def share_rows(E, pairs, share, out):
+    """``out[b, j] += share E[b, e]`` for every pair ``(e, j)`` of ``pairs`` (an element and one
+    of its nodes that is item ``j``): the elements' energies shared out to their items."""
+    for b in range(E.shape[0]):
+        for p in range(pairs.shape[0]):
+            out[b, pairs[p, 1]] += share * E[b, pairs[p, 0]]
+
+
+@njit(cache=True)
+def pnorm_accumulate(S, w, T, M, acc):
+    """Add the rows ``S`` ``(B, m)`` of weights ``w`` ``(B,)`` to the time sums of a p-norm, in
+    place: ``acc_j = sum_n w_n (s_nj / M_j)^T`` with the running maximum ``M_j`` factored out
+    (rows of weight 0 take no part, not even in the maximum). A NaN propagates into ``M``."""
+    for j in range(S.shape[1]):
+        peak = M[j]
+        for b in range(S.shape[0]):
+            if w[b] > 0.0 and (S[b, j] > peak or S[b, j] != S[b, j]):  # a NaN, once in, stays
+                peak = S[b, j]
+        safe = peak if peak > 0.0 else 1.0
+        total = acc[j] * (M[j] / safe) ** T
+        for b in range(S.shape[0]):
+            if w[b] > 0.0:
+                total += w[b] * (S[b, j] / safe) ** T
+        acc[j] = total
+        M[j] = peak
+
+
+@njit(cache=True)
+def average_accumulate(S, w, acc):
+    """``acc_j += sum_b w_b S[b, j]`` in place (the time sums of an average)."""
+    for j in range(S.shape[1]):
+        total = acc[j]
+        for b in range(S.shape[0]):
+            total += w[b] * S[b, j]
+        acc[j] = total
+
+
+def power_exponent(T) -> int | float:
+    """``T`` as the kernels take it: an int when it is a whole number (numba then raises to it by
+    repeated multiplication, ~5x faster than ``pow``; the same value to round-off), else a float."""
+    T = float(T)
+    return int(T) if T.is_integer() and abs(T) <= 64 else T
+
+
+def share_pairs(pos_of_node: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """``(p, 2)`` pairs ``(element, item)`` of the elements ``nodes`` ``(n_el, k)`` whose node is an
+    item (``pos_of_node``: each particle's position among the items, -1 if none), as
+    ``share_rows`` reads them."""
+    pos = pos_of_node[nodes]
+    element, node = np.nonzero(pos >= 0)
+    return np.ascontiguousarray(np.stack([element, pos[element, node]], axis=1), dtype=np.int64)
