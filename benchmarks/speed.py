@@ -9,7 +9,10 @@ the `dispersion` scene with every site on). Per scene, in one run:
   call of the fused compiled force alone at the state the run ends in (what the step costs
   besides it: the body updates);
 - ``obs``: the same with the `dispersion` response recorded (the nested p-norm of the
-  last-column beads' energy, an observer): its cost relative to ``bare`` (goal <= 10 %);
+  last-column beads' energy, an observer): its cost relative to ``bare`` (goal <= 10 %), the
+  median over the rounds of each round's ratio (the two runs back to back: on a shared machine
+  the ratio of two minima taken in different rounds moved by +-25 %; ``obs cost of minima`` in
+  the JSON rows);
 - ``naive``: the same steps by the straightforward numba loop written below (one loop over the
   contacts with a branch and a scatter-add, the state updated in place, nothing recorded):
   ``bare`` / ``naive`` speed-up (goal >= 3);
@@ -214,9 +217,11 @@ def measure_scene(n: int, kind: str, args) -> dict:
     force_pass(system, u_end, 1)  # compile (or load) the fused force for a call from Python
     jobs["force"] = lambda: force_pass(system, u_end, steps) * steps
     best = {name: float("inf") for name in jobs}
+    paired = []  # obs / bare - 1 of each round: the two runs back to back, under the same load
     for _ in range(args.repeat):
-        for name, job in jobs.items():
-            best[name] = min(best[name], job())
+        times = {name: job() for name, job in jobs.items()}
+        best = {name: min(best[name], t) for name, t in times.items()}
+        paired.append(times["obs"] / times["bare"] - 1.0)
     row = {"n": n, "kind": kind, "bodies": system.n, "contacts": contacts, "steps": steps,
            **{f"{k} s": v for k, v in best.items()}}
     row["bare us/step"] = 1e6 * best["bare"] / steps
@@ -225,7 +230,8 @@ def measure_scene(n: int, kind: str, args) -> dict:
     row["naive updates/s"] = contacts * steps / best["naive"]
     row["force us"] = 1e6 * best["force"] / steps
     row["naive ratio"] = best["naive"] / best["bare"]
-    row["obs cost"] = best["obs"] / best["bare"] - 1.0
+    row["obs cost"] = float(np.median(paired))
+    row["obs cost of minima"] = best["obs"] / best["bare"] - 1.0
     if args.newmark:
         row["newmark steps"] = (best["newmark"] / nm_steps) / (best["bare"] / steps)
     if args.gradient:
@@ -290,9 +296,12 @@ def report(rows, args):
     print("us/step, part-st/s (particle-steps/s), updates/s (contact updates/s): the bare Verlet forward; "
           "force us: the fused force alone at the state the run ends in; "
           "vs naive: the straightforward numba loop's time / ours; obs cost: the `dispersion` response's "
-          "extra time; newmark: a Newmark step (dt 1e-6) in Verlet steps; grad/fwd: Verlet gradient / "
+          "extra time, the median over the rounds of (run with it / bare run of the same round - 1); "
+          "newmark: a Newmark step (dt 1e-6) in Verlet steps; grad/fwd: Verlet gradient / "
           "forward with the response (grad MB, fwd MB: their peak traced memory)")
     print(lammps_note())
+    print("obs cost as min(with it) / min(bare) - 1: " + ", ".join(
+        f"{r['n']}x{r['n']} {r['kind']} {100 * r['obs cost of minima']:.1f}%" for r in rows))
     _rate_kept(rows)
     _goals(rows)
 

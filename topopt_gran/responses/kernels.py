@@ -2,9 +2,9 @@
 
 What a compiled run's observers do per block of steps (``Observer.record_block``), taken out of
 numpy: on blocks of a few hundred rows and a few dozen items the numpy form paid more in call
-overhead and in small matrix products (OpenBLAS threads on a loaded machine: 8-16 ms for one
-product that takes ~1 ms on one thread) than in arithmetic (docs/solvers.md, "Speed: the
-explicit fast path"). These kernels know no physics: the element energies come from the element
+overhead, temporaries and small matrix products (on OpenBLAS's default threads, on a loaded
+machine, one such product could cost more than the steps it recorded) than in arithmetic
+(docs/solvers.md, "The recording, compiled"). These kernels know no physics: the element energies come from the element
 types (``_Stacked.energy``), the kinetic energy is ``m v^2 / 2`` of the block's columns. No BLAS
 call, no temporary array per row.
 """
@@ -30,8 +30,8 @@ def kinetic_rows(V, at, mass, dim, out):
 
 @njit(cache=True)
 def gather_columns(U, at):
-    """``U[:, at]`` as a new C-contiguous array (numpy's fancy indexing along the second axis is
-    ~10x slower on a block's few hundred rows)."""
+    """``U[:, at]`` as a new C-contiguous array (numpy's fancy indexing along the second axis,
+    followed by a copy to make it contiguous, was several times slower on a block of 256 rows)."""
     out = np.empty((U.shape[0], at.shape[0]))
     for b in range(U.shape[0]):
         for q in range(at.shape[0]):
@@ -79,7 +79,7 @@ def average_accumulate(S, w, acc):
 
 def power_exponent(T) -> int | float:
     """``T`` as the kernels take it: an int when it is a whole number (numba then raises to it by
-    repeated multiplication, ~5x faster than ``pow``; the same value to round-off), else a float."""
+    repeated multiplication instead of calling ``pow``; the same value to round-off), else a float."""
     T = float(T)
     return int(T) if T.is_integer() and abs(T) <= 64 else T
 
