@@ -689,6 +689,9 @@ red.ReducedProblem.evaluate = slow
 so.write_pictures = lambda *a, **k: {}
 from topopt_gran.cli.app import main
 
+# a test run started from a background job inherits SIGINT ignored: the user's Ctrl-C is what is tested
+import signal
+signal.signal(signal.SIGINT, signal.default_int_handler)
 sys.exit(main(sys.argv[1:]))
 '''
 
