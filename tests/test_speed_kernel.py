@@ -99,6 +99,28 @@ def test_a_bare_run_that_blows_up_stops_at_the_observed_runs_step(monkeypatch, b
     assert messages[0] == messages[1] and "at step 1 " not in messages[0]
 
 
+def test_the_first_bad_step_is_found_a_few_rows_at_a_time(monkeypatch):
+    """The search for the first bad step re-steps ``block_rows`` rows at a time (a normal block's
+    memory; was: all the bare chunk's 4096 rows at once, GBs on a large scene): the same step over
+    several small blocks, and never a block larger than that."""
+    from topopt_gran.solve import simulate as simulate_module
+
+    sizes = []
+    new_block = explicit.new_block
+    monkeypatch.setattr(explicit, "new_block", lambda n, ndof: sizes.append(n) or new_block(n, ndof))
+    scene = packing_2d()
+    with pytest.raises(InstabilityError, match="NaN/inf at step") as whole:
+        simulate(scene, 4e-2, "verlet", 2e-5, observers=(Reads(),), energy_drift=False, stability_check="off")
+    monkeypatch.setattr(simulate_module, "BARE_STEPS", 4096)
+    monkeypatch.setattr(explicit, "block_rows", lambda ndof: 8)
+    sizes.clear()
+    with pytest.raises(InstabilityError, match="NaN/inf at step") as bare:
+        simulate(scene, 4e-2, "verlet", 2e-5, energy_drift=False, stability_check="off")
+    assert str(bare.value) == str(whole.value)
+    step = int(str(whole.value).split("NaN/inf at step ")[1].split()[0])
+    assert step > 16 and sizes == [8]  # found past two small blocks, in one buffer of 8 rows
+
+
 @pytest.mark.parametrize("name", list(SCENES))
 def test_compiled_kernels_take_unsigned_connectivity_and_give_the_reference_force(name):
     scene = SCENES[name]()

@@ -26,10 +26,9 @@ import numpy as np
 
 from topopt_gran.checks import Param, check_arg
 from topopt_gran.errors import InputError
-from topopt_gran.solve.integrators.base import Block, State
+from topopt_gran.solve.integrators.base import Block, State, block_rows
 from topopt_gran.solve.integrators.explicit import new_block
 from topopt_gran.solve.observers import Recorder
-from topopt_gran.solve.simulate import block_rows
 
 
 def _copy(s: State) -> State:

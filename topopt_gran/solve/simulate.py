@@ -13,6 +13,7 @@ from topopt_gran.errors import InputError, InstabilityError, TopoptGranWarning
 from topopt_gran.model.limits import check_run, check_steps
 from topopt_gran.solve import integrators
 from topopt_gran.solve.assembly import System
+from topopt_gran.solve.integrators.base import block_rows
 from topopt_gran.solve.integrators.explicit import new_block, new_column_block
 from topopt_gran.solve.observers import EnergyDrift
 from topopt_gran.solve.stability import check_explicit_dt, hertz_validity_warning
@@ -182,12 +183,6 @@ def _run_steps(integ, system, state, dt, n_steps, obs, hook, recorder, bar, labe
             bar.update(chunk)
     return state, newton
 
-
-def block_rows(ndof: int) -> int:
-    """Steps per compiled block: ~4 MB per state array, between 8 and 256 rows (blocks of a few
-    columns too: 1024 or 4096 rows measured slower, the observers' per-block arrays outgrowing
-    the caches)."""
-    return max(8, min(256, 2**19 // max(ndof, 1)))
 
 
 def _observed_columns(obs, hook, recorder):

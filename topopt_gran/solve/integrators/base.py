@@ -25,6 +25,13 @@ class State:
     newton_iterations: int = 0
 
 
+def block_rows(ndof: int) -> int:
+    """Steps per compiled block: ~4 MB per state array, between 8 and 256 rows (blocks of a few
+    columns too: 1024 or 4096 rows measured slower, the observers' per-block arrays outgrowing
+    the caches)."""
+    return max(8, min(256, 2**19 // max(ndof, 1)))
+
+
 @dataclass
 class Block:
     """Consecutive states ``n0 .. n0 + len - 1`` as the rows of ``(B, n d)`` arrays.

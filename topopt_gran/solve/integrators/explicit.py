@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit
 
 from topopt_gran.solve.compiled import loop_factory
-from topopt_gran.solve.integrators.base import Block, State
+from topopt_gran.solve.integrators.base import Block, State, block_rows
 
 
 @njit(inline="always")
@@ -164,22 +164,40 @@ def _finite(s: State) -> bool:
     return bool(np.isfinite(s.u).all() and np.isfinite(s.v).all())
 
 
-def _columns(system, s: State, dt: float, n: int, buffers: Block, n0: int, loop, consts, fallback):
+def _first_bad_step(rows_loop, system, s: State, n: int, n0: int):
+    """``(last state, steps done)`` of ``n`` steps from ``s`` stepped again with whole rows by
+    ``rows_loop(state, m, buffers, n0)`` (a ``step_block``), a few at a time (``block_rows``: the
+    memory of a normal block, not ``n`` rows of a large scene), up to the first NaN/inf step."""
+    buffers = new_block(min(block_rows(system.ndof), n), system.ndof)
+    done, state = 0, s
+    while done < n:
+        m = min(len(buffers), n - done)
+        _, state, n_ok = rows_loop(state, m, buffers.rows(0, m), n0 + done)
+        done += n_ok
+        if n_ok < m:
+            break
+    return state, done
+
+
+def _columns(system, s: State, dt: float, n: int, buffers: Block, n0: int, loop, consts, rows_loop):
     """``loop`` (a columns template) over ``n`` rows of the columns ``buffers.cols``, as
-    ``_advance``; a block that ends NaN/inf is stepped again by ``fallback()`` (whole rows), which
-    locates its first bad step."""
+    ``_advance``; a block that ends NaN/inf is stepped again by ``rows_loop`` to locate its first
+    bad step (the columns of the rows before it are the valid ones)."""
     cs = system.compiled
     run = loop(cs)
     blk, last, n_ok = _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
         u, v, a, system.M, free, *consts, cs.datas, out, b.cols, b.u, b.v, b.a, b.pe))
-    return (blk, last, n_ok) if _finite(last) else fallback()
+    if _finite(last):
+        return blk, last, n_ok
+    last, n_ok = _first_bad_step(rows_loop, system, s, n, n0)
+    return blk, last, n_ok
 
 
 def step_columns(integ, system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
     """``step_block`` writing only the columns ``buffers.cols`` of the rows (for observers that
     read only those): the same states bit for bit."""
     return _columns(system, s, dt, n, buffers, n0, columns_loop, _coefficients(integ, dt),
-                    lambda: step_block(integ, system, s, dt, n, None, n0))
+                    lambda st, m, b, k: step_block(integ, system, st, dt, m, b, k))
 
 
 def new_column_block(n_rows: int, cols: np.ndarray) -> Block:
@@ -194,25 +212,25 @@ def _end_time(t0: float, dt: float, n: int) -> float:
     return float(np.cumsum(np.concatenate([[t0], np.full(n, dt)]))[-1])
 
 
-def _bare(system, s: State, dt: float, n: int, loop, consts, fallback):
+def _bare(system, s: State, dt: float, n: int, loop, consts, rows_loop):
     """``loop`` (a bare template) for ``n`` steps from ``s``: ``(last state, steps done)``; a run
-    that ends NaN/inf is stepped again by ``fallback()`` (whole rows) to find its first bad step
-    (the rare path costs the steps twice)."""
+    that ends NaN/inf is stepped again by ``rows_loop`` (``_first_bad_step``) to find its first
+    bad step (the rare path costs the steps twice)."""
     cs = system.compiled
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
     loop(cs)(u, v, a, system.M, system.free.astype(float), *consts, cs.datas, np.zeros((system.n, system.dim)), n)
     last = State(_end_time(s.t, dt, n), u, v, a)
     if _finite(last):
         return last, n
-    _, last, n_ok = fallback()
-    return last, n_ok
+    return _first_bad_step(rows_loop, system, s, n, 0)
 
 
 def advance_bare(integ, system, s: State, dt: float, n: int):
     """``n`` explicit Newmark steps from ``s`` keeping nothing but the last state, for a run that no
     observer, recorder or hook reads: ``(last state, steps done)``, the states of ``step_block``
     bit for bit."""
-    return _bare(system, s, dt, n, bare_loop, _coefficients(integ, dt), lambda: step_block(integ, system, s, dt, n))
+    return _bare(system, s, dt, n, bare_loop, _coefficients(integ, dt),
+                 lambda st, m, b, k: step_block(integ, system, st, dt, m, b, k))
 
 
 # --- RK4 -------------------------------------------------------------------------------
@@ -305,10 +323,10 @@ def rk4_step_block(system, s: State, dt: float, n: int, buffers: Block | None = 
 
 def rk4_advance_bare(system, s: State, dt: float, n: int):
     """``n`` RK4 steps keeping nothing but the last state (see ``advance_bare``)."""
-    return _bare(system, s, dt, n, rk4_bare_loop, (dt,), lambda: rk4_step_block(system, s, dt, n))
+    return _bare(system, s, dt, n, rk4_bare_loop, (dt,), lambda st, m, b, k: rk4_step_block(system, st, dt, m, b, k))
 
 
 def rk4_step_columns(system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
     """``rk4_step_block`` writing only the columns ``buffers.cols`` (see ``step_columns``)."""
     return _columns(system, s, dt, n, buffers, n0, rk4_columns_loop, (dt,),
-                    lambda: rk4_step_block(system, s, dt, n, None, n0))
+                    lambda st, m, b, k: rk4_step_block(system, st, dt, m, b, k))
