@@ -117,6 +117,11 @@ class Checkpointed(Recorder):
         self.last = -1
         self.max_stored = 0
 
+    @property
+    def states_every(self) -> int:
+        """Only every k-th state is kept: the forward may hand over just those (``Recorder``)."""
+        return self.k
+
     def record(self, n, state):
         if n % self.k == 0:
             self.checkpoints[n] = _copy(state)

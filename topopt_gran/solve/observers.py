@@ -49,9 +49,13 @@ class Recorder:
     """What the forward loop hands every step to for a backward sweep (``topopt_gran.adjoint.history``):
     ``record(n, state)`` and ``record_block(block, copy)``. ``block_buffers(rows, ndof)``, where a
     recorder has it, lends the buffers it keeps, so a compiled run writes its blocks straight into
-    them; ``None``: the run writes to its own buffer and the recorder copies."""
+    them; ``None``: the run writes to its own buffer and the recorder copies. ``states_every``:
+    None if the recorder reads every state, else ``k``: it keeps only the states of the steps that
+    are multiples of ``k`` (and needs the last), so a run whose observers read a few columns can
+    step in column blocks and hand it just those states (``solve.simulate``)."""
 
     block_buffers = None
+    states_every = None
 
 
 class EnergyDrift(Observer):

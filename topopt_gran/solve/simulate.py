@@ -187,8 +187,9 @@ def _run_steps(integ, system, state, dt, n_steps, obs, hook, recorder, bar, labe
 
 def _observed_columns(obs, hook, recorder):
     """The sorted dofs every observer reads, if all say (``Observer.columns``) and no hook or
-    recorder needs whole states; else None."""
-    if hook is not None or recorder is not None or not obs:
+    recorder needs every whole state (a recorder that keeps every k-th, ``Recorder.states_every``,
+    does not); else None."""
+    if hook is not None or not obs or (recorder is not None and getattr(recorder, "states_every", None) is None):
         return None
     cols = [o.columns() for o in obs]
     if any(c is None for c in cols):
@@ -201,12 +202,15 @@ def _observed_columns(obs, hook, recorder):
 BARE_STEPS = 4096
 
 
-def _run_chunks(state, dt, n_steps, rows, step, bar, label):
+def _run_chunks(state, dt, n_steps, rows, step, bar, label, recorder=None):
     """Steps ``rows`` at a time by ``step(state, m, n) -> (last state, steps done)``, or None if
-    the integrator has no such loop: the last state, or None (and nothing stepped)."""
+    the integrator has no such loop: the last state, or None (and nothing stepped). A
+    ``recorder`` that keeps every k-th state (``Recorder.states_every``) gets those and the last:
+    no chunk crosses a multiple of k."""
+    every = None if recorder is None else getattr(recorder, "states_every", None)
     n = 0
     while n < n_steps:
-        m = min(rows, n_steps - n)
+        m = min(rows, n_steps - n) if every is None else min(rows, n_steps - n, every - n % every)
         done = step(state, m, n)
         if done is None:
             return None
@@ -214,6 +218,8 @@ def _run_chunks(state, dt, n_steps, rows, step, bar, label):
         if n_ok < m:
             raise _instability(label, n + n_ok + 1, state.t + dt, dt)
         n += m
+        if every is not None and (n % every == 0 or n == n_steps):
+            recorder.record(n, state)
         if bar is not None:
             bar.update(m)
     return state
@@ -225,9 +231,9 @@ def _run_bare(integ, system, state, dt, n_steps, bar, label):
                        bar, label)
 
 
-def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label):
+def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label, recorder=None):
     """Blocks of the columns ``cols`` only (``Integrator.step_columns``) for observers that read
-    only those."""
+    only those (and a ``recorder`` that keeps every k-th state, handed those)."""
     buffers = new_column_block(min(block_rows(len(cols)), n_steps), cols)
 
     def step(st, m, n):
@@ -238,7 +244,7 @@ def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label):
         _feed_block(obs, None, None, blk.rows(0, n_ok))
         return last, n_ok
 
-    return _run_chunks(state, dt, n_steps, len(buffers), step, bar, label)
+    return _run_chunks(state, dt, n_steps, len(buffers), step, bar, label, recorder)
 
 
 def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
@@ -251,7 +257,7 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
             return last, 0
     cols = _observed_columns(obs, hook, recorder)
     if cols is not None:
-        done = _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label)
+        done = _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label, recorder)
         if done is not None:
             return done, 0
     rows = min(block_rows(system.ndof), n_steps)
