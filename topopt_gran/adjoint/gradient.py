@@ -29,8 +29,8 @@ class ForwardWithHistory:
 
     ``history``: ``"store"``, ``"checkpoint"`` (every ``every`` steps) or ``"auto"``, within
     ``memory_mb`` MB (``history.plan_history``: ``"auto"`` stores all states if they fit, else
-    checkpoints at the interval of least memory; ``None``: the default budget, 58 MB, as a
-    target; a budget given that cannot be met is an ``InputError``);
+    checkpoints at the interval of least memory; ``None``: the default budget,
+    ``history.DEFAULT_MEMORY_MB``, as a target; a budget given that cannot be met is an ``InputError``);
     ``pool``: a list through which store-all history lends its buffers on to the next run.
     ``sweep()`` runs the integrator's backward sweep once and frees the history. A precompressed
     scene starts from its static state at ``props`` (``static``); its gradient adds the static term

@@ -93,7 +93,8 @@ def prefetch_pays() -> bool:
     """Whether the prefetch thread can run beside the sweep: the process may use a second CPU
     (its affinity). On one CPU the worker only takes turns with the sweep, and the handoffs cost
     time (measured: benchmarks/adjoint.py, the ``on``/``off`` columns of the 1-core row)."""
-    return len(os.sched_getaffinity(0)) > 1
+    affinity = getattr(os, "sched_getaffinity", None)  # Linux; elsewhere the CPU count
+    return (len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)) > 1
 
 
 def _blocks_ahead(history, response, pipeline: bool | None):
