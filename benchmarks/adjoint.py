@@ -44,6 +44,8 @@ from topopt_gran.model.problem import Problem
 from topopt_gran.reduced.functional import OptimizationSpec, ReducedProblem
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 
+from speed_3d import best_of  # benchmarks/speed_3d.py, beside this file
+
 DT = {"newmark": 1e-6, "verlet": 5e-8, "rk4": 5e-8}
 
 
@@ -97,16 +99,6 @@ def measure(t_end, integrator, history, repeat):
 
 # --- issue 18's reference case ------------------------------------------------------------
 REF_T_END = 1.5e-3
-
-
-def _best(job, repeat):
-    """The minimum wall time of ``repeat`` calls of ``job``."""
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        job()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def _gradient_job(rp, count):
@@ -193,7 +185,7 @@ def reference(repeat, t_end=REF_T_END):
         parts = {h: {} for h in ("auto", "store")}
         for _ in range(repeat):  # the jobs interleaved, the minimum of each
             for name, job in jobs.items():
-                best[name] = min(best[name], _best(job, 1))
+                best[name] = min(best[name], best_of(1, job))
             for h in parts:
                 for k, v in split(rps[h], h).items():
                     parts[h][k] = min(parts[h].get(k, float("inf")), v)
