@@ -23,6 +23,10 @@ the `dispersion` scene with every site on). Per scene, in one run:
 - ``lammps``: LAMMPS (``pair_style granular``, Hertz, no damping; ``topopt_gran.io.lammps``, one
   rank) over ours on the same packing without walls and with exact geometry (what the export
   maps), LAMMPS's ``Loop time`` / our stepping time; null if ``lmp`` is not on PATH;
+- ``threads``: the bare forward on ``--threads`` threads (``make_integrator("verlet", threads=N)``,
+  integrators/explicit_threads.py) against the default one-thread run: the speed-up (goal >= 1.7
+  at 200 x 200 with 2); and ``scaling``, the same partitioned loop on N threads against itself
+  on one (what the second core adds, without the vectorised dof pass the threaded loop also has);
 - the rate at each size relative to the smallest (goal >= 90 % at 200 x 200).
 
 Then cold vs warm for the first transient in a new process (20 x 20, all sites; the subprocess
@@ -32,7 +36,7 @@ ratios come from the same run. A quick run (``--sizes 20,50 --updates 1e7 --repe
 about a minute; the default about five.
 
     .venv/bin/python benchmarks/speed.py [--sizes 20,50,100,200] [--kinds none,all] [--updates 5e7]
-        [--repeat 3] [--no-gradient] [--no-newmark] [--no-cold]
+        [--repeat 3] [--threads 2] [--no-gradient] [--no-newmark] [--no-cold]
 """
 import argparse
 import json
@@ -42,6 +46,7 @@ import tempfile
 import time
 import tracemalloc
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -51,11 +56,13 @@ from topopt_gran.io.lammps import lammps_binary, run_lammps
 from topopt_gran.model import lattice
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 from topopt_gran.solve.assembly import System
+from topopt_gran.solve.integrators import explicit_threads, make_integrator
+from topopt_gran.solve.integrators.explicit import _coefficients as explicit_coefficients
 from topopt_gran.solve.simulate import simulate
 
 DT = {"verlet": 5e-8, "newmark": 1e-6}
 GOALS = {"updates/s": 5e8, "naive ratio": 3.0, "obs cost": 0.10, "newmark steps": 3.0,
-         "gradient ratio": 2.0, "rate kept": 0.90}
+         "gradient ratio": 2.0, "rate kept": 0.90, "threads": 1.7}
 
 
 # --- the scenes --------------------------------------------------------------------------
@@ -143,13 +150,32 @@ def naive_run(system, scene, steps: int) -> float:
 
 
 # --- the measures ------------------------------------------------------------------------
-def _simulate(system, scene, steps: int, observers=(), integrator="verlet"):
+def _simulate(system, scene, steps: int, observers=(), integrator="verlet", **options):
     return simulate(scene, steps * DT[integrator], integrator, DT[integrator], observers=observers, system=system,
-                    energy_drift=False, stability_check="off", preflight=False)
+                    energy_drift=False, stability_check="off", preflight=False, integrator_options=options)
 
 
-def forward(system, scene, steps: int, observers=(), integrator="verlet") -> float:
-    return _simulate(system, scene, steps, observers, integrator).wall_time_s
+def forward(system, scene, steps: int, observers=(), integrator="verlet", **options) -> float:
+    return _simulate(system, scene, steps, observers, integrator, **options).wall_time_s
+
+
+def partitioned_run(system, scene, steps: int, parts: int, threads: int) -> float:
+    """Seconds of ``steps`` bare steps of the loop partitioned for ``parts`` threads, run on
+    ``threads`` of them (its scaling, the same compiled code on 1 and N threads)."""
+    integ = make_integrator("verlet", threads=parts)
+    s = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
+    ps = explicit_threads.partitioned(system, parts)
+    run = explicit_threads.bare_loop(ps)
+    consts = (*explicit_coefficients(integ, DT["verlet"]), ps.rest_datas, ps.part_datas)
+    u, v, a = s.u[ps.dofs], s.v[ps.dofs], s.a[ps.dofs]
+    before = numba.get_num_threads()
+    numba.set_num_threads(threads)
+    try:
+        t0 = time.perf_counter()
+        run(u, v, a, ps.M, ps.free, *consts, np.zeros((system.n, system.dim)), steps)
+        return time.perf_counter() - t0
+    finally:
+        numba.set_num_threads(before)
 
 
 @njit
@@ -195,6 +221,9 @@ def warm_up(system, pk, args):
         forward(system, pk.scene, 5, integrator="newmark")
     if args.gradient:
         transient_gradient(pk.scene, response(pk), 20 * DT["verlet"], "verlet", DT["verlet"])
+    if args.threads > 1:
+        forward(system, pk.scene, 20, threads=args.threads)
+        partitioned_run(system, pk.scene, 20, args.threads, 1)
 
 
 def measure_scene(n: int, kind: str, args) -> dict:
@@ -208,6 +237,10 @@ def measure_scene(n: int, kind: str, args) -> dict:
     nm_steps = max(5, steps // 50)
     if args.newmark:
         jobs["newmark"] = lambda: forward(system, pk.scene, nm_steps, integrator="newmark")
+    if args.threads > 1:
+        jobs["threads"] = lambda: forward(system, pk.scene, steps, threads=args.threads)
+        jobs["partitioned 1"] = lambda: partitioned_run(system, pk.scene, steps, args.threads, 1)
+        jobs["partitioned N"] = lambda: partitioned_run(system, pk.scene, steps, args.threads, args.threads)
     gsteps = max(20, steps // 4)
     if args.gradient:
         jobs["fwd+resp"] = lambda: forward(system, pk.scene, gsteps, [response(pk)])
@@ -234,11 +267,17 @@ def measure_scene(n: int, kind: str, args) -> dict:
     row["obs cost of minima"] = best["obs"] / best["bare"] - 1.0
     if args.newmark:
         row["newmark steps"] = (best["newmark"] / nm_steps) / (best["bare"] / steps)
+    if args.threads > 1:
+        row["threads"] = best["bare"] / best["threads"]
+        row["scaling"] = best["partitioned 1"] / best["partitioned N"]
+        ps = explicit_threads.partitioned(system, args.threads)
+        row["rest share"] = ps.n_rest / ps.n_elements
     if args.gradient:
         _, peak_grad, peak_fwd = gradient(system, pk, gsteps)
         row["gradient ratio"] = best["gradient"] / best["fwd+resp"]
         row["gradient MB"], row["forward MB"] = peak_grad / 1e6, peak_fwd / 1e6
         row["gradient steps"] = gsteps
+    row["threads used"] = args.threads
     row["lammps"] = lammps_ratio(n, kind, steps, args.repeat) if lammps_binary() else None
     return row
 
@@ -283,7 +322,7 @@ def report(rows, args):
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     head = (f"{'scene':>12} {'bodies':>7} {'contacts':>8} {'steps':>6} {'us/step':>8} {'part-st/s':>9} "
             f"{'updates/s':>9} {'force us':>8} {'vs naive':>8} {'obs cost':>8} {'newmark':>7} {'grad/fwd':>8} "
-            f"{'grad MB':>7} {'fwd MB':>6} {'lammps':>6}")
+            f"{'grad MB':>7} {'fwd MB':>6} {'lammps':>6} {'threads':>7} {'scaling':>7}")
     print(head)
     for r in rows:
         def opt(key, fmt):
@@ -292,18 +331,29 @@ def report(rows, args):
               f"{r['steps']:>6} {r['bare us/step']:>8.2f} {r['particle-steps/s']:>9.3g} {r['updates/s']:>9.3g} "
               f"{r['force us']:>8.2f} {r['naive ratio']:>8.2f} {100 * r['obs cost']:>7.1f}% {opt('newmark steps', '7.2f'):>7} "
               f"{opt('gradient ratio', '8.2f'):>8} {opt('gradient MB', '7.1f'):>7} {opt('forward MB', '6.1f'):>6} "
-              f"{'null' if r['lammps'] is None else format(r['lammps'], '.2f'):>6}")
+              f"{'null' if r['lammps'] is None else format(r['lammps'], '.2f'):>6} {opt('threads', '7.2f'):>7} "
+              f"{opt('scaling', '7.2f'):>7}")
     print("us/step, part-st/s (particle-steps/s), updates/s (contact updates/s): the bare Verlet forward; "
           "force us: the fused force alone at the state the run ends in; "
           "vs naive: the straightforward numba loop's time / ours; obs cost: the `dispersion` response's "
           "extra time, the median over the rounds of (run with it / bare run of the same round - 1); "
           "newmark: a Newmark step (dt 1e-6) in Verlet steps; grad/fwd: Verlet gradient / "
-          "forward with the response (grad MB, fwd MB: their peak traced memory)")
+          "forward with the response (grad MB, fwd MB: their peak traced memory); "
+          f"threads: the bare forward on {args.threads} threads, speed-up over the default one-thread run; "
+          f"scaling: the partitioned loop on {args.threads} threads over the same loop on one "
+          f"(numba threading layer: {_layer()})")
     print(lammps_note())
     print("obs cost as min(with it) / min(bare) - 1: " + ", ".join(
         f"{r['n']}x{r['n']} {r['kind']} {100 * r['obs cost of minima']:.1f}%" for r in rows))
     _rate_kept(rows)
-    _goals(rows)
+    _goals(rows, args)
+
+
+def _layer() -> str:
+    try:
+        return numba.threading_layer()
+    except ValueError:  # no parallel region ran
+        return "none used"
 
 
 def _rate_kept(rows):
@@ -315,7 +365,7 @@ def _rate_kept(rows):
             print(f"rate ({kind}) relative to {first['n']}x{first['n']}: {kept}")
 
 
-def _goals(rows):
+def _goals(rows, args):
     big = [r for r in rows if r["kind"] == "all"] or rows
     checks = [("bare forward >= 5e8 contact updates/s (all sites)", min(r["updates/s"] for r in big),
                GOALS["updates/s"], True),
@@ -333,6 +383,10 @@ def _goals(rows):
         if len(mine) > 1:
             checks.append((f"rate at {mine[-1]['n']}x{mine[-1]['n']} >= 90 % of {mine[0]['n']}x{mine[0]['n']} "
                            f"({kind})", mine[-1]["updates/s"] / mine[0]["updates/s"], GOALS["rate kept"], True))
+    largest = max(r["n"] for r in rows)
+    if all("threads" in r for r in rows):
+        checks.append((f"{largest}x{largest} on {args.threads} threads >= 1.7x one core",
+                       min(r["threads"] for r in rows if r["n"] == largest), GOALS["threads"], True))
     for name, value, goal, larger in checks:
         print(f"goal: {name}: worst {value:.3g} -> {_verdict(value, goal, larger)}")
 
@@ -352,6 +406,8 @@ def main():
     ap.add_argument("--updates", type=float, default=5e7,
                     help="contact updates per timed run: sets the steps per scene (default 5e7)")
     ap.add_argument("--repeat", type=int, default=3, help="interleaved rounds; the minimum counts (default 3)")
+    ap.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1),
+                    help="threads of the threaded forward (1: skip it; default: 2 where there are 2 CPUs)")
     ap.add_argument("--no-gradient", dest="gradient", action="store_false", help="skip the gradient columns")
     ap.add_argument("--no-newmark", dest="newmark", action="store_false", help="skip the Newmark column")
     ap.add_argument("--no-cold", dest="cold", action="store_false", help="skip cold vs warm")

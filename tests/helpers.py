@@ -56,3 +56,22 @@ def cli(argv: list[str]) -> tuple[int, str]:
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         rc = main(argv)
     return rc, err.getvalue()
+
+
+def filled_packing_2d(geometry="linearised"):
+    """A 6 x 6 packing with an intruder in every site, walls and a centred striker at 0.5 m/s: the
+    fast-path tests' 2-D scene (800 steps of 5e-8 s take the wave to the walls)."""
+    sites = [(r, c) for r in range(5) for c in range(5)]
+    return small_packing(6, 6, sites, striker="centre", v0=0.5, geometry=geometry).scene
+
+
+def crystal_3d():
+    """A 4 x 4 x 4 simple-cubic crystal in walls, struck at a face bead: the fast-path tests' 3-D scene."""
+    from topopt_gran.model import lattice3d
+
+    return lattice3d.crystal_packing("sc", (4, 4, 4), aim=("bead", (0, 1, 1)), v0=0.5).scene
+
+
+#: the scenes every fast path is checked on against its reference path
+FAST_PATH_SCENES = {"2-D, walls and intruders": filled_packing_2d,
+                    "2-D exact geometry": lambda: filled_packing_2d("exact"), "3-D, walls": crystal_3d}

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from topopt_gran.errors import InputError, InstabilityError
-from topopt_gran.model import lattice3d
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, ReactionForce, Target
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators import explicit
@@ -21,7 +20,7 @@ from topopt_gran.solve.observers import Observer
 from topopt_gran.solve.simulate import simulate
 from topopt_gran.elements._hertz import KERNEL_INDEX, kernel_nodes
 
-from helpers import small_packing
+from helpers import FAST_PATH_SCENES, filled_packing_2d
 
 DT = 5e-8
 T_END = 4e-5  # 800 steps: the wave crosses a 6 x 6 packing and reaches its walls
@@ -43,17 +42,8 @@ class Reads(Observer):
         return {"rows": self.rows}
 
 
-def packing_2d(geometry="linearised"):
-    sites = [(r, c) for r in range(5) for c in range(5)]
-    return small_packing(6, 6, sites, striker="centre", v0=0.5, geometry=geometry).scene
-
-
-def crystal_3d():
-    return lattice3d.crystal_packing("sc", (4, 4, 4), aim=("bead", (0, 1, 1)), v0=0.5).scene
-
-
-SCENES = {"2-D, walls and intruders": packing_2d, "2-D exact geometry": lambda: packing_2d("exact"),
-          "3-D, walls": crystal_3d}
+packing_2d = filled_packing_2d
+SCENES = FAST_PATH_SCENES
 
 
 def _run(scene, integrator="verlet", dt=DT, **kw):

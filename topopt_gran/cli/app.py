@@ -140,11 +140,28 @@ def cmd_simulate(args):
     integrator, dt = resolve_run_settings(prob, overrides, args.integrator, args.dt, args.t_end)
     out = run_problem(prob, integrator=integrator, dt=dt, t_end=args.t_end,
                       progress=not args.quiet, vtk_dir=args.vtk, vtk_every=vtk_every, design=args.design,
-                      frame_pictures=args.frames)
+                      frame_pictures=args.frames, integrator_options=_thread_options(args.threads, integrator))
     text = json.dumps(to_jsonable(out), indent=2)
     if args.json:
         write_json(args.json, out)
     print(text)
+
+
+def _thread_options(threads: int | None, integrator: str) -> dict | None:
+    """The integrator options of ``--threads N`` (None without it), checked against the integrator."""
+    if threads is None:
+        return None
+    from topopt_gran.solve import integrators
+
+    found = integrators.find(integrator)
+    if "threads" not in getattr(found, "OPTIONS", ()) or getattr(found, "implicit", True):
+        raise InputError(f"--threads {threads}: the {integrator} integrator steps on one thread; threads apply to "
+                         "--integrator verlet (drop --threads, or add --integrator verlet)")
+    if threads == 1:
+        return {"threads": 1}
+    from topopt_gran.solve.integrators.explicit_threads import check_threads
+
+    return {"threads": check_threads(threads, "--threads ")}
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -202,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an optimisation problem's design to run: a result.json (its x) or a .npy file "
                         "(default: the problem's start design); reports its objective, peak, constraints "
                         "and target energies")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="step the transient on N threads (verlet only; one large scene on several cores: "
+                        "docs/solvers.md; default: one)")
     add_common(p)
     p.set_defaults(func=cmd_simulate)
 

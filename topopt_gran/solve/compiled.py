@@ -42,10 +42,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numba
+import numpy as np
 from numba import njit
 from numba.core.errors import NumbaError
 
 from topopt_gran.errors import TopoptGranError
+from topopt_gran.model.element import ElementGroup
 
 log = logging.getLogger(__name__)
 
@@ -81,15 +83,29 @@ class KernelSet:
         return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in kernels})
 
 
+@dataclass(frozen=True)
+class PartitionedKernels:
+    """The kernels of a system split for threads (:func:`partition_system`): ``rest`` per group (the
+    elements between parts), ``parts[t]`` per group (part ``t``'s elements)."""
+
+    rest: tuple
+    parts: tuple
+    arity: tuple  # arity[t][i]: the length of part t's data tuple of group i
+
+    def names(self) -> list[str]:
+        kernels = self.rest + tuple(k for part in self.parts for k in part)
+        return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in kernels})
+
+
 # --- the generated source ----------------------------------------------------------------
 def _py(obj):
     """The Python function behind a numba dispatcher (the object itself otherwise)."""
     return getattr(obj, "py_func", obj)
 
 
-def _fused_source(name: str, args: str, call: str, kernel: str, n: int, returns: bool) -> str:
-    """``name(args)`` calling ``<kernel>_i(<call with {i}>)`` for every group."""
-    lines = ["@_jit", f"def {name}({args}):", "    total = 0.0"]
+def _fused_source(name: str, args: str, call: str, kernel: str, n: int, returns: bool, jit: str = "_jit") -> str:
+    """``name(args)`` calling ``<kernel>_i(<call with {i}>)`` for every group (decorated ``@<jit>``)."""
+    lines = [f"@{jit}", f"def {name}({args}):", "    total = 0.0"]
     for i in range(n):
         expr = f"{kernel}_{i}({call.format(i=i)})"
         lines.append(f"    total += {expr}" if returns else f"    {expr}")
@@ -98,10 +114,11 @@ def _fused_source(name: str, args: str, call: str, kernel: str, n: int, returns:
 
 
 def _template_source(template) -> str:
+    """The template's source, decorated ``@_jit`` if it has a parallel loop, else ``@_serial``."""
     source = textwrap.dedent(inspect.getsource(template))
     if not source.startswith("def "):
         raise TypeError(f"loop template {template.__qualname__} must be an undecorated module-level function")
-    return "@_jit\n" + source
+    return ("@_jit\n" if "prange" in _code_names(template.__code__) else "@_serial\n") + source
 
 
 def _code_names(code) -> set[str]:
@@ -112,7 +129,11 @@ def _code_names(code) -> set[str]:
     return names
 
 
-def _kernel_names(kernels: KernelSet) -> dict[str, object]:
+def _kernel_names(kernels) -> dict[str, object]:
+    if isinstance(kernels, PartitionedKernels):
+        names = {f"rest_kernel_{i}": k for i, k in enumerate(kernels.rest)}
+        names.update({f"part_kernel_{t}_{i}": k for t, part in enumerate(kernels.parts) for i, k in enumerate(part)})
+        return names
     names = {f"force_kernel_{i}": k for i, k in enumerate(kernels.force)}
     names.update({f"adjoint_kernel_{i}": k for i, k in enumerate(kernels.adjoint or ())})
     return names
@@ -120,7 +141,7 @@ def _kernel_names(kernels: KernelSet) -> dict[str, object]:
 
 def _template_globals(templates: tuple) -> dict[str, object]:
     """The globals the templates read (helpers, numpy), but for the fused functions and each other."""
-    defined = {t.__name__ for t in templates} | {"force", "adjoint"}
+    defined = {t.__name__ for t in templates} | {"force", "adjoint", "force_rest", "force_parts"}
     found = {}
     for t in templates:
         for name in sorted(_code_names(t.__code__) - defined):
@@ -129,8 +150,31 @@ def _template_globals(templates: tuple) -> dict[str, object]:
     return found
 
 
-def _body(kernels: KernelSet, templates: tuple) -> str:
+def _parts_source(kernels: "PartitionedKernels") -> str:
+    """``force_parts(U, datas, out, energies)``: every part's force pass, part ``t`` on thread ``t``
+    (``prange``) with its data ``datas[t][i]``; ``energies[t]``: part ``t``'s potential energy.
+    The data arrays are unpacked by literal indices before the loop: a parallel loop takes arrays
+    and scalars, not tuples of them."""
+    lines = ["@_jit", "def force_parts(U, datas, out, energies):"]
+    for t, part in enumerate(kernels.arity):
+        for i, n in enumerate(part):
+            lines += [f"    d_{t}_{i}_{k} = datas[{t}][{i}][{k}]" for k in range(n)]
+    lines += [f"    for t in prange({len(kernels.parts)}):", "        total = 0.0"]
+    for t, part in enumerate(kernels.arity):
+        lines.append(f"        {'if' if t == 0 else 'elif'} t == {t}:")
+        for i, n in enumerate(part):
+            args = ", ".join(f"d_{t}_{i}_{k}" for k in range(n))
+            lines.append(f"            total += part_kernel_{t}_{i}(U, {args}, out)")
+    lines.append("        energies[t] = total")
+    return "\n".join(lines)
+
+
+def _body(kernels, templates: tuple) -> str:
     """The fused functions and the templates, decorated with ``_jit`` (bound by the header)."""
+    if isinstance(kernels, PartitionedKernels):
+        parts = [_fused_source("force_rest", "U, datas, out", "U, *datas[{i}], out", "rest_kernel",
+                               len(kernels.rest), True, jit="_serial"), _parts_source(kernels)]
+        return "\n\n\n".join(parts + [_template_source(t) for t in templates]) + "\n"
     parts = [_fused_source("force", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
                            len(kernels.force), True)]
     if kernels.adjoint is not None:
@@ -225,8 +269,30 @@ def _from_file(directory: Path, header: str, body: str, objects) -> types.Module
     return module
 
 
-def _in_memory(body: str, names: dict) -> types.SimpleNamespace:
-    ns = {"_jit": njit(nogil=True), **names}
+#: the ``njit`` options of generated functions with no parallel loop (see ``_jit_options``)
+SERIAL = {"nogil": True, "error_model": "numpy"}
+
+
+def _jit_options(kernels) -> dict:
+    """The ``njit`` options of the generated functions: the threaded loops' ``prange`` compiles
+    parallel; the others release the GIL (the adjoint's prefetch thread recomputes segments).
+    ``error_model="numpy"``: a division by zero gives inf/NaN as numpy does, instead of numba's
+    default test-and-raise per division, which keeps LLVM from vectorising the dof loops
+    (``-(f free)/M``: ~2x on those loops, benchmarks/speed.py); the masses are checked positive,
+    so no run divides by zero and every result is the same, bit for bit."""
+    return {"parallel": True, "error_model": "numpy"} if isinstance(kernels, PartitionedKernels) else SERIAL
+
+
+def _decorators(options: dict) -> str:
+    """The generated module's ``_jit`` (its loops) and ``_serial`` (functions with no parallel loop)."""
+    def call(opts):
+        return "njit(" + ", ".join([f"{k}={v!r}" for k, v in opts.items()] + ["cache=True"]) + ")"
+
+    return f"_jit = {call(options)}\n_serial = " + ("_jit" if options == SERIAL else call(SERIAL))
+
+
+def _in_memory(body: str, names: dict, options: dict) -> types.SimpleNamespace:
+    ns = {"_jit": njit(**options), "_serial": njit(**SERIAL), "prange": numba.prange, **names}
     exec(compile(body, "<topopt_gran generated loops>", "exec"), ns)  # noqa: S102  (from fixed templates)
     return types.SimpleNamespace(**ns)
 
@@ -234,7 +300,7 @@ def _in_memory(body: str, names: dict) -> types.SimpleNamespace:
 _GENERATED: dict = {}
 
 
-def generated(kernels: KernelSet, templates: tuple = ()):
+def generated(kernels, templates: tuple = ()):
     """The module (or namespace) holding ``force``, ``adjoint`` and the ``templates`` compiled for
     ``kernels``: from :func:`cache_dir` when every name is importable, else in memory."""
     directory = cache_dir()
@@ -244,17 +310,17 @@ def generated(kernels: KernelSet, templates: tuple = ()):
     return _GENERATED[memo]
 
 
-def _generate(kernels: KernelSet, templates: tuple, directory: Path | None):
+def _generate(kernels, templates: tuple, directory: Path | None):
     names = {**_template_globals(templates), **_kernel_names(kernels)}
     body = _body(kernels, templates)
     imports = [_import_line(n, obj) for n, obj in names.items()]
     if directory is not None and None not in imports:
-        header = "\n".join(["from numba import njit", *imports, "", "_jit = njit(nogil=True, cache=True)"])
+        header = "\n".join(["from numba import njit, prange", *imports, "", _decorators(_jit_options(kernels))])
         try:
             return _from_file(directory, header, body, list(names.values()))
         except (OSError, ImportError) as exc:  # e.g. a read-only home: compile in memory instead
             log.warning("compiled loops not cached in %s (%s); compiling in memory", directory, exc)
-    return _in_memory(body, names)
+    return _in_memory(body, names, _jit_options(kernels))
 
 
 # --- what the integrators ask ------------------------------------------------------------
@@ -327,3 +393,83 @@ def compile_system(system) -> CompiledSystem | None:
     adjoints = tuple(p.adjoint for p in parts)
     kernels = KernelSet(tuple(p.force for p in parts), None if any(a is None for a in adjoints) else adjoints)
     return CompiledSystem(kernels, tuple(p.data for p in parts))
+
+
+@dataclass
+class PartitionedSystem:
+    """A system's elements split for ``T`` threads (:func:`partition_system`), its particles renumbered.
+
+    Thread ``t`` owns the particles of a slab of space (sorted along the scene's longest extent,
+    cut where each slab holds about the same number of element ends: the work of a force pass)
+    and the elements all of whose particles it owns (``part_datas[t]``, a data tuple per group):
+    the threads' force passes then write disjoint rows of ``out``. The elements that join two
+    slabs (``rest_datas``) are evaluated first, by one thread. Every element is in exactly one
+    place, so the force is the serial one summed in another order (equal to rounding).
+
+    The threaded loops run on the particles renumbered slab by slab (``dofs``: new dof -> the
+    system's; the data of every part and of the rest are in the new numbering): each thread's
+    particles are then one range of indices, which a parallel loop over the dofs, split evenly,
+    hands to about the thread that wrote their forces (their cache lines stay on its core).
+    ``M``, ``free``: the system's, renumbered.
+    """
+
+    kernels: PartitionedKernels
+    rest_datas: tuple
+    part_datas: tuple
+    owner: np.ndarray  # (n,) the thread owning each particle (the system's numbering)
+    dofs: np.ndarray  # (n d,) new dof -> the system's dof
+    M: np.ndarray
+    free: np.ndarray
+    n_rest: int  # elements in ``rest`` (the serial share)
+    n_elements: int
+
+
+def _particle_owner(system, threads: int) -> np.ndarray:
+    """The thread owning each particle: slabs along the scene's longest extent holding about equal
+    numbers of element ends."""
+    ends = np.zeros(system.n)
+    for bg in system.groups:
+        np.add.at(ends, bg.group.nodes.ravel(), 1.0)
+    X = np.asarray(system.X, dtype=float)
+    axis = int(np.argmax(X.max(axis=0) - X.min(axis=0))) if len(X) else 0
+    order = np.argsort(X[:, axis], kind="stable")
+    cumulative = np.cumsum(ends[order])
+    total = cumulative[-1] if len(cumulative) else 0.0
+    owner = np.empty(system.n, dtype=np.int64)
+    owner[order] = np.minimum((threads * (cumulative - 0.5 * ends[order])) // max(total, 1.0), threads - 1)
+    return owner
+
+
+def partition_system(system, threads: int) -> PartitionedSystem | None:
+    """``system``'s compiled elements split over ``threads`` slabs of particles, renumbered slab by
+    slab (see :class:`PartitionedSystem`); None if the system has no compiled kernels. Each subset
+    is handed to its element type's ``compiled`` as a group of its own (on the new numbering): the
+    fast path stays the element's."""
+    if system.compiled is None:
+        return None
+    owner = _particle_owner(system, threads)
+    new_to_old = np.argsort(owner, kind="stable")  # slab by slab, the system's order within a slab
+    old_to_new = np.empty_like(new_to_old)
+    old_to_new[new_to_old] = np.arange(system.n)
+    X = np.ascontiguousarray(np.asarray(system.X, dtype=float)[new_to_old])
+    rest, rest_datas = [], []
+    parts, part_datas = [[] for _ in range(threads)], [[] for _ in range(threads)]
+    n_rest = n_elements = 0
+    for bg in system.groups:
+        ends = owner[bg.group.nodes]  # (n_el, k) the thread of each end
+        inside = (ends == ends[:, :1]).all(axis=1)
+        for sel, kernels, datas in [(~inside, rest, rest_datas)] + [
+                (inside & (ends[:, 0] == t), parts[t], part_datas[t]) for t in range(threads)]:
+            idx = np.flatnonzero(sel)
+            sub = bg.group.subset(idx)
+            part = bg.etype.compiled(ElementGroup(sub.kind, old_to_new[sub.nodes], sub.data), bg.params[idx], X)
+            kernels.append(part.force)
+            datas.append(part.data)
+        n_rest += int((~inside).sum())
+        n_elements += len(bg.group)
+    dofs = (new_to_old[:, None] * system.dim + np.arange(system.dim)).ravel()
+    kernels = PartitionedKernels(tuple(rest), tuple(tuple(p) for p in parts),
+                                 tuple(tuple(len(d) for d in datas) for datas in part_datas))
+    return PartitionedSystem(kernels, tuple(rest_datas), tuple(tuple(d) for d in part_datas), owner, dofs,
+                             np.ascontiguousarray(system.M[dofs]),
+                             np.ascontiguousarray(system.free[dofs].astype(float)), n_rest, n_elements)

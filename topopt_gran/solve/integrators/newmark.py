@@ -85,6 +85,10 @@ class NewmarkFamily(Integrator):
     ``integrators/newmark_compiled.py``; the same states); ``False`` keeps the Python step
     loop, for comparison.
 
+    ``threads``: the explicit member's compiled runs on that many threads (one large transient on
+    several cores, ``integrators/explicit_threads.py``; states equal to rounding, docs/solvers.md);
+    1 (default) is the serial loop. The implicit members step on one thread.
+
     ``default_dt``, ``stability_constant``, ``cost_per_particle_step_s``: the facts of one
     member of the family (``NEWMARK``, ``VERLET`` below); see :class:`Integrator`. The
     workspace of a run (the Cholesky analysis, the Newton floor ``atol``, the accelerations the
@@ -94,11 +98,11 @@ class NewmarkFamily(Integrator):
 
     NEWTON_MODES = ("diagonal", "full", "modified")
     GUESSES = ("previous", "extrapolated")
-    OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled", "guess")
+    OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled", "guess", "threads")
 
     def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
                  max_iter=30, newton="diagonal", compiled=True, default_dt=1e-6, stability_constant=None,
-                 cost_per_particle_step_s=None, guess="previous"):
+                 cost_per_particle_step_s=None, guess="previous", threads=1):
         self.beta, self.gamma, self.name = float(beta), float(gamma), name
         self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
         if newton not in self.NEWTON_MODES:
@@ -110,6 +114,7 @@ class NewmarkFamily(Integrator):
         self.guess = guess
         self.implicit = self.beta > 0.0
         self.compiled = bool(compiled)  # step in compiled blocks where the elements (and ``newton``) allow
+        self.threads = self._checked_threads(threads)
         self.default_dt, self.stability_constant = default_dt, stability_constant
         self.cost_per_particle_step_s = cost_per_particle_step_s
         self._solver = None
@@ -121,7 +126,21 @@ class NewmarkFamily(Integrator):
                 "atol_factor": self.atol_factor, "max_iter": self.max_iter, "newton": self.newton,
                 "compiled": self.compiled, "default_dt": self.default_dt,
                 "stability_constant": self.stability_constant,
-                "cost_per_particle_step_s": self.cost_per_particle_step_s, "guess": self.guess}
+                "cost_per_particle_step_s": self.cost_per_particle_step_s, "guess": self.guess,
+                "threads": self.threads}
+
+    def _checked_threads(self, threads) -> int:
+        if isinstance(threads, int) and not isinstance(threads, bool) and threads == 1:
+            return 1  # the serial loop: numba stays out of the registry's import
+        if self.implicit:
+            raise InputError(f"threads={threads!r}: the implicit {self.name} steps on one thread; threads apply "
+                             "to the explicit integrator verlet (drop threads, or use --integrator verlet)")
+        if not self.compiled:
+            raise InputError(f"threads={threads!r}: threads step the compiled loops; with compiled=False the run "
+                             "steps in Python on one thread (drop threads, or compiled=False)")
+        from topopt_gran.solve.integrators.explicit_threads import check_threads
+
+        return check_threads(threads)
 
     def init(self, system, u0, v0) -> State:
         self._atol = None
@@ -173,6 +192,10 @@ class NewmarkFamily(Integrator):
             from topopt_gran.solve.integrators.newmark_compiled import newmark_step_block
 
             return newmark_step_block(self, system, s, dt, n, buffers, n0)
+        if self.threads > 1:
+            from topopt_gran.solve.integrators.explicit_threads import threads_step_block
+
+            return threads_step_block(self, system, s, dt, n, buffers, n0)
         from topopt_gran.solve.integrators.explicit import step_block
 
         return step_block(self, system, s, dt, n, buffers, n0)
@@ -182,6 +205,10 @@ class NewmarkFamily(Integrator):
         None for the implicit ones."""
         if self.implicit or not self.blocked(system):
             return None
+        if self.threads > 1:
+            from topopt_gran.solve.integrators.explicit_threads import threads_advance_bare
+
+            return threads_advance_bare(self, system, s, dt, n)
         from topopt_gran.solve.integrators.explicit import advance_bare  # numba kept out of the registry's import
 
         return advance_bare(self, system, s, dt, n)
@@ -191,6 +218,10 @@ class NewmarkFamily(Integrator):
         None for the implicit ones."""
         if self.implicit or not self.blocked(system):
             return None
+        if self.threads > 1:
+            from topopt_gran.solve.integrators.explicit_threads import threads_step_columns
+
+            return threads_step_columns(self, system, s, dt, n, buffers, n0)
         from topopt_gran.solve.integrators.explicit import step_columns  # numba kept out of the registry's import
 
         return step_columns(self, system, s, dt, n, buffers, n0)

@@ -1,0 +1,214 @@
+"""One large transient on several threads (issue 18, item 6): ``make_integrator("verlet", threads=N)``.
+
+The threaded loop splits the elements by slabs of particles (``solve.compiled.partition_system``),
+evaluates the elements joining two slabs first and every slab's on its own thread, and steps
+the dofs in a parallel loop, on the particles renumbered slab by slab. The arithmetic per dof is
+the serial loop's; only the order in which the elements' forces are summed into a particle
+differs, so: the partition holds every element exactly once; the force equals the serial one to
+rounding (1e-15 of its largest component); a run's states equal the serial run's to rounding
+grown over the run (TOL below; measured below 1e-19 of the largest value), on 2-D packings with walls and
+intruders, exact geometry and 3-D; a run is the same bit for bit when repeated (the partition,
+not the schedule, fixes every sum's order); a blow-up is found at the serial run's step.
+"""
+import json
+import os
+
+import numba
+import numpy as np
+import pytest
+
+from topopt_gran.errors import InputError, InstabilityError
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.compiled import generated, partition_system
+from topopt_gran.solve.integrators import explicit_threads, make_integrator
+from topopt_gran.solve.observers import Observer
+from topopt_gran.solve.simulate import simulate
+
+from helpers import FAST_PATH_SCENES, cli, filled_packing_2d
+
+DT = 5e-8
+T_END = 4e-5  # 800 steps: the wave crosses a 6 x 6 packing and reaches its walls
+TOL = 1e-12  # relative to the largest |u| (|v|, |a|) of the run (measured: below 1e-19)
+THREADS = 2
+
+needs_two = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < THREADS,
+                               reason="numba sees one CPU here (NUMBA_NUM_THREADS = 1)")
+
+
+packing_2d = filled_packing_2d
+SCENES = FAST_PATH_SCENES
+
+
+class Reads(Observer):
+    """Reads every whole state: the run keeps its rows (the block loop)."""
+
+    def start(self, system, n_steps, dt):
+        self.last = None
+
+    def record(self, n, state):
+        self.last = state.u.copy()
+
+    def record_block(self, blk):
+        self.last = blk.u[-1].copy()
+
+    def result(self):
+        return {"last": self.last}
+
+
+def _run(scene, threads=1, **kw):
+    return simulate(scene, T_END, "verlet", DT, energy_drift=False, integrator_options={"threads": threads}, **kw)
+
+
+def _close(a, b, tol=TOL):
+    scale = max(np.abs(a).max(), 1e-300)
+    return np.abs(a - b).max() <= tol * scale
+
+
+# --- the partition ---------------------------------------------------------------------------
+@pytest.mark.parametrize("threads", [2, 3])
+@pytest.mark.parametrize("name", list(SCENES))
+def test_the_partition_holds_every_element_once_and_each_part_on_its_own_particles(name, threads):
+    system = System(SCENES[name]())
+    ps = partition_system(system, threads)
+    new_to_old = ps.dofs[:: system.dim] // system.dim
+    assert np.array_equal(np.sort(ps.dofs), np.arange(system.ndof))  # a renumbering
+    assert np.array_equal(ps.M, system.M[ps.dofs]) and np.array_equal(ps.free, system.free[ps.dofs])
+    assert np.all(np.diff(ps.owner[new_to_old]) >= 0), "each thread's particles are one range"
+    for g, bg in enumerate(system.groups):
+        pieces = [ps.rest_datas[g]] + [ps.part_datas[t][g] for t in range(threads)]
+        nodes = [new_to_old[np.asarray([a for a in d if a.dtype.kind in "iu"][0], dtype=np.int64)] for d in pieces]
+        got = sorted(map(tuple, np.concatenate(nodes)))
+        assert got == sorted(map(tuple, bg.group.nodes)), "every element exactly once"
+        for t in range(threads):
+            assert np.all(ps.owner[nodes[t + 1]] == t), "a part's elements join its own particles only"
+        owners = ps.owner[nodes[0]]
+        assert np.all(owners.min(axis=1) != owners.max(axis=1)), "the rest joins two threads"
+    assert ps.n_rest < 0.5 * ps.n_elements  # slabs, not a scatter: most elements are inside one
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_the_partitioned_force_is_the_serial_one_to_rounding(name):
+    system = System(SCENES[name]())
+    cs = system.compiled
+    ps = partition_system(system, THREADS)
+    module = generated(ps.kernels, (explicit_threads._threads_force,))
+    rng = np.random.default_rng(3)
+    u = 2e-6 * rng.standard_normal(system.ndof)  # many contacts compressed
+    serial = np.zeros((system.n, system.dim))
+    pe = cs.force(u.reshape(system.n, system.dim), cs.datas, serial)
+    out = np.zeros((system.n, system.dim))
+    energies = np.empty(THREADS)
+    pe_threads = module._threads_force(u[ps.dofs].reshape(system.n, system.dim), ps.rest_datas, ps.part_datas,
+                                       out, energies)
+    back = np.empty(system.ndof)
+    back[ps.dofs] = out.ravel()
+    assert np.abs(serial).max() > 0
+    assert _close(serial.ravel(), back, 1e-15)
+    assert pe_threads == pytest.approx(pe, rel=1e-14)
+
+
+# --- runs ---------------------------------------------------------------------------------------
+@needs_two
+@pytest.mark.parametrize("name", list(SCENES))
+def test_a_threaded_run_gives_the_serial_states_to_rounding_and_repeats_bit_for_bit(name):
+    scene = SCENES[name]()
+    serial = _run(scene).final_state
+    threaded = _run(scene, THREADS).final_state
+    again = _run(scene, THREADS).final_state
+    assert np.abs(serial.u).max() > 1e-9, "the wave moved the packing"
+    for field in ("u", "v", "a"):
+        assert _close(getattr(serial, field), getattr(threaded, field)), field
+        assert np.array_equal(getattr(threaded, field), getattr(again, field)), field
+    assert numba.get_num_threads() == numba.config.NUMBA_NUM_THREADS  # the thread count is restored
+
+
+@needs_two
+def test_the_threaded_rows_and_columns_loops_record_what_the_serial_ones_do():
+    """Observers that read whole states (rows) and the response that reads a few columns."""
+    scene = packing_2d()
+    system = System(scene)
+    last = np.array([j for j in range(system.n) if scene.X[j, 0] > scene.X[:, 0].max() - 1e-9])
+
+    def response():
+        return NestedPNorm([Target(ParticleEnergy(last))], S=8, T=8)
+
+    runs = {}
+    for threads in (1, THREADS):
+        runs[threads] = _run(scene, threads, observers=[Reads(), response()])
+        alone = _run(scene, threads, observers=[response()])  # columns only (no whole-state reader)
+        assert alone.outputs[0]["objective"] == pytest.approx(runs[threads].outputs[1]["objective"], rel=1e-13)
+    assert _close(runs[1].outputs[0]["last"], runs[THREADS].outputs[0]["last"])
+    assert runs[THREADS].outputs[1]["objective"] == pytest.approx(runs[1].outputs[1]["objective"], rel=1e-9)
+    assert _close(runs[1].final_state.u, runs[THREADS].final_state.u)
+
+
+@needs_two
+def test_a_threaded_blow_up_is_found_at_the_serial_step():
+    scene = packing_2d()
+    messages = []
+    for threads in (1, THREADS):
+        for observers in ((), (Reads(),)):
+            with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
+                simulate(scene, 4e-2, "verlet", 2e-5, observers=observers, energy_drift=False,
+                         stability_check="off", integrator_options={"threads": threads})
+            messages.append(str(err.value))
+    assert len(set(messages)) == 1, messages
+
+
+# --- bad input -------------------------------------------------------------------------------
+@pytest.mark.parametrize("bad", [0, -1, 10**9, float("nan"), float("inf"), 2.0, "2", True, None, [2]])
+def test_a_bad_thread_count_is_refused_with_the_range(bad):
+    with pytest.raises(InputError, match=r"threads=.*(whole number of threads|this process runs 1 \.\.)"):
+        make_integrator("verlet", threads=bad)
+
+
+def test_threads_on_an_integrator_that_steps_on_one_thread_is_refused():
+    with pytest.raises(InputError, match="implicit newmark steps on one thread"):
+        make_integrator("newmark", threads=2)
+    with pytest.raises(InputError, match="compiled=False"):
+        make_integrator("verlet", threads=2, compiled=False)
+    assert make_integrator("newmark", threads=1).threads == 1  # one thread is every integrator's
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--threads", "0", "--integrator", "verlet"], "--threads 0: this process runs 1 .."),
+    (["--threads", "100000", "--integrator", "verlet"], "--threads 100000: this process runs 1 .."),
+    (["--threads", "2"], "--threads 2: the newmark integrator steps on one thread"),
+    (["--threads", "2", "--integrator", "rk4"], "--threads 2: the rk4 integrator steps on one thread"),
+    (["--threads", "two", "--integrator", "verlet"], "argument --threads: invalid int value"),
+])
+def test_the_command_line_refuses_threads_it_cannot_use(argv, says):
+    code, text = cli(["simulate", "single_intruder", "--quiet", *argv])
+    assert code == 2 and says in text, text
+
+
+@needs_two
+def test_simulate_on_two_threads_reports_what_one_thread_does(tmp_path):
+    outs = {}
+    for threads in ("1", "2"):
+        path = tmp_path / f"{threads}.json"
+        code, text = cli(["simulate", "single_intruder", "--integrator", "verlet", "--threads", threads,
+                          "--quiet", "--json", str(path)])
+        assert code == 0, text
+        outs[threads] = json.loads(path.read_text())
+    one, two = outs["1"]["partition"], outs["2"]["partition"]  # shares of the energy, summing to 1
+    assert set(one) == set(two) and one["transmitted"] > 0.1
+    for key, value in one.items():
+        assert two[key] == pytest.approx(value, rel=1e-8, abs=1e-12), key
+
+
+@needs_two
+def test_the_threaded_loops_are_cached_module_files(tmp_path, monkeypatch):
+    """Item 3 for the threaded loops too: generated as files, so numba's disk cache applies."""
+    from topopt_gran.solve.compiled import CACHE_ENV
+
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path))
+    _run(packing_2d(), THREADS)
+    files = [p for p in tmp_path.glob("loops_*.py") if "def verlet_threads_bare(" in p.read_text()]
+    assert len(files) == 1
+    source = files[0].read_text()
+    assert "_jit = njit(parallel=True, error_model='numpy', cache=True)" in source
+    assert "@_jit\ndef verlet_threads_bare(" in source and "@_serial\ndef _threads_force(" in source
+    if not os.environ.get("NUMBA_CACHE_DIR"):  # numba's index beside it
+        assert list((tmp_path / "__pycache__").glob(f"{files[0].stem}.verlet_threads_bare-*.nbi"))

@@ -1,0 +1,211 @@
+"""Velocity Verlet on several threads: one large transient on both cores (issue 18, item 6).
+
+The system's elements are split by :func:`topopt_gran.solve.compiled.partition_system`: thread
+``t`` owns a range of particles and the elements all of whose particles it owns; the few
+elements that join two ranges (the ``rest``) are evaluated first, on one thread. A step is then
+one parallel region: each thread runs its part's force pass, which writes only its own rows of
+the force, and at once the end of this step and the start of the next on its own dofs (they read
+dof ``i`` only). No two threads write one place, so there is no lock, no atomic and no colour
+barrier, and the region's start is the step's only synchronisation.
+
+The arithmetic per dof is ``explicit.py``'s; only the order in which the elements' forces are
+summed into a particle touched by the rest differs (the rest first), so the states equal the
+serial ones to rounding (tests/test_threads.py states the tolerance), and they do not depend on
+how numba schedules the threads: the partition fixes every sum's order.
+
+The loops are templates as in ``explicit.py`` (``topopt_gran.solve.compiled``): ``force_rest``
+and ``force_part`` are the partitioned system's generated force passes, and the module they are
+copied into is compiled with ``parallel=True``.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from topopt_gran.errors import InputError
+from topopt_gran.solve.compiled import loop_factory, partition_system
+from topopt_gran.solve.integrators.base import State
+from topopt_gran.solve.integrators.explicit import (_coefficients, _end_time, _finite, _first_bad_step, _kept,
+                                                     _store_columns, _verlet_correct, _verlet_predict_dof,
+                                                     new_block)
+
+
+# --- templates (compiled per partitioned kernel set, parallel) -------------------------------
+@njit(inline="always")
+def _store_at(r, i, j, u, v, a, U, V, A):
+    """``explicit._store`` of dof ``i`` into column ``j``."""
+    U[r, j] = u[i]
+    V[r, j] = v[i]
+    A[r, j] = a[i]
+    return u[i] * u[i] + v[i] * v[i]
+
+
+def _threads_force(Ux, rest, parts, out, energies):
+    """The rest, then every part on its thread (``force_parts``): the potential energy, summed in
+    part order (so it does not depend on the schedule)."""
+    pe = force_rest(Ux, rest, out)
+    force_parts(Ux, parts, out, energies)
+    for t in range(energies.shape[0]):
+        pe += energies[t]
+    return pe
+
+
+def _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies):
+    """A step's first half on every dof (in parallel), then the force; returns the energy."""
+    for i in prange(u.shape[0]):
+        _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+    return _threads_force(Ux, rest, parts, out, energies)
+
+
+def verlet_threads_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out, n_steps):
+    """``explicit.verlet_bare`` on threads: the force by parts, then the dofs split evenly."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    energies = np.empty(len(parts))
+    if n_steps == 0:
+        return
+    for i in prange(n_dof):
+        _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_steps):
+        _threads_force(Ux, rest, parts, out, energies)
+        if r == n_steps - 1:
+            for i in prange(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+        else:
+            for i in prange(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+                _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+
+
+def verlet_threads_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out, dofs, U, V, A, PE):
+    """``explicit.verlet_block`` on threads: every row written (dof ``i`` of the renumbered state
+    into column ``dofs[i]``), checked and its energy kept."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    energies = np.empty(len(parts))
+    for r in range(U.shape[0]):
+        pe = _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies)
+        norm = 0.0
+        for i in prange(n_dof):
+            _verlet_correct(i, v, a, f, M, free, c_v1)
+            norm += _store_at(r, i, dofs[i], u, v, a, U, V, A)
+        if not _kept(r, norm, pe, PE):
+            return r
+    return U.shape[0]
+
+
+def verlet_threads_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out, cols, U, V, A, PE):
+    """``explicit.verlet_columns`` on threads (the columns copied after the dofs' pass)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    energies = np.empty(len(parts))
+    for r in range(U.shape[0]):
+        PE[r] = _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies)
+        for i in prange(n_dof):
+            _verlet_correct(i, v, a, f, M, free, c_v1)
+        _store_columns(r, cols, u, v, a, U, V, A)
+    return U.shape[0]
+
+
+bare_loop = loop_factory(_threads_force, verlet_threads_bare)
+block_loop = loop_factory(_threads_force, _threads_start, verlet_threads_block)
+columns_loop = loop_factory(_threads_force, _threads_start, verlet_threads_columns)
+
+
+# --- drivers ------------------------------------------------------------------------------
+def check_threads(threads, name: str = "threads=") -> int:
+    """``threads`` as a thread count this process can run (1 .. numba's ``NUMBA_NUM_THREADS``);
+    ``name`` begins the messages (``--threads `` on the command line)."""
+    limit = numba.config.NUMBA_NUM_THREADS
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)):
+        raise InputError(f"{name}{threads!r}: give a whole number of threads, 1 .. {limit}")
+    if not 1 <= threads <= limit:
+        raise InputError(f"{name}{threads}: this process runs 1 .. {limit} threads (numba's NUMBA_NUM_THREADS, "
+                         f"the CPUs it sees): give a count in that range (for more, set NUMBA_NUM_THREADS "
+                         "before starting)")
+    return int(threads)
+
+
+def partitioned(system, threads: int):
+    """``system`` partitioned for ``threads`` threads, built once per system and count."""
+    cache = system.__dict__.setdefault("_partitions", {})
+    if threads not in cache:
+        cache[threads] = partition_system(system, threads)
+    return cache[threads]
+
+
+def _threaded(threads: int, run):
+    """Call ``run()`` with numba's thread count set to ``threads`` (restored after)."""
+    before = numba.get_num_threads()
+    numba.set_num_threads(threads)
+    try:
+        return run()
+    finally:
+        numba.set_num_threads(before)
+
+
+def _renumbered(ps, s: State):
+    """``s``'s ``u, v, a`` in the partition's numbering (copies the loops step in place)."""
+    return s.u[ps.dofs], s.v[ps.dofs], s.a[ps.dofs]
+
+
+def _state(ps, t: float, u, v, a) -> State:
+    """The state of renumbered ``u, v, a`` at time ``t``, in the system's numbering."""
+    back = [np.empty_like(x) for x in (u, v, a)]
+    for x, y in zip(back, (u, v, a)):
+        x[ps.dofs] = y
+    return State(t, *back)
+
+
+def _run_rows(integ, system, s: State, dt: float, n: int, buffers, n0: int, call):
+    """``call(ps, u, v, a, out, block)`` over ``n`` fresh rows from ``s`` (as ``explicit._advance``):
+    ``(block of steps n0+1 .. n0+n, last state, rows written)``."""
+    ps = partitioned(system, integ.threads)
+    blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
+    u, v, a = _renumbered(ps, s)
+    n_ok = _threaded(integ.threads, lambda: call(ps, u, v, a, np.zeros((system.n, system.dim)), blk))
+    blk.t[:] = np.cumsum(np.concatenate([[s.t], np.full(n, dt)]))[1:]
+    blk.n0 = n0 + 1
+    return blk, _state(ps, float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a), n_ok
+
+
+def _consts(integ, ps, dt):
+    return (*_coefficients(integ, dt), ps.rest_datas, ps.part_datas)
+
+
+def threads_step_block(integ, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
+    """``explicit.step_block`` on ``integ.threads`` threads."""
+    def call(ps, u, v, a, out, b):
+        return block_loop(ps)(u, v, a, ps.M, ps.free, *_consts(integ, ps, dt), out, ps.dofs, b.u, b.v, b.a, b.pe)
+
+    return _run_rows(integ, system, s, dt, n, buffers, n0, call)
+
+
+def threads_step_columns(integ, system, s: State, dt: float, n: int, buffers, n0: int = 0):
+    """``explicit.step_columns`` on threads; a block that ends NaN/inf is located by the rows loop."""
+    def call(ps, u, v, a, out, b):
+        cols = np.argsort(ps.dofs)[b.cols]  # where the system's dofs ``b.cols`` are in the new numbering
+        return columns_loop(ps)(u, v, a, ps.M, ps.free, *_consts(integ, ps, dt), out, cols, b.u, b.v, b.a, b.pe)
+
+    blk, last, n_ok = _run_rows(integ, system, s, dt, n, buffers, n0, call)
+    if _finite(last):
+        return blk, last, n_ok
+    last, n_ok = _first_bad_step(lambda st, m, b, k: threads_step_block(integ, system, st, dt, m, b, k),
+                                 system, s, n, n0)
+    return blk, last, n_ok
+
+
+def threads_advance_bare(integ, system, s: State, dt: float, n: int):
+    """``explicit.advance_bare`` on threads: ``(last state, steps done)``."""
+    ps = partitioned(system, integ.threads)
+    u, v, a = _renumbered(ps, s)
+    _threaded(integ.threads, lambda: bare_loop(ps)(
+        u, v, a, ps.M, ps.free, *_consts(integ, ps, dt), np.zeros((system.n, system.dim)), n))
+    last = _state(ps, _end_time(s.t, dt, n), u, v, a)
+    if _finite(last):
+        return last, n
+    return _first_bad_step(lambda st, m, b, k: threads_step_block(integ, system, st, dt, m, b, k), system, s, n, 0)
