@@ -19,7 +19,7 @@ from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, ReactionFor
 from topopt_gran.solve.simulate import simulate
 
 from test_adjoint import chain_scene, precompress
-from test_speed_kernel import crystal_3d, packing_2d
+from helpers import crystal_3d, filled_packing_2d as packing_2d
 
 DT = {"verlet": 5e-8, "rk4": 5e-8}
 T_END = 4e-5  # 800 Verlet steps: the wave reaches the far walls of the 6 x 6 packing

@@ -66,26 +66,50 @@ def _verlet_correct(i, v, a, f, M, free, c_v1):
     v[i] = v[i] + c_v1 * a[i]
 
 
+@njit(inline="always")
+def _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A):
+    """Row r of the columns ``cols`` as ``_verlet_correct`` will leave them, computed beside it
+    (the same expressions on the same values, so the same bits): the step's end and the next
+    step's start then stay one pass over every dof, which vectorises, with no store between."""
+    for q in range(cols.shape[0]):
+        c = cols[q]
+        ac = -(f[c] * free[c]) / M[c]
+        U[r, q] = u[c]
+        V[r, q] = v[c] + c_v1 * ac
+        A[r, q] = ac
+
+
 # The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
 # generated per set of element kernels, where ``force`` is the system's fused force, and compiled
 # there with ``njit(nogil=True, cache=True)`` (nogil: the adjoint's prefetch thread recomputes
 # segments while the sweep runs). They are never called as they stand.
 def verlet_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
     """Advance ``U.shape[0]`` steps in place; return how many rows were written
-    before the state became non-finite (all of them, normally)."""
+    before the state became non-finite (all of them, normally). One pass over the dofs per step:
+    this step's end, its row, and the next step's start (each reads dof i only); the last row is
+    left ended, not started, as the next call begins with a start."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
-    for r in range(U.shape[0]):
-        _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    n_rows = U.shape[0]
+    if n_rows == 0:
+        return 0
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_rows):
         pe = force(Ux, datas, out)
         norm = 0.0
-        for i in range(n_dof):
-            _verlet_correct(i, v, a, f, M, free, c_v1)
-            norm += _store(r, i, u, v, a, U, V, A)
+        if r == n_rows - 1:
+            for i in range(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+                norm += _store(r, i, u, v, a, U, V, A)
+        else:
+            for i in range(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+                norm += _store(r, i, u, v, a, U, V, A)
+                _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
         if not _kept(r, norm, pe, PE):
             return r
-    return U.shape[0]
+    return n_rows
 
 
 def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
@@ -110,17 +134,26 @@ def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
 
 def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
     """``verlet_block`` keeping the columns ``cols`` of the rows only (and every row's energy);
-    no per-step check, as ``verlet_bare``."""
+    no per-step check, as ``verlet_bare``, and its one pass over the dofs per step: each row's
+    columns are taken first (``_ended_columns``)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
-    for r in range(U.shape[0]):
-        _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    n_rows = U.shape[0]
+    if n_rows == 0:
+        return 0
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_rows):
         PE[r] = force(Ux, datas, out)
-        for i in range(n_dof):
-            _verlet_correct(i, v, a, f, M, free, c_v1)
-        _store_columns(r, cols, u, v, a, U, V, A)
-    return U.shape[0]
+        _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A)
+        if r == n_rows - 1:
+            for i in range(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+        else:
+            for i in range(n_dof):
+                _verlet_correct(i, v, a, f, M, free, c_v1)
+                _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+    return n_rows
 
 
 block_loop = loop_factory(verlet_block)
