@@ -166,7 +166,7 @@ def partitioned_run(system, scene, steps: int, parts: int, threads: int) -> floa
     s = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
     ps = explicit_threads.partitioned(system, parts)
     run = explicit_threads.bare_loop(ps)
-    consts = (*explicit_coefficients(integ, DT["verlet"]), ps.rest_datas, ps.part_datas)
+    consts = (*explicit_coefficients(integ, DT["verlet"]), ps.rest_datas, ps.part_datas, ps.bounds)
     u, v, a = s.u[ps.dofs], s.v[ps.dofs], s.a[ps.dofs]
     before = numba.get_num_threads()
     numba.set_num_threads(threads)

@@ -75,6 +75,9 @@ def test_the_partition_holds_every_element_once_and_each_part_on_its_own_particl
     assert np.array_equal(np.sort(ps.dofs), np.arange(system.ndof))  # a renumbering
     assert np.array_equal(ps.M, system.M[ps.dofs]) and np.array_equal(ps.free, system.free[ps.dofs])
     assert np.all(np.diff(ps.owner[new_to_old]) >= 0), "each thread's particles are one range"
+    for t in range(threads):  # ... and ``bounds`` says which (in dofs)
+        assert np.all(ps.owner[new_to_old[ps.bounds[t] // system.dim: ps.bounds[t + 1] // system.dim]] == t)
+    assert ps.bounds[0] == 0 and ps.bounds[-1] == system.ndof
     for g, bg in enumerate(system.groups):
         pieces = [ps.rest_datas[g]] + [ps.part_datas[t][g] for t in range(threads)]
         nodes = [new_to_old[np.asarray([a for a in d if a.dtype.kind in "iu"][0], dtype=np.int64)] for d in pieces]
@@ -209,6 +212,7 @@ def test_the_threaded_loops_are_cached_module_files(tmp_path, monkeypatch):
     assert len(files) == 1
     source = files[0].read_text()
     assert "_jit = njit(parallel=True, error_model='numpy', cache=True)" in source
-    assert "@_jit\ndef verlet_threads_bare(" in source and "@_serial\ndef _threads_force(" in source
+    assert "@_jit\ndef verlet_threads_bare(" in source and "@_serial\ndef part_end(" in source
+    assert "        part_end(t, U, out, bounds, u, v, a, M, free, c_a, c_v0, c_v1, dt, more)" in source
     if not os.environ.get("NUMBA_CACHE_DIR"):  # numba's index beside it
         assert list((tmp_path / "__pycache__").glob(f"{files[0].stem}.verlet_threads_bare-*.nbi"))

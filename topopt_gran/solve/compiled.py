@@ -150,12 +150,14 @@ def _template_globals(templates: tuple) -> dict[str, object]:
     return found
 
 
-def _parts_source(kernels: "PartitionedKernels") -> str:
-    """``force_parts(U, datas, out, energies)``: every part's force pass, part ``t`` on thread ``t``
-    (``prange``) with its data ``datas[t][i]``; ``energies[t]``: part ``t``'s potential energy.
-    The data arrays are unpacked by literal indices before the loop: a parallel loop takes arrays
-    and scalars, not tuples of them."""
-    lines = ["@_jit", "def force_parts(U, datas, out, energies):"]
+def _parts_source(kernels: "PartitionedKernels", then=None) -> str:
+    """``force_parts(U, datas, out, energies, *extra)``: every part's force pass, part ``t`` on
+    thread ``t`` (``prange``) with its data ``datas[t][i]``; ``energies[t]``: part ``t``'s potential
+    energy. The data arrays are unpacked by literal indices before the loop: a parallel loop takes
+    arrays and scalars, not tuples of them. ``then``: a template ``part_end(t, U, out, *extra)``
+    that each thread runs right after its part (its own dofs, while they are in its cache)."""
+    extra = list(inspect.signature(then).parameters)[3:] if then is not None else []
+    lines = ["@_jit", f"def force_parts({', '.join(['U', 'datas', 'out', 'energies', *extra])}):"]
     for t, part in enumerate(kernels.arity):
         for i, n in enumerate(part):
             lines += [f"    d_{t}_{i}_{k} = datas[{t}][{i}][{k}]" for k in range(n)]
@@ -166,6 +168,8 @@ def _parts_source(kernels: "PartitionedKernels") -> str:
             args = ", ".join(f"d_{t}_{i}_{k}" for k in range(n))
             lines.append(f"            total += part_kernel_{t}_{i}(U, {args}, out)")
     lines.append("        energies[t] = total")
+    if then is not None:
+        lines.append(f"        {then.__name__}({', '.join(['t', 'U', 'out', *extra])})")
     return "\n".join(lines)
 
 
@@ -173,7 +177,8 @@ def _body(kernels, templates: tuple) -> str:
     """The fused functions and the templates, decorated with ``_jit`` (bound by the header)."""
     if isinstance(kernels, PartitionedKernels):
         parts = [_fused_source("force_rest", "U, datas, out", "U, *datas[{i}], out", "rest_kernel",
-                               len(kernels.rest), True, jit="_serial"), _parts_source(kernels)]
+                               len(kernels.rest), True, jit="_serial"),
+                 _parts_source(kernels, next((t for t in templates if t.__name__ == "part_end"), None))]
         return "\n\n\n".join(parts + [_template_source(t) for t in templates]) + "\n"
     parts = [_fused_source("force", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
                            len(kernels.force), True)]
@@ -417,6 +422,7 @@ class PartitionedSystem:
     rest_datas: tuple
     part_datas: tuple
     owner: np.ndarray  # (n,) the thread owning each particle (the system's numbering)
+    bounds: np.ndarray  # (T + 1,) thread t's dofs are bounds[t] .. bounds[t + 1] - 1 (new numbering)
     dofs: np.ndarray  # (n d,) new dof -> the system's dof
     M: np.ndarray
     free: np.ndarray
@@ -468,8 +474,9 @@ def partition_system(system, threads: int) -> PartitionedSystem | None:
         n_rest += int((~inside).sum())
         n_elements += len(bg.group)
     dofs = (new_to_old[:, None] * system.dim + np.arange(system.dim)).ravel()
+    bounds = system.dim * np.searchsorted(owner[new_to_old], np.arange(threads + 1)).astype(np.int64)
     kernels = PartitionedKernels(tuple(rest), tuple(tuple(p) for p in parts),
                                  tuple(tuple(len(d) for d in datas) for datas in part_datas))
-    return PartitionedSystem(kernels, tuple(rest_datas), tuple(tuple(d) for d in part_datas), owner, dofs,
+    return PartitionedSystem(kernels, tuple(rest_datas), tuple(tuple(d) for d in part_datas), owner, bounds, dofs,
                              np.ascontiguousarray(system.M[dofs]),
                              np.ascontiguousarray(system.free[dofs].astype(float)), n_rest, n_elements)

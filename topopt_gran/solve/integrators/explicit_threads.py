@@ -58,8 +58,24 @@ def _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies):
     return _threads_force(Ux, rest, parts, out, energies)
 
 
-def verlet_threads_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out, n_steps):
-    """``explicit.verlet_bare`` on threads: the force by parts, then the dofs split evenly."""
+def part_end(t, U, out, bounds, u, v, a, M, free, c_a, c_v0, c_v1, dt, more):
+    """Thread ``t``'s dofs (``bounds[t] .. bounds[t + 1] - 1``, its own particles) right after its
+    force pass, inside the same parallel region: this step's end and, if ``more``, the next one's
+    start. Unsigned bounds, so the loop vectorises (a signed ``range(lo, hi)`` stays scalar)."""
+    f = out.reshape(u.shape[0])
+    lo, hi = np.uint64(bounds[t]), np.uint64(bounds[t + 1])
+    if more:
+        for i in range(lo, hi):
+            _verlet_correct(i, v, a, f, M, free, c_v1)
+            _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+    else:
+        for i in range(lo, hi):
+            _verlet_correct(i, v, a, f, M, free, c_v1)
+
+
+def verlet_threads_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, bounds, out, n_steps):
+    """``explicit.verlet_bare`` on threads: the rest's forces, then one parallel region per step in
+    which each thread runs its part's force pass and at once its own dofs (``part_end``)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
@@ -69,14 +85,8 @@ def verlet_threads_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out,
     for i in prange(n_dof):
         _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
     for r in range(n_steps):
-        _threads_force(Ux, rest, parts, out, energies)
-        if r == n_steps - 1:
-            for i in prange(n_dof):
-                _verlet_correct(i, v, a, f, M, free, c_v1)
-        else:
-            for i in prange(n_dof):
-                _verlet_correct(i, v, a, f, M, free, c_v1)
-                _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+        force_rest(Ux, rest, out)
+        force_parts(Ux, parts, out, energies, bounds, u, v, a, M, free, c_a, c_v0, c_v1, dt, r < n_steps - 1)
 
 
 def verlet_threads_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out, dofs, U, V, A, PE):
@@ -111,7 +121,7 @@ def verlet_threads_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, o
     return U.shape[0]
 
 
-bare_loop = loop_factory(_threads_force, verlet_threads_bare)
+bare_loop = loop_factory(part_end, verlet_threads_bare)
 block_loop = loop_factory(_threads_force, _threads_start, verlet_threads_block)
 columns_loop = loop_factory(_threads_force, _threads_start, verlet_threads_columns)
 
@@ -204,7 +214,7 @@ def threads_advance_bare(integ, system, s: State, dt: float, n: int):
     ps = partitioned(system, integ.threads)
     u, v, a = _renumbered(ps, s)
     _threaded(integ.threads, lambda: bare_loop(ps)(
-        u, v, a, ps.M, ps.free, *_consts(integ, ps, dt), np.zeros((system.n, system.dim)), n))
+        u, v, a, ps.M, ps.free, *_consts(integ, ps, dt), ps.bounds, np.zeros((system.n, system.dim)), n))
     last = _state(ps, _end_time(s.t, dt, n), u, v, a)
     if _finite(last):
         return last, n
