@@ -216,3 +216,21 @@ def test_the_threaded_loops_are_cached_module_files(tmp_path, monkeypatch):
     assert "        part_end(t, U, out, bounds, u, v, a, M, free, c_a, c_v0, c_v1, dt, more)" in source
     if not os.environ.get("NUMBA_CACHE_DIR"):  # numba's index beside it
         assert list((tmp_path / "__pycache__").glob(f"{files[0].stem}.verlet_threads_bare-*.nbi"))
+
+
+@needs_two
+@pytest.mark.parametrize("history", ["store", "checkpoint"])
+def test_a_gradient_on_threads_is_the_serial_gradient_to_rounding(history):
+    """The adjoint replays the threaded forward (its checkpointed segments recomputed by the
+    threaded rows loop, on the prefetch thread where there are two CPUs): the same gradient."""
+    from topopt_gran.adjoint.gradient import transient_gradient
+
+    scene = packing_2d()
+    far = np.flatnonzero(scene.X[:, 0] >= scene.X[:, 0].max() - 1e-9)
+    results = [transient_gradient(scene, NestedPNorm([Target(ParticleEnergy(far))], S=8, T=8), T_END, "verlet",
+                                  DT, history=history, integrator_options={"threads": threads})
+               for threads in (1, THREADS)]
+    flat = [np.concatenate([r.grad_props[p].ravel() for p in sorted(r.grad_props)]) for r in results]
+    assert np.abs(flat[0]).max() > 0
+    np.testing.assert_allclose(flat[1], flat[0], rtol=0, atol=1e-10 * np.abs(flat[0]).max())
+    assert results[1].value == pytest.approx(results[0].value, rel=1e-10)
