@@ -234,3 +234,36 @@ def test_a_gradient_on_threads_is_the_serial_gradient_to_rounding(history):
     assert np.abs(flat[0]).max() > 0
     np.testing.assert_allclose(flat[1], flat[0], rtol=0, atol=1e-10 * np.abs(flat[0]).max())
     assert results[1].value == pytest.approx(results[0].value, rel=1e-10)
+
+
+class BlasThreads(Observer):
+    """Records how many threads BLAS may use while the run hands it blocks."""
+
+    def start(self, system, n_steps, dt):
+        self.seen = set()
+
+    def record(self, n, state):
+        from threadpoolctl import threadpool_info
+
+        self.seen |= {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
+    def record_block(self, blk):
+        self.record(blk.n0, None)
+
+    def result(self):
+        return {"blas threads": self.seen}
+
+
+@needs_two
+def test_blas_stays_on_one_thread_while_a_threaded_run_steps():
+    """Observers' small products run between the threaded blocks; OpenBLAS's own threads would
+    fight numba's workers for the cores (the energy drift's product doubled a step's time)."""
+    from threadpoolctl import threadpool_info
+
+    before = {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+    if not before or max(before) < 2:
+        pytest.skip("BLAS runs one thread here already")
+    threaded = _run(packing_2d(), THREADS, observers=[BlasThreads()]).outputs[0]["blas threads"]
+    serial = _run(packing_2d(), 1, observers=[BlasThreads()]).outputs[0]["blas threads"]
+    assert threaded == {1} and serial == before
+    assert {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"} == before

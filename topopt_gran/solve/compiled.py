@@ -7,8 +7,10 @@ groups' :class:`~topopt_gran.model.element.CompiledKernels`, one call per group:
     force(U, datas, out) -> pe            # out += S(U), all groups
     adjoint(U, datas, lam, out, gs)       # out += K(U) lam, gs[i] -= lam . dS/dp_i
 
-and the time loops (``integrators/explicit.py``, ``integrators/explicit_adjoint.py``)
-are *templates*: plain module-level functions that call ``force`` / ``adjoint``
+(for threads, :func:`partition_system` splits the groups by slabs of particles:
+``force_rest(U, datas, out)`` and a parallel ``force_parts(U, datas, out, energies, ...)``)
+and the time loops (``integrators/explicit.py``, ``integrators/explicit_adjoint.py``,
+``integrators/explicit_threads.py``) are *templates*: plain module-level functions that call ``force`` / ``adjoint``
 as globals. :func:`loop_factory` copies a template's source next to the fused
 functions of one set of element kernels into a generated module, compiled per
 kernel set. One source, so the arithmetic is the template's whichever way it is
@@ -174,7 +176,9 @@ def _parts_source(kernels: "PartitionedKernels", then=None) -> str:
 
 
 def _body(kernels, templates: tuple) -> str:
-    """The fused functions and the templates, decorated with ``_jit`` (bound by the header)."""
+    """The fused functions and the templates, decorated with ``_jit`` or ``_serial`` (bound by the
+    header): ``force``/``adjoint`` of a :class:`KernelSet`, or ``force_rest``/``force_parts`` of
+    :class:`PartitionedKernels` (the threaded loops)."""
     if isinstance(kernels, PartitionedKernels):
         parts = [_fused_source("force_rest", "U, datas, out", "U, *datas[{i}], out", "rest_kernel",
                                len(kernels.rest), True, jit="_serial"),
@@ -283,8 +287,8 @@ def _jit_options(kernels) -> dict:
     parallel; the others release the GIL (the adjoint's prefetch thread recomputes segments).
     ``error_model="numpy"``: a division by zero gives inf/NaN as numpy does, instead of numba's
     default test-and-raise per division, which keeps LLVM from vectorising the dof loops
-    (``-(f free)/M``: ~2x on those loops, benchmarks/speed.py); the masses are checked positive,
-    so no run divides by zero and every result is the same, bit for bit."""
+    (``-(f free)/M``; docs/solvers.md, "Both cores for one transient"); the masses are checked
+    positive, so no run divides by zero and every result is the same, bit for bit."""
     return {"parallel": True, "error_model": "numpy"} if isinstance(kernels, PartitionedKernels) else SERIAL
 
 

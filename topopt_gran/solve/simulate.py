@@ -141,13 +141,14 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
             n_steps * dt, system.n, len(system.groups), " (velocity-dependent elements)"
             if system.velocity_dependent else "")
     t0 = time.perf_counter()
-    state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
-    _feed(obs, step_hook, recorder, 0, state)
-    bar = _progress(n_steps, progress, integrator)
-    if integ.blocked(system):
-        state, newton = _run_blocks(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
-    else:
-        state, newton = _run_steps(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
+    with integ.threads_scope():
+        state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
+        _feed(obs, step_hook, recorder, 0, state)
+        bar = _progress(n_steps, progress, integrator)
+        if integ.blocked(system):
+            state, newton = _run_blocks(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
+        else:
+            state, newton = _run_steps(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0

@@ -1,6 +1,7 @@
 """What every time integrator is: the :class:`Integrator` base with its facts, and the state it steps."""
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -145,6 +146,11 @@ class Integrator:
         observers read only those): the same result triple; None if this integrator has no such
         loop (the run then keeps whole rows)."""
         return None
+
+    def threads_scope(self):
+        """What a run of this integrator sets in the process while it steps (a context manager):
+        by default nothing."""
+        return contextlib.nullcontext()
 
     def critical_dt(self, omega_max: float, damping_rate: float) -> float:
         """The largest stable step at the highest frequency ``omega_max`` (rad/s) and the damping

@@ -175,6 +175,8 @@ def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: boo
     c_a, c_v0, c_v1 = (0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt
     run = backward_loop(cs)
     gs = tuple(sens.g_params)
+    if pipeline is None and getattr(integ, "threads", 1) > 1:
+        pipeline = False  # a threaded recomputation takes both cores itself: no prefetch thread beside it
     for blk, P in _blocks_ahead(history, response, pipeline):
         sens.add_partials(P)
         first = 1 if blk.n0 == 0 else 0

@@ -326,8 +326,24 @@ class NewmarkFamily(Integrator):
         solver.refactor(system.tangent_data(u, self.beta * dt * dt, diag=system.M))
         return solver.solve(rhs)
 
+    def threads_scope(self):
+        """On several threads, BLAS stays on one while the run steps: the observers' and the
+        response partials' small products run between the threaded blocks, and OpenBLAS's own
+        threads would fight numba's OpenMP workers (still spinning after a region) for the two
+        cores (measured: the energy drift's product made a threaded cube_dispersion step 2x the
+        serial one; docs/solvers.md)."""
+        if self.threads == 1:
+            return super().threads_scope()
+        from threadpoolctl import threadpool_limits
+
+        return threadpool_limits(limits=1, user_api="blas")
+
     def adjoint(self, system, history, response, dt: float) -> Sensitivity:
         """The compiled sweep where the forward run was compiled, else the step-by-step one."""
+        with self.threads_scope():
+            return self._adjoint(system, history, response, dt)
+
+    def _adjoint(self, system, history, response, dt: float) -> Sensitivity:
         if sweeps_compiled(self, system):
             # imported here, not above: numba stays out of the registry's import (fast ``--help``)
             if self.implicit:
