@@ -267,3 +267,15 @@ def test_blas_stays_on_one_thread_while_a_threaded_run_steps():
     serial = _run(packing_2d(), 1, observers=[BlasThreads()]).outputs[0]["blas threads"]
     assert threaded == {1} and serial == before
     assert {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"} == before
+
+
+@needs_two
+def test_threads_on_a_scene_that_steps_in_python_are_named_in_the_run_warnings():
+    from topopt_gran.errors import TopoptGranWarning
+    from topopt_gran.model import lattice
+
+    scene = packing_2d()
+    lattice.add_dashpots(scene, 50.0)  # velocity-dependent: no compiled loop
+    with pytest.warns(TopoptGranWarning, match="threads=2 asked, but this scene steps in Python on one thread"):
+        run = simulate(scene, 2e-6, "verlet", DT, energy_drift=False, integrator_options={"threads": THREADS})
+    assert any("steps in Python on one thread" in w for w in run.warnings)

@@ -133,6 +133,9 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
         message = hertz_validity_warning(system)
         if message:
             _warn(run_warnings, message)
+    if getattr(integ, "threads", 1) > 1 and not integ.blocked(system):
+        _warn(run_warnings, f"{integrator}: threads={integ.threads} asked, but this scene steps in Python on one "
+                            "thread (an element type without compiled kernels, or velocity-dependent elements)")
     for o in obs:
         o.start(system, n_steps, dt)
 

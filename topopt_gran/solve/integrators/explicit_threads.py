@@ -1,12 +1,15 @@
 """Velocity Verlet on several threads: one large transient on both cores (issue 18, item 6).
 
 The system's elements are split by :func:`topopt_gran.solve.compiled.partition_system`: thread
-``t`` owns a range of particles and the elements all of whose particles it owns; the few
-elements that join two ranges (the ``rest``) are evaluated first, on one thread. A step is then
-one parallel region: each thread runs its part's force pass, which writes only its own rows of
-the force, and at once the end of this step and the start of the next on its own dofs (they read
-dof ``i`` only). No two threads write one place, so there is no lock, no atomic and no colour
-barrier, and the region's start is the step's only synchronisation.
+``t`` owns a slab of particles (one range of indices once they are renumbered slab by slab) and
+the elements all of whose particles it owns; the few elements that join two slabs (the
+``rest``) are evaluated first, on one thread. A bare step is then one parallel region: each
+thread runs its part's force pass, which writes only its own rows of the force, and at once the
+end of this step and the start of the next on its own dofs (``part_end``; they read dof ``i``
+only). No two threads write one place, so there is no lock, no atomic and no colour barrier, and
+the region's start is the step's only synchronisation. The rows and columns loops take a row
+between the two halves of the dofs' update, so they end the region after the forces and update
+the dofs in a second parallel loop.
 
 The arithmetic per dof is ``explicit.py``'s; only the order in which the elements' forces are
 summed into a particle touched by the rest differs (the rest first), so the states equal the
@@ -14,8 +17,9 @@ serial ones to rounding (tests/test_threads.py states the tolerance), and they d
 how numba schedules the threads: the partition fixes every sum's order.
 
 The loops are templates as in ``explicit.py`` (``topopt_gran.solve.compiled``): ``force_rest``
-and ``force_part`` are the partitioned system's generated force passes, and the module they are
-copied into is compiled with ``parallel=True``.
+and ``force_parts`` are the partitioned system's generated force passes, and the templates with a
+``prange`` compile with ``parallel=True`` in the module they are copied into. The drivers step the
+renumbered state and hand back states, rows and columns in the system's numbering.
 """
 from __future__ import annotations
 
@@ -135,7 +139,7 @@ def check_threads(threads, name: str = "threads=") -> int:
         raise InputError(f"{name}{threads!r}: give a whole number of threads, 1 .. {limit}")
     if not 1 <= threads <= limit:
         raise InputError(f"{name}{threads}: this process runs 1 .. {limit} threads (numba's NUMBA_NUM_THREADS, "
-                         f"the CPUs it sees): give a count in that range (for more, set NUMBA_NUM_THREADS "
+                         "the CPUs it sees): give a count in that range (for more, set NUMBA_NUM_THREADS "
                          "before starting)")
     return int(threads)
 
