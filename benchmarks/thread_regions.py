@@ -23,9 +23,6 @@ from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators import explicit_threads, make_integrator
 from topopt_gran.solve.integrators.explicit import _coefficients, _verlet_correct, _verlet_predict_dof
 
-_threads_force = explicit_threads._threads_force  # a global of the template below
-
-
 def two_regions(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, bounds, out, n_steps):
     """``verlet_threads_bare`` with the dofs in a second parallel loop (a template)."""
     n_dof = u.shape[0]
@@ -35,7 +32,7 @@ def two_regions(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, bounds, out,
     for i in prange(n_dof):
         _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
     for r in range(n_steps):
-        _threads_force(Ux, rest, parts, out, energies)
+        force(Ux, (rest, parts, energies), out)  # the partitioned module's generated force
         for i in prange(n_dof):
             _verlet_correct(i, v, a, f, M, free, c_v1)
             _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
@@ -55,7 +52,7 @@ def main():
     ps = explicit_threads.partitioned(system, 2)
     consts = (*_coefficients(integ, DT["verlet"]), ps.rest_datas, ps.part_datas, ps.bounds)
     out = np.zeros((system.n, system.dim))
-    loops = {"one region": explicit_threads.bare_loop(ps), "two regions": loop_factory(_threads_force, two_regions)(ps)}
+    loops = {"one region": explicit_threads.bare_loop(ps), "two regions": loop_factory(two_regions)(ps)}
     best = {}
     for _ in range(args.rounds):
         for threads in (1, 2):

@@ -21,7 +21,7 @@ from topopt_gran.errors import InputError, InstabilityError
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.compiled import generated, partition_system
-from topopt_gran.solve.integrators import explicit_threads, make_integrator
+from topopt_gran.solve.integrators import make_integrator
 from topopt_gran.solve.observers import Observer
 from topopt_gran.solve.simulate import simulate
 
@@ -56,8 +56,8 @@ class Reads(Observer):
         return {"last": self.last}
 
 
-def _run(scene, threads=1, **kw):
-    return simulate(scene, T_END, "verlet", DT, energy_drift=False, integrator_options={"threads": threads}, **kw)
+def _run(scene, threads=1, integrator="verlet", **kw):
+    return simulate(scene, T_END, integrator, DT, energy_drift=False, integrator_options={"threads": threads}, **kw)
 
 
 def _close(a, b, tol=TOL):
@@ -95,15 +95,15 @@ def test_the_partitioned_force_is_the_serial_one_to_rounding(name):
     system = System(SCENES[name]())
     cs = system.compiled
     ps = partition_system(system, THREADS)
-    module = generated(ps.kernels, (explicit_threads._threads_force,))
+    module = generated(ps.kernels)
     rng = np.random.default_rng(3)
     u = 2e-6 * rng.standard_normal(system.ndof)  # many contacts compressed
     serial = np.zeros((system.n, system.dim))
     pe = cs.force(u.reshape(system.n, system.dim), cs.datas, serial)
     out = np.zeros((system.n, system.dim))
     energies = np.empty(THREADS)
-    pe_threads = module._threads_force(u[ps.dofs].reshape(system.n, system.dim), ps.rest_datas, ps.part_datas,
-                                       out, energies)
+    pe_threads = module.force(u[ps.dofs].reshape(system.n, system.dim), (ps.rest_datas, ps.part_datas, energies),
+                              out)
     back = np.empty(system.ndof)
     back[ps.dofs] = out.ravel()
     assert np.abs(serial).max() > 0
@@ -113,12 +113,13 @@ def test_the_partitioned_force_is_the_serial_one_to_rounding(name):
 
 # --- runs ---------------------------------------------------------------------------------------
 @needs_two
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
 @pytest.mark.parametrize("name", list(SCENES))
-def test_a_threaded_run_gives_the_serial_states_to_rounding_and_repeats_bit_for_bit(name):
+def test_a_threaded_run_gives_the_serial_states_to_rounding_and_repeats_bit_for_bit(name, integrator):
     scene = SCENES[name]()
-    serial = _run(scene).final_state
-    threaded = _run(scene, THREADS).final_state
-    again = _run(scene, THREADS).final_state
+    serial = _run(scene, integrator=integrator).final_state
+    threaded = _run(scene, THREADS, integrator=integrator).final_state
+    again = _run(scene, THREADS, integrator=integrator).final_state
     assert np.abs(serial.u).max() > 1e-9, "the wave moved the packing"
     for field in ("u", "v", "a"):
         assert _close(getattr(serial, field), getattr(threaded, field)), field
@@ -127,7 +128,8 @@ def test_a_threaded_run_gives_the_serial_states_to_rounding_and_repeats_bit_for_
 
 
 @needs_two
-def test_the_threaded_rows_and_columns_loops_record_what_the_serial_ones_do():
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
+def test_the_threaded_rows_and_columns_loops_record_what_the_serial_ones_do(integrator):
     """Observers that read whole states (rows) and the response that reads a few columns."""
     scene = packing_2d()
     system = System(scene)
@@ -138,8 +140,8 @@ def test_the_threaded_rows_and_columns_loops_record_what_the_serial_ones_do():
 
     runs = {}
     for threads in (1, THREADS):
-        runs[threads] = _run(scene, threads, observers=[Reads(), response()])
-        alone = _run(scene, threads, observers=[response()])  # columns only (no whole-state reader)
+        runs[threads] = _run(scene, threads, integrator, observers=[Reads(), response()])
+        alone = _run(scene, threads, integrator, observers=[response()])  # columns only (no whole-state reader)
         assert alone.outputs[0]["objective"] == pytest.approx(runs[threads].outputs[1]["objective"], rel=1e-13)
     assert _close(runs[1].outputs[0]["last"], runs[THREADS].outputs[0]["last"])
     assert runs[THREADS].outputs[1]["objective"] == pytest.approx(runs[1].outputs[1]["objective"], rel=1e-9)
@@ -147,30 +149,33 @@ def test_the_threaded_rows_and_columns_loops_record_what_the_serial_ones_do():
 
 
 @needs_two
-def test_a_threaded_blow_up_is_found_at_the_serial_step():
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
+def test_a_threaded_blow_up_is_found_at_the_serial_step(integrator):
     scene = packing_2d()
     messages = []
     for threads in (1, THREADS):
         for observers in ((), (Reads(),)):
             with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
-                simulate(scene, 4e-2, "verlet", 2e-5, observers=observers, energy_drift=False,
-                         stability_check="off", integrator_options={"threads": threads})
+                simulate(scene, 4e-2, integrator, {"verlet": 2e-5, "rk4": 5e-5}[integrator], observers=observers,
+                         energy_drift=False, stability_check="off", integrator_options={"threads": threads})
             messages.append(str(err.value))
     assert len(set(messages)) == 1, messages
 
 
 # --- bad input -------------------------------------------------------------------------------
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
 @pytest.mark.parametrize("bad", [0, -1, 10**9, float("nan"), float("inf"), 2.0, "2", True, None, [2]])
-def test_a_bad_thread_count_is_refused_with_the_range(bad):
+def test_a_bad_thread_count_is_refused_with_the_range(bad, integrator):
     with pytest.raises(InputError, match=r"threads=.*(whole number of threads|this process runs 1 \.\.)"):
-        make_integrator("verlet", threads=bad)
+        make_integrator(integrator, threads=bad)
 
 
 def test_threads_on_an_integrator_that_steps_on_one_thread_is_refused():
     with pytest.raises(InputError, match="implicit newmark steps on one thread"):
         make_integrator("newmark", threads=2)
-    with pytest.raises(InputError, match="compiled=False"):
-        make_integrator("verlet", threads=2, compiled=False)
+    for name in ("verlet", "rk4"):
+        with pytest.raises(InputError, match="compiled=False"):
+            make_integrator(name, threads=2, compiled=False)
     assert make_integrator("newmark", threads=1).threads == 1  # one thread is every integrator's
 
 
@@ -178,7 +183,7 @@ def test_threads_on_an_integrator_that_steps_on_one_thread_is_refused():
     (["--threads", "0", "--integrator", "verlet"], "--threads 0: this process runs 1 .."),
     (["--threads", "100000", "--integrator", "verlet"], "--threads 100000: this process runs 1 .."),
     (["--threads", "2"], "--threads 2: the newmark integrator steps on one thread"),
-    (["--threads", "2", "--integrator", "rk4"], "--threads 2: the rk4 integrator steps on one thread"),
+    (["--threads", "2", "--integrator", "newmark"], "--threads 2: the newmark integrator steps on one thread"),
     (["--threads", "two", "--integrator", "verlet"], "argument --threads: invalid int value"),
 ])
 def test_the_command_line_refuses_threads_it_cannot_use(argv, says):
@@ -219,15 +224,16 @@ def test_the_threaded_loops_are_cached_module_files(tmp_path, monkeypatch):
 
 
 @needs_two
+@pytest.mark.parametrize("integrator", ["verlet", "rk4"])
 @pytest.mark.parametrize("history", ["store", "checkpoint"])
-def test_a_gradient_on_threads_is_the_serial_gradient_to_rounding(history):
+def test_a_gradient_on_threads_is_the_serial_gradient_to_rounding(history, integrator):
     """The adjoint replays the threaded forward (its checkpointed segments recomputed by the
     threaded rows loop, on the prefetch thread where there are two CPUs): the same gradient."""
     from topopt_gran.adjoint.gradient import transient_gradient
 
     scene = packing_2d()
     far = np.flatnonzero(scene.X[:, 0] >= scene.X[:, 0].max() - 1e-9)
-    results = [transient_gradient(scene, NestedPNorm([Target(ParticleEnergy(far))], S=8, T=8), T_END, "verlet",
+    results = [transient_gradient(scene, NestedPNorm([Target(ParticleEnergy(far))], S=8, T=8), T_END, integrator,
                                   DT, history=history, integrator_options={"threads": threads})
                for threads in (1, THREADS)]
     flat = [np.concatenate([r.grad_props[p].ravel() for p in sorted(r.grad_props)]) for r in results]

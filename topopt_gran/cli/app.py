@@ -156,7 +156,7 @@ def _thread_options(threads: int | None, integrator: str) -> dict | None:
     found = integrators.find(integrator)
     if "threads" not in getattr(found, "OPTIONS", ()) or getattr(found, "implicit", True):
         raise InputError(f"--threads {threads}: the {integrator} integrator steps on one thread; threads apply to "
-                         "--integrator verlet (drop --threads, or add --integrator verlet)")
+                         "--integrator verlet or rk4 (drop --threads, or add --integrator verlet)")
     if threads == 1:
         return {"threads": 1}
     from topopt_gran.solve.integrators.explicit_threads import check_threads
@@ -220,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: the problem's start design); reports its objective, peak, constraints "
                         "and target energies")
     p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="step the transient on N threads (verlet only; one large scene on several cores: "
+                   help="step the transient on N threads (verlet, rk4; one large scene on several cores: "
                         "docs/solvers.md; default: one)")
     add_common(p)
     p.set_defaults(func=cmd_simulate)

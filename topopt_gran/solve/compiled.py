@@ -175,6 +175,18 @@ def _parts_source(kernels: "PartitionedKernels", then=None) -> str:
     return "\n".join(lines)
 
 
+#: ``force(U, datas, out)`` of a partitioned module, ``datas = (rest, parts, energies)``: the rest,
+#: then every part on its thread, the energy summed in part order (not the schedule's), so that a
+#: serial template calling ``force`` runs threaded as it stands (its ``prange`` loops parallel)
+PARTITIONED_FORCE = """@_serial
+def force(U, datas, out):
+    total = force_rest(U, datas[0], out)
+    force_parts(U, datas[1], out, datas[2])
+    for t in range(datas[2].shape[0]):
+        total += datas[2][t]
+    return total"""
+
+
 def _body(kernels, templates: tuple) -> str:
     """The fused functions and the templates, decorated with ``_jit`` or ``_serial`` (bound by the
     header): ``force``/``adjoint`` of a :class:`KernelSet`, or ``force_rest``/``force_parts`` of
@@ -182,7 +194,8 @@ def _body(kernels, templates: tuple) -> str:
     if isinstance(kernels, PartitionedKernels):
         parts = [_fused_source("force_rest", "U, datas, out", "U, *datas[{i}], out", "rest_kernel",
                                len(kernels.rest), True, jit="_serial"),
-                 _parts_source(kernels, next((t for t in templates if t.__name__ == "part_end"), None))]
+                 _parts_source(kernels, next((t for t in templates if t.__name__ == "part_end"), None)),
+                 PARTITIONED_FORCE]
         return "\n\n\n".join(parts + [_template_source(t) for t in templates]) + "\n"
     parts = [_fused_source("force", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
                            len(kernels.force), True)]

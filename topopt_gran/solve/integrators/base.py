@@ -147,10 +147,35 @@ class Integrator:
         loop (the run then keeps whole rows)."""
         return None
 
+    #: threads of the compiled explicit loops (``integrators/explicit_threads.py``); 1: serial
+    threads: int = 1
+
+    def thread_count(self, threads) -> int:
+        """``threads`` checked for this integrator: 1 always; more only for a compiled explicit one
+        (``explicit_threads.check_threads``: 1 .. numba's thread limit)."""
+        if isinstance(threads, int) and not isinstance(threads, bool) and threads == 1:
+            return 1  # the serial loop: numba stays out of the registry's import
+        if self.implicit:
+            raise InputError(f"threads={threads!r}: the implicit {self.name} steps on one thread; threads apply "
+                             "to the explicit integrators verlet and rk4 (drop threads, or use --integrator verlet)")
+        if not getattr(self, "compiled", False):
+            raise InputError(f"threads={threads!r}: threads step the compiled loops; with compiled=False the run "
+                             "steps in Python on one thread (drop threads, or compiled=False)")
+        from topopt_gran.solve.integrators.explicit_threads import check_threads
+
+        return check_threads(threads)
+
     def threads_scope(self):
-        """What a run of this integrator sets in the process while it steps (a context manager):
-        by default nothing."""
-        return contextlib.nullcontext()
+        """What a run of this integrator sets in the process while it steps (a context manager).
+        On several threads BLAS stays on one: the observers' and the response partials' small
+        products run between the threaded blocks, and OpenBLAS's own threads would fight numba's
+        OpenMP workers (still spinning after a region) for the cores (measured: the energy drift's
+        product made a threaded cube_dispersion step 2x the serial one; docs/solvers.md)."""
+        if self.threads == 1:
+            return contextlib.nullcontext()
+        from threadpoolctl import threadpool_limits
+
+        return threadpool_limits(limits=1, user_api="blas")
 
     def critical_dt(self, omega_max: float, damping_rate: float) -> float:
         """The largest stable step at the highest frequency ``omega_max`` (rad/s) and the damping

@@ -11,7 +11,7 @@ force kernel on a 762-body packing) is gone.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators.base import Block, State, block_rows
@@ -269,29 +269,31 @@ def advance_bare(integ, system, s: State, dt: float, n: int):
 # --- RK4 -------------------------------------------------------------------------------
 def rk4_stages(u, v, a, M, free, dt, datas, out, Us, k2u, k3u, k2v, k3v):
     """One ``RK4.step`` in place, operation for operation, up to the new state's force (in
-    ``out``, its energy returned): the caller sets ``a`` from it. ``Us``, ``k*``: work arrays."""
+    ``out``, its energy returned): the caller sets ``a`` from it. ``Us``, ``k*``: work arrays.
+    ``prange``: a plain ``range`` here; the threaded loops (``explicit_threads.py``) compile the
+    same source parallel, with the partitioned ``force``."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     shape = out.shape
     h, c6 = 0.5 * dt, dt / 6.0
     Ux = Us.reshape(shape)
-    for i in range(n_dof):
+    for i in prange(n_dof):
         k2u[i] = v[i] + h * a[i]
         Us[i] = u[i] + h * v[i]
         f[i] = 0.0
     force(Ux, datas, out)
-    for i in range(n_dof):
+    for i in prange(n_dof):
         k2v[i] = -(f[i] * free[i]) / M[i]
         k3u[i] = v[i] + h * k2v[i]
         Us[i] = u[i] + h * k2u[i]
         f[i] = 0.0
     force(Ux, datas, out)
-    for i in range(n_dof):
+    for i in prange(n_dof):
         k3v[i] = -(f[i] * free[i]) / M[i]
         Us[i] = u[i] + dt * k3u[i]
         f[i] = 0.0
     force(Ux, datas, out)
-    for i in range(n_dof):
+    for i in prange(n_dof):
         k4v = -(f[i] * free[i]) / M[i]
         k4u = v[i] + dt * k3v[i]
         un = u[i] + c6 * (((v[i] + 2.0 * k2u[i]) + 2.0 * k3u[i]) + k4u)
@@ -318,24 +320,26 @@ def rk4_block(u, v, a, M, free, dt, datas, out, U, V, A, PE):
 
 
 def rk4_bare(u, v, a, M, free, dt, datas, out, n_steps):
-    """``rk4_block`` keeping nothing but the last state (as ``verlet_bare``)."""
+    """``rk4_block`` keeping nothing but the last state (as ``verlet_bare``; ``prange`` as in
+    ``rk4_stages``: threaded, ``explicit_threads.py`` runs this source as it stands)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     work = np.empty((5, n_dof))
     for _ in range(n_steps):
         rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
-        for i in range(n_dof):
+        for i in prange(n_dof):
             a[i] = -(f[i] * free[i]) / M[i]
 
 
 def rk4_columns(u, v, a, M, free, dt, datas, out, cols, U, V, A, PE):
-    """``rk4_block`` keeping the columns ``cols`` of the rows only (as ``verlet_columns``)."""
+    """``rk4_block`` keeping the columns ``cols`` of the rows only (as ``verlet_columns``; run
+    threaded as it stands, as ``rk4_bare``)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     work = np.empty((5, n_dof))
     for r in range(U.shape[0]):
         PE[r] = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
-        for i in range(n_dof):
+        for i in prange(n_dof):
             a[i] = -(f[i] * free[i]) / M[i]
         _store_columns(r, cols, u, v, a, U, V, A)
     return U.shape[0]

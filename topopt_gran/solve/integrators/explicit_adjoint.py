@@ -101,11 +101,11 @@ def _blocks_ahead(history, response, pipeline: bool | None):
     """``(block, its partials)``, last block first. With ``pipeline`` a worker thread
     prepares the next block while the caller sweeps the current one: the compiled loops
     release the GIL, so on two cores the two overlap. ``None``: with a worker thread where
-    it pays (``prefetch_pays``). The worker computes the response's partials too, unless
+    it pays (``prefetch_pays``) and the history's recomputation is not threaded itself. The worker computes the response's partials too, unless
     the history recomputes its blocks: the recomputation then costs more than the sweep,
     so the partials go to the sweep's side to balance the two (docs/adjoint.md)."""
-    if pipeline is None:
-        pipeline = prefetch_pays()
+    if pipeline is None:  # a threaded recomputation takes the cores itself: no worker thread beside it
+        pipeline = prefetch_pays() and getattr(getattr(history, "integrator", None), "threads", 1) == 1
     if not pipeline:
         for blk in history.backward_blocks():
             yield blk, response.block_partials(blk)
@@ -175,8 +175,6 @@ def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: boo
     c_a, c_v0, c_v1 = (0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt
     run = backward_loop(cs)
     gs = tuple(sens.g_params)
-    if pipeline is None and getattr(integ, "threads", 1) > 1:
-        pipeline = False  # a threaded recomputation takes both cores itself: no prefetch thread beside it
     for blk, P in _blocks_ahead(history, response, pipeline):
         sens.add_partials(P)
         first = 1 if blk.n0 == 0 else 0

@@ -23,6 +23,8 @@ renumbered state and hand back states, rows and columns in the system's numberin
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numba
 import numpy as np
 from numba import njit, prange
@@ -32,7 +34,7 @@ from topopt_gran.solve.compiled import loop_factory, partition_system
 from topopt_gran.solve.integrators.base import State
 from topopt_gran.solve.integrators.explicit import (_coefficients, _end_time, _finite, _first_bad_step, _kept,
                                                      _store_columns, _verlet_correct, _verlet_predict_dof,
-                                                     new_block)
+                                                     new_block, rk4_bare, rk4_columns, rk4_stages)
 
 
 # --- templates (compiled per partitioned kernel set, parallel) -------------------------------
@@ -45,21 +47,11 @@ def _store_at(r, i, j, u, v, a, U, V, A):
     return u[i] * u[i] + v[i] * v[i]
 
 
-def _threads_force(Ux, rest, parts, out, energies):
-    """The rest, then every part on its thread (``force_parts``): the potential energy, summed in
-    part order (so it does not depend on the schedule)."""
-    pe = force_rest(Ux, rest, out)
-    force_parts(Ux, parts, out, energies)
-    for t in range(energies.shape[0]):
-        pe += energies[t]
-    return pe
-
-
 def _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies):
     """A step's first half on every dof (in parallel), then the force; returns the energy."""
     for i in prange(u.shape[0]):
         _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
-    return _threads_force(Ux, rest, parts, out, energies)
+    return force(Ux, (rest, parts, energies), out)
 
 
 def part_end(t, U, out, bounds, u, v, a, M, free, c_a, c_v0, c_v1, dt, more):
@@ -126,8 +118,55 @@ def verlet_threads_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, o
 
 
 bare_loop = loop_factory(part_end, verlet_threads_bare)
-block_loop = loop_factory(_threads_force, _threads_start, verlet_threads_block)
-columns_loop = loop_factory(_threads_force, _threads_start, verlet_threads_columns)
+block_loop = loop_factory(_threads_start, verlet_threads_block)
+columns_loop = loop_factory(_threads_start, verlet_threads_columns)
+
+
+def rk4_threads_block(u, v, a, M, free, dt, datas, out, dofs, U, V, A, PE):
+    """``explicit.rk4_block`` on threads (rows as ``verlet_threads_block``)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    work = np.empty((5, n_dof))
+    for r in range(U.shape[0]):
+        pe = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
+        norm = 0.0
+        for i in prange(n_dof):
+            a[i] = -(f[i] * free[i]) / M[i]
+            norm += _store_at(r, i, dofs[i], u, v, a, U, V, A)
+        if not _kept(r, norm, pe, PE):
+            return r
+    return U.shape[0]
+
+
+# RK4's bare and columns loops are explicit.py's, compiled parallel with the partitioned ``force``
+rk4_bare_loop = loop_factory(rk4_stages, rk4_bare)
+rk4_block_loop = loop_factory(rk4_stages, rk4_threads_block)
+rk4_columns_loop = loop_factory(rk4_stages, rk4_columns)
+
+
+def _verlet_args(integ, ps, dt, bare):
+    """What the Verlet loops take between ``free`` and ``out`` (the bare one: the threads' bounds too)."""
+    return (*_coefficients(integ, dt), ps.rest_datas, ps.part_datas) + ((ps.bounds,) if bare else ())
+
+
+def _rk4_args(integ, ps, dt, bare):
+    """What the RK4 loops take between ``free`` and ``out``: ``dt`` and the partitioned ``force``'s data."""
+    return dt, (ps.rest_datas, ps.part_datas, np.empty(len(ps.part_datas)))
+
+
+@dataclass(frozen=True)
+class Scheme:
+    """An explicit integrator's threaded loops and ``args(integ, ps, dt, bare)``, what they take
+    between ``M, free`` and ``out``."""
+
+    bare: object
+    block: object
+    columns: object
+    args: object
+
+
+VERLET = Scheme(bare_loop, block_loop, columns_loop, _verlet_args)
+RK4 = Scheme(rk4_bare_loop, rk4_block_loop, rk4_columns_loop, _rk4_args)
 
 
 # --- drivers ------------------------------------------------------------------------------
@@ -187,39 +226,38 @@ def _run_rows(integ, system, s: State, dt: float, n: int, buffers, n0: int, call
     return blk, _state(ps, float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a), n_ok
 
 
-def _consts(integ, ps, dt):
-    return (*_coefficients(integ, dt), ps.rest_datas, ps.part_datas)
-
-
-def threads_step_block(integ, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
-    """``explicit.step_block`` on ``integ.threads`` threads."""
+def threads_step_block(integ, system, s: State, dt: float, n: int, buffers=None, n0: int = 0, scheme=VERLET):
+    """``explicit.step_block`` (``rk4_step_block`` with ``scheme=RK4``) on ``integ.threads`` threads."""
     def call(ps, u, v, a, out, b):
-        return block_loop(ps)(u, v, a, ps.M, ps.free, *_consts(integ, ps, dt), out, ps.dofs, b.u, b.v, b.a, b.pe)
+        return scheme.block(ps)(u, v, a, ps.M, ps.free, *scheme.args(integ, ps, dt, False), out, ps.dofs,
+                                b.u, b.v, b.a, b.pe)
 
     return _run_rows(integ, system, s, dt, n, buffers, n0, call)
 
 
-def threads_step_columns(integ, system, s: State, dt: float, n: int, buffers, n0: int = 0):
+def threads_step_columns(integ, system, s: State, dt: float, n: int, buffers, n0: int = 0, scheme=VERLET):
     """``explicit.step_columns`` on threads; a block that ends NaN/inf is located by the rows loop."""
     def call(ps, u, v, a, out, b):
         cols = np.argsort(ps.dofs)[b.cols]  # where the system's dofs ``b.cols`` are in the new numbering
-        return columns_loop(ps)(u, v, a, ps.M, ps.free, *_consts(integ, ps, dt), out, cols, b.u, b.v, b.a, b.pe)
+        return scheme.columns(ps)(u, v, a, ps.M, ps.free, *scheme.args(integ, ps, dt, False), out, cols,
+                                  b.u, b.v, b.a, b.pe)
 
     blk, last, n_ok = _run_rows(integ, system, s, dt, n, buffers, n0, call)
     if _finite(last):
         return blk, last, n_ok
-    last, n_ok = _first_bad_step(lambda st, m, b, k: threads_step_block(integ, system, st, dt, m, b, k),
+    last, n_ok = _first_bad_step(lambda st, m, b, k: threads_step_block(integ, system, st, dt, m, b, k, scheme),
                                  system, s, n, n0)
     return blk, last, n_ok
 
 
-def threads_advance_bare(integ, system, s: State, dt: float, n: int):
+def threads_advance_bare(integ, system, s: State, dt: float, n: int, scheme=VERLET):
     """``explicit.advance_bare`` on threads: ``(last state, steps done)``."""
     ps = partitioned(system, integ.threads)
     u, v, a = _renumbered(ps, s)
-    _threaded(integ.threads, lambda: bare_loop(ps)(
-        u, v, a, ps.M, ps.free, *_consts(integ, ps, dt), ps.bounds, np.zeros((system.n, system.dim)), n))
+    _threaded(integ.threads, lambda: scheme.bare(ps)(
+        u, v, a, ps.M, ps.free, *scheme.args(integ, ps, dt, True), np.zeros((system.n, system.dim)), n))
     last = _state(ps, _end_time(s.t, dt, n), u, v, a)
     if _finite(last):
         return last, n
-    return _first_bad_step(lambda st, m, b, k: threads_step_block(integ, system, st, dt, m, b, k), system, s, n, 0)
+    return _first_bad_step(lambda st, m, b, k: threads_step_block(integ, system, st, dt, m, b, k, scheme),
+                           system, s, n, 0)

@@ -114,7 +114,7 @@ class NewmarkFamily(Integrator):
         self.guess = guess
         self.implicit = self.beta > 0.0
         self.compiled = bool(compiled)  # step in compiled blocks where the elements (and ``newton``) allow
-        self.threads = self._checked_threads(threads)
+        self.threads = self.thread_count(threads)
         self.default_dt, self.stability_constant = default_dt, stability_constant
         self.cost_per_particle_step_s = cost_per_particle_step_s
         self._solver = None
@@ -128,19 +128,6 @@ class NewmarkFamily(Integrator):
                 "stability_constant": self.stability_constant,
                 "cost_per_particle_step_s": self.cost_per_particle_step_s, "guess": self.guess,
                 "threads": self.threads}
-
-    def _checked_threads(self, threads) -> int:
-        if isinstance(threads, int) and not isinstance(threads, bool) and threads == 1:
-            return 1  # the serial loop: numba stays out of the registry's import
-        if self.implicit:
-            raise InputError(f"threads={threads!r}: the implicit {self.name} steps on one thread; threads apply "
-                             "to the explicit integrator verlet (drop threads, or use --integrator verlet)")
-        if not self.compiled:
-            raise InputError(f"threads={threads!r}: threads step the compiled loops; with compiled=False the run "
-                             "steps in Python on one thread (drop threads, or compiled=False)")
-        from topopt_gran.solve.integrators.explicit_threads import check_threads
-
-        return check_threads(threads)
 
     def init(self, system, u0, v0) -> State:
         self._atol = None
@@ -325,18 +312,6 @@ class NewmarkFamily(Integrator):
         solver = solver or self.cholesky(system)
         solver.refactor(system.tangent_data(u, self.beta * dt * dt, diag=system.M))
         return solver.solve(rhs)
-
-    def threads_scope(self):
-        """On several threads, BLAS stays on one while the run steps: the observers' and the
-        response partials' small products run between the threaded blocks, and OpenBLAS's own
-        threads would fight numba's OpenMP workers (still spinning after a region) for the two
-        cores (measured: the energy drift's product made a threaded cube_dispersion step 2x the
-        serial one; docs/solvers.md)."""
-        if self.threads == 1:
-            return super().threads_scope()
-        from threadpoolctl import threadpool_limits
-
-        return threadpool_limits(limits=1, user_api="blas")
 
     def adjoint(self, system, history, response, dt: float) -> Sensitivity:
         """The compiled sweep where the forward run was compiled, else the step-by-step one."""

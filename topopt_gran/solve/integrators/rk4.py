@@ -48,19 +48,24 @@ class RK4(Integrator):
     stability_constant = 2.0 * math.sqrt(2.0)
     cost_per_particle_step_s = 59e-6 / 762
     implicit = False
-    OPTIONS = ("compiled",)
+    OPTIONS = ("compiled", "threads")
 
-    def __init__(self, compiled: bool = True):
+    def __init__(self, compiled: bool = True, threads: int = 1):
         self.compiled = bool(compiled)
+        self.threads = self.thread_count(threads)  # > 1: integrators/explicit_threads.py
 
     def settings(self) -> dict:
-        return {"compiled": self.compiled}
+        return {"compiled": self.compiled, "threads": self.threads}
 
     def blocked(self, system) -> bool:
         return self.compiled and system.compiled is not None
 
     def step_block(self, system, s: State, dt: float, n: int, buffers=None, n0: int = 0):
         # imported here, not above: numba stays out of the registry's import (fast ``--help``)
+        if self.threads > 1:
+            from topopt_gran.solve.integrators.explicit_threads import RK4, threads_step_block
+
+            return threads_step_block(self, system, s, dt, n, buffers, n0, scheme=RK4)
         from topopt_gran.solve.integrators.explicit import rk4_step_block
 
         return rk4_step_block(system, s, dt, n, buffers, n0)
@@ -68,6 +73,10 @@ class RK4(Integrator):
     def advance(self, system, s: State, dt: float, n: int):
         if not self.blocked(system):
             return None
+        if self.threads > 1:
+            from topopt_gran.solve.integrators.explicit_threads import RK4, threads_advance_bare
+
+            return threads_advance_bare(self, system, s, dt, n, scheme=RK4)
         from topopt_gran.solve.integrators.explicit import rk4_advance_bare  # numba kept out of the registry's import
 
         return rk4_advance_bare(system, s, dt, n)
@@ -75,6 +84,10 @@ class RK4(Integrator):
     def step_columns(self, system, s: State, dt: float, n: int, buffers, n0: int = 0):
         if not self.blocked(system):
             return None
+        if self.threads > 1:
+            from topopt_gran.solve.integrators.explicit_threads import RK4, threads_step_columns
+
+            return threads_step_columns(self, system, s, dt, n, buffers, n0, scheme=RK4)
         from topopt_gran.solve.integrators.explicit import rk4_step_columns  # numba kept out of the registry's import
 
         return rk4_step_columns(system, s, dt, n, buffers, n0)
@@ -103,12 +116,13 @@ class RK4(Integrator):
 
     def adjoint(self, system, history, response, dt: float) -> Sensitivity:
         """The compiled sweep where the forward run was compiled, else the step-by-step one."""
-        if sweeps_compiled(self, system):
-            # imported here, not above: numba stays out of the registry's import (fast ``--help``)
-            from topopt_gran.solve.integrators.explicit_adjoint import rk4_compiled_adjoint
+        with self.threads_scope():
+            if sweeps_compiled(self, system):
+                # imported here, not above: numba stays out of the registry's import (fast ``--help``)
+                from topopt_gran.solve.integrators.explicit_adjoint import rk4_compiled_adjoint
 
-            return rk4_compiled_adjoint(system, self, history, response, dt)
-        return rk4_adjoint(system, self, history, response, dt)
+                return rk4_compiled_adjoint(system, self, history, response, dt)
+            return rk4_adjoint(system, self, history, response, dt)
 
 
 def rk4_adjoint(system, integ, history, response, dt) -> Sensitivity:
