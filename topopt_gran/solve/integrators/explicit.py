@@ -81,13 +81,15 @@ def _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A):
 
 # The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
 # generated per set of element kernels, where ``force`` is the system's fused force, and compiled
-# there with ``njit(nogil=True, cache=True)`` (nogil: the adjoint's prefetch thread recomputes
-# segments while the sweep runs). They are never called as they stand.
+# there with ``njit(nogil=True, error_model="numpy", cache=True)`` (nogil: the adjoint's prefetch
+# thread recomputes segments while the sweep runs; error_model: compiled.SERIAL). They are never
+# called as they stand.
 def verlet_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
     """Advance ``U.shape[0]`` steps in place; return how many rows were written
     before the state became non-finite (all of them, normally). One pass over the dofs per step:
     this step's end, its row, and the next step's start (each reads dof i only); the last row is
-    left ended, not started, as the next call begins with a start."""
+    left ended, not started, as the next call begins with a start. (A non-finite row returns with
+    its dofs already started: the caller keeps only the rows before it.)"""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
