@@ -159,7 +159,7 @@ def _thread_options(threads: int | None, integrator: str) -> dict | None:
                          "--integrator verlet or rk4 (drop --threads, or add --integrator verlet)")
     if threads == 1:
         return {"threads": 1}
-    from topopt_gran.solve.integrators.explicit_threads import check_threads
+    from topopt_gran.solve.integrators.base import check_threads
 
     return {"threads": check_threads(threads, "--threads ")}
 

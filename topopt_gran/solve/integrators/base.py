@@ -86,6 +86,22 @@ def acceleration(system, u: np.ndarray, v: np.ndarray | None = None) -> np.ndarr
     return -system.internal_force(u, v) / system.M
 
 
+def check_threads(threads, name: str = "threads=") -> int:
+    """``threads`` as a thread count this process can run (1 .. numba's ``NUMBA_NUM_THREADS``);
+    ``name`` begins the messages (``--threads `` on the command line)."""
+    import numba  # here, not above: numba stays out of the registry's import (fast ``--help``)
+
+    limit = numba.config.NUMBA_NUM_THREADS
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)):
+        raise InputError(f"{name}{threads!r}: give a whole number of threads, 1 .. {limit}")
+    if not 1 <= threads <= limit:
+        raise InputError(f"{name}{threads}: this process runs 1 .. {limit} threads (numba's NUMBA_NUM_THREADS, "
+                         "the CPUs it sees): give a count in that range (for more, set NUMBA_NUM_THREADS "
+                         "before starting)")
+    return int(threads)
+
+
+
 class Integrator:
     """A time integrator and its facts, asked by name through the registry
     (``topopt_gran.solve.integrators``) by ``simulate``, the adjoint, the stability check, the
@@ -152,7 +168,7 @@ class Integrator:
 
     def thread_count(self, threads) -> int:
         """``threads`` checked for this integrator: 1 always; more only for a compiled explicit one
-        (``explicit_threads.check_threads``: 1 .. numba's thread limit)."""
+        (``check_threads``: 1 .. numba's thread limit)."""
         if isinstance(threads, int) and not isinstance(threads, bool) and threads == 1:
             return 1  # the serial loop: numba stays out of the registry's import
         if self.implicit:
@@ -161,8 +177,6 @@ class Integrator:
         if not getattr(self, "compiled", False):
             raise InputError(f"threads={threads!r}: threads step the compiled loops; with compiled=False the run "
                              "steps in Python on one thread (drop threads, or compiled=False)")
-        from topopt_gran.solve.integrators.explicit_threads import check_threads
-
         return check_threads(threads)
 
     def threads_scope(self):

@@ -29,7 +29,6 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from topopt_gran.errors import InputError
 from topopt_gran.solve.compiled import loop_factory, partition_system
 from topopt_gran.solve.integrators.base import State
 from topopt_gran.solve.integrators.explicit import (_coefficients, _end_time, _finite, _first_bad_step, _kept,
@@ -170,19 +169,6 @@ RK4 = Scheme(rk4_bare_loop, rk4_block_loop, rk4_columns_loop, _rk4_args)
 
 
 # --- drivers ------------------------------------------------------------------------------
-def check_threads(threads, name: str = "threads=") -> int:
-    """``threads`` as a thread count this process can run (1 .. numba's ``NUMBA_NUM_THREADS``);
-    ``name`` begins the messages (``--threads `` on the command line)."""
-    limit = numba.config.NUMBA_NUM_THREADS
-    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)):
-        raise InputError(f"{name}{threads!r}: give a whole number of threads, 1 .. {limit}")
-    if not 1 <= threads <= limit:
-        raise InputError(f"{name}{threads}: this process runs 1 .. {limit} threads (numba's NUMBA_NUM_THREADS, "
-                         "the CPUs it sees): give a count in that range (for more, set NUMBA_NUM_THREADS "
-                         "before starting)")
-    return int(threads)
-
-
 def partitioned(system, threads: int):
     """``system`` partitioned for ``threads`` threads, built once per system and count."""
     cache = system.__dict__.setdefault("_partitions", {})
