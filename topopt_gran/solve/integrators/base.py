@@ -101,7 +101,6 @@ def check_threads(threads, name: str = "threads=") -> int:
     return int(threads)
 
 
-
 class Integrator:
     """A time integrator and its facts, asked by name through the registry
     (``topopt_gran.solve.integrators``) by ``simulate``, the adjoint, the stability check, the
