@@ -1,4 +1,4 @@
-"""One large transient on several threads (issue 18, item 6): ``make_integrator("verlet", threads=N)``.
+"""One large transient on several threads (issue 18, item 6): ``make_integrator("verlet" or "rk4", threads=N)``.
 
 The threaded loop splits the elements by slabs of particles (``solve.compiled.partition_system``),
 evaluates the elements joining two slabs first and every slab's on its own thread, and steps
