@@ -57,7 +57,6 @@ from topopt_gran.model import lattice
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators import explicit_threads, make_integrator
-from topopt_gran.solve.integrators.explicit import _coefficients as explicit_coefficients
 from topopt_gran.solve.simulate import simulate
 
 DT = {"verlet": 5e-8, "newmark": 1e-6}
@@ -166,7 +165,7 @@ def partitioned_run(system, scene, steps: int, parts: int, threads: int) -> floa
     s = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
     ps = explicit_threads.partitioned(system, parts)
     run = explicit_threads.bare_loop(ps)
-    consts = (*explicit_coefficients(integ, DT["verlet"]), ps.rest_datas, ps.part_datas, ps.bounds)
+    consts = explicit_threads.VERLET.args(integ, ps, DT["verlet"], True)
     u, v, a = s.u[ps.dofs], s.v[ps.dofs], s.a[ps.dofs]
     before = numba.get_num_threads()
     numba.set_num_threads(threads)

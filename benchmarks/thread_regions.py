@@ -21,7 +21,7 @@ from speed import DT, packing  # benchmarks/speed.py, beside this file
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators import explicit_threads, make_integrator
-from topopt_gran.solve.integrators.explicit import _coefficients, _verlet_correct, _verlet_predict_dof
+from topopt_gran.solve.integrators.explicit import _verlet_correct, _verlet_predict_dof
 
 def two_regions(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, bounds, out, n_steps):
     """``verlet_threads_bare`` with the dofs in a second parallel loop (a template)."""
@@ -50,7 +50,7 @@ def main():
     integ = make_integrator("verlet", threads=2)
     s = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
     ps = explicit_threads.partitioned(system, 2)
-    consts = (*_coefficients(integ, DT["verlet"]), ps.rest_datas, ps.part_datas, ps.bounds)
+    consts = explicit_threads.VERLET.args(integ, ps, DT["verlet"], True)
     out = np.zeros((system.n, system.dim))
     loops = {"one region": explicit_threads.bare_loop(ps), "two regions": loop_factory(two_regions)(ps)}
     best = {}

@@ -73,6 +73,7 @@ def test_the_partition_holds_every_element_once_and_each_part_on_its_own_particl
     ps = partition_system(system, threads)
     new_to_old = ps.dofs[:: system.dim] // system.dim
     assert np.array_equal(np.sort(ps.dofs), np.arange(system.ndof))  # a renumbering
+    assert np.array_equal(ps.new_dofs[ps.dofs], np.arange(system.ndof))  # and its inverse
     assert np.array_equal(ps.M, system.M[ps.dofs]) and np.array_equal(ps.free, system.free[ps.dofs])
     assert np.all(np.diff(ps.owner[new_to_old]) >= 0), "each thread's particles are one range"
     for t in range(threads):  # ... and ``bounds`` says which (in dofs)

@@ -441,6 +441,7 @@ class PartitionedSystem:
     owner: np.ndarray  # (n,) the thread owning each particle (the system's numbering)
     bounds: np.ndarray  # (T + 1,) thread t's dofs are bounds[t] .. bounds[t + 1] - 1 (new numbering)
     dofs: np.ndarray  # (n d,) new dof -> the system's dof
+    new_dofs: np.ndarray  # (n d,) the system's dof -> new dof (``dofs`` inverted)
     M: np.ndarray
     free: np.ndarray
     n_rest: int  # elements in ``rest`` (the serial share)
@@ -494,6 +495,8 @@ def partition_system(system, threads: int) -> PartitionedSystem | None:
     bounds = system.dim * np.searchsorted(owner[new_to_old], np.arange(threads + 1)).astype(np.int64)
     kernels = PartitionedKernels(tuple(rest), tuple(tuple(p) for p in parts),
                                  tuple(tuple(len(d) for d in datas) for datas in part_datas))
+    new_dofs = np.empty_like(dofs)
+    new_dofs[dofs] = np.arange(len(dofs))
     return PartitionedSystem(kernels, tuple(rest_datas), tuple(tuple(d) for d in part_datas), owner, bounds, dofs,
-                             np.ascontiguousarray(system.M[dofs]),
+                             new_dofs, np.ascontiguousarray(system.M[dofs]),
                              np.ascontiguousarray(system.free[dofs].astype(float)), n_rest, n_elements)

@@ -224,7 +224,7 @@ def threads_step_block(integ, system, s: State, dt: float, n: int, buffers=None,
 def threads_step_columns(integ, system, s: State, dt: float, n: int, buffers, n0: int = 0, scheme=VERLET):
     """``explicit.step_columns`` on threads; a block that ends NaN/inf is located by the rows loop."""
     def call(ps, u, v, a, out, b):
-        cols = np.argsort(ps.dofs)[b.cols]  # where the system's dofs ``b.cols`` are in the new numbering
+        cols = ps.new_dofs[b.cols]  # where the system's dofs ``b.cols`` are in the new numbering
         return scheme.columns(ps)(u, v, a, ps.M, ps.free, *scheme.args(integ, ps, dt, False), out, cols,
                                   b.u, b.v, b.a, b.pe)
 
