@@ -11,6 +11,8 @@ shared: the minimum is the least disturbed run):
   extrapolated acceleration (``guess="extrapolated"``), and in the Python step loop; and of
   Verlet at dt = 5e-8 s over the same time in compiled blocks: microseconds per step, Newton
   iterations per step, and the ratio Newmark step / Verlet step;
+- the fused force pass alone at the state half-way through the Newmark run, in Verlet steps:
+  a Newmark step makes ``iterations + 1`` such evaluations, the floor printed under the ratios;
 - the reduced problem's gradient (``f`` + ``grad``, store-all history, next gradient at another
   x) against its forward evaluation (``evaluate``), compiled and in Python.
 
@@ -21,7 +23,9 @@ import contextlib
 import time
 
 from adjoint import problem as adjoint_problem  # benchmarks/adjoint.py, beside this file
+from speed import force_pass  # benchmarks/speed.py
 from topopt_gran.solve import integrators
+from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators.newmark import NewmarkFamily
 from topopt_gran.solve.simulate import simulate
 
@@ -55,6 +59,16 @@ def forward(rp, integrator):
     run = simulate(rp.problem.scene, rp.t_end, integrator, DT[integrator], props=rp.props(rp.x0),
                    energy_drift=False, preflight=False)
     return run.wall_time_s, run.steps, run.newton_iterations
+
+
+def mid_run_force(rp, repeat: int) -> float:
+    """Seconds of one fused force evaluation at the state half-way through the Newmark run
+    (contacts open and close through a run, and the force pass costs more mid-run than at its end)."""
+    system = System(rp.problem.scene, rp.props(rp.x0))
+    run = simulate(rp.problem.scene, 0.5 * rp.t_end, "newmark", DT["newmark"], system=system,
+                   energy_drift=False, preflight=False)
+    force_pass(system, run.final_state.u, 1)  # compile (or load) it
+    return min(force_pass(system, run.final_state.u, 2000) for _ in range(repeat))
 
 
 def gradient(rp, k):
@@ -110,6 +124,11 @@ def main():
         ratio = us[name] / us["verlet compiled"]
         print(f"{name} step / verlet step = {ratio:.2f} (goal <= {GOAL:g})")
     print(f"newmark python step / compiled step = {us['newmark python'] / us['newmark compiled']:.2f}")
+    force = 1e6 * mid_run_force(rps["newmark compiled"], args.repeat) / us["verlet compiled"]
+    print(f"force pass at the mid-run state = {force:.2f} Verlet steps")
+    for name in ("newmark compiled", "newmark extrap."):
+        evaluations = 1.0 + facts[name][1] / facts[name][0]
+        print(f"{name} floor: {evaluations:.2f} force evaluations/step = {evaluations * force:.2f} Verlet steps")
 
 
 if __name__ == "__main__":

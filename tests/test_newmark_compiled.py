@@ -75,6 +75,22 @@ def test_compiled_newmark_is_bitwise_the_python_loop(scene, guess):
     assert abs(fast.energy_drift - slow.energy_drift) <= 1e-9 * slow.energy_drift + 1e-15
 
 
+@pytest.mark.parametrize("n", [0, 1, 3, 4, 5, 17, 802])
+def test_the_convergence_norms_sum_the_squares_in_any_order_to_round_off(n):
+    """The loop's two norms (``fastmath`` reassoc: partial sums) against numpy's, every tail length;
+    a NaN or an inf in the residual must reach the test (it then fails, and the step falls back)."""
+    rng = np.random.default_rng(n)
+    x, M = rng.standard_normal(n), rng.random(n) + 0.5
+    assert newmark_compiled._squares(x) == pytest.approx(np.sum(x * x), rel=1e-13, abs=0.0)
+    assert newmark_compiled._scaled_squares(M, x) == pytest.approx(np.sum((M * x) ** 2), rel=1e-13, abs=0.0)
+    if n:
+        for bad in (np.nan, np.inf):
+            y = x.copy()
+            y[n // 2] = bad
+            assert not np.isfinite(newmark_compiled._squares(y))
+            assert not np.isfinite(newmark_compiled._scaled_squares(M, y))
+
+
 def test_the_extrapolated_guess_saves_iterations_and_converges_to_the_same_states():
     """Both starts converge to |R| <= rtol |M a| + atol: the same trajectory to ~rtol."""
     sc = precompressed_chain()[0]

@@ -47,49 +47,106 @@ def _hand_back(u, a, u_in, a_in):
         a_in[i] = a[i]
 
 
+# The dof passes below are functions of their own (numba inlines ``inline="always"`` helpers into
+# the loop, where the iterates swap arrays every iteration and LLVM then left every pass scalar;
+# compiled apart, each one vectorises: docs/solvers.md, "Compiled Newmark").
+#: the norms' sums may be added in any order (only the convergence test reads them, and the
+#: Python step sums them with BLAS): ``reassoc`` lets LLVM keep four partial sums per register
+NORM_MATH = {"reassoc", "nsz"}
+
+
+@njit(nogil=True, error_model="numpy", fastmath=NORM_MATH, cache=True)
+def _squares(x):
+    """``sum x_i^2``."""
+    total = 0.0
+    for i in range(x.shape[0]):
+        total += x[i] * x[i]
+    return total
+
+
+@njit(nogil=True, error_model="numpy", fastmath=NORM_MATH, cache=True)
+def _scaled_squares(M, a):
+    """``sum (M_i a_i)^2``."""
+    total = 0.0
+    for i in range(a.shape[0]):
+        ma = M[i] * a[i]
+        total += ma * ma
+    return total
+
+
+@njit(nogil=True, error_model="numpy", cache=True)
+def _predict(u, v, a, a1, a2, up, vp, a0, c_a, c_v0, c, dt, extrapolate, shift):
+    """The predictor and Newton's start (``step``/``start_guess``), the accelerations before
+    shifted down (``shift``); a branch-free pass per case."""
+    if extrapolate:
+        for i in range(u.shape[0]):
+            up[i] = (u[i] + dt * v[i]) + c_a * a[i]
+            vp[i] = v[i] + c_v0 * a[i]
+            ai = a[i]
+            a[i] = (3.0 * ai - 3.0 * a1[i]) + a2[i]
+            a0[i] = a[i]
+            u[i] = up[i] + c * a[i]
+            a2[i] = a1[i]
+            a1[i] = ai
+        return
+    for i in range(u.shape[0]):
+        up[i] = (u[i] + dt * v[i]) + c_a * a[i]
+        vp[i] = v[i] + c_v0 * a[i]
+        a0[i] = a[i]
+        u[i] = up[i] + c * a[i]
+    if shift:
+        for i in range(u.shape[0]):
+            a2[i] = a1[i]
+            a1[i] = a[i]
+
+
+@njit(nogil=True, error_model="numpy", cache=True)
+def _residual(a, f, M, free, up, c, an, un, R):
+    """``R = M a + S(u)`` (``f`` holds ``S``, left zeroed) and the next diagonal iterate
+    ``an = a - R / M``, ``un = up + c an``."""
+    for i in range(a.shape[0]):
+        R[i] = M[i] * a[i] + f[i] * free[i]
+        f[i] = 0.0
+        an[i] = a[i] - R[i] / M[i]
+        un[i] = up[i] + c * an[i]
+
+
+@njit(nogil=True, error_model="numpy", cache=True)
+def _correct(r, u, v, a, vp, c_v1, U, V, A):
+    """The corrector and row ``r``; returns ``sum u_i^2 + v_i^2`` for the finiteness check."""
+    for i in range(v.shape[0]):
+        v[i] = vp[i] + c_v1 * a[i]
+        U[r, i] = u[i]
+        V[r, i] = v[i]
+        A[r, i] = a[i]
+    return _squares(u) + _squares(v)
+
+
 # The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
 # generated per set of element kernels, where ``force`` and ``adjoint`` are the system's fused
 # kernels, and compiled there with ``njit(nogil=True, cache=True)``. Never called as they stand.
 def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, dt, datas,
-                  out, up, vp, a0, u_alt, a_alt, U, V, A, PE, ITER, r0, status):
+                  out, up, vp, a0, u_alt, a_alt, R, U, V, A, PE, ITER, r0, status):
     """Rows ``r0 ..`` of a block from the state ``(u_in, v, a_in)``, left updated; returns the row it
     stopped at (``U.shape[0]``: all done) with ``status[0]`` saying why (``DONE``, ``FALLBACK``: the
     diagonal Newton gives up on this row, whose start is left in ``a0``; ``NONFINITE``). ``a1, a2``:
     the accelerations before ``a_in``, ``known[0]`` how many of them are (-1: the guess is
-    ``previous``). ``out`` must come in zeroed and is left so; ``u_alt, a_alt`` are work vectors."""
+    ``previous``). ``out`` must come in zeroed and is left so; ``u_alt, a_alt, R`` are work
+    vectors."""
     n_dof = v.shape[0]
     f = out.reshape(n_dof)
     u, a, un, an = u_in, a_in, u_alt, a_alt  # the iterate and the next one, swapped per iteration
     for r in range(r0, U.shape[0]):
-        extrapolate = known[0] >= 2
-        for i in range(n_dof):  # predictor and Newton's start, as ``step``/``start_guess``
-            up[i] = (u[i] + dt * v[i]) + c_a * a[i]
-            vp[i] = v[i] + c_v0 * a[i]
-            ai = a[i]
-            if extrapolate:
-                a[i] = (3.0 * ai - 3.0 * a1[i]) + a2[i]
-            a0[i] = a[i]
-            u[i] = up[i] + c * a[i]
-            if known[0] >= 0:
-                a2[i] = a1[i]
-                a1[i] = ai
+        _predict(u, v, a, a1, a2, up, vp, a0, c_a, c_v0, c, dt, known[0] >= 2, known[0] >= 0)
         if 0 <= known[0] < 2:
             known[0] += 1
         previous = np.inf
         it = 0
         while True:
             pe = force(u.reshape(out.shape), datas, out)
-            rr, mm = 0.0, 0.0
-            for i in range(n_dof):  # the residual, its norms and (in case) the next iterate, in one pass
-                ma = M[i] * a[i]
-                Ri = ma + f[i] * free[i]
-                f[i] = 0.0
-                rr += Ri * Ri
-                mm += ma * ma
-                an[i] = a[i] - Ri / M[i]
-                un[i] = up[i] + c * an[i]
-            rnorm = np.sqrt(rr)
-            if rnorm <= rtol * np.sqrt(mm) + atol:
+            _residual(a, f, M, free, up, c, an, un, R)
+            rnorm = np.sqrt(_squares(R))
+            if rnorm <= rtol * np.sqrt(_scaled_squares(M, a)) + atol:
                 break
             if it == max_iter or rnorm > 0.1 * previous:  # the Python step takes over (CHOLMOD)
                 status[0] = 1  # FALLBACK (a literal: the generated module imports functions only)
@@ -97,10 +154,7 @@ def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rto
             previous = rnorm
             u, un, a, an = un, u, an, a
             it += 1
-        norm = 0.0
-        for i in range(n_dof):  # corrector
-            v[i] = vp[i] + c_v1 * a[i]
-            norm += _store(r, i, u, v, a, U, V, A)
+        norm = _correct(r, u, v, a, vp, c_v1, U, V, A)
         ITER[r] = it
         if not _kept(r, norm, pe, PE):
             status[0] = 2  # NONFINITE
@@ -139,11 +193,11 @@ def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Bloc
         a12[k] = acc
     known = np.array([len(before) if integ.guess == "extrapolated" else -1])
     free, out = system.free.astype(float), np.zeros((system.n, system.dim))
-    up, vp, a0, u_alt, a_alt = (np.empty(system.ndof) for _ in range(5))
+    up, vp, a0, u_alt, a_alt, R = (np.empty(system.ndof) for _ in range(6))
     iters, status = np.zeros(n, dtype=np.int64), np.zeros(1, dtype=np.int64)
     r = 0
     while True:
-        r = run(u, v, a, a12[0], a12[1], known, system.M, free, *consts, cs.datas, out, up, vp, a0, u_alt, a_alt,
+        r = run(u, v, a, a12[0], a12[1], known, system.M, free, *consts, cs.datas, out, up, vp, a0, u_alt, a_alt, R,
                 blk.u, blk.v, blk.a, blk.pe, iters, r, status)
         if status[0] != FALLBACK:
             break
