@@ -13,6 +13,9 @@ the `dispersion` scene with every site on). Per scene, in one run:
   median over the rounds of each round's ratio (the two runs back to back: on a shared machine
   the ratio of two minima taken in different rounds moved by +-25 %; ``obs cost of minima`` in
   the JSON rows);
+- ``rows``: the same steps through the loop that writes every state row (``step_block`` in
+  blocks of ``block_rows``: what recorders, whole-state observers, the energy drift and the
+  gradient's recomputation step with), its cost relative to ``bare``;
 - ``naive``: the same steps by the straightforward numba loop written below (one loop over the
   contacts with a branch and a scatter-add, the state updated in place, nothing recorded):
   ``bare`` / ``naive`` speed-up (goal >= 3);
@@ -56,7 +59,8 @@ from topopt_gran.io.lammps import lammps_binary, run_lammps
 from topopt_gran.model import lattice
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 from topopt_gran.solve.assembly import System
-from topopt_gran.solve.integrators import explicit_threads, make_integrator
+from topopt_gran.solve.integrators import explicit, explicit_threads, make_integrator
+from topopt_gran.solve.integrators.base import block_rows
 from topopt_gran.solve.simulate import simulate
 
 DT = {"verlet": 5e-8, "newmark": 1e-6}
@@ -177,6 +181,22 @@ def partitioned_run(system, scene, steps: int, parts: int, threads: int) -> floa
         numba.set_num_threads(before)
 
 
+def rows_run(system, scene, steps: int) -> float:
+    """Seconds of ``steps`` Verlet steps through the rows loop (every state written, block by block
+    into one reused buffer) from the scene's start."""
+    integ = make_integrator("verlet")
+    s = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
+    rows = min(block_rows(system.ndof), steps)
+    buffers = explicit.new_block(rows, system.ndof)
+    t0 = time.perf_counter()
+    done = 0
+    while done < steps:
+        m = min(rows, steps - done)
+        _, s, _ = explicit.step_block(integ, system, s, DT["verlet"], m, buffers.rows(0, m), done)
+        done += m
+    return time.perf_counter() - t0
+
+
 @njit
 def _repeat_force(force, u, datas, out, calls):
     """``calls`` evaluations of ``force`` inside numba (a call from Python unboxes every array)."""
@@ -216,6 +236,7 @@ def warm_up(system, pk, args):
     forward(system, pk.scene, 20)
     forward(system, pk.scene, 20, [response(pk)])
     naive_run(system, pk.scene, 20)
+    rows_run(system, pk.scene, 20)
     if args.newmark:
         forward(system, pk.scene, 5, integrator="newmark")
     if args.gradient:
@@ -232,6 +253,7 @@ def measure_scene(n: int, kind: str, args) -> dict:
     steps = max(20, int(args.updates / contacts))
     jobs = {"bare": lambda: forward(system, pk.scene, steps),
             "obs": lambda: forward(system, pk.scene, steps, [response(pk)]),
+            "rows": lambda: rows_run(system, pk.scene, steps),
             "naive": lambda: naive_run(system, pk.scene, steps)}
     nm_steps = max(5, steps // 50)
     if args.newmark:
@@ -264,6 +286,7 @@ def measure_scene(n: int, kind: str, args) -> dict:
     row["naive ratio"] = best["naive"] / best["bare"]
     row["obs cost"] = float(np.median(paired))
     row["obs cost of minima"] = best["obs"] / best["bare"] - 1.0
+    row["rows cost"] = best["rows"] / best["bare"] - 1.0
     if args.newmark:
         row["newmark steps"] = (best["newmark"] / nm_steps) / (best["bare"] / steps)
     if args.threads > 1:
@@ -320,7 +343,7 @@ def report(rows, args):
     print(f"explicit speed, minimum of {args.repeat} rounds; load average at the start: "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     head = (f"{'scene':>12} {'bodies':>7} {'contacts':>8} {'steps':>6} {'us/step':>8} {'part-st/s':>9} "
-            f"{'updates/s':>9} {'force us':>8} {'vs naive':>8} {'obs cost':>8} {'newmark':>7} {'grad/fwd':>8} "
+            f"{'updates/s':>9} {'force us':>8} {'vs naive':>8} {'obs cost':>8} {'rows':>6} {'newmark':>7} {'grad/fwd':>8} "
             f"{'grad MB':>7} {'fwd MB':>6} {'lammps':>6} {'threads':>7} {'scaling':>7}")
     print(head)
     for r in rows:
@@ -328,7 +351,7 @@ def report(rows, args):
             return format(r[key], fmt) if key in r else "-"
         print(f"{str(r['n']) + 'x' + str(r['n']) + ' ' + r['kind']:>12} {r['bodies']:>7} {r['contacts']:>8} "
               f"{r['steps']:>6} {r['bare us/step']:>8.2f} {r['particle-steps/s']:>9.3g} {r['updates/s']:>9.3g} "
-              f"{r['force us']:>8.2f} {r['naive ratio']:>8.2f} {100 * r['obs cost']:>7.1f}% {opt('newmark steps', '7.2f'):>7} "
+              f"{r['force us']:>8.2f} {r['naive ratio']:>8.2f} {100 * r['obs cost']:>7.1f}% {100 * r['rows cost']:>5.0f}% {opt('newmark steps', '7.2f'):>7} "
               f"{opt('gradient ratio', '8.2f'):>8} {opt('gradient MB', '7.1f'):>7} {opt('forward MB', '6.1f'):>6} "
               f"{'null' if r['lammps'] is None else format(r['lammps'], '.2f'):>6} {opt('threads', '7.2f'):>7} "
               f"{opt('scaling', '7.2f'):>7}")
@@ -336,6 +359,8 @@ def report(rows, args):
           "force us: the fused force alone at the state the run ends in; "
           "vs naive: the straightforward numba loop's time / ours; obs cost: the `dispersion` response's "
           "extra time, the median over the rounds of (run with it / bare run of the same round - 1); "
+          "rows: the loop writing every state row (recorders, whole-state observers, the gradient's "
+          "recomputation) over the bare one - 1; "
           "newmark: a Newmark step (dt 1e-6) in Verlet steps; grad/fwd: Verlet gradient / "
           "forward with the response (grad MB, fwd MB: their peak traced memory); "
           f"threads: the bare forward on {args.threads} threads, speed-up over the default one-thread run; "

@@ -89,6 +89,21 @@ def test_a_bare_run_that_blows_up_stops_at_the_observed_runs_step(monkeypatch, b
     assert messages[0] == messages[1] and "at step 1 " not in messages[0]
 
 
+@pytest.mark.parametrize("integrator, dt", [("verlet", 2e-5), ("rk4", 4e-5)])
+def test_the_rows_loop_stops_at_the_python_loops_first_bad_step(integrator, dt):
+    """The rows loop tests its block's rows once, at the end (``explicit._finite_rows``: a NaN or
+    inf stays in every later row), and searches back only if the last row is bad: the step the
+    error names is still the Python step loop's, which tests every state."""
+    scene = packing_2d()
+    messages = []
+    for compiled in (True, False):
+        with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
+            simulate(scene, 4e-2, integrator, dt, observers=(Reads(),), energy_drift=False, stability_check="off",
+                     integrator_options={"compiled": compiled})
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] and "at step 1 " not in messages[0]
+
+
 def test_the_first_bad_step_is_found_a_few_rows_at_a_time(monkeypatch):
     """The search for the first bad step re-steps ``block_rows`` rows at a time (a normal block's
     memory; was: all the bare chunk's 4096 rows at once, GBs on a large scene): the same step over

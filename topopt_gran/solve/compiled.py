@@ -31,6 +31,7 @@ loaded:
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import inspect
@@ -64,13 +65,20 @@ class ElementKernelError(TopoptGranError, TypeError):
 def cache_dir() -> Path | None:
     """Where generated loop modules (and numba's cache of them) are written: ``$TOPOPT_GRAN_CACHE_DIR``,
     else ``$XDG_CACHE_HOME/topopt_gran/loops``, else ``~/.cache/topopt_gran/loops``; None if the
-    variable is ``off`` (generated in memory, compiled in every process)."""
-    chosen = os.environ.get(CACHE_ENV, "")
+    variable is ``off`` (generated in memory, compiled in every process). Asked once per compiled
+    block, so the path is made once per set of variables (``_cache_path``)."""
+    env = os.environ
+    return _cache_path(env.get(CACHE_ENV, ""), env.get("XDG_CACHE_HOME", ""), env.get("HOME", ""))
+
+
+@functools.lru_cache(maxsize=16)
+def _cache_path(chosen: str, xdg: str, home: str) -> Path | None:
+    """``cache_dir`` for these values of its variables (``home``: what ``Path.home`` reads)."""
     if chosen.lower() == "off":
         return None
     if chosen:
         return Path(chosen).expanduser()
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "topopt_gran" / "loops"
+    return Path(xdg or Path.home() / ".cache") / "topopt_gran" / "loops"
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,32 @@ def _store(r, i, u, v, a, U, V, A):
     return u[i] * u[i] + v[i] * v[i]
 
 
+#: the finiteness test's sum may be added in any order (``reassoc``: partial sums in a register)
+SUM_MATH = {"reassoc", "nsz"}
+
+
+@njit(nogil=True, error_model="numpy", fastmath=SUM_MATH, cache=True)
+def _row_squares(U, V, r):
+    """``sum_i U[r, i]^2 + V[r, i]^2`` (non-finite if a value is, or if the squares overflow)."""
+    total = 0.0
+    for i in range(U.shape[1]):
+        total += U[r, i] * U[r, i] + V[r, i] * V[r, i]
+    return total
+
+
+@njit(inline="always")
+def _finite_rows(U, V, n_rows):
+    """How many rows from the first are finite (``_row_squares``, the test ``_kept`` makes per
+    row). A NaN or inf in ``u`` or ``v`` stays there in every later step, so when the last row is
+    finite every row is; otherwise the first bad row is searched for (the rare path)."""
+    if n_rows == 0 or np.isfinite(_row_squares(U, V, n_rows - 1)):
+        return n_rows
+    for r in range(n_rows):
+        if not np.isfinite(_row_squares(U, V, r)):
+            return r
+    return n_rows
+
+
 @njit(inline="always")
 def _store_columns(r, cols, u, v, a, U, V, A):
     """Row r of a block of the columns ``cols``."""
@@ -85,11 +111,11 @@ def _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A):
 # thread recomputes segments while the sweep runs; error_model: compiled.SERIAL). They are never
 # called as they stand.
 def verlet_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
-    """Advance ``U.shape[0]`` steps in place; return how many rows were written
-    before the state became non-finite (all of them, normally). One pass over the dofs per step:
-    this step's end, its row, and the next step's start (each reads dof i only); the last row is
-    left ended, not started, as the next call begins with a start. (A non-finite row returns with
-    its dofs already started: the caller keeps only the rows before it.)"""
+    """Advance ``U.shape[0]`` steps in place; return how many rows are finite, from the first (all
+    of them, normally; the caller keeps only those). One pass over the dofs per step: this step's
+    end, its row, and the next step's start (each reads dof i only), with no sum in it, so it
+    vectorises (the finiteness test is ``_finite_rows``, once a block); the last row is left
+    ended, not started, as the next call begins with a start."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
@@ -98,20 +124,17 @@ def verlet_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE)
         return 0
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_rows):
-        pe = force(Ux, datas, out)
-        norm = 0.0
+        PE[r] = force(Ux, datas, out)
         if r == n_rows - 1:
             for i in range(n_dof):
                 _verlet_correct(i, v, a, f, M, free, c_v1)
-                norm += _store(r, i, u, v, a, U, V, A)
+                _store(r, i, u, v, a, U, V, A)
         else:
             for i in range(n_dof):
                 _verlet_correct(i, v, a, f, M, free, c_v1)
-                norm += _store(r, i, u, v, a, U, V, A)
+                _store(r, i, u, v, a, U, V, A)
                 _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
-        if not _kept(r, norm, pe, PE):
-            return r
-    return n_rows
+    return _finite_rows(U, V, n_rows)
 
 
 def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
@@ -311,14 +334,11 @@ def rk4_block(u, v, a, M, free, dt, datas, out, U, V, A, PE):
     f = out.reshape(n_dof)
     work = np.empty((5, n_dof))
     for r in range(U.shape[0]):
-        pe = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
-        norm = 0.0
+        PE[r] = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
         for i in range(n_dof):
             a[i] = -(f[i] * free[i]) / M[i]
-            norm += _store(r, i, u, v, a, U, V, A)
-        if not _kept(r, norm, pe, PE):
-            return r
-    return U.shape[0]
+            _store(r, i, u, v, a, U, V, A)
+    return _finite_rows(U, V, U.shape[0])
 
 
 def rk4_bare(u, v, a, M, free, dt, datas, out, n_steps):
