@@ -25,9 +25,17 @@ from ._hertz import HertzContact, hertz_energy, hertz_force, hertz_stiffness, ke
 # kernels: linearised geometry
 @njit(cache=True, inline="always")
 def _gap(u, i, j, e, k, delta0_k):
-    """Compression of element k: ``delta0 + (u_i - u_j) . e_k``."""
+    """Compression of element k: ``delta0 + (u_i - u_j) . e_k``, summed in the order of c. Written
+    out for d = 2 and 3 (the same sums in the same order): a loop of unknown length per element
+    kept the generic kernels at a quarter (d = 2) to a half (d = 3) of this speed."""
+    d = e.shape[1]
+    if d == 2:
+        return (delta0_k + (u[i, 0] - u[j, 0]) * e[k, 0]) + (u[i, 1] - u[j, 1]) * e[k, 1]
+    if d == 3:
+        return (((delta0_k + (u[i, 0] - u[j, 0]) * e[k, 0]) + (u[i, 1] - u[j, 1]) * e[k, 1])
+                + (u[i, 2] - u[j, 2]) * e[k, 2])
     s = delta0_k
-    for c in range(e.shape[1]):
+    for c in range(d):
         s += (u[i, c] - u[j, c]) * e[k, c]
     return s
 

@@ -20,9 +20,15 @@ from ._hertz import HertzContact, hertz_energy, hertz_stiffness, kernel_nodes, p
 
 @njit(cache=True, inline="always")
 def _project(x, i, n, k):
-    """``x_i . n_k``."""
+    """``x_i . n_k``, summed from 0.0 in the order of c; written out for d = 2 and 3 (the same
+    sums, as ``hertz_sphere._gap``)."""
+    d = n.shape[1]
+    if d == 2:
+        return (0.0 + x[i, 0] * n[k, 0]) + x[i, 1] * n[k, 1]
+    if d == 3:
+        return ((0.0 + x[i, 0] * n[k, 0]) + x[i, 1] * n[k, 1]) + x[i, 2] * n[k, 2]
     p = 0.0
-    for c in range(n.shape[1]):
+    for c in range(d):
         p += x[i, c] * n[k, c]
     return p
 

@@ -497,3 +497,36 @@ def test_damped_checkpointed_gradient_equals_store_all(integrator):
         rp.history = hist
         g[hist] = rp.grad(rp.x0)
     assert np.abs(g["store"] - g["checkpoint"]).max() <= 1e-12 * np.abs(g["store"]).max()
+
+
+@pytest.mark.parametrize("d", [1, 2, 3, 4])
+def test_the_hertz_gaps_written_out_per_dimension_sum_in_the_loops_order(d):
+    """``hertz_sphere._gap`` and ``hertz_wall._project`` are written out for d = 2 and 3 (speed);
+    every element kernel's results depend on them, so they must be the generic loop's sums, in
+    its order, bit for bit (and the loop itself for other d)."""
+    from numba import njit
+
+    from topopt_gran.elements.hertz_sphere import _gap
+    from topopt_gran.elements.hertz_wall import _project
+
+    @njit
+    def gaps(u, nodes, e, delta0):
+        return np.array([_gap(u, nodes[k, 0], nodes[k, 1], e, k, delta0[k]) for k in range(len(delta0))])
+
+    @njit
+    def projections(u, nodes, n):
+        return np.array([_project(u, nodes[k, 0], n, k) for k in range(len(nodes))])
+
+    rng = np.random.default_rng(d)
+    n_el = 2000
+    u = rng.standard_normal((50, d)) * 10.0 ** rng.integers(-9, 1, (50, 1))
+    nodes = rng.integers(0, 50, (n_el, 2)).astype(np.uint32)
+    e = rng.standard_normal((n_el, d))
+    delta0 = rng.standard_normal(n_el) * 1e-6
+    loop = delta0.copy()
+    proj = np.zeros(n_el)
+    for c in range(d):  # the generic loops' order, one term at a time
+        loop = loop + (u[nodes[:, 0], c] - u[nodes[:, 1], c]) * e[:, c]
+        proj = proj + u[nodes[:, 0], c] * e[:, c]
+    assert np.array_equal(gaps(u, nodes, e, delta0), loop)
+    assert np.array_equal(projections(u, nodes, e), proj)
