@@ -19,11 +19,10 @@ from topopt_gran.solve.integrators.base import Block, State, block_rows
 
 @njit(inline="always")
 def _store(r, i, u, v, a, U, V, A):
-    """Row r, dof i of the block; returns ``u_i^2 + v_i^2`` for the finiteness check."""
+    """Row r, dof i of the block."""
     U[r, i] = u[i]
     V[r, i] = v[i]
     A[r, i] = a[i]
-    return u[i] * u[i] + v[i] * v[i]
 
 
 #: the finiteness test's sum may be added in any order (``reassoc``: partial sums in a register)
@@ -41,7 +40,7 @@ def _row_squares(U, V, r):
 
 @njit(inline="always")
 def _finite_rows(U, V, n_rows):
-    """How many rows from the first are finite (``_row_squares``, the test ``_kept`` makes per
+    """How many rows from the first are finite (``_row_squares``, the test ``_kept`` makes of a
     row). A NaN or inf in ``u`` or ``v`` stays there in every later step, so when the last row is
     finite every row is; otherwise the first bad row is searched for (the rare path)."""
     if n_rows == 0 or np.isfinite(_row_squares(U, V, n_rows - 1)):
@@ -63,7 +62,7 @@ def _store_columns(r, cols, u, v, a, U, V, A):
 
 @njit(inline="always")
 def _kept(r, norm, pe, PE):
-    """Whether row r is finite (``norm``: the sum of ``_store``'s squares); if so its potential
+    """Whether row r is finite (``norm``: its sum of ``u_i^2 + v_i^2``); if so its potential
     energy ``pe`` is kept."""
     if not np.isfinite(norm):
         return False

@@ -31,7 +31,7 @@ from numba import njit, prange
 
 from topopt_gran.solve.compiled import loop_factory, partition_system
 from topopt_gran.solve.integrators.base import State
-from topopt_gran.solve.integrators.explicit import (_coefficients, _end_time, _finite, _first_bad_step, _kept,
+from topopt_gran.solve.integrators.explicit import (_coefficients, _end_time, _finite, _finite_rows, _first_bad_step,
                                                      _store_columns, _verlet_correct, _verlet_predict_dof,
                                                      new_block, rk4_bare, rk4_columns, rk4_stages)
 
@@ -43,7 +43,6 @@ def _store_at(r, i, j, u, v, a, U, V, A):
     U[r, j] = u[i]
     V[r, j] = v[i]
     A[r, j] = a[i]
-    return u[i] * u[i] + v[i] * v[i]
 
 
 def _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies):
@@ -86,20 +85,17 @@ def verlet_threads_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, boun
 
 def verlet_threads_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out, dofs, U, V, A, PE):
     """``explicit.verlet_block`` on threads: every row written (dof ``i`` of the renumbered state
-    into column ``dofs[i]``), checked and its energy kept."""
+    into column ``dofs[i]``) with its energy, the rows' finiteness tested as there (``_finite_rows``)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
     energies = np.empty(len(parts))
     for r in range(U.shape[0]):
-        pe = _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies)
-        norm = 0.0
+        PE[r] = _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies)
         for i in prange(n_dof):
             _verlet_correct(i, v, a, f, M, free, c_v1)
-            norm += _store_at(r, i, dofs[i], u, v, a, U, V, A)
-        if not _kept(r, norm, pe, PE):
-            return r
-    return U.shape[0]
+            _store_at(r, i, dofs[i], u, v, a, U, V, A)
+    return _finite_rows(U, V, U.shape[0])
 
 
 def verlet_threads_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out, cols, U, V, A, PE):
@@ -127,14 +123,11 @@ def rk4_threads_block(u, v, a, M, free, dt, datas, out, dofs, U, V, A, PE):
     f = out.reshape(n_dof)
     work = np.empty((5, n_dof))
     for r in range(U.shape[0]):
-        pe = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
-        norm = 0.0
+        PE[r] = rk4_stages(u, v, a, M, free, dt, datas, out, work[0], work[1], work[2], work[3], work[4])
         for i in prange(n_dof):
             a[i] = -(f[i] * free[i]) / M[i]
-            norm += _store_at(r, i, dofs[i], u, v, a, U, V, A)
-        if not _kept(r, norm, pe, PE):
-            return r
-    return U.shape[0]
+            _store_at(r, i, dofs[i], u, v, a, U, V, A)
+    return _finite_rows(U, V, U.shape[0])
 
 
 # RK4's bare and columns loops are explicit.py's, compiled parallel with the partitioned ``force``

@@ -30,7 +30,7 @@ from numba import njit
 
 from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators.base import Block, State
-from topopt_gran.solve.integrators.explicit import _kept, _store, new_block
+from topopt_gran.solve.integrators.explicit import _kept, new_block
 from topopt_gran.solve.integrators.explicit_adjoint import _blocks_ahead, _clear, _scatter_row
 from topopt_gran.solve.integrators.linear import PCG_MAX_ITER, PCG_RTOL, CholeskySolver
 from topopt_gran.solve.integrators.sensitivity import Sensitivity
