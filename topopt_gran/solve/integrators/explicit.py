@@ -25,28 +25,29 @@ def _store(r, i, u, v, a, U, V, A):
     A[r, i] = a[i]
 
 
-#: the finiteness test's sum may be added in any order (``reassoc``: partial sums in a register)
+#: sums whose order nothing depends on (finiteness tests, convergence norms) may be added in any
+#: order: ``reassoc`` lets LLVM keep partial sums in a register, and the loop vectorises
 SUM_MATH = {"reassoc", "nsz"}
 
 
 @njit(nogil=True, error_model="numpy", fastmath=SUM_MATH, cache=True)
-def _row_squares(U, V, r):
-    """``sum_i U[r, i]^2 + V[r, i]^2`` (non-finite if a value is, or if the squares overflow)."""
+def _squares(x):
+    """``sum x_i^2`` (non-finite if a value is, or if the squares overflow)."""
     total = 0.0
-    for i in range(U.shape[1]):
-        total += U[r, i] * U[r, i] + V[r, i] * V[r, i]
+    for i in range(x.shape[0]):
+        total += x[i] * x[i]
     return total
 
 
 @njit(inline="always")
 def _finite_rows(U, V, n_rows):
-    """How many rows from the first are finite (``_row_squares``, the test ``_kept`` makes of a
-    row). A NaN or inf in ``u`` or ``v`` stays there in every later step, so when the last row is
-    finite every row is; otherwise the first bad row is searched for (the rare path)."""
-    if n_rows == 0 or np.isfinite(_row_squares(U, V, n_rows - 1)):
+    """How many rows from the first are finite (their ``u_i^2 + v_i^2`` summed, the test ``_kept``
+    makes of a row). A NaN or inf in ``u`` or ``v`` stays there in every later step, so when the
+    last row is finite every row is; otherwise the first bad row is searched for (the rare path)."""
+    if n_rows == 0 or np.isfinite(_squares(U[n_rows - 1]) + _squares(V[n_rows - 1])):
         return n_rows
     for r in range(n_rows):
-        if not np.isfinite(_row_squares(U, V, r)):
+        if not np.isfinite(_squares(U[r]) + _squares(V[r])):
             return r
     return n_rows
 

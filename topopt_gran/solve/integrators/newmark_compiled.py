@@ -30,7 +30,7 @@ from numba import njit
 
 from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators.base import Block, State
-from topopt_gran.solve.integrators.explicit import _kept, new_block
+from topopt_gran.solve.integrators.explicit import SUM_MATH, _kept, _squares, new_block
 from topopt_gran.solve.integrators.explicit_adjoint import _blocks_ahead, _clear, _scatter_row
 from topopt_gran.solve.integrators.linear import PCG_MAX_ITER, PCG_RTOL, CholeskySolver
 from topopt_gran.solve.integrators.sensitivity import Sensitivity
@@ -49,22 +49,10 @@ def _hand_back(u, a, u_in, a_in):
 
 # The dof passes below are functions of their own (numba inlines ``inline="always"`` helpers into
 # the loop, where the iterates swap arrays every iteration and LLVM then left every pass scalar;
-# compiled apart, each one vectorises: docs/solvers.md, "Compiled Newmark").
-#: the norms' sums may be added in any order (only the convergence test reads them, and the
-#: Python step sums them with BLAS): ``reassoc`` lets LLVM keep four partial sums per register
-NORM_MATH = {"reassoc", "nsz"}
-
-
-@njit(nogil=True, error_model="numpy", fastmath=NORM_MATH, cache=True)
-def _squares(x):
-    """``sum x_i^2``."""
-    total = 0.0
-    for i in range(x.shape[0]):
-        total += x[i] * x[i]
-    return total
-
-
-@njit(nogil=True, error_model="numpy", fastmath=NORM_MATH, cache=True)
+# compiled apart, each one vectorises: docs/solvers.md, "Compiled Newmark"). The two norms
+# (``explicit._squares`` and ``_scaled_squares``) are sums in any order (``SUM_MATH``): only the
+# convergence test reads them, and the Python step sums them with BLAS anyway.
+@njit(nogil=True, error_model="numpy", fastmath=SUM_MATH, cache=True)
 def _scaled_squares(M, a):
     """``sum (M_i a_i)^2``."""
     total = 0.0
