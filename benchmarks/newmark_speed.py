@@ -8,11 +8,13 @@ shared: the minimum is the least disturbed run):
 
 - the forward run (``simulate``, no observers) of Newmark at dt = 1e-6 s over ``--t-end``:
   compiled with Newton started at ``a_n`` (``guess="previous"``, the default) and at the
-  extrapolated acceleration (``guess="extrapolated"``), and in the Python step loop; and of
-  Verlet at dt = 5e-8 s over the same time in compiled blocks: microseconds per step, Newton
-  iterations per step, and the ratio Newmark step / Verlet step;
-- the fused force pass alone at the state half-way through the Newmark run, in Verlet steps:
-  a Newmark step makes ``iterations + 1`` such evaluations, the floor printed under the ratios;
+  extrapolated acceleration (``guess="extrapolated"``), each with the default stop
+  (``stop="residual"``) and the predicted one (``stop="predicted"``), and in the Python step
+  loop; and of Verlet at dt = 5e-8 s over the same time in compiled blocks: microseconds per
+  step, Newton iterations per step, and the ratio Newmark step / Verlet step;
+- the fused force pass alone at the state half-way through the Newmark run, in Verlet steps,
+  and the force evaluations a Newmark step makes (counted in the Python step loop, whose
+  decisions are the compiled loop's): the floor they set, printed under the ratios;
 - the reduced problem's gradient (``f`` + ``grad``, store-all history, next gradient at another
   x) against its forward evaluation (``evaluate``), compiled and in Python.
 
@@ -34,19 +36,28 @@ GOAL = 3.0  # Verlet steps per Newmark step
 
 
 @contextlib.contextmanager
-def stepping(compiled, guess="previous"):
+def stepping(compiled, guess="previous", stop="residual"):
     """Runs inside step compiled (or in the Python loops: ``blocked`` says no) with Newton's
-    ``guess``, set on the registered integrator that every run's integrator is configured from
-    (the reduced problem takes no integrator options)."""
+    ``guess`` and ``stop``, set on the registered integrator that every run's integrator is
+    configured from (the reduced problem takes no integrator options)."""
     registered = integrators.get("newmark")
-    blocked, default = NewmarkFamily.blocked, registered.guess
+    blocked, default = NewmarkFamily.blocked, (registered.guess, registered.stop)
     if not compiled:
         NewmarkFamily.blocked = lambda self, system: False
-    registered.guess = guess
+    registered.guess, registered.stop = guess, stop
     try:
         yield
     finally:
-        NewmarkFamily.blocked, registered.guess = blocked, default
+        NewmarkFamily.blocked, (registered.guess, registered.stop) = blocked, default
+
+
+def evaluations_per_step(rp, guess, stop) -> float:
+    """Force evaluations per Newmark step of Newton, counted in the Python step loop."""
+    integ = integrators.make_integrator("newmark", compiled=False, guess=guess, stop=stop)
+    integ.newton_log = []
+    simulate(rp.problem.scene, rp.t_end, "newmark", DT["newmark"], props=rp.props(rp.x0), energy_drift=False,
+             preflight=False, integrator_instance=integ)
+    return sum(evaluations for evaluations, _ in integ.newton_log) / len(integ.newton_log)
 
 
 def problem(t_end, integrator):
@@ -89,22 +100,25 @@ def main():
     ap.add_argument("--t-end", type=float, default=1.5e-3, help="simulated time per run, s (default 1.5e-3)")
     ap.add_argument("--repeat", type=int, default=3, help="interleaved rounds; the minimum counts (default 3)")
     args = ap.parse_args()
-    cases = {"newmark compiled": ("newmark", True, "previous"),
-             "newmark extrap.": ("newmark", True, "extrapolated"),
-             "newmark python": ("newmark", False, "previous"),
-             "verlet compiled": ("verlet", True, "previous")}
+    cases = {"newmark compiled": ("newmark", True, "previous", "residual"),
+             "newmark extrap.": ("newmark", True, "extrapolated", "residual"),
+             "newmark predicted": ("newmark", True, "previous", "predicted"),
+             "newmark extr.+pred.": ("newmark", True, "extrapolated", "predicted"),
+             "newmark python": ("newmark", False, "previous", "residual"),
+             "verlet compiled": ("verlet", True, "previous", "residual")}
+    compiled_newmark = [name for name, case in cases.items() if case[:2] == ("newmark", True)]
     rps = {name: problem(args.t_end, case[0]) for name, case in cases.items()}
-    for integ, compiled, guess in cases.values():  # compile (or load) the loops outside the timings
+    for integ, compiled, guess, stop in cases.values():  # compile (or load) the loops outside the timings
         warm = problem(40 * DT[integ], integ)
-        with stepping(compiled, guess):
+        with stepping(compiled, guess, stop):
             warm.f(warm.x0)
             warm.grad(warm.x0)
     walls = {name: [] for name in cases}
     grads = {name: [] for name in cases if name.startswith("newmark")}
     facts = {}
     for k in range(args.repeat):
-        for name, (integ, compiled, guess) in cases.items():
-            with stepping(compiled, guess):
+        for name, (integ, compiled, guess, stop) in cases.items():
+            with stepping(compiled, guess, stop):
                 wall, steps, newton = forward(rps[name], integ)
                 if name in grads:
                     grads[name].append(gradient(rps[name], k))
@@ -116,18 +130,18 @@ def main():
         steps, newton = facts[name]
         us[name] = 1e6 * min(walls[name]) / steps
         iters = f", {newton / steps:.2f} Newton iterations/step" if newton is not None else ""
-        print(f"{name:17s} forward: {min(walls[name]):.3f} s, {steps} steps, {us[name]:.1f} us/step{iters}")
+        print(f"{name:19s} forward: {min(walls[name]):.3f} s, {steps} steps, {us[name]:.1f} us/step{iters}")
     for name, rows in grads.items():
         fwd, grad = min(r[0] for r in rows), min(r[1] for r in rows)
-        print(f"{name:17s} gradient {grad:.3f} s / forward {fwd:.3f} s = {grad / fwd:.2f}")
-    for name in ("newmark compiled", "newmark extrap.", "newmark python"):
+        print(f"{name:19s} gradient {grad:.3f} s / forward {fwd:.3f} s = {grad / fwd:.2f}")
+    for name in (*compiled_newmark, "newmark python"):
         ratio = us[name] / us["verlet compiled"]
         print(f"{name} step / verlet step = {ratio:.2f} (goal <= {GOAL:g})")
     print(f"newmark python step / compiled step = {us['newmark python'] / us['newmark compiled']:.2f}")
     force = 1e6 * mid_run_force(rps["newmark compiled"], args.repeat) / us["verlet compiled"]
     print(f"force pass at the mid-run state = {force:.2f} Verlet steps")
-    for name in ("newmark compiled", "newmark extrap."):
-        evaluations = 1.0 + facts[name][1] / facts[name][0]
+    for name in compiled_newmark:
+        evaluations = evaluations_per_step(rps[name], *cases[name][2:])
         print(f"{name} floor: {evaluations:.2f} force evaluations/step = {evaluations * force:.2f} Verlet steps")
 
 

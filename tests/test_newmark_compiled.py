@@ -64,12 +64,15 @@ def _assert_same_states(fast, slow):
     assert fast.newton_iterations == slow.newton_iterations > 0
 
 
+@pytest.mark.parametrize("stop", ["residual", "predicted"])
 @pytest.mark.parametrize("guess", ["previous", "extrapolated"])
 @pytest.mark.parametrize("scene", list(SCENES))
-def test_compiled_newmark_is_bitwise_the_python_loop(scene, guess):
+def test_compiled_newmark_is_bitwise_the_python_loop(scene, guess, stop):
+    """With ``stop="predicted"`` the blocks whose rows were accepted unevaluated carry no potential
+    energy: the drift then comes from ``System.potential_energies`` of the rows."""
     sc = SCENES[scene]()[0]
     assert make_integrator("newmark").blocked(System(sc)), "the Hertz elements step Newmark compiled"
-    fast, slow = _runs(sc, guess=guess)
+    fast, slow = _runs(sc, guess=guess, stop=stop)
     _assert_same_states(fast, slow)
     # the block energy sums are ordered differently: round-off only
     assert abs(fast.energy_drift - slow.energy_drift) <= 1e-9 * slow.energy_drift + 1e-15
@@ -101,6 +104,81 @@ def test_the_extrapolated_guess_saves_iterations_and_converges_to_the_same_state
     for f in ("u", "v"):
         ref = getattr(old.final_state, f)
         assert np.abs(getattr(new.final_state, f) - ref).max() <= 1e-8 * np.abs(ref).max(), f
+
+
+@pytest.mark.parametrize("guess", ["previous", "extrapolated"])
+@pytest.mark.parametrize("scene", ["chain", "hex"])
+def test_the_predicted_stop_saves_the_evaluation_that_shows_convergence(scene, guess):
+    """``stop="predicted"`` accepts the next iterate once ``theta |R_k| <= tol / 2``: about one force
+    evaluation fewer a step, the accepted residuals (evaluated afresh here) still at the tolerance
+    (at most a few times it, on few steps: an estimate), and the states those of the residual stop
+    to the tolerance's order."""
+    sc = SCENES[scene]()[0]
+    runs, steps = {}, {}
+    for stop in ("residual", "predicted"):
+        integ = make_integrator("newmark", guess=guess, stop=stop, compiled=False)
+        integ.newton_log = []  # (force evaluations, |R| / tol of the accepted iterate) per step
+        runs[stop] = simulate(sc, T_END, "newmark", DT_N, integrator_instance=integ)
+        steps[stop] = np.array(integ.newton_log)
+    n = len(steps["residual"])
+    assert n == runs["residual"].steps
+    saved = (steps["residual"][:, 0].sum() - steps["predicted"][:, 0].sum()) / n
+    assert saved >= 0.5, saved
+    assert steps["residual"][:, 1].max() <= 1.0  # the residual stop: every accepted iterate evaluated
+    above = steps["predicted"][:, 1] > 1.0
+    assert above.mean() <= 0.1 and steps["predicted"][:, 1].max() <= 5.0, (above.mean(), steps["predicted"][:, 1].max())
+    for f in ("u", "v"):
+        ref = getattr(runs["residual"].final_state, f)
+        assert np.abs(getattr(runs["predicted"].final_state, f) - ref).max() <= 1e-8 * np.abs(ref).max(), f
+
+
+def test_rows_accepted_unevaluated_have_a_nan_energy_that_the_drift_computes():
+    """The compiled loop leaves NaN in ``pe`` where it accepted a state unevaluated; the energy
+    drift computes those rows' energies (``System.potential_energies``) and comes out the drift of
+    the Python loop, which evaluates every state's energy itself."""
+    from topopt_gran.solve.observers import Observer
+
+    class NaNRows(Observer):
+        def start(self, system, n_steps, dt):
+            super().start(system, n_steps, dt)
+            self.rows = self.unknown = 0
+
+        def record(self, n, state):  # step 0
+            self.rows += 1
+
+        def record_block(self, blk):
+            self.rows += len(blk)
+            self.unknown += int(np.isnan(blk.pe).sum())
+
+        def result(self):
+            return {}
+
+    sc = precompressed_chain()[0]
+    seen = NaNRows()
+    fast = simulate(sc, T_END, "newmark", DT_N, observers=[seen], integrator_options={"stop": "predicted"})
+    slow = simulate(sc, T_END, "newmark", DT_N, integrator_options={"stop": "predicted", "compiled": False})
+    assert seen.rows == fast.steps + 1 and 0.5 * seen.rows < seen.unknown < seen.rows
+    assert abs(fast.energy_drift - slow.energy_drift) <= 1e-9 * slow.energy_drift
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -1.0, 0, 1e300, None, True, "Predicted", "", ("predicted",)])
+def test_a_bad_newton_stop_is_refused_with_the_choices(bad):
+    with pytest.raises(InputError, match=r"stop=.*use residual .* or predicted"):
+        make_integrator("newmark", stop=bad)
+
+
+def test_potential_energies_of_rows_are_the_per_state_sums():
+    """``System.potential_energies`` (the fused compiled force's energy of each row) against the
+    element energies summed state by state, on a compressed chain's states."""
+    sc = precompressed_chain()[0]
+    system = System(sc)
+    run = simulate(sc, T_END, "newmark", DT_N, observers=[], system=system, energy_drift=False)
+    rng = np.random.default_rng(0)
+    U = run.final_state.u + rng.normal(0.0, 1e-8, (5, system.ndof)) * system.free
+    pe = system.potential_energies(U)
+    ref = np.array([float(sum(e.sum() for e in system.element_energies(u))) for u in U])
+    assert ref.min() > 0
+    np.testing.assert_allclose(pe, ref, rtol=1e-12, atol=0.0)
 
 
 def test_with_the_extrapolated_guess_checkpointed_gradients_agree_to_the_newton_tolerance(monkeypatch):
@@ -175,11 +253,13 @@ def test_rows_cg_cannot_solve_go_to_cholmod(monkeypatch):
     assert np.abs(fast - slow).max() <= 1e-10 * np.abs(slow).max()  # CHOLMOD against CG: round-off
 
 
-@pytest.mark.parametrize("guess", ["previous", "extrapolated"])
-def test_compiled_newmark_gradient_matches_central_differences_on_restricted_dofs(guess, monkeypatch):
+@pytest.mark.parametrize("guess, stop", [("previous", "residual"), ("extrapolated", "residual"),
+                                         ("previous", "predicted"), ("extrapolated", "predicted")])
+def test_compiled_newmark_gradient_matches_central_differences_on_restricted_dofs(guess, stop, monkeypatch):
     # the reduced problem takes no integrator options: its integrator is configured from the registered one
     monkeypatch.setattr(integrators.get("newmark"), "guess", guess)
-    assert make_integrator("newmark").guess == guess
+    monkeypatch.setattr(integrators.get("newmark"), "stop", stop)
+    assert (make_integrator("newmark").guess, make_integrator("newmark").stop) == (guess, stop)
     rp = reduced(*chain_x_only(), "newmark", "pnorm", "energy")
     err, g = fd_check(rp, rp.x0)
     assert np.abs(g).max() > 0

@@ -24,7 +24,7 @@ from numba import njit
 
 from topopt_gran.model.element import PROPS, ElementGroup, ElementType, get_element_type
 from topopt_gran.model.scene import ParticleProps, Scene
-from topopt_gran.solve.compiled import compile_system
+from topopt_gran.solve.compiled import compile_system, potential_rows_loop
 
 
 @dataclass
@@ -196,6 +196,16 @@ class System:
         if cached is not None and cached[0] is u:
             return cached[1]
         return float(sum(e.sum() for e in self.element_energies(u)))
+
+    def potential_energies(self, U: np.ndarray) -> np.ndarray:
+        """Total potential energy of each row of ``U`` (``(B, ndof)``), by the fused compiled force
+        where every element type has one (the value a compiled loop keeps), else row by row."""
+        cs = self.compiled
+        if cs is None:
+            return np.array([self.potential_energy(u) for u in U], dtype=float)
+        PE = np.empty(U.shape[0])
+        potential_rows_loop(cs)(np.ascontiguousarray(U, dtype=float), cs.datas, np.zeros((self.n, self.dim)), PE)
+        return PE
 
     def kinetic_energy(self, v: np.ndarray) -> float:
         return float(0.5 * np.dot(self.M, v * v))

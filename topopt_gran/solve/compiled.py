@@ -370,6 +370,20 @@ def loop_factory(*templates):
     return get
 
 
+def potential_rows(U, datas, out, PE):
+    """``PE[r]``: the potential energy of row r of ``U`` as the fused force returns it (the forces
+    themselves are discarded: ``out`` comes in zeroed and is left so). A template, as the loops'."""
+    f = out.reshape(out.shape[0] * out.shape[1])
+    for r in range(U.shape[0]):
+        PE[r] = force(U[r].reshape(out.shape), datas, out)
+        for i in range(f.shape[0]):
+            f[i] = 0.0
+
+
+#: ``System.potential_energies``: the rows of a block whose loop kept no potential energy
+potential_rows_loop = loop_factory(potential_rows)
+
+
 def _guarded(loop, kernels: KernelSet):
     def call(*args):
         try:

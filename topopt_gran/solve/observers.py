@@ -88,10 +88,15 @@ class EnergyDrift(Observer):
         self.max_dev = max(self.max_dev, abs(E - self.E0))
 
     def record_block(self, blk):
-        if blk.pe is None or self.system.velocity_dependent:  # no block energies, or a dissipated work to add
+        if self.system.velocity_dependent:  # a dissipated work to add, row by row
             super().record_block(blk)
             return
-        E = 0.5 * (blk.v * blk.v) @ self.system.M + blk.pe
+        pe = blk.pe
+        unknown = np.ones(len(blk), dtype=bool) if pe is None else np.isnan(pe)  # rows the loop did not evaluate
+        if unknown.any():
+            pe = np.array(pe if pe is not None else np.empty(len(blk)), dtype=float)
+            pe[unknown] = self.system.potential_energies(blk.u[unknown])
+        E = 0.5 * (blk.v * blk.v) @ self.system.M + pe
         if self.E0 is None:
             self.E0 = float(E[0])
         self.max_dev = max(self.max_dev, float(np.abs(E - self.E0).max()))

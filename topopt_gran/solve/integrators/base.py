@@ -40,7 +40,8 @@ class Block:
     What a compiled time loop hands the observers in one go. The arrays may be
     buffers the run reuses for its next block: an observer that keeps states
     copies them (as it would a ``State``). ``pe`` is the potential energy of
-    each row, computed with the force (None if unknown).
+    each row, computed with the force (None if unknown; NaN in a row whose state the loop accepted
+    without evaluating its force: Newmark's ``stop="predicted"``).
     """
 
     n0: int

@@ -80,6 +80,16 @@ class NewmarkFamily(Integrator):
     checkpointed segment's recomputation). Both converge to the same tolerance; the
     extrapolation saves about one diagonal iteration a step (docs/solvers.md).
 
+    ``stop``: when the diagonal Newton accepts an iterate: ``"residual"`` (default) evaluates the
+    residual of every iterate and accepts the first within the tolerance; ``"predicted"`` also
+    accepts the next iterate without evaluating it, once the last contraction ``theta = |R_k| /
+    |R_(k-1)|`` predicts ``theta |R_k| <= PREDICTED_MARGIN * tol`` (the stopping rule of
+    simplified Newton in implicit Runge-Kutta codes). That saves the evaluation that only shows
+    convergence, one of a step's 3-4 force evaluations. The accepted residual is then estimated,
+    not evaluated: on the sample problems it ended above the tolerance in 0-8 % of the steps, by at
+    most 4.2x (docs/solvers.md, "The predicted stop"). The compiled loop then has no potential
+    energy for those rows; an observer that needs it computes it from the states.
+
     ``compiled``: step in compiled blocks when every element type has compiled kernels
     (``integrators/explicit.py``, implicit with the diagonal Newton:
     ``integrators/newmark_compiled.py``; the same states); ``False`` keeps the Python step
@@ -98,11 +108,16 @@ class NewmarkFamily(Integrator):
 
     NEWTON_MODES = ("diagonal", "full", "modified")
     GUESSES = ("previous", "extrapolated")
-    OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled", "guess", "threads")
+    STOPS = ("residual", "predicted")
+    #: ``stop="predicted"`` accepts the next iterate once ``theta |R_k| <= PREDICTED_MARGIN * tol``
+    #: (a factor 2 below the tolerance: on the sample problems' scenes, 1 keeps 2-3x more iterates
+    #: whose residual ends above it; docs/solvers.md)
+    PREDICTED_MARGIN = 0.5
+    OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled", "guess", "stop", "threads")
 
     def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
                  max_iter=30, newton="diagonal", compiled=True, default_dt=1e-6, stability_constant=None,
-                 cost_per_particle_step_s=None, guess="previous", threads=1):
+                 cost_per_particle_step_s=None, guess="previous", threads=1, stop="residual"):
         self.beta, self.gamma, self.name = float(beta), float(gamma), name
         self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
         if newton not in self.NEWTON_MODES:
@@ -112,6 +127,10 @@ class NewmarkFamily(Integrator):
             raise InputError(f"guess={guess!r}: use previous (Newton starts a_(n+1) at a_n) or extrapolated "
                              "(at the quadratic extrapolation of the last three accelerations)")
         self.guess = guess
+        if not isinstance(stop, str) or stop not in self.STOPS:
+            raise InputError(f"stop={stop!r}: use residual (Newton accepts an iterate once its residual is "
+                             "within the tolerance) or predicted (also once the contraction predicts it)")
+        self.stop = stop
         self.implicit = self.beta > 0.0
         self.compiled = bool(compiled)  # step in compiled blocks where the elements (and ``newton``) allow
         self.threads = self.thread_count(threads)
@@ -120,6 +139,8 @@ class NewmarkFamily(Integrator):
         self._solver = None
         self._atol = None
         self._recent = None  # (the state returned last, the accelerations before its own, newest first)
+        #: a list to log each Python-stepped Newton solve in (``_accepted``); None: no log
+        self.newton_log = None
 
     def settings(self) -> dict:
         return {"beta": self.beta, "gamma": self.gamma, "name": self.name, "rtol": self.rtol,
@@ -127,7 +148,7 @@ class NewmarkFamily(Integrator):
                 "compiled": self.compiled, "default_dt": self.default_dt,
                 "stability_constant": self.stability_constant,
                 "cost_per_particle_step_s": self.cost_per_particle_step_s, "guess": self.guess,
-                "threads": self.threads}
+                "threads": self.threads, "stop": self.stop}
 
     def init(self, system, u0, v0) -> State:
         self._atol = None
@@ -241,10 +262,15 @@ class NewmarkFamily(Integrator):
         a, u, iterations = self._newton(system, u_p, s, dt, v_p, a_start)
         return State(s.t + dt, u, v_p + self.gamma * dt * a, a, iterations)
 
+    def predicted_margin(self) -> float:
+        """``PREDICTED_MARGIN`` with ``stop="predicted"``, else 0 (never predicted)."""
+        return self.PREDICTED_MARGIN if self.stop == "predicted" else 0.0
+
     def _newton(self, system, u_p, s: State, dt: float, v_p, a):
-        """Converged ``a_{n+1}`` from the start ``a`` (updated in place), the ``u_{n+1}`` its
-        residual was evaluated at (with velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt
-        a_{n+1}`` too), and the iterations it took."""
+        """Converged ``a_{n+1}`` from the start ``a`` (updated in place), the ``u_{n+1}`` of it
+        (where its residual was evaluated, unless ``stop="predicted"`` accepted it unevaluated;
+        with velocity-dependent elements, at ``v_{n+1} = v_p + gamma dt a_{n+1}`` too), and the
+        iterations it took."""
         c = self.beta * dt * dt
         c_v = self.gamma * dt if system.velocity_dependent else 0.0
         M = system.M
@@ -252,20 +278,25 @@ class NewmarkFamily(Integrator):
         diagonal = self.newton == "diagonal"
         factored = False
         previous = np.inf
+        margin = self.predicted_margin()
         for it in range(self.max_iter + 1):
             u = u_p + c * a
             v = v_p + c_v * a if c_v else None
             R = M * a + system.internal_force(u, v)
             rnorm = np.linalg.norm(R)
-            if rnorm <= self.rtol * np.linalg.norm(M * a) + atol:
-                return a, u, it
+            tol = self.rtol * np.linalg.norm(M * a) + atol
+            if rnorm <= tol:
+                return self._accepted(system, s, dt, v_p, a, u, it, it + 1)
             if it == self.max_iter:
                 break
             if diagonal and rnorm > 0.1 * previous:
                 diagonal = False  # contraction too slow for the diagonal Jacobian
+            predicted = diagonal and it > 0 and rnorm * (rnorm / previous) <= margin * tol
             previous = rnorm
             if diagonal:
                 a -= R / M
+                if predicted:  # theta |R| says the new iterate is within the tolerance
+                    return self._accepted(system, s, dt, v_p, a, u_p + c * a, it + 1, it + 1)
                 continue
             if self.newton != "modified" or not factored:
                 self.cholesky(system).refactor(system.tangent_data(u, c, diag=M, v=v, c_v=c_v))
@@ -278,6 +309,17 @@ class NewmarkFamily(Integrator):
             f"{worst // system.dim} (dof {worst % system.dim}). Try a smaller dt, a looser rtol "
             f"(now {self.rtol:g}), or check for near-void particles with huge stiffness-to-mass ratio."
         )
+
+    def _accepted(self, system, s: State, dt: float, v_p, a, u, iterations: int, evaluations: int):
+        """``_newton``'s ``(a, u, iterations)``. With ``newton_log`` (a list, a diagnostic) it also
+        appends ``(force evaluations, |R| / tol)`` of the step, the residual of the accepted ``a``
+        evaluated afresh (one more evaluation a step, kept out of the count)."""
+        if self.newton_log is not None:
+            v = v_p + self.gamma * dt * a if system.velocity_dependent else None
+            R = system.M * a + system.internal_force(u, v)
+            tol = self.rtol * np.linalg.norm(system.M * a) + self.newton_floor(system, s, dt)
+            self.newton_log.append((evaluations, float(np.linalg.norm(R) / tol)))
+        return a, u, iterations
 
     def solve_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
         """``K2^{-T} rhs`` exactly (to round-off), for the adjoint: ``K2 = M + beta dt^2 K(u)``, plus

@@ -113,14 +113,15 @@ def _correct(r, u, v, a, vp, c_v1, U, V, A):
 # The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
 # generated per set of element kernels, where ``force`` and ``adjoint`` are the system's fused
 # kernels, and compiled there with ``njit(nogil=True, cache=True)``. Never called as they stand.
-def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, dt, datas,
-                  out, up, vp, a0, u_alt, a_alt, R, U, V, A, PE, ITER, r0, status):
+def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, margin, dt,
+                  datas, out, up, vp, a0, u_alt, a_alt, R, U, V, A, PE, ITER, r0, status):
     """Rows ``r0 ..`` of a block from the state ``(u_in, v, a_in)``, left updated; returns the row it
     stopped at (``U.shape[0]``: all done) with ``status[0]`` saying why (``DONE``, ``FALLBACK``: the
     diagonal Newton gives up on this row, whose start is left in ``a0``; ``NONFINITE``). ``a1, a2``:
     the accelerations before ``a_in``, ``known[0]`` how many of them are (-1: the guess is
-    ``previous``). ``out`` must come in zeroed and is left so; ``u_alt, a_alt, R`` are work
-    vectors."""
+    ``previous``). ``margin > 0``: ``stop="predicted"`` (``NewmarkFamily.predicted_margin``), whose
+    rows accepted unevaluated get a NaN potential energy. ``out`` must come in zeroed and is left
+    so; ``u_alt, a_alt, R`` are work vectors."""
     n_dof = v.shape[0]
     f = out.reshape(n_dof)
     u, a, un, an = u_in, a_in, u_alt, a_alt  # the iterate and the next one, swapped per iteration
@@ -134,14 +135,19 @@ def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rto
             pe = force(u.reshape(out.shape), datas, out)
             _residual(a, f, M, free, up, c, an, un, R)
             rnorm = np.sqrt(_squares(R))
-            if rnorm <= rtol * np.sqrt(_scaled_squares(M, a)) + atol:
+            tol = rtol * np.sqrt(_scaled_squares(M, a)) + atol
+            if rnorm <= tol:
                 break
             if it == max_iter or rnorm > 0.1 * previous:  # the Python step takes over (CHOLMOD)
                 status[0] = 1  # FALLBACK (a literal: the generated module imports functions only)
                 return r
+            predicted = it > 0 and rnorm * (rnorm / previous) <= margin * tol
             previous = rnorm
             u, un, a, an = un, u, an, a
             it += 1
+            if predicted:  # accepted unevaluated: no potential energy of it
+                pe = np.nan
+                break
         norm = _correct(r, u, v, a, vp, c_v1, U, V, A)
         ITER[r] = it
         if not _kept(r, norm, pe, PE):
@@ -173,7 +179,8 @@ def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Bloc
     blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
     blk.t[:] = np.cumsum(np.concatenate([[s.t], np.full(n, dt)]))[1:]
     blk.n0 = n0 + 1
-    consts = (*_coefficients(integ, dt), integ.rtol, integ.newton_floor(system, s, dt), integ.max_iter, dt)
+    consts = (*_coefficients(integ, dt), integ.rtol, integ.newton_floor(system, s, dt), integ.max_iter,
+              integ.predicted_margin(), dt)
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
     before = integ.recent_accelerations(s)
     a12 = np.zeros((2, system.ndof))
