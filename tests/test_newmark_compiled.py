@@ -16,6 +16,7 @@ import pytest
 from topopt_gran.design import TwoPhase, parametrise
 from topopt_gran.errors import ConvergenceError, InputError
 from topopt_gran.model.problem import build_problem
+from topopt_gran.reduced.functional import ReducedProblem
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.compiled import CACHE_ENV
 from topopt_gran.solve import integrators
@@ -181,15 +182,46 @@ def test_potential_energies_of_rows_are_the_per_state_sums():
     np.testing.assert_allclose(pe, ref, rtol=1e-12, atol=0.0)
 
 
-def test_with_the_extrapolated_guess_checkpointed_gradients_agree_to_the_newton_tolerance(monkeypatch):
-    """A checkpointed segment's recomputation restarts the extrapolation at its checkpoint, so it
-    reproduces the stored states only to the Newton tolerance (the default guess: bitwise,
-    test_adjoint.py::test_checkpointed_gradient_equals_store_all)."""
-    monkeypatch.setattr(integrators.get("newmark"), "guess", "extrapolated")
+def _history_states(scene, history, compiled: bool, **options) -> dict:
+    """``step -> (u, v, a)`` as the sweep gets them from ``history`` after a Newmark run with ``options``."""
+    system = System(scene)
+    integ = make_integrator("newmark", compiled=compiled, **options)
+    n_steps = round(T_END / DT_N)
+    history.bind(system, integ, DT_N, n_steps)
+    simulate(scene, T_END, "newmark", DT_N, system=system, recorder=history, integrator_instance=integ,
+             energy_drift=False)
+    if compiled:
+        return {blk.n0 + r: (blk.u[r].copy(), blk.v[r].copy(), blk.a[r].copy())
+                for blk in history.backward_blocks() for r in range(len(blk))}
+    return {n: (s.u, s.v, s.a) for n, s in history.backward()}
+
+
+@pytest.mark.parametrize("stop", ["residual", "predicted"])
+@pytest.mark.parametrize("compiled", [True, False])
+def test_with_the_extrapolated_guess_checkpointed_segments_recompute_the_runs_states_bitwise(compiled, stop):
+    """A checkpoint keeps the two accelerations before it (``Integrator.steps_back``), and the
+    recomputation resumes the extrapolation with them: every recomputed state is the stored one."""
+    from topopt_gran.adjoint.history import Checkpointed, StoreAll
+
+    sc = precompressed_chain()[0]
+    options = {"guess": "extrapolated", "stop": stop}
+    stored = _history_states(sc, StoreAll(), compiled, **options)
+    again = _history_states(sc, Checkpointed(every=7), compiled, **options)
+    assert sorted(again) == sorted(stored) == list(range(round(T_END / DT_N) + 1))
+    for n, state in stored.items():
+        for f, x, y in zip("uva", state, again[n]):
+            np.testing.assert_array_equal(x, y, err_msg=f"step {n}, {f}")
+
+
+def test_with_the_extrapolated_guess_checkpointed_gradients_equal_store_all():
+    """As test_adjoint.py::test_checkpointed_gradient_equals_store_all for the default guess."""
     sc, param, target = hex_scene()
-    g = {h: reduced(sc, param, target, "newmark", "pnorm", "energy", history=h) for h in ("store", "checkpoint")}
-    g = {h: rp.grad(rp.x0) for h, rp in g.items()}
-    assert np.abs(g["store"] - g["checkpoint"]).max() <= 1e-8 * np.abs(g["store"]).max()
+    g = {}
+    for h in ("store", "checkpoint"):
+        rp = reduced(sc, param, target, "newmark", "pnorm", "energy", history=h)
+        rp.spec.integrator_options = {"guess": "extrapolated"}
+        g[h] = ReducedProblem(rp.problem).grad(rp.x0)
+    assert np.abs(g["store"] - g["checkpoint"]).max() <= 1e-12 * np.abs(g["store"]).max()
 
 
 def test_steps_the_diagonal_newton_gives_up_on_go_to_cholmod_with_the_same_states(monkeypatch):
@@ -255,15 +287,34 @@ def test_rows_cg_cannot_solve_go_to_cholmod(monkeypatch):
 
 @pytest.mark.parametrize("guess, stop", [("previous", "residual"), ("extrapolated", "residual"),
                                          ("previous", "predicted"), ("extrapolated", "predicted")])
-def test_compiled_newmark_gradient_matches_central_differences_on_restricted_dofs(guess, stop, monkeypatch):
-    # the reduced problem takes no integrator options: its integrator is configured from the registered one
-    monkeypatch.setattr(integrators.get("newmark"), "guess", guess)
-    monkeypatch.setattr(integrators.get("newmark"), "stop", stop)
-    assert (make_integrator("newmark").guess, make_integrator("newmark").stop) == (guess, stop)
+def test_compiled_newmark_gradient_matches_central_differences_on_restricted_dofs(guess, stop):
     rp = reduced(*chain_x_only(), "newmark", "pnorm", "energy")
+    rp.spec.integrator_options = {"guess": guess, "stop": stop}
+    rp = ReducedProblem(rp.problem)  # the options from the spec, for every run and gradient
+    assert rp.integrator_options == {"guess": guess, "stop": stop}
     err, g = fd_check(rp, rp.x0)
     assert np.abs(g).max() > 0
     assert err <= 1e-6, err
+
+
+def test_the_optimisation_specs_integrator_options_reach_every_run_and_the_fingerprint():
+    """``OptimizationSpec.integrator_options``: the forward evaluation and the run with history step
+    with them (the objective moves within the Newton tolerance, not bitwise), a bad one is refused
+    when the reduced problem is built, and a resume across a change of them is told apart."""
+    base = reduced(*chain_x_only(), "newmark", "pnorm", "energy")
+    base.spec.integrator_options = {"guess": "extrapolated", "stop": "predicted"}
+    fast = ReducedProblem(base.problem)
+    base.spec.integrator_options = {}
+    plain = ReducedProblem(base.problem)
+    x = plain.x0
+    for what in (lambda rp: rp.evaluate(x)["objective"], lambda rp: rp.f(x)):
+        a, b = what(fast), what(plain)
+        assert a != b and abs(a - b) <= 1e-8 * abs(b)
+    assert fast.fingerprint != plain.fingerprint == base.fingerprint
+    for bad in ({"stop": "never"}, {"guess": 3}, {"no_such_option": 1}):
+        base.spec.integrator_options = bad
+        with pytest.raises(InputError, match="stop=|guess=|bad option"):
+            ReducedProblem(base.problem)
 
 
 @pytest.mark.slow  # compiles the forward loop and the sweep twice, on disk and in memory (~50 s)

@@ -128,6 +128,22 @@ def test_auto_stores_what_fits_and_checkpoints_at_the_interval_of_least_memory()
     assert history.plan_history("checkpoint", ndof, n_steps, every=300) == ("checkpoint", 300)
 
 
+def test_checkpoints_that_keep_accelerations_are_planned_with_them():
+    """Newmark's extrapolated guess: each checkpoint keeps a_(n-1), a_(n-2) (``steps_back`` = 2),
+    counted in the plan; its interval of least memory is again the brute-force minimum."""
+    ndof, n_steps, back = 1524, 30000, 2
+    k = history.checkpoint_interval(ndof, n_steps, back)
+    memory = [history.checkpointed_bytes(ndof, n_steps, j, back) for j in range(1, 2000)]
+    assert abs(k - (1 + int(np.argmin(memory)))) <= 1
+    assert k > history.checkpoint_interval(ndof, n_steps)  # dearer checkpoints: fewer of them
+    extra = history.checkpointed_bytes(ndof, n_steps, k, back) - history.checkpointed_bytes(ndof, n_steps, k)
+    assert extra == (n_steps // k + 1) * back * 8 * ndof
+    need = history.checkpointed_bytes(ndof, n_steps, k, back) / (1 - history.PLAN_MARGIN) / 1e6
+    with pytest.raises(InputError, match="memory_mb"):
+        history.plan_history("checkpoint", ndof, n_steps, memory_mb=0.99 * need, back=back)
+    assert history.plan_history("checkpoint", ndof, n_steps, memory_mb=1.01 * need, back=back) == ("checkpoint", k)
+
+
 def test_the_default_budget_is_a_target_and_a_given_one_a_bound():
     # 800 steps of the 200 x 200 all-sites packing: neither history fits in the default 256 MB
     ndof, n_steps = 159204, 800

@@ -48,9 +48,10 @@ class ForwardWithHistory:
         self.system = System(scene, props)
         self.response, self.dt = response, dt
         n_steps = step_count(t_end, dt)
-        self.history_kind, every = plan_history(history, self.system.ndof, n_steps, memory_mb, every)
-        self.hist = make_history(self.history_kind, every, pool=pool)
         self.integ = integrators.make_integrator(integrator, **(integrator_options or {}))
+        self.history_kind, every = plan_history(history, self.system.ndof, n_steps, memory_mb, every,
+                                                self.integ.steps_back())
+        self.hist = make_history(self.history_kind, every, pool=pool)
         self.hist.bind(self.system, self.integ, dt, n_steps)
         t0 = time.perf_counter()
         self.run = simulate(scene, t_end, integrator, dt, observers=[response, *extra_observers], system=self.system,

@@ -12,7 +12,10 @@ each block back with ``release(block)`` when done with it.
 - ``Checkpointed(every=k)``: keeps every k-th state and recomputes each
   segment forward, from its checkpoint, when the sweep reaches it (memory
   ~ N/k + 2 k states, one extra forward run). ``k = None`` picks the ``k`` of
-  least memory (``checkpoint_interval``, ~ ``sqrt(N/2)``).
+  least memory (``checkpoint_interval``, ~ ``sqrt(N/2)``). A checkpoint keeps the
+  accelerations before it that the integrator's next step reads
+  (``Integrator.steps_back``: Newmark's extrapolated guess), so the recomputed
+  states are bitwise the run's.
 - ``"auto"`` (the default of an optimisation spec): store-all while the
   states fit in the memory budget (``memory_mb``, default ``DEFAULT_MEMORY_MB``
   = 256 MB), checkpointed beyond (``plan_history``).
@@ -112,32 +115,48 @@ class Checkpointed(Recorder):
 
     def bind(self, system, integrator, dt, n_steps):
         self.system, self.integrator, self.dt = system, integrator, dt
-        self.k = self.every or checkpoint_interval(system.ndof, n_steps)
-        self.checkpoints = {}
+        self.back = integrator.steps_back()  # accelerations a checkpoint keeps besides its state
+        self.k = self.every or checkpoint_interval(system.ndof, n_steps, self.back)
+        self.checkpoints = {}  # step -> (state, the accelerations before it, newest first)
+        self._tail = []  # the last ``back`` accelerations seen, newest first
         self.last = -1
         self.max_stored = 0
 
     @property
-    def states_every(self) -> int:
-        """Only every k-th state is kept: the forward may hand over just those (``Recorder``)."""
-        return self.k
+    def states_every(self) -> int | None:
+        """Only every k-th state is kept: the forward may hand over just those (``Recorder``);
+        None if the checkpoints keep the accelerations before them too (every state is read)."""
+        return self.k if self.back == 0 else None
 
     def record(self, n, state):
         if n % self.k == 0:
-            self.checkpoints[n] = _copy(state)
+            self.checkpoints[n] = (_copy(state), list(self._tail))
+        if self.back:
+            self._tail = [state.a.copy(), *self._tail][: self.back]
         self.last = n
 
     def record_block(self, blk, copy: bool = True):
         first = -(-blk.n0 // self.k) * self.k  # first multiple of k in the block
         for n in range(first, blk.n0 + len(blk), self.k):
-            self.checkpoints[n] = _copy(blk.state(n - blk.n0))
+            r = n - blk.n0
+            self.checkpoints[n] = (_copy(blk.state(r)), self._before(blk, r))
+        if self.back:
+            self._tail = self._before(blk, len(blk))
         self.last = blk.n0 + len(blk) - 1
 
+    def _before(self, blk, r: int) -> list:
+        """Copies of the ``back`` accelerations before row ``r`` of ``blk``, newest first."""
+        rows = [blk.a[i].copy() for i in range(r - 1, max(r - 1 - self.back, -1), -1)]
+        return (rows + self._tail)[: self.back]
+
     def _segments(self):
-        """``(checkpoint step, its state, last step of the segment)``, last segment first."""
+        """``(checkpoint step, its state, last step of the segment)``, last segment first; the
+        integrator resumes at each state with the accelerations kept before it."""
         end = self.last
         for c in sorted(self.checkpoints, reverse=True):
-            yield c, self.checkpoints.pop(c), end
+            state, before = self.checkpoints.pop(c)
+            self.integrator.resume(state, before)
+            yield c, state, end
             end = c - 1
 
     def backward(self):
@@ -145,7 +164,7 @@ class Checkpointed(Recorder):
             seg = [state]
             for _ in range(c, end):
                 seg.append(self.integrator.step(self.system, seg[-1], self.dt))
-            self.max_stored = max(self.max_stored, len(seg) + len(self.checkpoints))
+            self.max_stored = max(self.max_stored, len(seg) + len(self.checkpoints) * (3 + self.back) // 3)
             for i in range(len(seg) - 1, -1, -1):
                 yield c + i, seg[i]
 
@@ -164,7 +183,7 @@ class Checkpointed(Recorder):
             seg.n0, seg.t[0], seg.u[0], seg.v[0], seg.a[0], seg.pe[0] = c, state.t, state.u, state.v, state.a, np.nan
             if end > c:
                 self.integrator.step_block(self.system, state, self.dt, end - c, seg.rows(1, end - c + 1), n0=c)
-            self.max_stored = max(self.max_stored, n_buffers * self.k + len(self.checkpoints))
+            self.max_stored = max(self.max_stored, n_buffers * self.k + len(self.checkpoints) * (3 + self.back) // 3)
             if n_buffers == 1:
                 yield seg
                 free.put(buf)  # asked for the next: the consumer is done with this one
@@ -228,29 +247,36 @@ def _row_bytes(ndof: int) -> int:
     return 8 * (3 * ndof + 2)
 
 
-def checkpointed_bytes(ndof: int, n_steps: int, every: int) -> int:
-    """Memory of a checkpointed history with interval ``every``: the checkpoints, the sweep's
-    recomputation buffers, and the block the forward run writes its rows into."""
-    checkpoints = (n_steps // every + 1) * stored_bytes(ndof, 0)
+def _checkpoint_bytes(ndof: int, back: int) -> int:
+    """One checkpoint: its state (u, v, a) and the ``back`` accelerations before it."""
+    return stored_bytes(ndof, 0) + back * 8 * ndof
+
+
+def checkpointed_bytes(ndof: int, n_steps: int, every: int, back: int = 0) -> int:
+    """Memory of a checkpointed history with interval ``every``: the checkpoints (with ``back``
+    accelerations each, ``Integrator.steps_back``), the sweep's recomputation buffers, and the
+    block the forward run writes its rows into."""
+    checkpoints = (n_steps // every + 1) * _checkpoint_bytes(ndof, back)
     forward_block = min(block_rows(ndof), max(n_steps, 1)) * _row_bytes(ndof)
     return checkpoints + N_BUFFERS * every * _row_bytes(ndof) + forward_block
 
 
-def checkpoint_interval(ndof: int, n_steps: int) -> int:
+def checkpoint_interval(ndof: int, n_steps: int, back: int = 0) -> int:
     """The interval of least memory: ``N/k`` checkpoints against ``N_BUFFERS k`` rows, at
     ``k ~ sqrt(N / N_BUFFERS)``. Every interval recomputes each segment once, so the budget
     buys no speed beyond this one (a longer segment outgrows the caches: docs/adjoint.md)."""
-    k = math.sqrt(max(n_steps, 1) * stored_bytes(ndof, 0) / (N_BUFFERS * _row_bytes(ndof)))
+    k = math.sqrt(max(n_steps, 1) * _checkpoint_bytes(ndof, back) / (N_BUFFERS * _row_bytes(ndof)))
     return max(1, min(int(round(k)), max(n_steps, 1)))
 
 
 def plan_history(kind: str, ndof: int, n_steps: int, memory_mb=None,
-                 every: int | None = None) -> tuple[str, int | None]:
+                 every: int | None = None, back: int = 0) -> tuple[str, int | None]:
     """``(kind, every)`` for a run of ``n_steps`` steps of ``ndof`` dofs within ``memory_mb`` MB.
 
     ``"auto"``: store-all if its states fit, else checkpointed at the interval of least memory.
     ``"checkpoint"``: at ``every`` or that interval. ``"store"``: as asked (the budget is not
-    applied). ``memory_mb=None`` is the default budget ``DEFAULT_MEMORY_MB``, a target: a run
+    applied). ``back``: the accelerations a checkpoint keeps besides its state
+    (``Integrator.steps_back``). ``memory_mb=None`` is the default budget ``DEFAULT_MEMORY_MB``, a target: a run
     that cannot meet it gets the leaner of the two histories. A budget given is a bound: a
     checkpointed history that cannot fit in it is refused with the budget it needs."""
     given = memory_mb is not None
@@ -259,8 +285,8 @@ def plan_history(kind: str, ndof: int, n_steps: int, memory_mb=None,
     store = stored_bytes(ndof, n_steps)
     if kind == "store" or (kind == "auto" and store <= budget):
         return "store", None
-    k = every or checkpoint_interval(ndof, n_steps)
-    need = checkpointed_bytes(ndof, n_steps, k) / (1.0 - PLAN_MARGIN)
+    k = every or checkpoint_interval(ndof, n_steps, back)
+    need = checkpointed_bytes(ndof, n_steps, k, back) / (1.0 - PLAN_MARGIN)
     if need <= budget:
         return "checkpoint", k
     if not given:  # the default budget: the leaner history

@@ -56,6 +56,9 @@ class OptimizationSpec:
     peak: object = None  # () -> PeakValue
     integrator: str = "newmark"
     dt: float | None = None
+    #: the integrator's options (``make_integrator``), e.g. ``{"guess": "extrapolated", "stop": "predicted"}``
+    #: for Newmark (docs/solvers.md); every forward run and gradient of the problem steps with them
+    integrator_options: dict = field(default_factory=dict)
     history: str = "auto"  # "store", "checkpoint", or "auto" (store while it fits in 58 MB: adjoint.history)
     objective_scale: float = 1.0
     discrete_values: tuple = (None, 1.0)  # GA: (x_min, 1) unless given
@@ -98,6 +101,8 @@ class ReducedProblem:
                              f"{', '.join(integrators.names(lambda i: i.has_adjoint))}")
         self.dt = dt if dt is not None else (spec.dt if spec.dt is not None else integ.default_dt)
         self.dt = check_time("dt", self.dt, "time step")
+        self.integrator_options = dict(spec.integrator_options or {})
+        integrators.make_integrator(self.integrator, **self.integrator_options)  # a bad option: refused here
         self.history = check_history(history or spec.history)
         self.t_end = check_time("t_end", problem.t_end if t_end is None else t_end)
         n_steps = step_count(self.t_end, self.dt)  # t_end > 0, dt > 0, dt <= t_end: refused before any run
@@ -142,6 +147,8 @@ class ReducedProblem:
              "integrator": self.integrator, "dt": self.dt, "t_end": self.t_end, "n": self.n}
         if self.criterion != "objective":  # (absent for the objective: fingerprints of earlier runs hold)
             d["criterion"] = self.criterion
+        if self.integrator_options:  # (absent without: the same)
+            d["integrator_options"] = {k: repr(v) for k, v in self.integrator_options.items()}
         digest = hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
         # saved with the state: a refused resume names what differs; the defaults (not hashed) let a
         # run saved before a parameter was added continue at that parameter's default
@@ -233,7 +240,8 @@ class ReducedProblem:
         if pk is not None:
             obs.append(pk)
         run = simulate(self.scene, self.t_end if t_end is None else t_end, self.integrator, self.dt,
-                       observers=obs, props=self.props(x), energy_drift=False, preflight=False)
+                       observers=obs, props=self.props(x), energy_drift=False, preflight=False,
+                       integrator_options=self.integrator_options)
         self.n_forward += 1
         out = {"objective": resp.value() * self.spec.objective_scale + self._penalty(x),
                "response": resp.value(), "wall_time_s": run.wall_time_s}
@@ -271,7 +279,7 @@ def _forward_with_history(rp: ReducedProblem, x) -> ForwardWithHistory:
     history's buffers go round the problem's pool."""
     props = rp.props(x)
     return ForwardWithHistory(rp.scene, rp.spec.objective(), rp.t_end, rp.integrator, rp.dt, props, rp.history,
-                              pool=rp.history_pool)
+                              pool=rp.history_pool, integrator_options=rp.integrator_options)
 
 
 __all__ = ["OptimizationSpec", "ReducedProblem", "transient_gradient"]

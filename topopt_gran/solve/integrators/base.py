@@ -163,6 +163,16 @@ class Integrator:
         loop (the run then keeps whole rows)."""
         return None
 
+    def steps_back(self) -> int:
+        """How many accelerations before a state its next step reads besides the state itself
+        (Newmark's extrapolated guess: 2). A checkpoint keeps them, so that a segment recomputed
+        from it (``topopt_gran.adjoint.history``) steps as the run did."""
+        return 0
+
+    def resume(self, s: State, before: list) -> None:
+        """Step on from ``s`` (a checkpoint's copy) with the ``steps_back()`` accelerations
+        ``before`` it, newest first, as the run did from the state they came with."""
+
     #: threads of the compiled explicit loops (``integrators/explicit_threads.py``); 1: serial
     threads: int = 1
 

@@ -76,8 +76,8 @@ class NewmarkFamily(Integrator):
 
     ``guess``: where Newton starts ``a_{n+1}``: ``"previous"`` (default) at ``a_n``;
     ``"extrapolated"`` at ``3 a_n - 3 a_{n-1} + a_{n-2}`` when the run continues from the state
-    this integrator returned last (``a_n`` otherwise, e.g. the first two steps, or a
-    checkpointed segment's recomputation). Both converge to the same tolerance; the
+    this integrator returned last or was ``resume``d at (a checkpointed segment's recomputation),
+    ``a_n`` otherwise (the first two steps). Both converge to the same tolerance; the
     extrapolation saves about one diagonal iteration a step (docs/solvers.md).
 
     ``stop``: when the diagonal Newton accepts an iterate: ``"residual"`` (default) evaluates the
@@ -161,6 +161,14 @@ class NewmarkFamily(Integrator):
         if self.guess != "extrapolated" or self._recent is None or self._recent[0] is not s:
             return []
         return self._recent[1]
+
+    def steps_back(self) -> int:
+        """2 with the extrapolated guess (``a_{n-1}``, ``a_{n-2}``), else 0."""
+        return 2 if self.implicit and self.guess == "extrapolated" else 0
+
+    def resume(self, s: State, before: list) -> None:
+        """The extrapolated guess continues from ``s`` with the accelerations ``before`` it."""
+        self.remember(s, list(before))
 
     def remember(self, new: State, accelerations: list) -> None:
         """``new`` is the state returned last, ``accelerations`` the ones before its own."""
