@@ -86,7 +86,7 @@ class NewmarkFamily(Integrator):
     |R_(k-1)|`` predicts ``theta |R_k| <= PREDICTED_MARGIN * tol`` (the stopping rule of
     simplified Newton in implicit Runge-Kutta codes). That saves the evaluation that only shows
     convergence, one of a step's 3-4 force evaluations. The accepted residual is then estimated,
-    not evaluated: on the sample problems it ended above the tolerance in 0-8 % of the steps, by at
+    not evaluated: on the sample problems it ended above the tolerance in 0-8.2 % of the steps, by at
     most 4.2x (docs/solvers.md, "The predicted stop"). The compiled loop then has no potential
     energy for those rows; an observer that needs it computes it from the states.
 
@@ -110,8 +110,8 @@ class NewmarkFamily(Integrator):
     GUESSES = ("previous", "extrapolated")
     STOPS = ("residual", "predicted")
     #: ``stop="predicted"`` accepts the next iterate once ``theta |R_k| <= PREDICTED_MARGIN * tol``
-    #: (a factor 2 below the tolerance: on the sample problems' scenes, 1 keeps 2-3x more iterates
-    #: whose residual ends above it; docs/solvers.md)
+    #: (a factor 2 below the tolerance: on the sample problems, 1 let up to 24 % of the steps end
+    #: above it, 0.2 saved up to 40 % fewer evaluations; docs/solvers.md, "The predicted stop")
     PREDICTED_MARGIN = 0.5
     OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled", "guess", "stop", "threads")
 
