@@ -234,3 +234,22 @@ def test_a_checkpointed_forward_steps_in_column_blocks_and_gives_the_same_gradie
     assert np.array_equal(_flat(fast), _flat(rows)) and fast.value == rows.value
     ref = _gradient(scene, make_response(scene), integrator, history="store")
     np.testing.assert_allclose(_flat(fast), _flat(ref), rtol=0, atol=1e-12 * np.abs(_flat(ref)).max())
+
+
+def test_a_reduced_problem_runs_the_preflight_once_not_per_gradient(monkeypatch):
+    """The run's time and memory estimate and the Hertz validity warning: once when the reduced
+    problem is built, not again in its forward runs with history (as in its ``evaluate``); a single
+    ``transient_gradient`` still runs it."""
+    from topopt_gran.solve import simulate as simulate_module
+    from test_adjoint import hex_scene, reduced
+
+    calls = []
+    real = simulate_module.hertz_validity_warning
+    monkeypatch.setattr(simulate_module, "hertz_validity_warning", lambda system: calls.append(1) or real(system))
+    sc, param, target = hex_scene()
+    rp = reduced(sc, param, target, "verlet", "pnorm", "energy", t_end=2e-6)
+    for x in (rp.x0, 0.9 * rp.x0):
+        rp.f(x), rp.grad(x), rp.evaluate(x)
+    assert calls == []
+    transient_gradient(sc, energy_of_far_beads(sc), 2e-6, "verlet", DT["verlet"])
+    assert calls == [1]

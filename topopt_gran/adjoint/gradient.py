@@ -34,12 +34,13 @@ class ForwardWithHistory:
     ``pool``: a list through which store-all history lends its buffers on to the next run.
     ``sweep()`` runs the integrator's backward sweep once and frees the history. A precompressed
     scene starts from its static state at ``props`` (``static``); its gradient adds the static term
-    (``static_gradient``, kept after ``props_gradient``).
+    (``static_gradient``, kept after ``props_gradient``). ``preflight``: ``simulate``'s (the run's time
+    and memory, the Hertz validity warning); a reduced problem did it once for all its evaluations.
     """
 
     def __init__(self, scene, response, t_end, integrator: str, dt: float, props=None, history: str = "auto",
                  every: int | None = None, pool: list | None = None, extra_observers=(),
-                 integrator_options: dict | None = None, memory_mb=None):
+                 integrator_options: dict | None = None, memory_mb=None, preflight: bool = True):
         self.static = at_design(scene, props)
         if self.static is not None:
             require_linear(self.static)  # before the run: its gradient would not be exact otherwise
@@ -55,7 +56,8 @@ class ForwardWithHistory:
         self.hist.bind(self.system, self.integ, dt, n_steps)
         t0 = time.perf_counter()
         self.run = simulate(scene, t_end, integrator, dt, observers=[response, *extra_observers], system=self.system,
-                            recorder=self.hist, energy_drift=False, integrator_instance=self.integ)
+                            recorder=self.hist, energy_drift=False, integrator_instance=self.integ,
+                            preflight=preflight)
         self.forward_time_s = time.perf_counter() - t0
         self.value = response.value()
         self.adjoint_time_s = None

@@ -276,10 +276,10 @@ def check_criterion(criterion, spec: OptimizationSpec, name: str) -> str:
 
 def _forward_with_history(rp: ReducedProblem, x) -> ForwardWithHistory:
     """A forward run at ``x`` with history, whose adjoint is run on demand (``gradient()``); the
-    history's buffers go round the problem's pool."""
+    history's buffers go round the problem's pool; the preflight was the problem's, once."""
     props = rp.props(x)
     return ForwardWithHistory(rp.scene, rp.spec.objective(), rp.t_end, rp.integrator, rp.dt, props, rp.history,
-                              pool=rp.history_pool, integrator_options=rp.integrator_options)
+                              pool=rp.history_pool, integrator_options=rp.integrator_options, preflight=False)
 
 
 __all__ = ["OptimizationSpec", "ReducedProblem", "transient_gradient"]
