@@ -21,8 +21,12 @@ the `dispersion` scene with every site on). Per scene, in one run:
   ``bare`` / ``naive`` speed-up (goal >= 3);
 - ``newmark``: the compiled Newmark step (dt = 1e-6 s) in Verlet steps (goal <= 3);
 - ``gradient``: the Verlet gradient of the response (``transient_gradient``, history ``auto``)
-  over its forward run with the response (goal <= 2), and its peak traced memory (tracemalloc:
-  numpy's and Python's allocations) against the forward run's;
+  over its forward run with the response (goal <= 2), over the bare run's steps or
+  ``GRADIENT_STEPS`` (2000) if more. Both are a
+  user's one call (``simulate(scene, ...)`` for the forward): each builds its system and checks
+  the step and the run's size (its ``preflight``), which at 200 x 200 with few steps costs more
+  than the steps. And the gradient's peak traced memory (tracemalloc: numpy's and Python's
+  allocations) against the forward run's;
 - ``lammps``: LAMMPS (``pair_style granular``, Hertz, no damping; ``topopt_gran.io.lammps``, one
   rank) over ours on the same packing without walls and with exact geometry (what the export
   maps), LAMMPS's ``Loop time`` / our stepping time; null if ``lmp`` is not on PATH;
@@ -64,6 +68,9 @@ from topopt_gran.solve.integrators.base import block_rows
 from topopt_gran.solve.simulate import simulate
 
 DT = {"verlet": 5e-8, "newmark": 1e-6}
+#: the gradient column's steps at least: each call's own fixed costs (its system, the step's
+#: stability check: ~0.3 s at 200 x 200) then weigh on both runs less than the steps do
+GRADIENT_STEPS = 2000
 GOALS = {"updates/s": 5e8, "naive ratio": 3.0, "obs cost": 0.10, "newmark steps": 3.0,
          "gradient ratio": 2.0, "rate kept": 0.90, "threads": 1.7}
 
@@ -215,6 +222,14 @@ def force_pass(system, u: np.ndarray, calls: int) -> float:
     return (time.perf_counter() - t0) / calls
 
 
+def user_forward(pk, steps: int) -> float:
+    """Seconds of a user's forward call with the response: its own system, the step and preflight
+    checked (what ``transient_gradient`` does before its run too)."""
+    t0 = time.perf_counter()
+    simulate(pk.scene, steps * DT["verlet"], "verlet", DT["verlet"], observers=[response(pk)], energy_drift=False)
+    return time.perf_counter() - t0
+
+
 def gradient(system, pk, steps: int):
     """``(gradient wall time, its peak traced bytes, forward-with-response peak traced bytes)``."""
     t_end = steps * DT["verlet"]
@@ -223,7 +238,7 @@ def gradient(system, pk, steps: int):
     wall = time.perf_counter() - t0
     peaks = []
     for job in (lambda: transient_gradient(pk.scene, response(pk), t_end, "verlet", DT["verlet"]),
-                lambda: forward(system, pk.scene, steps, [response(pk)])):
+                lambda: user_forward(pk, steps)):
         tracemalloc.start()
         job()
         peaks.append(tracemalloc.get_traced_memory()[1])
@@ -262,9 +277,9 @@ def measure_scene(n: int, kind: str, args) -> dict:
         jobs["threads"] = lambda: forward(system, pk.scene, steps, threads=args.threads)
         jobs["partitioned 1"] = lambda: partitioned_run(system, pk.scene, steps, args.threads, 1)
         jobs["partitioned N"] = lambda: partitioned_run(system, pk.scene, steps, args.threads, args.threads)
-    gsteps = max(20, steps // 4)
+    gsteps = max(steps, GRADIENT_STEPS)
     if args.gradient:
-        jobs["fwd+resp"] = lambda: forward(system, pk.scene, gsteps, [response(pk)])
+        jobs["fwd+resp"] = lambda: user_forward(pk, gsteps)
         jobs["gradient"] = lambda: gradient(system, pk, gsteps)[0]
     warm_up(system, pk, args)
     u_end = _simulate(system, pk.scene, steps).final_state.u  # the state a bare run ends in
@@ -362,7 +377,8 @@ def report(rows, args):
           "rows: the loop writing every state row (recorders, whole-state observers, the gradient's "
           "recomputation) over the bare one - 1; "
           "newmark: a Newmark step (dt 1e-6) in Verlet steps; grad/fwd: Verlet gradient / "
-          "forward with the response (grad MB, fwd MB: their peak traced memory); "
+          "forward with the response, each a user's one call over the bare run's steps, at least 2000 (grad MB, fwd MB: "
+          "their peak traced memory); "
           f"threads: the bare forward on {args.threads} threads, speed-up over the default one-thread run; "
           f"scaling: the partitioned loop on {args.threads} threads over the same loop on one "
           f"(numba threading layer: {_layer()})")
