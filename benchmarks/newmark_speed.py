@@ -39,7 +39,7 @@ GOAL = 3.0  # Verlet steps per Newmark step
 def stepping(compiled, guess="previous", stop="residual"):
     """Runs inside step compiled (or in the Python loops: ``blocked`` says no) with Newton's
     ``guess`` and ``stop``, set on the registered integrator that every run's integrator is
-    configured from (the reduced problem takes no integrator options)."""
+    configured from: one switch for the forward runs and the reduced problems alike."""
     registered = integrators.get("newmark")
     blocked, default = NewmarkFamily.blocked, (registered.guess, registered.stop)
     if not compiled:

@@ -19,7 +19,11 @@ the `dispersion` scene with every site on). Per scene, in one run:
 - ``naive``: the same steps by the straightforward numba loop written below (one loop over the
   contacts with a branch and a scatter-add, the state updated in place, nothing recorded):
   ``bare`` / ``naive`` speed-up (goal >= 3);
-- ``newmark``: the compiled Newmark step (dt = 1e-6 s) in Verlet steps (goal <= 3);
+- ``newmark``: the compiled Newmark step (dt = 1e-6 s) in Verlet steps (goal <= 3), over the bare
+  run's steps / 50 or ``NEWMARK_STEPS`` (100) if more (the impact's first steps take more
+  iterations than the run's mean); ``nm fast``: the same with Newton's extrapolated start and
+  predicted stop (``integrator_options={"guess": "extrapolated", "stop": "predicted"}``,
+  docs/solvers.md);
 - ``gradient``: the Verlet gradient of the response (``transient_gradient``, history ``auto``)
   over its forward run with the response (goal <= 2), over the bare run's steps or
   ``GRADIENT_STEPS`` (2000) if more. Both are a
@@ -68,6 +72,10 @@ from topopt_gran.solve.integrators.base import block_rows
 from topopt_gran.solve.simulate import simulate
 
 DT = {"verlet": 5e-8, "newmark": 1e-6}
+#: the Newmark columns' steps at least
+NEWMARK_STEPS = 100
+#: Newton's options of the ``nm fast`` column (docs/solvers.md, "The predicted stop")
+FAST_NEWTON = {"guess": "extrapolated", "stop": "predicted"}
 #: the gradient column's steps at least: each call's own fixed costs (its system, the step's
 #: stability check: ~0.3 s at 200 x 200) then weigh on both runs less than the steps do
 GRADIENT_STEPS = 2000
@@ -254,6 +262,7 @@ def warm_up(system, pk, args):
     rows_run(system, pk.scene, 20)
     if args.newmark:
         forward(system, pk.scene, 5, integrator="newmark")
+        forward(system, pk.scene, 5, integrator="newmark", **FAST_NEWTON)
     if args.gradient:
         transient_gradient(pk.scene, response(pk), 20 * DT["verlet"], "verlet", DT["verlet"])
     if args.threads > 1:
@@ -270,9 +279,10 @@ def measure_scene(n: int, kind: str, args) -> dict:
             "obs": lambda: forward(system, pk.scene, steps, [response(pk)]),
             "rows": lambda: rows_run(system, pk.scene, steps),
             "naive": lambda: naive_run(system, pk.scene, steps)}
-    nm_steps = max(5, steps // 50)
+    nm_steps = max(NEWMARK_STEPS, steps // 50)
     if args.newmark:
         jobs["newmark"] = lambda: forward(system, pk.scene, nm_steps, integrator="newmark")
+        jobs["nm fast"] = lambda: forward(system, pk.scene, nm_steps, integrator="newmark", **FAST_NEWTON)
     if args.threads > 1:
         jobs["threads"] = lambda: forward(system, pk.scene, steps, threads=args.threads)
         jobs["partitioned 1"] = lambda: partitioned_run(system, pk.scene, steps, args.threads, 1)
@@ -304,6 +314,7 @@ def measure_scene(n: int, kind: str, args) -> dict:
     row["rows cost"] = best["rows"] / best["bare"] - 1.0
     if args.newmark:
         row["newmark steps"] = (best["newmark"] / nm_steps) / (best["bare"] / steps)
+        row["fast newmark steps"] = (best["nm fast"] / nm_steps) / (best["bare"] / steps)
     if args.threads > 1:
         row["threads"] = best["bare"] / best["threads"]
         row["scaling"] = best["partitioned 1"] / best["partitioned N"]
@@ -358,7 +369,7 @@ def report(rows, args):
     print(f"explicit speed, minimum of {args.repeat} rounds; load average at the start: "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     head = (f"{'scene':>12} {'bodies':>7} {'contacts':>8} {'steps':>6} {'us/step':>8} {'part-st/s':>9} "
-            f"{'updates/s':>9} {'force us':>8} {'vs naive':>8} {'obs cost':>8} {'rows':>6} {'newmark':>7} {'grad/fwd':>8} "
+            f"{'updates/s':>9} {'force us':>8} {'vs naive':>8} {'obs cost':>8} {'rows':>6} {'newmark':>7} {'nm fast':>7} {'grad/fwd':>8} "
             f"{'grad MB':>7} {'fwd MB':>6} {'lammps':>6} {'threads':>7} {'scaling':>7}")
     print(head)
     for r in rows:
@@ -366,7 +377,7 @@ def report(rows, args):
             return format(r[key], fmt) if key in r else "-"
         print(f"{str(r['n']) + 'x' + str(r['n']) + ' ' + r['kind']:>12} {r['bodies']:>7} {r['contacts']:>8} "
               f"{r['steps']:>6} {r['bare us/step']:>8.2f} {r['particle-steps/s']:>9.3g} {r['updates/s']:>9.3g} "
-              f"{r['force us']:>8.2f} {r['naive ratio']:>8.2f} {100 * r['obs cost']:>7.1f}% {100 * r['rows cost']:>5.0f}% {opt('newmark steps', '7.2f'):>7} "
+              f"{r['force us']:>8.2f} {r['naive ratio']:>8.2f} {100 * r['obs cost']:>7.1f}% {100 * r['rows cost']:>5.0f}% {opt('newmark steps', '7.2f'):>7} {opt('fast newmark steps', '7.2f'):>7} "
               f"{opt('gradient ratio', '8.2f'):>8} {opt('gradient MB', '7.1f'):>7} {opt('forward MB', '6.1f'):>6} "
               f"{'null' if r['lammps'] is None else format(r['lammps'], '.2f'):>6} {opt('threads', '7.2f'):>7} "
               f"{opt('scaling', '7.2f'):>7}")
@@ -376,7 +387,8 @@ def report(rows, args):
           "extra time, the median over the rounds of (run with it / bare run of the same round - 1); "
           "rows: the loop writing every state row (recorders, whole-state observers, the gradient's "
           "recomputation) over the bare one - 1; "
-          "newmark: a Newmark step (dt 1e-6) in Verlet steps; grad/fwd: Verlet gradient / "
+          "newmark: a Newmark step (dt 1e-6) in Verlet steps; nm fast: the same with guess=extrapolated, "
+          "stop=predicted; grad/fwd: Verlet gradient / "
           "forward with the response, each a user's one call over the bare run's steps, at least 2000 (grad MB, fwd MB: "
           "their peak traced memory); "
           f"threads: the bare forward on {args.threads} threads, speed-up over the default one-thread run; "
@@ -415,6 +427,8 @@ def _goals(rows, args):
     if all("newmark steps" in r for r in rows):
         checks.append(("Newmark step <= 3 Verlet steps", max(r["newmark steps"] for r in rows),
                        GOALS["newmark steps"], False))
+        checks.append(("Newmark step <= 3 Verlet steps, extrapolated start and predicted stop",
+                       max(r["fast newmark steps"] for r in rows), GOALS["newmark steps"], False))
     if all("gradient ratio" in r for r in rows):
         checks.append(("Verlet gradient <= 2x forward", max(r["gradient ratio"] for r in rows),
                        GOALS["gradient ratio"], False))
