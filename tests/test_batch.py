@@ -72,6 +72,14 @@ def test_spec_rebuilds_the_same_problem_once_per_process():
     again = ProblemSpec.from_reduced(rp)
     assert again.build().fingerprint == rp.fingerprint
     assert hash(again) == hash(ProblemSpec.from_reduced(rp))
+    # the integrator's options travel with the spec (a worker steps as the run does) and key it
+    fast = ProblemSpec("hex_min_end", {"k": 3}, t_end=5e-4, integrator_options=(("guess", "extrapolated"),))
+    rebuilt = fast.build()
+    assert rebuilt.integrator_options == {"guess": "extrapolated"}
+    shipped = ProblemSpec.from_reduced(rebuilt)
+    assert shipped.integrator_options == (("guess", "extrapolated"),)
+    assert shipped.build().fingerprint == rebuilt.fingerprint
+    assert fast.key() != SPEC.key() and rebuilt.fingerprint != rp.fingerprint
     with pytest.raises(InputError, match="executor"):
         resolve_executor("threads", None)
     with pytest.raises(InputError, match="only used by the dask"):

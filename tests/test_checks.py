@@ -198,6 +198,56 @@ def test_every_bad_flag_value_is_refused(base, flag, values, tmp_path):
     assert not (tmp_path / "never").exists()
 
 
+# every Newmark option x {nan, inf, negative, zero, huge, wrong type}, on both commands that run transients
+BAD_NEWTON = {"rtol": ["nan", "inf", "-1e-10", "0", "1e300", "abc", "true"],
+              "atol_factor": ["nan", "inf", "-1e-14", "1e300", "abc", "true"],
+              "max_iter": ["nan", "inf", "-1", "0", "1000000000", "2.5", "abc", "true"],
+              "guess": ["nan", "-1", "0", "abc", "true", "[1]"],
+              "stop": ["nan", "-1", "0", "abc", "true", "[1]"],
+              "newton": ["0", "abc", "true"],
+              "compiled": ["0", "1", "abc"],
+              "threads": ["2"],  # Newmark steps on one thread
+              "no_such_option": ["1"]}
+INTEGRATOR_OPTION_RUNS = [["simulate", "chain_1d", "--set", "n=5"],
+                          ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "bga", "--out", OUT]]
+
+
+@pytest.mark.parametrize("base", INTEGRATOR_OPTION_RUNS, ids=["simulate", "optimize"])
+def test_every_bad_integrator_option_is_refused_before_any_run(base, tmp_path):
+    argv = [a.format(tmp=tmp_path) for a in base]
+    for key, values in BAD_NEWTON.items():
+        for value in values:
+            rc, msg = cli([*argv, "--integrator-option", f"{key}={value}"])
+            assert rc == 2 and "Traceback" not in msg and len(msg.strip().splitlines()) == 1, (key, value, msg)
+            assert key in msg, (key, value, msg)
+    rc, msg = cli([*argv, "--integrator-option", "stop"])  # no '='
+    assert rc == 2 and "--integrator-option" in msg, msg
+    assert not (tmp_path / "never").exists()
+
+
+def test_integrator_options_reach_the_run(tmp_path):
+    """``--integrator-option guess=extrapolated --integrator-option stop=predicted``: fewer Newton
+    iterations, the same transient to the Newton tolerance."""
+    base = ["simulate", "chain_1d", "--set", "n=8"]
+    plain, _ = run_json(base, tmp_path)
+    fast, _ = run_json([*base, "--integrator-option", "guess=extrapolated", "--integrator-option", "stop=predicted"],
+                       tmp_path)
+    assert fast["newton_iterations"] < 0.9 * plain["newton_iterations"]
+    for key in ("wave_speed", "peak_force", "energy_drift"):
+        assert fast[key] == pytest.approx(plain[key], rel=1e-6), key
+
+
+def test_an_optimisation_records_its_integrator_options_and_resumes_only_under_them(tmp_path):
+    out = tmp_path / "run"
+    base = ["optimize", "hex_min_end", "--set", "k=3", "--optimizer", "bga", "--population", "4", "--seed", "1",
+            "--out", str(out), "--quiet"]
+    rc, msg = cli([*base, "--max-iter", "1", "--integrator-option", "guess=extrapolated"])
+    assert rc == 0, msg
+    assert json.loads((out / "result.json").read_text())["integrator_options"] == {"guess": "extrapolated"}
+    rc, msg = cli([*base, "--max-iter", "2", "--resume"])  # the options left out: another problem
+    assert rc == 2 and "integrator_options.guess" in msg, msg
+
+
 # ------------------------------------------------------------------ results that were not computed
 def run_json(argv: list[str], tmp_path: Path) -> tuple[dict, str]:
     out = tmp_path / "out.json"

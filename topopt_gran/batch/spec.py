@@ -17,7 +17,8 @@ class ProblemSpec:
     """What a worker needs to rebuild a reduced problem: cheap to ship, rebuilt once per process.
 
     ``overrides`` maps problem parameters to values (or ``--set`` strings);
-    ``integrator``, ``dt``, ``history``, ``t_end``, ``criterion``: ``None`` = the problem's.
+    ``integrator``, ``dt``, ``history``, ``t_end``, ``criterion``: ``None`` = the problem's;
+    ``integrator_options``: ``(key, value)`` pairs over the problem's own.
     """
 
     name_or_path: str
@@ -27,6 +28,7 @@ class ProblemSpec:
     history: str | None = None
     t_end: float | None = None
     criterion: str | None = None
+    integrator_options: tuple = ()
 
     def __hash__(self):
         return hash(self.key())
@@ -38,13 +40,15 @@ class ProblemSpec:
             path = os.path.abspath(path)
         return json.dumps([path, sorted((str(k), repr(v)) for k, v in self.overrides.items()),
                            self.integrator, None if self.dt is None else repr(float(self.dt)), self.history,
-                           None if self.t_end is None else repr(float(self.t_end)), self.criterion])
+                           None if self.t_end is None else repr(float(self.t_end)), self.criterion,
+                           [(str(k), repr(v)) for k, v in self.integrator_options]])
 
     def build(self) -> ReducedProblem:
         """A fresh :class:`ReducedProblem` (not cached; see :func:`problem_for`)."""
         prob = build_problem(self.name_or_path, dict(self.overrides))
         return ReducedProblem(prob, integrator=self.integrator, dt=self.dt, history=self.history,
-                              t_end=self.t_end, criterion=self.criterion)
+                              t_end=self.t_end, criterion=self.criterion,
+                              integrator_options=dict(self.integrator_options))
 
     @classmethod
     def from_reduced(cls, rp, name_or_path: str | None = None) -> "ProblemSpec":
@@ -58,7 +62,7 @@ class ProblemSpec:
             raise InputError(f"problem {name!r} is not a registered problem; give name_or_path (the module "
                              "file it was built from) so that workers can rebuild it")
         return cls(name, dict(rp.problem.params), rp.integrator, float(rp.dt), rp.history, float(rp.t_end),
-                   rp.criterion)
+                   rp.criterion, tuple(sorted(rp.integrator_options.items())))
 
 
 #: spec key -> ReducedProblem, per process (a worker rebuilds a problem once)

@@ -64,7 +64,7 @@ def _warm_problem(spec: ProblemSpec, gradients: bool) -> None:
     rp.evaluate(rp.x0, t_end=2 * rp.dt)
     if gradients:
         short = ReducedProblem(rp.problem, integrator=rp.integrator, dt=rp.dt, history=rp.history,
-                               t_end=2 * rp.dt)
+                               t_end=2 * rp.dt, integrator_options=rp.integrator_options)
         short.f(short.x0)
         short.grad(short.x0)
 

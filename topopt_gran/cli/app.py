@@ -16,7 +16,7 @@ import traceback
 import warnings
 
 from topopt_gran.cli import commands as cli_commands
-from topopt_gran.cli.common import SET_HELP, add_common
+from topopt_gran.cli.common import SET_HELP, add_common, add_integrator_option
 from topopt_gran.errors import InputError, Terminated, TopoptGranError, TopoptGranWarning
 from topopt_gran.io.files import to_jsonable, write_json
 from topopt_gran.solve.integrators import names as integrator_names
@@ -138,13 +138,33 @@ def cmd_simulate(args):
     check_vtk_args(args.vtk, vtk_every, args.frames)
     prob = build_problem(args.problem, overrides)
     integrator, dt = resolve_run_settings(prob, overrides, args.integrator, args.dt, args.t_end)
+    options = _integrator_options(args.integrator_option, args.threads, integrator)
     out = run_problem(prob, integrator=integrator, dt=dt, t_end=args.t_end,
                       progress=not args.quiet, vtk_dir=args.vtk, vtk_every=vtk_every, design=args.design,
-                      frame_pictures=args.frames, integrator_options=_thread_options(args.threads, integrator))
+                      frame_pictures=args.frames, integrator_options=options)
     text = json.dumps(to_jsonable(out), indent=2)
     if args.json:
         write_json(args.json, out)
     print(text)
+
+
+def _integrator_options(items, threads: int | None, integrator: str) -> dict | None:
+    """``--integrator-option`` and ``--threads`` as the integrator's options, checked against it
+    before the run (None: neither given)."""
+    from topopt_gran.cli.common import integrator_option_values
+    from topopt_gran.solve import integrators
+
+    options = integrator_option_values(items)
+    if "threads" in options and threads is not None:
+        raise InputError("--threads and --integrator-option threads=... both set the threads; give one")
+    options.update(_thread_options(threads, integrator) or {})
+    if not options:
+        return None
+    try:
+        integrators.make_integrator(integrator, **options)
+    except InputError as exc:
+        raise InputError(f"--integrator-option: {exc}") from None
+    return options
 
 
 def _thread_options(threads: int | None, integrator: str) -> dict | None:
@@ -222,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="step the transient on N threads (verlet, rk4; one large scene on several cores: "
                         "docs/solvers.md; default: one)")
+    add_integrator_option(p)
     add_common(p)
     p.set_defaults(func=cmd_simulate)
 

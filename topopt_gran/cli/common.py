@@ -1,8 +1,32 @@
-"""What every CLI command shares: the common options and the ``--set`` help."""
+"""What every CLI command shares: the common options, the ``--set`` help, ``--integrator-option``."""
 from __future__ import annotations
+
+import json
 
 #: ``--set`` help, shared by the commands that build a problem
 SET_HELP = "override a problem parameter (repeatable; default: the problem's values, see `list`)"
+#: ``--integrator-option`` help, shared by the commands that run transients
+INTEGRATOR_OPTION_HELP = ("an option of the time integrator (repeatable), e.g. guess=extrapolated and stop=predicted "
+                          "for a faster Newmark Newton (docs/solvers.md; default: the integrator's own)")
+
+
+def json_or_text(v: str):
+    """A ``KEY=VALUE`` flag's value: JSON where it parses (numbers, true/false, lists), else the text."""
+    try:
+        return json.loads(v)
+    except json.JSONDecodeError:
+        return v
+
+
+def add_integrator_option(p) -> None:
+    p.add_argument("--integrator-option", action="append", metavar="KEY=VALUE", help=INTEGRATOR_OPTION_HELP)
+
+
+def integrator_option_values(items) -> dict:
+    """``--integrator-option KEY=VALUE`` items as a dict (values as :func:`json_or_text`)."""
+    from topopt_gran.model.problem import parse_set
+
+    return parse_set(items, "--integrator-option", json_or_text)
 
 
 def add_common(p, allow_large: bool = True, progress: bool = True) -> None:

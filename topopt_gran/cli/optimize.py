@@ -28,7 +28,7 @@ import dataclasses
 import json
 import sys
 
-from topopt_gran.cli.common import SET_HELP, add_common
+from topopt_gran.cli.common import SET_HELP, add_common, add_integrator_option, integrator_option_values, json_or_text
 from topopt_gran.errors import InputError
 from topopt_gran.io.files import to_jsonable, write_json
 from topopt_gran.io.paths import check_output_file
@@ -38,16 +38,9 @@ from topopt_gran.solve.integrators import names as integrator_names
 from topopt_gran.studies.defaults import DEFAULT_OPTIMIZER, GRADCHECK_H, GRADCHECK_TOL
 
 
-def _json_or_text(v: str):
-    try:
-        return json.loads(v)
-    except json.JSONDecodeError:
-        return v
-
-
 def parse_options(items) -> dict:
     """``--option key=value``: values parsed as JSON (numbers, true/false, lists), else kept as text."""
-    return parse_set(items, "--option", _json_or_text)
+    return parse_set(items, "--option", json_or_text)
 
 
 def verdict_line(r: dict) -> str:
@@ -90,7 +83,8 @@ def cmd_optimize(args):
     r = optimize(args.problem, optimizer, parse_set(args.set), max_iter=args.max_iter, seed=args.seed,
                  out=args.out, resume=args.resume, integrator=args.integrator, options=opts,
                  progress=not args.quiet, overwrite=args.overwrite, scheduler=args.scheduler,
-                 workers=args.workers, criterion=args.criterion, x0=args.x0)
+                 workers=args.workers, criterion=args.criterion, x0=args.x0,
+                 integrator_options=integrator_option_values(args.integrator_option))
     print(summary_text(r))
     print(f"  written: {', '.join(r['files'].values())}")
 
@@ -188,6 +182,7 @@ def register(sub):
                    help="where the GA's populations are evaluated: here (default), worker processes, a local "
                         "dask cluster, or the dask scheduler at ADDRESS")
     p.add_argument("--workers", type=int, default=None, help="workers for processes/local (default 2)")
+    add_integrator_option(p)
     add_common(p)
     p.set_defaults(func=cmd_optimize)
 

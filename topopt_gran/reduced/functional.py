@@ -86,7 +86,8 @@ class ReducedProblem:
     """``OptimizationProblem`` for ``topopt_gran.optim`` built from a Problem."""
 
     def __init__(self, problem, integrator: str | None = None, dt: float | None = None,
-                 history: str | None = None, t_end: float | None = None, criterion: str | None = None):
+                 history: str | None = None, t_end: float | None = None, criterion: str | None = None,
+                 integrator_options: dict | None = None):
         spec = problem.optimization
         if spec is None:
             raise InputError(f"problem {problem.name!r} declares no optimisation (no design or objective)")
@@ -101,7 +102,8 @@ class ReducedProblem:
                              f"{', '.join(integrators.names(lambda i: i.has_adjoint))}")
         self.dt = dt if dt is not None else (spec.dt if spec.dt is not None else integ.default_dt)
         self.dt = check_time("dt", self.dt, "time step")
-        self.integrator_options = dict(spec.integrator_options or {})
+        # the spec's, with those given here over them (``--integrator-option``)
+        self.integrator_options = {**dict(spec.integrator_options or {}), **dict(integrator_options or {})}
         integrators.make_integrator(self.integrator, **self.integrator_options)  # a bad option: refused here
         self.history = check_history(history or spec.history)
         self.t_end = check_time("t_end", problem.t_end if t_end is None else t_end)

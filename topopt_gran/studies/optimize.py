@@ -29,11 +29,12 @@ def optimize(problem: str, optimizer: str | None = None, overrides: dict | None 
              resume: bool = False, integrator: str | None = None, options: dict | None = None,
              progress: bool = True, overwrite: bool = False, pictures: bool = True, _cache: dict | None = None,
              scheduler: str | None = None, workers: int | None = None, criterion: str | None = None,
-             x0=None) -> dict:
+             x0=None, integrator_options: dict | None = None) -> dict:
     """Run ``optimizer`` (default: the one the problem recommends, ``OptimizationSpec.optimizer``,
     else :data:`DEFAULT_OPTIMIZER`) on ``problem``, write the run directory, return ``result.json``'s
     content.
 
+    ``integrator_options``: the integrator's options over the problem's (``--integrator-option``).
     ``criterion``: what the run minimises (:func:`run_criterion`). ``x0``: the start design (an
     array, a ``.npy`` file or a ``result.json``) instead of the problem's. ``_cache``: a dict shared
     between runs on the same problem (``compare``) so that the benchmark designs are simulated once.
@@ -48,7 +49,8 @@ def optimize(problem: str, optimizer: str | None = None, overrides: dict | None 
                             scheduler, workers)
     opt.check_max_iter(max_iter)
     opt.check_seed(seed)
-    rp = ReducedProblem(prob, integrator=integrator, criterion=run_criterion(prob, opt, criterion))
+    rp = ReducedProblem(prob, integrator=integrator, criterion=run_criterion(prob, opt, criterion),
+                        integrator_options=integrator_options)
     if x0 is not None:
         rp.x0 = rp.param.check(load_design(x0, rp.n))
     if getattr(opt, "needs_screen", False):

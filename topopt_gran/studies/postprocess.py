@@ -44,7 +44,7 @@ def peak_trace(rp, x, t_end: float, n_samples: int = 1000, extra_observers=()) -
     sample window), feeding ``extra_observers`` too (e.g. the VTK snapshots)."""
     trace = PeakTrace(rp.spec.peak().quantity, every=max(1, step_count(t_end, rp.dt) // n_samples))
     simulate(rp.scene, t_end, rp.integrator, rp.dt, observers=[trace, *extra_observers], props=rp.props(x),
-             energy_drift=False)
+             energy_drift=False, integrator_options=rp.integrator_options)
     return trace.result()
 
 
@@ -65,7 +65,7 @@ def over_twice_t_end(rp, x, extra_observers=()) -> dict:
     if rp.spec.peak is None:  # the run still feeds extra_observers (the VTK series)
         resp = rp.spec.objective()
         simulate(rp.scene, 2.0 * rp.t_end, rp.integrator, rp.dt, observers=[resp, *extra_observers],
-                 props=rp.props(x), energy_drift=False)
+                 props=rp.props(x), energy_drift=False, integrator_options=rp.integrator_options)
         return {"peak": None, "objective": resp.value() * rp.spec.objective_scale + rp._penalty(x)}
     return peak_trace(rp, x, 2.0 * rp.t_end, extra_observers=extra_observers)
 
@@ -95,7 +95,8 @@ def postprocess(prob, rp, opt, res, seed, cache: dict, extra_observers=()) -> di
         "problem": prob.name, "params": {k: plain(v) for k, v in prob.params.items()},
         "optimizer": opt.name, "options": opt.resume_options(), "seed": res.seed,
         "criterion": rp.criterion, "criterion_value": float(res.objective),
-        "integrator": rp.integrator, "dt": rp.dt, "t_end": rp.t_end, "n": rp.n,
+        "integrator": rp.integrator, **({"integrator_options": rp.integrator_options} if rp.integrator_options else {}),
+        "dt": rp.dt, "t_end": rp.t_end, "n": rp.n,
         "objective": float(own["objective"]),
         "x": x, "design_variables": rp.param.describe_variables(rp.scene.sites),
         "greyness": float(res.greyness), "constraint_violation": float(res.constraint_violation),

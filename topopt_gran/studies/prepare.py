@@ -55,7 +55,8 @@ def attach_screen(rp, prob, factor: float) -> None:
         raise InputError(f"--option screen_factor={factor:g}: the screening model's time step {dt:.3e} s is "
                          f"unstable for the explicit integrator {rp.integrator!r}; choose a smaller "
                          f"screen_factor or an implicit integrator ({exc})") from None
-    rp.screen = ReducedProblem(prob, integrator=rp.integrator, dt=dt, criterion=rp.criterion)
+    rp.screen = ReducedProblem(prob, integrator=rp.integrator, dt=dt, criterion=rp.criterion,
+                               integrator_options=rp.integrator_options)
     rp.screen.x0 = rp.x0.copy()  # a start given to the run (--x0) is the screen's start too
     rp.screen_cost = step_count(rp.t_end, rp.screen.dt) / step_count(rp.t_end, rp.dt)
 

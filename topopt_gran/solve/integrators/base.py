@@ -130,7 +130,8 @@ class Integrator:
         """A fresh integrator like this one with ``options`` changed (TypeError for an unknown one)."""
         for key in options:
             if key not in self.OPTIONS:
-                raise TypeError(f"{type(self).__name__}.__init__() got an unexpected keyword argument {key!r}")
+                known = ", ".join(self.OPTIONS) if self.OPTIONS else "none"
+                raise TypeError(f"{key!r} is not an option of {self.name or type(self).__name__} (its options: {known})")
         return type(self)(**{**self.settings(), **options})
 
     def settings(self) -> dict:

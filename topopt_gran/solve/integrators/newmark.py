@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from topopt_gran.checks import Param, check_arg
 from topopt_gran.errors import ConvergenceError, InputError
 from topopt_gran.solve.integrators.base import Integrator, State, acceleration
 from topopt_gran.solve.integrators.linear import CholeskySolver, pcg
@@ -114,14 +115,22 @@ class NewmarkFamily(Integrator):
     #: above it, 0.2 saved up to 40 % fewer evaluations; docs/solvers.md, "The predicted stop")
     PREDICTED_MARGIN = 0.5
     OPTIONS = ("rtol", "atol_factor", "max_iter", "newton", "compiled", "guess", "stop", "threads")
+    #: the numeric Newton options' ranges (``check_arg``): a NaN, an inf or a tolerance past them would
+    #: end every step at once or never
+    RTOL = Param("Newton's relative tolerance, |R| <= rtol |M a| + atol", low=0.0, high=1e-2, low_open=True)
+    ATOL_FACTOR = Param("Newton's floor atol as a fraction of the run's force scale", low=0.0, high=1e-3)
+    MAX_ITER = Param("Newton iterations a step at most", low=1, high=10000)
 
     def __init__(self, beta=0.25, gamma=0.5, name="newmark", rtol=1e-10, atol_factor=1e-14,
                  max_iter=30, newton="diagonal", compiled=True, default_dt=1e-6, stability_constant=None,
                  cost_per_particle_step_s=None, guess="previous", threads=1, stop="residual"):
         self.beta, self.gamma, self.name = float(beta), float(gamma), name
-        self.rtol, self.atol_factor, self.max_iter = rtol, atol_factor, int(max_iter)
-        if newton not in self.NEWTON_MODES:
-            raise ValueError(f"newton={newton!r}: use one of {', '.join(self.NEWTON_MODES)}")
+        self.rtol = check_arg("rtol", rtol, float, self.RTOL)
+        self.atol_factor = check_arg("atol_factor", atol_factor, float, self.ATOL_FACTOR)
+        self.max_iter = check_arg("max_iter", max_iter, int, self.MAX_ITER)
+        if not isinstance(newton, str) or newton not in self.NEWTON_MODES:
+            raise InputError(f"newton={newton!r}: use one of {', '.join(self.NEWTON_MODES)} (the Jacobian of "
+                             "Newton's iterations)")
         self.newton = newton
         if not isinstance(guess, str) or guess not in self.GUESSES:
             raise InputError(f"guess={guess!r}: use previous (Newton starts a_(n+1) at a_n) or extrapolated "
@@ -132,7 +141,7 @@ class NewmarkFamily(Integrator):
                              "within the tolerance) or predicted (also once the contraction predicts it)")
         self.stop = stop
         self.implicit = self.beta > 0.0
-        self.compiled = bool(compiled)  # step in compiled blocks where the elements (and ``newton``) allow
+        self.compiled = check_arg("compiled", compiled, bool)  # compiled blocks where the elements (and ``newton``) allow
         self.threads = self.thread_count(threads)
         self.default_dt, self.stability_constant = default_dt, stability_constant
         self.cost_per_particle_step_s = cost_per_particle_step_s
