@@ -233,6 +233,8 @@ def test_integrator_options_reach_the_run(tmp_path):
     fast, _ = run_json([*base, "--integrator-option", "guess=extrapolated", "--integrator-option", "stop=predicted"],
                        tmp_path)
     assert fast["newton_iterations"] < 0.9 * plain["newton_iterations"]
+    assert fast["integrator_options"] == {"guess": "extrapolated", "stop": "predicted"}
+    assert "integrator_options" not in plain
     for key in ("wave_speed", "peak_force", "energy_drift"):
         assert fast[key] == pytest.approx(plain[key], rel=1e-6), key
 

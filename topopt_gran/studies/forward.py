@@ -90,6 +90,8 @@ def run_problem(problem, integrator: str = "newmark", dt: float | None = None, t
                    observers=flat + (evaluation.observers if evaluation else []) + ([snaps] if snaps else []),
                    progress=progress, integrator_options=integrator_options, props=props)
     out = {"problem": problem.name, "params": problem.params, **run.summary()}
+    if integrator_options:  # what ran, where it is not the integrator's defaults (absent otherwise)
+        out["integrator_options"] = dict(integrator_options)
     out.update(problem.analyse(run, per_analysis))
     if evaluation is not None:
         out.update(evaluation.result())
