@@ -19,7 +19,6 @@ from topopt_gran.model.problem import build_problem
 from topopt_gran.reduced.functional import ReducedProblem
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.compiled import CACHE_ENV
-from topopt_gran.solve import integrators
 from topopt_gran.solve.integrators import make_integrator, newmark_compiled
 from topopt_gran.solve.integrators.newmark import NewmarkFamily
 from topopt_gran.solve.simulate import simulate
