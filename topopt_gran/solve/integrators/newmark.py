@@ -84,8 +84,8 @@ class NewmarkFamily(Integrator):
     ``stop``: when the diagonal Newton accepts an iterate: ``"residual"`` (default) evaluates the
     residual of every iterate and accepts the first within the tolerance; ``"predicted"`` also
     accepts the next iterate without evaluating it, once the last contraction ``theta = |R_k| /
-    |R_(k-1)|`` predicts ``theta |R_k| <= PREDICTED_MARGIN * tol`` (the stopping rule of
-    simplified Newton in implicit Runge-Kutta codes). That saves the evaluation that only shows
+    |R_(k-1)|`` predicts ``theta |R_k| <= PREDICTED_MARGIN * tol`` (a contraction-based stop, as
+    simplified Newton's in implicit Runge-Kutta codes). That saves the evaluation that only shows
     convergence, one of a step's 3-4 force evaluations. The accepted residual is then estimated,
     not evaluated: on the sample problems it ended above the tolerance in 0-8.2 % of the steps, by at
     most 4.2x (docs/solvers.md, "The predicted stop"). The compiled loop then has no potential
