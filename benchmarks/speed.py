@@ -238,20 +238,22 @@ def user_forward(pk, steps: int) -> float:
     return time.perf_counter() - t0
 
 
-def gradient(system, pk, steps: int):
-    """``(gradient wall time, its peak traced bytes, forward-with-response peak traced bytes)``."""
-    t_end = steps * DT["verlet"]
+def gradient(pk, steps: int) -> float:
+    """Seconds of a user's gradient call (``transient_gradient``) of the response."""
     t0 = time.perf_counter()
-    transient_gradient(pk.scene, response(pk), t_end, "verlet", DT["verlet"])
-    wall = time.perf_counter() - t0
+    transient_gradient(pk.scene, response(pk), steps * DT["verlet"], "verlet", DT["verlet"])
+    return time.perf_counter() - t0
+
+
+def gradient_memory(pk, steps: int) -> tuple[int, int]:
+    """Peak traced bytes of the gradient and of the forward run with the response."""
     peaks = []
-    for job in (lambda: transient_gradient(pk.scene, response(pk), t_end, "verlet", DT["verlet"]),
-                lambda: user_forward(pk, steps)):
+    for job in (lambda: gradient(pk, steps), lambda: user_forward(pk, steps)):
         tracemalloc.start()
         job()
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
-    return wall, peaks[0], peaks[1]
+    return peaks[0], peaks[1]
 
 
 def warm_up(system, pk, args):
@@ -290,7 +292,7 @@ def measure_scene(n: int, kind: str, args) -> dict:
     gsteps = max(steps, GRADIENT_STEPS)
     if args.gradient:
         jobs["fwd+resp"] = lambda: user_forward(pk, gsteps)
-        jobs["gradient"] = lambda: gradient(system, pk, gsteps)[0]
+        jobs["gradient"] = lambda: gradient(pk, gsteps)
     warm_up(system, pk, args)
     u_end = _simulate(system, pk.scene, steps).final_state.u  # the state a bare run ends in
     force_pass(system, u_end, 1)  # compile (or load) the fused force for a call from Python
@@ -321,7 +323,7 @@ def measure_scene(n: int, kind: str, args) -> dict:
         ps = explicit_threads.partitioned(system, args.threads)
         row["rest share"] = ps.n_rest / ps.n_elements
     if args.gradient:
-        _, peak_grad, peak_fwd = gradient(system, pk, gsteps)
+        peak_grad, peak_fwd = gradient_memory(pk, gsteps)
         row["gradient ratio"] = best["gradient"] / best["fwd+resp"]
         row["gradient MB"], row["forward MB"] = peak_grad / 1e6, peak_fwd / 1e6
         row["gradient steps"] = gsteps

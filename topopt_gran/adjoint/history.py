@@ -149,6 +149,10 @@ class Checkpointed(Recorder):
         rows = [blk.a[i].copy() for i in range(r - 1, max(r - 1 - self.back, -1), -1)]
         return (rows + self._tail)[: self.back]
 
+    def _checkpoint_states(self) -> int:
+        """The checkpoints kept, in states (u, v, a): each with its ``back`` accelerations."""
+        return len(self.checkpoints) * (3 + self.back) // 3
+
     def _segments(self):
         """``(checkpoint step, its state, last step of the segment)``, last segment first; the
         integrator resumes at each state with the accelerations kept before it."""
@@ -164,7 +168,7 @@ class Checkpointed(Recorder):
             seg = [state]
             for _ in range(c, end):
                 seg.append(self.integrator.step(self.system, seg[-1], self.dt))
-            self.max_stored = max(self.max_stored, len(seg) + len(self.checkpoints) * (3 + self.back) // 3)
+            self.max_stored = max(self.max_stored, len(seg) + self._checkpoint_states())
             for i in range(len(seg) - 1, -1, -1):
                 yield c + i, seg[i]
 
@@ -183,7 +187,7 @@ class Checkpointed(Recorder):
             seg.n0, seg.t[0], seg.u[0], seg.v[0], seg.a[0], seg.pe[0] = c, state.t, state.u, state.v, state.a, np.nan
             if end > c:
                 self.integrator.step_block(self.system, state, self.dt, end - c, seg.rows(1, end - c + 1), n0=c)
-            self.max_stored = max(self.max_stored, n_buffers * self.k + len(self.checkpoints) * (3 + self.back) // 3)
+            self.max_stored = max(self.max_stored, n_buffers * self.k + self._checkpoint_states())
             if n_buffers == 1:
                 yield seg
                 free.put(buf)  # asked for the next: the consumer is done with this one

@@ -91,10 +91,10 @@ class EnergyDrift(Observer):
         if self.system.velocity_dependent:  # a dissipated work to add, row by row
             super().record_block(blk)
             return
-        pe = blk.pe
-        unknown = np.ones(len(blk), dtype=bool) if pe is None else np.isnan(pe)  # rows the loop did not evaluate
+        pe = np.full(len(blk), np.nan) if blk.pe is None else blk.pe
+        unknown = np.isnan(pe)  # rows the loop did not evaluate (or a block with no energies)
         if unknown.any():
-            pe = np.array(pe if pe is not None else np.empty(len(blk)), dtype=float)
+            pe = pe.copy()
             pe[unknown] = self.system.potential_energies(blk.u[unknown])
         E = 0.5 * (blk.v * blk.v) @ self.system.M + pe
         if self.E0 is None:

@@ -299,9 +299,7 @@ class NewmarkFamily(Integrator):
         for it in range(self.max_iter + 1):
             u = u_p + c * a
             v = v_p + c_v * a if c_v else None
-            R = M * a + system.internal_force(u, v)
-            rnorm = np.linalg.norm(R)
-            tol = self.rtol * np.linalg.norm(M * a) + atol
+            R, rnorm, tol = self._residual(system, a, u, v, atol)
             if rnorm <= tol:
                 return self._accepted(system, s, dt, v_p, a, u, it, it + 1)
             if it == self.max_iter:
@@ -333,10 +331,14 @@ class NewmarkFamily(Integrator):
         evaluated afresh (one more evaluation a step, kept out of the count)."""
         if self.newton_log is not None:
             v = v_p + self.gamma * dt * a if system.velocity_dependent else None
-            R = system.M * a + system.internal_force(u, v)
-            tol = self.rtol * np.linalg.norm(system.M * a) + self.newton_floor(system, s, dt)
-            self.newton_log.append((evaluations, float(np.linalg.norm(R) / tol)))
+            _, rnorm, tol = self._residual(system, a, u, v, self.newton_floor(system, s, dt))
+            self.newton_log.append((evaluations, float(rnorm / tol)))
         return a, u, iterations
+
+    def _residual(self, system, a, u, v, atol: float):
+        """``R = M a + S(u, v)``, ``|R|`` and the tolerance ``rtol |M a| + atol`` it is held to."""
+        R = system.M * a + system.internal_force(u, v)
+        return R, np.linalg.norm(R), self.rtol * np.linalg.norm(system.M * a) + atol
 
     def solve_K2(self, system, u: np.ndarray, dt: float, rhs: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
         """``K2^{-T} rhs`` exactly (to round-off), for the adjoint: ``K2 = M + beta dt^2 K(u)``, plus
