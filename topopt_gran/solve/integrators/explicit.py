@@ -93,6 +93,20 @@ def _verlet_correct(i, v, a, f, M, free, c_v1):
 
 
 @njit(inline="always")
+def _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt):
+    """``_verlet_correct`` then ``_verlet_predict_dof`` of dof i, the same expressions on the same
+    values (so the same bits), each array read once and the new ``a_i``, ``v_i`` kept in registers:
+    LLVM cannot tell the arrays apart, so in the two-call form it reloaded what it had just stored.
+    Up to 1.3x faster a dof (``benchmarks/kernel_floor.py``, "dof pass")."""
+    ai = -(f[i] * free[i]) / M[i]
+    vi = v[i] + c_v1 * ai
+    a[i] = ai
+    u[i] = (u[i] + dt * vi) + c_a * ai
+    v[i] = vi + c_v0 * ai
+    f[i] = 0.0
+
+
+@njit(inline="always")
 def _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A):
     """Row r of the columns ``cols`` as ``_verlet_correct`` will leave them, computed beside it
     (the same expressions on the same values, so the same bits): the step's end and the next
@@ -153,8 +167,7 @@ def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
                 _verlet_correct(i, v, a, f, M, free, c_v1)
         else:  # this step's end and the next one's start in one pass over the dofs (each reads dof i only)
             for i in range(n_dof):
-                _verlet_correct(i, v, a, f, M, free, c_v1)
-                _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+                _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
 
 
 def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
@@ -176,8 +189,7 @@ def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V
                 _verlet_correct(i, v, a, f, M, free, c_v1)
         else:
             for i in range(n_dof):
-                _verlet_correct(i, v, a, f, M, free, c_v1)
-                _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+                _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
     return n_rows
 
 

@@ -32,7 +32,8 @@ from numba import njit, prange
 from topopt_gran.solve.compiled import loop_factory, partition_system
 from topopt_gran.solve.integrators.base import State
 from topopt_gran.solve.integrators.explicit import (_coefficients, _end_time, _finite, _finite_rows, _first_bad_step,
-                                                     _store_columns, _verlet_correct, _verlet_predict_dof,
+                                                     _store_columns, _verlet_correct, _verlet_end_start,
+                                                     _verlet_predict_dof,
                                                      new_block, rk4_bare, rk4_columns, rk4_stages)
 
 
@@ -60,8 +61,7 @@ def part_end(t, U, out, bounds, u, v, a, M, free, c_a, c_v0, c_v1, dt, more):
     lo, hi = np.uint64(bounds[t]), np.uint64(bounds[t + 1])
     if more:
         for i in range(lo, hi):
-            _verlet_correct(i, v, a, f, M, free, c_v1)
-            _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+            _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
     else:
         for i in range(lo, hi):
             _verlet_correct(i, v, a, f, M, free, c_v1)

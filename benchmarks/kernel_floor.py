@@ -1,0 +1,228 @@
+"""What bounds the explicit force pass on this CPU: the square root of every compressed contact (issue 18).
+
+The goal of >= 5e8 contact updates/s on one core (2 ns a contact, step included) and of >= 3x
+the straightforward loop were set for a vectorised kernel. This benchmark measures what the
+scalar kernel numba builds here costs, and why:
+
+- ``clock``: the CPU's rate from a chain of dependent double additions (3-cycle latency on this
+  AMD EPYC; the machine does not report its frequency);
+- ``sqrt``: the throughput of independent scalar square roots (``vsqrtsd``) and, beside it, of
+  the same roots in a loop LLVM vectorises (``vsqrtpd``);
+- the linearised Hertz sphere kernel itself (``elements/hertz_sphere._lin_add_force_2d``, the
+  hot loop of explicit runs) on the 20 x 20 packing with an intruder in every site, at three
+  states of its contacts: none compressed (the scene at rest), the state a `speed.py` run ends in,
+  and every contact compressed (its gaps shifted by 1e-7 m): nanoseconds and cycles per contact;
+- a two-state model, cost = open + compressed share x (compressed - open), and its prediction
+  at the run's end state (if what a compressed contact adds -- its root, force and four
+  scatters -- explains the cost, the prediction is the measurement);
+- the dof pass of a Verlet step (this step's end and the next one's start, ``explicit.py``) in its
+  two forms: ``_verlet_correct`` then ``_verlet_predict_dof`` (what the loops did to stop 28) and
+  ``_verlet_end_start`` (each array read once), compiled as the generated loops are
+  (``error_model="numpy"``), at the dof counts of `speed.py`'s scenes: ns a dof and the ratio;
+- whether the kernels LLVM builds here hold vector gathers (``vgather``) or vector roots: in the
+  hot kernel, and in a gap loop written to vectorise (structure of arrays, no scatter).
+
+    .venv/bin/python benchmarks/kernel_floor.py [--repeat 5]
+
+Every figure is the minimum over ``--repeat`` rounds.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+from numba import njit
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import speed  # noqa: E402  (the scenes and the run the end state comes from)
+
+from topopt_gran.elements.hertz_sphere import _lin_add_force_2d  # noqa: E402
+from topopt_gran.solve.integrators.explicit import (_verlet_correct, _verlet_end_start,  # noqa: E402
+                                                     _verlet_predict_dof)
+
+#: latency of a dependent double add (cycles) on AMD Zen 2/3 (Agner Fog's tables: 3 on Zen 2 and
+#: Zen 3); the clock is measured against it
+ADD_LATENCY = 3
+CHAIN = 200_000_000
+
+
+@njit
+def _add_chain(n):
+    x = 0.0
+    for _ in range(n):
+        x = x + 1e-9
+    return x
+
+
+@njit
+def _roots_scalar(s, idx, out, calls):
+    """Independent square roots through a permutation (a scatter: LLVM keeps it scalar)."""
+    for _ in range(calls):
+        for k in range(s.shape[0]):
+            q = idx[k]
+            out[q] = np.sqrt(s[q])
+
+
+@njit
+def _roots_vector(s, out, calls):
+    for _ in range(calls):
+        for k in range(s.shape[0]):
+            out[k] = np.sqrt(s[k])
+
+
+@njit
+def _gaps_soa(ux, uy, i, j, ex, ey, d, out):
+    """The gaps of every contact, structure of arrays, no scatter: the form a vectoriser takes."""
+    for k in range(i.shape[0]):
+        out[k] = d[k] + (ux[i[k]] - ux[j[k]]) * ex[k] + (uy[i[k]] - uy[j[k]]) * ey[k]
+
+
+@njit
+def _repeat_kernel(u, nodes, e, delta0, A, out, calls):
+    total = 0.0
+    for _ in range(calls):
+        out[:] = 0.0
+        total += _lin_add_force_2d(u, nodes, e, delta0, A, out)
+    return total
+
+
+@njit(error_model="numpy")
+def _dofs_two_calls(u, v, a, f, M, free, c_a, c_v0, c_v1, dt, steps):
+    for _ in range(steps):
+        for i in range(u.shape[0]):
+            _verlet_correct(i, v, a, f, M, free, c_v1)
+            _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+
+
+@njit(error_model="numpy")
+def _dofs_one_call(u, v, a, f, M, free, c_a, c_v0, c_v1, dt, steps):
+    for _ in range(steps):
+        for i in range(u.shape[0]):
+            _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+
+
+#: dofs of speed.py's scenes: 20 x 20 all sites, 50 x 50 all, 200 x 200 none, 200 x 200 all
+SCENE_DOFS = (1524, 9804, 80002, 159204)
+
+
+def dof_pass(repeat: int) -> list[tuple[int, float, float, bool]]:
+    """``(dofs, ns a dof two calls, one call, same bits)`` of the Verlet dof pass."""
+    rng = np.random.default_rng(1)
+    rows = []
+    for n in SCENE_DOFS:
+        start = [rng.random(n) for _ in range(4)]
+        M, free = rng.random(n) + 1.0, (rng.random(n) > 0.05).astype(float)
+        consts = (1e-16, 2.5e-8, 2.5e-8, 5e-8)
+        steps = max(1, int(3e7 / n))
+        out = []
+        for fn in (_dofs_two_calls, _dofs_one_call):
+            arrays = [x.copy() for x in start]
+            fn(*arrays, M, free, *consts, 3)
+            out.append(arrays)
+            t = best(lambda: timed(fn, *[x.copy() for x in start], M, free, *consts, steps), repeat)
+            out.append(1e9 * t / (steps * n))
+        same = all(np.array_equal(x, y) for x, y in zip(out[0], out[2]))
+        rows.append((n, out[1], out[3], same))
+    return rows
+
+
+def best(job, repeat: int) -> float:
+    return min(job() for _ in range(repeat))
+
+
+def timed(fn, *args) -> float:
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
+
+
+def clock_ghz(repeat: int) -> float:
+    _add_chain(10)
+    return ADD_LATENCY / (1e9 * best(lambda: timed(_add_chain, CHAIN), repeat) / CHAIN)
+
+
+def root_ns(repeat: int, n: int = 2206, calls: int = 20000) -> tuple[float, float]:
+    rng = np.random.default_rng(0)
+    s, out = rng.random(n), np.empty(n)
+    idx = rng.permutation(n).astype(np.uint32)
+    _roots_scalar(s, idx, out, 2)
+    _roots_vector(s, out, 2)
+    scalar = best(lambda: timed(_roots_scalar, s, idx, out, calls), repeat) / (n * calls)
+    vector = best(lambda: timed(_roots_vector, s, out, calls), repeat) / (n * calls)
+    return 1e9 * scalar, 1e9 * vector
+
+
+def kernel_states(repeat: int):
+    """The hot kernel at rest, at the run's end state and fully compressed: ``{name: (ns, share)}``."""
+    pk = speed.packing(20, "all")
+    system = speed.System(pk.scene)
+    steps = max(20, int(5e7 / speed.n_contacts(system)))
+    u_end = speed._simulate(system, pk.scene, steps).final_state.u.reshape(system.n, 2)
+    bg = next(bg for bg in system.groups if bg.etype.name == "hertz_sphere")
+    nodes = bg.group.nodes.astype(np.uint32)
+    e = np.ascontiguousarray(bg.group.data["e"], float)
+    d0 = bg.group.data["delta0"].astype(float)
+    A = np.ascontiguousarray(bg.params[:, 0])
+    out = np.zeros((system.n, 2))
+    calls = steps
+    states = {"open": (np.zeros_like(u_end), d0), "run end": (u_end, d0), "compressed": (np.zeros_like(u_end), d0 + 1e-7)}
+    rows = {}
+    for name, (u, d) in states.items():
+        gaps = d + np.einsum("kc,kc->k", u[nodes[:, 0]] - u[nodes[:, 1]], e)
+        _repeat_kernel(u, nodes, e, d, A, out, 2)
+        t = best(lambda: timed(_repeat_kernel, u, nodes, e, d, A, out, calls), repeat)
+        rows[name] = (1e9 * t / (calls * len(nodes)), float(np.mean(gaps > 0)))
+    return rows, (nodes, e, d0)
+
+
+def vector_instructions(data) -> dict:
+    """Counts of vector gathers and vector roots in the machine code of the hot kernel and of the
+    gap loop written to vectorise (compiled here for the signatures the runs use)."""
+    nodes, e, d0 = data
+    n = int(nodes.max()) + 1
+    ux, uy, out = np.zeros(n), np.zeros(n), np.empty(len(nodes))
+    _gaps_soa(ux, uy, nodes[:, 0].copy(), nodes[:, 1].copy(), e[:, 0].copy(), e[:, 1].copy(), d0, out)
+    fresh = njit(_lin_add_force_2d.py_func)  # the cached dispatcher has no machine code to inspect
+    fresh(np.zeros((n, 2)), nodes, e, d0, np.ones(len(nodes)), np.zeros((n, 2)))
+    counts = {}
+    for name, fn in (("hot kernel", fresh), ("gap loop (SoA)", _gaps_soa)):
+        asm = fn.inspect_asm(fn.signatures[0])
+        counts[name] = {k: asm.count(k) for k in ("vgather", "vsqrtpd", "vsqrtsd")}
+    return counts
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=5, help="rounds; the minimum counts (default 5)")
+    args = ap.parse_args()
+    ghz = clock_ghz(args.repeat)
+    scalar, vector = root_ns(args.repeat)
+    rows, data = kernel_states(args.repeat)
+    print(f"clock from a dependent add chain ({ADD_LATENCY}-cycle latency): {ghz:.2f} GHz")
+    print(f"square root, scalar vsqrtsd: {scalar:.2f} ns = {scalar * ghz:.1f} cycles each; "
+          f"vectorised vsqrtpd: {vector:.2f} ns = {vector * ghz:.1f} cycles each")
+    print("linearised Hertz sphere kernel, 20x20 all sites (2206 sphere contacts):")
+    for name, (ns, share) in rows.items():
+        print(f"  {name:10s} compressed {100 * share:5.1f}%  {ns:5.2f} ns = {ns * ghz:5.1f} cycles a contact")
+    (open_ns, _), (end_ns, end_share), (full_ns, _) = rows["open"], rows["run end"], rows["compressed"]
+    predicted = open_ns + end_share * (full_ns - open_ns)
+    print(f"  model open + share x (compressed - open) at the run's end: {predicted:.2f} ns (measured {end_ns:.2f})")
+    print(f"  a compressed contact costs {full_ns - open_ns:.2f} ns more than an open one; "
+          f"a scalar square root by itself takes {scalar:.2f} ns (the root overlaps the rest)")
+    goal_ns = 1e9 / 5e8
+    print(f"goal 5e8 contact updates/s: {goal_ns:.2f} ns a contact with the step's dof pass included; the kernel "
+          f"alone takes {end_ns:.2f} ns at the run's end and {full_ns:.2f} fully compressed, and the scalar roots "
+          f"by themselves (their unit's throughput, nothing else) {end_share * scalar:.2f} and {scalar:.2f} ns")
+    print("Verlet dof pass (this step's end and the next one's start), ns a dof:")
+    for n, two, one, same in dof_pass(args.repeat):
+        print(f"  {n:7d} dofs  two calls {two:5.2f}  one call {one:5.2f}  ratio {two / one:4.2f}  same bits {same}")
+    print("vector instructions in the machine code:")
+    for name, counts in vector_instructions(data).items():
+        print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+
+
+if __name__ == "__main__":
+    main()
