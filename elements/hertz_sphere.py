@@ -108,13 +108,18 @@ def _lin_stiffness(u, nodes, e, delta0, A):
 
 
 @njit(cache=True)
-def _lin_energy(u, nodes, e, delta0, A):
-    n_el, d = e.shape
-    out = np.empty(n_el)
-    for k in range(n_el):
+def _lin_energies(u, nodes, e, delta0, A, out):
+    """``out[k]``: element k's potential energy (the compiled kernels' ``energy``)."""
+    for k in range(e.shape[0]):
         i, j = nodes[k, 0], nodes[k, 1]
         s = _gap(u, i, j, e, k, delta0[k])
         out[k] = hertz_energy(A[k], s)
+
+
+@njit(cache=True)
+def _lin_energy(u, nodes, e, delta0, A):
+    out = np.empty(e.shape[0])
+    _lin_energies(u, nodes, e, delta0, A, out)
     return out
 
 
@@ -308,8 +313,8 @@ class HertzSphere(HertzContact):
         data = (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["e"], dtype=float),
                 np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
         if X.shape[1] == 2:
-            return CompiledKernels(_lin_add_force_2d, _lin_adjoint_acc_2d, data)
-        return CompiledKernels(_lin_add_force, _lin_adjoint_acc, data)
+            return CompiledKernels(_lin_add_force_2d, _lin_adjoint_acc_2d, data, _lin_energies)
+        return CompiledKernels(_lin_add_force, _lin_adjoint_acc, data, _lin_energies)
 
 
 # ---------------------------------------------------------------------------

@@ -49,13 +49,18 @@ def _wall_add_force(u, nodes, n, delta0, A, out):
 
 
 @njit(cache=True)
-def _wall_energy(u, nodes, n, delta0, A):
-    n_el = n.shape[0]
-    out = np.empty(n_el)
-    for k in range(n_el):
+def _wall_energies(u, nodes, n, delta0, A, out):
+    """``out[k]``: contact k's potential energy (the compiled kernels' ``energy``)."""
+    for k in range(n.shape[0]):
         i = nodes[k, 0]
         s = delta0[k] + _project(u, i, n, k)
         out[k] = hertz_energy(A[k], s)
+
+
+@njit(cache=True)
+def _wall_energy(u, nodes, n, delta0, A):
+    out = np.empty(n.shape[0])
+    _wall_energies(u, nodes, n, delta0, A, out)
     return out
 
 
@@ -162,7 +167,7 @@ class HertzWall(HertzContact):
     def compiled(self, group, params, X):
         data = (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["n"], dtype=float),
                 np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
-        return CompiledKernels(_wall_add_force, _wall_adjoint_acc, data)
+        return CompiledKernels(_wall_add_force, _wall_adjoint_acc, data, _wall_energies)
 
 
 register(HertzWall())

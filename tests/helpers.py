@@ -5,6 +5,7 @@ import io
 import numpy as np
 
 from topopt_gran.model import lattice
+from topopt_gran.solve.observers import Observer
 from topopt_gran.model.materials import BEAD_RADIUS
 
 
@@ -75,3 +76,20 @@ def crystal_3d():
 #: the scenes every fast path is checked on against its reference path
 FAST_PATH_SCENES = {"2-D, walls and intruders": filled_packing_2d,
                     "2-D exact geometry": lambda: filled_packing_2d("exact"), "3-D, walls": crystal_3d}
+
+
+class Reads(Observer):
+    """An observer that counts the states it reads, from whole rows: a run must hand it every block
+    (it has no columns and no recording)."""
+
+    def start(self, system, n_steps, dt):
+        self.rows = 0
+
+    def record(self, n, state):
+        self.rows += 1
+
+    def record_block(self, blk):
+        self.rows += len(blk)
+
+    def result(self):
+        return {"rows": self.rows}

@@ -16,30 +16,13 @@ from topopt_gran.errors import InputError, InstabilityError
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, ReactionForce, Target
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators import explicit
-from topopt_gran.solve.observers import Observer
 from topopt_gran.solve.simulate import simulate
 from topopt_gran.elements._hertz import KERNEL_INDEX, kernel_nodes
 
-from helpers import FAST_PATH_SCENES, filled_packing_2d
+from helpers import FAST_PATH_SCENES, Reads, filled_packing_2d
 
 DT = 5e-8
 T_END = 4e-5  # 800 steps: the wave crosses a 6 x 6 packing and reaches its walls
-
-
-class Reads(Observer):
-    """An observer that reads every block: the run must keep its rows."""
-
-    def start(self, system, n_steps, dt):
-        self.rows = 0
-
-    def record(self, n, state):
-        self.rows += 1
-
-    def record_block(self, blk):
-        self.rows += len(blk)
-
-    def result(self):
-        return {"rows": self.rows}
 
 
 packing_2d = filled_packing_2d
@@ -189,6 +172,8 @@ def _reaction_response(scene):
 @pytest.mark.parametrize("make", [_dispersion_response, _reaction_response])
 def test_a_response_reading_a_few_columns_gives_the_whole_row_and_step_values(monkeypatch, make, integrator):
     scene = packing_2d()
+    from topopt_gran.solve import recording
+    monkeypatch.setattr(recording, "plan", lambda system, obs: None)  # the energy is recorded in the loop otherwise
     calls = []
     name, n_arg = ("step_columns", 4) if integrator == "verlet" else ("rk4_step_columns", 3)
     real = getattr(explicit, name)
@@ -204,8 +189,10 @@ def test_a_response_reading_a_few_columns_gives_the_whole_row_and_step_values(mo
         assert np.array_equal(getattr(cols.final_state, field), getattr(steps.final_state, field)), field
 
 
-def test_a_column_run_that_blows_up_stops_at_the_whole_row_runs_step():
+def test_a_column_run_that_blows_up_stops_at_the_whole_row_runs_step(monkeypatch):
     scene = packing_2d()
+    from topopt_gran.solve import recording
+    monkeypatch.setattr(recording, "plan", lambda system, obs: None)  # columns, not values recorded in the loop
     messages = []
     for extra in ((), (Reads(),)):
         with pytest.raises(InstabilityError, match="NaN/inf at step") as err:

@@ -14,6 +14,7 @@ import pytest
 from topopt_gran.model import lattice3d
 from topopt_gran.responses import kernels, pnorm
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, ReactionForce, Target
+from topopt_gran.solve import recording
 from topopt_gran.solve.integrators import explicit
 from topopt_gran.solve.simulate import simulate
 
@@ -85,6 +86,8 @@ def test_the_compiled_recording_gives_the_python_steps_values_and_source_terms(m
 
     monkeypatch.setattr(explicit, "step_columns", columns)
     monkeypatch.setattr(pnorm, sums_name, sums)
+    # energies are recorded in the loop otherwise (tests/test_recording.py: the same bits as here)
+    monkeypatch.setattr(recording, "plan", lambda system, obs: None)
     f_fast, s_fast, c_fast = _recorded(scene, kind, mode, time)
     assert calls["columns"] > 0 and calls["sums"] == calls["columns"], "the compiled column path ran"
     f_ref, s_ref, c_ref = _recorded(scene, kind, mode, time, integrator_options={"compiled": False})

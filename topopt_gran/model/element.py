@@ -81,12 +81,17 @@ class CompiledKernels:
       ``g (n_el, n_par) -= lam_e . dS_e/dp``, the two products of a backward step;
     - ``data``: the tuple of arrays both read after ``U`` (connectivity, static
       data, current parameters; ``X`` too if the kinematics needs it), passed
-      through unchanged. The element's own fused kernels usually fit as they are.
+      through unchanged. The element's own fused kernels usually fit as they are;
+    - ``energy(U, *data, out)`` (optional): ``out[k]`` = element k's potential
+      energy, the values of the type's ``energy``. With it, responses that share
+      element energies out to particles are recorded inside the compiled loop
+      (``topopt_gran.solve.recording``); without it they read columns of the states.
     """
 
     force: object
     adjoint: object
     data: tuple
+    energy: object = None
 
 
 @dataclass

@@ -52,29 +52,36 @@ def share_rows(E, pairs, share, out):
 def pnorm_accumulate(S, w, T, M, acc):
     """Add the rows ``S`` ``(B, m)`` of weights ``w`` ``(B,)`` to the time sums of a p-norm, in
     place: ``acc_j = sum_n w_n (s_nj / M_j)^T`` with the running maximum ``M_j`` factored out
-    (rows of weight 0 take no part, not even in the maximum). A NaN propagates into ``M``."""
-    for j in range(S.shape[1]):
-        peak = M[j]
-        for b in range(S.shape[0]):
-            if w[b] > 0.0 and (S[b, j] > peak or S[b, j] != S[b, j]):  # a NaN, once in, stays
-                peak = S[b, j]
-        safe = peak if peak > 0.0 else 1.0
-        total = acc[j] * (M[j] / safe) ** T
-        for b in range(S.shape[0]):
-            if w[b] > 0.0:
-                total += w[b] * (S[b, j] / safe) ** T
-        acc[j] = total
-        M[j] = peak
+    (rows of weight 0 take no part, not even in the maximum). A NaN propagates into ``M``.
+    Row by row, every item's sums in the order of the rows: a long block's columns are far
+    apart in memory (4096 rows of a recording run, ``solve.recording``)."""
+    m = S.shape[1]
+    peak = M.copy()
+    for b in range(S.shape[0]):
+        if w[b] > 0.0:
+            for j in range(m):
+                if S[b, j] > peak[j] or S[b, j] != S[b, j]:  # a NaN, once in, stays
+                    peak[j] = S[b, j]
+    safe = np.empty(m)
+    total = np.empty(m)
+    for j in range(m):
+        safe[j] = peak[j] if peak[j] > 0.0 else 1.0
+        total[j] = acc[j] * (M[j] / safe[j]) ** T
+    for b in range(S.shape[0]):
+        if w[b] > 0.0:
+            for j in range(m):
+                total[j] += w[b] * (S[b, j] / safe[j]) ** T
+    for j in range(m):
+        acc[j] = total[j]
+        M[j] = peak[j]
 
 
 @njit(cache=True)
 def average_accumulate(S, w, acc):
-    """``acc_j += sum_b w_b S[b, j]`` in place (the time sums of an average)."""
-    for j in range(S.shape[1]):
-        total = acc[j]
-        for b in range(S.shape[0]):
-            total += w[b] * S[b, j]
-        acc[j] = total
+    """``acc_j += sum_b w_b S[b, j]`` in place (the time sums of an average), row by row."""
+    for b in range(S.shape[0]):
+        for j in range(S.shape[1]):
+            acc[j] += w[b] * S[b, j]
 
 
 def power_exponent(T) -> int | float:

@@ -147,9 +147,16 @@ class NestedPNorm(Response):
     def record_block(self, blk):
         """``record`` for every row of a block at once (same sums, in another order), the sums
         compiled (``responses.kernels``)."""
-        w = self.weights(blk.n0, blk.n0 + len(blk))
-        for k, t in enumerate(self.targets):
-            S = t.quantity.values_block(blk) / self.ref
+        self.record_values(blk.n0, blk.t, [t.quantity.values_block(blk) for t in self.targets])
+
+    def recordings(self):
+        recs = [t.quantity.recording() for t in self.targets]
+        return None if any(r is None for r in recs) else recs
+
+    def record_values(self, n0, t, values):
+        w = self.weights(n0, n0 + len(t))
+        for k, V in enumerate(values):
+            S = V / self.ref
             self._s[k].append(S)
             if self._average:
                 average_accumulate(S, w, self.acc[k])
@@ -262,7 +269,14 @@ class PeakValue(Observer):
         self.peak = max(self.peak, float(self.quantity.values(state).max()))
 
     def record_block(self, blk):
-        self.peak = max(self.peak, float(self.quantity.values_block(blk).max()))
+        self.record_values(blk.n0, blk.t, [self.quantity.values_block(blk)])
+
+    def recordings(self):
+        rec = self.quantity.recording()
+        return None if rec is None else [rec]
+
+    def record_values(self, n0, t, values):
+        self.peak = max(self.peak, float(values[0].max()))
 
     def result(self):
         return {"peak": self.peak}
@@ -294,8 +308,8 @@ class PeakTrace(PeakValue):
     def record(self, n, state):
         self._add(n, state.t, self.quantity.values(state).max())
 
-    def record_block(self, blk):
-        self._add(blk.n0, blk.t, self.quantity.values_block(blk).max(axis=1))
+    def record_values(self, n0, t, values):
+        self._add(n0, t, values[0].max(axis=1))
 
     def result(self):
         t, m = list(self.t), list(self.max)

@@ -20,6 +20,7 @@ from topopt_gran.errors import InputError
 from topopt_gran.model.element import ElementGroup
 from topopt_gran.responses.kernels import gather_columns, kinetic_rows, share_pairs, share_rows
 from topopt_gran.solve.assembly import _scatter_add
+from topopt_gran.solve.recording import Recording
 
 
 @dataclass
@@ -148,6 +149,11 @@ class Quantity:
 
     def columns(self) -> np.ndarray | None:
         """The dofs ``values_block`` reads (``Observer.columns``); None: whole states."""
+        return None
+
+    def recording(self):
+        """``values_block`` as a ``topopt_gran.solve.recording.Recording`` the compiled loop computes
+        (after ``bind``); None (the default): it is evaluated from the block."""
         return None
 
     def vjp_block(self, blk, C) -> BlockPartials:
@@ -327,6 +333,18 @@ class ParticleEnergy(Quantity):
         for st, (pairs, share) in zip(self.stacks, self.block_shares):
             share_rows(st.energy(blk.u, blk.at(st.dofs)), pairs, share, e)
         return e
+
+    def recording(self):
+        """The kinetic energies and the shared element energies of ``values_block``, with each
+        subset's compiled ``energy`` kernel; None if an element type has none."""
+        subsets = []
+        for st in self.stacks:
+            kernels = st.etype.compiled(st.sub, st.params, self.system.X)
+            if kernels is None or kernels.energy is None:
+                return None
+            subsets.append(kernels)
+        return Recording(self.dofs, self.mass, tuple(subsets), tuple(p for p, _ in self.block_shares),
+                         tuple(share for _, share in self.block_shares))
 
     def columns(self) -> np.ndarray:
         """The targets' velocities and the displacements of their elements' nodes."""

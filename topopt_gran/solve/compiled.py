@@ -6,6 +6,7 @@ groups' :class:`~topopt_gran.model.element.CompiledKernels`, one call per group:
 
     force(U, datas, out) -> pe            # out += S(U), all groups
     adjoint(U, datas, lam, out, gs)       # out += K(U) lam, gs[i] -= lam . dS/dp_i
+    energies(U, edatas, offsets, out)     # element energies of the subsets a recording reads
 
 (for threads, :func:`partition_system` splits the groups by slabs of particles:
 ``force_rest(U, datas, out)`` and a parallel ``force_parts(U, datas, out, energies, ...)``)
@@ -94,6 +95,19 @@ class KernelSet:
 
 
 @dataclass(frozen=True)
+class RecordingKernels:
+    """A system's force kernels and the energy kernels of the element subsets that the responses
+    recorded in the loop read (``topopt_gran.solve.recording``): the fused ``force`` and
+    ``energies(U, edatas, offsets, out)``, subset ``i`` writing ``out[offsets[i]:offsets[i + 1]]``."""
+
+    force: tuple
+    energy: tuple
+
+    def names(self) -> list[str]:
+        return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in self.force + self.energy})
+
+
+@dataclass(frozen=True)
 class PartitionedKernels:
     """The kernels of a system split for threads (:func:`partition_system`): ``rest`` per group (the
     elements between parts), ``parts[t]`` per group (part ``t``'s elements)."""
@@ -145,13 +159,16 @@ def _kernel_names(kernels) -> dict[str, object]:
         names.update({f"part_kernel_{t}_{i}": k for t, part in enumerate(kernels.parts) for i, k in enumerate(part)})
         return names
     names = {f"force_kernel_{i}": k for i, k in enumerate(kernels.force)}
-    names.update({f"adjoint_kernel_{i}": k for i, k in enumerate(kernels.adjoint or ())})
+    if isinstance(kernels, RecordingKernels):
+        names.update({f"energy_kernel_{i}": k for i, k in enumerate(kernels.energy)})
+    else:
+        names.update({f"adjoint_kernel_{i}": k for i, k in enumerate(kernels.adjoint or ())})
     return names
 
 
 def _template_globals(templates: tuple) -> dict[str, object]:
     """The globals the templates read (helpers, numpy), but for the fused functions and each other."""
-    defined = {t.__name__ for t in templates} | {"force", "adjoint", "force_rest", "force_parts"}
+    defined = {t.__name__ for t in templates} | {"force", "adjoint", "energies", "force_rest", "force_parts"}
     found = {}
     for t in templates:
         for name in sorted(_code_names(t.__code__) - defined):
@@ -207,7 +224,11 @@ def _body(kernels, templates: tuple) -> str:
         return "\n\n\n".join(parts + [_template_source(t) for t in templates]) + "\n"
     parts = [_fused_source("force", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
                            len(kernels.force), True)]
-    if kernels.adjoint is not None:
+    if isinstance(kernels, RecordingKernels):
+        parts.append(_fused_source("energies", "U, edatas, offsets, out",
+                                   "U, *edatas[{i}], out[offsets[{i}]:offsets[{i} + 1]]", "energy_kernel",
+                                   len(kernels.energy), False))
+    elif kernels.adjoint is not None:
         parts.append(_fused_source("adjoint", "U, datas, lam, out, gs", "U, *datas[{i}], lam, out, gs[{i}]",
                                    "adjoint_kernel", len(kernels.adjoint), False))
     parts += [_template_source(t) for t in templates]

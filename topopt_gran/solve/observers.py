@@ -44,6 +44,17 @@ class Observer:
         it, times the records of a run); 0: nothing kept per step."""
         return 0
 
+    def recordings(self) -> list | None:
+        """What this observer's ``record_block`` evaluates, as ``topopt_gran.solve.recording.Recording``
+        values a compiled loop can compute itself (after ``start``), handed back block by block to
+        ``record_values``; None (the default): it reads states or columns."""
+        return None
+
+    def record_values(self, n0: int, t: np.ndarray, values: list) -> None:
+        """``record_block`` for the steps ``n0, n0 + 1, ...`` at the times ``t``, from the values
+        ``(B, m)`` of each of ``recordings()`` at those steps."""
+        raise NotImplementedError
+
 
 class Recorder:
     """What the forward loop hands every step to for a backward sweep (``topopt_gran.adjoint.history``):

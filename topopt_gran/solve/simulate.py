@@ -11,7 +11,7 @@ import numpy as np
 
 from topopt_gran.errors import InputError, InstabilityError, TopoptGranWarning
 from topopt_gran.model.limits import check_run, check_steps
-from topopt_gran.solve import integrators
+from topopt_gran.solve import integrators, recording
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators.base import block_rows
 from topopt_gran.solve.integrators.explicit import new_block, new_column_block
@@ -251,12 +251,57 @@ def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label, recor
     return _run_chunks(state, dt, n_steps, len(buffers), step, bar, label, recorder)
 
 
+def _run_values(integ, system, state, dt, n_steps, obs, bar, label):
+    """Blocks whose observers' values the compiled loop computes itself (``solve.recording``,
+    ``Integrator.step_values``): the last state, or None (nothing stepped) if an observer or the
+    integrator cannot. A compiled call covers several of the blocks the column path would hand
+    the observers (a row is a few values; each call costs numba's unboxing of its arrays), and the
+    observers get exactly those blocks, so their sums (a p-norm's rescaling per block) are the same bits."""
+    plan = recording.plan(system, obs)
+    if plan is None:
+        return None
+    cols = _observed_columns(obs, None, None)
+    feed = block_rows(system.ndof if cols is None else len(cols))  # the rows of the blocks they would get
+    S = np.empty((min(max(1, recording.block_rows(plan.n_items) // feed) * feed, n_steps), plan.n_items))
+
+    def step(st, m, n):
+        last = integ.step_values(system, st, dt, S[:m], plan)
+        if last is None:
+            return None
+        if last is False:  # NaN/inf in the block: stepped again by columns, up to the first bad step
+            return _stepped_again(integ, system, st, dt, m, n, obs, cols, feed)
+        t = np.cumsum(np.concatenate([[st.t], np.full(m, dt)]))[1:]  # as ``explicit._advance`` stamps rows
+        for lo in range(0, m, feed):
+            for o, values in plan.split(S[lo:min(m, lo + feed)]):
+                obs[o].record_values(n + 1 + lo, t[lo:lo + feed], values)
+        return last, m
+
+    return _run_chunks(state, dt, n_steps, len(S), step, bar, label)
+
+
+def _stepped_again(integ, system, state, dt, m, n, obs, cols, feed):
+    """``m`` steps from ``state`` that came out NaN/inf, stepped again by columns (whole rows if an
+    observer reads no columns) so that the observers get the rows before the first bad step, in
+    blocks of ``feed`` rows: ``(last state, steps done)``."""
+    if cols is not None:
+        blk, last, n_ok = integ.step_columns(system, state, dt, m, new_column_block(m, cols), n0=n)
+    else:
+        blk, last, n_ok = integ.step_block(system, state, dt, m, None, n0=n)
+    for lo in range(0, n_ok, feed):
+        _feed_block(obs, None, None, blk.rows(lo, min(n_ok, lo + feed)))
+    return last, n_ok
+
+
 def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
     """Compiled blocks of steps; the observers see each block (or its rows) as it is done:
     ``(last state, Newton iterations over the run)`` (a block's last state carries its own).
     A run that nobody reads steps without keeping states (``_run_bare``)."""
     if not obs and hook is None and recorder is None:
         last = _run_bare(integ, system, state, dt, n_steps, bar, label)
+        if last is not None:
+            return last, 0
+    if hook is None and recorder is None:
+        last = _run_values(integ, system, state, dt, n_steps, obs, bar, label)
         if last is not None:
             return last, 0
     cols = _observed_columns(obs, hook, recorder)
@@ -302,7 +347,10 @@ def _feed(observers, hook, recorder, n, state):
 
 def _feed_block(observers, hook, recorder, blk, lent=False):
     """Each observer takes the block (``Observer.record_block``: whole, or row by row);
-    the recorder keeps the block without a copy if it ``lent`` the buffers."""
+    the recorder keeps the block without a copy if it ``lent`` the buffers. An empty block (a run
+    that blew up at a block's first step) is nobody's business."""
+    if len(blk) == 0:
+        return
     for o in observers:
         o.record_block(blk)
     if recorder is not None:

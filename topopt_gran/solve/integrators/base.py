@@ -164,6 +164,13 @@ class Integrator:
         loop (the run then keeps whole rows)."""
         return None
 
+    def step_values(self, system, s: State, dt: float, S, plan):
+        """``S.shape[0]`` steps from ``s`` with the values of ``plan`` (a
+        ``topopt_gran.solve.recording.RecordingPlan``) written into the rows of ``S``, in one
+        compiled call: the last state; False if it came out NaN/inf (the run steps that block
+        again by columns); None if this integrator has no such loop."""
+        return None
+
     def steps_back(self) -> int:
         """How many accelerations before a state its next step reads besides the state itself
         (Newmark's extrapolated guess: 2). A checkpoint keeps them, so that a segment recomputed

@@ -107,6 +107,19 @@ def _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt):
 
 
 @njit(inline="always")
+def _verlet_end(last, u, v, a, f, M, free, c_a, c_v0, c_v1, dt):
+    """A step's end on every dof and, unless it is the ``last`` of the call, the next step's start
+    in the same pass (each reads dof i only); the last is left ended, as the next call begins with
+    a start."""
+    if last:
+        for i in range(u.shape[0]):
+            _verlet_correct(i, v, a, f, M, free, c_v1)
+    else:
+        for i in range(u.shape[0]):
+            _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+
+
+@njit(inline="always")
 def _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A):
     """Row r of the columns ``cols`` as ``_verlet_correct`` will leave them, computed beside it
     (the same expressions on the same values, so the same bits): the step's end and the next
@@ -162,12 +175,7 @@ def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_steps):
         force(Ux, datas, out)
-        if r == n_steps - 1:
-            for i in range(n_dof):
-                _verlet_correct(i, v, a, f, M, free, c_v1)
-        else:  # this step's end and the next one's start in one pass over the dofs (each reads dof i only)
-            for i in range(n_dof):
-                _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+        _verlet_end(r == n_steps - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
 
 
 def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
@@ -184,18 +192,60 @@ def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V
     for r in range(n_rows):
         PE[r] = force(Ux, datas, out)
         _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A)
-        if r == n_rows - 1:
-            for i in range(n_dof):
-                _verlet_correct(i, v, a, f, M, free, c_v1)
-        else:
-            for i in range(n_dof):
-                _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+        _verlet_end(r == n_rows - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+    return n_rows
+
+
+@njit(inline="always")
+def _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S):
+    """``S[r, j] = (m_j / 2) |v_j|^2`` at the step's end, item ``j``'s velocities the dofs
+    ``dofs[j d : (j + 1) d]`` as ``_verlet_correct`` will leave them (``_ended_columns``'
+    expressions), squared and summed as ``responses.kernels.kinetic_rows`` does: the same bits."""
+    dim = dofs.shape[0] // mass.shape[0]
+    for j in range(mass.shape[0]):
+        squares = 0.0
+        for c in range(dim):
+            i = dofs[j * dim + c]
+            x = v[i] + c_v1 * (-(f[i] * free[i]) / M[i])
+            squares += x * x
+        S[r, j] = (0.5 * mass[j]) * squares
+
+
+@njit(inline="always")
+def _shared(r, pair_element, pair_item, pair_share, ebuf, S):
+    """``S[r, item] += share * energy`` of every (element, item) pair, in order (``share_rows``'
+    expression)."""
+    for p in range(pair_item.shape[0]):
+        S[r, pair_item[p]] += pair_share[p] * ebuf[pair_element[p]]
+
+
+def verlet_values(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
+                  pair_element, pair_item, pair_share, S):
+    """``verlet_columns`` writing, instead of columns, the values of the responses recorded in the
+    loop (``topopt_gran.solve.recording``): row r of ``S`` holds every item's kinetic energy plus
+    its shares of its elements' energies (``energies``, the subsets' element kernels), in the
+    order ``ParticleEnergy.values_block`` adds them. No potential energy, no per-step check (the
+    caller tests the last state, as for ``verlet_columns``)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    n_rows = S.shape[0]
+    if n_rows == 0:
+        return 0
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_rows):
+        force(Ux, datas, out)
+        _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S)
+        energies(Ux, edatas, offsets, ebuf)
+        _shared(r, pair_element, pair_item, pair_share, ebuf, S)
+        _verlet_end(r == n_rows - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
     return n_rows
 
 
 block_loop = loop_factory(verlet_block)
 bare_loop = loop_factory(verlet_bare)
 columns_loop = loop_factory(verlet_columns)
+values_loop = loop_factory(verlet_values)
 
 
 def new_block(n_rows: int, ndof: int) -> Block:
@@ -268,6 +318,20 @@ def step_columns(integ, system, s: State, dt: float, n: int, buffers: Block, n0:
     read only those): the same states bit for bit."""
     return _columns(system, s, dt, n, buffers, n0, columns_loop, _coefficients(integ, dt),
                     lambda st, m, b, k: step_block(integ, system, st, dt, m, b, k))
+
+
+def step_values(integ, system, s: State, dt: float, S: np.ndarray, plan):
+    """``S.shape[0]`` Verlet steps from ``s`` recording ``plan``'s values (a
+    :class:`~topopt_gran.solve.recording.RecordingPlan`) into the rows of ``S``: the last state, or
+    None if it is NaN/inf (nothing is kept then: the caller steps the block again by columns,
+    which finds the first bad step)."""
+    run = values_loop(plan.compiled(system))
+    u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
+    n = S.shape[0]
+    run(u, v, a, system.M, system.free.astype(float), *_coefficients(integ, dt), system.compiled.datas,
+        np.zeros((system.n, system.dim)), *plan.loop_data, S)
+    last = State(_end_time(s.t, dt, n), u, v, a)
+    return last if _finite(last) else None
 
 
 def new_column_block(n_rows: int, cols: np.ndarray) -> Block:

@@ -251,6 +251,16 @@ class NewmarkFamily(Integrator):
 
         return step_columns(self, system, s, dt, n, buffers, n0)
 
+    def step_values(self, system, s: State, dt: float, S, plan):
+        """The explicit member's compiled loop recording ``plan``'s values (``explicit.step_values``),
+        on one thread; None for the implicit ones and on threads (they record by columns)."""
+        if self.implicit or self.threads > 1 or not self.blocked(system):
+            return None
+        from topopt_gran.solve.integrators.explicit import step_values  # numba kept out of the registry's import
+
+        last = step_values(self, system, s, dt, S, plan)
+        return False if last is None else last
+
     def newton_floor(self, system, s: State, dt: float) -> float:
         """The run's Newton floor ``atol`` (N), set from the state of its first step: ``atol_factor``
         times the larger of the inertial force scale ``m_max v_max / dt`` and the largest element

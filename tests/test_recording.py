@@ -1,0 +1,188 @@
+"""Responses recorded inside the compiled Verlet loop (``topopt_gran.solve.recording``, issue 18 item 2).
+
+A run whose observers all describe their values (``Observer.recordings``: the p-norms, averages
+and peaks of particle energies) computes them in the loop, beside the force pass, instead of
+writing columns of the states. The values are the block path's sums in its order, so everything
+the observers keep must be the same bits as when they read columns; and the same to round-off as
+the step-by-step Python path. Where the loop cannot record (an element type with no energy
+kernel, an observer without a recording, threads, RK4, Newmark), the run reads columns as before.
+"""
+import numpy as np
+import pytest
+
+from topopt_gran.elements.hertz_wall import HertzWall
+from topopt_gran.errors import InstabilityError
+from topopt_gran.model.element import CompiledKernels
+from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, PeakTrace, PeakValue, Target
+from topopt_gran.solve import recording
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.integrators import explicit
+from topopt_gran.solve.simulate import simulate
+
+from helpers import Reads, crystal_3d, filled_packing_2d
+
+DT = 5e-8
+T_END = 4e-5  # 800 steps: the wave crosses the 6 x 6 packing and reaches its walls
+
+
+def _observers_2d():
+    """The `dispersion` response (last column, with its wall contacts), a two-target p-norm over
+    the integral in time, an average, and the plain peaks: every recording observer."""
+    last = [r * 6 + 5 for r in range(6)]
+    inner = [14, 15, 20, 21, 36, 40]  # beads and intruders (ids past 35) inside the packing
+    return [NestedPNorm([Target(ParticleEnergy(last))], S=8, T=8),
+            NestedPNorm([Target(ParticleEnergy(inner), alpha=-1.0, name="in"), Target(ParticleEnergy(last[:3]))],
+                        S=4, T=2.5, time="integral"),
+            NestedPNorm([Target(ParticleEnergy(inner))], mode="average"),
+            PeakValue(ParticleEnergy(last)), PeakTrace(ParticleEnergy(inner), every=64)]
+
+
+def _observers_3d():
+    return [NestedPNorm([Target(ParticleEnergy([0, 5, 21, 42, 63]))], S=8, T=8),
+            PeakTrace(ParticleEnergy([1, 2, 3, 60]), every=100)]
+
+
+SCENES = {"2-D, walls and intruders": (filled_packing_2d, _observers_2d), "3-D, walls": (crystal_3d, _observers_3d)}
+
+
+def _kept(observers):
+    """What the observers keep of a run: their results and, for the p-norms, every step's values."""
+    out = []
+    for o in observers:
+        out.append(o.result())
+        if isinstance(o, NestedPNorm):
+            out.append([np.vstack(s) for s in o._s])
+    return out
+
+
+def _same_bits(a, b):
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same_bits(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_same_bits(x, y) for x, y in zip(a, b))
+    return np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def _close(a, b, rtol):
+    if isinstance(a, dict):
+        return all(_close(a[k], b[k], rtol) for k in a)
+    if isinstance(a, (list, tuple)):
+        return all(_close(x, y, rtol) for x, y in zip(a, b))
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return np.allclose(a, b, rtol=rtol, atol=rtol * np.abs(b).max())
+
+
+def _run(scene, observers, **kw):
+    return simulate(scene, T_END, "verlet", DT, observers=observers, energy_drift=False, **kw)
+
+
+def _count_values_steps(monkeypatch):
+    calls = []
+    real = explicit.step_values
+    monkeypatch.setattr(explicit, "step_values", lambda *a: calls.append(a[4].shape[0]) or real(*a))
+    return calls
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_values_recorded_in_the_loop_are_the_column_runs_bits_and_the_python_runs_values(monkeypatch, name):
+    make_scene, make_observers = SCENES[name]
+    scene = make_scene()
+    calls = _count_values_steps(monkeypatch)
+    in_loop = make_observers()
+    run = _run(scene, in_loop)
+    assert sum(calls) == round(T_END / DT), "every step recorded in the loop"
+    with monkeypatch.context() as m:
+        m.setattr(recording, "plan", lambda system, obs: None)
+        by_columns = make_observers()
+        cols = _run(scene, by_columns)
+    python = make_observers()
+    steps = _run(scene, python, integrator_options={"compiled": False})
+    assert sum(calls) == round(T_END / DT), "the other runs did not record in the loop"
+    assert in_loop[0].value() > 0, "the wave reached the targets"
+    assert _same_bits(_kept(in_loop), _kept(by_columns))
+    assert _close(_kept(in_loop), _kept(python), 1e-12)
+    for field in ("u", "v", "a"):
+        assert np.array_equal(getattr(run.final_state, field), getattr(steps.final_state, field)), field
+    assert run.final_state.t == steps.final_state.t
+
+
+def test_a_plan_lays_the_recordings_end_to_end(monkeypatch):
+    """Two observers' recordings in one plan: each gets its own items back, and the loop's values
+    at a state are each quantity's ``values`` there."""
+    scene = filled_packing_2d()
+    system = System(scene)
+    observers = _observers_2d()[:2]
+    for o in observers:
+        o.start(system, 10, DT)
+    plan = recording.plan(system, observers)
+    assert plan.n_items == 6 + 6 + 3
+    S = np.empty((5, plan.n_items))
+    state = _run(scene, []).final_state
+    last = explicit.step_values(type("I", (), {"beta": 0.0, "gamma": 0.5})(), system, state, DT, S, plan)
+    assert last is not None and last.t > state.t
+    split = list(plan.split(S))
+    assert [o for o, _ in split] == [0, 1] and [[v.shape[1] for v in vs] for _, vs in split] == [[6], [6, 3]]
+    # the last row is the state the loop ends in: each quantity's own values there
+    for (o, values), obs in zip(split, observers):
+        for V, t in zip(values, obs.targets):
+            ref = t.quantity.values(last)
+            assert np.allclose(V[-1], ref, rtol=1e-13, atol=1e-13 * ref.max()), o
+
+
+def test_an_element_type_without_an_energy_kernel_is_read_by_columns(monkeypatch):
+    real = HertzWall.compiled
+    monkeypatch.setattr(HertzWall, "compiled", lambda self, g, p, X: CompiledKernels(
+        *(lambda k: (k.force, k.adjoint, k.data))(real(self, g, p, X))))
+    calls = _count_values_steps(monkeypatch)
+    scene = filled_packing_2d()
+    observers = _observers_2d()[:1]  # the last column's beads touch the right wall
+    run = _run(scene, observers)
+    assert calls == [] and run.outputs[0]["objective"] > 0
+    inner = [NestedPNorm([Target(ParticleEnergy([14, 15, 20]))])]  # no wall contact: recorded in the loop
+    _run(scene, inner)
+    assert sum(calls) == round(T_END / DT)
+
+
+@pytest.mark.parametrize("how", ["observer without recording", "threads", "rk4", "newmark"])
+def test_runs_the_loop_cannot_record_read_columns_and_agree(monkeypatch, how):
+    scene = filled_packing_2d()
+    calls = _count_values_steps(monkeypatch)
+    integrator, dt, kw, extra = "verlet", DT, {}, []
+    if how == "observer without recording":
+        extra = [Reads()]
+    elif how == "threads":
+        kw = {"integrator_options": {"threads": 2}}
+    else:
+        integrator, dt = how, (DT if how == "rk4" else 1e-6)
+    observers = _observers_2d()[:1]
+    run = simulate(scene, T_END, integrator, dt, observers=[*observers, *extra], energy_drift=False, **kw)
+    assert calls == []
+    reference = _observers_2d()[:1]
+    simulate(scene, T_END, integrator, dt, observers=reference, energy_drift=False,
+             integrator_options={"compiled": False} if integrator != "newmark" else None)
+    assert _close(_kept(observers), _kept(reference), 1e-9)
+    if extra:
+        assert run.outputs[1]["rows"] == run.steps + 1
+
+
+@pytest.mark.parametrize("block_rows", [8, 4096])
+def test_a_recording_run_that_blows_up_stops_at_the_column_runs_step_with_its_values(monkeypatch, block_rows):
+    """No per-step check in the loop: the block that ends NaN/inf is stepped again by columns, so
+    the error names the same first bad step and the observers keep the same steps before it. Blocks
+    of 8 in both runs: the bad step is the first of its block (an empty block for the observers)."""
+    from topopt_gran.solve import simulate as simulate_module
+    monkeypatch.setattr(recording, "block_rows", lambda n: block_rows)
+    monkeypatch.setattr(simulate_module, "block_rows", lambda n: block_rows)
+    scene = filled_packing_2d()
+    kept, messages = [], []
+    for in_loop in (True, False):
+        with monkeypatch.context() as m:
+            if not in_loop:
+                m.setattr(recording, "plan", lambda system, obs: None)
+            observers = _observers_2d()[:1]
+            with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
+                simulate(scene, 4e-2, "verlet", 2e-5, observers=observers, energy_drift=False, stability_check="off")
+        messages.append(str(err.value))
+        kept.append([np.vstack(s) for s in observers[0]._s])
+    assert messages[0] == messages[1] and "at step 1 " not in messages[0]
+    assert _same_bits(kept[0], kept[1]) and len(kept[0][0]) > 1
