@@ -83,7 +83,7 @@ def block_rows(n_items: int) -> int:
     """Steps per compiled call of a recording run: its values ``S`` up to ~1 MB, at most 4096 rows.
     Longer than the column blocks' 256 (``simulate`` rounds it to a multiple of those, which the
     observers still get one by one): a row is a few values, and each call pays numba's unboxing
-    of the arrays it takes (~0.1 ms for the 20 x 20 `dispersion` run's; benchmarks/recording.py)."""
+    of the arrays it takes (~0.1 ms for the 20 x 20 `dispersion` run's; benchmarks/recording_cost.py)."""
     return max(1, min(4096, 2**17 // max(n_items, 1)))
 
 

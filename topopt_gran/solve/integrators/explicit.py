@@ -197,17 +197,33 @@ def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V
 
 
 @njit(inline="always")
+def _ended_velocity(i, v, f, M, free, c_v1):
+    """Dof i's velocity as ``_verlet_correct`` will leave it (``_ended_columns``' expressions)."""
+    return v[i] + c_v1 * (-(f[i] * free[i]) / M[i])
+
+
+@njit(inline="always")
 def _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S):
     """``S[r, j] = (m_j / 2) |v_j|^2`` at the step's end, item ``j``'s velocities the dofs
-    ``dofs[j d : (j + 1) d]`` as ``_verlet_correct`` will leave them (``_ended_columns``'
-    expressions), squared and summed as ``responses.kernels.kinetic_rows`` does: the same bits."""
+    ``dofs[j d : (j + 1) d]``, squared and summed from 0 in the order of
+    ``responses.kernels.kinetic_rows``: the same bits. Written out for d = 2 and 3 (a loop of
+    unknown length per item cost 3x, as in the Hertz kernels' gaps)."""
     dim = dofs.shape[0] // mass.shape[0]
     for j in range(mass.shape[0]):
-        squares = 0.0
-        for c in range(dim):
-            i = dofs[j * dim + c]
-            x = v[i] + c_v1 * (-(f[i] * free[i]) / M[i])
-            squares += x * x
+        if dim == 2:
+            x0 = _ended_velocity(dofs[2 * j], v, f, M, free, c_v1)
+            x1 = _ended_velocity(dofs[2 * j + 1], v, f, M, free, c_v1)
+            squares = (0.0 + x0 * x0) + x1 * x1
+        elif dim == 3:
+            x0 = _ended_velocity(dofs[3 * j], v, f, M, free, c_v1)
+            x1 = _ended_velocity(dofs[3 * j + 1], v, f, M, free, c_v1)
+            x2 = _ended_velocity(dofs[3 * j + 2], v, f, M, free, c_v1)
+            squares = ((0.0 + x0 * x0) + x1 * x1) + x2 * x2
+        else:
+            squares = 0.0
+            for c in range(dim):
+                x = _ended_velocity(dofs[j * dim + c], v, f, M, free, c_v1)
+                squares += x * x
         S[r, j] = (0.5 * mass[j]) * squares
 
 

@@ -1,0 +1,195 @@
+"""The `dispersion` response recorded inside the Verlet loop against read from columns (issue 18, item 2).
+
+A run whose observers all describe their values (``Observer.recordings``) computes them in the
+loop beside the force pass (``explicit.verlet_values``, ``topopt_gran.solve.recording``); before,
+and still where the loop cannot, the loop wrote the observed columns of every state and the
+observer evaluated them block by block (``verlet_columns`` + ``record_block``). On `speed.py`'s
+square packings, per scene and round, back to back: the bare forward, the forward with the
+response recorded in the loop, and the same with the recording switched off (``recording.plan``
+returning None, so the run reads columns). Printed: us/step of each (minimum over the rounds) and
+each recording's cost over the bare run, the median over the rounds of the paired ratios (what
+`speed.py`'s obs cost reports), with the objective of both runs (they must be the same bits).
+
+``--parts``: where the in-loop recording's time goes, per scene. The values loop is timed beside
+three copies of it (templates below, compiled the same way) that each leave out one part -- the
+targets' kinetic energies at the step's end, their elements' energies, the sharing of those out
+to the targets -- and the bare loop, all on the same start for the same steps: each part's cost
+is the loop's time minus the copy's, per step and as a share of the bare step.
+
+    .venv/bin/python benchmarks/recording_cost.py [--sizes 20,50,100,200] [--kinds none,all] [--repeat 5] [--parts]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import speed  # noqa: E402  (the scenes, the response and the timed forward run)
+
+from topopt_gran.solve import recording  # noqa: E402
+from topopt_gran.solve.compiled import loop_factory  # noqa: E402
+from topopt_gran.solve.integrators import explicit  # noqa: E402
+from topopt_gran.solve.integrators.explicit import (_ended_kinetic, _shared, _verlet_end,  # noqa: E402
+                                                     _verlet_predict)
+
+
+# --- the values loop less one part (templates, as explicit.verlet_values) -------------------
+def values_without_kinetic(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
+                           pair_element, pair_item, pair_share, S):
+    f = out.reshape(u.shape[0])
+    Ux = u.reshape(out.shape)
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(S.shape[0]):
+        force(Ux, datas, out)  # noqa: F821  (the generated module's)
+        energies(Ux, edatas, offsets, ebuf)  # noqa: F821
+        _shared(r, pair_element, pair_item, pair_share, ebuf, S)
+        _verlet_end(r == S.shape[0] - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+    return S.shape[0]
+
+
+def values_without_energies(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
+                            pair_element, pair_item, pair_share, S):
+    f = out.reshape(u.shape[0])
+    Ux = u.reshape(out.shape)
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(S.shape[0]):
+        force(Ux, datas, out)  # noqa: F821
+        _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S)
+        _shared(r, pair_element, pair_item, pair_share, ebuf, S)
+        _verlet_end(r == S.shape[0] - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+    return S.shape[0]
+
+
+def values_without_sharing(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
+                           pair_element, pair_item, pair_share, S):
+    f = out.reshape(u.shape[0])
+    Ux = u.reshape(out.shape)
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(S.shape[0]):
+        force(Ux, datas, out)  # noqa: F821
+        _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S)
+        energies(Ux, edatas, offsets, ebuf)  # noqa: F821
+        _verlet_end(r == S.shape[0] - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+    return S.shape[0]
+
+
+VARIANTS = {"kinetic": values_without_kinetic, "energies": values_without_energies, "sharing": values_without_sharing}
+
+
+def _columns_forward(system, pk, steps):
+    """The forward run with the response read from columns (the recording in the loop off)."""
+    real = recording.plan
+    recording.plan = lambda system, observers: None
+    try:
+        return _forward(system, pk, steps)
+    finally:
+        recording.plan = real
+
+
+def _forward(system, pk, steps):
+    obs = speed.response(pk)
+    run = speed._simulate(system, pk.scene, steps, [obs])
+    return run.wall_time_s, obs.value()
+
+
+def measure(n: int, kind: str, repeat: int, updates: float) -> dict:
+    pk = speed.packing(n, kind)
+    system = speed.System(pk.scene)
+    steps = max(20, int(updates / speed.n_contacts(system)))
+    speed.forward(system, pk.scene, 20)  # compile or load every loop first
+    _forward(system, pk, 20)
+    _columns_forward(system, pk, 20)
+    times = {"bare": [], "in loop": [], "columns": []}
+    values = {}
+    for _ in range(repeat):
+        times["bare"].append(speed.forward(system, pk.scene, steps))
+        t, values["in loop"] = _forward(system, pk, steps)
+        times["in loop"].append(t)
+        t, values["columns"] = _columns_forward(system, pk, steps)
+        times["columns"].append(t)
+    bare = np.array(times["bare"])
+    return {"scene": f"{n}x{n} {kind}", "steps": steps,
+            **{f"{k} us": 1e6 * min(v) / steps for k, v in times.items()},
+            **{f"{k} cost": float(np.median(np.array(times[k]) / bare - 1.0)) for k in ("in loop", "columns")},
+            "same objective": values["in loop"] == values["columns"]}
+
+
+def parts(n: int, kind: str, repeat: int, updates: float) -> dict:
+    """us/step of each part of the in-loop recording (the values loop less the copy without it)."""
+    pk = speed.packing(n, kind)
+    system = speed.System(pk.scene)
+    rows = 4096
+    steps = rows * max(1, int(updates / speed.n_contacts(system)) // rows)
+    obs = speed.response(pk)
+    obs.start(system, steps, speed.DT["verlet"])
+    plan = recording.plan(system, [obs])
+    rc = plan.compiled(system)
+    loops = {"values": explicit.values_loop(rc), **{k: loop_factory(t)(rc) for k, t in VARIANTS.items()}}
+    consts = explicit._coefficients(type("Verlet", (), {"beta": 0.0, "gamma": 0.5})(), speed.DT["verlet"])
+    cs = system.compiled
+    bare = explicit.bare_loop(cs)
+
+    def run(name):
+        u, a = np.zeros(system.ndof), np.zeros(system.ndof)
+        v = pk.scene.velocity0.ravel().astype(float).copy()
+        out, free, S = np.zeros((system.n, system.dim)), system.free.astype(float), np.zeros((rows, plan.n_items))
+        plan.loop_data[4][:] = 0.0  # the element energies a copy without them would read (no garbage, no denormals)
+        t0 = time.perf_counter()
+        if name == "bare":
+            bare(u, v, a, system.M, free, *consts, cs.datas, out, steps)
+        else:
+            for _ in range(steps // rows):
+                loops[name](u, v, a, system.M, free, *consts, cs.datas, out, *plan.loop_data, S)
+        return time.perf_counter() - t0
+
+    names = ["bare", *loops]
+    for name in names:
+        run(name)
+    best = {name: float("inf") for name in names}
+    for _ in range(repeat):  # interleaved rounds: each name's minimum under the same spread of load
+        for name in names:
+            best[name] = min(best[name], run(name) / steps)
+    return {"scene": f"{n}x{n} {kind}", "items": plan.n_items, "elements": len(plan.loop_data[4]),
+            "bare": 1e6 * best["bare"], "values": 1e6 * best["values"],
+            **{k: 1e6 * (best["values"] - best[k]) for k in VARIANTS}}
+
+
+def report_parts(rows) -> None:
+    print("where the in-loop recording's time goes: us/step (share of the bare step)")
+    print(f"{'scene':>13} {'items':>5} {'elements':>8} {'bare':>7} {'loop':>7} " + " ".join(f"{k:>15}" for k in VARIANTS))
+    for r in rows:
+        cells = " ".join(f"{r[k]:>6.3f} ({100 * r[k] / r['bare']:4.1f}%)" for k in VARIANTS)
+        print(f"{r['scene']:>13} {r['items']:>5} {r['elements']:>8} {r['bare']:>7.2f} {r['values']:>7.2f} {cells}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="20,50,100,200")
+    ap.add_argument("--kinds", default="none,all")
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--updates", type=float, default=5e7, help="contact updates per timed run (as speed.py)")
+    ap.add_argument("--parts", action="store_true", help="also time each part of the in-loop recording")
+    args = ap.parse_args()
+    load = os.getloadavg()[0]
+    print(f"the dispersion response in the loop vs from columns, {args.repeat} rounds; load average {load:.2f}")
+    print(f"{'scene':>13} {'steps':>6} {'bare us':>8} {'loop us':>8} {'cols us':>8} {'in loop':>8} {'columns':>8}  same objective")
+    for kind in args.kinds.split(","):
+        for n in (int(s) for s in args.sizes.split(",")):
+            r = measure(n, kind, args.repeat, args.updates)
+            print(f"{r['scene']:>13} {r['steps']:>6} {r['bare us']:>8.2f} {r['in loop us']:>8.2f} {r['columns us']:>8.2f} "
+                  f"{100 * r['in loop cost']:>7.1f}% {100 * r['columns cost']:>7.1f}%  {r['same objective']}", flush=True)
+    print("us: minimum over the rounds; in loop, columns: the recording's cost over the bare run, median of the "
+          "rounds' paired ratios (goal <= 10 %)")
+    if args.parts:
+        import recording_cost as module  # this file by its name: the copies' templates must be importable (cached)
+
+        report_parts([module.parts(n, kind, args.repeat, args.updates)
+                      for kind in args.kinds.split(",") for n in (int(s) for s in args.sizes.split(","))])
+
+
+if __name__ == "__main__":
+    main()
