@@ -17,6 +17,7 @@ to the targets -- and the bare loop, all on the same start for the same steps: e
 is the loop's time minus the copy's, per step and as a share of the bare step.
 
     .venv/bin/python benchmarks/recording_cost.py [--sizes 20,50,100,200] [--kinds none,all] [--repeat 5] [--parts]
+        [--rows N]
 """
 from __future__ import annotations
 
@@ -173,7 +174,11 @@ def main():
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--updates", type=float, default=5e7, help="contact updates per timed run (as speed.py)")
     ap.add_argument("--parts", action="store_true", help="also time each part of the in-loop recording")
+    ap.add_argument("--rows", type=int, help="steps per compiled call of the in-loop recording (default: "
+                                             "recording.block_rows, up to 4096; 256: the column path's)")
     args = ap.parse_args()
+    if args.rows:
+        recording.block_rows = lambda n_items: args.rows
     load = os.getloadavg()[0]
     print(f"the dispersion response in the loop vs from columns, {args.repeat} rounds; load average {load:.2f}")
     print(f"{'scene':>13} {'steps':>6} {'bare us':>8} {'loop us':>8} {'cols us':>8} {'in loop':>8} {'columns':>8}  same objective")
