@@ -165,24 +165,36 @@ def test_runs_the_loop_cannot_record_read_columns_and_agree(monkeypatch, how):
         assert run.outputs[1]["rows"] == run.steps + 1
 
 
+class WholeRows(NestedPNorm):
+    """A p-norm that says it reads whole states (no columns), but records in the loop all the same."""
+
+    def columns(self):
+        return None
+
+
 @pytest.mark.parametrize("block_rows", [8, 4096])
-def test_a_recording_run_that_blows_up_stops_at_the_column_runs_step_with_its_values(monkeypatch, block_rows):
+@pytest.mark.parametrize("response", [NestedPNorm, WholeRows])
+def test_a_recording_run_that_blows_up_stops_at_the_column_runs_step_with_its_values(monkeypatch, block_rows,
+                                                                                     response):
     """No per-step check in the loop: the block that ends NaN/inf is stepped again by columns, so
     the error names the same first bad step and the observers keep the same steps before it. Blocks
-    of 8 in both runs: the bad step is the first of its block (an empty block for the observers)."""
+    of 8 in both runs: the bad step is the first of its block (an empty block for the observers).
+    A response without columns is stepped again by whole rows, a block of them at a time."""
     from topopt_gran.solve import simulate as simulate_module
     monkeypatch.setattr(recording, "block_rows", lambda n: block_rows)
     monkeypatch.setattr(simulate_module, "block_rows", lambda n: block_rows)
     scene = filled_packing_2d()
+    calls = _count_values_steps(monkeypatch)
     kept, messages = [], []
     for in_loop in (True, False):
         with monkeypatch.context() as m:
             if not in_loop:
                 m.setattr(recording, "plan", lambda system, obs: None)
-            observers = _observers_2d()[:1]
+            observers = [response([Target(ParticleEnergy([r * 6 + 5 for r in range(6)]))], S=8, T=8)]
             with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
                 simulate(scene, 4e-2, "verlet", 2e-5, observers=observers, energy_drift=False, stability_check="off")
         messages.append(str(err.value))
         kept.append([np.vstack(s) for s in observers[0]._s])
+    assert calls, "the first run recorded in the loop"
     assert messages[0] == messages[1] and "at step 1 " not in messages[0]
     assert _same_bits(kept[0], kept[1]) and len(kept[0][0]) > 1

@@ -280,16 +280,21 @@ def _run_values(integ, system, state, dt, n_steps, obs, bar, label):
 
 
 def _stepped_again(integ, system, state, dt, m, n, obs, cols, feed):
-    """``m`` steps from ``state`` that came out NaN/inf, stepped again by columns (whole rows if an
-    observer reads no columns) so that the observers get the rows before the first bad step, in
-    blocks of ``feed`` rows: ``(last state, steps done)``."""
-    if cols is not None:
-        blk, last, n_ok = integ.step_columns(system, state, dt, m, new_column_block(m, cols), n0=n)
-    else:
-        blk, last, n_ok = integ.step_block(system, state, dt, m, None, n0=n)
-    for lo in range(0, n_ok, feed):
-        _feed_block(obs, None, None, blk.rows(lo, min(n_ok, lo + feed)))
-    return last, n_ok
+    """``m`` steps from ``state`` that came out NaN/inf, stepped again ``feed`` rows at a time by
+    columns (whole rows if an observer reads no columns: a few rows, as the rows loop keeps) up to
+    the first bad step, the observers fed each block: ``(last state, steps done)``."""
+    done = 0
+    while done < m:
+        k = min(feed, m - done)
+        if cols is not None:
+            blk, state, n_ok = integ.step_columns(system, state, dt, k, new_column_block(k, cols), n0=n + done)
+        else:
+            blk, state, n_ok = integ.step_block(system, state, dt, k, None, n0=n + done)
+        _feed_block(obs, None, None, blk.rows(0, n_ok))
+        done += n_ok
+        if n_ok < k:
+            break
+    return state, done
 
 
 def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):
