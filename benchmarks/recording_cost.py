@@ -6,7 +6,8 @@ and still where the loop cannot, the loop wrote the observed columns of every st
 observer evaluated them block by block (``verlet_columns`` + ``record_block``). On `speed.py`'s
 square packings, per scene and round, back to back: the bare forward, the forward with the
 response recorded in the loop, and the same with the recording switched off (``recording.plan``
-returning None, so the run reads columns). Printed: us/step of each (minimum over the rounds) and
+returning None, so the run reads columns), and in the loop again with the response told
+``forward_only()`` (no per-step values kept for a sweep). Printed: us/step of each (minimum over the rounds) and
 each recording's cost over the bare run, the median over the rounds of the paired ratios (what
 `speed.py`'s obs cost reports), with the objective of both runs (they must be the same bits).
 
@@ -91,8 +92,10 @@ def _columns_forward(system, pk, steps):
         recording.plan = real
 
 
-def _forward(system, pk, steps):
+def _forward(system, pk, steps, forward_only=False):
     obs = speed.response(pk)
+    if forward_only:
+        obs.forward_only()
     run = speed._simulate(system, pk.scene, steps, [obs])
     return run.wall_time_s, obs.value()
 
@@ -104,7 +107,7 @@ def measure(n: int, kind: str, repeat: int, updates: float) -> dict:
     speed.forward(system, pk.scene, 20)  # compile or load every loop first
     _forward(system, pk, 20)
     _columns_forward(system, pk, 20)
-    times = {"bare": [], "in loop": [], "columns": []}
+    times = {"bare": [], "in loop": [], "columns": [], "forward only": []}
     values = {}
     for _ in range(repeat):
         times["bare"].append(speed.forward(system, pk.scene, steps))
@@ -112,11 +115,14 @@ def measure(n: int, kind: str, repeat: int, updates: float) -> dict:
         times["in loop"].append(t)
         t, values["columns"] = _columns_forward(system, pk, steps)
         times["columns"].append(t)
+        t, values["forward only"] = _forward(system, pk, steps, forward_only=True)
+        times["forward only"].append(t)
     bare = np.array(times["bare"])
     return {"scene": f"{n}x{n} {kind}", "steps": steps,
             **{f"{k} us": 1e6 * min(v) / steps for k, v in times.items()},
-            **{f"{k} cost": float(np.median(np.array(times[k]) / bare - 1.0)) for k in ("in loop", "columns")},
-            "same objective": values["in loop"] == values["columns"]}
+            **{f"{k} cost": float(np.median(np.array(times[k]) / bare - 1.0)) for k in ("in loop", "columns",
+                                                                                         "forward only")},
+            "same objective": values["in loop"] == values["columns"] == values["forward only"]}
 
 
 def parts(n: int, kind: str, repeat: int, updates: float) -> dict:
@@ -181,14 +187,17 @@ def main():
         recording.block_rows = lambda n_items: args.rows
     load = os.getloadavg()[0]
     print(f"the dispersion response in the loop vs from columns, {args.repeat} rounds; load average {load:.2f}")
-    print(f"{'scene':>13} {'steps':>6} {'bare us':>8} {'loop us':>8} {'cols us':>8} {'in loop':>8} {'columns':>8}  same objective")
+    print(f"{'scene':>13} {'steps':>6} {'bare us':>8} {'loop us':>8} {'cols us':>8} {'in loop':>8} {'columns':>8} "
+          f"{'fwd only':>8}  same objective")
     for kind in args.kinds.split(","):
         for n in (int(s) for s in args.sizes.split(",")):
             r = measure(n, kind, args.repeat, args.updates)
             print(f"{r['scene']:>13} {r['steps']:>6} {r['bare us']:>8.2f} {r['in loop us']:>8.2f} {r['columns us']:>8.2f} "
-                  f"{100 * r['in loop cost']:>7.1f}% {100 * r['columns cost']:>7.1f}%  {r['same objective']}", flush=True)
+                  f"{100 * r['in loop cost']:>7.1f}% {100 * r['columns cost']:>7.1f}% {100 * r['forward only cost']:>7.1f}%  "
+                  f"{r['same objective']}", flush=True)
     print("us: minimum over the rounds; in loop, columns: the recording's cost over the bare run, median of the "
-          "rounds' paired ratios (goal <= 10 %)")
+          "rounds' paired ratios (goal <= 10 %); fwd only: in loop, the response told forward_only() (no per-step "
+          "values kept for a sweep, as ReducedProblem.evaluate runs it)")
     if args.parts:
         import recording_cost as module  # this file by its name: the copies' templates must be importable (cached)
 

@@ -117,13 +117,6 @@ def _lin_energies(u, nodes, e, delta0, A, out):
 
 
 @njit(cache=True)
-def _lin_energy(u, nodes, e, delta0, A):
-    out = np.empty(e.shape[0])
-    _lin_energies(u, nodes, e, delta0, A, out)
-    return out
-
-
-@njit(cache=True)
 def _lin_stiffness_product(u, nodes, e, delta0, A, w, out):
     """out += K(u) w, element by element: k e (e . (w_i - w_j)) on i, minus on j."""
     n_el, d = e.shape
@@ -291,7 +284,9 @@ class HertzSphere(HertzContact):
         return _lin_stiffness(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
 
     def energy(self, u, X, group, params):
-        return _lin_energy(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0])
+        out = np.empty(len(group.nodes))
+        _lin_energies(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], out)
+        return out
 
     def adjoint_products(self, u, X, group, params, lam, out):
         if u.shape[1] != 2:

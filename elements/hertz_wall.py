@@ -58,13 +58,6 @@ def _wall_energies(u, nodes, n, delta0, A, out):
 
 
 @njit(cache=True)
-def _wall_energy(u, nodes, n, delta0, A):
-    out = np.empty(n.shape[0])
-    _wall_energies(u, nodes, n, delta0, A, out)
-    return out
-
-
-@njit(cache=True)
 def _wall_stiffness_product(u, nodes, n, delta0, A, w, out):
     n_el, d = n.shape
     for k in range(n_el):
@@ -153,7 +146,9 @@ class HertzWall(HertzContact):
         return _wall_add_force(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
 
     def energy(self, u, X, group, params):
-        return _wall_energy(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0])
+        out = np.empty(len(group.nodes))
+        _wall_energies(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
+        return out
 
     def energy_vjp(self, u, X, group, params, w, gu_out):
         return _wall_energy_vjp(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], w, gu_out)

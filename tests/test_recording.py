@@ -198,3 +198,51 @@ def test_a_recording_run_that_blows_up_stops_at_the_column_runs_step_with_its_va
     assert calls, "the first run recorded in the loop"
     assert messages[0] == messages[1] and "at step 1 " not in messages[0]
     assert _same_bits(kept[0], kept[1]) and len(kept[0][0]) > 1
+
+
+def test_a_forward_only_response_keeps_no_steps_and_refuses_a_sweep():
+    """``forward_only`` (what ``ReducedProblem.evaluate`` tells its response): the same value,
+    no per-step values kept, and a clear refusal to prepare an adjoint sweep."""
+    from topopt_gran.errors import TopoptGranError
+
+    scene = filled_packing_2d()
+    kept, light = _observers_2d()[0], _observers_2d()[0]
+    light.forward_only()
+    _run(scene, [kept])
+    _run(scene, [light])
+    assert light.value() == kept.value() > 0
+    assert sum(len(s) for s in kept._s) > 0 and all(len(s) == 0 for s in light._s)
+    with pytest.raises(TopoptGranError, match="forward only"):
+        light.prepare_adjoint()
+    kept.prepare_adjoint()  # the other one still can
+
+
+def test_the_reduced_problems_forward_only_evaluation_keeps_no_steps(monkeypatch):
+    from topopt_gran.responses import pnorm
+    from topopt_gran.reduced import functional
+
+    made = []
+    real = pnorm.NestedPNorm.start
+    monkeypatch.setattr(pnorm.NestedPNorm, "start", lambda self, *a: made.append(self) or real(self, *a))
+    rp = functional.ReducedProblem(_small_problem())
+    f_eval = rp.evaluate(rp.x0)["objective"]
+    assert made and all(len(s) == 0 for s in made[-1]._s), "evaluate's response kept no steps"
+    f_hist = rp.f(rp.x0)  # a run with history: its response keeps them, for grad
+    assert all(len(s) > 0 for s in made[-1]._s)
+    assert abs(f_eval - f_hist) <= 1e-12 * abs(f_hist)
+
+
+def _small_problem():
+    import numpy as np
+
+    from topopt_gran.design import TwoPhase, parametrise
+    from topopt_gran.model import lattice
+    from topopt_gran.model.problem import Problem
+    from topopt_gran.reduced.functional import OptimizationSpec
+
+    pk = lattice.square_packing(6, 6, [(r, c) for r in range(5) for c in range(5)], "tc", striker="centre", v0=0.5)
+    last = [pk.bead(r, 5) for r in range(6)]
+    param = parametrise(pk.scene, TwoPhase("tc"))
+    spec = OptimizationSpec(param, lambda: NestedPNorm([Target(ParticleEnergy(last))], S=8, T=8),
+                            x0=np.full(param.n_var, 0.5), integrator="verlet", dt=DT)
+    return Problem("forward_only", pk.scene, T_END, optimization=spec)

@@ -236,6 +236,9 @@ class ReducedProblem:
         (always with criterion ``"peak"``)."""
         x = self.param.check(x)
         resp = self.spec.objective()
+        forward_only = getattr(resp, "forward_only", None)  # a Response's (a user's observer may have none)
+        if forward_only is not None:
+            forward_only()  # no sweep follows: the response keeps no per-step values
         obs = [resp]
         peak = peak or self.criterion == "peak"
         pk = self.spec.peak() if (peak and self.spec.peak is not None) else None

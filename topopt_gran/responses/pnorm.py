@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topopt_gran.errors import InputError
+from topopt_gran.errors import InputError, TopoptGranError
 from topopt_gran.responses.kernels import average_accumulate, pnorm_accumulate, power_exponent
 from topopt_gran.responses.quantities import (BlockPartials, ParticleEnergy, Partials, Quantity,  # noqa: F401
                                               ReactionForce, merge)
@@ -70,6 +70,10 @@ class Response(Observer):
     def prepare_adjoint(self) -> None:
         raise NotImplementedError
 
+    def forward_only(self) -> None:
+        """The run ahead has no adjoint sweep: keep nothing for one (a forward-only run keeps no
+        history). Here nothing is kept anyway."""
+
     def step_partials(self, n: int, state) -> Partials:
         raise NotImplementedError
 
@@ -107,6 +111,14 @@ class NestedPNorm(Response):
         if self.mode is Aggregate.PNORM and not (self.S >= 1 and self.T >= 1):
             raise InputError(f"p-norm exponents S={self.S}, T={self.T} must be >= 1")
 
+    #: whether every step's values are kept for ``prepare_adjoint`` (``forward_only`` clears it)
+    _keep_steps = True
+
+    def forward_only(self) -> None:
+        """Keep no per-step values in the runs ahead (their memory, 8 bytes per item and step, and
+        its first touch: ~4 % of a 20 x 20 `dispersion` run); ``prepare_adjoint`` then refuses."""
+        self._keep_steps = False
+
     @property
     def _average(self) -> bool:
         return self.mode is Aggregate.AVERAGE
@@ -118,7 +130,7 @@ class NestedPNorm(Response):
         if self.ref is None:
             self.ref = self.targets[0].quantity.reference(system)
         self.dt, self.n_steps = dt, n_steps
-        self._s = [[] for _ in self.targets]  # s at every step, for the backward sweep (small)
+        self._s = [[] for _ in self.targets]  # s at every step, for the backward sweep (not if forward_only)
         self.M = [np.zeros(len(t.quantity)) for t in self.targets]  # running max of s
         self.acc = [np.zeros(len(t.quantity)) for t in self.targets]  # sum w (s/M)^T
 
@@ -140,7 +152,8 @@ class NestedPNorm(Response):
         w = self.weight(n)
         for k, t in enumerate(self.targets):
             s = t.quantity.values(state) / self.ref
-            self._s[k].append(s)
+            if self._keep_steps:
+                self._s[k].append(s)
             if w != 0.0:
                 self._accumulate(k, s, w)
 
@@ -157,7 +170,8 @@ class NestedPNorm(Response):
         w = self.weights(n0, n0 + len(t))
         for k, V in enumerate(values):
             S = V / self.ref
-            self._s[k].append(S)
+            if self._keep_steps:
+                self._s[k].append(S)
             if self._average:
                 average_accumulate(S, w, self.acc[k])
             else:
@@ -211,6 +225,10 @@ class NestedPNorm(Response):
         ``c_{j,n} = alpha w_n fac_j (s_{j,n} / q_j)^(T-1)``. The rows themselves are made
         per block when the sweep asks (``weights_c``: on the compiled sweep's prefetch
         thread), or all at once for a step-by-step sweep."""
+        if not self._keep_steps:
+            raise TopoptGranError("this response was told its runs are forward only (forward_only()) and kept no "
+                                  "per-step values for an adjoint sweep: differentiate a fresh response "
+                                  "(transient_gradient or ForwardWithHistory)")
         self._w = self.weights(0, self.n_steps + 1)[:, None]
         self._S, self._fac, self._qsafe = [], [], []
         for k, t in enumerate(self.targets):
