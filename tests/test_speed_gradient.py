@@ -214,23 +214,32 @@ def test_the_prefetch_thread_runs_only_with_a_second_cpu(monkeypatch):
 def test_a_checkpointed_forward_steps_in_column_blocks_and_gives_the_same_gradient(monkeypatch, integrator,
                                                                                   make_response):
     """A checkpointed history keeps only every k-th state (``Recorder.states_every``), so the
-    gradient's forward runs the observers' column blocks and hands it just those states (no whole
-    row is written): the same checkpoints, so the same gradient bit for bit as the forward that
-    writes whole rows, and store-all's to round-off."""
+    gradient's forward runs the observers' column blocks, or records the energy in the loop
+    (Verlet), and hands it just those states (no whole row is written): the same checkpoints, so
+    the same gradient bit for bit as the forward that writes whole rows, and store-all's to round-off."""
+    from topopt_gran.solve import recording
     from topopt_gran.solve import simulate as simulate_module
+    from topopt_gran.solve.integrators import explicit
 
     scene = packing_2d()
-    whole_rows = []
+    whole_rows, in_loop = [], []
     record_block = history.Checkpointed.record_block
     monkeypatch.setattr(history.Checkpointed, "record_block",
                         lambda self, blk, copy=True: whole_rows.append(len(blk)) or record_block(self, blk, copy))
+    step_values = explicit.step_values
+    monkeypatch.setattr(explicit, "step_values", lambda *a: in_loop.append(a[4].shape[0]) or step_values(*a))
     fast = _gradient(scene, make_response(scene), integrator, history="checkpoint", checkpoint_every=37)
-    assert not whole_rows  # the column path
+    assert not whole_rows  # the column path, or the values recorded in the loop
+    in_loop_expected = integrator == "verlet" and make_response is energy_of_far_beads
+    assert (sum(in_loop) == fast.run.steps) if in_loop_expected else not in_loop
     observed_columns = simulate_module._observed_columns
     monkeypatch.setattr(simulate_module, "_observed_columns", lambda obs, hook, rec: None)
+    plan = recording.plan
+    monkeypatch.setattr(recording, "plan", lambda system, obs: None)
     rows = _gradient(scene, make_response(scene), integrator, history="checkpoint", checkpoint_every=37)
     assert sum(whole_rows) == rows.run.steps  # the reference handed over every row
     monkeypatch.setattr(simulate_module, "_observed_columns", observed_columns)
+    monkeypatch.setattr(recording, "plan", plan)
     assert np.array_equal(_flat(fast), _flat(rows)) and fast.value == rows.value
     ref = _gradient(scene, make_response(scene), integrator, history="store")
     np.testing.assert_allclose(_flat(fast), _flat(ref), rtol=0, atol=1e-12 * np.abs(_flat(ref)).max())

@@ -251,10 +251,11 @@ def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label, recor
     return _run_chunks(state, dt, n_steps, len(buffers), step, bar, label, recorder)
 
 
-def _run_values(integ, system, state, dt, n_steps, obs, bar, label):
+def _run_values(integ, system, state, dt, n_steps, obs, bar, label, recorder=None):
     """Blocks whose observers' values the compiled loop computes itself (``solve.recording``,
     ``Integrator.step_values``): the last state, or None (nothing stepped) if an observer or the
-    integrator cannot. A compiled call covers several of the blocks the column path would hand
+    integrator cannot; a ``recorder`` that keeps every k-th state gets those, as by columns (a
+    checkpointed gradient's forward run). A compiled call covers several of the blocks the column path would hand
     the observers (a row is a few values; each call costs numba's unboxing of its arrays), and the
     observers get exactly those blocks, so their sums (a p-norm's rescaling per block) are the same bits."""
     plan = recording.plan(system, obs)
@@ -276,7 +277,7 @@ def _run_values(integ, system, state, dt, n_steps, obs, bar, label):
                 obs[o].record_values(n + 1 + lo, t[lo:lo + feed], values)
         return last, m
 
-    return _run_chunks(state, dt, n_steps, len(S), step, bar, label)
+    return _run_chunks(state, dt, n_steps, len(S), step, bar, label, recorder)
 
 
 def _stepped_again(integ, system, state, dt, m, n, obs, cols, feed):
@@ -305,8 +306,8 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
         last = _run_bare(integ, system, state, dt, n_steps, bar, label)
         if last is not None:
             return last, 0
-    if hook is None and recorder is None:
-        last = _run_values(integ, system, state, dt, n_steps, obs, bar, label)
+    if hook is None and (recorder is None or getattr(recorder, "states_every", None) is not None):
+        last = _run_values(integ, system, state, dt, n_steps, obs, bar, label, recorder)
         if last is not None:
             return last, 0
     cols = _observed_columns(obs, hook, recorder)
