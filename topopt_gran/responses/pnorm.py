@@ -116,7 +116,8 @@ class NestedPNorm(Response):
 
     def forward_only(self) -> None:
         """Keep no per-step values in the runs ahead (their memory, 8 bytes per item and step, and
-        its first touch: ~4 % of a 20 x 20 `dispersion` run); ``prepare_adjoint`` then refuses."""
+        its first touch: a few % of a 20 x 20 `dispersion` run, ``benchmarks/recording_cost.py``'s
+        fwd only column); ``prepare_adjoint`` then refuses."""
         self._keep_steps = False
 
     @property
