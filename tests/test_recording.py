@@ -83,10 +83,17 @@ def _count_values_steps(monkeypatch):
     return calls
 
 
+@pytest.mark.parametrize("column_rows", [None, 8])
 @pytest.mark.parametrize("name", list(SCENES))
-def test_values_recorded_in_the_loop_are_the_column_runs_bits_and_the_python_runs_values(monkeypatch, name):
+def test_values_recorded_in_the_loop_are_the_column_runs_bits_and_the_python_runs_values(monkeypatch, name,
+                                                                                         column_rows):
+    """Blocks of 8 columns (``column_rows``): a p-norm then rescales its sums 100 times over the
+    run, and the loop's 4096-step calls must hand the observers those same blocks."""
     make_scene, make_observers = SCENES[name]
     scene = make_scene()
+    if column_rows is not None:
+        from topopt_gran.solve import simulate as simulate_module
+        monkeypatch.setattr(simulate_module, "block_rows", lambda n: column_rows)
     calls = _count_values_steps(monkeypatch)
     in_loop = make_observers()
     run = _run(scene, in_loop)
