@@ -12,10 +12,11 @@ each recording's cost over the bare run, the median over the rounds of the paire
 `speed.py`'s obs cost reports), with the objective of both runs (they must be the same bits).
 
 ``--parts``: where the in-loop recording's time goes, per scene. The values loop is timed beside
-three copies of it (templates below, compiled the same way) that each leave out one part -- the
-targets' kinetic energies at the step's end, their elements' energies, the sharing of those out
-to the targets -- and the bare loop, all on the same start for the same steps: each part's cost
-is the loop's time minus the copy's, per step and as a share of the bare step.
+a copy of it (``values_without``, a template compiled the same way) run three times, each time
+leaving out one part -- the targets' kinetic energies at the step's end, their elements'
+energies, the sharing of those out to the targets -- and the bare loop, all on the same start
+for the same steps: each part's cost is the loop's time minus the copy's, per step and as a
+share of the bare step.
 
     .venv/bin/python benchmarks/recording_cost.py [--sizes 20,50,100,200] [--kinds none,all] [--repeat 5] [--parts]
         [--rows N]
@@ -39,47 +40,27 @@ from topopt_gran.solve.integrators.explicit import (_ended_kinetic, _shared, _ve
                                                      _verlet_predict)
 
 
-# --- the values loop less one part (templates, as explicit.verlet_values) -------------------
-def values_without_kinetic(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
-                           pair_element, pair_item, pair_share, S):
+# --- the values loop less one part (a template, as explicit.verlet_values) -------------------
+#: the parts the copy can leave out, by the ``skip`` it takes
+VARIANTS = {"kinetic": 0, "energies": 1, "sharing": 2}
+
+
+def values_without(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
+                   pair_element, pair_item, pair_share, S, skip):
+    """``explicit.verlet_values`` with its part ``skip`` (``VARIANTS``) left out."""
     f = out.reshape(u.shape[0])
     Ux = u.reshape(out.shape)
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(S.shape[0]):
         force(Ux, datas, out)  # noqa: F821  (the generated module's)
-        energies(Ux, edatas, offsets, ebuf)  # noqa: F821
-        _shared(r, pair_element, pair_item, pair_share, ebuf, S)
+        if skip != 0:
+            _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S)
+        if skip != 1:
+            energies(Ux, edatas, offsets, ebuf)  # noqa: F821
+        if skip != 2:
+            _shared(r, pair_element, pair_item, pair_share, ebuf, S)
         _verlet_end(r == S.shape[0] - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
     return S.shape[0]
-
-
-def values_without_energies(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
-                            pair_element, pair_item, pair_share, S):
-    f = out.reshape(u.shape[0])
-    Ux = u.reshape(out.shape)
-    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
-    for r in range(S.shape[0]):
-        force(Ux, datas, out)  # noqa: F821
-        _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S)
-        _shared(r, pair_element, pair_item, pair_share, ebuf, S)
-        _verlet_end(r == S.shape[0] - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
-    return S.shape[0]
-
-
-def values_without_sharing(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
-                           pair_element, pair_item, pair_share, S):
-    f = out.reshape(u.shape[0])
-    Ux = u.reshape(out.shape)
-    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
-    for r in range(S.shape[0]):
-        force(Ux, datas, out)  # noqa: F821
-        _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S)
-        energies(Ux, edatas, offsets, ebuf)  # noqa: F821
-        _verlet_end(r == S.shape[0] - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
-    return S.shape[0]
-
-
-VARIANTS = {"kinetic": values_without_kinetic, "energies": values_without_energies, "sharing": values_without_sharing}
 
 
 def _columns_forward(system, pk, steps):
@@ -135,7 +116,9 @@ def parts(n: int, kind: str, repeat: int, updates: float) -> dict:
     obs.start(system, steps, speed.DT["verlet"])
     plan = recording.plan(system, [obs])
     rc = plan.compiled(system)
-    loops = {"values": explicit.values_loop(rc), **{k: loop_factory(t)(rc) for k, t in VARIANTS.items()}}
+    without = loop_factory(values_without)(rc)
+    loops = {"values": explicit.values_loop(rc),
+             **{k: (lambda *args, skip=skip: without(*args, skip)) for k, skip in VARIANTS.items()}}
     consts = explicit._coefficients(type("Verlet", (), {"beta": 0.0, "gamma": 0.5})(), speed.DT["verlet"])
     cs = system.compiled
     bare = explicit.bare_loop(cs)
