@@ -13,7 +13,7 @@ from topopt_gran.errors import InputError, InstabilityError, TopoptGranWarning
 from topopt_gran.model.limits import check_run, check_steps
 from topopt_gran.solve import integrators, recording
 from topopt_gran.solve.assembly import System
-from topopt_gran.solve.integrators.base import block_rows
+from topopt_gran.solve.integrators.base import block_rows, row_times
 from topopt_gran.solve.integrators.explicit import new_block, new_column_block
 from topopt_gran.solve.observers import EnergyDrift
 from topopt_gran.solve.stability import check_explicit_dt, hertz_validity_warning
@@ -271,7 +271,7 @@ def _run_values(integ, system, state, dt, n_steps, obs, bar, label, recorder=Non
             return None
         if last is False:  # NaN/inf in the block: stepped again by columns, up to the first bad step
             return _stepped_again(integ, system, st, dt, m, n, obs, cols, feed)
-        t = np.cumsum(np.concatenate([[st.t], np.full(m, dt)]))[1:]  # as ``explicit._advance`` stamps rows
+        t = row_times(st.t, dt, m)
         for lo in range(0, m, feed):
             for o, values in plan.split(S[lo:min(m, lo + feed)]):
                 obs[o].record_values(n + 1 + lo, t[lo:lo + feed], values)

@@ -26,6 +26,12 @@ class State:
     newton_iterations: int = 0
 
 
+def row_times(t0: float, dt: float, n: int) -> np.ndarray:
+    """The times of the ``n`` steps after ``t0``, summed step by step: every compiled loop stamps its
+    rows so, and the last is the time its last state carries (the same floats either way)."""
+    return np.cumsum(np.concatenate([[t0], np.full(n, dt)]))[1:]
+
+
 def block_rows(ndof: int) -> int:
     """Steps per compiled block: ~4 MB per state array, between 8 and 256 rows (blocks of a few
     columns too: 1024 or 4096 rows measured slower, the observers' per-block arrays outgrowing

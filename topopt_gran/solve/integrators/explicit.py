@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from topopt_gran.solve.compiled import loop_factory
-from topopt_gran.solve.integrators.base import Block, State, block_rows
+from topopt_gran.solve.integrators.base import Block, State, block_rows, row_times
 
 
 @njit(inline="always")
@@ -276,7 +276,7 @@ def _advance(system, s: State, dt: float, n: int, buffers, n0: int, loop):
     blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
     n_ok = loop(u, v, a, system.free.astype(float), np.zeros((system.n, system.dim)), blk)
-    blk.t[:] = np.cumsum(np.concatenate([[s.t], np.full(n, dt)]))[1:]
+    blk.t[:] = row_times(s.t, dt, n)
     blk.n0 = n0 + 1
     return blk, State(float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a), n_ok
 
@@ -359,7 +359,7 @@ def new_column_block(n_rows: int, cols: np.ndarray) -> Block:
 
 def _end_time(t0: float, dt: float, n: int) -> float:
     """The time after ``n`` steps, summed step by step as ``_advance`` does (the same float)."""
-    return float(np.cumsum(np.concatenate([[t0], np.full(n, dt)]))[-1])
+    return float(row_times(t0, dt, n)[-1]) if n else float(t0)
 
 
 def _bare(system, s: State, dt: float, n: int, loop, consts, rows_loop):

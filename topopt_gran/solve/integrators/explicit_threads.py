@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit, prange
 
 from topopt_gran.solve.compiled import loop_factory, partition_system
-from topopt_gran.solve.integrators.base import State
+from topopt_gran.solve.integrators.base import State, row_times
 from topopt_gran.solve.integrators.explicit import (_coefficients, _end_time, _finite, _finite_rows, _first_bad_step,
                                                      _store_columns, _verlet_correct, _verlet_end_start,
                                                      _verlet_predict_dof,
@@ -200,7 +200,7 @@ def _run_rows(integ, system, s: State, dt: float, n: int, buffers, n0: int, call
     blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
     u, v, a = _renumbered(ps, s)
     n_ok = _threaded(integ.threads, lambda: call(ps, u, v, a, np.zeros((system.n, system.dim)), blk))
-    blk.t[:] = np.cumsum(np.concatenate([[s.t], np.full(n, dt)]))[1:]
+    blk.t[:] = row_times(s.t, dt, n)
     blk.n0 = n0 + 1
     return blk, _state(ps, float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a), n_ok
 

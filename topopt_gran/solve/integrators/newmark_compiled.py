@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit
 
 from topopt_gran.solve.compiled import loop_factory
-from topopt_gran.solve.integrators.base import Block, State
+from topopt_gran.solve.integrators.base import Block, State, row_times
 from topopt_gran.solve.integrators.explicit import SUM_MATH, _kept, _squares, new_block
 from topopt_gran.solve.integrators.explicit_adjoint import _blocks_ahead, _clear, _scatter_row
 from topopt_gran.solve.integrators.linear import PCG_MAX_ITER, PCG_RTOL, CholeskySolver
@@ -177,7 +177,7 @@ def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Bloc
     cs = system.compiled
     run = newmark_block_loop(cs)
     blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
-    blk.t[:] = np.cumsum(np.concatenate([[s.t], np.full(n, dt)]))[1:]
+    blk.t[:] = row_times(s.t, dt, n)
     blk.n0 = n0 + 1
     consts = (*_coefficients(integ, dt), integ.rtol, integ.newton_floor(system, s, dt), integ.max_iter,
               integ.predicted_margin(), dt)
