@@ -20,6 +20,11 @@ share of the bare step.
 
     .venv/bin/python benchmarks/recording_cost.py [--sizes 20,50,100,200] [--kinds none,all] [--repeat 5] [--parts]
         [--rows N]
+    .venv/bin/python benchmarks/recording_cost.py --sums [--repeat 5]
+
+``--sums``: the p-norm's time sums (``responses.kernels.pnorm_accumulate``) against the former
+kernel, written here (``sums_per_value``), on blocks of 256 rows: ns per value, their ratio, and
+whether the two give the same bits.
 """
 from __future__ import annotations
 
@@ -29,10 +34,12 @@ import sys
 import time
 
 import numpy as np
+from numba import njit
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import speed  # noqa: E402  (the scenes, the response and the timed forward run)
 
+from topopt_gran.responses import kernels  # noqa: E402
 from topopt_gran.solve import recording  # noqa: E402
 from topopt_gran.solve.compiled import loop_factory  # noqa: E402
 from topopt_gran.solve.integrators import explicit  # noqa: E402
@@ -61,6 +68,55 @@ def values_without(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass
             _shared(r, pair_element, pair_item, pair_share, ebuf, S)
         _verlet_end(r == S.shape[0] - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
     return S.shape[0]
+
+
+# --- the p-norm's time sums against the former kernel (``--sums``) ---------------------------
+@njit(cache=True)
+def sums_per_value(S, w, T, M, acc):
+    """``kernels.pnorm_accumulate`` as it was to stop 29: the power taken value by value (numba's
+    loop for an int exponent, inside the loop over the items, which it keeps from vectorising)."""
+    m = S.shape[1]
+    peak = M.copy()
+    for b in range(S.shape[0]):
+        if w[b] > 0.0:
+            for j in range(m):
+                if S[b, j] > peak[j] or S[b, j] != S[b, j]:
+                    peak[j] = S[b, j]
+    safe, total = np.empty(m), np.empty(m)
+    for j in range(m):
+        safe[j] = peak[j] if peak[j] > 0.0 else 1.0
+        total[j] = acc[j] * (M[j] / safe[j]) ** T
+    for b in range(S.shape[0]):
+        if w[b] > 0.0:
+            for j in range(m):
+                total[j] += w[b] * (S[b, j] / safe[j]) ** T
+    for j in range(m):
+        acc[j] = total[j]
+        M[j] = peak[j]
+
+
+def sums(repeat: int) -> None:
+    """ns per value of the p-norm's sums (blocks of 256 rows, 16 of them) for the targets of
+    speed.py's scenes (20, 50, 100, 200 beads), T = 8 and 2.5, and whether they are the same bits."""
+    rng = np.random.default_rng(0)
+    print("the p-norm's time sums, blocks of 256 rows: ns per value (minimum of the rounds)")
+    print(f"{'items':>5} {'T':>4} {'per value':>9} {'by rows':>8} {'ratio':>6}  same bits")
+    for T in (8, 2.5):
+        for m in (20, 50, 100, 200):
+            S = rng.uniform(0, 1, (4096, m)) * rng.uniform(0, 1, (4096, 1)) ** 3
+            w = np.ones(len(S))
+            best, results = {}, {}
+            for name, kernel in (("per value", sums_per_value), ("by rows", kernels.pnorm_accumulate)):
+                for _ in range(repeat + 1):
+                    M, acc = np.zeros(m), np.zeros(m)
+                    t0 = time.perf_counter()
+                    for lo in range(0, len(S), 256):
+                        kernel(S[lo:lo + 256], w[lo:lo + 256], kernels.power_exponent(T), M, acc)
+                    best[name] = min(best.get(name, np.inf), (time.perf_counter() - t0) / S.size)
+                results[name] = (M, acc)
+            same = all(np.array_equal(a, b) for a, b in zip(results["per value"], results["by rows"]))
+            print(f"{m:>5} {T:>4} {1e9 * best['per value']:>9.2f} {1e9 * best['by rows']:>8.2f} "
+                  f"{best['per value'] / best['by rows']:>6.2f}  {same}")
 
 
 def _columns_forward(system, pk, steps):
@@ -165,7 +221,11 @@ def main():
     ap.add_argument("--parts", action="store_true", help="also time each part of the in-loop recording")
     ap.add_argument("--rows", type=int, help="steps per compiled call of the in-loop recording (default: "
                                              "recording.block_rows, up to 4096; 256: the column path's)")
+    ap.add_argument("--sums", action="store_true", help="only time the p-norm's sums against the former kernel")
     args = ap.parse_args()
+    if args.sums:
+        sums(args.repeat)
+        return
     if args.rows:
         recording.block_rows = lambda n_items: args.rows
     load = os.getloadavg()[0]

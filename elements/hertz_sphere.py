@@ -117,6 +117,16 @@ def _lin_energies(u, nodes, e, delta0, A, out):
 
 
 @njit(cache=True)
+def _lin_energies_2d(u, nodes, e, delta0, A, out):
+    """``_lin_energies`` for d = 2, ``_gap``'s sums written in place: the same bits, ~2x faster
+    (the energies a recording run computes every step; benchmarks/recording_cost.py --energies)."""
+    for k in range(nodes.shape[0]):
+        i, j = nodes[k, 0], nodes[k, 1]
+        s = (delta0[k] + (u[i, 0] - u[j, 0]) * e[k, 0]) + (u[i, 1] - u[j, 1]) * e[k, 1]
+        out[k] = hertz_energy(A[k], s)
+
+
+@njit(cache=True)
 def _lin_stiffness_product(u, nodes, e, delta0, A, w, out):
     """out += K(u) w, element by element: k e (e . (w_i - w_j)) on i, minus on j."""
     n_el, d = e.shape
@@ -285,7 +295,8 @@ class HertzSphere(HertzContact):
 
     def energy(self, u, X, group, params):
         out = np.empty(len(group.nodes))
-        _lin_energies(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], out)
+        kernel = _lin_energies_2d if u.shape[1] == 2 else _lin_energies
+        kernel(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], out)
         return out
 
     def adjoint_products(self, u, X, group, params, lam, out):
@@ -308,7 +319,7 @@ class HertzSphere(HertzContact):
         data = (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["e"], dtype=float),
                 np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
         if X.shape[1] == 2:
-            return CompiledKernels(_lin_add_force_2d, _lin_adjoint_acc_2d, data, _lin_energies)
+            return CompiledKernels(_lin_add_force_2d, _lin_adjoint_acc_2d, data, _lin_energies_2d)
         return CompiledKernels(_lin_add_force, _lin_adjoint_acc, data, _lin_energies)
 
 

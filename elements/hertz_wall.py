@@ -58,6 +58,15 @@ def _wall_energies(u, nodes, n, delta0, A, out):
 
 
 @njit(cache=True)
+def _wall_energies_2d(u, nodes, n, delta0, A, out):
+    """``_wall_energies`` for d = 2, ``_project``'s sum written in place: the same bits, ~2x faster."""
+    for k in range(n.shape[0]):
+        i = nodes[k, 0]
+        s = delta0[k] + ((0.0 + u[i, 0] * n[k, 0]) + u[i, 1] * n[k, 1])
+        out[k] = hertz_energy(A[k], s)
+
+
+@njit(cache=True)
 def _wall_stiffness_product(u, nodes, n, delta0, A, w, out):
     n_el, d = n.shape
     for k in range(n_el):
@@ -147,7 +156,8 @@ class HertzWall(HertzContact):
 
     def energy(self, u, X, group, params):
         out = np.empty(len(group.nodes))
-        _wall_energies(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
+        kernel = _wall_energies_2d if u.shape[1] == 2 else _wall_energies
+        kernel(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
         return out
 
     def energy_vjp(self, u, X, group, params, w, gu_out):
@@ -162,7 +172,8 @@ class HertzWall(HertzContact):
     def compiled(self, group, params, X):
         data = (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["n"], dtype=float),
                 np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
-        return CompiledKernels(_wall_add_force, _wall_adjoint_acc, data, _wall_energies)
+        energy = _wall_energies_2d if X.shape[1] == 2 else _wall_energies
+        return CompiledKernels(_wall_add_force, _wall_adjoint_acc, data, energy)
 
 
 register(HertzWall())

@@ -530,3 +530,23 @@ def test_the_hertz_gaps_written_out_per_dimension_sum_in_the_loops_order(d):
         proj = proj + u[nodes[:, 0], c] * e[:, c]
     assert np.array_equal(gaps(u, nodes, e, delta0), loop)
     assert np.array_equal(projections(u, nodes, e), proj)
+
+
+def test_the_2d_energy_kernels_are_the_generic_ones_bit_for_bit():
+    """The d = 2 energy kernels (a recording run's, every step) write ``_gap``'s and ``_project``'s
+    sums in place; the generic kernels call them. Same energies, bit for bit, compressed and open."""
+    from topopt_gran.elements.hertz_sphere import _lin_energies, _lin_energies_2d
+    from topopt_gran.elements.hertz_wall import _wall_energies, _wall_energies_2d
+
+    rng = np.random.default_rng(7)
+    n_el = 2000
+    u = rng.standard_normal((50, 2)) * 1e-6
+    nodes = rng.integers(0, 50, (n_el, 2)).astype(np.uint32)
+    e = rng.standard_normal((n_el, 2))
+    delta0, A = rng.standard_normal(n_el) * 1e-6, rng.uniform(1e9, 1e10, n_el)
+    for generic, written_out in ((_lin_energies, _lin_energies_2d), (_wall_energies, _wall_energies_2d)):
+        ref, out = np.empty(n_el), np.empty(n_el)
+        generic(u, nodes, e, delta0, A, ref)
+        written_out(u, nodes, e, delta0, A, out)
+        assert 0.2 < np.mean(ref > 0) < 0.8  # both branches taken
+        assert np.array_equal(out, ref)

@@ -150,6 +150,22 @@ def test_an_element_type_without_an_energy_kernel_is_read_by_columns(monkeypatch
     assert sum(calls) == round(T_END / DT)
 
 
+def test_an_energy_kernel_that_breaks_the_contract_is_named_with_its_signature(monkeypatch):
+    from numba import njit
+
+    from topopt_gran.solve.compiled import ElementKernelError
+
+    @njit
+    def wrong_energy(U, out):  # the contract is energy(U, *data, out)
+        return 0.0
+
+    real = HertzWall.compiled
+    monkeypatch.setattr(HertzWall, "compiled", lambda self, g, p, X: CompiledKernels(
+        *(lambda k: (k.force, k.adjoint, k.data))(real(self, g, p, X)), wrong_energy))
+    with pytest.raises(ElementKernelError, match=r"wrong_energy.*energy\(U, \*data, out\)"):
+        _run(filled_packing_2d(), _observers_2d()[:1])  # the last column's beads touch the right wall
+
+
 @pytest.mark.parametrize("how", ["observer without recording", "threads", "rk4", "newmark"])
 def test_runs_the_loop_cannot_record_read_columns_and_agree(monkeypatch, how):
     scene = filled_packing_2d()
@@ -253,3 +269,25 @@ def _small_problem():
     spec = OptimizationSpec(param, lambda: NestedPNorm([Target(ParticleEnergy(last))], S=8, T=8),
                             x0=np.full(param.n_var, 0.5), integrator="verlet", dt=DT)
     return Problem("forward_only", pk.scene, T_END, optimization=spec)
+
+
+@pytest.mark.parametrize("every", [1, 3, 64])
+def test_a_peak_trace_fed_in_any_blocks_gives_the_direct_windows(every):
+    """``PeakTrace``'s windows (numpy over a block) against a direct loop over the steps: each
+    point the largest value of its window of ``every`` steps, stamped with the window's last time,
+    whatever the blocks it is fed in (a block of one row: the step-by-step ``record``)."""
+    rng = np.random.default_rng(5)
+    n = 500
+    values, t = rng.uniform(size=(n, 4)), np.arange(n) * 1e-7
+    trace = PeakTrace(ParticleEnergy([0]), every=every)
+    trace.peak, trace.t, trace.max, trace._window, trace._t_last = 0.0, [], [], -np.inf, 0.0
+    cuts = np.unique(np.concatenate([[0, 1, n], rng.integers(1, n, 12)]))
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        trace.record_values(int(lo), t[lo:hi], [values[lo:hi]], block=256)
+    got = trace.result()
+    item_max = values.max(axis=1)
+    ends = [k for k in range(n) if k % every == 0] + ([n - 1] if (n - 1) % every else [])
+    starts = [0] + [k + 1 for k in ends[:-1]]
+    assert np.array_equal(got["t"], t[ends])
+    assert np.array_equal(got["max"], [item_max[a:b + 1].max() for a, b in zip(starts, ends)])
+    assert got["peak"] == item_max.max() == got["max"].max()

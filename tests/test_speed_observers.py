@@ -119,6 +119,32 @@ def test_a_block_split_anywhere_gives_the_direct_p_norm_sums():
     assert np.allclose(total, w @ S, rtol=1e-13, atol=0)
 
 
+def test_the_sums_of_blocks_in_one_call_are_those_of_the_blocks_one_by_one():
+    """``pnorm_accumulate_blocks`` (a recording run's compiled call of several blocks) is
+    ``pnorm_accumulate`` of each block in turn, bit for bit, a short last block included."""
+    rng = np.random.default_rng(3)
+    S = rng.uniform(0.0, 1.0, (1000, 6)) * rng.uniform(0, 1, (1000, 1)) ** 3
+    w = rng.uniform(0.5, 1.5, 1000)
+    for T, rows in ((8, 256), (3, 7), (2.5, 1000)):
+        one_by_one, at_once = (np.zeros(6), np.zeros(6)), (np.zeros(6), np.zeros(6))
+        for lo in range(0, 1000, rows):
+            kernels.pnorm_accumulate(S[lo:lo + rows], w[lo:lo + rows], kernels.power_exponent(T), *one_by_one)
+        kernels.pnorm_accumulate_blocks(S, w, kernels.power_exponent(T), *at_once, rows)
+        assert all(np.array_equal(a, b) for a, b in zip(one_by_one, at_once))
+
+
+def test_the_row_power_is_numbas_power_of_an_int_exponent_bit_for_bit():
+    """``kernels._raise`` squares a whole row at a time; each value is numba's own ``x ** n``."""
+    from numba import njit
+
+    scalar = njit(lambda x, n: x ** n)
+    x = np.random.default_rng(4).uniform(0.0, 1.5, 64)
+    for n in (1, 2, 3, 7, 8, 13, 64):
+        out = np.empty_like(x)
+        njit(lambda x, n, out: kernels._raise(x, n, out))(x.copy(), n, out)
+        assert np.array_equal(out, np.array([scalar(v, n) for v in x])), n
+
+
 def test_a_nan_reaches_the_running_maximum():
     M, acc = np.zeros(2), np.zeros(2)
     kernels.pnorm_accumulate(np.array([[1.0, np.nan], [2.0, 1.0]]), np.ones(2), 8, M, acc)

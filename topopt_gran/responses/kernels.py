@@ -48,6 +48,27 @@ def share_rows(E, pairs, share, out):
             out[b, pairs[p, 1]] += share * E[b, pairs[p, 0]]
 
 
+@njit(inline="always")
+def _raise(x, T, out):
+    """``out = x ** T`` (``x`` overwritten): for a whole ``T`` by squaring as numba's own power of an
+    int exponent does it (the same bits), but a whole row at a time, so the loops over the row
+    are vectorised (that power's loop per value kept the p-norm's sums at ~10 ns a value: 3x,
+    ``/work`` scratch probe against the former kernel, bitwise the same); else ``pow``."""
+    n = int(T)
+    if n == T and 0 <= n <= 0x10000:  # numba's cut-off for squaring
+        out[:] = 1.0
+        while n != 0:
+            if n & 1:
+                for j in range(x.shape[0]):
+                    out[j] *= x[j]
+            n >>= 1
+            for j in range(x.shape[0]):
+                x[j] *= x[j]
+    else:
+        for j in range(x.shape[0]):
+            out[j] = x[j] ** T
+
+
 @njit(cache=True)
 def pnorm_accumulate(S, w, T, M, acc):
     """Add the rows ``S`` ``(B, m)`` of weights ``w`` ``(B,)`` to the time sums of a p-norm, in
@@ -67,13 +88,27 @@ def pnorm_accumulate(S, w, T, M, acc):
     for j in range(m):
         safe[j] = peak[j] if peak[j] > 0.0 else 1.0
         total[j] = acc[j] * (M[j] / safe[j]) ** T
+    ratio, power = np.empty(m), np.empty(m)
     for b in range(S.shape[0]):
         if w[b] > 0.0:
             for j in range(m):
-                total[j] += w[b] * (S[b, j] / safe[j]) ** T
+                ratio[j] = S[b, j] / safe[j]
+            _raise(ratio, T, power)
+            for j in range(m):
+                total[j] += w[b] * power[j]
     for j in range(m):
         acc[j] = total[j]
         M[j] = peak[j]
+
+
+@njit(cache=True)
+def pnorm_accumulate_blocks(S, w, T, M, acc, rows):
+    """``pnorm_accumulate`` of each ``rows`` consecutive rows of ``S`` in turn (the last block may
+    be shorter): the sums of those blocks handed over one by one, the same bits, in one call (a
+    recording run's compiled call covers several blocks; ``solve.recording``)."""
+    for lo in range(0, S.shape[0], rows):
+        hi = min(lo + rows, S.shape[0])
+        pnorm_accumulate(S[lo:hi], w[lo:hi], T, M, acc)
 
 
 @njit(cache=True)

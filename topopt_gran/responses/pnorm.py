@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from topopt_gran.errors import InputError, TopoptGranError
-from topopt_gran.responses.kernels import average_accumulate, pnorm_accumulate, power_exponent
+from topopt_gran.responses.kernels import (average_accumulate, pnorm_accumulate, pnorm_accumulate_blocks,
+                                          power_exponent)
 from topopt_gran.responses.quantities import (BlockPartials, ParticleEnergy, Partials, Quantity,  # noqa: F401
                                               ReactionForce, merge)
 from topopt_gran.solve.observers import Observer
@@ -167,16 +168,18 @@ class NestedPNorm(Response):
         recs = [t.quantity.recording() for t in self.targets]
         return None if any(r is None for r in recs) else recs
 
-    def record_values(self, n0, t, values):
+    def record_values(self, n0, t, values, block=None):
         w = self.weights(n0, n0 + len(t))
         for k, V in enumerate(values):
             S = V / self.ref
             if self._keep_steps:
                 self._s[k].append(S)
-            if self._average:
+            if self._average:  # row by row: the same sums whatever the blocks
                 average_accumulate(S, w, self.acc[k])
-            else:
+            elif block is None or block >= len(t):
                 pnorm_accumulate(S, w, power_exponent(self.T), self.M[k], self.acc[k])
+            else:  # the running maximum is factored out per block: keep to the blocks
+                pnorm_accumulate_blocks(S, w, power_exponent(self.T), self.M[k], self.acc[k], block)
 
     def columns(self):
         """The dofs the targets' quantities read, or None if one of them needs whole states."""
@@ -294,7 +297,7 @@ class PeakValue(Observer):
         rec = self.quantity.recording()
         return None if rec is None else [rec]
 
-    def record_values(self, n0, t, values):
+    def record_values(self, n0, t, values, block=None):
         self.peak = max(self.peak, float(values[0].max()))
 
     def result(self):
@@ -315,19 +318,26 @@ class PeakTrace(PeakValue):
         self.t, self.max, self._window, self._t_last = [], [], -np.inf, 0.0
 
     def _add(self, n0: int, times, item_max) -> None:
-        """Maxima of steps ``n0, n0 + 1, ...``; a window closes at each multiple of ``every``."""
-        for k, (t, v) in enumerate(zip(np.atleast_1d(times), np.atleast_1d(item_max))):
-            self._window, self._t_last = max(self._window, float(v)), float(t)
-            if (n0 + k) % self.every == 0:
-                self.t.append(self._t_last)
-                self.max.append(self._window)
-                self._window = -np.inf
+        """Maxima of steps ``n0, n0 + 1, ...``; a window closes at each multiple of ``every``.
+        With numpy over the block (a Python loop over its rows cost more than the steps did)."""
+        times, item_max = np.atleast_1d(times), np.atleast_1d(item_max).astype(float)
+        closes = np.flatnonzero((n0 + np.arange(len(item_max))) % self.every == 0)
+        rest = item_max
+        if len(closes):  # the windows ending in this block: [start, close] each
+            maxima = np.maximum.reduceat(item_max[:closes[-1] + 1], np.concatenate([[0], closes[:-1] + 1]))
+            maxima[0] = max(maxima[0], self._window)
+            self.t.extend(times[closes].tolist())
+            self.max.extend(maxima.tolist())
+            self._window, rest = -np.inf, item_max[closes[-1] + 1:]
+        if len(rest):
+            self._window = max(self._window, float(rest.max()))
+        self._t_last = float(times[-1])
         self.peak = max(self.peak, float(np.max(item_max)))
 
     def record(self, n, state):
         self._add(n, state.t, self.quantity.values(state).max())
 
-    def record_values(self, n0, t, values):
+    def record_values(self, n0, t, values, block=None):
         self._add(n0, t, values[0].max(axis=1))
 
     def result(self):

@@ -413,7 +413,7 @@ def _guarded(loop, kernels: KernelSet):
             first = _gist(str(exc))
             raise ElementKernelError(
                 f"the compiled element kernels {', '.join(kernels.names())} do not fit the compiled-loop "
-                f"contract (force(U, *data, out) -> float, adjoint(U, *data, lam, out, g); see "
+                f"contract (force(U, *data, out) -> float, adjoint(U, *data, lam, out, g), energy(U, *data, out); see "
                 f"topopt_gran.model.element.CompiledKernels): numba says: {first}. Fix the element type's "
                 f"compiled(), or let it return None (its scenes then step in Python)"
             ) from None

@@ -50,9 +50,12 @@ class Observer:
         ``record_values``; None (the default): it reads states or columns."""
         return None
 
-    def record_values(self, n0: int, t: np.ndarray, values: list) -> None:
+    def record_values(self, n0: int, t: np.ndarray, values: list, block: int | None = None) -> None:
         """``record_block`` for the steps ``n0, n0 + 1, ...`` at the times ``t``, from the values
-        ``(B, m)`` of each of ``recordings()`` at those steps."""
+        ``(B, m)`` of each of ``recordings()`` at those steps. ``block``: the rows of the blocks
+        ``record_block`` would have got in their place (each ``block`` consecutive rows one, the
+        last maybe shorter; None: one block), for sums that depend on the blocks (a p-norm's
+        rescaling) to be the same bits."""
         raise NotImplementedError
 
 

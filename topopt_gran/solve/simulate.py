@@ -256,8 +256,9 @@ def _run_values(integ, system, state, dt, n_steps, obs, bar, label, recorder=Non
     ``Integrator.step_values``): the last state, or None (nothing stepped) if an observer or the
     integrator cannot; a ``recorder`` that keeps every k-th state gets those, as by columns (a
     checkpointed gradient's forward run). A compiled call covers several of the blocks the column path would hand
-    the observers (a row is a few values; each call costs numba's unboxing of its arrays), and the
-    observers get exactly those blocks, so their sums (a p-norm's rescaling per block) are the same bits."""
+    the observers (a row is a few values; each call costs numba's unboxing of its arrays). The
+    observers get the call's values at once, told those blocks (``record_values``' ``block``), so
+    their sums (a p-norm's rescaling per block) are the same bits."""
     plan = recording.plan(system, obs)
     if plan is None:
         return None
@@ -272,9 +273,8 @@ def _run_values(integ, system, state, dt, n_steps, obs, bar, label, recorder=Non
         if last is False:  # NaN/inf in the block: stepped again by columns, up to the first bad step
             return _stepped_again(integ, system, st, dt, m, n, obs, cols, feed)
         t = row_times(st.t, dt, m)
-        for lo in range(0, m, feed):
-            for o, values in plan.split(S[lo:min(m, lo + feed)]):
-                obs[o].record_values(n + 1 + lo, t[lo:lo + feed], values)
+        for o, values in plan.split(S[:m]):  # one call per compiled call, told the blocks
+            obs[o].record_values(n + 1, t, values, feed)
         return last, m
 
     return _run_chunks(state, dt, n_steps, len(S), step, bar, label, recorder)
