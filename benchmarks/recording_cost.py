@@ -21,10 +21,16 @@ share of the bare step.
     .venv/bin/python benchmarks/recording_cost.py [--sizes 20,50,100,200] [--kinds none,all] [--repeat 5] [--parts]
         [--rows N]
     .venv/bin/python benchmarks/recording_cost.py --sums [--repeat 5]
+    .venv/bin/python benchmarks/recording_cost.py --drift [--sizes ...] [--kinds ...] [--repeat 5]
 
 ``--sums``: the p-norm's time sums (``responses.kernels.pnorm_accumulate``) against the former
 kernel, written here (``sums_per_value``), on blocks of 256 rows: ns per value, their ratio, and
 whether the two give the same bits.
+
+``--drift``: ``simulate``'s default energy drift (``EnergyDrift``, on unless a caller turns it
+off), alone and beside the response: its cost over the bare run, recorded in the loop (the
+system's total energy, ``explicit._total_kinetic`` plus the force pass's potential energy) and
+read from whole rows as before (the recording switched off).
 """
 from __future__ import annotations
 
@@ -43,6 +49,7 @@ from topopt_gran.responses import kernels  # noqa: E402
 from topopt_gran.solve import recording  # noqa: E402
 from topopt_gran.solve.compiled import loop_factory  # noqa: E402
 from topopt_gran.solve.integrators import explicit  # noqa: E402
+from topopt_gran.solve.simulate import simulate  # noqa: E402
 from topopt_gran.solve.integrators.explicit import (_ended_kinetic, _shared, _verlet_end,  # noqa: E402
                                                      _verlet_predict)
 
@@ -53,7 +60,7 @@ VARIANTS = {"kinetic": 0, "energies": 1, "sharing": 2}
 
 
 def values_without(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
-                   pair_element, pair_item, pair_share, S, skip):
+                   pair_element, pair_item, pair_share, totals, S, skip):
     """``explicit.verlet_values`` with its part ``skip`` (``VARIANTS``) left out."""
     f = out.reshape(u.shape[0])
     Ux = u.reshape(out.shape)
@@ -162,6 +169,48 @@ def measure(n: int, kind: str, repeat: int, updates: float) -> dict:
             "same objective": values["in loop"] == values["columns"] == values["forward only"]}
 
 
+def _drift_run(system, pk, steps, response: bool, in_loop: bool) -> float:
+    """Seconds of a plain ``simulate`` (its default energy drift on) with or without the response,
+    the drift recorded in the loop or (``in_loop`` False) read from whole rows as before."""
+    real = recording.plan
+    if not in_loop:
+        recording.plan = lambda system, observers: None
+    try:
+        return simulate(pk.scene, steps * speed.DT["verlet"], "verlet", speed.DT["verlet"],
+                        observers=[speed.response(pk)] if response else [], system=system,
+                        stability_check="off", preflight=False).wall_time_s
+    finally:
+        recording.plan = real
+
+
+def drift(n: int, kind: str, repeat: int, updates: float) -> dict:
+    """The energy drift's cost over a bare run: alone and beside the response, in the loop and by rows."""
+    pk = speed.packing(n, kind)
+    system = speed.System(pk.scene)
+    steps = max(20, int(updates / speed.n_contacts(system)))
+    runs = {"bare": lambda: speed.forward(system, pk.scene, steps),
+            **{f"{what} {where}": (lambda r=(what == "with response"), i=(where == "in loop"):
+                                   _drift_run(system, pk, steps, r, i))
+               for what in ("alone", "with response") for where in ("in loop", "by rows")}}
+    for run in runs.values():
+        run()  # compile or load every loop first
+    times = {k: [] for k in runs}
+    for _ in range(repeat):
+        for k, run in runs.items():
+            times[k].append(run())
+    bare = np.array(times["bare"])
+    return {"scene": f"{n}x{n} {kind}", "bare us": 1e6 * min(times["bare"]) / steps,
+            **{k: float(np.median(np.array(v) / bare - 1.0)) for k, v in times.items() if k != "bare"}}
+
+
+def report_drift(rows) -> None:
+    print("simulate's default energy drift: its cost over the bare run (median of the rounds' paired ratios)")
+    keys = [k for k in rows[0] if k not in ("scene", "bare us")]
+    print(f"{'scene':>13} {'bare us':>8} " + " ".join(f"{k:>22}" for k in keys))
+    for r in rows:
+        print(f"{r['scene']:>13} {r['bare us']:>8.2f} " + " ".join(f"{100 * r[k]:>21.1f}%" for k in keys))
+
+
 def parts(n: int, kind: str, repeat: int, updates: float) -> dict:
     """us/step of each part of the in-loop recording (the values loop less the copy without it)."""
     pk = speed.packing(n, kind)
@@ -222,9 +271,15 @@ def main():
     ap.add_argument("--rows", type=int, help="steps per compiled call of the in-loop recording (default: "
                                              "recording.block_rows, up to 4096; 256: the column path's)")
     ap.add_argument("--sums", action="store_true", help="only time the p-norm's sums against the former kernel")
+    ap.add_argument("--drift", action="store_true", help="only time simulate's default energy drift, in the "
+                                                         "loop and by rows")
     args = ap.parse_args()
     if args.sums:
         sums(args.repeat)
+        return
+    if args.drift:
+        report_drift([drift(n, kind, args.repeat, args.updates) for kind in args.kinds.split(",")
+                      for n in (int(s) for s in args.sizes.split(","))])
         return
     if args.rows:
         recording.block_rows = lambda n_items: args.rows

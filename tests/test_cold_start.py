@@ -70,7 +70,7 @@ def test_the_default_cache_directory(monkeypatch):
 def test_the_loops_are_module_files_in_the_cache_directory(shared_cache, monkeypatch):
     monkeypatch.setenv(CACHE_ENV, str(shared_cache))
     sc = hex_scene()[0]
-    simulate(sc, T_END, "verlet", DT["verlet"])
+    simulate(sc, T_END, "verlet", DT["verlet"], step_hook=lambda n, state: None)  # every state: the rows loop
     origin = Path(_source_file(explicit.block_loop, sc))
     assert origin.parent == shared_cache and origin.name.startswith("loops_")
     source = origin.read_text()

@@ -291,3 +291,46 @@ def test_a_peak_trace_fed_in_any_blocks_gives_the_direct_windows(every):
     assert np.array_equal(got["t"], t[ends])
     assert np.array_equal(got["max"], [item_max[a:b + 1].max() for a, b in zip(starts, ends)])
     assert got["peak"] == item_max.max() == got["max"].max()
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+@pytest.mark.parametrize("with_response", [False, True])
+def test_the_energy_drift_is_recorded_in_the_loop_and_is_the_column_runs(monkeypatch, name, with_response):
+    """``simulate``'s default energy drift (``EnergyDrift``: the system's total energy, the force
+    pass's potential plus every dof's kinetic energy) is computed in the loop. Its kinetic sum runs
+    in another order than ``(v v) @ M``, so the drift equals the column run's (and the Python
+    step loop's) to round-off of the energy; the states and a response beside it are the column
+    run's bits."""
+    scene_fn, observers_fn = SCENES[name]
+    scene = scene_fn()
+
+    def run(**kw):
+        obs = observers_fn()[:1] if with_response else []
+        return simulate(scene, T_END, "verlet", DT, observers=obs, **kw), obs
+
+    calls = _count_values_steps(monkeypatch)
+    (loop, obs_loop) = run()
+    assert sum(calls) == round(T_END / DT), "the whole run recorded in the loop"
+    monkeypatch.setattr(recording, "plan", lambda system, observers: None)
+    (cols, obs_cols) = run()
+    (python, _) = run(integrator_options={"compiled": False})
+    assert loop.energy_drift > 1e-9  # Verlet's drift, well above round-off
+    for ref in (cols, python):
+        assert abs(loop.energy_drift - ref.energy_drift) <= 1e-12, (loop.energy_drift, ref.energy_drift)
+    assert np.array_equal(loop.final_state.u, cols.final_state.u)
+    assert np.array_equal(loop.final_state.v, cols.final_state.v)
+    assert _same_bits(_kept(obs_loop), _kept(obs_cols))
+
+
+def test_a_drift_with_dissipated_work_is_not_recorded_in_the_loop():
+    """With dampers the drift adds the dissipated work row by row: it offers no recording."""
+    from topopt_gran.solve.observers import EnergyDrift
+    from test_elements import damped_chain
+
+    scene, _ = damped_chain()
+    drift = EnergyDrift()
+    drift.start(System(scene), 10, DT)
+    assert drift.system.velocity_dependent and drift.recordings() is None
+    undamped = EnergyDrift()
+    undamped.start(System(filled_packing_2d()), 10, DT)
+    assert [type(r).__name__ for r in undamped.recordings()] == ["TotalEnergy"]

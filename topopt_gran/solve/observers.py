@@ -14,6 +14,8 @@ import enum
 
 import numpy as np
 
+from topopt_gran.solve.recording import TotalEnergy
+
 
 class Observer:
     """Base of the observers (see the module docstring)."""
@@ -111,6 +113,17 @@ class EnergyDrift(Observer):
             pe = pe.copy()
             pe[unknown] = self.system.potential_energies(blk.u[unknown])
         E = 0.5 * (blk.v * blk.v) @ self.system.M + pe
+        if self.E0 is None:
+            self.E0 = float(E[0])
+        self.max_dev = max(self.max_dev, float(np.abs(E - self.E0).max()))
+
+    def recordings(self):
+        """The total energy, computed in the compiled Verlet loop (``solve.recording``), unless a
+        dissipated work is to be added (dampers: row by row, above)."""
+        return None if self.system.velocity_dependent else [TotalEnergy()]
+
+    def record_values(self, n0, t, values, block=None):
+        E = values[0][:, 0]
         if self.E0 is None:
             self.E0 = float(E[0])
         self.max_dev = max(self.max_dev, float(np.abs(E - self.E0).max()))

@@ -37,13 +37,24 @@ class Recording:
         return len(self.mass)
 
 
+@dataclass(frozen=True)
+class TotalEnergy:
+    """One value: the system's total energy at the step's end, the kinetic energy of every dof
+    plus the potential energy the force pass returns (``EnergyDrift``'s; summed in another order
+    than numpy's ``(v v) @ M``, so equal to it to round-off)."""
+
+    def __len__(self) -> int:
+        return 1
+
+
 class RecordingPlan:
-    """The recordings of a run's observers laid end to end: what ``verlet_values`` takes
-    (``loop_data``), and how to hand each observer its values (``split``)."""
+    """The recordings of a run's observers laid end to end (the total energies after the items):
+    what ``verlet_values`` takes (``loop_data``), and how to hand each observer its values (``split``)."""
 
     def __init__(self, system, per_observer: list):
-        self.per_observer = per_observer  # per observer: its list of Recording
-        recordings = [rec for recs in per_observer for rec in recs]
+        self.per_observer = per_observer  # per observer: its list of Recording / TotalEnergy
+        everything = [rec for recs in per_observer for rec in recs]
+        recordings = [rec for rec in everything if isinstance(rec, Recording)]
         subsets = [k for rec in recordings for k in rec.subsets]
         sizes = [len(k.data[0]) for k in subsets]  # elements of each subset (its connectivity's rows)
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
@@ -55,14 +66,23 @@ class RecordingPlan:
                 items.append(item0[r] + pairs[:, 1])
                 shares.append(np.full(len(pairs), share))
                 s += 1
-        self.n_items = int(item0[-1])
-        self._bounds = item0
+        # the columns of S: the recordings' items end to end, then one per total energy
+        n_items, totals, self._columns, r = int(item0[-1]), [], [], 0
+        for rec in everything:
+            if isinstance(rec, Recording):
+                self._columns.append((item0[r], item0[r + 1]))
+                r += 1
+            else:
+                totals.append(n_items + len(totals))
+                self._columns.append((totals[-1], totals[-1] + 1))
+        self.n_items = n_items + len(totals)
         self._kernels = RecordingKernels(system.compiled.kernels.force, tuple(k.energy for k in subsets))
         cat = (lambda xs, dtype: np.ascontiguousarray(np.concatenate(xs), dtype=dtype) if xs
                else np.empty(0, dtype=dtype))
         self.loop_data = (cat([rec.dofs for rec in recordings], np.int64), cat([rec.mass for rec in recordings], float),
                           tuple(k.data for k in subsets), offsets, np.empty(int(offsets[-1])),
-                          cat(elements, np.int64), cat(items, np.int64), cat(shares, float))
+                          cat(elements, np.int64), cat(items, np.int64), cat(shares, float),
+                          np.array(totals, dtype=np.int64))
 
     def compiled(self, system) -> CompiledSystem:
         """What the values loop is generated for: the system's force and the subsets' energies."""
@@ -74,7 +94,8 @@ class RecordingPlan:
         for o, recs in enumerate(self.per_observer):
             parts = []
             for _ in recs:
-                parts.append(S[:, self._bounds[r]:self._bounds[r + 1]])
+                lo, hi = self._columns[r]
+                parts.append(S[:, lo:hi])
                 r += 1
             yield o, parts
 

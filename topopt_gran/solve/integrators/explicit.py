@@ -235,13 +235,27 @@ def _shared(r, pair_element, pair_item, pair_share, ebuf, S):
         S[r, pair_item[p]] += pair_share[p] * ebuf[pair_element[p]]
 
 
+@njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz"})
+def _total_kinetic(v, f, M, free, c_v1):
+    """``sum (M_i / 2) v_i^2`` over every dof at the step's end (``_ended_velocity``). The sum may
+    be reordered, so that it vectorises: only the energy drift reads it, against a ``(v v) @ M``
+    that sums in BLAS's order anyway. ``error_model="numpy"`` as the generated loops: python's
+    zero-divisor test kept the division scalar (2.2 against 0.4 ns a dof, /work scratch probe)."""
+    total = 0.0
+    for i in range(v.shape[0]):
+        x = _ended_velocity(i, v, f, M, free, c_v1)
+        total += M[i] * (x * x)
+    return 0.5 * total
+
+
 def verlet_values(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
-                  pair_element, pair_item, pair_share, S):
+                  pair_element, pair_item, pair_share, totals, S):
     """``verlet_columns`` writing, instead of columns, the values of the responses recorded in the
     loop (``topopt_gran.solve.recording``): row r of ``S`` holds every item's kinetic energy plus
     its shares of its elements' energies (``energies``, the subsets' element kernels), in the
-    order ``ParticleEnergy.values_block`` adds them. No potential energy, no per-step check (the
-    caller tests the last state, as for ``verlet_columns``)."""
+    order ``ParticleEnergy.values_block`` adds them, and in each of the columns ``totals`` the
+    system's total energy (``_total_kinetic`` plus the force pass's potential energy). No
+    per-step check (the caller tests the last state, as for ``verlet_columns``)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
@@ -250,10 +264,14 @@ def verlet_values(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass,
         return 0
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_rows):
-        force(Ux, datas, out)
+        pe = force(Ux, datas, out)
         _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S)
         energies(Ux, edatas, offsets, ebuf)
         _shared(r, pair_element, pair_item, pair_share, ebuf, S)
+        if totals.shape[0] > 0:
+            energy = _total_kinetic(v, f, M, free, c_v1) + pe
+            for c in range(totals.shape[0]):
+                S[r, totals[c]] = energy
         _verlet_end(r == n_rows - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
     return n_rows
 
