@@ -59,7 +59,7 @@ def _wall_energies(u, nodes, n, delta0, A, out):
 
 @njit(cache=True)
 def _wall_energies_2d(u, nodes, n, delta0, A, out):
-    """``_wall_energies`` for d = 2, ``_project``'s sum written in place: the same bits, ~2x faster."""
+    """``_wall_energies`` for d = 2, ``_project``'s sum written in place: the same bits, faster."""
     for k in range(n.shape[0]):
         i = nodes[k, 0]
         s = delta0[k] + ((0.0 + u[i, 0] * n[k, 0]) + u[i, 1] * n[k, 1])

@@ -52,8 +52,8 @@ def share_rows(E, pairs, share, out):
 def _raise(x, T, out):
     """``out = x ** T`` (``x`` overwritten): for a whole ``T`` by squaring as numba's own power of an
     int exponent does it (the same bits), but a whole row at a time, so the loops over the row
-    are vectorised (that power's loop per value kept the p-norm's sums at ~10 ns a value: 3x,
-    ``/work`` scratch probe against the former kernel, bitwise the same); else ``pow``."""
+    vectorise; that power's loop per value kept them scalar (1.4-2.3x on T = 8,
+    ``benchmarks/recording_cost.py --sums``). Else ``pow``."""
     n = int(T)
     if n == T and 0 <= n <= 0x10000:  # numba's cut-off for squaring
         out[:] = 1.0

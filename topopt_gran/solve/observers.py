@@ -112,7 +112,10 @@ class EnergyDrift(Observer):
         if unknown.any():
             pe = pe.copy()
             pe[unknown] = self.system.potential_energies(blk.u[unknown])
-        E = 0.5 * (blk.v * blk.v) @ self.system.M + pe
+        self._track(0.5 * (blk.v * blk.v) @ self.system.M + pe)
+
+    def _track(self, E: np.ndarray) -> None:
+        """The deviations of the energies ``E`` of consecutive steps (the first sets ``E0``)."""
         if self.E0 is None:
             self.E0 = float(E[0])
         self.max_dev = max(self.max_dev, float(np.abs(E - self.E0).max()))
@@ -123,10 +126,7 @@ class EnergyDrift(Observer):
         return None if self.system.velocity_dependent else [TotalEnergy()]
 
     def record_values(self, n0, t, values, block=None):
-        E = values[0][:, 0]
-        if self.E0 is None:
-            self.E0 = float(E[0])
-        self.max_dev = max(self.max_dev, float(np.abs(E - self.E0).max()))
+        self._track(values[0][:, 0])
 
     def result(self):
         out = {"energy_drift": self.max_dev / self.E0 if self.E0 else 0.0, "initial_energy": self.E0}

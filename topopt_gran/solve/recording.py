@@ -2,7 +2,7 @@
 
 A response whose values are, per item, a kinetic energy plus shares of element energies
 (``ParticleEnergy``, and the p-norms and averages over it) describes them by a
-:class:`Recording`. When every observer of a run does, the run computes the values in the loop
+:class:`Recording`; the energy drift, the system's total energy, by a :class:`TotalEnergy`. When every observer of a run does, the run computes the values in the loop
 itself, right after each force pass (``explicit.verlet_values``), instead of writing columns of
 the states for the observers to evaluate block by block: no column stores, and one compiled call
 per block instead of a few dozen small ones. The element energies come from the element types'
