@@ -334,3 +334,25 @@ def test_a_drift_with_dissipated_work_is_not_recorded_in_the_loop():
     undamped = EnergyDrift()
     undamped.start(System(filled_packing_2d()), 10, DT)
     assert [type(r).__name__ for r in undamped.recordings()] == ["TotalEnergy"]
+
+
+def test_sampled_observers_read_only_their_sampled_rows_and_get_the_python_loops_samples(monkeypatch):
+    """A sampled observer (``every`` k steps: probes, group energies) takes from a compiled block
+    only its sampled rows, the same samples at the same times as the Python step loop's."""
+    from topopt_gran.solve.observers import GroupEnergy, ProbeSignals
+
+    def observers():
+        return [ProbeSignals([3, 14, 40], "v", every=7), GroupEnergy({"last": [5, 11, 17], "in": [14, 15]}, every=5)]
+
+    scene = filled_packing_2d()
+    fast, slow = observers(), observers()
+    calls = []
+    real = ProbeSignals.record
+    monkeypatch.setattr(ProbeSignals, "record", lambda self, n, state: calls.append(n) or real(self, n, state))
+    simulate(scene, T_END, "verlet", DT, observers=fast, energy_drift=False)
+    steps = round(T_END / DT)
+    assert calls == list(range(0, steps + 1, 7)), "step 0, then only the sampled rows"
+    simulate(scene, T_END, "verlet", DT, observers=slow, energy_drift=False, integrator_options={"compiled": False})
+    for a, b in zip(fast, slow):
+        assert _same_bits(a.result(), b.result())
+    assert len(fast[1].result()["t"]) == steps // 5 + 1

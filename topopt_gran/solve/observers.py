@@ -150,6 +150,12 @@ class _Sampled(Observer):
             self.t.append(state.t)
             self.rows.append(self.sample(state))
 
+    def record_block(self, blk):
+        """``record`` of the block's sampled rows only (its steps that are multiples of ``every``):
+        the others were each a Python call that did nothing."""
+        for r in range((-blk.n0) % self.every, len(blk), self.every):
+            self.record(blk.n0 + r, blk.state(r))
+
     def sample(self, state):
         raise NotImplementedError
 
