@@ -22,6 +22,7 @@ share of the bare step.
         [--rows N]
     .venv/bin/python benchmarks/recording_cost.py --sums [--repeat 5]
     .venv/bin/python benchmarks/recording_cost.py --drift [--sizes ...] [--kinds ...] [--repeat 5]
+    .venv/bin/python benchmarks/recording_cost.py --kernels [--repeat 5]
 
 ``--sums``: the p-norm's time sums (``responses.kernels.pnorm_accumulate``) against the former
 kernel, written here (``sums_per_value``), on blocks of 256 rows: ns per value, their ratio, and
@@ -31,10 +32,16 @@ whether the two give the same bits.
 off), alone and beside the response: its cost over the bare run, recorded in the loop (the
 system's total energy, ``explicit._total_kinetic`` plus the force pass's potential energy) and
 read from whole rows as before (the recording switched off).
+
+``--kernels``: the kernels a recording run calls every step against their former forms: the
+Hertz energy kernels written out for d = 2 against the generic ones (on the `dispersion` targets'
+elements; the same bits), and the drift's kinetic sum against a fixed-order copy with numba's
+default error model (``kinetic_in_order``).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -126,14 +133,90 @@ def sums(repeat: int) -> None:
                   f"{best['per value'] / best['by rows']:>6.2f}  {same}")
 
 
-def _columns_forward(system, pk, steps):
-    """The forward run with the response read from columns (the recording in the loop off)."""
+# --- the kernels a recording run calls every step, against their former forms (``--kernels``) ----
+@njit(cache=True)
+def kinetic_in_order(v, f, M, free, c_v1):
+    """``explicit._total_kinetic`` summed in a fixed order with numba's default error model (its
+    zero-divisor test on every division): the form it would have without its two options."""
+    total = 0.0
+    for i in range(v.shape[0]):
+        x = v[i] + c_v1 * (-(f[i] * free[i]) / M[i])
+        total += M[i] * (x * x)
+    return 0.5 * total
+
+
+@njit
+def _calls(kernel, n, U, data, out):
+    """``n`` calls of an energy kernel from compiled code (as the loop calls it: no dispatch)."""
+    for _ in range(n):
+        kernel(U, *data, out)
+
+
+def _per_call(call, calls: int, repeat: int) -> float:
+    """Seconds per call of ``call()`` (the minimum of the rounds of ``calls`` calls)."""
+    call()
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            call()
+        best = min(best, (time.perf_counter() - t0) / calls)
+    return best
+
+
+def kernels_table(repeat: int) -> None:
+    """The energy kernels of the 20 x 20 `dispersion` targets' elements (the subsets a recording
+    run evaluates every step), generic against written out for d = 2, at the state 3000 steps
+    after the impact; and the energy drift's kinetic sum over every dof of the 20 x 20 packing with
+    all sites, ``_total_kinetic`` against ``kinetic_in_order``."""
+    from topopt_gran.elements.hertz_sphere import _lin_energies, _lin_energies_2d
+    from topopt_gran.elements.hertz_wall import _wall_energies, _wall_energies_2d
+
+    pk = speed.packing(20, "none")
+    system = speed.System(pk.scene)
+    obs = speed.response(pk)
+    obs.start(system, 1, speed.DT["verlet"])
+    plan = recording.plan(system, [obs])
+    U = speed._simulate(system, pk.scene, 3000).final_state.u.reshape(system.n, system.dim)
+    datas, offsets, ebuf = plan.loop_data[2], plan.loop_data[3], plan.loop_data[4]
+    written = {_lin_energies_2d: _lin_energies, _wall_energies_2d: _wall_energies}
+    print("energy kernels of the 20x20 none targets' elements, ns per call from compiled code (minimum of the rounds)")
+    print(f"{'kernel':>18} {'elements':>8} {'generic':>8} {'d = 2':>8} {'ratio':>6}  same bits")
+    for kernel, data, lo, hi in zip(plan._kernels.energy, datas, offsets[:-1], offsets[1:]):
+        generic, out, ref = written[kernel], ebuf[lo:hi], np.empty(hi - lo)
+        t_generic = _per_call(lambda: _calls(generic, 20000, U, data, ref), 10, repeat) / 20000
+        t_2d = _per_call(lambda: _calls(kernel, 20000, U, data, out), 10, repeat) / 20000
+        print(f"{kernel.__name__:>18} {hi - lo:>8} {1e9 * t_generic:>8.1f} {1e9 * t_2d:>8.1f} "
+              f"{t_generic / t_2d:>6.2f}  {np.array_equal(out, ref)}")
+    pk = speed.packing(20, "all")
+    system = speed.System(pk.scene)
+    state = speed._simulate(system, pk.scene, 3000).final_state
+    f = np.random.default_rng(0).standard_normal(system.ndof)
+    args = (state.v, f, system.M, system.free.astype(float), 0.5 * speed.DT["verlet"])
+    t_in_order = _per_call(lambda: kinetic_in_order(*args), 20000, repeat)
+    t_fast = _per_call(lambda: explicit._total_kinetic(*args), 20000, repeat)
+    print(f"the drift's kinetic sum, 20x20 all ({system.ndof} dofs), ns per dof: in order {1e9 * t_in_order / system.ndof:.2f}, "
+          f"_total_kinetic {1e9 * t_fast / system.ndof:.2f}, ratio {t_in_order / t_fast:.2f}, relative difference "
+          f"{abs(kinetic_in_order(*args) / explicit._total_kinetic(*args) - 1):.1e}")
+
+
+@contextlib.contextmanager
+def _recording_off(off: bool = True):
+    """Runs inside read columns or rows as before the recording in the loop (``recording.plan``
+    finding no plan), if ``off``."""
     real = recording.plan
-    recording.plan = lambda system, observers: None
+    if off:
+        recording.plan = lambda system, observers: None
     try:
-        return _forward(system, pk, steps)
+        yield
     finally:
         recording.plan = real
+
+
+def _columns_forward(system, pk, steps):
+    """The forward run with the response read from columns (the recording in the loop off)."""
+    with _recording_off():
+        return _forward(system, pk, steps)
 
 
 def _forward(system, pk, steps, forward_only=False):
@@ -172,15 +255,10 @@ def measure(n: int, kind: str, repeat: int, updates: float) -> dict:
 def _drift_run(system, pk, steps, response: bool, in_loop: bool) -> float:
     """Seconds of a plain ``simulate`` (its default energy drift on) with or without the response,
     the drift recorded in the loop or (``in_loop`` False) read from whole rows as before."""
-    real = recording.plan
-    if not in_loop:
-        recording.plan = lambda system, observers: None
-    try:
+    with _recording_off(not in_loop):
         return simulate(pk.scene, steps * speed.DT["verlet"], "verlet", speed.DT["verlet"],
                         observers=[speed.response(pk)] if response else [], system=system,
                         stability_check="off", preflight=False).wall_time_s
-    finally:
-        recording.plan = real
 
 
 def drift(n: int, kind: str, repeat: int, updates: float) -> dict:
@@ -271,11 +349,16 @@ def main():
     ap.add_argument("--rows", type=int, help="steps per compiled call of the in-loop recording (default: "
                                              "recording.block_rows, up to 4096; 256: the column path's)")
     ap.add_argument("--sums", action="store_true", help="only time the p-norm's sums against the former kernel")
+    ap.add_argument("--kernels", action="store_true", help="only time the energy kernels and the drift's "
+                                                           "kinetic sum against their former forms")
     ap.add_argument("--drift", action="store_true", help="only time simulate's default energy drift, in the "
                                                          "loop and by rows")
     args = ap.parse_args()
     if args.sums:
         sums(args.repeat)
+        return
+    if args.kernels:
+        kernels_table(args.repeat)
         return
     if args.drift:
         report_drift([drift(n, kind, args.repeat, args.updates) for kind in args.kinds.split(",")

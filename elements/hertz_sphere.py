@@ -118,8 +118,8 @@ def _lin_energies(u, nodes, e, delta0, A, out):
 
 @njit(cache=True)
 def _lin_energies_2d(u, nodes, e, delta0, A, out):
-    """``_lin_energies`` for d = 2, ``_gap``'s sums written in place: the same bits, about twice as
-    fast (the energies a recording run computes every step; docs/solvers.md, stop 30)."""
+    """``_lin_energies`` for d = 2, ``_gap``'s sums written in place: the same bits, 1.5x as fast
+    (the energies a recording run computes every step; benchmarks/recording_cost.py --kernels)."""
     for k in range(nodes.shape[0]):
         i, j = nodes[k, 0], nodes[k, 1]
         s = (delta0[k] + (u[i, 0] - u[j, 0]) * e[k, 0]) + (u[i, 1] - u[j, 1]) * e[k, 1]

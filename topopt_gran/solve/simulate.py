@@ -14,7 +14,7 @@ from topopt_gran.model.limits import check_run, check_steps
 from topopt_gran.solve import integrators, recording
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.integrators.base import block_rows, row_times
-from topopt_gran.solve.integrators.explicit import new_block, new_column_block
+from topopt_gran.solve.integrators.explicit import new_block, new_column_block, stepped_to_first_bad
 from topopt_gran.solve.observers import EnergyDrift
 from topopt_gran.solve.stability import check_explicit_dt, hertz_validity_warning
 from topopt_gran.solve.static import at_design
@@ -284,18 +284,15 @@ def _stepped_again(integ, system, state, dt, m, n, obs, cols, feed):
     """``m`` steps from ``state`` that came out NaN/inf, stepped again ``feed`` rows at a time by
     columns (whole rows if an observer reads no columns: a few rows, as the rows loop keeps) up to
     the first bad step, the observers fed each block: ``(last state, steps done)``."""
-    done = 0
-    while done < m:
-        k = min(feed, m - done)
+    def step(st, k, done):
         if cols is not None:
-            blk, state, n_ok = integ.step_columns(system, state, dt, k, new_column_block(k, cols), n0=n + done)
+            blk, st, n_ok = integ.step_columns(system, st, dt, k, new_column_block(k, cols), n0=n + done)
         else:
-            blk, state, n_ok = integ.step_block(system, state, dt, k, None, n0=n + done)
+            blk, st, n_ok = integ.step_block(system, st, dt, k, None, n0=n + done)
         _feed_block(obs, None, None, blk.rows(0, n_ok))
-        done += n_ok
-        if n_ok < k:
-            break
-    return state, done
+        return blk, st, n_ok
+
+    return stepped_to_first_bad(step, state, m, feed)
 
 
 def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, label):

@@ -240,7 +240,7 @@ def _total_kinetic(v, f, M, free, c_v1):
     """``sum (M_i / 2) v_i^2`` over every dof at the step's end (``_ended_velocity``). The sum may
     be reordered, so that it vectorises: only the energy drift reads it, against a ``(v v) @ M``
     that sums in BLAS's order anyway. ``error_model="numpy"`` as the generated loops: python's
-    zero-divisor test kept the division scalar (2.2 against 0.4 ns a dof, /work scratch probe)."""
+    zero-divisor test kept the division scalar (2.6x, ``benchmarks/recording_cost.py --kernels``)."""
     total = 0.0
     for i in range(v.shape[0]):
         x = _ended_velocity(i, v, f, M, free, c_v1)
@@ -318,19 +318,26 @@ def _finite(s: State) -> bool:
     return bool(np.isfinite(s.u).all() and np.isfinite(s.v).all())
 
 
+def stepped_to_first_bad(step, s: State, n: int, chunk: int):
+    """``(last state, steps done)`` of ``n`` steps from ``s`` taken ``chunk`` at a time by
+    ``step(state, m, done) -> (block, state, rows good)``, up to the first NaN/inf step."""
+    done, state = 0, s
+    while done < n:
+        m = min(chunk, n - done)
+        _, state, n_ok = step(state, m, done)
+        done += n_ok
+        if n_ok < m:
+            break
+    return state, done
+
+
 def _first_bad_step(rows_loop, system, s: State, n: int, n0: int):
     """``(last state, steps done)`` of ``n`` steps from ``s`` stepped again with whole rows by
     ``rows_loop(state, m, buffers, n0)`` (a ``step_block``), a few at a time (``block_rows``: the
     memory of a normal block, not ``n`` rows of a large scene), up to the first NaN/inf step."""
     buffers = new_block(min(block_rows(system.ndof), n), system.ndof)
-    done, state = 0, s
-    while done < n:
-        m = min(len(buffers), n - done)
-        _, state, n_ok = rows_loop(state, m, buffers.rows(0, m), n0 + done)
-        done += n_ok
-        if n_ok < m:
-            break
-    return state, done
+    return stepped_to_first_bad(lambda st, m, done: rows_loop(st, m, buffers.rows(0, m), n0 + done), s, n,
+                                len(buffers))
 
 
 def _columns(system, s: State, dt: float, n: int, buffers: Block, n0: int, loop, consts, rows_loop):
