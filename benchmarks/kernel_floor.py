@@ -16,13 +16,22 @@ scalar kernel numba builds here costs, and why:
   at the run's end state (if what a compressed contact adds -- its root, force and four
   scatters -- explains the cost, the prediction is the measurement);
 - the dof pass of a Verlet step (this step's end and the next one's start, ``explicit.py``) in its
-  two forms: ``_verlet_correct`` then ``_verlet_predict_dof`` (what the loops did to stop 28) and
-  ``_verlet_end_start`` (each array read once), compiled as the generated loops are
-  (``error_model="numpy"``), at the dof counts of `speed.py`'s scenes: ns a dof and the ratio;
+  three forms: the step's end then the next one's start (what the loops did to stop 28), both in
+  one pass with each array read once (stops 29 and 30), both written here as they were, and
+  ``explicit._verlet_end_start`` (stop 31: one array ``M_inf`` instead of ``M`` and ``free``, and
+  ``a`` not stored), compiled as the generated loops are (``error_model="numpy"``), at the dof
+  counts of `speed.py`'s scenes: ns a dof, the ratios to the last form, and whether ``u``, ``v``
+  and ``f`` come out the same bits;
 - whether the kernels LLVM builds here hold vector gathers (``vgather``) or vector roots: in the
   hot kernel, and in a gap loop written to vectorise (structure of arrays, no scatter).
 
     .venv/bin/python benchmarks/kernel_floor.py [--repeat 5]
+    .venv/bin/python benchmarks/kernel_floor.py --walls [--repeat 5]
+
+``--walls``: the Hertz wall's force and adjoint kernels written out for d = 2 against the generic
+ones (``elements/hertz_wall.py``), on the wall contacts of `speed.py`'s 20 x 20 packings at the
+state 3000 steps after the impact: ns a contact from compiled code, the ratio, and whether the
+two give the same bits.
 
 Every figure is the minimum over ``--repeat`` rounds.
 """
@@ -40,8 +49,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import speed  # noqa: E402  (the scenes and the run the end state comes from)
 
 from topopt_gran.elements.hertz_sphere import _lin_add_force_2d  # noqa: E402
-from topopt_gran.solve.integrators.explicit import (_verlet_correct, _verlet_end_start,  # noqa: E402
-                                                     _verlet_predict_dof)
+from topopt_gran.solve.compiled import fixed_infinite  # noqa: E402
+from topopt_gran.solve.integrators.explicit import _verlet_end_start  # noqa: E402
 
 #: latency of a dependent double add (cycles) on AMD Zen 2/3 (Agner Fog's tables: 3 on Zen 2 and
 #: Zen 3); the clock is measured against it
@@ -91,41 +100,63 @@ def _repeat_kernel(u, nodes, e, delta0, A, out, calls):
 
 @njit(error_model="numpy")
 def _dofs_two_calls(u, v, a, f, M, free, c_a, c_v0, c_v1, dt, steps):
+    """The step's end, then the next one's start, each from the arrays (to stop 28)."""
     for _ in range(steps):
         for i in range(u.shape[0]):
-            _verlet_correct(i, v, a, f, M, free, c_v1)
-            _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+            a[i] = -(f[i] * free[i]) / M[i]
+            v[i] = v[i] + c_v1 * a[i]
+            u[i] = (u[i] + dt * v[i]) + c_a * a[i]
+            v[i] = v[i] + c_v0 * a[i]
+            f[i] = 0.0
 
 
 @njit(error_model="numpy")
-def _dofs_one_call(u, v, a, f, M, free, c_a, c_v0, c_v1, dt, steps):
+def _dofs_one_pass(u, v, a, f, M, free, c_a, c_v0, c_v1, dt, steps):
+    """Both in one pass, ``a_i`` and ``v_i`` in registers, ``a`` stored (stops 29 and 30)."""
     for _ in range(steps):
         for i in range(u.shape[0]):
-            _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+            ai = -(f[i] * free[i]) / M[i]
+            vi = v[i] + c_v1 * ai
+            a[i] = ai
+            u[i] = (u[i] + dt * vi) + c_a * ai
+            v[i] = vi + c_v0 * ai
+            f[i] = 0.0
+
+
+@njit(error_model="numpy")
+def _dofs_now(u, v, a, f, M, free, c_a, c_v0, c_v1, dt, steps):
+    """``explicit._verlet_end_start`` (``free`` here is ``M_inf``)."""
+    for _ in range(steps):
+        for i in range(u.shape[0]):
+            _verlet_end_start(i, u, v, f, free, c_a, c_v0, c_v1, dt)
 
 
 #: dofs of speed.py's scenes: 20 x 20 all sites, 50 x 50 all, 200 x 200 none, 200 x 200 all
 SCENE_DOFS = (1524, 9804, 80002, 159204)
 
 
-def dof_pass(repeat: int) -> list[tuple[int, float, float, bool]]:
-    """``(dofs, ns a dof two calls, one call, same bits)`` of the Verlet dof pass."""
+def dof_pass(repeat: int) -> list[tuple]:
+    """``(dofs, ns a dof of each form, same bits)`` of the Verlet dof pass. The forces are fresh
+    each step in a run (the force pass writes them); here ``f`` is cleared after the first step,
+    which every form does alike."""
     rng = np.random.default_rng(1)
     rows = []
     for n in SCENE_DOFS:
         start = [rng.random(n) for _ in range(4)]
-        M, free = rng.random(n) + 1.0, (rng.random(n) > 0.05).astype(float)
+        M, free = rng.random(n) + 1.0, rng.random(n) > 0.05
+        masses = {_dofs_two_calls: free.astype(float), _dofs_one_pass: free.astype(float),
+                  _dofs_now: fixed_infinite(M, free)}
         consts = (1e-16, 2.5e-8, 2.5e-8, 5e-8)
         steps = max(1, int(3e7 / n))
-        out = []
-        for fn in (_dofs_two_calls, _dofs_one_call):
+        ends, times = [], []
+        for fn, second in masses.items():
             arrays = [x.copy() for x in start]
-            fn(*arrays, M, free, *consts, 3)
-            out.append(arrays)
-            t = best(lambda: timed(fn, *[x.copy() for x in start], M, free, *consts, steps), repeat)
-            out.append(1e9 * t / (steps * n))
-        same = all(np.array_equal(x, y) for x, y in zip(out[0], out[2]))
-        rows.append((n, out[1], out[3], same))
+            fn(*arrays, M, second, *consts, 3)
+            ends.append((arrays[0], arrays[1], arrays[3]))  # u, v, f
+            t = best(lambda: timed(fn, *[x.copy() for x in start], M, second, *consts, steps), repeat)
+            times.append(1e9 * t / (steps * n))
+        same = all(np.array_equal(x, y) for other in ends[:2] for x, y in zip(other, ends[2]))
+        rows.append((n, *times, same))
     return rows
 
 
@@ -194,10 +225,66 @@ def vector_instructions(data) -> dict:
     return counts
 
 
+@njit
+def _repeat_force(kernel, u, data, out, calls):
+    pe = 0.0
+    for _ in range(calls):
+        pe += kernel(u, *data, out)
+    return pe
+
+
+@njit
+def _repeat_adjoint(kernel, u, data, lam, out, g, calls):
+    for _ in range(calls):
+        kernel(u, *data, lam, out, g)
+
+
+def walls(repeat: int) -> None:
+    """``--walls``: the wall kernels for d = 2 against the generic ones (see the docstring)."""
+    from topopt_gran.elements.hertz_wall import (_wall_adjoint_acc, _wall_adjoint_acc_2d, _wall_add_force,
+                                                 _wall_add_force_2d)
+
+    print("Hertz wall kernels, 20x20 packings' wall contacts 3000 steps after the impact: ns a contact "
+          "from compiled code (minimum of the rounds)")
+    print(f"{'scene':>10} {'kernel':>8} {'contacts':>8} {'generic':>8} {'d = 2':>8} {'ratio':>6}  same bits")
+    for kind in ("none", "all"):
+        pk = speed.packing(20, kind)
+        system = speed.System(pk.scene)
+        u = speed._simulate(system, pk.scene, 3000).final_state.u.reshape(system.n, 2)
+        lam = np.random.default_rng(0).standard_normal(u.shape)
+        bg = next(bg for bg in system.groups if bg.etype.name == "hertz_wall")
+        data = bg.etype.compiled(bg.group, bg.params, system.X).data
+        n_el, calls = len(bg.group), 20000
+
+        def force(kernel):
+            out = np.zeros_like(u)
+            pe = _repeat_force(kernel, u, data, out, 1)
+            return (lambda: timed(_repeat_force, kernel, u, data, out, calls)), (pe, out)
+
+        def adjoint(kernel):
+            out, g = np.zeros_like(u), np.zeros((n_el, 1))
+            _repeat_adjoint(kernel, u, data, lam, out, g, 1)
+            return (lambda: timed(_repeat_adjoint, kernel, u, data, lam, np.zeros_like(u), np.zeros((n_el, 1)),
+                                  calls)), (out, g)
+
+        for name, make, generic, written in (("force", force, _wall_add_force, _wall_add_force_2d),
+                                             ("adjoint", adjoint, _wall_adjoint_acc, _wall_adjoint_acc_2d)):
+            (run_g, ref), (run_w, res) = make(generic), make(written)
+            t_g = best(run_g, repeat) / (calls * n_el)
+            t_w = best(run_w, repeat) / (calls * n_el)
+            same = all(np.array_equal(a, b) for a, b in zip(ref, res))
+            print(f"{'20x20 ' + kind:>10} {name:>8} {n_el:>8} {1e9 * t_g:>8.2f} {1e9 * t_w:>8.2f} "
+                  f"{t_g / t_w:>6.2f}  {same}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5, help="rounds; the minimum counts (default 5)")
+    ap.add_argument("--walls", action="store_true", help="only the wall kernels, d = 2 against generic")
     args = ap.parse_args()
+    if args.walls:
+        walls(args.repeat)
+        return
     ghz = clock_ghz(args.repeat)
     scalar, vector = root_ns(args.repeat)
     rows, data = kernel_states(args.repeat)
@@ -217,8 +304,9 @@ def main():
           f"alone takes {end_ns:.2f} ns at the run's end and {full_ns:.2f} fully compressed, and the scalar roots "
           f"by themselves (their unit's throughput, nothing else) {end_share * scalar:.2f} and {scalar:.2f} ns")
     print("Verlet dof pass (this step's end and the next one's start), ns a dof:")
-    for n, two, one, same in dof_pass(args.repeat):
-        print(f"  {n:7d} dofs  two calls {two:5.2f}  one call {one:5.2f}  ratio {two / one:4.2f}  same bits {same}")
+    for n, two, one, now, same in dof_pass(args.repeat):
+        print(f"  {n:7d} dofs  end then start {two:5.2f}  one pass {one:5.2f}  M_inf, no a {now:5.2f}  "
+              f"ratios {two / now:4.2f} {one / now:4.2f}  same u, v, f {same}")
     print("vector instructions in the machine code:")
     for name, counts in vector_instructions(data).items():
         print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))

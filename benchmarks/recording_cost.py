@@ -54,7 +54,7 @@ import speed  # noqa: E402  (the scenes, the response and the timed forward run)
 
 from topopt_gran.responses import kernels  # noqa: E402
 from topopt_gran.solve import recording  # noqa: E402
-from topopt_gran.solve.compiled import loop_factory  # noqa: E402
+from topopt_gran.solve.compiled import fixed_infinite, loop_factory  # noqa: E402
 from topopt_gran.solve.integrators import explicit  # noqa: E402
 from topopt_gran.solve.simulate import simulate  # noqa: E402
 from topopt_gran.solve.integrators.explicit import (_ended_kinetic, _shared, _verlet_end,  # noqa: E402
@@ -66,7 +66,7 @@ from topopt_gran.solve.integrators.explicit import (_ended_kinetic, _shared, _ve
 VARIANTS = {"kinetic": 0, "energies": 1, "sharing": 2}
 
 
-def values_without(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
+def values_without(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
                    pair_element, pair_item, pair_share, totals, S, skip):
     """``explicit.verlet_values`` with its part ``skip`` (``VARIANTS``) left out."""
     f = out.reshape(u.shape[0])
@@ -75,12 +75,12 @@ def values_without(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass
     for r in range(S.shape[0]):
         force(Ux, datas, out)  # noqa: F821  (the generated module's)
         if skip != 0:
-            _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S)
+            _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S)
         if skip != 1:
             energies(Ux, edatas, offsets, ebuf)  # noqa: F821
         if skip != 2:
             _shared(r, pair_element, pair_item, pair_share, ebuf, S)
-        _verlet_end(r == S.shape[0] - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+        _verlet_end(r == S.shape[0] - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
     return S.shape[0]
 
 
@@ -193,11 +193,12 @@ def kernels_table(repeat: int) -> None:
     state = speed._simulate(system, pk.scene, 3000).final_state
     f = np.random.default_rng(0).standard_normal(system.ndof)
     args = (state.v, f, system.M, system.free.astype(float), 0.5 * speed.DT["verlet"])
+    fast = (state.v, f, system.M, fixed_infinite(system.M, system.free), 0.5 * speed.DT["verlet"])
     t_in_order = _per_call(lambda: kinetic_in_order(*args), 20000, repeat)
-    t_fast = _per_call(lambda: explicit._total_kinetic(*args), 20000, repeat)
+    t_fast = _per_call(lambda: explicit._total_kinetic(*fast), 20000, repeat)
     print(f"the drift's kinetic sum, 20x20 all ({system.ndof} dofs), ns per dof: in order {1e9 * t_in_order / system.ndof:.2f}, "
           f"_total_kinetic {1e9 * t_fast / system.ndof:.2f}, ratio {t_in_order / t_fast:.2f}, relative difference "
-          f"{abs(kinetic_in_order(*args) / explicit._total_kinetic(*args) - 1):.1e}")
+          f"{abs(kinetic_in_order(*args) / explicit._total_kinetic(*fast) - 1):.1e}")
 
 
 @contextlib.contextmanager
@@ -302,21 +303,21 @@ def parts(n: int, kind: str, repeat: int, updates: float) -> dict:
     without = loop_factory(values_without)(rc)
     loops = {"values": explicit.values_loop(rc),
              **{k: (lambda *args, skip=skip: without(*args, skip)) for k, skip in VARIANTS.items()}}
-    consts = explicit._coefficients(type("Verlet", (), {"beta": 0.0, "gamma": 0.5})(), speed.DT["verlet"])
+    consts = explicit.verlet_constants(type("Verlet", (), {"beta": 0.0, "gamma": 0.5})(), system, speed.DT["verlet"])
     cs = system.compiled
     bare = explicit.bare_loop(cs)
 
     def run(name):
         u, a = np.zeros(system.ndof), np.zeros(system.ndof)
         v = pk.scene.velocity0.ravel().astype(float).copy()
-        out, free, S = np.zeros((system.n, system.dim)), system.free.astype(float), np.zeros((rows, plan.n_items))
+        out, S = np.zeros((system.n, system.dim)), np.zeros((rows, plan.n_items))
         plan.loop_data[4][:] = 0.0  # the element energies a copy without them would read (no garbage, no denormals)
         t0 = time.perf_counter()
         if name == "bare":
-            bare(u, v, a, system.M, free, *consts, cs.datas, out, steps)
+            bare(u, v, a, system.M, *consts, cs.datas, out, steps)
         else:
             for _ in range(steps // rows):
-                loops[name](u, v, a, system.M, free, *consts, cs.datas, out, *plan.loop_data, S)
+                loops[name](u, v, a, system.M, *consts, cs.datas, out, *plan.loop_data, S)
         return time.perf_counter() - t0
 
     names = ["bare", *loops]

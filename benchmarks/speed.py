@@ -190,7 +190,7 @@ def partitioned_run(system, scene, steps: int, parts: int, threads: int) -> floa
     numba.set_num_threads(threads)
     try:
         t0 = time.perf_counter()
-        run(u, v, a, ps.M, ps.free, *consts, np.zeros((system.n, system.dim)), steps)
+        run(u, v, a, ps.M, *consts, np.zeros((system.n, system.dim)), steps)
         return time.perf_counter() - t0
     finally:
         numba.set_num_threads(before)

@@ -23,7 +23,7 @@ from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators import explicit_threads, make_integrator
 from topopt_gran.solve.integrators.explicit import _verlet_correct, _verlet_predict_dof
 
-def two_regions(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, bounds, out, n_steps):
+def two_regions(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, rest, parts, bounds, out, n_steps):
     """``verlet_threads_bare`` with the dofs in a second parallel loop (a template)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
@@ -34,7 +34,7 @@ def two_regions(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, bounds, out,
     for r in range(n_steps):
         force(Ux, (rest, parts, energies), out)  # the partitioned module's generated force
         for i in prange(n_dof):
-            _verlet_correct(i, v, a, f, M, free, c_v1)
+            _verlet_correct(i, v, a, f, M_inf, c_v1)
             _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
 
 
@@ -60,7 +60,7 @@ def main():
             for name, run in loops.items():
                 u, v, a = s.u[ps.dofs], s.v[ps.dofs], s.a[ps.dofs]
                 t0 = time.perf_counter()
-                run(u, v, a, ps.M, ps.free, *consts, out, args.steps)
+                run(u, v, a, ps.M, *consts, out, args.steps)
                 us = (time.perf_counter() - t0) / args.steps * 1e6
                 best[name, threads] = min(best.get((name, threads), float("inf")), us)
     print(f"{args.n}x{args.n} {args.kind}, {args.steps} steps, minimum of {args.rounds} rounds, us/step")

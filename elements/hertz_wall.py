@@ -49,6 +49,22 @@ def _wall_add_force(u, nodes, n, delta0, A, out):
 
 
 @njit(cache=True)
+def _wall_add_force_2d(u, nodes, n, delta0, A, out):
+    """``_wall_add_force`` for d = 2, ``_project``'s sum and the loop over c written in place: the
+    same bits, 1.4-2.3x as fast a contact with the adjoint below (``benchmarks/kernel_floor.py --walls``)."""
+    energy = 0.0
+    for k in range(nodes.shape[0]):
+        i = nodes[k, 0]
+        s = delta0[k] + ((0.0 + u[i, 0] * n[k, 0]) + u[i, 1] * n[k, 1])
+        if s > 0.0:
+            F = A[k] * s * np.sqrt(s)
+            energy += 0.4 * F * s
+            out[i, 0] += F * n[k, 0]
+            out[i, 1] += F * n[k, 1]
+    return energy
+
+
+@njit(cache=True)
 def _wall_energies(u, nodes, n, delta0, A, out):
     """``out[k]``: contact k's potential energy (the compiled kernels' ``energy``)."""
     for k in range(n.shape[0]):
@@ -122,6 +138,21 @@ def _wall_adjoint_acc(u, nodes, n, delta0, A, lam, out, g):
                 out[i, c] += kp * n[k, c]
 
 
+@njit(cache=True)
+def _wall_adjoint_acc_2d(u, nodes, n, delta0, A, lam, out, g):
+    """``_wall_adjoint_acc`` for d = 2, written in place as ``_wall_add_force_2d``: the same bits."""
+    for k in range(nodes.shape[0]):
+        i = nodes[k, 0]
+        s = delta0[k] + ((0.0 + u[i, 0] * n[k, 0]) + u[i, 1] * n[k, 1])
+        if s > 0.0:
+            sq = np.sqrt(s)
+            proj = (0.0 + lam[i, 0] * n[k, 0]) + lam[i, 1] * n[k, 1]
+            g[k, 0] -= s * sq * proj
+            kp = 1.5 * A[k] * sq * proj
+            out[i, 0] += kp * n[k, 0]
+            out[i, 1] += kp * n[k, 1]
+
+
 class HertzWall(HertzContact):
     """Hertz sphere-wall contact (a wall is a sphere of infinite radius)."""
 
@@ -152,7 +183,8 @@ class HertzWall(HertzContact):
         return group.data["n"]
 
     def add_force(self, u, X, group, params, out):
-        return _wall_add_force(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
+        kernel = _wall_add_force_2d if u.shape[1] == 2 else _wall_add_force
+        return kernel(u, group.nodes, group.data["n"], group.data["delta0"], params[:, 0], out)
 
     def energy(self, u, X, group, params):
         out = np.empty(len(group.nodes))
@@ -172,8 +204,9 @@ class HertzWall(HertzContact):
     def compiled(self, group, params, X):
         data = (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["n"], dtype=float),
                 np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
-        energy = _wall_energies_2d if X.shape[1] == 2 else _wall_energies
-        return CompiledKernels(_wall_add_force, _wall_adjoint_acc, data, energy)
+        if X.shape[1] == 2:
+            return CompiledKernels(_wall_add_force_2d, _wall_adjoint_acc_2d, data, _wall_energies_2d)
+        return CompiledKernels(_wall_add_force, _wall_adjoint_acc, data, _wall_energies)
 
 
 register(HertzWall())

@@ -75,7 +75,9 @@ def crystal_3d():
 
 #: the scenes every fast path is checked on against its reference path
 FAST_PATH_SCENES = {"2-D, walls and intruders": filled_packing_2d,
-                    "2-D exact geometry": lambda: filled_packing_2d("exact"), "3-D, walls": crystal_3d}
+                    "2-D exact geometry": lambda: filled_packing_2d("exact"), "3-D, walls": crystal_3d,
+                    # fixed dofs: the Verlet loops divide by M_inf (inf there) where Python multiplies by free
+                    "2-D, x only": lambda: filled_packing_2d().restrict_dofs("x")}
 
 
 class Reads(Observer):

@@ -532,6 +532,32 @@ def test_the_hertz_gaps_written_out_per_dimension_sum_in_the_loops_order(d):
     assert np.array_equal(projections(u, nodes, e), proj)
 
 
+def test_the_2d_wall_force_and_adjoint_kernels_are_the_generic_ones_bit_for_bit():
+    """The wall's d = 2 force and adjoint kernels (the compiled loops' for 2-D scenes) write
+    ``_project``'s sums and the loops over c in place: the same forces, energy, ``K lam`` and
+    parameter products, bit for bit, with contacts compressed and open, nodes repeated."""
+    from topopt_gran.elements.hertz_wall import (_wall_adjoint_acc, _wall_adjoint_acc_2d, _wall_add_force,
+                                                 _wall_add_force_2d)
+
+    rng = np.random.default_rng(11)
+    n_el = 2000
+    u, lam = rng.standard_normal((50, 2)) * 1e-6, rng.standard_normal((50, 2))
+    nodes = rng.integers(0, 50, (n_el, 1)).astype(np.uint32)
+    normal = rng.standard_normal((n_el, 2))
+    delta0, A = rng.standard_normal(n_el) * 1e-6, rng.uniform(1e9, 1e10, n_el)
+    assert 0.2 < np.mean(delta0 + np.einsum("kc,kc->k", u[nodes[:, 0]], normal) > 0) < 0.8  # both branches
+    # from zero: an initial value would round a last-bit difference of the terms away
+    ref, out = np.zeros((50, 2)), np.zeros((50, 2))
+    assert _wall_add_force_2d(u, nodes, normal, delta0, A, out) == _wall_add_force(u, nodes, normal, delta0, A, ref)
+    assert np.array_equal(out, ref)
+    ref_g, g = np.zeros((n_el, 1)), np.zeros((n_el, 1))
+    ref, out = np.zeros((50, 2)), np.zeros((50, 2))
+    _wall_adjoint_acc(u, nodes, normal, delta0, A, lam, ref, ref_g)
+    _wall_adjoint_acc_2d(u, nodes, normal, delta0, A, lam, out, g)
+    assert np.array_equal(out, ref) and np.array_equal(g, ref_g)
+    assert np.count_nonzero(ref_g) > n_el // 5
+
+
 def test_the_2d_energy_kernels_are_the_generic_ones_bit_for_bit():
     """The d = 2 energy kernels (a recording run's, every step) write ``_gap``'s and ``_project``'s
     sums in place; the generic kernels call them. Same energies, bit for bit, compressed and open."""

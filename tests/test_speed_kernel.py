@@ -55,6 +55,34 @@ def test_a_run_nobody_reads_gives_the_states_of_the_observed_and_the_python_runs
         assert bare.t == other.t
 
 
+def test_the_verlet_dof_pass_divides_by_inf_on_fixed_dofs_as_python_multiplies_by_free():
+    """``a = -f / M_inf`` (``fixed_infinite``: inf on the fixed dofs) in the compiled dof passes is
+    the Python step's ``-(f free) / M`` value for value: the same numbers on free dofs, a zero of
+    the same sign on fixed ones, NaN where that is NaN (finite, zero, signed zero, inf, NaN, tiny
+    and huge forces)."""
+    from numba import njit
+
+    from topopt_gran.solve.compiled import fixed_infinite
+
+    @njit(error_model="numpy")
+    def accelerations(f, M_inf):
+        v, a = np.zeros_like(f), np.empty_like(f)
+        for i in range(f.shape[0]):
+            explicit._verlet_correct(i, v, a, f, M_inf, 1.0)
+        return a
+
+    values = np.array([3.0, -3.0, 0.0, -0.0, np.inf, -np.inf, np.nan, 1e-310, -1e300, 7.25e-3])
+    f = np.concatenate([values, values])
+    free = np.repeat([True, False], len(values))
+    M = np.random.default_rng(3).uniform(1e-3, 1.0, len(f))
+    with np.errstate(invalid="ignore"):  # inf * 0
+        python = -(f * free) / M
+    compiled = accelerations(f, fixed_infinite(M, free))
+    assert np.array_equal(compiled, python, equal_nan=True)
+    assert np.array_equal(np.signbit(compiled[~np.isnan(python)]), np.signbit(python[~np.isnan(python)]))
+    assert (compiled[~free][~np.isnan(python[~free])] == 0).all()
+
+
 @pytest.mark.parametrize("bare_steps", [8, 4096])
 def test_a_bare_run_that_blows_up_stops_at_the_observed_runs_step(monkeypatch, bare_steps):
     """No per-step check in the bare loop: the block that ends NaN/inf is stepped again with rows,

@@ -448,6 +448,14 @@ class CompiledSystem:
         return None if self.kernels.adjoint is None else generated(self.kernels).adjoint
 
 
+def fixed_infinite(M: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """The dof masses ``M`` with ``inf`` on the fixed dofs (``free`` False), what the Verlet loops
+    take as ``M_inf``: their ``a_i = -f_i / M_inf_i`` is ``-(f_i free_i) / M_i`` value for value
+    (a zero of the same sign on a fixed dof, NaN where that is NaN), and reads one array a dof
+    instead of two (``benchmarks/kernel_floor.py``, "dof pass")."""
+    return np.where(np.asarray(free, dtype=bool), M, np.inf)
+
+
 def compile_system(system) -> CompiledSystem | None:
     """The kernels of ``system``'s groups, or None if a group has none."""
     if system.velocity_dependent:  # the compiled loops have no velocity argument
@@ -475,7 +483,8 @@ class PartitionedSystem:
     system's; the data of every part and of the rest are in the new numbering): each thread's
     particles are then one range of indices, which a parallel loop over the dofs, split evenly,
     hands to about the thread that wrote their forces (their cache lines stay on its core).
-    ``M``, ``free``: the system's, renumbered.
+    ``M``, ``free``: the system's, renumbered; ``M_inf``: ``M`` with ``inf`` on the fixed dofs (what the
+    Verlet loops divide by, ``fixed_infinite``).
     """
 
     kernels: PartitionedKernels
@@ -487,6 +496,7 @@ class PartitionedSystem:
     new_dofs: np.ndarray  # (n d,) the system's dof -> new dof (``dofs`` inverted)
     M: np.ndarray
     free: np.ndarray
+    M_inf: np.ndarray
     n_rest: int  # elements in ``rest`` (the serial share)
     n_elements: int
 
@@ -542,4 +552,5 @@ def partition_system(system, threads: int) -> PartitionedSystem | None:
     new_dofs[dofs] = np.arange(len(dofs))
     return PartitionedSystem(kernels, tuple(rest_datas), tuple(tuple(d) for d in part_datas), owner, bounds, dofs,
                              new_dofs, np.ascontiguousarray(system.M[dofs]),
-                             np.ascontiguousarray(system.free[dofs].astype(float)), n_rest, n_elements)
+                             np.ascontiguousarray(system.free[dofs].astype(float)),
+                             fixed_infinite(system.M[dofs], system.free[dofs]), n_rest, n_elements)

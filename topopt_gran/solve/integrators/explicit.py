@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from topopt_gran.solve.compiled import loop_factory
+from topopt_gran.solve.compiled import fixed_infinite, loop_factory
 from topopt_gran.solve.integrators.base import Block, State, block_rows, row_times
 
 
@@ -86,47 +86,48 @@ def _verlet_predict(u, v, a, f, c_a, c_v0, dt):
 
 
 @njit(inline="always")
-def _verlet_correct(i, v, a, f, M, free, c_v1):
+def _verlet_correct(i, v, a, f, M_inf, c_v1):
     """Dof i of the half after the force: ``a`` from ``f``, the second half of ``v``."""
-    a[i] = -(f[i] * free[i]) / M[i]
+    a[i] = -f[i] / M_inf[i]
     v[i] = v[i] + c_v1 * a[i]
 
 
 @njit(inline="always")
-def _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt):
+def _verlet_end_start(i, u, v, f, M_inf, c_a, c_v0, c_v1, dt):
     """``_verlet_correct`` then ``_verlet_predict_dof`` of dof i, the same expressions on the same
     values (so the same bits), each array read once and the new ``a_i``, ``v_i`` kept in registers:
     LLVM cannot tell the arrays apart, so in the two-call form it reloaded what it had just stored.
-    Up to 1.3x faster a dof (``benchmarks/kernel_floor.py``, "dof pass")."""
-    ai = -(f[i] * free[i]) / M[i]
+    ``a_i`` is not stored: the next step's end computes it again from its force, so only a call's
+    last step (``_verlet_correct``) leaves ``a``, and ``a`` is one array less to write a step.
+    1.2-1.5x a dof against the two-call form (``benchmarks/kernel_floor.py``, "dof pass")."""
+    ai = -f[i] / M_inf[i]
     vi = v[i] + c_v1 * ai
-    a[i] = ai
     u[i] = (u[i] + dt * vi) + c_a * ai
     v[i] = vi + c_v0 * ai
     f[i] = 0.0
 
 
 @njit(inline="always")
-def _verlet_end(last, u, v, a, f, M, free, c_a, c_v0, c_v1, dt):
+def _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt):
     """A step's end on every dof and, unless it is the ``last`` of the call, the next step's start
     in the same pass (each reads dof i only); the last is left ended, as the next call begins with
-    a start."""
+    a start, and is the only one that writes ``a``."""
     if last:
         for i in range(u.shape[0]):
-            _verlet_correct(i, v, a, f, M, free, c_v1)
+            _verlet_correct(i, v, a, f, M_inf, c_v1)
     else:
         for i in range(u.shape[0]):
-            _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+            _verlet_end_start(i, u, v, f, M_inf, c_a, c_v0, c_v1, dt)
 
 
 @njit(inline="always")
-def _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A):
+def _ended_columns(r, cols, u, v, f, M_inf, c_v1, U, V, A):
     """Row r of the columns ``cols`` as ``_verlet_correct`` will leave them, computed beside it
     (the same expressions on the same values, so the same bits): the step's end and the next
     step's start then stay one pass over every dof, which vectorises, with no store between."""
     for q in range(cols.shape[0]):
         c = cols[q]
-        ac = -(f[c] * free[c]) / M[c]
+        ac = -f[c] / M_inf[c]
         U[r, q] = u[c]
         V[r, q] = v[c] + c_v1 * ac
         A[r, q] = ac
@@ -136,8 +137,10 @@ def _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A):
 # generated per set of element kernels, where ``force`` is the system's fused force, and compiled
 # there with ``njit(nogil=True, error_model="numpy", cache=True)`` (nogil: the adjoint's prefetch
 # thread recomputes segments while the sweep runs; error_model: compiled.SERIAL). They are never
-# called as they stand.
-def verlet_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
+# called as they stand. The Verlet loops take ``M`` and ``M_inf`` (``fixed_infinite``): ``M`` is
+# read only where a mass weighs a velocity (the energy drift's kinetic sum), ``M_inf`` by the
+# dof passes; the RK4 loops take ``M`` and ``free``.
+def verlet_block(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
     """Advance ``U.shape[0]`` steps in place; return how many rows are finite, from the first (all
     of them, normally; the caller keeps only those). One pass over the dofs per step: this step's
     end, its row, and the next step's start (each reads dof i only), with no sum in it, so it
@@ -154,17 +157,17 @@ def verlet_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE)
         PE[r] = force(Ux, datas, out)
         if r == n_rows - 1:
             for i in range(n_dof):
-                _verlet_correct(i, v, a, f, M, free, c_v1)
+                _verlet_correct(i, v, a, f, M_inf, c_v1)
                 _store(r, i, u, v, a, U, V, A)
         else:
             for i in range(n_dof):
-                _verlet_correct(i, v, a, f, M, free, c_v1)
+                _verlet_correct(i, v, a, f, M_inf, c_v1)
                 _store(r, i, u, v, a, U, V, A)
                 _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
     return _finite_rows(U, V, n_rows)
 
 
-def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
+def verlet_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, n_steps):
     """``verlet_block``'s arithmetic for ``n_steps`` steps with nothing kept but the last state
     (no rows, no per-step check: NaN/inf persist, so the caller checks the end)."""
     n_dof = u.shape[0]
@@ -175,10 +178,10 @@ def verlet_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, n_steps):
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_steps):
         force(Ux, datas, out)
-        _verlet_end(r == n_steps - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+        _verlet_end(r == n_steps - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
 
 
-def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
+def verlet_columns(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
     """``verlet_block`` keeping the columns ``cols`` of the rows only (and every row's energy);
     no per-step check, as ``verlet_bare``, and its one pass over the dofs per step: each row's
     columns are taken first (``_ended_columns``)."""
@@ -191,19 +194,19 @@ def verlet_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, cols, U, V
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_rows):
         PE[r] = force(Ux, datas, out)
-        _ended_columns(r, cols, u, v, f, M, free, c_v1, U, V, A)
-        _verlet_end(r == n_rows - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+        _ended_columns(r, cols, u, v, f, M_inf, c_v1, U, V, A)
+        _verlet_end(r == n_rows - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
     return n_rows
 
 
 @njit(inline="always")
-def _ended_velocity(i, v, f, M, free, c_v1):
+def _ended_velocity(i, v, f, M_inf, c_v1):
     """Dof i's velocity as ``_verlet_correct`` will leave it (``_ended_columns``' expressions)."""
-    return v[i] + c_v1 * (-(f[i] * free[i]) / M[i])
+    return v[i] + c_v1 * (-f[i] / M_inf[i])
 
 
 @njit(inline="always")
-def _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S):
+def _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S):
     """``S[r, j] = (m_j / 2) |v_j|^2`` at the step's end, item ``j``'s velocities the dofs
     ``dofs[j d : (j + 1) d]``, squared and summed from 0 in the order of
     ``responses.kernels.kinetic_rows``: the same bits. Written out for d = 2 and 3 (a loop of
@@ -211,18 +214,18 @@ def _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S):
     dim = dofs.shape[0] // mass.shape[0]
     for j in range(mass.shape[0]):
         if dim == 2:
-            x0 = _ended_velocity(dofs[2 * j], v, f, M, free, c_v1)
-            x1 = _ended_velocity(dofs[2 * j + 1], v, f, M, free, c_v1)
+            x0 = _ended_velocity(dofs[2 * j], v, f, M_inf, c_v1)
+            x1 = _ended_velocity(dofs[2 * j + 1], v, f, M_inf, c_v1)
             squares = (0.0 + x0 * x0) + x1 * x1
         elif dim == 3:
-            x0 = _ended_velocity(dofs[3 * j], v, f, M, free, c_v1)
-            x1 = _ended_velocity(dofs[3 * j + 1], v, f, M, free, c_v1)
-            x2 = _ended_velocity(dofs[3 * j + 2], v, f, M, free, c_v1)
+            x0 = _ended_velocity(dofs[3 * j], v, f, M_inf, c_v1)
+            x1 = _ended_velocity(dofs[3 * j + 1], v, f, M_inf, c_v1)
+            x2 = _ended_velocity(dofs[3 * j + 2], v, f, M_inf, c_v1)
             squares = ((0.0 + x0 * x0) + x1 * x1) + x2 * x2
         else:
             squares = 0.0
             for c in range(dim):
-                x = _ended_velocity(dofs[j * dim + c], v, f, M, free, c_v1)
+                x = _ended_velocity(dofs[j * dim + c], v, f, M_inf, c_v1)
                 squares += x * x
         S[r, j] = (0.5 * mass[j]) * squares
 
@@ -236,19 +239,19 @@ def _shared(r, pair_element, pair_item, pair_share, ebuf, S):
 
 
 @njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz"})
-def _total_kinetic(v, f, M, free, c_v1):
+def _total_kinetic(v, f, M, M_inf, c_v1):
     """``sum (M_i / 2) v_i^2`` over every dof at the step's end (``_ended_velocity``). The sum may
     be reordered, so that it vectorises: only the energy drift reads it, against a ``(v v) @ M``
     that sums in BLAS's order anyway. ``error_model="numpy"`` as the generated loops: python's
     zero-divisor test kept the division scalar (2.6x, ``benchmarks/recording_cost.py --kernels``)."""
     total = 0.0
     for i in range(v.shape[0]):
-        x = _ended_velocity(i, v, f, M, free, c_v1)
+        x = _ended_velocity(i, v, f, M_inf, c_v1)
         total += M[i] * (x * x)
     return 0.5 * total
 
 
-def verlet_values(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
+def verlet_values(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
                   pair_element, pair_item, pair_share, totals, S):
     """``verlet_columns`` writing, instead of columns, the values of the responses recorded in the
     loop (``topopt_gran.solve.recording``): row r of ``S`` holds every item's kinetic energy plus
@@ -265,14 +268,14 @@ def verlet_values(u, v, a, M, free, c_a, c_v0, c_v1, dt, datas, out, dofs, mass,
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_rows):
         pe = force(Ux, datas, out)
-        _ended_kinetic(r, dofs, mass, v, f, M, free, c_v1, S)
+        _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S)
         energies(Ux, edatas, offsets, ebuf)
         _shared(r, pair_element, pair_item, pair_share, ebuf, S)
         if totals.shape[0] > 0:
-            energy = _total_kinetic(v, f, M, free, c_v1) + pe
+            energy = _total_kinetic(v, f, M, M_inf, c_v1) + pe
             for c in range(totals.shape[0]):
                 S[r, totals[c]] = energy
-        _verlet_end(r == n_rows - 1, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+        _verlet_end(r == n_rows - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
     return n_rows
 
 
@@ -288,12 +291,12 @@ def new_block(n_rows: int, ndof: int) -> Block:
 
 
 def _advance(system, s: State, dt: float, n: int, buffers, n0: int, loop):
-    """Run ``loop(u, v, a, free, out, blk)`` over ``n`` fresh rows from ``s``: ``(block of steps
+    """Run ``loop(u, v, a, out, blk)`` over ``n`` fresh rows from ``s``: ``(block of steps
     n0+1 .. n0+n, last state, rows written)``; fewer rows than ``n`` means the state became
     NaN/inf at the next one."""
     blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
-    n_ok = loop(u, v, a, system.free.astype(float), np.zeros((system.n, system.dim)), blk)
+    n_ok = loop(u, v, a, np.zeros((system.n, system.dim)), blk)
     blk.t[:] = row_times(s.t, dt, n)
     blk.n0 = n0 + 1
     return blk, State(float(blk.t[n_ok - 1]) if n_ok else s.t, u, v, a), n_ok
@@ -304,13 +307,23 @@ def _coefficients(integ, dt: float) -> tuple:
     return (0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt, dt
 
 
+def verlet_constants(integ, system, dt: float) -> tuple:
+    """What the Verlet loops take between ``M`` and ``datas``: ``M_inf`` and the coefficients."""
+    return (fixed_infinite(system.M, system.free), *_coefficients(integ, dt))
+
+
+def rk4_constants(system, dt: float) -> tuple:
+    """What the RK4 loops take between ``M`` and ``datas``: ``free`` and ``dt``."""
+    return system.free.astype(float), dt
+
+
 def step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
     """``n`` explicit Newmark steps from ``s`` in one compiled call (see ``_advance``)."""
     cs = system.compiled
     run = block_loop(cs)
-    c = _coefficients(integ, dt)
-    return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
-        u, v, a, system.M, free, *c, cs.datas, out, b.u, b.v, b.a, b.pe))
+    c = verlet_constants(integ, system, dt)
+    return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, out, b: run(
+        u, v, a, system.M, *c, cs.datas, out, b.u, b.v, b.a, b.pe))
 
 
 def _finite(s: State) -> bool:
@@ -342,12 +355,12 @@ def _first_bad_step(rows_loop, system, s: State, n: int, n0: int):
 
 def _columns(system, s: State, dt: float, n: int, buffers: Block, n0: int, loop, consts, rows_loop):
     """``loop`` (a columns template) over ``n`` rows of the columns ``buffers.cols``, as
-    ``_advance``; a block that ends NaN/inf is stepped again by ``rows_loop`` to locate its first
+    ``_advance``, taking ``consts`` between ``M`` and ``datas``; a block that ends NaN/inf is stepped again by ``rows_loop`` to locate its first
     bad step (the columns of the rows before it are the valid ones)."""
     cs = system.compiled
     run = loop(cs)
-    blk, last, n_ok = _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
-        u, v, a, system.M, free, *consts, cs.datas, out, b.cols, b.u, b.v, b.a, b.pe))
+    blk, last, n_ok = _advance(system, s, dt, n, buffers, n0, lambda u, v, a, out, b: run(
+        u, v, a, system.M, *consts, cs.datas, out, b.cols, b.u, b.v, b.a, b.pe))
     if _finite(last):
         return blk, last, n_ok
     last, n_ok = _first_bad_step(rows_loop, system, s, n, n0)
@@ -357,7 +370,7 @@ def _columns(system, s: State, dt: float, n: int, buffers: Block, n0: int, loop,
 def step_columns(integ, system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
     """``step_block`` writing only the columns ``buffers.cols`` of the rows (for observers that
     read only those): the same states bit for bit."""
-    return _columns(system, s, dt, n, buffers, n0, columns_loop, _coefficients(integ, dt),
+    return _columns(system, s, dt, n, buffers, n0, columns_loop, verlet_constants(integ, system, dt),
                     lambda st, m, b, k: step_block(integ, system, st, dt, m, b, k))
 
 
@@ -369,7 +382,7 @@ def step_values(integ, system, s: State, dt: float, S: np.ndarray, plan):
     run = values_loop(plan.compiled(system))
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
     n = S.shape[0]
-    run(u, v, a, system.M, system.free.astype(float), *_coefficients(integ, dt), system.compiled.datas,
+    run(u, v, a, system.M, *verlet_constants(integ, system, dt), system.compiled.datas,
         np.zeros((system.n, system.dim)), *plan.loop_data, S)
     last = State(_end_time(s.t, dt, n), u, v, a)
     return last if _finite(last) else None
@@ -388,12 +401,13 @@ def _end_time(t0: float, dt: float, n: int) -> float:
 
 
 def _bare(system, s: State, dt: float, n: int, loop, consts, rows_loop):
-    """``loop`` (a bare template) for ``n`` steps from ``s``: ``(last state, steps done)``; a run
+    """``loop`` (a bare template, ``consts`` between ``M`` and ``datas``) for ``n`` steps from ``s``:
+    ``(last state, steps done)``; a run
     that ends NaN/inf is stepped again by ``rows_loop`` (``_first_bad_step``) to find its first
     bad step (the rare path costs the steps twice)."""
     cs = system.compiled
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
-    loop(cs)(u, v, a, system.M, system.free.astype(float), *consts, cs.datas, np.zeros((system.n, system.dim)), n)
+    loop(cs)(u, v, a, system.M, *consts, cs.datas, np.zeros((system.n, system.dim)), n)
     last = State(_end_time(s.t, dt, n), u, v, a)
     if _finite(last):
         return last, n
@@ -404,7 +418,7 @@ def advance_bare(integ, system, s: State, dt: float, n: int):
     """``n`` explicit Newmark steps from ``s`` keeping nothing but the last state, for a run that no
     observer, recorder or hook reads: ``(last state, steps done)``, the states of ``step_block``
     bit for bit."""
-    return _bare(system, s, dt, n, bare_loop, _coefficients(integ, dt),
+    return _bare(system, s, dt, n, bare_loop, verlet_constants(integ, system, dt),
                  lambda st, m, b, k: step_block(integ, system, st, dt, m, b, k))
 
 
@@ -493,16 +507,18 @@ def rk4_step_block(system, s: State, dt: float, n: int, buffers: Block | None = 
     """``n`` RK4 steps from ``s`` in one compiled call (see ``_advance``)."""
     cs = system.compiled
     run = rk4_block_loop(cs)
-    return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, free, out, b: run(
-        u, v, a, system.M, free, dt, cs.datas, out, b.u, b.v, b.a, b.pe))
+    c = rk4_constants(system, dt)
+    return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, out, b: run(
+        u, v, a, system.M, *c, cs.datas, out, b.u, b.v, b.a, b.pe))
 
 
 def rk4_advance_bare(system, s: State, dt: float, n: int):
     """``n`` RK4 steps keeping nothing but the last state (see ``advance_bare``)."""
-    return _bare(system, s, dt, n, rk4_bare_loop, (dt,), lambda st, m, b, k: rk4_step_block(system, st, dt, m, b, k))
+    return _bare(system, s, dt, n, rk4_bare_loop, rk4_constants(system, dt),
+                 lambda st, m, b, k: rk4_step_block(system, st, dt, m, b, k))
 
 
 def rk4_step_columns(system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
     """``rk4_step_block`` writing only the columns ``buffers.cols`` (see ``step_columns``)."""
-    return _columns(system, s, dt, n, buffers, n0, rk4_columns_loop, (dt,),
+    return _columns(system, s, dt, n, buffers, n0, rk4_columns_loop, rk4_constants(system, dt),
                     lambda st, m, b, k: rk4_step_block(system, st, dt, m, b, k))

@@ -53,7 +53,7 @@ def _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies):
     return force(Ux, (rest, parts, energies), out)
 
 
-def part_end(t, U, out, bounds, u, v, a, M, free, c_a, c_v0, c_v1, dt, more):
+def part_end(t, U, out, bounds, u, v, a, M_inf, c_a, c_v0, c_v1, dt, more):
     """Thread ``t``'s dofs (``bounds[t] .. bounds[t + 1] - 1``, its own particles) right after its
     force pass, inside the same parallel region: this step's end and, if ``more``, the next one's
     start. Unsigned bounds, so the loop vectorises (a signed ``range(lo, hi)`` stays scalar)."""
@@ -61,13 +61,13 @@ def part_end(t, U, out, bounds, u, v, a, M, free, c_a, c_v0, c_v1, dt, more):
     lo, hi = np.uint64(bounds[t]), np.uint64(bounds[t + 1])
     if more:
         for i in range(lo, hi):
-            _verlet_end_start(i, u, v, a, f, M, free, c_a, c_v0, c_v1, dt)
+            _verlet_end_start(i, u, v, f, M_inf, c_a, c_v0, c_v1, dt)
     else:
         for i in range(lo, hi):
-            _verlet_correct(i, v, a, f, M, free, c_v1)
+            _verlet_correct(i, v, a, f, M_inf, c_v1)
 
 
-def verlet_threads_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, bounds, out, n_steps):
+def verlet_threads_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, rest, parts, bounds, out, n_steps):
     """``explicit.verlet_bare`` on threads: the rest's forces, then one parallel region per step in
     which each thread runs its part's force pass and at once its own dofs (``part_end``)."""
     n_dof = u.shape[0]
@@ -80,10 +80,10 @@ def verlet_threads_bare(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, boun
         _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
     for r in range(n_steps):
         force_rest(Ux, rest, out)
-        force_parts(Ux, parts, out, energies, bounds, u, v, a, M, free, c_a, c_v0, c_v1, dt, r < n_steps - 1)
+        force_parts(Ux, parts, out, energies, bounds, u, v, a, M_inf, c_a, c_v0, c_v1, dt, r < n_steps - 1)
 
 
-def verlet_threads_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out, dofs, U, V, A, PE):
+def verlet_threads_block(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, rest, parts, out, dofs, U, V, A, PE):
     """``explicit.verlet_block`` on threads: every row written (dof ``i`` of the renumbered state
     into column ``dofs[i]``) with its energy, the rows' finiteness tested as there (``_finite_rows``)."""
     n_dof = u.shape[0]
@@ -93,12 +93,12 @@ def verlet_threads_block(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out
     for r in range(U.shape[0]):
         PE[r] = _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies)
         for i in prange(n_dof):
-            _verlet_correct(i, v, a, f, M, free, c_v1)
+            _verlet_correct(i, v, a, f, M_inf, c_v1)
             _store_at(r, i, dofs[i], u, v, a, U, V, A)
     return _finite_rows(U, V, U.shape[0])
 
 
-def verlet_threads_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, out, cols, U, V, A, PE):
+def verlet_threads_columns(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, rest, parts, out, cols, U, V, A, PE):
     """``explicit.verlet_columns`` on threads (the columns copied after the dofs' pass)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
@@ -107,7 +107,7 @@ def verlet_threads_columns(u, v, a, M, free, c_a, c_v0, c_v1, dt, rest, parts, o
     for r in range(U.shape[0]):
         PE[r] = _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies)
         for i in prange(n_dof):
-            _verlet_correct(i, v, a, f, M, free, c_v1)
+            _verlet_correct(i, v, a, f, M_inf, c_v1)
         _store_columns(r, cols, u, v, a, U, V, A)
     return U.shape[0]
 
@@ -137,19 +137,21 @@ rk4_columns_loop = loop_factory(rk4_stages, rk4_columns)
 
 
 def _verlet_args(integ, ps, dt, bare):
-    """What the Verlet loops take between ``free`` and ``out`` (the bare one: the threads' bounds too)."""
-    return (*_coefficients(integ, dt), ps.rest_datas, ps.part_datas) + ((ps.bounds,) if bare else ())
+    """What the Verlet loops take between ``M`` and ``out``: ``M_inf``, the coefficients and the
+    partitioned force's data (the bare one: the threads' bounds too)."""
+    return (ps.M_inf, *_coefficients(integ, dt), ps.rest_datas, ps.part_datas) + ((ps.bounds,) if bare else ())
 
 
 def _rk4_args(integ, ps, dt, bare):
-    """What the RK4 loops take between ``free`` and ``out``: ``dt`` and the partitioned ``force``'s data."""
-    return dt, (ps.rest_datas, ps.part_datas, np.empty(len(ps.part_datas)))
+    """What the RK4 loops take between ``M`` and ``out``: ``free``, ``dt`` and the partitioned
+    ``force``'s data."""
+    return ps.free, dt, (ps.rest_datas, ps.part_datas, np.empty(len(ps.part_datas)))
 
 
 @dataclass(frozen=True)
 class Scheme:
     """An explicit integrator's threaded loops and ``args(integ, ps, dt, bare)``, what they take
-    between ``M, free`` and ``out``."""
+    between ``M`` and ``out``."""
 
     bare: object
     block: object
@@ -208,7 +210,7 @@ def _run_rows(integ, system, s: State, dt: float, n: int, buffers, n0: int, call
 def threads_step_block(integ, system, s: State, dt: float, n: int, buffers=None, n0: int = 0, scheme=VERLET):
     """``explicit.step_block`` (``rk4_step_block`` with ``scheme=RK4``) on ``integ.threads`` threads."""
     def call(ps, u, v, a, out, b):
-        return scheme.block(ps)(u, v, a, ps.M, ps.free, *scheme.args(integ, ps, dt, False), out, ps.dofs,
+        return scheme.block(ps)(u, v, a, ps.M, *scheme.args(integ, ps, dt, False), out, ps.dofs,
                                 b.u, b.v, b.a, b.pe)
 
     return _run_rows(integ, system, s, dt, n, buffers, n0, call)
@@ -218,7 +220,7 @@ def threads_step_columns(integ, system, s: State, dt: float, n: int, buffers, n0
     """``explicit.step_columns`` on threads; a block that ends NaN/inf is located by the rows loop."""
     def call(ps, u, v, a, out, b):
         cols = ps.new_dofs[b.cols]  # where the system's dofs ``b.cols`` are in the new numbering
-        return scheme.columns(ps)(u, v, a, ps.M, ps.free, *scheme.args(integ, ps, dt, False), out, cols,
+        return scheme.columns(ps)(u, v, a, ps.M, *scheme.args(integ, ps, dt, False), out, cols,
                                   b.u, b.v, b.a, b.pe)
 
     blk, last, n_ok = _run_rows(integ, system, s, dt, n, buffers, n0, call)
@@ -234,7 +236,7 @@ def threads_advance_bare(integ, system, s: State, dt: float, n: int, scheme=VERL
     ps = partitioned(system, integ.threads)
     u, v, a = _renumbered(ps, s)
     _threaded(integ.threads, lambda: scheme.bare(ps)(
-        u, v, a, ps.M, ps.free, *scheme.args(integ, ps, dt, True), np.zeros((system.n, system.dim)), n))
+        u, v, a, ps.M, *scheme.args(integ, ps, dt, True), np.zeros((system.n, system.dim)), n))
     last = _state(ps, _end_time(s.t, dt, n), u, v, a)
     if _finite(last):
         return last, n
