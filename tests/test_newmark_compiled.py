@@ -79,19 +79,34 @@ def test_compiled_newmark_is_bitwise_the_python_loop(scene, guess, stop):
 
 
 @pytest.mark.parametrize("n", [0, 1, 3, 4, 5, 17, 802])
-def test_the_convergence_norms_sum_the_squares_in_any_order_to_round_off(n):
-    """The loop's two norms (``fastmath`` reassoc: partial sums) against numpy's, every tail length;
-    a NaN or an inf in the residual must reach the test (it then fails, and the step falls back)."""
+def test_the_residual_pass_gives_the_python_iterate_and_the_norms_in_any_order_to_round_off(n):
+    """The loop's residual pass (``fastmath`` reassoc for its two sums) against numpy, every tail
+    length: the next iterate bit for bit (the Python step's expressions), the forces cleared, the two
+    norms to round-off; a NaN or an inf in the forces or the iterate must reach the test (it then
+    fails, and the step falls back)."""
     rng = np.random.default_rng(n)
-    x, M = rng.standard_normal(n), rng.random(n) + 0.5
-    assert newmark_compiled._squares(x) == pytest.approx(np.sum(x * x), rel=1e-13, abs=0.0)
-    assert newmark_compiled._scaled_squares(M, x) == pytest.approx(np.sum((M * x) ** 2), rel=1e-13, abs=0.0)
+    a, f, up = rng.standard_normal(n), rng.standard_normal(n), rng.standard_normal(n)
+    M, free, c = rng.random(n) + 0.5, (rng.random(n) > 0.2).astype(float), 2.5e-13
+
+    def run(a, f):
+        an, un, f = np.empty(n), np.empty(n), f.copy()
+        squares, scaled = newmark_compiled._residual(a, f, M, free, up, c, an, un)
+        return an, un, f, squares, scaled
+
+    an, un, cleared, squares, scaled = run(a, f)
+    R = M * a + f * free
+    assert np.array_equal(an, a - R / M) and np.array_equal(un, up + c * (a - R / M))
+    assert not cleared.any()
+    assert squares == pytest.approx(np.sum(R * R), rel=1e-13, abs=0.0)
+    assert scaled == pytest.approx(np.sum((M * a) ** 2), rel=1e-13, abs=0.0)
+    assert newmark_compiled._squares(f) == pytest.approx(np.sum(f * f), rel=1e-13, abs=0.0)
     if n:
         for bad in (np.nan, np.inf):
-            y = x.copy()
+            y = f.copy()
             y[n // 2] = bad
+            assert not np.isfinite(run(a, y)[3])  # inf * 0 on a fixed dof is NaN too
+            assert not np.isfinite(run(np.where(np.arange(n) == n // 2, bad, a), f)[4])
             assert not np.isfinite(newmark_compiled._squares(y))
-            assert not np.isfinite(newmark_compiled._scaled_squares(M, y))
 
 
 def test_the_extrapolated_guess_saves_iterations_and_converges_to_the_same_states():

@@ -49,17 +49,9 @@ def _hand_back(u, a, u_in, a_in):
 
 # The dof passes below are functions of their own (numba inlines ``inline="always"`` helpers into
 # the loop, where the iterates swap arrays every iteration and LLVM then left every pass scalar;
-# compiled apart, each one vectorises: docs/solvers.md, "Compiled Newmark"). The two norms
-# (``explicit._squares`` and ``_scaled_squares``) are sums in any order (``SUM_MATH``): only the
-# convergence test reads them, and the Python step sums them with BLAS anyway.
-@njit(nogil=True, error_model="numpy", fastmath=SUM_MATH, cache=True)
-def _scaled_squares(M, a):
-    """``sum (M_i a_i)^2``."""
-    total = 0.0
-    for i in range(a.shape[0]):
-        ma = M[i] * a[i]
-        total += ma * ma
-    return total
+# compiled apart, each one vectorises: docs/solvers.md, "Compiled Newmark"). The two norms of the
+# convergence test are sums in any order (``SUM_MATH``): only the test reads them, and the Python
+# step sums them with BLAS anyway.
 
 
 @njit(nogil=True, error_model="numpy", cache=True)
@@ -88,15 +80,26 @@ def _predict(u, v, a, a1, a2, up, vp, a0, c_a, c_v0, c, dt, extrapolate, shift):
             a1[i] = a[i]
 
 
-@njit(nogil=True, error_model="numpy", cache=True)
-def _residual(a, f, M, free, up, c, an, un, R):
-    """``R = M a + S(u)`` (``f`` holds ``S``, left zeroed) and the next diagonal iterate
-    ``an = a - R / M``, ``un = up + c an``."""
+@njit(nogil=True, error_model="numpy", fastmath=SUM_MATH, cache=True)
+def _residual(a, f, M, free, up, c, an, un):
+    """``R = M a + S(u)`` (``f`` holds ``S``, left zeroed), the next diagonal iterate
+    ``an = a - R / M``, ``un = up + c an``, and the test's ``(sum R_i^2, sum (M_i a_i)^2)``, in one
+    pass. ``SUM_MATH`` may reorder only the two sums: each dof's values are two products and a
+    sum, a quotient, a product and a sum, which no reassociation changes, so they are the Python
+    step's (tests/test_newmark_compiled.py, bitwise). One pass where there were three (the residual,
+    then each norm over its arrays again): 1-5 % of a step in ``benchmarks/newmark_speed.py``, about
+    its noise, as the force pass is most of a step."""
+    squares, scaled = 0.0, 0.0
     for i in range(a.shape[0]):
-        R[i] = M[i] * a[i] + f[i] * free[i]
+        ma = M[i] * a[i]
+        ri = ma + f[i] * free[i]
         f[i] = 0.0
-        an[i] = a[i] - R[i] / M[i]
-        un[i] = up[i] + c * an[i]
+        ai = a[i] - ri / M[i]
+        an[i] = ai
+        un[i] = up[i] + c * ai
+        squares += ri * ri
+        scaled += ma * ma
+    return squares, scaled
 
 
 @njit(nogil=True, error_model="numpy", cache=True)
@@ -114,14 +117,14 @@ def _correct(r, u, v, a, vp, c_v1, U, V, A):
 # generated per set of element kernels, where ``force`` and ``adjoint`` are the system's fused
 # kernels, and compiled there with ``njit(nogil=True, cache=True)``. Never called as they stand.
 def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, margin, dt,
-                  datas, out, up, vp, a0, u_alt, a_alt, R, U, V, A, PE, ITER, r0, status):
+                  datas, out, up, vp, a0, u_alt, a_alt, U, V, A, PE, ITER, r0, status):
     """Rows ``r0 ..`` of a block from the state ``(u_in, v, a_in)``, left updated; returns the row it
     stopped at (``U.shape[0]``: all done) with ``status[0]`` saying why (``DONE``, ``FALLBACK``: the
     diagonal Newton gives up on this row, whose start is left in ``a0``; ``NONFINITE``). ``a1, a2``:
     the accelerations before ``a_in``, ``known[0]`` how many of them are (-1: the guess is
     ``previous``). ``margin > 0``: ``stop="predicted"`` (``NewmarkFamily.predicted_margin``), whose
     rows accepted unevaluated get a NaN potential energy. ``out`` must come in zeroed and is left
-    so; ``u_alt, a_alt, R`` are work vectors."""
+    so; ``u_alt, a_alt`` are work vectors."""
     n_dof = v.shape[0]
     f = out.reshape(n_dof)
     u, a, un, an = u_in, a_in, u_alt, a_alt  # the iterate and the next one, swapped per iteration
@@ -133,9 +136,9 @@ def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rto
         it = 0
         while True:
             pe = force(u.reshape(out.shape), datas, out)
-            _residual(a, f, M, free, up, c, an, un, R)
-            rnorm = np.sqrt(_squares(R))
-            tol = rtol * np.sqrt(_scaled_squares(M, a)) + atol
+            squares, scaled = _residual(a, f, M, free, up, c, an, un)
+            rnorm = np.sqrt(squares)
+            tol = rtol * np.sqrt(scaled) + atol
             if rnorm <= tol:
                 break
             if it == max_iter or rnorm > 0.1 * previous:  # the Python step takes over (CHOLMOD)
@@ -188,11 +191,11 @@ def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Bloc
         a12[k] = acc
     known = np.array([len(before) if integ.guess == "extrapolated" else -1])
     free, out = system.free.astype(float), np.zeros((system.n, system.dim))
-    up, vp, a0, u_alt, a_alt, R = (np.empty(system.ndof) for _ in range(6))
+    up, vp, a0, u_alt, a_alt = (np.empty(system.ndof) for _ in range(5))
     iters, status = np.zeros(n, dtype=np.int64), np.zeros(1, dtype=np.int64)
     r = 0
     while True:
-        r = run(u, v, a, a12[0], a12[1], known, system.M, free, *consts, cs.datas, out, up, vp, a0, u_alt, a_alt, R,
+        r = run(u, v, a, a12[0], a12[1], known, system.M, free, *consts, cs.datas, out, up, vp, a0, u_alt, a_alt,
                 blk.u, blk.v, blk.a, blk.pe, iters, r, status)
         if status[0] != FALLBACK:
             break
