@@ -272,7 +272,8 @@ def test_blas_stays_on_one_thread_while_a_threaded_run_steps():
         pytest.skip("BLAS runs one thread here already")
     threaded = _run(packing_2d(), THREADS, observers=[BlasThreads()]).outputs[0]["blas threads"]
     serial = _run(packing_2d(), 1, observers=[BlasThreads()]).outputs[0]["blas threads"]
-    assert threaded == {1} and serial == before
+    again = _run(packing_2d(), THREADS, observers=[BlasThreads()]).outputs[0]["blas threads"]  # one controller
+    assert threaded == {1} and serial == before and again == {1}
     assert {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"} == before
 
 

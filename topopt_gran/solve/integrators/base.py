@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from dataclasses import dataclass
 
@@ -91,6 +92,16 @@ def acceleration(system, u: np.ndarray, v: np.ndarray | None = None) -> np.ndarr
     """``a = -M^{-1} (S(u) + D(u, v))`` (zero on constrained dofs, since S is); ``D`` only for a
     system with velocity-dependent elements and a given ``v``."""
     return -system.internal_force(u, v) / system.M
+
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    """The process's one threadpoolctl controller. Making one finds the loaded libraries, which
+    took 2-4 ms, and every threaded run paid it (3 % of a 200 x 200 run of 600 steps); the BLAS
+    libraries (numpy's, scipy's) are loaded with the package, before any run."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 def check_threads(threads, name: str = "threads=") -> int:
@@ -211,9 +222,7 @@ class Integrator:
         product made a threaded cube_dispersion step 2x the serial one; docs/solvers.md)."""
         if self.threads == 1:
             return contextlib.nullcontext()
-        from threadpoolctl import threadpool_limits
-
-        return threadpool_limits(limits=1, user_api="blas")
+        return _blas_controller().limit(limits=1, user_api="blas")
 
     def critical_dt(self, omega_max: float, damping_rate: float) -> float:
         """The largest stable step at the highest frequency ``omega_max`` (rad/s) and the damping
