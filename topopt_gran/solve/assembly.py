@@ -132,15 +132,27 @@ class System:
             self._compiled = compile_system(self)
         return self._compiled
 
+    def _built(self):
+        """The fused compiled kernels if a run has built them already, else None: the global
+        quantities below then take one compiled call for the groups' several (the same kernels in
+        the same order, so the same bits), and a new process loads one compiled function for
+        them, not each group's (docs/solvers.md, "Cold start"). Never built here: a run that
+        steps in Python does not compile them for this."""
+        return self._compiled or None
+
     # --- global quantities ---------------------------------------------------
     def internal_force(self, u: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
         """``S(u)``, plus ``D(u, v)`` of the velocity-dependent elements if ``v`` is given; flat,
         zero on constrained dofs."""
         out = np.zeros((self.n, self.dim))
         U = self.as_points(u)
-        pe = 0.0
-        for bg in self.groups:
-            pe += bg.etype.add_force(U, self.X, bg.group, bg.params, out)
+        cs = self._built()
+        if cs is not None:
+            pe = cs.add_force(U, out)
+        else:
+            pe = 0.0
+            for bg in self.groups:
+                pe += bg.etype.add_force(U, self.X, bg.group, bg.params, out)
         # the potential energy comes with the force; keep it for the same array
         self._energy_cache = (u, pe)
         if v is not None and self.velocity_dependent:
@@ -195,6 +207,9 @@ class System:
         cached = self._energy_cache
         if cached is not None and cached[0] is u:
             return cached[1]
+        cs = self._built()
+        if cs is not None:  # the force pass's energy, as the cached one and the compiled loops'
+            return float(cs.add_force(self.as_points(u), np.zeros((self.n, self.dim))))
         return float(sum(e.sum() for e in self.element_energies(u)))
 
     def potential_energies(self, U: np.ndarray) -> np.ndarray:
@@ -251,7 +266,13 @@ class System:
         out = np.zeros((self.n, self.dim))
         U = self.as_points(u)
         L = self.as_points(lam * self.free if not self.all_free else lam)
-        g = [bg.etype.adjoint_products(U, self.X, bg.group, bg.params, L, out) for bg in self.groups]
+        cs = self._built()
+        if cs is not None and cs.adjoint is not None:  # the compiled sweep's kernel: g -= lam . dS/dp
+            minus = tuple(np.zeros_like(bg.params) for bg in self.groups)
+            cs.add_adjoint(U, L, out, minus)
+            g = [-x for x in minus]
+        else:
+            g = [bg.etype.adjoint_products(U, self.X, bg.group, bg.params, L, out) for bg in self.groups]
         f = out.ravel()
         if not self.all_free:
             f *= self.free

@@ -447,6 +447,16 @@ class CompiledSystem:
         """The fused ``adjoint(U, datas, lam, out, gs)``; None if some group has no adjoint kernel."""
         return None if self.kernels.adjoint is None else generated(self.kernels).adjoint
 
+    # called from Python (``System``'s global quantities): a kernel that breaks the contract is
+    # named, as in the loops (``_guarded``), not a numba traceback
+    def add_force(self, U: np.ndarray, out: np.ndarray) -> float:
+        """``out += S(U)``; returns the potential energy."""
+        return _guarded(self.force, self.kernels)(U, self.datas, out)
+
+    def add_adjoint(self, U: np.ndarray, lam: np.ndarray, out: np.ndarray, gs: tuple) -> None:
+        """``out += K(U) lam`` and ``gs[i] -= lam . dS/dp`` of group i."""
+        _guarded(self.adjoint, self.kernels)(U, self.datas, lam, out, gs)
+
 
 def fixed_infinite(M: np.ndarray, free: np.ndarray) -> np.ndarray:
     """The dof masses ``M`` with ``inf`` on the fixed dofs (``free`` False), what the Verlet loops

@@ -117,6 +117,8 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
         system = System(scene, props)
     integ = (integrators.as_integrator(integrator_instance, integrator) if integrator_instance is not None
              else integrators.make_integrator(integrator, **(integrator_options or {})))
+    # first, so that the checks and the start below take the fused kernels the run loads anyway
+    blocked = integ.blocked(system)
     if not integ.implicit and stability_check != "off":
         est = check_explicit_dt(system, integ.name, dt, policy=stability_check)
         if est is not None:
@@ -133,7 +135,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
         message = hertz_validity_warning(system)
         if message:
             _warn(run_warnings, message)
-    if getattr(integ, "threads", 1) > 1 and not integ.blocked(system):
+    if getattr(integ, "threads", 1) > 1 and not blocked:
         _warn(run_warnings, f"{integrator}: threads={integ.threads} asked, but this scene steps in Python on one "
                             "thread (an element type without compiled kernels, or velocity-dependent elements)")
     for o in obs:
@@ -148,7 +150,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
         state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
         _feed(obs, step_hook, recorder, 0, state)
         bar = _progress(n_steps, progress, integrator)
-        if integ.blocked(system):
+        if blocked:
             state, newton = _run_blocks(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
         else:
             state, newton = _run_steps(integ, system, state, dt, n_steps, obs, step_hook, recorder, bar, integrator)
