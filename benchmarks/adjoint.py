@@ -25,6 +25,13 @@ t_end) with the JAX reference quoted in issue #3 (2 s, 0.6 GB). Ratios come
 from one run.
 
     .venv/bin/python benchmarks/adjoint.py [--repeat 3]                # the reference case
+    .venv/bin/python benchmarks/adjoint.py --partials [--repeat 9]     # where the partials go
+
+``--partials``: the reference case's default gradient (two cores, the prefetch thread, a
+checkpointed history) with the response's block partials computed by the worker beside the
+recomputation and by the sweep after its kernel (``explicit_adjoint.PARTIALS_WITH_RECOMPUTATION``),
+interleaved round by round: the minimum and the median of each, their ratio, and whether the two
+gradients are the same bits.
     .venv/bin/python benchmarks/adjoint.py --table [--t-end 1.5e-3] [--solvers newmark,verlet,rk4]
 """
 import argparse
@@ -214,13 +221,46 @@ def _prefetch_forced(rp, count, on: bool):
     return forced
 
 
+def partials_side(repeat, t_end=REF_T_END):
+    """``--partials``: the default gradient with the partials on either side (see the docstring)."""
+    rp = problem(t_end, "verlet", "auto", mirror=False)
+    count = [0]
+    _gradient_job(problem(40 * DT["verlet"], "verlet", "auto", mirror=False), [0])()
+    times, grads = {True: [], False: []}, {}
+    real = explicit_adjoint.PARTIALS_WITH_RECOMPUTATION
+    try:
+        for r in range(repeat + 1):  # the first round warms up and gives the gradients compared
+            for side in (True, False):
+                explicit_adjoint.PARTIALS_WITH_RECOMPUTATION = side
+                t0 = time.perf_counter()
+                if r == 0:
+                    rp.f(rp.x0)
+                    grads[side] = rp.grad(rp.x0)
+                    continue
+                _gradient_job(rp, count)()
+                times[side].append(time.perf_counter() - t0)
+    finally:
+        explicit_adjoint.PARTIALS_WITH_RECOMPUTATION = real
+    print(f"issue 18 reference gradient ({round(t_end / DT['verlet'])} Verlet steps, {rp.n} variables, "
+          f"prefetch {'on' if explicit_adjoint.prefetch_pays() else 'off'}), {repeat} interleaved rounds, s:")
+    for side, name in ((True, "worker, beside the recomputation"), (False, "sweep, after its kernel")):
+        print(f"  partials on the {name:33s} min {min(times[side]):.3f}  median {np.median(times[side]):.3f}")
+    print(f"  sweep side / worker side: min {min(times[False]) / min(times[True]):.3f}, median "
+          f"{np.median(times[False]) / np.median(times[True]):.3f}; same gradient bits: "
+          f"{np.array_equal(grads[True], grads[False])}")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--table", action="store_true", help="the per-solver table instead of the reference case")
     ap.add_argument("--t-end", type=float, default=1.5e-3)
     ap.add_argument("--solvers", default="newmark,verlet,rk4")
     ap.add_argument("--repeat", type=int, default=3, help="forward and next-gradient runs (minimum taken)")
+    ap.add_argument("--partials", action="store_true", help="only the partials' side, worker against sweep")
     args = ap.parse_args()
+    if args.partials:
+        partials_side(args.repeat)
+        return
     if not args.table:
         reference(args.repeat, args.t_end)
         return

@@ -204,8 +204,14 @@ def _sweep(history_kind, pipeline, response_hook=None):
     return np.concatenate([sens.g_mass, *[g.ravel() for g in sens.g_params]])
 
 
+@pytest.mark.parametrize("partials_with_recomputation", [True, False])
 @pytest.mark.parametrize("history", ["store", "checkpoint"])
-def test_pipelined_sweep_is_bitwise_the_sequential_one(history):
+def test_pipelined_sweep_is_bitwise_the_sequential_one(monkeypatch, history, partials_with_recomputation):
+    """Wherever the worker thread computes the partials (beside a recomputation or not), the
+    gradient is the sequential sweep's, bit for bit."""
+    from topopt_gran.solve.integrators import explicit_adjoint
+
+    monkeypatch.setattr(explicit_adjoint, "PARTIALS_WITH_RECOMPUTATION", partials_with_recomputation)
     a, b = _sweep(history, True), _sweep(history, False)
     assert np.abs(a).max() > 0
     assert np.array_equal(a, b)

@@ -97,20 +97,27 @@ def prefetch_pays() -> bool:
     return (len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)) > 1
 
 
+#: Whether the worker thread computes the response's block partials beside a checkpointed
+#: history's recomputation (else the sweep's side does, after its kernel). Since stop 31 the
+#: recomputation is the shorter side on the reference case, and the worker's side is 4-6 % faster
+#: (``benchmarks/adjoint.py --partials``, interleaved); to stop 30 it was the longer one.
+PARTIALS_WITH_RECOMPUTATION = True
+
+
 def _blocks_ahead(history, response, pipeline: bool | None):
     """``(block, its partials)``, last block first. With ``pipeline`` a worker thread
     prepares the next block while the caller sweeps the current one: the compiled loops
     release the GIL, so on two cores the two overlap. ``None``: with a worker thread where
-    it pays (``prefetch_pays``) and the history's recomputation is not threaded itself. The worker computes the response's partials too, unless
-    the history recomputes its blocks: the recomputation then costs more than the sweep,
-    so the partials go to the sweep's side to balance the two (docs/adjoint.md)."""
+    it pays (``prefetch_pays``) and the history's recomputation is not threaded itself. The
+    worker computes the response's partials too, beside a recomputation as well unless
+    ``PARTIALS_WITH_RECOMPUTATION`` says not (docs/adjoint.md)."""
     if pipeline is None:  # a threaded recomputation takes the cores itself: no worker thread beside it
         pipeline = prefetch_pays() and getattr(getattr(history, "integrator", None), "threads", 1) == 1
     if not pipeline:
         for blk in history.backward_blocks():
             yield blk, response.block_partials(blk)
         return
-    partials_ahead = not getattr(history, "recomputes", False)
+    partials_ahead = PARTIALS_WITH_RECOMPUTATION or not getattr(history, "recomputes", False)
     with contextlib.closing(_prefetched(history, response if partials_ahead else None)) as blocks:
         for blk, P in blocks:  # closing: an abandoned sweep stops the worker at once
             yield blk, (P if partials_ahead else response.block_partials(blk))
