@@ -136,9 +136,6 @@ class ReducedProblem:
         """Before any evaluation: the transient's time and history memory within the bounds, and a
         warning if the impact is outside the Hertz model's validity (``topopt_gran.model.limits``)."""
         system = System(self.scene, self.props(self.x0))
-        # the fused kernels, if the runs step compiled: the check below then loads the one force
-        # function the runs load anyway, not each group's energy kernel (docs/solvers.md, "Cold start")
-        integrators.make_integrator(self.integrator, **self.integrator_options).blocked(system)
         kind = resolve_history(self.history, system.ndof, n_steps)
         history_bytes = stored_bytes(system.ndof, n_steps) if kind == "store" else 0
         check_run(system.n, n_steps, self.integrator, history_bytes, what=f"problem {self.problem.name!r}",

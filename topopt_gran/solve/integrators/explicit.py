@@ -99,7 +99,8 @@ def _verlet_end_start(i, u, v, f, M_inf, c_a, c_v0, c_v1, dt):
     LLVM cannot tell the arrays apart, so in the two-call form it reloaded what it had just stored.
     ``a_i`` is not stored: the next step's end computes it again from its force, so only a call's
     last step (``_verlet_correct``) leaves ``a``, and ``a`` is one array less to write a step.
-    1.2-1.5x a dof against the two-call form (``benchmarks/kernel_floor.py``, "dof pass")."""
+    1.3-1.5x a dof against stop 30's form, which stored ``a`` and read ``M`` and ``free``, and 1.4-2.2x
+    against the two-call form (``benchmarks/kernel_floor.py``, "dof pass")."""
     ai = -f[i] / M_inf[i]
     vi = v[i] + c_v1 * ai
     u[i] = (u[i] + dt * vi) + c_a * ai
