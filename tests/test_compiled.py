@@ -336,12 +336,19 @@ def test_three_dimensional_scene_runs_the_general_kernels(monkeypatch, integrato
 
 
 @pytest.mark.parametrize("scene_fn", [hex_scene, chain_x_only, exact_hex])
-def test_global_quantities_take_the_fused_kernels_once_built_with_the_groups_bits(scene_fn):
+def test_global_quantities_take_the_fused_kernels_once_built_with_the_groups_bits(monkeypatch, scene_fn):
     """Once a run has built the fused kernels, ``System.internal_force`` and ``adjoint_products`` make
     one compiled call for the groups' several (what a new process then loads: one function, not
     each group's kernels): the same kernels in the same order, so the same bits; the potential
     energy is the force pass's, equal to the element energies' sum to round-off. A system nobody
     built keeps the group loop and is not built by it."""
+    from topopt_gran.solve.compiled import CompiledSystem
+
+    calls = []
+    for name in ("add_force", "add_adjoint"):
+        real = getattr(CompiledSystem, name)
+        monkeypatch.setattr(CompiledSystem, name,
+                            lambda self, *args, name=name, real=real: calls.append(name) or real(self, *args))
     sc = scene_fn()[0]
     by_groups, fused = System(sc), System(sc)
     rng = np.random.default_rng(5)
@@ -349,10 +356,13 @@ def test_global_quantities_take_the_fused_kernels_once_built_with_the_groups_bit
     lam = rng.standard_normal(by_groups.ndof)
     f_groups, (Klam_groups, g_groups) = by_groups.internal_force(u), by_groups.adjoint_products(u, lam)
     e_groups = float(sum(e.sum() for e in by_groups.element_energies(u)))
-    assert by_groups._compiled is False  # not built by those calls
+    assert by_groups._compiled is False and not calls  # not built by those calls
     assert fused.compiled is not None
     assert np.array_equal(fused.internal_force(u), f_groups) and np.abs(f_groups).max() > 0
     Klam, g = fused.adjoint_products(u, lam)
     assert np.array_equal(Klam, Klam_groups)
     assert all(np.array_equal(a, b) for a, b in zip(g, g_groups))
     assert fused.potential_energy(u.copy()) == pytest.approx(e_groups, rel=1e-13) and e_groups > 0
+    # the fused calls were made: force, potential energy, and the adjoint where every group has one
+    fused_adjoint = fused.compiled.adjoint is not None  # the exact geometry has none: the group loop
+    assert calls == (["add_force", "add_adjoint", "add_force"] if fused_adjoint else ["add_force", "add_force"])
