@@ -339,7 +339,8 @@ def test_three_dimensional_scene_runs_the_general_kernels(monkeypatch, integrato
 def test_global_quantities_take_the_fused_kernels_once_built_with_the_groups_bits(monkeypatch, scene_fn):
     """Once a run has built the fused kernels, ``System.internal_force`` and ``adjoint_products`` make
     one compiled call for the groups' several (what a new process then loads: one function, not
-    each group's kernels): the same kernels in the same order, so the same bits; the potential
+    each group's kernels): the same arithmetic in the same order, so the same values (an open wall
+    contact's parameter term may be a zero of the other sign, which ``array_equal`` counts equal); the potential
     energy is the force pass's, equal to the element energies' sum to round-off. A system nobody
     built keeps the group loop and is not built by it."""
     from topopt_gran.solve.compiled import CompiledSystem

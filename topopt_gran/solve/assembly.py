@@ -134,8 +134,10 @@ class System:
 
     def _built(self):
         """The fused compiled kernels if a run has built them already, else None: the global
-        quantities below then take one compiled call for the groups' several (the same kernels in
-        the same order, so the same bits), and a new process loads one compiled function for
+        quantities below then take one compiled call for the groups' several (the same arithmetic
+        in the same order, so the same values: only an open wall contact's parameter term is a
+        zero of the other sign, as the group path takes it from another kernel), and a new process
+        loads one compiled function for
         them, not each group's (docs/architecture.md, "Cold start"). Never built here: a run that
         steps in Python does not compile them for this."""
         return self._compiled or None
