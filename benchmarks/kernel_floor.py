@@ -11,7 +11,9 @@ scalar kernel numba builds here costs, and why:
 - the linearised Hertz sphere kernel itself (``elements/hertz_sphere._lin_add_force_2d``, the
   hot loop of explicit runs) on the 20 x 20 packing with an intruder in every site, at three
   states of its contacts: none compressed (the scene at rest), the state a `speed.py` run ends in,
-  and every contact compressed (its gaps shifted by 1e-7 m): nanoseconds and cycles per contact;
+  and every contact compressed (its gaps shifted by 1e-7 m): nanoseconds and cycles per contact,
+  with the energy the kernel returns summed (as ``force``) and discarded (as
+  ``force_without_energy``, which the loops that read no energy call: LLVM drops the serial sum);
 - a two-state model, cost = open + compressed share x (compressed - open), and its prediction
   at the run's end state (if what a compressed contact adds -- its root, force and four
   scatters -- explains the cost, the prediction is the measurement);
@@ -53,7 +55,9 @@ from topopt_gran.solve.compiled import fixed_infinite  # noqa: E402
 from topopt_gran.solve.integrators.explicit import _verlet_end_start  # noqa: E402
 
 #: latency of a dependent double add (cycles) on AMD Zen 2/3 (Agner Fog's tables: 3 on Zen 2 and
-#: Zen 3); the clock is measured against it
+#: Zen 3); the clock is measured against it. On a core with another latency the clock printed is
+#: off by the ratio (Intel's Golden Cove adds in 2 cycles: the clock printed is then 3/2 of the
+#: true one), and so are the cycle counts; the nanoseconds are not. The CPU is printed first.
 ADD_LATENCY = 3
 CHAIN = 200_000_000
 
@@ -96,6 +100,16 @@ def _repeat_kernel(u, nodes, e, delta0, A, out, calls):
         out[:] = 0.0
         total += _lin_add_force_2d(u, nodes, e, delta0, A, out)
     return total
+
+
+@njit
+def _repeat_kernel_forces(u, nodes, e, delta0, A, out, calls):
+    """``_repeat_kernel`` with the energy the kernel returns discarded (as ``force_without_energy``
+    in the loops that read no energy): LLVM then drops the kernel's serial energy sum."""
+    for _ in range(calls):
+        out[:] = 0.0
+        _lin_add_force_2d(u, nodes, e, delta0, A, out)
+    return 0.0
 
 
 @njit(error_model="numpy")
@@ -187,7 +201,8 @@ def root_ns(repeat: int, n: int = 2206, calls: int = 20000) -> tuple[float, floa
 
 
 def kernel_states(repeat: int):
-    """The hot kernel at rest, at the run's end state and fully compressed: ``{name: (ns, share)}``."""
+    """The hot kernel at rest, at the run's end state and fully compressed: ``{name: (ns, share,
+    ns with the energy discarded)}``."""
     pk = speed.packing(20, "all")
     system = speed.System(pk.scene)
     steps = max(20, int(5e7 / speed.n_contacts(system)))
@@ -204,8 +219,11 @@ def kernel_states(repeat: int):
     for name, (u, d) in states.items():
         gaps = d + np.einsum("kc,kc->k", u[nodes[:, 0]] - u[nodes[:, 1]], e)
         _repeat_kernel(u, nodes, e, d, A, out, 2)
+        _repeat_kernel_forces(u, nodes, e, d, A, out, 2)
         t = best(lambda: timed(_repeat_kernel, u, nodes, e, d, A, out, calls), repeat)
-        rows[name] = (1e9 * t / (calls * len(nodes)), float(np.mean(gaps > 0)))
+        t_forces = best(lambda: timed(_repeat_kernel_forces, u, nodes, e, d, A, out, calls), repeat)
+        per = calls * len(nodes)
+        rows[name] = (1e9 * t / per, float(np.mean(gaps > 0)), 1e9 * t_forces / per)
     return rows, (nodes, e, d0)
 
 
@@ -288,13 +306,15 @@ def main():
     ghz = clock_ghz(args.repeat)
     scalar, vector = root_ns(args.repeat)
     rows, data = kernel_states(args.repeat)
+    print(f"CPU: {speed.cpu_model()}")
     print(f"clock from a dependent add chain ({ADD_LATENCY}-cycle latency): {ghz:.2f} GHz")
     print(f"square root, scalar vsqrtsd: {scalar:.2f} ns = {scalar * ghz:.1f} cycles each; "
           f"vectorised vsqrtpd: {vector:.2f} ns = {vector * ghz:.1f} cycles each")
     print("linearised Hertz sphere kernel, 20x20 all sites (2206 sphere contacts):")
-    for name, (ns, share) in rows.items():
-        print(f"  {name:10s} compressed {100 * share:5.1f}%  {ns:5.2f} ns = {ns * ghz:5.1f} cycles a contact")
-    (open_ns, _), (end_ns, end_share), (full_ns, _) = rows["open"], rows["run end"], rows["compressed"]
+    for name, (ns, share, forces_ns) in rows.items():
+        print(f"  {name:10s} compressed {100 * share:5.1f}%  {ns:5.2f} ns = {ns * ghz:5.1f} cycles a contact; "
+              f"energy discarded {forces_ns:5.2f} ns (ratio {ns / forces_ns:4.2f})")
+    (open_ns, _, _), (end_ns, end_share, _), (full_ns, _, _) = rows["open"], rows["run end"], rows["compressed"]
     predicted = open_ns + end_share * (full_ns - open_ns)
     print(f"  model open + share x (compressed - open) at the run's end: {predicted:.2f} ns (measured {end_ns:.2f})")
     print(f"  a compressed contact costs {full_ns - open_ns:.2f} ns more than an open one; "

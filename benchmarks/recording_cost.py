@@ -64,6 +64,9 @@ from topopt_gran.solve.integrators.explicit import (_ended_kinetic, _shared, _ve
 # --- the values loop less one part (a template, as explicit.verlet_values) -------------------
 #: the parts the copy can leave out, by the ``skip`` it takes
 VARIANTS = {"kinetic": 0, "energies": 1, "sharing": 2}
+#: the copy with all three left out (``skip = 3``, a literal in the template): what is left is the
+#: loop itself, the bare step plus the calls and the p-norm's sums between them
+SKELETON = 3
 
 
 def values_without(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
@@ -73,12 +76,12 @@ def values_without(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mas
     Ux = u.reshape(out.shape)
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(S.shape[0]):
-        force(Ux, datas, out)  # noqa: F821  (the generated module's)
-        if skip != 0:
+        force_without_energy(Ux, datas, out)  # noqa: F821  (the generated module's, as the loop's with no totals)
+        if skip != 0 and skip != 3:
             _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S)
-        if skip != 1:
+        if skip != 1 and skip != 3:
             energies(Ux, edatas, offsets, ebuf)  # noqa: F821
-        if skip != 2:
+        if skip != 2 and skip != 3:
             _shared(r, pair_element, pair_item, pair_share, ebuf, S)
         _verlet_end(r == S.shape[0] - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
     return S.shape[0]
@@ -302,7 +305,8 @@ def parts(n: int, kind: str, repeat: int, updates: float) -> dict:
     rc = plan.compiled(system)
     without = loop_factory(values_without)(rc)
     loops = {"values": explicit.values_loop(rc),
-             **{k: (lambda *args, skip=skip: without(*args, skip)) for k, skip in VARIANTS.items()}}
+             **{k: (lambda *args, skip=skip: without(*args, skip)) for k, skip in
+                {**VARIANTS, "skeleton": SKELETON}.items()}}
     consts = explicit.verlet_constants(type("Verlet", (), {"beta": 0.0, "gamma": 0.5})(), system, speed.DT["verlet"])
     cs = system.compiled
     bare = explicit.bare_loop(cs)
@@ -329,14 +333,16 @@ def parts(n: int, kind: str, repeat: int, updates: float) -> dict:
             best[name] = min(best[name], run(name) / steps)
     return {"scene": f"{n}x{n} {kind}", "items": plan.n_items, "elements": len(plan.loop_data[4]),
             "bare": 1e6 * best["bare"], "values": 1e6 * best["values"],
-            **{k: 1e6 * (best["values"] - best[k]) for k in VARIANTS}}
+            **{k: 1e6 * (best["values"] - best[k]) for k in VARIANTS},
+            "all three": 1e6 * (best["values"] - best["skeleton"]), "skeleton": 1e6 * (best["skeleton"] - best["bare"])}
 
 
 def report_parts(rows) -> None:
     print("where the in-loop recording's time goes: us/step (share of the bare step)")
-    print(f"{'scene':>13} {'items':>5} {'elements':>8} {'bare':>7} {'loop':>7} " + " ".join(f"{k:>15}" for k in VARIANTS))
+    columns = [*VARIANTS, "all three", "skeleton"]
+    print(f"{'scene':>13} {'items':>5} {'elements':>8} {'bare':>7} {'loop':>7} " + " ".join(f"{k:>15}" for k in columns))
     for r in rows:
-        cells = " ".join(f"{r[k]:>6.3f} ({100 * r[k] / r['bare']:4.1f}%)" for k in VARIANTS)
+        cells = " ".join(f"{r[k]:>6.3f} ({100 * r[k] / r['bare']:4.1f}%)" for k in columns)
         print(f"{r['scene']:>13} {r['items']:>5} {r['elements']:>8} {r['bare']:>7.2f} {r['values']:>7.2f} {cells}")
 
 
@@ -368,7 +374,7 @@ def main():
     if args.rows:
         recording.block_rows = lambda n_items: args.rows
     load = os.getloadavg()[0]
-    print(f"the dispersion response in the loop vs from columns, {args.repeat} rounds; load average {load:.2f}")
+    print(f"the dispersion response in the loop vs from columns, {args.repeat} rounds; load average {load:.2f} ({speed.cpu_model()})")
     print(f"{'scene':>13} {'steps':>6} {'bare us':>8} {'loop us':>8} {'cols us':>8} {'in loop':>8} {'columns':>8} "
           f"{'fwd only':>8}  same objective")
     for kind in args.kinds.split(","):

@@ -84,6 +84,21 @@ GOALS = {"updates/s": 5e8, "naive ratio": 3.0, "obs cost": 0.10, "newmark steps"
 
 
 # --- the scenes --------------------------------------------------------------------------
+def cpu_model() -> str:
+    """The CPU's model name as Linux reports it (the machine kind's CPU varies from machine to
+    machine: every table says which it was measured on)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            head = fh.read().split("\n\n")[0]
+    except OSError:
+        return "unknown"
+    info = dict(ln.split(":", 1) for ln in head.splitlines() if ":" in ln)
+    info = {k.strip(): v.strip() for k, v in info.items()}
+    vector = "avx512" if "avx512f" in info.get("flags", "").split() else "avx2" if "avx2" in info.get("flags", "") else ""
+    return (f"{info.get('model name', 'unknown')}, family {info.get('cpu family', '?')} model "
+            f"{info.get('model', '?')}{', ' + vector if vector else ''}")
+
+
 def packing(n: int, kind: str, **options):
     """``n x n`` packing with no intruder (``none``) or one in every site (``all``)."""
     sites = [(r, c) for r in range(n - 1) for c in range(n - 1)] if kind == "all" else []
@@ -369,7 +384,7 @@ def _verdict(value, goal, larger_is_better: bool) -> str:
 
 def report(rows, args):
     print(f"explicit speed, minimum of {args.repeat} rounds; load average at the start: "
-          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores ({cpu_model()})")
     head = (f"{'scene':>12} {'bodies':>7} {'contacts':>8} {'steps':>6} {'us/step':>8} {'part-st/s':>9} "
             f"{'updates/s':>9} {'force us':>8} {'vs naive':>8} {'obs cost':>8} {'rows':>6} {'newmark':>7} {'nm fast':>7} {'grad/fwd':>8} "
             f"{'grad MB':>7} {'fwd MB':>6} {'lammps':>6} {'threads':>7} {'scaling':>7}")

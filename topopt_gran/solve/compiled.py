@@ -168,7 +168,8 @@ def _kernel_names(kernels) -> dict[str, object]:
 
 def _template_globals(templates: tuple) -> dict[str, object]:
     """The globals the templates read (helpers, numpy), but for the fused functions and each other."""
-    defined = {t.__name__ for t in templates} | {"force", "adjoint", "energies", "force_rest", "force_parts"}
+    defined = {t.__name__ for t in templates} | {"force", "force_without_energy", "adjoint", "energies", "force_rest",
+                                                 "force_parts"}
     found = {}
     for t in templates:
         for name in sorted(_code_names(t.__code__) - defined):
@@ -223,7 +224,12 @@ def _body(kernels, templates: tuple) -> str:
                  PARTITIONED_FORCE]
         return "\n\n\n".join(parts + [_template_source(t) for t in templates]) + "\n"
     parts = [_fused_source("force", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
-                           len(kernels.force), True)]
+                           len(kernels.force), True),
+             # the same calls with the energies discarded: where a loop does not read the energy,
+             # LLVM drops each kernel's serial energy sum, a chain of dependent additions that
+             # costs 8-17 % of the Hertz kernel (docs/solvers.md, "The energy no one reads")
+             _fused_source("force_without_energy", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
+                           len(kernels.force), False)]
     if isinstance(kernels, RecordingKernels):
         parts.append(_fused_source("energies", "U, edatas, offsets, out",
                                    "U, *edatas[{i}], out[offsets[{i}]:offsets[{i} + 1]]", "energy_kernel",

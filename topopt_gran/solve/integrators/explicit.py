@@ -266,13 +266,18 @@ def verlet_values(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass
     n_rows = S.shape[0]
     if n_rows == 0:
         return 0
+    with_totals = totals.shape[0] > 0
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_rows):
-        pe = force(Ux, datas, out)
+        pe = 0.0
+        if with_totals:
+            pe = force(Ux, datas, out)
+        else:  # no total energy recorded: the force pass's energy sum is left out
+            force_without_energy(Ux, datas, out)
         _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S)
         energies(Ux, edatas, offsets, ebuf)
         _shared(r, pair_element, pair_item, pair_share, ebuf, S)
-        if totals.shape[0] > 0:
+        if with_totals:
             energy = _total_kinetic(v, f, M, M_inf, c_v1) + pe
             for c in range(totals.shape[0]):
                 S[r, totals[c]] = energy
