@@ -9,7 +9,9 @@ groups' :class:`~topopt_gran.model.element.CompiledKernels`, one call per group:
     energies(U, edatas, offsets, out)     # element energies of the subsets a recording reads
 
 (for threads, :func:`partition_system` splits the groups by slabs of particles:
-``force_rest(U, datas, out)`` and a parallel ``force_parts(U, datas, out, energies, ...)``)
+``force_rest(U, datas, out)`` and a parallel ``force_parts(U, datas, out, energies, ...)``;
+for a large serial run, :func:`chunk_system` cuts each group into chunks in its own order:
+``force_chunks(U, datas, offsets, out, ...)``)
 and the time loops (``integrators/explicit.py``, ``integrators/explicit_adjoint.py``,
 ``integrators/explicit_threads.py``) are *templates*: plain module-level functions that call ``force`` / ``adjoint``
 as globals. :func:`loop_factory` copies a template's source next to the fused
@@ -121,6 +123,19 @@ class PartitionedKernels:
         return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in kernels})
 
 
+@dataclass(frozen=True)
+class ChunkedKernels:
+    """A system's force kernels for its groups cut into chunks (:func:`chunk_system`):
+    ``sliced[i][k]`` says whether data array ``k`` of group ``i`` holds the chunks end to end (each
+    chunk's slice is passed) or is one array every chunk shares (passed whole, e.g. ``X``)."""
+
+    force: tuple
+    sliced: tuple
+
+    def names(self) -> list[str]:
+        return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in self.force})
+
+
 # --- the generated source ----------------------------------------------------------------
 def _py(obj):
     """The Python function behind a numba dispatcher (the object itself otherwise)."""
@@ -159,6 +174,8 @@ def _kernel_names(kernels) -> dict[str, object]:
         names.update({f"part_kernel_{t}_{i}": k for t, part in enumerate(kernels.parts) for i, k in enumerate(part)})
         return names
     names = {f"force_kernel_{i}": k for i, k in enumerate(kernels.force)}
+    if isinstance(kernels, ChunkedKernels):
+        return names
     if isinstance(kernels, RecordingKernels):
         names.update({f"energy_kernel_{i}": k for i, k in enumerate(kernels.energy)})
     else:
@@ -169,7 +186,7 @@ def _kernel_names(kernels) -> dict[str, object]:
 def _template_globals(templates: tuple) -> dict[str, object]:
     """The globals the templates read (helpers, numpy), but for the fused functions and each other."""
     defined = {t.__name__ for t in templates} | {"force", "force_without_energy", "adjoint", "energies", "force_rest",
-                                                 "force_parts"}
+                                                 "force_parts", "force_chunks"}
     found = {}
     for t in templates:
         for name in sorted(_code_names(t.__code__) - defined):
@@ -213,16 +230,36 @@ def force(U, datas, out):
     return total"""
 
 
+def _chunks_source(kernels: ChunkedKernels, then) -> str:
+    """``force_chunks(U, datas, offsets, out, *extra)``: every group's chunks in order, chunk ``c``
+    of group ``i`` its kernel on ``datas[i][k][offsets[i][k, c]:offsets[i][k, c + 1]]`` of each sliced
+    array ``k`` (the shared ones whole), each chunk followed by ``then(q, U, out, *extra)``, ``q``
+    counting the chunks of every group in turn. The energies are not summed (``force_without_energy``)."""
+    extra = list(inspect.signature(then).parameters)[3:]
+    lines = ["@_serial", f"def force_chunks({', '.join(['U', 'datas', 'offsets', 'out', *extra])}):", "    q = 0"]
+    for i, sliced in enumerate(kernels.sliced):
+        lines += [f"    o = offsets[{i}]", "    for c in range(o.shape[1] - 1):"]
+        args = ", ".join(f"datas[{i}][{k}][o[{k}, c]:o[{k}, c + 1]]" if cut else f"datas[{i}][{k}]"
+                         for k, cut in enumerate(sliced))
+        lines += [f"        force_kernel_{i}(U, {args}, out)",
+                  f"        {then.__name__}({', '.join(['q', 'U', 'out', *extra])})", "        q += 1"]
+    lines.append("    return 0.0")
+    return "\n".join(lines)
+
+
 def _body(kernels, templates: tuple) -> str:
     """The fused functions and the templates, decorated with ``_jit`` or ``_serial`` (bound by the
-    header): ``force``/``adjoint`` of a :class:`KernelSet`, or ``force_rest``/``force_parts`` of
-    :class:`PartitionedKernels` (the threaded loops)."""
+    header): ``force``/``adjoint`` of a :class:`KernelSet`, ``force_rest``/``force_parts`` of
+    :class:`PartitionedKernels` (the threaded loops), or ``force_chunks`` of :class:`ChunkedKernels`."""
     if isinstance(kernels, PartitionedKernels):
         parts = [_fused_source("force_rest", "U, datas, out", "U, *datas[{i}], out", "rest_kernel",
                                len(kernels.rest), True, jit="_serial"),
                  _parts_source(kernels, next((t for t in templates if t.__name__ == "part_end"), None)),
                  PARTITIONED_FORCE]
         return "\n\n\n".join(parts + [_template_source(t) for t in templates]) + "\n"
+    if isinstance(kernels, ChunkedKernels):
+        then = next(t for t in templates if t.__name__ == "chunk_end")
+        return "\n\n\n".join([_chunks_source(kernels, then)] + [_template_source(t) for t in templates]) + "\n"
     parts = [_fused_source("force", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
                            len(kernels.force), True),
              # the same calls with the energies discarded: where a loop does not read the energy,
@@ -570,3 +607,98 @@ def partition_system(system, threads: int) -> PartitionedSystem | None:
                              new_dofs, np.ascontiguousarray(system.M[dofs]),
                              np.ascontiguousarray(system.free[dofs].astype(float)),
                              fixed_infinite(system.M[dofs], system.free[dofs]), n_rest, n_elements)
+
+
+@dataclass
+class ChunkedSystem:
+    """A system's groups cut into chunks of consecutive elements (:func:`chunk_system`), and what
+    the chunked loop needs to step each particle as soon as its force is complete.
+
+    Chunk ``q`` (counting every group's chunks in group order) is the last to touch the particles
+    whose dofs are the ranges ``runs[ptr[q]:ptr[q + 1]]`` (``[lo, hi)``, unsigned, so that their
+    loops vectorise). After chunk ``q`` those particles' forces are the serial force pass's, summed
+    in its order, so they can be stepped at once, while they are still in the cache: a bare
+    Verlet step then reads each particle's state about once, where the force pass and the dof pass
+    each stream every array (docs/solvers.md, "The force pass in chunks").
+    ``datas[i][k]``: group ``i``'s data array ``k`` of every chunk end to end (or shared),
+    ``offsets[i][k]`` where each chunk's rows start in it.
+    """
+
+    kernels: ChunkedKernels
+    datas: tuple
+    offsets: tuple
+    ptr: np.ndarray
+    runs: np.ndarray
+    n_chunks: int
+
+
+def _chunk_bounds(n_el: int, chunk: int) -> np.ndarray:
+    return np.unique(np.minimum(np.arange(0, n_el + chunk, chunk), n_el))
+
+
+def _chunk_group(bg, X, bounds):
+    """Group ``bg``'s chunks as its element type compiles them (the fast path stays the element's):
+    ``(kernel, data arrays laid end to end or shared, their offsets, which are sliced)``, or None
+    if its data is not arrays of at least one axis."""
+    pieces = []
+    for c in range(len(bounds) - 1):
+        idx = np.arange(bounds[c], bounds[c + 1])
+        pieces.append(bg.etype.compiled(bg.group.subset(idx), bg.params[idx], X))
+    first = pieces[0].data
+    if any(p.force is not pieces[0].force or len(p.data) != len(first) for p in pieces):
+        return None  # the element type hands out another kernel for some chunk: keep the group whole
+    if not all(isinstance(d, np.ndarray) and d.ndim >= 1 for p in pieces for d in p.data):
+        return None
+    sliced = tuple(not all(p.data[k] is first[k] for p in pieces) for k in range(len(first)))
+    datas, offsets = [], np.zeros((len(first), len(pieces) + 1), dtype=np.int64)
+    for k, cut in enumerate(sliced):
+        if cut:
+            datas.append(np.ascontiguousarray(np.concatenate([p.data[k] for p in pieces])))
+            offsets[k, 1:] = np.cumsum([len(p.data[k]) for p in pieces])
+        else:
+            datas.append(first[k])
+    return pieces[0].force, tuple(datas), offsets, sliced
+
+
+def _completed_runs(system, last: np.ndarray, n_chunks: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(ptr, runs)``: the dof ranges of the particles whose last chunk is each ``q``, in order."""
+    d, ptr, runs = system.dim, [0], []
+    order = np.argsort(last, kind="stable")
+    starts = np.searchsorted(last[order], np.arange(n_chunks + 1))
+    for q in range(n_chunks):
+        ps = np.sort(order[starts[q]:starts[q + 1]])
+        if len(ps):
+            for seg in np.split(ps, np.flatnonzero(np.diff(ps) != 1) + 1):
+                runs.append((seg[0] * d, (seg[-1] + 1) * d))
+        ptr.append(len(runs))
+    return np.array(ptr, dtype=np.int64), np.array(runs, dtype=np.uint64).reshape(-1, 2)
+
+
+def chunk_system(system, chunk: int) -> ChunkedSystem | None:
+    """``system``'s groups cut into chunks of ``chunk`` consecutive elements (see
+    :class:`ChunkedSystem`); None if it has no compiled kernels, no elements, or an element type
+    whose data is not arrays. Each chunk is handed to its element type's ``compiled`` as a group
+    of its own, as the partition's subsets are."""
+    if system.compiled is None or not system.groups:
+        return None
+    last = np.zeros(system.n, dtype=np.int64)  # the last chunk touching each particle (0: none)
+    kernels, datas, offsets, sliced, q0 = [], [], [], [], 0
+    for bg in system.groups:
+        bounds = _chunk_bounds(len(bg.group), chunk)
+        if len(bounds) < 2:  # an empty group: no chunk, nothing to add
+            continue
+        got = _chunk_group(bg, system.X, bounds)
+        if got is None:
+            return None
+        chunk_of = q0 + np.searchsorted(bounds, np.arange(len(bg.group)), side="right") - 1
+        for col in range(bg.group.nodes.shape[1]):
+            np.maximum.at(last, bg.group.nodes[:, col], chunk_of)
+        kernels.append(got[0])
+        datas.append(got[1])
+        offsets.append(got[2])
+        sliced.append(got[3])
+        q0 += len(bounds) - 1
+    if q0 == 0:
+        return None
+    ptr, runs = _completed_runs(system, last, q0)
+    return ChunkedSystem(ChunkedKernels(tuple(kernels), tuple(sliced)), tuple(datas), tuple(offsets), ptr, runs, q0)

@@ -109,6 +109,19 @@ def _verlet_end_start(i, u, v, f, M_inf, c_a, c_v0, c_v1, dt):
 
 
 @njit(inline="always")
+def _verlet_end_range(lo, hi, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt, more):
+    """Dofs ``lo .. hi - 1``: this step's end and, if ``more``, the next one's start (else the end
+    alone, ``a`` written). Pass ``lo``, ``hi`` unsigned: a signed ``range(lo, hi)`` stays scalar. The
+    threads' parts (``part_end``) and the chunks' particles (``chunk_end``) step their dofs so."""
+    if more:
+        for i in range(lo, hi):
+            _verlet_end_start(i, u, v, f, M_inf, c_a, c_v0, c_v1, dt)
+    else:
+        for i in range(lo, hi):
+            _verlet_correct(i, v, a, f, M_inf, c_v1)
+
+
+@njit(inline="always")
 def _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt):
     """A step's end on every dof and, unless it is the ``last`` of the call, the next step's start
     in the same pass (each reads dof i only); the last is left ended, as the next call begins with
@@ -406,14 +419,12 @@ def _end_time(t0: float, dt: float, n: int) -> float:
     return float(row_times(t0, dt, n)[-1]) if n else float(t0)
 
 
-def _bare(system, s: State, dt: float, n: int, loop, consts, rows_loop):
-    """``loop`` (a bare template, ``consts`` between ``M`` and ``datas``) for ``n`` steps from ``s``:
-    ``(last state, steps done)``; a run
-    that ends NaN/inf is stepped again by ``rows_loop`` (``_first_bad_step``) to find its first
-    bad step (the rare path costs the steps twice)."""
-    cs = system.compiled
+def _bare(system, s: State, dt: float, n: int, run, rows_loop):
+    """``run(u, v, a, out)`` (a bare loop's ``n`` steps in place) from ``s``: ``(last state, steps
+    done)``; a run that ends NaN/inf is stepped again by ``rows_loop`` (``_first_bad_step``) to find
+    its first bad step (the rare path costs the steps twice)."""
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
-    loop(cs)(u, v, a, system.M, *consts, cs.datas, np.zeros((system.n, system.dim)), n)
+    run(u, v, a, np.zeros((system.n, system.dim)))
     last = State(_end_time(s.t, dt, n), u, v, a)
     if _finite(last):
         return last, n
@@ -424,7 +435,8 @@ def advance_bare(integ, system, s: State, dt: float, n: int):
     """``n`` explicit Newmark steps from ``s`` keeping nothing but the last state, for a run that no
     observer, recorder or hook reads: ``(last state, steps done)``, the states of ``step_block``
     bit for bit."""
-    return _bare(system, s, dt, n, bare_loop, verlet_constants(integ, system, dt),
+    cs, consts = system.compiled, verlet_constants(integ, system, dt)
+    return _bare(system, s, dt, n, lambda u, v, a, out: bare_loop(cs)(u, v, a, system.M, *consts, cs.datas, out, n),
                  lambda st, m, b, k: step_block(integ, system, st, dt, m, b, k))
 
 
@@ -520,7 +532,8 @@ def rk4_step_block(system, s: State, dt: float, n: int, buffers: Block | None = 
 
 def rk4_advance_bare(system, s: State, dt: float, n: int):
     """``n`` RK4 steps keeping nothing but the last state (see ``advance_bare``)."""
-    return _bare(system, s, dt, n, rk4_bare_loop, rk4_constants(system, dt),
+    cs, consts = system.compiled, rk4_constants(system, dt)
+    return _bare(system, s, dt, n, lambda u, v, a, out: rk4_bare_loop(cs)(u, v, a, system.M, *consts, cs.datas, out, n),
                  lambda st, m, b, k: rk4_step_block(system, st, dt, m, b, k))
 
 

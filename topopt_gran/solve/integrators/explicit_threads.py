@@ -32,7 +32,7 @@ from numba import njit, prange
 from topopt_gran.solve.compiled import loop_factory, partition_system
 from topopt_gran.solve.integrators.base import State, row_times
 from topopt_gran.solve.integrators.explicit import (_coefficients, _end_time, _finite, _finite_rows, _first_bad_step,
-                                                     _store_columns, _verlet_correct, _verlet_end_start,
+                                                     _store_columns, _verlet_correct, _verlet_end_range,
                                                      _verlet_predict_dof,
                                                      new_block, rk4_bare, rk4_columns, rk4_stages)
 
@@ -56,15 +56,9 @@ def _threads_start(u, v, a, f, c_a, c_v0, dt, Ux, rest, parts, out, energies):
 def part_end(t, U, out, bounds, u, v, a, M_inf, c_a, c_v0, c_v1, dt, more):
     """Thread ``t``'s dofs (``bounds[t] .. bounds[t + 1] - 1``, its own particles) right after its
     force pass, inside the same parallel region: this step's end and, if ``more``, the next one's
-    start. Unsigned bounds, so the loop vectorises (a signed ``range(lo, hi)`` stays scalar)."""
-    f = out.reshape(u.shape[0])
-    lo, hi = np.uint64(bounds[t]), np.uint64(bounds[t + 1])
-    if more:
-        for i in range(lo, hi):
-            _verlet_end_start(i, u, v, f, M_inf, c_a, c_v0, c_v1, dt)
-    else:
-        for i in range(lo, hi):
-            _verlet_correct(i, v, a, f, M_inf, c_v1)
+    start (``explicit._verlet_end_range``)."""
+    _verlet_end_range(np.uint64(bounds[t]), np.uint64(bounds[t + 1]), u, v, a, out.reshape(u.shape[0]), M_inf,
+                      c_a, c_v0, c_v1, dt, more)
 
 
 def verlet_threads_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, rest, parts, bounds, out, n_steps):

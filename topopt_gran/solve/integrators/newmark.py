@@ -226,15 +226,15 @@ class NewmarkFamily(Integrator):
         return step_block(self, system, s, dt, n, buffers, n0)
 
     def advance(self, system, s: State, dt: float, n: int):
-        """The explicit member's compiled steps keeping only the last state (``explicit.advance_bare``);
-        None for the implicit ones."""
+        """The explicit member's compiled steps keeping only the last state (``explicit.advance_bare``,
+        in chunks on a large scene: ``explicit_chunked``); None for the implicit ones."""
         if self.implicit or not self.blocked(system):
             return None
         if self.threads > 1:
             from topopt_gran.solve.integrators.explicit_threads import threads_advance_bare
 
             return threads_advance_bare(self, system, s, dt, n)
-        from topopt_gran.solve.integrators.explicit import advance_bare  # numba kept out of the registry's import
+        from topopt_gran.solve.integrators.explicit_chunked import advance_bare  # numba kept out of the registry's import
 
         return advance_bare(self, system, s, dt, n)
 

@@ -1,0 +1,132 @@
+"""The bare Verlet loop with its force pass in chunks (``integrators/explicit_chunked.py``).
+
+Each particle is stepped right after the chunk that holds the last of its elements. Every force
+is then summed in the serial order and every dof's arithmetic is the serial loop's, so the states
+must be the plain bare loop's bit for bit, and so the Python step loop's, whatever the chunk size.
+The schedule must step every dof exactly once a step, and never before its force is complete.
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from topopt_gran.errors import InstabilityError
+from topopt_gran.solve import compiled
+from topopt_gran.solve.assembly import System
+from topopt_gran.solve.integrators import explicit, explicit_chunked, make_integrator
+from topopt_gran.solve.simulate import simulate
+
+from helpers import FAST_PATH_SCENES, filled_packing_2d
+
+DT = 5e-8
+STEPS = 800  # the wave crosses the 6 x 6 packing and reaches its walls
+
+
+def _start(scene):
+    system = System(scene)
+    integ = make_integrator("verlet")
+    return system, integ, integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
+
+
+def _same_bits(x, y):
+    return np.array_equal(np.asarray(x).view(np.int64), np.asarray(y).view(np.int64))
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 64])
+@pytest.mark.parametrize("name", list(FAST_PATH_SCENES))
+def test_the_chunked_bare_loop_gives_the_bare_loops_states_bit_for_bit(name, chunk):
+    system, integ, s = _start(FAST_PATH_SCENES[name]())
+    serial, n = explicit.advance_bare(integ, system, s, DT, STEPS)
+    chunked, m = explicit_chunked.advance_bare(integ, system, s, DT, STEPS, chunk=chunk)
+    assert n == m == STEPS and np.abs(serial.u).max() > 1e-9, "the wave moved the packing"
+    cs = explicit_chunked.chunked(system, chunk)
+    assert cs is not None and cs.n_chunks > 1
+    for field in ("u", "v", "a"):
+        assert _same_bits(getattr(serial, field), getattr(chunked, field)), (name, chunk, field)
+    assert serial.t == chunked.t
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 64, 10**6])
+@pytest.mark.parametrize("name", list(FAST_PATH_SCENES))
+def test_every_dof_is_stepped_once_after_the_last_chunk_that_touches_it(name, chunk):
+    system = System(FAST_PATH_SCENES[name]())
+    cs = compiled.chunk_system(system, chunk)
+    stepped_at = np.full(system.ndof, -1)
+    for q in range(cs.n_chunks):
+        for lo, hi in cs.runs[cs.ptr[q]:cs.ptr[q + 1]]:
+            assert (stepped_at[lo:hi] == -1).all(), "a dof stepped twice"
+            stepped_at[lo:hi] = q
+    assert (stepped_at >= 0).all(), "a dof never stepped"
+    last, q0 = np.zeros(system.n, dtype=int), 0
+    for bg in system.groups:
+        n_chunks = -(-len(bg.group) // chunk)
+        for k, nodes in enumerate(bg.group.nodes):
+            last[nodes] = np.maximum(last[nodes], q0 + k // chunk)
+        q0 += n_chunks
+    assert q0 == cs.n_chunks
+    assert np.array_equal(stepped_at, np.repeat(last, system.dim))  # at once, and not before
+
+
+@pytest.mark.parametrize("name", list(FAST_PATH_SCENES))
+def test_the_chunks_data_are_the_groups_data_in_order(name):
+    """Laid end to end, each group's sliced chunk data is the whole group's; shared arrays are passed whole."""
+    system = System(FAST_PATH_SCENES[name]())
+    cs = compiled.chunk_system(system, 7)
+    for datas, offsets, sliced, group_data in zip(cs.datas, cs.offsets, cs.kernels.sliced, system.compiled.datas):
+        assert len(datas) == len(group_data)
+        for k, cut in enumerate(sliced):
+            assert np.array_equal(datas[k], group_data[k])
+            if cut:
+                assert offsets[k, -1] == len(datas[k]) and (np.diff(offsets[k]) > 0).all()
+
+
+def test_a_large_scene_steps_in_chunks_and_a_small_one_does_not(monkeypatch):
+    calls = []
+    real = explicit_chunked.chunked_loop
+    monkeypatch.setattr(explicit_chunked, "chunked_loop", lambda cs: calls.append(cs) or real(cs))
+    scene = filled_packing_2d()
+    n_elements = sum(len(bg.group) for bg in System(scene).groups)
+    bare = simulate(scene, STEPS * DT, "verlet", DT, energy_drift=False).final_state
+    assert calls == [], "a scene of one chunk steps with the plain loop"
+    monkeypatch.setattr(explicit_chunked, "CHUNK", n_elements // 4)
+    chunked = simulate(scene, STEPS * DT, "verlet", DT, energy_drift=False).final_state
+    assert len(calls) >= 1 and calls[0].n_chunks >= 4
+    python = simulate(scene, STEPS * DT, "verlet", DT, energy_drift=False,
+                      integrator_options={"compiled": False}).final_state
+    for field in ("u", "v", "a"):
+        assert _same_bits(getattr(bare, field), getattr(chunked, field))
+        assert _same_bits(getattr(python, field), getattr(chunked, field))
+
+
+def test_a_chunked_run_that_blows_up_stops_at_the_plain_runs_step(monkeypatch):
+    scene = filled_packing_2d()
+    messages = []
+    for chunk in (10**9, 16):
+        monkeypatch.setattr(explicit_chunked, "CHUNK", chunk)
+        with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
+            simulate(scene, 4e-2, "verlet", 2e-5, energy_drift=False, stability_check="off")
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] and "at step 1 " not in messages[0]
+
+
+def test_a_group_whose_element_type_hands_out_other_kernels_per_chunk_is_not_chunked(monkeypatch):
+    """The chunks are the element type's own compiled subsets; where one chunk gets another kernel
+    than the others, or data that is not arrays, the system is not chunked (the plain loop runs)."""
+    system = System(filled_packing_2d())
+    etype = type(system.groups[0].etype)
+    real = etype.compiled
+    calls = []
+
+    def other_kernel_for_the_second_chunk(self, group, params, X):
+        calls.append(1)
+        got = real(self, group, params, X)
+        return dataclasses.replace(got, force=lambda *a: 0.0) if len(calls) == 2 else got
+
+    def a_scalar_in_the_data(self, group, params, X):
+        got = real(self, group, params, X)
+        return dataclasses.replace(got, data=got.data + (1.0,))
+
+    assert compiled.chunk_system(system, 7) is not None
+    for patch in (other_kernel_for_the_second_chunk, a_scalar_in_the_data):
+        monkeypatch.setattr(etype, "compiled", patch)
+        assert compiled.chunk_system(system, 7) is None, patch.__name__

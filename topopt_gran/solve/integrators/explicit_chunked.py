@@ -1,0 +1,80 @@
+"""The bare Verlet loop with the force pass in chunks, each particle stepped once its force is
+complete (issue 18, items 1 and 3: the rate on scenes larger than the caches).
+
+A bare step (``explicit.verlet_bare``) is a force pass over every element, then one pass over
+every dof. On a large scene each pass streams the whole state through the caches, so the dof
+pass reads back from memory the ``u`` and ``f`` the force pass has just left there. Here the force
+pass runs chunk by chunk in the groups' own order (:func:`topopt_gran.solve.compiled.chunk_system`),
+and right after each chunk the particles whose last element it held are stepped (``chunk_end``:
+this step's end and the next one's start, ``explicit._verlet_end_start``) while their state is
+still in the cache. Every force is summed in the serial order and every dof's arithmetic is the
+serial loop's, so the states are the bare loop's bit for bit (tests/test_chunked.py).
+
+Used by ``advance_bare`` when a scene has more than :data:`CHUNK` elements: on smaller ones the
+extra dof ranges (one per row at least) cost more than the cache saves (docs/solvers.md, "The force
+pass in chunks").
+"""
+from __future__ import annotations
+
+from topopt_gran.solve.compiled import chunk_system, loop_factory
+from topopt_gran.solve.integrators import explicit
+from topopt_gran.solve.integrators.explicit import (_bare, _verlet_end_range, _verlet_predict, step_block,
+                                                     verlet_constants)
+
+#: elements a chunk (the fastest of 1024-16384 on 200 x 200 and 100 x 100, benchmarks/chunked.py);
+#: a scene with at most this many elements steps with the plain bare loop
+CHUNK = 4096
+
+
+# --- templates (``topopt_gran.solve.compiled.loop_factory``) ---------------------------------------
+def chunk_end(q, U, out, ptr, runs, u, v, a, M_inf, c_a, c_v0, c_v1, dt, more):
+    """After chunk ``q`` of the force pass: the particles it completed (the dof ranges
+    ``runs[ptr[q]:ptr[q + 1]]``) end this step and, if ``more``, start the next one."""
+    f = out.reshape(u.shape[0])
+    for r in range(ptr[q], ptr[q + 1]):  # ``runs`` is unsigned (``_verlet_end_range``)
+        _verlet_end_range(runs[r, 0], runs[r, 1], u, v, a, f, M_inf, c_a, c_v0, c_v1, dt, more)
+
+
+def verlet_chunked_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, offsets, ptr, runs, out, n_steps):
+    """``explicit.verlet_bare`` with each step's dof pass done chunk by chunk inside the force pass
+    (``force_chunks``, generated, calling ``chunk_end``); the same states, bit for bit."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    if n_steps == 0:
+        return
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_steps):
+        force_chunks(Ux, datas, offsets, out, ptr, runs, u, v, a, M_inf, c_a, c_v0, c_v1, dt, r < n_steps - 1)
+
+
+chunked_loop = loop_factory(chunk_end, verlet_chunked_bare)
+
+
+# --- driver ---------------------------------------------------------------------------------------
+def chunked(system, chunk: int):
+    """``system`` cut into chunks (``compiled.chunk_system``), built once per system and size."""
+    cache = system.__dict__.setdefault("_chunked", {})
+    if chunk not in cache:
+        cache[chunk] = chunk_system(system, chunk)
+    return cache[chunk]
+
+
+def pays(system) -> bool:
+    """Whether a bare run of ``system`` steps in chunks: more elements than one chunk (``CHUNK``)."""
+    return sum(len(bg.group) for bg in system.groups) > CHUNK
+
+
+def advance_bare(integ, system, s, dt: float, n: int, chunk: int | None = None):
+    """``explicit.advance_bare`` (the same states, bit for bit), in chunks of ``CHUNK`` elements
+    where that pays (``pays``), or of ``chunk`` if given: ``(last state, steps done)``."""
+    if chunk is None and not pays(system):
+        return explicit.advance_bare(integ, system, s, dt, n)
+    cs = chunked(system, CHUNK if chunk is None else chunk)
+    if cs is None:
+        return explicit.advance_bare(integ, system, s, dt, n)
+    consts = verlet_constants(integ, system, dt)
+    return _bare(system, s, dt, n,
+                 lambda u, v, a, out: chunked_loop(cs)(u, v, a, system.M, *consts, cs.datas, cs.offsets, cs.ptr,
+                                                       cs.runs, out, n),
+                 lambda st, m, b, k: step_block(integ, system, st, dt, m, b, k))
