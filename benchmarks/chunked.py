@@ -11,6 +11,10 @@ default chunk size of the integrator is ``explicit_chunked.CHUNK``; scenes with 
 elements step with the plain loop.
 
     .venv/bin/python benchmarks/chunked.py [--sizes 20,50,100,200] [--kinds none,all] [--chunks 1024,4096,16384] [--repeat 7]
+        [--threads 2]
+
+``--threads N``: the threaded bare loop (``explicit_threads``) on N threads against the same loop
+with each thread's part in chunks (``explicit_chunked.threads_advance_bare``; the same bits).
 """
 from __future__ import annotations
 
@@ -24,19 +28,21 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import speed  # noqa: E402  (the scenes)
 
-from topopt_gran.solve.integrators import explicit, explicit_chunked, make_integrator  # noqa: E402
+from topopt_gran.solve.integrators import explicit, explicit_chunked, explicit_threads, make_integrator  # noqa: E402
 
 
-def measure(n: int, kind: str, chunks: list[int], repeat: int) -> dict:
+def measure(n: int, kind: str, chunks: list[int], repeat: int, threads: int) -> dict:
     pk = speed.packing(n, kind)
     system = speed.System(pk.scene)
     steps = max(20, int(5e7 / speed.n_contacts(system)))
-    integ = make_integrator("verlet")
+    integ = make_integrator("verlet", threads=threads)
     s = integ.init(system, np.zeros(system.ndof), pk.scene.velocity0.ravel().astype(float))
     dt = speed.DT["verlet"]
-    jobs = {"plain": lambda: explicit.advance_bare(integ, system, s, dt, steps)[0]}
+    plain, cut = ((explicit.advance_bare, explicit_chunked.advance_bare) if threads == 1 else
+                  (explicit_threads.threads_advance_bare, explicit_chunked.threads_advance_bare))
+    jobs = {"plain": lambda: plain(integ, system, s, dt, steps)[0]}
     for c in chunks:
-        jobs[c] = (lambda c: lambda: explicit_chunked.advance_bare(integ, system, s, dt, steps, chunk=c)[0])(c)
+        jobs[c] = (lambda c: lambda: cut(integ, system, s, dt, steps, chunk=c)[0])(c)
     states = {name: job() for name, job in jobs.items()}  # compiles, and the states to compare
     same = all(np.array_equal(getattr(states["plain"], f).view(np.int64), getattr(st, f).view(np.int64))
                for st in states.values() for f in ("u", "v", "a"))
@@ -48,7 +54,8 @@ def measure(n: int, kind: str, chunks: list[int], repeat: int) -> dict:
             best[name] = min(best[name], (time.perf_counter() - t0) / steps)
     return {"scene": f"{n}x{n} {kind}", "elements": sum(len(bg.group) for bg in system.groups),
             "us": {k: 1e6 * v for k, v in best.items()}, "same": same,
-            "runs": {c: len(explicit_chunked.chunked(system, c).runs) for c in chunks}}
+            "runs": {c: (len(explicit_chunked.chunked(system, c).runs) if threads == 1 else
+                         sum(len(r) for r in explicit_chunked.chunked_parts(system, threads, c).runs)) for c in chunks}}
 
 
 def main():
@@ -57,15 +64,17 @@ def main():
     ap.add_argument("--kinds", default="none,all")
     ap.add_argument("--chunks", default="1024,4096,16384")
     ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=1, help="N > 1: the threaded loops on N threads, each "
+                                                            "thread's part in chunks against whole")
     args = ap.parse_args()
     chunks = [int(c) for c in args.chunks.split(",")]
-    print(f"bare Verlet, plain loop vs force pass in chunks; minimum of {args.repeat} rounds; load average "
+    print(f"bare Verlet on {args.threads} thread(s), plain loop vs force pass in chunks; minimum of {args.repeat} rounds; load average "
           f"{os.getloadavg()[0]:.2f} ({speed.cpu_model()}); default chunk {explicit_chunked.CHUNK}")
     print(f"{'scene':>13} {'elements':>8} {'plain us':>9} " + " ".join(f"{'chunk ' + str(c):>12} {'ratio':>5}" for c in chunks)
           + "  same bits  dof ranges")
     for kind in args.kinds.split(","):
         for n in (int(x) for x in args.sizes.split(",")):
-            r = measure(n, kind, chunks, args.repeat)
+            r = measure(n, kind, chunks, args.repeat, args.threads)
             cells = " ".join(f"{r['us'][c]:>12.2f} {r['us']['plain'] / r['us'][c]:>5.2f}" for c in chunks)
             print(f"{r['scene']:>13} {r['elements']:>8} {r['us']['plain']:>9.2f} {cells}  {str(r['same']):>9}  "
                   + ",".join(str(r["runs"][c]) for c in chunks), flush=True)

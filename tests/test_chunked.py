@@ -13,7 +13,7 @@ import pytest
 from topopt_gran.errors import InstabilityError
 from topopt_gran.solve import compiled
 from topopt_gran.solve.assembly import System
-from topopt_gran.solve.integrators import explicit, explicit_chunked, make_integrator
+from topopt_gran.solve.integrators import explicit, explicit_chunked, explicit_threads, make_integrator
 from topopt_gran.solve.simulate import simulate
 
 from helpers import FAST_PATH_SCENES, filled_packing_2d
@@ -22,9 +22,9 @@ DT = 5e-8
 STEPS = 800  # the wave crosses the 6 x 6 packing and reaches its walls
 
 
-def _start(scene):
+def _start(scene, threads=1):
     system = System(scene)
-    integ = make_integrator("verlet")
+    integ = make_integrator("verlet", threads=threads)
     return system, integ, integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
 
 
@@ -44,6 +44,21 @@ def test_the_chunked_bare_loop_gives_the_bare_loops_states_bit_for_bit(name, chu
     for field in ("u", "v", "a"):
         assert _same_bits(getattr(serial, field), getattr(chunked, field)), (name, chunk, field)
     assert serial.t == chunked.t
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 64])
+@pytest.mark.parametrize("name", list(FAST_PATH_SCENES))
+def test_each_threads_part_in_chunks_gives_the_threaded_loops_states_bit_for_bit(name, chunk):
+    """The threaded bare loop with each thread's part in chunks: its sums are the threaded loop's
+    (the rest first, then each part in its order), so its states are that loop's bits."""
+    system, integ, s = _start(FAST_PATH_SCENES[name](), threads=2)
+    threaded, n = explicit_threads.threads_advance_bare(integ, system, s, DT, STEPS)
+    chunked, m = explicit_chunked.threads_advance_bare(integ, system, s, DT, STEPS, chunk=chunk)
+    assert n == m == STEPS and np.abs(threaded.u).max() > 1e-9
+    pc = explicit_chunked.chunked_parts(system, 2, chunk)
+    assert pc is not None and all(len(ptr) > 2 for ptr in pc.ptrs), "every part in several chunks"
+    for field in ("u", "v", "a"):
+        assert _same_bits(getattr(threaded, field), getattr(chunked, field)), (name, chunk, field)
 
 
 @pytest.mark.parametrize("chunk", [1, 5, 64, 10**6])
@@ -96,6 +111,41 @@ def test_a_large_scene_steps_in_chunks_and_a_small_one_does_not(monkeypatch):
     for field in ("u", "v", "a"):
         assert _same_bits(getattr(bare, field), getattr(chunked, field))
         assert _same_bits(getattr(python, field), getattr(chunked, field))
+
+
+def test_each_threads_chunks_step_its_own_dofs_once_after_their_last_chunk():
+    system = System(filled_packing_2d())
+    ps = explicit_threads.partitioned(system, 2)
+    pc = explicit_chunked.chunked_parts(system, 2, 5)
+    for t, (ptr, runs, groups) in enumerate(zip(pc.ptrs, pc.runs, ps.part_groups)):
+        stepped = np.zeros(system.ndof, dtype=int)
+        last, q0 = np.zeros(system.n, dtype=int), 0
+        for _, group, _ in groups:
+            for k, nodes in enumerate(group.nodes):
+                last[nodes] = np.maximum(last[nodes], q0 + k // 5)
+            q0 += -(-len(group) // 5)
+        for q in range(len(ptr) - 1):
+            for lo, hi in runs[ptr[q]:ptr[q + 1]]:
+                stepped[lo:hi] += 1
+                assert (np.repeat(last, system.dim)[lo:hi] == q).all()
+        mine = np.zeros(system.ndof, dtype=int)
+        mine[ps.bounds[t]:ps.bounds[t + 1]] = 1
+        assert np.array_equal(stepped, mine), "each of its dofs once, and no other thread's"
+
+
+def test_a_large_scene_on_threads_steps_each_part_in_chunks(monkeypatch):
+    calls = []
+    real = explicit_chunked.threads_chunked_loop
+    monkeypatch.setattr(explicit_chunked, "threads_chunked_loop", lambda pc: calls.append(pc) or real(pc))
+    scene = filled_packing_2d()
+    run = dict(integrator_options={"threads": 2}, energy_drift=False)
+    plain = simulate(scene, STEPS * DT, "verlet", DT, **run).final_state
+    assert calls == []
+    monkeypatch.setattr(explicit_chunked, "PART_CHUNKING", 16)
+    chunked = simulate(scene, STEPS * DT, "verlet", DT, **run).final_state
+    assert len(calls) == 1
+    for field in ("u", "v", "a"):
+        assert _same_bits(getattr(plain, field), getattr(chunked, field))
 
 
 def test_a_chunked_run_that_blows_up_stops_at_the_plain_runs_step(monkeypatch):

@@ -136,6 +136,21 @@ class ChunkedKernels:
         return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in self.force})
 
 
+@dataclass(frozen=True)
+class PartitionedChunkedKernels:
+    """The kernels of a system split for threads (:class:`PartitionedKernels`' ``rest``), each
+    thread's part cut into chunks (:func:`chunk_parts`): ``parts[t][i]`` the kernel of part ``t``'s
+    group ``i``, ``sliced[t][i]`` its data's layout (:class:`ChunkedKernels`)."""
+
+    rest: tuple
+    parts: tuple
+    sliced: tuple
+
+    def names(self) -> list[str]:
+        kernels = self.rest + tuple(k for part in self.parts for k in part)
+        return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in kernels})
+
+
 # --- the generated source ----------------------------------------------------------------
 def _py(obj):
     """The Python function behind a numba dispatcher (the object itself otherwise)."""
@@ -169,7 +184,7 @@ def _code_names(code) -> set[str]:
 
 
 def _kernel_names(kernels) -> dict[str, object]:
-    if isinstance(kernels, PartitionedKernels):
+    if isinstance(kernels, (PartitionedKernels, PartitionedChunkedKernels)):
         names = {f"rest_kernel_{i}": k for i, k in enumerate(kernels.rest)}
         names.update({f"part_kernel_{t}_{i}": k for t, part in enumerate(kernels.parts) for i, k in enumerate(part)})
         return names
@@ -186,7 +201,7 @@ def _kernel_names(kernels) -> dict[str, object]:
 def _template_globals(templates: tuple) -> dict[str, object]:
     """The globals the templates read (helpers, numpy), but for the fused functions and each other."""
     defined = {t.__name__ for t in templates} | {"force", "force_without_energy", "adjoint", "energies", "force_rest",
-                                                 "force_parts", "force_chunks"}
+                                                 "force_parts", "force_chunks", "force_parts_chunked"}
     found = {}
     for t in templates:
         for name in sorted(_code_names(t.__code__) - defined):
@@ -247,6 +262,36 @@ def _chunks_source(kernels: ChunkedKernels, then) -> str:
     return "\n".join(lines)
 
 
+def _chunk_args(t, i, sliced) -> str:
+    """Part ``t``'s group ``i``: its data arrays as ``_parts_chunks_source`` unpacks them, sliced to chunk ``c``."""
+    return ", ".join(f"d_{t}_{i}_{k}[o_{t}_{i}[{k}, c]:o_{t}_{i}[{k}, c + 1]]" if cut else f"d_{t}_{i}_{k}"
+                     for k, cut in enumerate(sliced))
+
+
+def _parts_chunks_source(kernels: PartitionedChunkedKernels, then) -> str:
+    """``force_parts_chunked(U, datas, offsets, ptrs, runss, out, *extra)``: thread ``t`` (``prange``)
+    runs its part's chunks in order, each followed by ``then(q, U, out, ptrs[t], runss[t], *extra)``
+    (``_chunks_source``'s, on the part's own schedule); the arrays are unpacked before the loop,
+    as in ``_parts_source``. No energies."""
+    after = list(inspect.signature(then).parameters)[5:]
+    lines = ["@_jit", f"def force_parts_chunked({', '.join(['U', 'datas', 'offsets', 'ptrs', 'runss', 'out', *after])}):"]
+    for t, part in enumerate(kernels.sliced):
+        lines += [f"    p_{t} = ptrs[{t}]", f"    r_{t} = runss[{t}]"]
+        for i, sliced in enumerate(part):
+            lines.append(f"    o_{t}_{i} = offsets[{t}][{i}]")
+            lines += [f"    d_{t}_{i}_{k} = datas[{t}][{i}][{k}]" for k in range(len(sliced))]
+    lines.append(f"    for t in prange({len(kernels.parts)}):")
+    for t, part in enumerate(kernels.sliced):
+        lines += [f"        {'if' if t == 0 else 'elif'} t == {t}:", "            q = 0"]
+        for i, sliced in enumerate(part):
+            lines += [f"            for c in range(o_{t}_{i}.shape[1] - 1):",
+                      f"                part_kernel_{t}_{i}(U, {_chunk_args(t, i, sliced)}, out)",
+                      f"                {then.__name__}({', '.join(['q', 'U', 'out', f'p_{t}', f'r_{t}', *after])})",
+                      "                q += 1"]
+    lines.append("    return 0.0")
+    return "\n".join(lines)
+
+
 def _body(kernels, templates: tuple) -> str:
     """The fused functions and the templates, decorated with ``_jit`` or ``_serial`` (bound by the
     header): ``force``/``adjoint`` of a :class:`KernelSet`, ``force_rest``/``force_parts`` of
@@ -260,6 +305,11 @@ def _body(kernels, templates: tuple) -> str:
     if isinstance(kernels, ChunkedKernels):
         then = next(t for t in templates if t.__name__ == "chunk_end")
         return "\n\n\n".join([_chunks_source(kernels, then)] + [_template_source(t) for t in templates]) + "\n"
+    if isinstance(kernels, PartitionedChunkedKernels):
+        then = next(t for t in templates if t.__name__ == "chunk_end")
+        parts = [_fused_source("force_rest", "U, datas, out", "U, *datas[{i}], out", "rest_kernel",
+                               len(kernels.rest), True, jit="_serial"), _parts_chunks_source(kernels, then)]
+        return "\n\n\n".join(parts + [_template_source(t) for t in templates]) + "\n"
     parts = [_fused_source("force", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
                            len(kernels.force), True),
              # the same calls with the energies discarded: where a loop does not read the energy,
@@ -374,7 +424,8 @@ def _jit_options(kernels) -> dict:
     default test-and-raise per division, which keeps LLVM from vectorising the dof loops
     (``-(f free)/M``; docs/solvers.md, "Both cores for one transient"); the masses are checked
     positive, so no run divides by zero and every result is the same, bit for bit."""
-    return {"parallel": True, "error_model": "numpy"} if isinstance(kernels, PartitionedKernels) else SERIAL
+    parallel = isinstance(kernels, (PartitionedKernels, PartitionedChunkedKernels))
+    return {"parallel": True, "error_model": "numpy"} if parallel else SERIAL
 
 
 def _decorators(options: dict) -> str:
@@ -552,6 +603,10 @@ class PartitionedSystem:
     M_inf: np.ndarray
     n_rest: int  # elements in ``rest`` (the serial share)
     n_elements: int
+    #: per thread, its part's groups ``(etype, group, params)`` in the new numbering, and the
+    #: renumbered ``X`` (what :func:`chunk_parts` cuts into chunks)
+    part_groups: tuple = ()
+    X: np.ndarray | None = None
 
 
 def _particle_owner(system, threads: int) -> np.ndarray:
@@ -584,17 +639,20 @@ def partition_system(system, threads: int) -> PartitionedSystem | None:
     X = np.ascontiguousarray(np.asarray(system.X, dtype=float)[new_to_old])
     rest, rest_datas = [], []
     parts, part_datas = [[] for _ in range(threads)], [[] for _ in range(threads)]
+    part_groups = [[] for _ in range(threads)]
     n_rest = n_elements = 0
     for bg in system.groups:
         ends = owner[bg.group.nodes]  # (n_el, k) the thread of each end
         inside = (ends == ends[:, :1]).all(axis=1)
-        for sel, kernels, datas in [(~inside, rest, rest_datas)] + [
-                (inside & (ends[:, 0] == t), parts[t], part_datas[t]) for t in range(threads)]:
+        for t, sel in [(None, ~inside)] + [(t, inside & (ends[:, 0] == t)) for t in range(threads)]:
             idx = np.flatnonzero(sel)
             sub = bg.group.subset(idx)
-            part = bg.etype.compiled(ElementGroup(sub.kind, old_to_new[sub.nodes], sub.data), bg.params[idx], X)
-            kernels.append(part.force)
-            datas.append(part.data)
+            renumbered = ElementGroup(sub.kind, old_to_new[sub.nodes], sub.data)
+            part = bg.etype.compiled(renumbered, bg.params[idx], X)
+            (rest if t is None else parts[t]).append(part.force)
+            (rest_datas if t is None else part_datas[t]).append(part.data)
+            if t is not None:
+                part_groups[t].append((bg.etype, renumbered, bg.params[idx]))
         n_rest += int((~inside).sum())
         n_elements += len(bg.group)
     dofs = (new_to_old[:, None] * system.dim + np.arange(system.dim)).ravel()
@@ -606,7 +664,8 @@ def partition_system(system, threads: int) -> PartitionedSystem | None:
     return PartitionedSystem(kernels, tuple(rest_datas), tuple(tuple(d) for d in part_datas), owner, bounds, dofs,
                              new_dofs, np.ascontiguousarray(system.M[dofs]),
                              np.ascontiguousarray(system.free[dofs].astype(float)),
-                             fixed_infinite(system.M[dofs], system.free[dofs]), n_rest, n_elements)
+                             fixed_infinite(system.M[dofs], system.free[dofs]), n_rest, n_elements,
+                             tuple(tuple(g) for g in part_groups), X)
 
 
 @dataclass
@@ -636,14 +695,14 @@ def _chunk_bounds(n_el: int, chunk: int) -> np.ndarray:
     return np.unique(np.minimum(np.arange(0, n_el + chunk, chunk), n_el))
 
 
-def _chunk_group(bg, X, bounds):
-    """Group ``bg``'s chunks as its element type compiles them (the fast path stays the element's):
+def _chunk_group(etype, group, params, X, bounds):
+    """A group's chunks as its element type compiles them (the fast path stays the element's):
     ``(kernel, data arrays laid end to end or shared, their offsets, which are sliced)``, or None
-    if its data is not arrays of at least one axis."""
+    if a chunk gets another kernel or its data is not arrays of at least one axis."""
     pieces = []
     for c in range(len(bounds) - 1):
         idx = np.arange(bounds[c], bounds[c + 1])
-        pieces.append(bg.etype.compiled(bg.group.subset(idx), bg.params[idx], X))
+        pieces.append(etype.compiled(group.subset(idx), params[idx], X))
     first = pieces[0].data
     if any(p.force is not pieces[0].force or len(p.data) != len(first) for p in pieces):
         return None  # the element type hands out another kernel for some chunk: keep the group whole
@@ -660,39 +719,35 @@ def _chunk_group(bg, X, bounds):
     return pieces[0].force, tuple(datas), offsets, sliced
 
 
-def _completed_runs(system, last: np.ndarray, n_chunks: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(ptr, runs)``: the dof ranges of the particles whose last chunk is each ``q``, in order."""
-    d, ptr, runs = system.dim, [0], []
-    order = np.argsort(last, kind="stable")
+def _completed_runs(particles: np.ndarray, last: np.ndarray, n_chunks: int, dim: int):
+    """``(ptr, runs)``: the dof ranges of ``particles`` (sorted) whose last chunk is each ``q``."""
+    ptr, runs = [0], []
+    order = particles[np.argsort(last[particles], kind="stable")]
     starts = np.searchsorted(last[order], np.arange(n_chunks + 1))
     for q in range(n_chunks):
         ps = np.sort(order[starts[q]:starts[q + 1]])
         if len(ps):
             for seg in np.split(ps, np.flatnonzero(np.diff(ps) != 1) + 1):
-                runs.append((seg[0] * d, (seg[-1] + 1) * d))
+                runs.append((seg[0] * dim, (seg[-1] + 1) * dim))
         ptr.append(len(runs))
     return np.array(ptr, dtype=np.int64), np.array(runs, dtype=np.uint64).reshape(-1, 2)
 
 
-def chunk_system(system, chunk: int) -> ChunkedSystem | None:
-    """``system``'s groups cut into chunks of ``chunk`` consecutive elements (see
-    :class:`ChunkedSystem`); None if it has no compiled kernels, no elements, or an element type
-    whose data is not arrays. Each chunk is handed to its element type's ``compiled`` as a group
-    of its own, as the partition's subsets are."""
-    if system.compiled is None or not system.groups:
-        return None
-    last = np.zeros(system.n, dtype=np.int64)  # the last chunk touching each particle (0: none)
+def _chunks(groups, X, particles: np.ndarray, n: int, dim: int, chunk: int) -> ChunkedSystem | None:
+    """``groups`` (``(etype, group, params)`` of particles ``0 .. n - 1``) cut into chunks, and the
+    schedule that steps ``particles`` (those the loop owns, sorted) after their last chunk."""
+    last = np.zeros(n, dtype=np.int64)  # the last chunk touching each particle (0: none)
     kernels, datas, offsets, sliced, q0 = [], [], [], [], 0
-    for bg in system.groups:
-        bounds = _chunk_bounds(len(bg.group), chunk)
+    for etype, group, params in groups:
+        bounds = _chunk_bounds(len(group), chunk)
         if len(bounds) < 2:  # an empty group: no chunk, nothing to add
             continue
-        got = _chunk_group(bg, system.X, bounds)
+        got = _chunk_group(etype, group, params, X, bounds)
         if got is None:
             return None
-        chunk_of = q0 + np.searchsorted(bounds, np.arange(len(bg.group)), side="right") - 1
-        for col in range(bg.group.nodes.shape[1]):
-            np.maximum.at(last, bg.group.nodes[:, col], chunk_of)
+        chunk_of = q0 + np.searchsorted(bounds, np.arange(len(group)), side="right") - 1
+        for col in range(group.nodes.shape[1]):
+            np.maximum.at(last, group.nodes[:, col], chunk_of)
         kernels.append(got[0])
         datas.append(got[1])
         offsets.append(got[2])
@@ -700,5 +755,47 @@ def chunk_system(system, chunk: int) -> ChunkedSystem | None:
         q0 += len(bounds) - 1
     if q0 == 0:
         return None
-    ptr, runs = _completed_runs(system, last, q0)
+    ptr, runs = _completed_runs(particles, last, q0, dim)
     return ChunkedSystem(ChunkedKernels(tuple(kernels), tuple(sliced)), tuple(datas), tuple(offsets), ptr, runs, q0)
+
+
+def chunk_system(system, chunk: int) -> ChunkedSystem | None:
+    """``system``'s groups cut into chunks of ``chunk`` consecutive elements (see
+    :class:`ChunkedSystem`); None if it has no compiled kernels, no elements, or an element type
+    whose data is not arrays. Each chunk is handed to its element type's ``compiled`` as a group
+    of its own, as the partition's subsets are."""
+    if system.compiled is None:
+        return None
+    groups = [(bg.etype, bg.group, bg.params) for bg in system.groups]
+    return _chunks(groups, system.X, np.arange(system.n), system.n, system.dim, chunk)
+
+
+@dataclass
+class PartitionedChunks:
+    """A partitioned system's parts each cut into chunks (:func:`chunk_parts`): thread ``t`` runs
+    ``parts[t]``'s chunks and steps its own particles (its range of the new numbering) after their
+    last chunk, the rest's forces being complete before the parts start."""
+
+    kernels: PartitionedChunkedKernels
+    datas: tuple  # per thread, its ChunkedSystem's datas
+    offsets: tuple
+    ptrs: tuple
+    runs: tuple
+
+
+def chunk_parts(ps: PartitionedSystem, chunk: int) -> PartitionedChunks | None:
+    """Each thread's part of ``ps`` cut into chunks of ``chunk`` elements (``_chunks``), the runs
+    of its particles only; None where a part has no chunk or cannot be chunked."""
+    dim = ps.X.shape[1]
+    n = ps.X.shape[0]
+    cut = []
+    for t, groups in enumerate(ps.part_groups):
+        mine = np.arange(ps.bounds[t] // dim, ps.bounds[t + 1] // dim)
+        cs = _chunks(groups, ps.X, mine, n, dim, chunk)
+        if cs is None:
+            return None
+        cut.append(cs)
+    kernels = PartitionedChunkedKernels(ps.kernels.rest, tuple(cs.kernels.force for cs in cut),
+                                        tuple(cs.kernels.sliced for cs in cut))
+    return PartitionedChunks(kernels, tuple(cs.datas for cs in cut), tuple(cs.offsets for cs in cut),
+                             tuple(cs.ptr for cs in cut), tuple(cs.runs for cs in cut))

@@ -12,18 +12,28 @@ serial loop's, so the states are the bare loop's bit for bit (tests/test_chunked
 
 Used by ``advance_bare`` when a scene has more than :data:`CHUNK` elements: on smaller ones the
 extra dof ranges (one per row at least) cost more than the cache saves (docs/solvers.md, "The force
-pass in chunks").
+pass in chunks"). On threads (``threads_advance_bare``) each thread's part of the partition
+(``explicit_threads``) is cut so, on its own particles, where a part has more than
+:data:`PART_CHUNKING` elements; the states are then the threaded loop's bit for bit.
 """
 from __future__ import annotations
 
-from topopt_gran.solve.compiled import chunk_system, loop_factory
-from topopt_gran.solve.integrators import explicit
-from topopt_gran.solve.integrators.explicit import (_bare, _verlet_end_range, _verlet_predict, step_block,
-                                                     verlet_constants)
+import numpy as np
+from numba import prange
+
+from topopt_gran.solve.compiled import chunk_parts, chunk_system, loop_factory
+from topopt_gran.solve.integrators import explicit, explicit_threads
+from topopt_gran.solve.integrators.explicit import (_bare, _verlet_end_range, _verlet_predict, _verlet_predict_dof,
+                                                     step_block, verlet_constants)
 
 #: elements a chunk (the fastest of 1024-16384 on 200 x 200 and 100 x 100, benchmarks/chunked.py);
 #: a scene with at most this many elements steps with the plain bare loop
 CHUNK = 4096
+#: elements a thread's part must exceed for the threaded loop to cut it into chunks: each thread's
+#: part is a slab whose state stays in its core's cache longer, and below this the chunks' dof
+#: ranges cost more than they save (``benchmarks/chunked.py --threads 2``: 0.90-0.96x at 100 x 100,
+#: 1.02x at 200 x 200 with no intruder, 40,200 a part; 1.11x with every site filled, 119,400)
+PART_CHUNKING = 16 * CHUNK
 
 
 # --- templates (``topopt_gran.solve.compiled.loop_factory``) ---------------------------------------
@@ -48,7 +58,27 @@ def verlet_chunked_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, offsets, 
         force_chunks(Ux, datas, offsets, out, ptr, runs, u, v, a, M_inf, c_a, c_v0, c_v1, dt, r < n_steps - 1)
 
 
+def verlet_threads_chunked_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, rest, datas, offsets, ptrs, runs, out,
+                                n_steps):
+    """``explicit_threads.verlet_threads_bare`` with each thread's part in chunks: the rest's forces,
+    then one parallel region per step in which each thread runs its part's chunks, stepping its
+    particles after their last one (``force_parts_chunked``, generated, calling ``chunk_end``); the
+    threaded loop's states, bit for bit."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    if n_steps == 0:
+        return
+    for i in prange(n_dof):
+        _verlet_predict_dof(i, u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_steps):
+        force_rest(Ux, rest, out)
+        force_parts_chunked(Ux, datas, offsets, ptrs, runs, out, u, v, a, M_inf, c_a, c_v0, c_v1, dt,
+                            r < n_steps - 1)
+
+
 chunked_loop = loop_factory(chunk_end, verlet_chunked_bare)
+threads_chunked_loop = loop_factory(chunk_end, verlet_threads_chunked_bare)
 
 
 # --- driver ---------------------------------------------------------------------------------------
@@ -60,9 +90,21 @@ def chunked(system, chunk: int):
     return cache[chunk]
 
 
-def pays(system) -> bool:
-    """Whether a bare run of ``system`` steps in chunks: more elements than one chunk (``CHUNK``)."""
-    return sum(len(bg.group) for bg in system.groups) > CHUNK
+def chunked_parts(system, threads: int, chunk: int):
+    """``system`` partitioned for ``threads`` (``explicit_threads.partitioned``), each part cut into
+    chunks (``compiled.chunk_parts``), built once per system, count and size."""
+    cache = system.__dict__.setdefault("_chunked_parts", {})
+    if (threads, chunk) not in cache:
+        ps = explicit_threads.partitioned(system, threads)
+        cache[threads, chunk] = None if ps is None else chunk_parts(ps, chunk)
+    return cache[threads, chunk]
+
+
+def pays(system, threads: int = 1) -> bool:
+    """Whether a bare run of ``system`` steps in chunks: more elements than one chunk (``CHUNK``),
+    or on threads more than ``PART_CHUNKING`` a thread."""
+    elements = sum(len(bg.group) for bg in system.groups)
+    return elements > CHUNK if threads == 1 else elements / threads > PART_CHUNKING
 
 
 def advance_bare(integ, system, s, dt: float, n: int, chunk: int | None = None):
@@ -78,3 +120,20 @@ def advance_bare(integ, system, s, dt: float, n: int, chunk: int | None = None):
                  lambda u, v, a, out: chunked_loop(cs)(u, v, a, system.M, *consts, cs.datas, cs.offsets, cs.ptr,
                                                        cs.runs, out, n),
                  lambda st, m, b, k: step_block(integ, system, st, dt, m, b, k))
+
+
+def threads_advance_bare(integ, system, s, dt: float, n: int, chunk: int | None = None):
+    """``explicit_threads.threads_advance_bare`` (the same states, bit for bit), each thread's part in
+    chunks of ``CHUNK`` elements where that pays (``pays``), or of ``chunk`` if given."""
+    if chunk is None and not pays(system, integ.threads):
+        return explicit_threads.threads_advance_bare(integ, system, s, dt, n)
+    pc = chunked_parts(system, integ.threads, CHUNK if chunk is None else chunk)
+    if pc is None:
+        return explicit_threads.threads_advance_bare(integ, system, s, dt, n)
+    consts = explicit._coefficients(integ, dt)  # M_inf is the partition's
+
+    def run(ps, u, v, a, out):
+        threads_chunked_loop(pc)(u, v, a, ps.M, ps.M_inf, *consts, ps.rest_datas, pc.datas, pc.offsets, pc.ptrs,
+                                 pc.runs, out, n)
+
+    return explicit_threads.threads_advance_bare(integ, system, s, dt, n, run=run)

@@ -225,12 +225,15 @@ def threads_step_columns(integ, system, s: State, dt: float, n: int, buffers, n0
     return blk, last, n_ok
 
 
-def threads_advance_bare(integ, system, s: State, dt: float, n: int, scheme=VERLET):
-    """``explicit.advance_bare`` on threads: ``(last state, steps done)``."""
+def threads_advance_bare(integ, system, s: State, dt: float, n: int, scheme=VERLET, run=None):
+    """``explicit.advance_bare`` on threads: ``(last state, steps done)``. ``run(ps, u, v, a, out)``:
+    another bare loop on the partition (``explicit_chunked``'s), else the scheme's."""
     ps = partitioned(system, integ.threads)
+    if run is None:
+        def run(ps, u, v, a, out):
+            scheme.bare(ps)(u, v, a, ps.M, *scheme.args(integ, ps, dt, True), out, n)
     u, v, a = _renumbered(ps, s)
-    _threaded(integ.threads, lambda: scheme.bare(ps)(
-        u, v, a, ps.M, *scheme.args(integ, ps, dt, True), np.zeros((system.n, system.dim)), n))
+    _threaded(integ.threads, lambda: run(ps, u, v, a, np.zeros((system.n, system.dim))))
     last = _state(ps, _end_time(s.t, dt, n), u, v, a)
     if _finite(last):
         return last, n

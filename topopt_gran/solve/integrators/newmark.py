@@ -231,7 +231,7 @@ class NewmarkFamily(Integrator):
         if self.implicit or not self.blocked(system):
             return None
         if self.threads > 1:
-            from topopt_gran.solve.integrators.explicit_threads import threads_advance_bare
+            from topopt_gran.solve.integrators.explicit_chunked import threads_advance_bare
 
             return threads_advance_bare(self, system, s, dt, n)
         from topopt_gran.solve.integrators.explicit_chunked import advance_bare  # numba kept out of the registry's import
