@@ -12,7 +12,8 @@ shared: the minimum is the least disturbed run):
   (``stop="residual"``) and the predicted one (``stop="predicted"``), and in the Python step
   loop; and of Verlet at dt = 5e-8 s over the same time in compiled blocks: microseconds per
   step, Newton iterations per step, and the ratio Newmark step / Verlet step;
-- the fused force pass alone at the state half-way through the Newmark run, in Verlet steps,
+- the fused force pass alone (its energy discarded, as the loop calls it in a run that reads
+  none) at the state half-way through the Newmark run, in Verlet steps,
   and the force evaluations a Newmark step makes (counted in the Python step loop, whose
   decisions are the compiled loop's): the floor they set, printed under the ratios;
 - the reduced problem's gradient (``f`` + ``grad``, store-all history, next gradient at another

@@ -67,6 +67,7 @@ from topopt_gran.io.lammps import lammps_binary, run_lammps
 from topopt_gran.model import lattice
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 from topopt_gran.solve.assembly import System
+from topopt_gran.solve.compiled import generated
 from topopt_gran.solve.integrators import explicit, explicit_threads, make_integrator
 from topopt_gran.solve.integrators.base import block_rows
 from topopt_gran.solve.simulate import simulate
@@ -237,11 +238,13 @@ def _repeat_force(force, u, datas, out, calls):
 
 
 def force_pass(system, u: np.ndarray, calls: int) -> float:
-    """Seconds per evaluation of the system's fused compiled force at ``u``, the force alone."""
+    """Seconds per evaluation of the system's fused compiled force at ``u``, the force alone, as
+    the loops that read no energy call it (``force_without_energy``: the bare loop, Newmark and
+    the rows loop in a run no observer reads the energy of)."""
     cs = system.compiled
     U, out = u.reshape(system.n, system.dim), np.zeros((system.n, system.dim))
     t0 = time.perf_counter()
-    _repeat_force(cs.force, U, cs.datas, out, calls)
+    _repeat_force(generated(cs.kernels).force_without_energy, U, cs.datas, out, calls)
     return (time.perf_counter() - t0) / calls
 
 
@@ -399,7 +402,7 @@ def report(rows, args):
               f"{'null' if r['lammps'] is None else format(r['lammps'], '.2f'):>6} {opt('threads', '7.2f'):>7} "
               f"{opt('scaling', '7.2f'):>7}")
     print("us/step, part-st/s (particle-steps/s), updates/s (contact updates/s): the bare Verlet forward; "
-          "force us: the fused force alone at the state the run ends in; "
+          "force us: the fused force alone (its energy discarded, as the bare loop does) at the state the run ends in; "
           "vs naive: the straightforward numba loop's time / ours; obs cost: the `dispersion` response's "
           "extra time, the median over the rounds of (run with it / bare run of the same round - 1); "
           "rows: the loop writing every state row (recorders, whole-state observers, the gradient's "

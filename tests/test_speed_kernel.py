@@ -238,3 +238,62 @@ def test_a_block_of_columns_maps_dofs_and_has_no_whole_states():
         blk.state(0)
     whole = explicit.new_block(3, 9)
     assert np.array_equal(whole.at(np.array([7, 1])), [7, 1])
+
+
+class _SeesEnergy(Reads):
+    """Counts the rows whose potential energy the loop handed over (finite ``pe``)."""
+
+    def start(self, system, n_steps, dt):
+        super().start(system, n_steps, dt)
+        self.with_pe = self.pe_rows = 0
+
+    def record_block(self, blk):
+        super().record_block(blk)
+        self.pe_rows += len(blk)
+        self.with_pe += int(np.isfinite(blk.pe).sum()) if blk.pe is not None else 0
+
+    def result(self):
+        return {"rows": self.rows, "with pe": self.with_pe, "pe rows": self.pe_rows}
+
+
+class _ReadsEnergy(_SeesEnergy):
+    reads_energy = True
+
+
+@pytest.mark.parametrize("integrator, dt", [("verlet", DT), ("newmark", 1e-6)])
+def test_a_run_whose_observers_read_no_energy_gets_the_same_states_without_it(integrator, dt):
+    """``Block.energies``: the rows loop and compiled Newmark leave each row's potential energy out
+    (NaN) when no observer reads it (``Observer.reads_energy``), with the states unchanged bit for
+    bit; an observer that reads it gets every row's, equal to the system's potential energy."""
+    scene = packing_2d()
+    t_end = 40 * dt
+    runs = {}
+    for obs in (_SeesEnergy(), _ReadsEnergy()):
+        runs[type(obs).__name__] = simulate(scene, t_end, integrator, dt, observers=[obs], energy_drift=False)
+    blind, sees = runs["_SeesEnergy"], runs["_ReadsEnergy"]
+    assert blind.outputs[0]["pe rows"] == blind.steps and blind.outputs[0]["with pe"] == 0
+    assert sees.outputs[0]["with pe"] == sees.steps
+    for field in ("u", "v", "a"):
+        assert np.array_equal(getattr(blind.final_state, field), getattr(sees.final_state, field))
+
+
+@pytest.mark.parametrize("integrator, dt", [("verlet", DT), ("newmark", 1e-6)])
+def test_the_energies_a_block_asks_for_are_the_systems_potential_energies(integrator, dt):
+    from topopt_gran.solve.integrators import make_integrator
+
+    scene = packing_2d()
+    system = System(scene)
+    integ = make_integrator(integrator)
+    s = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
+    blocks = {}
+    for energies in (True, False):
+        buf = explicit.new_block(30, system.ndof)
+        buf.energies = energies
+        blocks[energies], _, n_ok = integ.step_block(system, s, dt, 30, buf)
+        assert n_ok == 30
+    on, off = blocks[True], blocks[False]
+    assert np.isnan(off.pe).all() and np.isfinite(on.pe).all()
+    expected = [system.potential_energy(u) for u in on.u]
+    assert np.allclose(on.pe, expected, rtol=1e-12, atol=0) and max(expected) > 0
+    for field in ("u", "v", "a"):
+        assert np.array_equal(getattr(on, field), getattr(off, field))

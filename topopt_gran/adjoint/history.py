@@ -179,7 +179,9 @@ class Checkpointed(Recorder):
         run ahead and waits for ``release`` before it reuses a buffer."""
         free = queue.Queue()
         for _ in range(n_buffers):
-            free.put(new_block(self.k, self.system.ndof))
+            buf = new_block(self.k, self.system.ndof)
+            buf.energies = False  # the sweep reads no potential energy
+            free.put(buf)
         self._lent = {}
         for c, state, end in self._segments():
             buf = free.get()

@@ -21,6 +21,9 @@ class Observer:
     """Base of the observers (see the module docstring)."""
 
     every = 1
+    #: whether ``record_block`` reads ``Block.pe`` (the rows' potential energy): a run none of whose
+    #: observers does lets its loops leave it out (``Block.energies``; its rows NaN)
+    reads_energy = False
 
     def start(self, system, n_steps: int, dt: float) -> None:
         self.system, self.n_steps, self.dt = system, n_steps, dt
@@ -81,6 +84,8 @@ class EnergyDrift(Observer):
     balance ``E(t) + W(t) = E(0)``, ``W`` the dissipated work (trapezoid rule over the steps of
     the power ``v . D(u, v)``), whose deviation is then the drift; ``W`` is reported too.
     """
+
+    reads_energy = True  # the rows' potential energy (a row without one is computed here)
 
     def __init__(self, every: int = 1):
         self.every = every

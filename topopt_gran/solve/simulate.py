@@ -317,10 +317,12 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
     rows = min(block_rows(system.ndof), n_steps)
     lend = None if recorder is None else recorder.block_buffers  # a history that keeps the blocks it lends
     buffers = None if lend is not None else new_block(rows, system.ndof)
+    energies = hook is not None or any(getattr(o, "reads_energy", True) for o in obs)  # else pe may be left out
     n = newton = 0
     while n < n_steps:
         m = min(rows, n_steps - n)
         buf = lend(m, system.ndof) if lend is not None else buffers
+        buf.energies = energies
         blk, state, n_ok = integ.step_block(system, state, dt, m, buf, n0=n)
         newton += state.newton_iterations
         if n_ok < m:  # the observers see the good rows, then the run stops at the bad one

@@ -48,7 +48,8 @@ class Block:
     buffers the run reuses for its next block: an observer that keeps states
     copies them (as it would a ``State``). ``pe`` is the potential energy of
     each row, computed with the force (None if unknown; NaN in a row whose state the loop accepted
-    without evaluating its force: Newmark's ``stop="predicted"``).
+    without evaluating its force: Newmark's ``stop="predicted"``, and in every row of a block
+    whose ``energies`` is False).
     """
 
     n0: int
@@ -60,6 +61,11 @@ class Block:
     #: None: whole rows; else the dofs (sorted) of the columns kept, for observers that read only
     #: those (``Observer.columns``): ``u[:, at(dofs)]`` is then dofs' displacements
     cols: np.ndarray | None = None
+    #: whether the loop filling the block is asked for each row's ``pe``: False where no observer
+    #: of the run reads it (``Observer.reads_energy``), so that the loops that honour it (Verlet's
+    #: rows loop, compiled Newmark) call ``force_without_energy``, whose kernels' energy sums
+    #: LLVM drops (docs/solvers.md, "The energy no one reads"); its rows' ``pe`` are then NaN
+    energies: bool = True
 
     def __len__(self) -> int:
         return len(self.t)
@@ -76,11 +82,11 @@ class Block:
     def rows(self, start: int, stop: int) -> "Block":
         pe = None if self.pe is None else self.pe[start:stop]
         return Block(self.n0 + start, self.t[start:stop], self.u[start:stop], self.v[start:stop],
-                     self.a[start:stop], pe, self.cols)
+                     self.a[start:stop], pe, self.cols, self.energies)
 
     def copy(self) -> "Block":
         return Block(self.n0, self.t.copy(), self.u.copy(), self.v.copy(), self.a.copy(),
-                     None if self.pe is None else self.pe.copy(), self.cols)
+                     None if self.pe is None else self.pe.copy(), self.cols, self.energies)
 
     @classmethod
     def of_states(cls, n0: int, states: list) -> "Block":

@@ -154,12 +154,13 @@ def _ended_columns(r, cols, u, v, f, M_inf, c_v1, U, V, A):
 # called as they stand. The Verlet loops take ``M`` and ``M_inf`` (``fixed_infinite``): ``M`` is
 # read only where a mass weighs a velocity (the energy drift's kinetic sum), ``M_inf`` by the
 # dof passes; the RK4 loops take ``M`` and ``free``.
-def verlet_block(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE):
+def verlet_block(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE, energies):
     """Advance ``U.shape[0]`` steps in place; return how many rows are finite, from the first (all
     of them, normally; the caller keeps only those). One pass over the dofs per step: this step's
     end, its row, and the next step's start (each reads dof i only), with no sum in it, so it
     vectorises (the finiteness test is ``_finite_rows``, once a block); the last row is left
-    ended, not started, as the next call begins with a start."""
+    ended, not started, as the next call begins with a start. ``energies`` False: ``PE`` is left
+    NaN and the force pass sums no energy (``Block.energies``)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
@@ -168,7 +169,11 @@ def verlet_block(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE
         return 0
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_rows):
-        PE[r] = force(Ux, datas, out)
+        if energies:
+            PE[r] = force(Ux, datas, out)
+        else:
+            force_without_energy(Ux, datas, out)
+            PE[r] = np.nan
         if r == n_rows - 1:
             for i in range(n_dof):
                 _verlet_correct(i, v, a, f, M_inf, c_v1)
@@ -342,7 +347,7 @@ def step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None
     run = block_loop(cs)
     c = verlet_constants(integ, system, dt)
     return _advance(system, s, dt, n, buffers, n0, lambda u, v, a, out, b: run(
-        u, v, a, system.M, *c, cs.datas, out, b.u, b.v, b.a, b.pe))
+        u, v, a, system.M, *c, cs.datas, out, b.u, b.v, b.a, b.pe, b.energies))
 
 
 def _finite(s: State) -> bool:

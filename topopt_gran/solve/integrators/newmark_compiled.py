@@ -117,14 +117,15 @@ def _correct(r, u, v, a, vp, c_v1, U, V, A):
 # generated per set of element kernels, where ``force`` and ``adjoint`` are the system's fused
 # kernels, and compiled there with ``njit(nogil=True, cache=True)``. Never called as they stand.
 def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, margin, dt,
-                  datas, out, up, vp, a0, u_alt, a_alt, U, V, A, PE, ITER, r0, status):
+                  datas, out, up, vp, a0, u_alt, a_alt, U, V, A, PE, ITER, r0, status, energies):
     """Rows ``r0 ..`` of a block from the state ``(u_in, v, a_in)``, left updated; returns the row it
     stopped at (``U.shape[0]``: all done) with ``status[0]`` saying why (``DONE``, ``FALLBACK``: the
     diagonal Newton gives up on this row, whose start is left in ``a0``; ``NONFINITE``). ``a1, a2``:
     the accelerations before ``a_in``, ``known[0]`` how many of them are (-1: the guess is
     ``previous``). ``margin > 0``: ``stop="predicted"`` (``NewmarkFamily.predicted_margin``), whose
-    rows accepted unevaluated get a NaN potential energy. ``out`` must come in zeroed and is left
-    so; ``u_alt, a_alt`` are work vectors."""
+    rows accepted unevaluated get a NaN potential energy. ``energies`` False: every row's is NaN,
+    and the force evaluations sum no energy (``Block.energies``). ``out`` must come in zeroed and
+    is left so; ``u_alt, a_alt`` are work vectors."""
     n_dof = v.shape[0]
     f = out.reshape(n_dof)
     u, a, un, an = u_in, a_in, u_alt, a_alt  # the iterate and the next one, swapped per iteration
@@ -135,7 +136,11 @@ def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rto
         previous = np.inf
         it = 0
         while True:
-            pe = force(u.reshape(out.shape), datas, out)
+            pe = np.nan
+            if energies:
+                pe = force(u.reshape(out.shape), datas, out)
+            else:
+                force_without_energy(u.reshape(out.shape), datas, out)
             squares, scaled = _residual(a, f, M, free, up, c, an, un)
             rnorm = np.sqrt(squares)
             tol = rtol * np.sqrt(scaled) + atol
@@ -196,13 +201,13 @@ def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Bloc
     r = 0
     while True:
         r = run(u, v, a, a12[0], a12[1], known, system.M, free, *consts, cs.datas, out, up, vp, a0, u_alt, a_alt,
-                blk.u, blk.v, blk.a, blk.pe, iters, r, status)
+                blk.u, blk.v, blk.a, blk.pe, iters, r, status, blk.energies)
         if status[0] != FALLBACK:
             break
         start = s if r == 0 else State(float(blk.t[r - 1]), blk.u[r - 1].copy(), blk.v[r - 1].copy(),
                                        blk.a[r - 1].copy())
         after = integ.newton_step(system, start, dt, a0.copy())  # CHOLMOD, or its ConvergenceError
-        _write_row(blk, r, after, system.potential_energy(after.u))
+        _write_row(blk, r, after, system.potential_energy(after.u) if blk.energies else np.nan)
         iters[r] = after.newton_iterations
         u[:], v[:], a[:] = after.u, after.v, after.a
         out[:] = 0.0
