@@ -428,3 +428,68 @@ def test_a_bad_guess_is_refused_with_the_choices(bad):
         make_integrator("newmark", guess=bad)
     with pytest.raises(InputError, match=r"guess="):
         simulate(chain_scene()[0], T_END, "newmark", DT_N, integrator_options={"guess": bad})
+
+
+class _Columns:
+    """A response-like observer that reads the columns of a few dofs (and counts the blocks of
+    columns it gets): the loop then keeps only those (``Block.cols``)."""
+
+    def __init__(self, dofs):
+        from topopt_gran.solve.observers import Observer
+
+        class Probe(Observer):
+            def start(inner, system, n_steps, dt):
+                super(Probe, inner).start(system, n_steps, dt)
+                inner.rows, inner.column_blocks = [], 0
+
+            def columns(inner):
+                return np.asarray(dofs)
+
+            def record(inner, n, state):
+                inner.rows.append(np.concatenate([state.u[dofs], state.v[dofs], state.a[dofs]]))
+
+            def record_block(inner, blk):
+                at = blk.at(np.asarray(dofs))
+                inner.column_blocks += blk.cols is not None
+                for r in range(len(blk)):
+                    inner.rows.append(np.concatenate([blk.u[r, at], blk.v[r, at], blk.a[r, at]]))
+
+            def result(inner):
+                return {"rows": np.array(inner.rows), "column blocks": inner.column_blocks}
+
+        self.observer = Probe()
+
+
+@pytest.mark.parametrize("guess, stop", [("previous", "residual"), ("extrapolated", "predicted")])
+@pytest.mark.parametrize("scene", ["chain", "hex"])
+def test_compiled_newmark_keeps_only_the_columns_a_response_reads_with_the_same_values(scene, guess, stop):
+    sc = SCENES[scene]()
+    sc = sc[0] if isinstance(sc, tuple) else sc
+    dofs = [0, 3, 5]
+    options = {"guess": guess, "stop": stop}
+    runs = {}
+    for compiled in (True, False):
+        probe = _Columns(dofs).observer
+        runs[compiled] = simulate(sc, T_END, "newmark", DT_N, observers=[probe], energy_drift=False,
+                                  integrator_options={**options, "compiled": compiled})
+    fast, slow = runs[True], runs[False]
+    assert fast.outputs[0]["column blocks"] > 0, "the compiled run handed over blocks of columns"
+    assert np.array_equal(fast.outputs[0]["rows"], slow.outputs[0]["rows"])
+    _assert_same_states(fast, slow)
+
+
+def test_a_block_of_columns_where_the_diagonal_newton_gives_up_is_stepped_again_by_rows(monkeypatch):
+    """A column block cannot hand CHOLMOD the whole state before the row it gives up on: the block
+    is stepped again by rows and its columns copied, the same values as the Python loop's."""
+    again = []
+    real = newmark_compiled._columns_of
+    monkeypatch.setattr(newmark_compiled, "_columns_of", lambda done, blk: again.append(1) or real(done, blk))
+    sc = precompressed_chain()[0]
+    runs = {}
+    for compiled in (True, False):
+        probe = _Columns([0, 1, 4]).observer
+        runs[compiled] = simulate(sc, 2e-3, "newmark", 2e-5, observers=[probe], energy_drift=False,
+                                  integrator_options={"compiled": compiled})
+    assert len(again) > 0
+    assert np.array_equal(runs[True].outputs[0]["rows"], runs[False].outputs[0]["rows"])
+    _assert_same_states(runs[True], runs[False])

@@ -210,17 +210,19 @@ BARE_STEPS = 4096
 
 def _run_chunks(state, dt, n_steps, rows, step, bar, label, recorder=None):
     """Steps ``rows`` at a time by ``step(state, m, n) -> (last state, steps done)``, or None if
-    the integrator has no such loop: the last state, or None (and nothing stepped). A
+    the integrator has no such loop: ``(last state, Newton iterations over the run)`` (each chunk's
+    last state carries its own, as a block's does), or None (and nothing stepped). A
     ``recorder`` that keeps every k-th state (``Recorder.states_every``) gets those and the last:
     no chunk crosses a multiple of k."""
     every = None if recorder is None else getattr(recorder, "states_every", None)
-    n = 0
+    n = newton = 0
     while n < n_steps:
         m = min(rows, n_steps - n) if every is None else min(rows, n_steps - n, every - n % every)
         done = step(state, m, n)
         if done is None:
             return None
         state, n_ok = done
+        newton += state.newton_iterations
         if n_ok < m:
             raise _instability(label, n + n_ok + 1, state.t + dt, dt)
         n += m
@@ -228,7 +230,7 @@ def _run_chunks(state, dt, n_steps, rows, step, bar, label, recorder=None):
             recorder.record(n, state)
         if bar is not None:
             bar.update(m)
-    return state
+    return state, newton
 
 
 def _run_bare(integ, system, state, dt, n_steps, bar, label):
@@ -241,6 +243,7 @@ def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label, recor
     """Blocks of the columns ``cols`` only (``Integrator.step_columns``) for observers that read
     only those (and a ``recorder`` that keeps every k-th state, handed those)."""
     buffers = new_column_block(min(block_rows(len(cols)), n_steps), cols)
+    buffers.energies = any(getattr(o, "reads_energy", True) for o in obs)
 
     def step(st, m, n):
         done = integ.step_columns(system, st, dt, m, buffers, n0=n)
@@ -302,18 +305,18 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
     ``(last state, Newton iterations over the run)`` (a block's last state carries its own).
     A run that nobody reads steps without keeping states (``_run_bare``)."""
     if not obs and hook is None and recorder is None:
-        last = _run_bare(integ, system, state, dt, n_steps, bar, label)
-        if last is not None:
-            return last, 0
+        done = _run_bare(integ, system, state, dt, n_steps, bar, label)
+        if done is not None:
+            return done
     if hook is None and (recorder is None or getattr(recorder, "states_every", None) is not None):
-        last = _run_values(integ, system, state, dt, n_steps, obs, bar, label, recorder)
-        if last is not None:
-            return last, 0
+        done = _run_values(integ, system, state, dt, n_steps, obs, bar, label, recorder)
+        if done is not None:
+            return done
     cols = _observed_columns(obs, hook, recorder)
     if cols is not None:
         done = _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label, recorder)
         if done is not None:
-            return done, 0
+            return done
     rows = min(block_rows(system.ndof), n_steps)
     lend = None if recorder is None else recorder.block_buffers  # a history that keeps the blocks it lends
     buffers = None if lend is not None else new_block(rows, system.ndof)

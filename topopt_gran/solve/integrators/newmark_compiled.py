@@ -113,19 +113,33 @@ def _correct(r, u, v, a, vp, c_v1, U, V, A):
     return _squares(u) + _squares(v)
 
 
+@njit(nogil=True, error_model="numpy", cache=True)
+def _correct_columns(r, cols, u, v, a, vp, c_v1, U, V, A):
+    """``_correct`` keeping only the columns ``cols`` of row ``r`` (the same values)."""
+    for i in range(v.shape[0]):
+        v[i] = vp[i] + c_v1 * a[i]
+    for q in range(cols.shape[0]):
+        c = cols[q]
+        U[r, q] = u[c]
+        V[r, q] = v[c]
+        A[r, q] = a[c]
+    return _squares(u) + _squares(v)
+
+
 # The loops below are templates (``topopt_gran.solve.compiled.loop_factory``): copied into a module
 # generated per set of element kernels, where ``force`` and ``adjoint`` are the system's fused
 # kernels, and compiled there with ``njit(nogil=True, cache=True)``. Never called as they stand.
 def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rtol, atol, max_iter, margin, dt,
-                  datas, out, up, vp, a0, u_alt, a_alt, U, V, A, PE, ITER, r0, status, energies):
+                  datas, out, up, vp, a0, u_alt, a_alt, U, V, A, PE, ITER, r0, status, energies, whole, cols):
     """Rows ``r0 ..`` of a block from the state ``(u_in, v, a_in)``, left updated; returns the row it
     stopped at (``U.shape[0]``: all done) with ``status[0]`` saying why (``DONE``, ``FALLBACK``: the
     diagonal Newton gives up on this row, whose start is left in ``a0``; ``NONFINITE``). ``a1, a2``:
     the accelerations before ``a_in``, ``known[0]`` how many of them are (-1: the guess is
     ``previous``). ``margin > 0``: ``stop="predicted"`` (``NewmarkFamily.predicted_margin``), whose
     rows accepted unevaluated get a NaN potential energy. ``energies`` False: every row's is NaN,
-    and the force evaluations sum no energy (``Block.energies``). ``out`` must come in zeroed and
-    is left so; ``u_alt, a_alt`` are work vectors."""
+    and the force evaluations sum no energy (``Block.energies``). ``whole`` False: the rows keep
+    only the columns ``cols`` (observers that read those, ``Block.cols``). ``out`` must come in
+    zeroed and is left so; ``u_alt, a_alt`` are work vectors."""
     n_dof = v.shape[0]
     f = out.reshape(n_dof)
     u, a, un, an = u_in, a_in, u_alt, a_alt  # the iterate and the next one, swapped per iteration
@@ -156,7 +170,10 @@ def newmark_block(u_in, v, a_in, a1, a2, known, M, free, c_a, c_v0, c_v1, c, rto
             if predicted:  # accepted unevaluated: no potential energy of it
                 pe = np.nan
                 break
-        norm = _correct(r, u, v, a, vp, c_v1, U, V, A)
+        if whole:
+            norm = _correct(r, u, v, a, vp, c_v1, U, V, A)
+        else:
+            norm = _correct_columns(r, cols, u, v, a, vp, c_v1, U, V, A)
         ITER[r] = it
         if not _kept(r, norm, pe, PE):
             status[0] = 2  # NONFINITE
@@ -175,16 +192,34 @@ def _coefficients(integ, dt: float) -> tuple:
     return ((0.5 - integ.beta) * dt * dt, (1.0 - integ.gamma) * dt, integ.gamma * dt, integ.beta * dt * dt)
 
 
+def _columns_of(done, blk: Block):
+    """``newmark_step_block``'s whole rows ``done`` copied into the columns of ``blk``."""
+    whole, last, n_ok = done
+    for src, dst in ((whole.u, blk.u), (whole.v, blk.v), (whole.a, blk.a)):
+        dst[:] = src[:, blk.cols]
+    blk.pe[:] = whole.pe if blk.energies else np.nan
+    return blk, last, n_ok
+
+
+def newmark_step_columns(integ, system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
+    """``newmark_step_block`` keeping only the columns ``buffers.cols`` (observers that read only
+    those): no whole rows written, the same states and columns. A block where the diagonal Newton
+    gives up on a row (CHOLMOD's, from the whole state before it) is stepped again by rows."""
+    return newmark_step_block(integ, system, s, dt, n, buffers, n0)
+
+
 def _write_row(blk: Block, r: int, s: State, pe: float) -> None:
     blk.u[r], blk.v[r], blk.a[r], blk.pe[r] = s.u, s.v, s.a, pe
 
 
 def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
     """``n`` implicit Newmark steps from ``s``: ``(block of steps n0+1 .. n0+n, last state, rows
-    written)``, as ``explicit.step_block``; the last state carries the block's Newton iterations."""
+    written)``, as ``explicit.step_block``; the last state carries the block's Newton iterations.
+    A block of columns (``buffers.cols``) keeps only those (``newmark_step_columns``)."""
     cs = system.compiled
     run = newmark_block_loop(cs)
     blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
+    cols = np.empty(0, dtype=np.int64) if blk.cols is None else np.ascontiguousarray(blk.cols, dtype=np.int64)
     blk.t[:] = row_times(s.t, dt, n)
     blk.n0 = n0 + 1
     consts = (*_coefficients(integ, dt), integ.rtol, integ.newton_floor(system, s, dt), integ.max_iter,
@@ -201,9 +236,11 @@ def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Bloc
     r = 0
     while True:
         r = run(u, v, a, a12[0], a12[1], known, system.M, free, *consts, cs.datas, out, up, vp, a0, u_alt, a_alt,
-                blk.u, blk.v, blk.a, blk.pe, iters, r, status, blk.energies)
+                blk.u, blk.v, blk.a, blk.pe, iters, r, status, blk.energies, blk.cols is None, cols)
         if status[0] != FALLBACK:
             break
+        if blk.cols is not None:  # the row before is not kept whole: step the block again by rows
+            return _columns_of(newmark_step_block(integ, system, s, dt, n, None, n0), blk)
         start = s if r == 0 else State(float(blk.t[r - 1]), blk.u[r - 1].copy(), blk.v[r - 1].copy(),
                                        blk.a[r - 1].copy())
         after = integ.newton_step(system, start, dt, a0.copy())  # CHOLMOD, or its ConvergenceError
