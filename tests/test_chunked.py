@@ -180,3 +180,66 @@ def test_a_group_whose_element_type_hands_out_other_kernels_per_chunk_is_not_chu
     for patch in (other_kernel_for_the_second_chunk, a_scalar_in_the_data):
         monkeypatch.setattr(etype, "compiled", patch)
         assert compiled.chunk_system(system, 7) is None, patch.__name__
+
+
+def _energy_response(system, moved=None):
+    """The peak energy of a few particles: those that ``moved`` most (a state), else the last ones."""
+    from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
+
+    if moved is None:
+        targets = np.arange(system.n - 6, system.n - 1)
+    else:
+        targets = np.sort(np.argsort(np.abs(moved.u.reshape(system.n, system.dim)).sum(axis=1))[-5:])
+    return NestedPNorm([Target(ParticleEnergy(targets))], S=8, T=8)
+
+
+#: the fast-path scenes whose element types hand out energy kernels (the exact geometry's do not,
+#: so its responses are read from columns, not recorded in the loop)
+RECORDED_SCENES = [name for name in FAST_PATH_SCENES if "exact" not in name]
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 64])
+@pytest.mark.parametrize("name", RECORDED_SCENES)
+def test_the_chunked_values_loop_records_the_plain_loops_values_bit_for_bit(name, chunk):
+    """The responses recorded in the loop with the force pass in chunks: the particles the
+    recording reads are stepped after it has read them, so the values and the states are the
+    plain values loop's bits."""
+    from topopt_gran.solve import recording
+
+    system, integ, s = _start(FAST_PATH_SCENES[name]())
+    obs = _energy_response(system, explicit.advance_bare(integ, system, s, DT, STEPS)[0])
+    obs.start(system, STEPS, DT)
+    plan = recording.plan(system, [obs])
+    assert plan is not None and plan.reads is not None and not plan.has_totals
+    S_plain, S_cut = np.empty((STEPS, plan.n_items)), np.empty((STEPS, plan.n_items))
+    plain = explicit.step_values(integ, system, s, DT, S_plain, plan)
+    cut = explicit_chunked.step_values(integ, system, s, DT, S_cut, plan, chunk=chunk)
+    assert S_plain.max() > 0, "the targets moved"
+    assert _same_bits(S_plain, S_cut)
+    for field in ("u", "v", "a"):
+        assert _same_bits(getattr(plain, field), getattr(cut, field)), field
+    cs = explicit_chunked.chunked(system, chunk, np.unique(plan.reads // system.dim))
+    last = cs.runs[cs.ptr[-2]:cs.ptr[-1]]
+    assert sum(int(hi - lo) for lo, hi in last) == len(np.unique(plan.reads // system.dim)) * system.dim
+
+
+def test_a_large_scene_records_in_chunks_unless_a_total_energy_is_recorded(monkeypatch):
+    calls = []
+    real = explicit_chunked.values_loop
+    monkeypatch.setattr(explicit_chunked, "values_loop", lambda cs: calls.append(cs) or real(cs))
+    scene = filled_packing_2d()
+    system = System(scene)
+
+    def objective(**kw):
+        run = simulate(scene, STEPS * DT, "verlet", DT, observers=[_energy_response(system)], **kw)
+        return run.outputs[0]["objective"], run.final_state
+
+    plain = objective(energy_drift=False)
+    assert calls == []
+    monkeypatch.setattr(explicit_chunked, "CHUNK", 16)
+    cut = objective(energy_drift=False)
+    assert len(calls) >= 1
+    assert plain[0] == cut[0] and _same_bits(plain[1].u, cut[1].u)
+    calls.clear()
+    objective()  # with the energy drift: its kinetic sum reads every dof, so the plain loop
+    assert calls == []

@@ -131,9 +131,10 @@ class ChunkedKernels:
 
     force: tuple
     sliced: tuple
+    energy: tuple = ()  # a recording's element-subset energy kernels (``RecordingKernels``'), if any
 
     def names(self) -> list[str]:
-        return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in self.force})
+        return sorted({f"{_py(k).__module__}.{getattr(_py(k), '__qualname__', k)}" for k in self.force + self.energy})
 
 
 @dataclass(frozen=True)
@@ -189,9 +190,7 @@ def _kernel_names(kernels) -> dict[str, object]:
         names.update({f"part_kernel_{t}_{i}": k for t, part in enumerate(kernels.parts) for i, k in enumerate(part)})
         return names
     names = {f"force_kernel_{i}": k for i, k in enumerate(kernels.force)}
-    if isinstance(kernels, ChunkedKernels):
-        return names
-    if isinstance(kernels, RecordingKernels):
+    if isinstance(kernels, (RecordingKernels, ChunkedKernels)):
         names.update({f"energy_kernel_{i}": k for i, k in enumerate(kernels.energy)})
     else:
         names.update({f"adjoint_kernel_{i}": k for i, k in enumerate(kernels.adjoint or ())})
@@ -262,6 +261,12 @@ def _chunks_source(kernels: ChunkedKernels, then) -> str:
     return "\n".join(lines)
 
 
+def _energies_source(kernels) -> str:
+    """``energies(U, edatas, offsets, out)``: subset ``i``'s element energies into ``out[offsets[i]:offsets[i + 1]]``."""
+    return _fused_source("energies", "U, edatas, offsets, out", "U, *edatas[{i}], out[offsets[{i}]:offsets[{i} + 1]]",
+                         "energy_kernel", len(kernels.energy), False)
+
+
 def _chunk_args(t, i, sliced) -> str:
     """Part ``t``'s group ``i``: its data arrays as ``_parts_chunks_source`` unpacks them, sliced to chunk ``c``."""
     return ", ".join(f"d_{t}_{i}_{k}[o_{t}_{i}[{k}, c]:o_{t}_{i}[{k}, c + 1]]" if cut else f"d_{t}_{i}_{k}"
@@ -304,7 +309,8 @@ def _body(kernels, templates: tuple) -> str:
         return "\n\n\n".join(parts + [_template_source(t) for t in templates]) + "\n"
     if isinstance(kernels, ChunkedKernels):
         then = next(t for t in templates if t.__name__ == "chunk_end")
-        return "\n\n\n".join([_chunks_source(kernels, then)] + [_template_source(t) for t in templates]) + "\n"
+        parts = [_chunks_source(kernels, then)] + ([_energies_source(kernels)] if kernels.energy else [])
+        return "\n\n\n".join(parts + [_template_source(t) for t in templates]) + "\n"
     if isinstance(kernels, PartitionedChunkedKernels):
         then = next(t for t in templates if t.__name__ == "chunk_end")
         parts = [_fused_source("force_rest", "U, datas, out", "U, *datas[{i}], out", "rest_kernel",
@@ -318,9 +324,7 @@ def _body(kernels, templates: tuple) -> str:
              _fused_source("force_without_energy", "U, datas, out", "U, *datas[{i}], out", "force_kernel",
                            len(kernels.force), False)]
     if isinstance(kernels, RecordingKernels):
-        parts.append(_fused_source("energies", "U, edatas, offsets, out",
-                                   "U, *edatas[{i}], out[offsets[{i}]:offsets[{i} + 1]]", "energy_kernel",
-                                   len(kernels.energy), False))
+        parts.append(_energies_source(kernels))
     elif kernels.adjoint is not None:
         parts.append(_fused_source("adjoint", "U, datas, lam, out, gs", "U, *datas[{i}], lam, out, gs[{i}]",
                                    "adjoint_kernel", len(kernels.adjoint), False))
@@ -733,9 +737,12 @@ def _completed_runs(particles: np.ndarray, last: np.ndarray, n_chunks: int, dim:
     return np.array(ptr, dtype=np.int64), np.array(runs, dtype=np.uint64).reshape(-1, 2)
 
 
-def _chunks(groups, X, particles: np.ndarray, n: int, dim: int, chunk: int) -> ChunkedSystem | None:
+def _chunks(groups, X, particles: np.ndarray, n: int, dim: int, chunk: int,
+            deferred: np.ndarray | None = None) -> ChunkedSystem | None:
     """``groups`` (``(etype, group, params)`` of particles ``0 .. n - 1``) cut into chunks, and the
-    schedule that steps ``particles`` (those the loop owns, sorted) after their last chunk."""
+    schedule that steps ``particles`` (those the loop owns, sorted) after their last chunk; the
+    ``deferred`` ones go in a last range list of their own (``ptr[n_chunks]:ptr[n_chunks + 1]``),
+    stepped once the loop has read them (a recording's particles)."""
     last = np.zeros(n, dtype=np.int64)  # the last chunk touching each particle (0: none)
     kernels, datas, offsets, sliced, q0 = [], [], [], [], 0
     for etype, group, params in groups:
@@ -755,19 +762,22 @@ def _chunks(groups, X, particles: np.ndarray, n: int, dim: int, chunk: int) -> C
         q0 += len(bounds) - 1
     if q0 == 0:
         return None
-    ptr, runs = _completed_runs(particles, last, q0, dim)
+    if deferred is not None:
+        last[deferred] = q0
+    ptr, runs = _completed_runs(particles, last, q0 + (deferred is not None), dim)
     return ChunkedSystem(ChunkedKernels(tuple(kernels), tuple(sliced)), tuple(datas), tuple(offsets), ptr, runs, q0)
 
 
-def chunk_system(system, chunk: int) -> ChunkedSystem | None:
+def chunk_system(system, chunk: int, deferred: np.ndarray | None = None) -> ChunkedSystem | None:
     """``system``'s groups cut into chunks of ``chunk`` consecutive elements (see
     :class:`ChunkedSystem`); None if it has no compiled kernels, no elements, or an element type
     whose data is not arrays. Each chunk is handed to its element type's ``compiled`` as a group
-    of its own, as the partition's subsets are."""
+    of its own, as the partition's subsets are. ``deferred`` (particles): stepped last, in a range
+    list of their own."""
     if system.compiled is None:
         return None
     groups = [(bg.etype, bg.group, bg.params) for bg in system.groups]
-    return _chunks(groups, system.X, np.arange(system.n), system.n, system.dim, chunk)
+    return _chunks(groups, system.X, np.arange(system.n), system.n, system.dim, chunk, deferred)
 
 
 @dataclass

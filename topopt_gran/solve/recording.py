@@ -51,8 +51,10 @@ class RecordingPlan:
     """The recordings of a run's observers laid end to end (the total energies after the items):
     what ``verlet_values`` takes (``loop_data``), and how to hand each observer its values (``split``)."""
 
-    def __init__(self, system, per_observer: list):
+    def __init__(self, system, per_observer: list, reads: np.ndarray | None = None):
         self.per_observer = per_observer  # per observer: its list of Recording / TotalEnergy
+        #: the dofs whose states the recordings read (the observers' ``columns()``), None if unknown
+        self.reads = reads
         everything = [rec for recs in per_observer for rec in recs]
         recordings = [rec for rec in everything if isinstance(rec, Recording)]
         subsets = [k for rec in recordings for k in rec.subsets]
@@ -76,6 +78,7 @@ class RecordingPlan:
                 totals.append(n_items + len(totals))
                 self._columns.append((totals[-1], totals[-1] + 1))
         self.n_items = n_items + len(totals)
+        self.has_totals = bool(totals)
         self._kernels = RecordingKernels(system.compiled.kernels.force, tuple(k.energy for k in subsets))
         cat = (lambda xs, dtype: np.ascontiguousarray(np.concatenate(xs), dtype=dtype) if xs
                else np.empty(0, dtype=dtype))
@@ -83,6 +86,11 @@ class RecordingPlan:
                           tuple(k.data for k in subsets), offsets, np.empty(int(offsets[-1])),
                           cat(elements, np.int64), cat(items, np.int64), cat(shares, float),
                           np.array(totals, dtype=np.int64))
+
+    @property
+    def energy_kernels(self) -> tuple:
+        """The subsets' energy kernels, in ``loop_data``'s order (``energies``)."""
+        return self._kernels.energy
 
     def compiled(self, system) -> CompiledSystem:
         """What the values loop is generated for: the system's force and the subsets' energies."""
@@ -115,4 +123,6 @@ def plan(system, observers) -> RecordingPlan | None:
     per_observer = [o.recordings() for o in observers]
     if any(recs is None or not recs for recs in per_observer):
         return None
-    return RecordingPlan(system, per_observer)
+    cols = [o.columns() for o in observers]
+    reads = None if any(c is None for c in cols) else np.unique(np.concatenate(cols)).astype(np.int64)
+    return RecordingPlan(system, per_observer, reads)

@@ -18,13 +18,16 @@ pass in chunks"). On threads (``threads_advance_bare``) each thread's part of th
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from numba import prange
 
 from topopt_gran.solve.compiled import chunk_parts, chunk_system, loop_factory
 from topopt_gran.solve.integrators import explicit, explicit_threads
-from topopt_gran.solve.integrators.explicit import (_bare, _verlet_end_range, _verlet_predict, _verlet_predict_dof,
-                                                     step_block, verlet_constants)
+from topopt_gran.solve.integrators.explicit import (_bare, _ended_kinetic, _shared, _verlet_end_range,
+                                                     _verlet_predict, _verlet_predict_dof, step_block,
+                                                     verlet_constants)
 
 #: elements a chunk (the fastest of 1024-16384 on 200 x 200 and 100 x 100, benchmarks/chunked.py);
 #: a scene with at most this many elements steps with the plain bare loop
@@ -77,17 +80,44 @@ def verlet_threads_chunked_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, rest, da
                             r < n_steps - 1)
 
 
+def verlet_chunked_values(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, offsets, ptr, runs, out, dofs, mass,
+                          edatas, eoffsets, ebuf, pair_element, pair_item, pair_share, totals, S):
+    """``explicit.verlet_values`` with the force pass in chunks: the particles the recording reads
+    (the last range list, ``ptr[-2]:ptr[-1]``) are stepped after their values are taken, the others
+    as their chunks complete them; the same values and states, bit for bit. No total energy
+    (``totals`` empty): its kinetic sum reads every dof."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    n_rows = S.shape[0]
+    if n_rows == 0:
+        return 0
+    read_last = ptr.shape[0] - 2
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_rows):
+        more = r < n_rows - 1
+        force_chunks(Ux, datas, offsets, out, ptr, runs, u, v, a, M_inf, c_a, c_v0, c_v1, dt, more)
+        _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S)
+        energies(Ux, edatas, eoffsets, ebuf)
+        _shared(r, pair_element, pair_item, pair_share, ebuf, S)
+        chunk_end(read_last, Ux, out, ptr, runs, u, v, a, M_inf, c_a, c_v0, c_v1, dt, more)
+    return n_rows
+
+
 chunked_loop = loop_factory(chunk_end, verlet_chunked_bare)
+values_loop = loop_factory(chunk_end, verlet_chunked_values)
 threads_chunked_loop = loop_factory(chunk_end, verlet_threads_chunked_bare)
 
 
 # --- driver ---------------------------------------------------------------------------------------
-def chunked(system, chunk: int):
-    """``system`` cut into chunks (``compiled.chunk_system``), built once per system and size."""
+def chunked(system, chunk: int, deferred: np.ndarray | None = None):
+    """``system`` cut into chunks (``compiled.chunk_system``; ``deferred`` particles stepped last),
+    built once per system, size and deferred set."""
     cache = system.__dict__.setdefault("_chunked", {})
-    if chunk not in cache:
-        cache[chunk] = chunk_system(system, chunk)
-    return cache[chunk]
+    key = (chunk, None if deferred is None else deferred.tobytes())
+    if key not in cache:
+        cache[key] = chunk_system(system, chunk, deferred)
+    return cache[key]
 
 
 def chunked_parts(system, threads: int, chunk: int):
@@ -137,3 +167,22 @@ def threads_advance_bare(integ, system, s, dt: float, n: int, chunk: int | None 
                                  pc.runs, out, n)
 
     return explicit_threads.threads_advance_bare(integ, system, s, dt, n, run=run)
+
+
+def step_values(integ, system, s, dt: float, S, plan, chunk: int | None = None):
+    """``explicit.step_values`` (the same values and states, bit for bit) with the force pass in
+    chunks where that pays (``pays``) or of ``chunk`` if given, the particles the recording reads
+    (``plan.reads``) stepped after it has read them; the plain loop for a recording with a total
+    energy or that does not say what it reads."""
+    if plan.has_totals or plan.reads is None or (chunk is None and not pays(system)):
+        return explicit.step_values(integ, system, s, dt, S, plan)
+    cs = chunked(system, CHUNK if chunk is None else chunk, np.unique(plan.reads // system.dim))
+    if cs is None:
+        return explicit.step_values(integ, system, s, dt, S, plan)
+    run = values_loop(dataclasses.replace(cs, kernels=dataclasses.replace(cs.kernels, energy=plan.energy_kernels)))
+    u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
+    n = S.shape[0]
+    run(u, v, a, system.M, *verlet_constants(integ, system, dt), cs.datas, cs.offsets, cs.ptr, cs.runs,
+        np.zeros((system.n, system.dim)), *plan.loop_data, S)
+    last = explicit.State(explicit._end_time(s.t, dt, n), u, v, a)
+    return last if explicit._finite(last) else None

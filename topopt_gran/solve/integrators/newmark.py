@@ -256,11 +256,12 @@ class NewmarkFamily(Integrator):
         return step_columns(self, system, s, dt, n, buffers, n0)
 
     def step_values(self, system, s: State, dt: float, S, plan):
-        """The explicit member's compiled loop recording ``plan``'s values (``explicit.step_values``),
-        on one thread; None for the implicit ones and on threads (they record by columns)."""
+        """The explicit member's compiled loop recording ``plan``'s values (``explicit.step_values``,
+        in chunks on a large scene: ``explicit_chunked``), on one thread; None for the implicit ones
+        and on threads (they record by columns)."""
         if self.implicit or self.threads > 1 or not self.blocked(system):
             return None
-        from topopt_gran.solve.integrators.explicit import step_values  # numba kept out of the registry's import
+        from topopt_gran.solve.integrators.explicit_chunked import step_values  # numba kept out of the registry's import
 
         last = step_values(self, system, s, dt, S, plan)
         return False if last is None else last
