@@ -14,7 +14,9 @@ Used by ``advance_bare`` when a scene has more than :data:`CHUNK` elements: on s
 extra dof ranges (one per row at least) cost more than the cache saves (docs/solvers.md, "The force
 pass in chunks"). On threads (``threads_advance_bare``) each thread's part of the partition
 (``explicit_threads``) is cut so, on its own particles, where a part has more than
-:data:`PART_CHUNKING` elements; the states are then the threaded loop's bit for bit.
+:data:`PART_CHUNKING` elements; the states are then the threaded loop's bit for bit. The
+responses recorded in the loop (``step_values``) step in chunks as well: the particles the
+recording reads are held back until it has read them.
 """
 from __future__ import annotations
 
