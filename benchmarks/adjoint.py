@@ -29,9 +29,10 @@ from one run.
 
 ``--partials``: the reference case's default gradient (two cores, the prefetch thread, a
 checkpointed history) with the response's block partials computed by the worker beside the
-recomputation and by the sweep after its kernel (``explicit_adjoint.PARTIALS_WITH_RECOMPUTATION``),
-interleaved round by round: the minimum and the median of each, their ratio, and whether the two
-gradients are the same bits.
+recomputation for all the blocks, for every other one, and for none, the sweep after its kernel
+computing the rest (``explicit_adjoint.PARTIALS_WITH_RECOMPUTATION``), interleaved round by round:
+the minimum and the median of each, their ratios to all on the worker, and whether the gradients
+are the same bits.
     .venv/bin/python benchmarks/adjoint.py --table [--t-end 1.5e-3] [--solvers newmark,verlet,rk4]
 """
 import argparse
@@ -226,11 +227,12 @@ def partials_side(repeat, t_end=REF_T_END):
     rp = problem(t_end, "verlet", "auto", mirror=False)
     count = [0]
     _gradient_job(problem(40 * DT["verlet"], "verlet", "auto", mirror=False), [0])()
-    times, grads = {True: [], False: []}, {}
+    shares = (1.0, 0.5, 0.0)
+    times, grads = {share: [] for share in shares}, {}
     real = explicit_adjoint.PARTIALS_WITH_RECOMPUTATION
     try:
         for r in range(repeat + 1):  # the first round warms up and gives the gradients compared
-            for side in (True, False):
+            for side in shares:
                 explicit_adjoint.PARTIALS_WITH_RECOMPUTATION = side
                 t0 = time.perf_counter()
                 if r == 0:
@@ -243,11 +245,13 @@ def partials_side(repeat, t_end=REF_T_END):
         explicit_adjoint.PARTIALS_WITH_RECOMPUTATION = real
     print(f"issue 18 reference gradient ({round(t_end / DT['verlet'])} Verlet steps, {rp.n} variables, "
           f"prefetch {'on' if explicit_adjoint.prefetch_pays() else 'off'}), {repeat} interleaved rounds, s:")
-    for side, name in ((True, "worker, beside the recomputation"), (False, "sweep, after its kernel")):
-        print(f"  partials on the {name:33s} min {min(times[side]):.3f}  median {np.median(times[side]):.3f}")
-    print(f"  sweep side / worker side: min {min(times[False]) / min(times[True]):.3f}, median "
-          f"{np.median(times[False]) / np.median(times[True]):.3f}; same gradient bits: "
-          f"{np.array_equal(grads[True], grads[False])}")
+    for side in shares:
+        name = f"{side:.1f} of the blocks on the worker (beside the recomputation), the rest on the sweep"
+        print(f"  partials: {name:75s} min {min(times[side]):.3f}  median {np.median(times[side]):.3f}")
+    for side in shares[1:]:
+        print(f"  {side:.1f} / 1.0: min {min(times[side]) / min(times[1.0]):.3f}, median "
+              f"{np.median(times[side]) / np.median(times[1.0]):.3f}")
+    print(f"  same gradient bits: {all(np.array_equal(grads[1.0], grads[side]) for side in shares)}")
 
 
 def main():

@@ -204,7 +204,7 @@ def _sweep(history_kind, pipeline, response_hook=None):
     return np.concatenate([sens.g_mass, *[g.ravel() for g in sens.g_params]])
 
 
-@pytest.mark.parametrize("partials_with_recomputation", [True, False])
+@pytest.mark.parametrize("partials_with_recomputation", [1.0, 0.5, 0.0])
 @pytest.mark.parametrize("history", ["store", "checkpoint"])
 def test_pipelined_sweep_is_bitwise_the_sequential_one(monkeypatch, history, partials_with_recomputation):
     """Wherever the worker thread computes the partials (beside a recomputation or not), the
@@ -367,3 +367,13 @@ def test_global_quantities_take_the_fused_kernels_once_built_with_the_groups_bit
     # the fused calls were made: force, potential energy, and the adjoint where every group has one
     fused_adjoint = fused.compiled.adjoint is not None  # the exact geometry has none: the group loop
     assert calls == (["add_force", "add_adjoint", "add_force"] if fused_adjoint else ["add_force", "add_force"])
+
+
+@pytest.mark.parametrize("share", [0.0, 0.25, 0.5, 1.0])
+def test_the_worker_takes_its_share_of_the_blocks_partials_spread_evenly(share):
+    from topopt_gran.solve.integrators.explicit_adjoint import _worker_takes
+
+    takes = [_worker_takes(k, share) for k in range(1000)]
+    assert sum(takes) == round(1000 * share)
+    runs = "".join("1" if t else "0" for t in takes)
+    assert ("11" not in runs) if share <= 0.5 else ("00" not in runs)  # never two in a row on one side

@@ -97,11 +97,18 @@ def prefetch_pays() -> bool:
     return (len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)) > 1
 
 
-#: Whether the worker thread computes the response's block partials beside a checkpointed
-#: history's recomputation (else the sweep's side does, after its kernel). Since stop 31 the
-#: recomputation is the shorter side on the reference case, and the worker's side is 4-6 % faster
-#: (``benchmarks/adjoint.py --partials``, interleaved); to stop 30 it was the longer one.
-PARTIALS_WITH_RECOMPUTATION = True
+#: The share of the blocks whose response partials the worker thread computes beside a checkpointed
+#: history's recomputation (the sweep's side computes the others, after its kernel): 1 all of
+#: them, 0 none, 1/2 every other block, so that each side gets half. Since stop 31 the
+#: recomputation is the shorter side on the reference case, and all on the worker was 4-6 %
+#: faster than none (to stop 30 it was the longer one); ``benchmarks/adjoint.py --partials``
+#: compares the shares, interleaved (docs/adjoint.md).
+PARTIALS_WITH_RECOMPUTATION = 1.0
+
+
+def _worker_takes(k: int, share: float) -> bool:
+    """Whether the worker computes block ``k``'s partials: ``share`` of the blocks, spread evenly."""
+    return int((k + 1) * share) > int(k * share)
 
 
 def _blocks_ahead(history, response, pipeline: bool | None):
@@ -109,30 +116,30 @@ def _blocks_ahead(history, response, pipeline: bool | None):
     prepares the next block while the caller sweeps the current one: the compiled loops
     release the GIL, so on two cores the two overlap. ``None``: with a worker thread where
     it pays (``prefetch_pays``) and the history's recomputation is not threaded itself. The
-    worker computes the response's partials too, beside a recomputation as well unless
-    ``PARTIALS_WITH_RECOMPUTATION`` says not (docs/adjoint.md)."""
+    worker computes the response's partials too, beside a recomputation those of the share
+    ``PARTIALS_WITH_RECOMPUTATION`` of the blocks (docs/adjoint.md)."""
     if pipeline is None:  # a threaded recomputation takes the cores itself: no worker thread beside it
         pipeline = prefetch_pays() and getattr(getattr(history, "integrator", None), "threads", 1) == 1
     if not pipeline:
         for blk in history.backward_blocks():
             yield blk, response.block_partials(blk)
         return
-    partials_ahead = PARTIALS_WITH_RECOMPUTATION or not getattr(history, "recomputes", False)
-    with contextlib.closing(_prefetched(history, response if partials_ahead else None)) as blocks:
+    share = PARTIALS_WITH_RECOMPUTATION if getattr(history, "recomputes", False) else 1.0
+    with contextlib.closing(_prefetched(history, response, share)) as blocks:
         for blk, P in blocks:  # closing: an abandoned sweep stops the worker at once
-            yield blk, (P if partials_ahead else response.block_partials(blk))
+            yield blk, (P if P is not None else response.block_partials(blk))
 
 
-def _prefetched(history, response):
+def _prefetched(history, response, share: float = 1.0):
     """``(block, its partials or None)`` from a worker thread running one block ahead
-    (the partials if ``response`` is given); each block is released once the caller asks
-    for the next."""
+    (the partials of the ``share`` of the blocks ``_worker_takes``); each block is released once
+    the caller asks for the next."""
     handoff, stop = queue.Queue(maxsize=1), threading.Event()
 
     def produce():
         try:
-            for blk in history.backward_blocks(n_buffers=2):
-                item = (blk, None if response is None else response.block_partials(blk))
+            for k, blk in enumerate(history.backward_blocks(n_buffers=2)):
+                item = (blk, response.block_partials(blk) if _worker_takes(k, share) else None)
                 while not stop.is_set():
                     try:
                         handoff.put(item, timeout=0.1)
