@@ -117,10 +117,14 @@ def test_each_threads_chunks_step_its_own_dofs_once_after_their_last_chunk():
     system = System(filled_packing_2d())
     ps = explicit_threads.partitioned(system, 2)
     pc = explicit_chunked.chunked_parts(system, 2, 5)
-    for t, (ptr, runs, groups) in enumerate(zip(pc.ptrs, pc.runs, ps.part_groups)):
+    new_to_old = ps.dofs[::system.dim] // system.dim
+    old_to_new = np.argsort(new_to_old)
+    groups = [[g for _, t, _, g in compiled._split_groups(system, ps.owner, old_to_new, 2) if t == part]
+              for part in range(2)]
+    for t, (ptr, runs) in enumerate(zip(pc.ptrs, pc.runs)):
         stepped = np.zeros(system.ndof, dtype=int)
         last, q0 = np.zeros(system.n, dtype=int), 0
-        for _, group, _ in groups:
+        for group in groups[t]:
             for k, nodes in enumerate(group.nodes):
                 last[nodes] = np.maximum(last[nodes], q0 + k // 5)
             q0 += -(-len(group) // 5)

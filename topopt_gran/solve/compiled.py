@@ -607,10 +607,6 @@ class PartitionedSystem:
     M_inf: np.ndarray
     n_rest: int  # elements in ``rest`` (the serial share)
     n_elements: int
-    #: per thread, its part's groups ``(etype, group, params)`` in the new numbering, and the
-    #: renumbered ``X`` (what :func:`chunk_parts` cuts into chunks)
-    part_groups: tuple = ()
-    X: np.ndarray | None = None
 
 
 def _particle_owner(system, threads: int) -> np.ndarray:
@@ -629,6 +625,18 @@ def _particle_owner(system, threads: int) -> np.ndarray:
     return owner
 
 
+def _split_groups(system, owner: np.ndarray, old_to_new: np.ndarray, threads: int):
+    """Per group: ``(bg, t, idx, group)`` for the elements that join two slabs (``t`` None) and for
+    those inside each thread ``t``'s slab: their indices in the group and the subset, renumbered."""
+    for bg in system.groups:
+        ends = owner[bg.group.nodes]  # (n_el, k) the thread of each end
+        inside = (ends == ends[:, :1]).all(axis=1)
+        for t, sel in [(None, ~inside)] + [(t, inside & (ends[:, 0] == t)) for t in range(threads)]:
+            idx = np.flatnonzero(sel)
+            sub = bg.group.subset(idx)
+            yield bg, t, idx, ElementGroup(sub.kind, old_to_new[sub.nodes], sub.data)
+
+
 def partition_system(system, threads: int) -> PartitionedSystem | None:
     """``system``'s compiled elements split over ``threads`` slabs of particles, renumbered slab by
     slab (see :class:`PartitionedSystem`); None if the system has no compiled kernels. Each subset
@@ -643,22 +651,13 @@ def partition_system(system, threads: int) -> PartitionedSystem | None:
     X = np.ascontiguousarray(np.asarray(system.X, dtype=float)[new_to_old])
     rest, rest_datas = [], []
     parts, part_datas = [[] for _ in range(threads)], [[] for _ in range(threads)]
-    part_groups = [[] for _ in range(threads)]
-    n_rest = n_elements = 0
-    for bg in system.groups:
-        ends = owner[bg.group.nodes]  # (n_el, k) the thread of each end
-        inside = (ends == ends[:, :1]).all(axis=1)
-        for t, sel in [(None, ~inside)] + [(t, inside & (ends[:, 0] == t)) for t in range(threads)]:
-            idx = np.flatnonzero(sel)
-            sub = bg.group.subset(idx)
-            renumbered = ElementGroup(sub.kind, old_to_new[sub.nodes], sub.data)
-            part = bg.etype.compiled(renumbered, bg.params[idx], X)
-            (rest if t is None else parts[t]).append(part.force)
-            (rest_datas if t is None else part_datas[t]).append(part.data)
-            if t is not None:
-                part_groups[t].append((bg.etype, renumbered, bg.params[idx]))
-        n_rest += int((~inside).sum())
-        n_elements += len(bg.group)
+    n_rest = 0
+    for bg, t, idx, group in _split_groups(system, owner, old_to_new, threads):
+        part = bg.etype.compiled(group, bg.params[idx], X)
+        (rest if t is None else parts[t]).append(part.force)
+        (rest_datas if t is None else part_datas[t]).append(part.data)
+        n_rest += len(idx) if t is None else 0
+    n_elements = sum(len(bg.group) for bg in system.groups)
     dofs = (new_to_old[:, None] * system.dim + np.arange(system.dim)).ravel()
     bounds = system.dim * np.searchsorted(owner[new_to_old], np.arange(threads + 1)).astype(np.int64)
     kernels = PartitionedKernels(tuple(rest), tuple(tuple(p) for p in parts),
@@ -668,8 +667,7 @@ def partition_system(system, threads: int) -> PartitionedSystem | None:
     return PartitionedSystem(kernels, tuple(rest_datas), tuple(tuple(d) for d in part_datas), owner, bounds, dofs,
                              new_dofs, np.ascontiguousarray(system.M[dofs]),
                              np.ascontiguousarray(system.free[dofs].astype(float)),
-                             fixed_infinite(system.M[dofs], system.free[dofs]), n_rest, n_elements,
-                             tuple(tuple(g) for g in part_groups), X)
+                             fixed_infinite(system.M[dofs], system.free[dofs]), n_rest, n_elements)
 
 
 @dataclass
@@ -793,15 +791,23 @@ class PartitionedChunks:
     runs: tuple
 
 
-def chunk_parts(ps: PartitionedSystem, chunk: int) -> PartitionedChunks | None:
-    """Each thread's part of ``ps`` cut into chunks of ``chunk`` elements (``_chunks``), the runs
-    of its particles only; None where a part has no chunk or cannot be chunked."""
-    dim = ps.X.shape[1]
-    n = ps.X.shape[0]
+def chunk_parts(system, ps: PartitionedSystem, chunk: int) -> PartitionedChunks | None:
+    """Each thread's part of ``ps`` (``system`` partitioned) cut into chunks of ``chunk`` elements
+    (``_chunks``), the runs of its particles only; None where a part has no chunk or cannot be
+    chunked. The parts' subsets are made again here, so a threaded run that is not chunked keeps none."""
+    dim, n, threads = system.dim, system.n, len(ps.bounds) - 1
+    new_to_old = ps.dofs[::dim] // dim
+    old_to_new = np.empty_like(new_to_old)
+    old_to_new[new_to_old] = np.arange(n)
+    X = np.ascontiguousarray(np.asarray(system.X, dtype=float)[new_to_old])
+    groups = [[] for _ in range(threads)]
+    for bg, t, idx, group in _split_groups(system, ps.owner, old_to_new, threads):
+        if t is not None:
+            groups[t].append((bg.etype, group, bg.params[idx]))
     cut = []
-    for t, groups in enumerate(ps.part_groups):
+    for t in range(threads):
         mine = np.arange(ps.bounds[t] // dim, ps.bounds[t + 1] // dim)
-        cs = _chunks(groups, ps.X, mine, n, dim, chunk)
+        cs = _chunks(groups[t], X, mine, n, dim, chunk)
         if cs is None:
             return None
         cut.append(cs)

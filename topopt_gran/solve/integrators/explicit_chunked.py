@@ -128,7 +128,7 @@ def chunked_parts(system, threads: int, chunk: int):
     cache = system.__dict__.setdefault("_chunked_parts", {})
     if (threads, chunk) not in cache:
         ps = explicit_threads.partitioned(system, threads)
-        cache[threads, chunk] = None if ps is None else chunk_parts(ps, chunk)
+        cache[threads, chunk] = None if ps is None else chunk_parts(system, ps, chunk)
     return cache[threads, chunk]
 
 
