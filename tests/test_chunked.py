@@ -222,9 +222,10 @@ def test_the_chunked_values_loop_records_the_plain_loops_values_bit_for_bit(name
     assert _same_bits(S_plain, S_cut)
     for field in ("u", "v", "a"):
         assert _same_bits(getattr(plain, field), getattr(cut, field)), field
-    cs = explicit_chunked.chunked(system, chunk, np.unique(plan.reads // system.dim))
+    cs = explicit_chunked.chunked(system, chunk, plan.reads)
     last = cs.runs[cs.ptr[-2]:cs.ptr[-1]]
-    assert sum(int(hi - lo) for lo, hi in last) == len(np.unique(plan.reads // system.dim)) * system.dim
+    assert sum(int(hi - lo) for lo, hi in last) == len(plan.reads) * system.dim
+    assert set(plan.reads) >= set(np.asarray(obs.columns()) // system.dim)  # what the column path reads
 
 
 def test_a_large_scene_records_in_chunks_unless_a_total_energy_is_recorded(monkeypatch):

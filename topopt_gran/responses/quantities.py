@@ -343,8 +343,9 @@ class ParticleEnergy(Quantity):
             if kernels is None or kernels.energy is None:
                 return None
             subsets.append(kernels)
+        read = np.unique(np.concatenate([np.asarray(self.idx, dtype=np.int64), *(st.nodes for st in self.stacks)]))
         return Recording(self.dofs, self.mass, tuple(subsets), tuple(p for p, _ in self.block_shares),
-                         tuple(share for _, share in self.block_shares))
+                         tuple(share for _, share in self.block_shares), read)
 
     def columns(self) -> np.ndarray:
         """The targets' velocities and the displacements of their elements' nodes."""

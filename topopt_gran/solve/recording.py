@@ -25,13 +25,17 @@ class Recording:
     """One quantity's values ``(m,)`` at a state: item ``j``'s kinetic energy ``(m_j / 2) |v_j|^2``
     (its velocities the dofs ``dofs[j d : (j + 1) d]``), plus, for every element subset ``i``,
     ``shares[i] * energy_e`` of each pair ``(e, j)`` of ``pairs[i]`` (element ``e`` of the subset,
-    item ``j``), in that order. ``subsets[i]``: the subset's ``CompiledKernels`` (with ``energy``)."""
+    item ``j``), in that order. ``subsets[i]``: the subset's ``CompiledKernels`` (with ``energy``).
+    ``particles``: every particle whose state the values read (the items and their elements' nodes),
+    which a chunked loop holds back until the values are taken (``explicit_chunked``); None if not
+    said (the loop then does not step in chunks)."""
 
     dofs: np.ndarray
     mass: np.ndarray
     subsets: tuple
     pairs: tuple
     shares: tuple
+    particles: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.mass)
@@ -51,10 +55,8 @@ class RecordingPlan:
     """The recordings of a run's observers laid end to end (the total energies after the items):
     what ``verlet_values`` takes (``loop_data``), and how to hand each observer its values (``split``)."""
 
-    def __init__(self, system, per_observer: list, reads: np.ndarray | None = None):
+    def __init__(self, system, per_observer: list):
         self.per_observer = per_observer  # per observer: its list of Recording / TotalEnergy
-        #: the dofs whose states the recordings read (the observers' ``columns()``), None if unknown
-        self.reads = reads
         everything = [rec for recs in per_observer for rec in recs]
         recordings = [rec for rec in everything if isinstance(rec, Recording)]
         subsets = [k for rec in recordings for k in rec.subsets]
@@ -79,6 +81,9 @@ class RecordingPlan:
                 self._columns.append((totals[-1], totals[-1] + 1))
         self.n_items = n_items + len(totals)
         self.has_totals = bool(totals)
+        #: the particles whose states the recordings read (``Recording.particles``), None if one does not say
+        self.reads = (None if any(rec.particles is None for rec in recordings) or not recordings else
+                      np.unique(np.concatenate([rec.particles for rec in recordings])).astype(np.int64))
         self._kernels = RecordingKernels(system.compiled.kernels.force, tuple(k.energy for k in subsets))
         cat = (lambda xs, dtype: np.ascontiguousarray(np.concatenate(xs), dtype=dtype) if xs
                else np.empty(0, dtype=dtype))
@@ -123,6 +128,4 @@ def plan(system, observers) -> RecordingPlan | None:
     per_observer = [o.recordings() for o in observers]
     if any(recs is None or not recs for recs in per_observer):
         return None
-    cols = [o.columns() for o in observers]
-    reads = None if any(c is None for c in cols) else np.unique(np.concatenate(cols)).astype(np.int64)
-    return RecordingPlan(system, per_observer, reads)
+    return RecordingPlan(system, per_observer)

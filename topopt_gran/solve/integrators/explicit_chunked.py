@@ -174,11 +174,11 @@ def threads_advance_bare(integ, system, s, dt: float, n: int, chunk: int | None 
 def step_values(integ, system, s, dt: float, S, plan, chunk: int | None = None):
     """``explicit.step_values`` (the same values and states, bit for bit) with the force pass in
     chunks where that pays (``pays``) or of ``chunk`` if given, the particles the recording reads
-    (``plan.reads``) stepped after it has read them; the plain loop for a recording with a total
-    energy or that does not say what it reads."""
+    (``plan.reads``, its ``Recording.particles``) stepped after it has read them; the plain loop for
+    a recording with a total energy or that does not say what it reads."""
     if plan.has_totals or plan.reads is None or (chunk is None and not pays(system)):
         return explicit.step_values(integ, system, s, dt, S, plan)
-    cs = chunked(system, CHUNK if chunk is None else chunk, np.unique(plan.reads // system.dim))
+    cs = chunked(system, CHUNK if chunk is None else chunk, plan.reads)
     if cs is None:
         return explicit.step_values(integ, system, s, dt, S, plan)
     run = values_loop(dataclasses.replace(cs, kernels=dataclasses.replace(cs.kernels, energy=plan.energy_kernels)))
