@@ -710,7 +710,11 @@ def _chunk_group(etype, group, params, X, bounds):
         return None  # the element type hands out another kernel for some chunk: keep the group whole
     if not all(isinstance(d, np.ndarray) and d.ndim >= 1 for p in pieces for d in p.data):
         return None
-    sliced = tuple(not all(p.data[k] is first[k] for p in pieces) for k in range(len(first)))
+    # shared: the same array in every chunk (X, passed through). With one chunk only X is taken
+    # for shared, so that a group gets the same layout, and the same generated source, whether
+    # it is cut into one chunk or many (slicing a single chunk's array whole is right either way)
+    sliced = tuple(not (all(p.data[k] is first[k] for p in pieces) and (len(pieces) > 1 or first[k] is X))
+                   for k in range(len(first)))
     datas, offsets = [], np.zeros((len(first), len(pieces) + 1), dtype=np.int64)
     for k, cut in enumerate(sliced):
         if cut:
