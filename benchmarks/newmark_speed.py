@@ -15,7 +15,10 @@ shared: the minimum is the least disturbed run):
 - the fused force pass alone (its energy discarded, as the loop calls it in a run that reads
   none) at the state half-way through the Newmark run, in Verlet steps,
   and the force evaluations a Newmark step makes (counted in the Python step loop, whose
-  decisions are the compiled loop's): the floor they set, printed under the ratios;
+  decisions are the compiled loop's), times that force pass, printed under the ratios: what the
+  evaluations alone cost at the mid-run state. Until stop 31 this line was called the floor; the
+  force pass costs more mid-run than over the run's average (contacts open and close), so since
+  the force pass lost its energy sum (stop 32) the line can exceed the measured step;
 - the reduced problem's gradient (``f`` + ``grad``, store-all history, next gradient at another
   x) against its forward evaluation (``evaluate``), compiled and in Python.
 
@@ -143,7 +146,8 @@ def main():
     print(f"force pass at the mid-run state = {force:.2f} Verlet steps")
     for name in compiled_newmark:
         evaluations = evaluations_per_step(rps[name], *cases[name][2:])
-        print(f"{name} floor: {evaluations:.2f} force evaluations/step = {evaluations * force:.2f} Verlet steps")
+        print(f"{name} force passes alone: {evaluations:.2f} evaluations/step x the mid-run force pass = "
+              f"{evaluations * force:.2f} Verlet steps")
 
 
 if __name__ == "__main__":
