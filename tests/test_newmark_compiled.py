@@ -493,3 +493,32 @@ def test_a_block_of_columns_where_the_diagonal_newton_gives_up_is_stepped_again_
     assert len(again) > 0
     assert np.array_equal(runs[True].outputs[0]["rows"], runs[False].outputs[0]["rows"])
     _assert_same_states(runs[True], runs[False])
+
+
+@pytest.mark.parametrize("guess, stop", [("previous", "residual"), ("extrapolated", "predicted")])
+@pytest.mark.parametrize("scene", ["chain", "hex", "chain_3d"])
+def test_a_newmark_run_nobody_reads_stores_no_row_and_gets_the_python_loops_states(monkeypatch, scene, guess, stop):
+    """``Integrator.advance`` for the implicit members (``newmark_advance_bare``): blocks of no
+    column, so no row is stored; the states and the Newton iterations are the Python loop's, over
+    several blocks (the extrapolated guess carried across them)."""
+    sc = SCENES[scene]()
+    sc = sc[0] if isinstance(sc, tuple) else sc
+    calls = []
+    real = newmark_compiled.newmark_advance_bare
+    monkeypatch.setattr(newmark_compiled, "newmark_advance_bare", lambda *a: calls.append(a[-1]) or real(*a))
+    from topopt_gran.solve import simulate as simulate_module
+
+    monkeypatch.setattr(newmark_compiled, "block_rows", lambda ndof: 16)  # several blocks a call
+    monkeypatch.setattr(simulate_module, "BARE_STEPS", 40)  # and several calls a run
+    options = {"guess": guess, "stop": stop}
+    fast = simulate(sc, T_END, "newmark", DT_N, energy_drift=False, integrator_options=options)
+    assert sum(calls) == fast.steps and len(calls) > 1, "the run took the bare path"
+    slow = simulate(sc, T_END, "newmark", DT_N, energy_drift=False, integrator_options={**options, "compiled": False})
+    _assert_same_states(fast, slow)
+
+
+def test_a_bare_newmark_run_where_the_diagonal_newton_gives_up_gets_the_python_loops_states():
+    sc = precompressed_chain()[0]
+    fast = simulate(sc, 2e-3, "newmark", 2e-5, energy_drift=False)
+    slow = simulate(sc, 2e-3, "newmark", 2e-5, energy_drift=False, integrator_options={"compiled": False})
+    _assert_same_states(fast, slow)

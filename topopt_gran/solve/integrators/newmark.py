@@ -226,10 +226,14 @@ class NewmarkFamily(Integrator):
         return step_block(self, system, s, dt, n, buffers, n0)
 
     def advance(self, system, s: State, dt: float, n: int):
-        """The explicit member's compiled steps keeping only the last state (``explicit.advance_bare``,
-        in chunks on a large scene: ``explicit_chunked``); None for the implicit ones."""
-        if self.implicit or not self.blocked(system):
+        """The compiled steps keeping only the last state (``explicit.advance_bare``, in chunks on a
+        large scene: ``explicit_chunked``; implicit: ``newmark_compiled.newmark_advance_bare``)."""
+        if not self.blocked(system):
             return None
+        if self.implicit:
+            from topopt_gran.solve.integrators.newmark_compiled import newmark_advance_bare
+
+            return newmark_advance_bare(self, system, s, dt, n)
         if self.threads > 1:
             from topopt_gran.solve.integrators.explicit_chunked import threads_advance_bare
 

@@ -29,8 +29,8 @@ import numpy as np
 from numba import njit
 
 from topopt_gran.solve.compiled import loop_factory
-from topopt_gran.solve.integrators.base import Block, State, row_times
-from topopt_gran.solve.integrators.explicit import SUM_MATH, _kept, _squares, new_block
+from topopt_gran.solve.integrators.base import Block, State, block_rows, row_times
+from topopt_gran.solve.integrators.explicit import SUM_MATH, _kept, _squares, new_block, new_column_block
 from topopt_gran.solve.integrators.explicit_adjoint import _blocks_ahead, _clear, _scatter_row
 from topopt_gran.solve.integrators.linear import PCG_MAX_ITER, PCG_RTOL, CholeskySolver
 from topopt_gran.solve.integrators.sensitivity import Sensitivity
@@ -206,6 +206,28 @@ def newmark_step_columns(integ, system, s: State, dt: float, n: int, buffers: Bl
     those): no whole rows written, the same states and columns. A block where the diagonal Newton
     gives up on a row (CHOLMOD's, from the whole state before it) is stepped again by rows."""
     return newmark_step_block(integ, system, s, dt, n, buffers, n0)
+
+
+def newmark_advance_bare(integ, system, s: State, dt: float, n: int):
+    """``n`` implicit Newmark steps keeping nothing but the last state, for a run no observer reads
+    (``Integrator.advance``): blocks of no column (``newmark_step_columns``), so no row is stored,
+    and no energy; ``block_rows`` rows at a time, so that a block the diagonal Newton gives up on is
+    stepped again by rows in a normal block's memory. ``(last state, steps done)``, the last state
+    carrying the run's Newton iterations; the states of ``newmark_step_block`` bit for bit."""
+    rows = min(block_rows(system.ndof), max(n, 1))
+    buffers = new_column_block(rows, np.empty(0, dtype=np.int64))
+    buffers.energies = False
+    done = newton = 0
+    while done < n:
+        m = min(rows, n - done)
+        _, s, n_ok = newmark_step_columns(integ, system, s, dt, m, buffers, done)
+        newton += s.newton_iterations
+        done += n_ok
+        if n_ok < m:
+            break
+    last = State(s.t, s.u, s.v, s.a, newton)
+    integ.remember(last, integ.recent_accelerations(s))  # the extrapolated guess goes on from it
+    return last, done
 
 
 def _write_row(blk: Block, r: int, s: State, pe: float) -> None:
