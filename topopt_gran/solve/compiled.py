@@ -250,13 +250,10 @@ def _chunks_source(kernels: ChunkedKernels, then) -> str:
     array ``k`` (the shared ones whole), each chunk followed by ``then(q, U, out, *extra)``, ``q``
     counting the chunks of every group in turn. The energies are not summed (``force_without_energy``)."""
     extra = list(inspect.signature(then).parameters)[3:]
-    lines = ["@_serial", f"def force_chunks({', '.join(['U', 'datas', 'offsets', 'out', *extra])}):", "    q = 0"]
-    for i, sliced in enumerate(kernels.sliced):
-        lines += [f"    o = offsets[{i}]", "    for c in range(o.shape[1] - 1):"]
-        args = ", ".join(f"datas[{i}][{k}][o[{k}, c]:o[{k}, c + 1]]" if cut else f"datas[{i}][{k}]"
-                         for k, cut in enumerate(sliced))
-        lines += [f"        force_kernel_{i}(U, {args}, out)",
-                  f"        {then.__name__}({', '.join(['q', 'U', 'out', *extra])})", "        q += 1"]
+    lines = ["@_serial", f"def force_chunks({', '.join(['U', 'datas', 'offsets', 'out', *extra])}):"]
+    lines += _unpack_chunks(0, kernels.sliced, "datas", "offsets", "    ")
+    lines += _chunk_loops(0, kernels.sliced, lambda i: f"force_kernel_{i}",
+                          f"{then.__name__}({', '.join(['q', 'U', 'out', *extra])})", "    ")
     lines.append("    return 0.0")
     return "\n".join(lines)
 
@@ -267,10 +264,26 @@ def _energies_source(kernels) -> str:
                          "energy_kernel", len(kernels.energy), False)
 
 
-def _chunk_args(t, i, sliced) -> str:
-    """Part ``t``'s group ``i``: its data arrays as ``_parts_chunks_source`` unpacks them, sliced to chunk ``c``."""
-    return ", ".join(f"d_{t}_{i}_{k}[o_{t}_{i}[{k}, c]:o_{t}_{i}[{k}, c + 1]]" if cut else f"d_{t}_{i}_{k}"
-                     for k, cut in enumerate(sliced))
+def _unpack_chunks(t, sliced_groups, datas: str, offsets: str, indent: str) -> list[str]:
+    """Part ``t``'s data and offsets as locals ``d_t_i_k``, ``o_t_i`` (a parallel loop takes arrays,
+    not tuples of them; the serial loop reads them so too)."""
+    lines = []
+    for i, sliced in enumerate(sliced_groups):
+        lines.append(f"{indent}o_{t}_{i} = {offsets}[{i}]")
+        lines += [f"{indent}d_{t}_{i}_{k} = {datas}[{i}][{k}]" for k in range(len(sliced))]
+    return lines
+
+
+def _chunk_loops(t, sliced_groups, kernel, then_call: str, indent: str) -> list[str]:
+    """Part ``t``'s chunks group after group: ``kernel(i)`` on chunk ``c``'s slices of the locals of
+    ``_unpack_chunks``, then ``then_call``; ``q`` counts the chunks."""
+    lines = [f"{indent}q = 0"]
+    for i, sliced in enumerate(sliced_groups):
+        args = ", ".join(f"d_{t}_{i}_{k}[o_{t}_{i}[{k}, c]:o_{t}_{i}[{k}, c + 1]]" if cut else f"d_{t}_{i}_{k}"
+                         for k, cut in enumerate(sliced))
+        lines += [f"{indent}for c in range(o_{t}_{i}.shape[1] - 1):", f"{indent}    {kernel(i)}(U, {args}, out)",
+                  f"{indent}    {then_call}", f"{indent}    q += 1"]
+    return lines
 
 
 def _parts_chunks_source(kernels: PartitionedChunkedKernels, then) -> str:
@@ -282,17 +295,13 @@ def _parts_chunks_source(kernels: PartitionedChunkedKernels, then) -> str:
     lines = ["@_jit", f"def force_parts_chunked({', '.join(['U', 'datas', 'offsets', 'ptrs', 'runss', 'out', *after])}):"]
     for t, part in enumerate(kernels.sliced):
         lines += [f"    p_{t} = ptrs[{t}]", f"    r_{t} = runss[{t}]"]
-        for i, sliced in enumerate(part):
-            lines.append(f"    o_{t}_{i} = offsets[{t}][{i}]")
-            lines += [f"    d_{t}_{i}_{k} = datas[{t}][{i}][{k}]" for k in range(len(sliced))]
+        lines += _unpack_chunks(t, part, f"datas[{t}]", f"offsets[{t}]", "    ")
     lines.append(f"    for t in prange({len(kernels.parts)}):")
     for t, part in enumerate(kernels.sliced):
-        lines += [f"        {'if' if t == 0 else 'elif'} t == {t}:", "            q = 0"]
-        for i, sliced in enumerate(part):
-            lines += [f"            for c in range(o_{t}_{i}.shape[1] - 1):",
-                      f"                part_kernel_{t}_{i}(U, {_chunk_args(t, i, sliced)}, out)",
-                      f"                {then.__name__}({', '.join(['q', 'U', 'out', f'p_{t}', f'r_{t}', *after])})",
-                      "                q += 1"]
+        lines.append(f"        {'if' if t == 0 else 'elif'} t == {t}:")
+        lines += _chunk_loops(t, part, lambda i, t=t: f"part_kernel_{t}_{i}",
+                              f"{then.__name__}({', '.join(['q', 'U', 'out', f'p_{t}', f'r_{t}', *after])})",
+                              "            ")
     lines.append("    return 0.0")
     return "\n".join(lines)
 

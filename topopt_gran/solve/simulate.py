@@ -208,6 +208,13 @@ def _observed_columns(obs, hook, recorder):
 BARE_STEPS = 4096
 
 
+def _energies_read(obs, hook=None) -> bool:
+    """Whether a run's loops must evaluate each row's potential energy (``Block.energies``): an
+    observer reads it (``Observer.reads_energy``; an object without the attribute counts as
+    reading it), or a step hook, which may read anything."""
+    return hook is not None or any(getattr(o, "reads_energy", True) for o in obs)
+
+
 def _run_chunks(state, dt, n_steps, rows, step, bar, label, recorder=None):
     """Steps ``rows`` at a time by ``step(state, m, n) -> (last state, steps done)``, or None if
     the integrator has no such loop: ``(last state, Newton iterations over the run)`` (each chunk's
@@ -243,7 +250,7 @@ def _run_columns(integ, system, state, dt, n_steps, obs, cols, bar, label, recor
     """Blocks of the columns ``cols`` only (``Integrator.step_columns``) for observers that read
     only those (and a ``recorder`` that keeps every k-th state, handed those)."""
     buffers = new_column_block(min(block_rows(len(cols)), n_steps), cols)
-    buffers.energies = any(getattr(o, "reads_energy", True) for o in obs)
+    buffers.energies = _energies_read(obs)
 
     def step(st, m, n):
         done = integ.step_columns(system, st, dt, m, buffers, n0=n)
@@ -320,7 +327,7 @@ def _run_blocks(integ, system, state, dt, n_steps, obs, hook, recorder, bar, lab
     rows = min(block_rows(system.ndof), n_steps)
     lend = None if recorder is None else recorder.block_buffers  # a history that keeps the blocks it lends
     buffers = None if lend is not None else new_block(rows, system.ndof)
-    energies = hook is not None or any(getattr(o, "reads_energy", True) for o in obs)  # else pe may be left out
+    energies = _energies_read(obs, hook)
     n = newton = 0
     while n < n_steps:
         m = min(rows, n_steps - n)

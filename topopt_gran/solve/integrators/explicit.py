@@ -403,12 +403,17 @@ def step_values(integ, system, s: State, dt: float, S: np.ndarray, plan):
     :class:`~topopt_gran.solve.recording.RecordingPlan`) into the rows of ``S``: the last state, or
     None if it is NaN/inf (nothing is kept then: the caller steps the block again by columns,
     which finds the first bad step)."""
-    run = values_loop(plan.compiled(system))
+    run, consts = values_loop(plan.compiled(system)), verlet_constants(integ, system, dt)
+    return _values(system, s, dt, S, lambda u, v, a, out: run(
+        u, v, a, system.M, *consts, system.compiled.datas, out, *plan.loop_data, S))
+
+
+def _values(system, s: State, dt: float, S: np.ndarray, run):
+    """``run(u, v, a, out)`` (a values loop's ``S.shape[0]`` steps in place) from ``s``: the last
+    state, or None if it is NaN/inf (``step_values``)."""
     u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
-    n = S.shape[0]
-    run(u, v, a, system.M, *verlet_constants(integ, system, dt), system.compiled.datas,
-        np.zeros((system.n, system.dim)), *plan.loop_data, S)
-    last = State(_end_time(s.t, dt, n), u, v, a)
+    run(u, v, a, np.zeros((system.n, system.dim)))
+    last = State(_end_time(s.t, dt, S.shape[0]), u, v, a)
     return last if _finite(last) else None
 
 

@@ -182,9 +182,6 @@ def step_values(integ, system, s, dt: float, S, plan, chunk: int | None = None):
     if cs is None:
         return explicit.step_values(integ, system, s, dt, S, plan)
     run = values_loop(dataclasses.replace(cs, kernels=dataclasses.replace(cs.kernels, energy=plan.energy_kernels)))
-    u, v, a = s.u.copy(), s.v.copy(), s.a.copy()
-    n = S.shape[0]
-    run(u, v, a, system.M, *verlet_constants(integ, system, dt), cs.datas, cs.offsets, cs.ptr, cs.runs,
-        np.zeros((system.n, system.dim)), *plan.loop_data, S)
-    last = explicit.State(explicit._end_time(s.t, dt, n), u, v, a)
-    return last if explicit._finite(last) else None
+    consts = verlet_constants(integ, system, dt)
+    return explicit._values(system, s, dt, S, lambda u, v, a, out: run(
+        u, v, a, system.M, *consts, cs.datas, cs.offsets, cs.ptr, cs.runs, out, *plan.loop_data, S))

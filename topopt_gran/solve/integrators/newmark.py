@@ -244,13 +244,14 @@ class NewmarkFamily(Integrator):
 
     def step_columns(self, system, s: State, dt: float, n: int, buffers, n0: int = 0):
         """Compiled blocks of selected columns (``explicit.step_columns``; implicit:
-        ``newmark_compiled.newmark_step_columns``); None where the steps are not compiled."""
+        ``newmark_compiled.newmark_step_block`` on a block of columns); None where the steps are not
+        compiled."""
         if not self.blocked(system):
             return None
         if self.implicit:
-            from topopt_gran.solve.integrators.newmark_compiled import newmark_step_columns
+            from topopt_gran.solve.integrators.newmark_compiled import newmark_step_block
 
-            return newmark_step_columns(self, system, s, dt, n, buffers, n0)
+            return newmark_step_block(self, system, s, dt, n, buffers, n0)
         if self.threads > 1:
             from topopt_gran.solve.integrators.explicit_threads import threads_step_columns
 

@@ -201,16 +201,9 @@ def _columns_of(done, blk: Block):
     return blk, last, n_ok
 
 
-def newmark_step_columns(integ, system, s: State, dt: float, n: int, buffers: Block, n0: int = 0):
-    """``newmark_step_block`` keeping only the columns ``buffers.cols`` (observers that read only
-    those): no whole rows written, the same states and columns. A block where the diagonal Newton
-    gives up on a row (CHOLMOD's, from the whole state before it) is stepped again by rows."""
-    return newmark_step_block(integ, system, s, dt, n, buffers, n0)
-
-
 def newmark_advance_bare(integ, system, s: State, dt: float, n: int):
     """``n`` implicit Newmark steps keeping nothing but the last state, for a run no observer reads
-    (``Integrator.advance``): blocks of no column (``newmark_step_columns``), so no row is stored,
+    (``Integrator.advance``): blocks of no column (``newmark_step_block``), so no row is stored,
     and no energy; ``block_rows`` rows at a time, so that a block the diagonal Newton gives up on is
     stepped again by rows in a normal block's memory. ``(last state, steps done)``, the last state
     carrying the run's Newton iterations; the states of ``newmark_step_block`` bit for bit."""
@@ -220,7 +213,7 @@ def newmark_advance_bare(integ, system, s: State, dt: float, n: int):
     done = newton = 0
     while done < n:
         m = min(rows, n - done)
-        _, s, n_ok = newmark_step_columns(integ, system, s, dt, m, buffers, done)
+        _, s, n_ok = newmark_step_block(integ, system, s, dt, m, buffers, done)
         newton += s.newton_iterations
         done += n_ok
         if n_ok < m:
@@ -237,7 +230,10 @@ def _write_row(blk: Block, r: int, s: State, pe: float) -> None:
 def newmark_step_block(integ, system, s: State, dt: float, n: int, buffers: Block | None = None, n0: int = 0):
     """``n`` implicit Newmark steps from ``s``: ``(block of steps n0+1 .. n0+n, last state, rows
     written)``, as ``explicit.step_block``; the last state carries the block's Newton iterations.
-    A block of columns (``buffers.cols``) keeps only those (``newmark_step_columns``)."""
+    A block of columns (``buffers.cols``, observers that read only those) keeps only those: no
+    whole row written, the same states and columns. Where the diagonal Newton gives up on a row
+    of such a block (CHOLMOD's step starts from the whole state before it), the block is stepped
+    again by rows."""
     cs = system.compiled
     run = newmark_block_loop(cs)
     blk = new_block(n, system.ndof) if buffers is None else buffers.rows(0, n)
