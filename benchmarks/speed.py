@@ -43,7 +43,10 @@ the `dispersion` scene with every site on). Per scene, in one run:
 Then cold vs warm for the first transient in a new process (20 x 20, all sites; the subprocess
 jobs of ``benchmarks/cold_start.py``). Every time is the minimum over ``--repeat`` rounds of the
 measures interleaved (the machine is shared: the minimum is the least disturbed run), and the
-ratios come from the same run. A quick run (``--sizes 20,50 --updates 1e7 --repeat 2``) takes
+ratios come from the same run. Every loop runs with subnormal numbers flushed to zero, as a run
+steps (``topopt_gran/solve/subnormals.py``; the plain loop and the loops called here directly
+too, so that every ratio compares code, not arithmetic); ``TOPOPT_GRAN_SUBNORMALS=keep`` measures
+them all with gradual underflow (``benchmarks/subnormals.py`` compares the two). A quick run (``--sizes 20,50 --updates 1e7 --repeat 2``) takes
 about a minute; the default about five.
 
     .venv/bin/python benchmarks/speed.py [--sizes 20,50,100,200] [--kinds none,all] [--updates 5e7]
@@ -67,6 +70,7 @@ from topopt_gran.io.lammps import lammps_binary, run_lammps
 from topopt_gran.model import lattice
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
 from topopt_gran.solve.assembly import System
+from topopt_gran.solve import subnormals
 from topopt_gran.solve.compiled import generated
 from topopt_gran.solve.integrators import explicit, explicit_threads, make_integrator
 from topopt_gran.solve.integrators.base import block_rows
@@ -178,9 +182,10 @@ def naive_run(system, scene, steps: int) -> float:
     _naive_force(u, *data, f)
     minv = (system.free / system.M).reshape(n, d)
     a = -f * minv
-    t0 = time.perf_counter()
-    _naive_verlet(u, v, a, minv, DT["verlet"], steps, *data)
-    return time.perf_counter() - t0
+    with subnormals.flushed():  # the arithmetic of a run (``Integrator.run_scope``): like for like
+        t0 = time.perf_counter()
+        _naive_verlet(u, v, a, minv, DT["verlet"], steps, *data)
+        return time.perf_counter() - t0
 
 
 # --- the measures ------------------------------------------------------------------------
@@ -205,9 +210,10 @@ def partitioned_run(system, scene, steps: int, parts: int, threads: int) -> floa
     before = numba.get_num_threads()
     numba.set_num_threads(threads)
     try:
-        t0 = time.perf_counter()
-        run(u, v, a, ps.M, *consts, np.zeros((system.n, system.dim)), steps)
-        return time.perf_counter() - t0
+        with subnormals.flushed(parts):
+            t0 = time.perf_counter()
+            run(u, v, a, ps.M, *consts, np.zeros((system.n, system.dim)), steps)
+            return time.perf_counter() - t0
     finally:
         numba.set_num_threads(before)
 
@@ -219,13 +225,14 @@ def rows_run(system, scene, steps: int) -> float:
     s = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
     rows = min(block_rows(system.ndof), steps)
     buffers = explicit.new_block(rows, system.ndof)
-    t0 = time.perf_counter()
-    done = 0
-    while done < steps:
-        m = min(rows, steps - done)
-        _, s, _ = explicit.step_block(integ, system, s, DT["verlet"], m, buffers.rows(0, m), done)
-        done += m
-    return time.perf_counter() - t0
+    with subnormals.flushed():
+        t0 = time.perf_counter()
+        done = 0
+        while done < steps:
+            m = min(rows, steps - done)
+            _, s, _ = explicit.step_block(integ, system, s, DT["verlet"], m, buffers.rows(0, m), done)
+            done += m
+        return time.perf_counter() - t0
 
 
 @njit
@@ -243,9 +250,10 @@ def force_pass(system, u: np.ndarray, calls: int) -> float:
     the rows loop in a run no observer reads the energy of)."""
     cs = system.compiled
     U, out = u.reshape(system.n, system.dim), np.zeros((system.n, system.dim))
-    t0 = time.perf_counter()
-    _repeat_force(generated(cs.kernels).force_without_energy, U, cs.datas, out, calls)
-    return (time.perf_counter() - t0) / calls
+    with subnormals.flushed():
+        t0 = time.perf_counter()
+        _repeat_force(generated(cs.kernels).force_without_energy, U, cs.datas, out, calls)
+        return (time.perf_counter() - t0) / calls
 
 
 def user_forward(pk, steps: int) -> float:

@@ -146,7 +146,7 @@ def simulate(scene, t_end: float, integrator: str = "newmark", dt: float | None 
             n_steps * dt, system.n, len(system.groups), " (velocity-dependent elements)"
             if system.velocity_dependent else "")
     t0 = time.perf_counter()
-    with integ.threads_scope():
+    with integ.run_scope():
         state = integ.init(system, np.zeros(system.ndof), scene.velocity0.ravel().astype(float))
         _feed(obs, step_hook, recorder, 0, state)
         bar = _progress(n_steps, progress, integrator)

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from topopt_gran.errors import InputError
+from topopt_gran.solve import subnormals
 
 
 @dataclass
@@ -220,15 +221,19 @@ class Integrator:
                              "steps in Python on one thread (drop threads, or compiled=False)")
         return check_threads(threads)
 
-    def threads_scope(self):
-        """What a run of this integrator sets in the process while it steps (a context manager).
-        On several threads BLAS stays on one: the observers' and the response partials' small
-        products run between the threaded blocks, and OpenBLAS's own threads would fight numba's
-        OpenMP workers (still spinning after a region) for the cores (measured: the energy drift's
-        product made a threaded cube_dispersion step 2x the serial one; docs/solvers.md)."""
-        if self.threads == 1:
-            return contextlib.nullcontext()
-        return _blas_controller().limit(limits=1, user_api="blas")
+    def run_scope(self):
+        """What a run of this integrator sets in the process while it steps (a context manager):
+        subnormal numbers flushed to zero on the threads that step it (``solve/subnormals``: an
+        operation on one cost a microcode assist, a third of the 20 x 20 filled packing's step), and
+        on several threads BLAS on one: the observers' and the response partials' small products run
+        between the threaded blocks, and OpenBLAS's own threads would fight numba's OpenMP workers
+        (still spinning after a region) for the cores (measured: the energy drift's product made a
+        threaded cube_dispersion step 2x the serial one; docs/solvers.md)."""
+        scope = contextlib.ExitStack()
+        scope.enter_context(subnormals.flushed(self.threads))
+        if self.threads > 1:
+            scope.enter_context(_blas_controller().limit(limits=1, user_api="blas"))
+        return scope
 
     def critical_dt(self, omega_max: float, damping_rate: float) -> float:
         """The largest stable step at the highest frequency ``omega_max`` (rad/s) and the damping

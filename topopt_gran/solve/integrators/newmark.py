@@ -396,7 +396,7 @@ class NewmarkFamily(Integrator):
 
     def adjoint(self, system, history, response, dt: float) -> Sensitivity:
         """The compiled sweep where the forward run was compiled, else the step-by-step one."""
-        with self.threads_scope():
+        with self.run_scope():
             return self._adjoint(system, history, response, dt)
 
     def _adjoint(self, system, history, response, dt: float) -> Sensitivity:

@@ -116,7 +116,7 @@ class RK4(Integrator):
 
     def adjoint(self, system, history, response, dt: float) -> Sensitivity:
         """The compiled sweep where the forward run was compiled, else the step-by-step one."""
-        with self.threads_scope():
+        with self.run_scope():
             if sweeps_compiled(self, system):
                 # imported here, not above: numba stays out of the registry's import (fast ``--help``)
                 from topopt_gran.solve.integrators.explicit_adjoint import rk4_compiled_adjoint
