@@ -152,9 +152,10 @@ def split(rp, history):
     clock = {"recompute": 0.0, "partials": 0.0}
     fwd.hist.backward_blocks = _timed_blocks(fwd.hist, clock)
     fwd.response.block_partials = _timed(fwd.response.block_partials, clock, "partials")
-    t0 = time.perf_counter()
-    sens = explicit_newmark_adjoint(fwd.system, fwd.integ, fwd.hist, fwd.response, DT["verlet"], pipeline=False)
-    sweep = time.perf_counter() - t0
+    with fwd.integ.run_scope():  # the sweep's arithmetic in a gradient (``Integrator.adjoint``)
+        t0 = time.perf_counter()
+        sens = explicit_newmark_adjoint(fwd.system, fwd.integ, fwd.hist, fwd.response, DT["verlet"], pipeline=False)
+        sweep = time.perf_counter() - t0
     t0 = time.perf_counter()
     rp.param.props_grad_to_x(x, fwd.props_gradient(sens))
     return {"forward+history": fwd.forward_time_s, **clock, "kernel": sweep - clock["recompute"] - clock["partials"],

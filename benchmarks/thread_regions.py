@@ -18,6 +18,7 @@ import numpy as np
 from numba import prange
 
 from speed import DT, packing  # benchmarks/speed.py, beside this file
+from topopt_gran.solve import subnormals
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators import explicit_threads, make_integrator
@@ -71,4 +72,5 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    with subnormals.flushed(threads=2):  # the arithmetic of a run (``Integrator.run_scope``)
+        main()
