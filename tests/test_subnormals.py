@@ -62,6 +62,20 @@ def test_a_threaded_scope_flushes_on_every_thread_of_numbas_pool_and_restores_th
     assert all(csr & subnormals.FTZ_DAZ == 0 for csr in mxcsr.get_pool())
 
 
+def test_nested_scopes_give_each_pool_thread_its_own_setting_back():
+    """A threaded run inside a serial scope (its caller flushed, the workers not): leaving it gives
+    the workers theirs, not the caller's."""
+    with subnormals.flushed():
+        before = mxcsr.get_pool()
+        assert any(csr & subnormals.FTZ_DAZ == 0 for csr in before), "a worker is not flushed yet"
+        with subnormals.flushed(threads=2):
+            assert all(csr & subnormals.FTZ_DAZ for csr in mxcsr.get_pool())
+        assert mxcsr.get_pool() == before
+        assert _flushes()
+    assert not _flushes()
+    assert all(csr & subnormals.FTZ_DAZ == 0 for csr in mxcsr.get_pool())
+
+
 def test_keep_leaves_gradual_underflow(monkeypatch):
     monkeypatch.setenv(subnormals.ENV, " Keep ")
     with subnormals.flushed(threads=2):

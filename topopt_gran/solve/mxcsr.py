@@ -1,9 +1,11 @@
 """x86's MXCSR register read and written from compiled code (``topopt_gran.solve.subnormals``).
 
 LLVM's ``llvm.x86.sse.stmxcsr`` and ``ldmxcsr`` as numba intrinsics. MXCSR is a thread's own state:
-:func:`get` and :func:`set` act on the calling thread; :func:`set_pool` on every thread of numba's
-pool (one ``prange`` iteration each, with the pool at its full size), whose workers persist from
-one parallel region to the next and so keep what they are given until it is given back.
+:func:`get` and :func:`set` act on the calling thread; :func:`get_pool` and :func:`set_pool` on
+every thread of numba's pool, whose workers persist from one parallel region to the next and so
+keep what they are given until it is given back. A pool call runs ``SPREAD`` iterations a thread
+with the pool at its full size (numba hands each thread one equal range), each writing or reading
+its own thread's register, so every thread is reached (tests/test_subnormals.py checks each).
 """
 from __future__ import annotations
 
@@ -52,18 +54,21 @@ def _set(value):
     _ldmxcsr(value)
 
 
+#: iterations a pool thread in :func:`set_pool` and :func:`get_pool`
+SPREAD = 8
+
+
 @njit(parallel=True, cache=True)
-def _set_each(value, n):
+def _set_each(values, n):
+    """Thread ``t``'s MXCSR to ``values[t]`` (numba's thread id)."""
     for _ in prange(n):
-        _ldmxcsr(value)
+        _ldmxcsr(values[numba.get_thread_id()])
 
 
 @njit(parallel=True, cache=True)
-def _get_each(n):
-    out = np.zeros(n, dtype=np.uint32)
+def _get_each(out, n):
     for _ in prange(n):
         out[numba.get_thread_id()] = _stmxcsr()
-    return out
 
 
 def get() -> int:
@@ -76,25 +81,25 @@ def set(value: int) -> None:  # noqa: A001  (MXCSR's own verb)
     _set(np.uint32(value))
 
 
-def _pool_size() -> int:
-    return numba.config.NUMBA_NUM_THREADS
-
-
-def set_pool(value: int) -> None:
-    """Write the MXCSR of every thread of numba's pool (the calling thread's too)."""
-    n, before = _pool_size(), numba.get_num_threads()
-    numba.set_num_threads(n)
+def _on_pool(call, values: np.ndarray) -> np.ndarray:
+    """``call(values, n)`` with the pool at its full size, ``SPREAD`` iterations a thread."""
+    size, before = len(values), numba.get_num_threads()
+    numba.set_num_threads(size)
     try:
-        _set_each(np.uint32(value), n)
+        call(values, SPREAD * size)
     finally:
         numba.set_num_threads(before)
+    return values
 
 
 def get_pool() -> list[int]:
-    """Each pool thread's MXCSR, by numba thread id (a check: tests/test_subnormals.py)."""
-    n, before = _pool_size(), numba.get_num_threads()
-    numba.set_num_threads(n)
-    try:
-        return [int(x) for x in _get_each(n)]
-    finally:
-        numba.set_num_threads(before)
+    """Each pool thread's MXCSR, by numba thread id."""
+    return [int(x) for x in _on_pool(_get_each, np.zeros(numba.config.NUMBA_NUM_THREADS, dtype=np.uint32))]
+
+
+def set_pool(values) -> None:
+    """Write each pool thread's MXCSR: ``values`` one int for all, or one per numba thread id (what
+    :func:`get_pool` returned: so a scope gives each its own back)."""
+    n = numba.config.NUMBA_NUM_THREADS
+    each = np.full(n, values, dtype=np.uint32) if np.ndim(values) == 0 else np.asarray(values, dtype=np.uint32)
+    _on_pool(_set_each, each)

@@ -15,7 +15,8 @@ can see it (tests/test_subnormals.py bounds the difference); the round-off of ev
 is unchanged.
 
 Where: :func:`flushed` sets the bits on the calling thread and, for a threaded run, on every thread
-of numba's pool, whose workers outlive the scope, and restores them when the run ends (or raises).
+of numba's pool, whose workers outlive the scope, and gives each thread its own setting back when
+the run ends (or raises), so scopes may nest.
 A thread started inside the scope (the adjoint's prefetch thread) gets a copy of its creator's
 floating-point environment (POSIX ``pthread_create``) and so flushes too. ``Integrator.run_scope``
 enters it around a run's time loop and around its adjoint sweep, so the Python step loops, numpy
@@ -62,16 +63,16 @@ def flushed(threads: int = 1):
         yield
         return
     csr = _csr_functions()
-    before = int(csr.get())
+    before = csr.get()
+    pool_before = csr.get_pool() if threads > 1 else None  # each its own: scopes may nest
     csr.set(before | FTZ_DAZ)
-    pool = threads > 1
-    if pool:
-        csr.set_pool(before | FTZ_DAZ)
+    if pool_before is not None:
+        csr.set_pool([x | FTZ_DAZ for x in pool_before])
     try:
         yield
     finally:
-        if pool:
-            csr.set_pool(before)
+        if pool_before is not None:
+            csr.set_pool(pool_before)
         csr.set(before)
 
 
