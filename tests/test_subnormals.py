@@ -8,6 +8,7 @@ the run by more than ``ATOL``.
 """
 import threading
 
+import numba
 import numpy as np
 import pytest
 
@@ -21,6 +22,7 @@ from topopt_gran.solve.simulate import simulate
 from helpers import filled_packing_2d
 
 pytestmark = pytest.mark.skipif(not subnormals.supported(), reason="MXCSR is x86-64's")
+needs_two = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba sees one CPU here (NUMBA_NUM_THREADS = 1)")
 
 TINY = np.finfo(float).tiny  # the smallest normal double, 2.2e-308
 SUB = 1e-310  # a subnormal double
@@ -53,6 +55,7 @@ def test_the_scope_flushes_on_the_calling_thread_and_gives_the_setting_back():
     assert not _flushes(), "restored when the run raises"
 
 
+@needs_two
 def test_a_threaded_scope_flushes_on_every_thread_of_numbas_pool_and_restores_them():
     before = mxcsr.get_pool()
     assert all(csr & subnormals.FTZ_DAZ == 0 for csr in before)
@@ -62,6 +65,7 @@ def test_a_threaded_scope_flushes_on_every_thread_of_numbas_pool_and_restores_th
     assert all(csr & subnormals.FTZ_DAZ == 0 for csr in mxcsr.get_pool())
 
 
+@needs_two
 def test_nested_scopes_give_each_pool_thread_its_own_setting_back():
     """A threaded run inside a serial scope (its caller flushed, the workers not): leaving it gives
     the workers theirs, not the caller's."""
@@ -104,7 +108,7 @@ def _run(threads=1, keep=False, monkeypatch=None):
     return rows, res.final_state, _subnormals(rows)
 
 
-@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("threads", [1, pytest.param(2, marks=needs_two)])
 def test_no_state_of_a_run_holds_a_subnormal_and_each_moves_by_less_than_atol(monkeypatch, threads):
     kept, kept_end, n_kept = _run(threads, keep=True, monkeypatch=monkeypatch)
     flushed, end, n_flushed = _run(threads)
