@@ -45,8 +45,8 @@ def wanted() -> bool:
     """Whether runs flush subnormals: ``$TOPOPT_GRAN_SUBNORMALS`` (``flush``, the default, or ``keep``)."""
     value = os.environ.get(ENV, "flush").strip().lower()
     if value not in CHOICES:
-        raise InputError(f"{ENV}={os.environ[ENV]!r}: expected one of {', '.join(CHOICES)} (flush: subnormal "
-                         "numbers become zero while a run steps, the default; keep: IEEE gradual underflow)")
+        raise InputError(f"{ENV}={os.environ[ENV]!r}: set it to flush (subnormal numbers become zero while a run "
+                         "steps, the default) or keep (IEEE gradual underflow), or unset it")
     return value == "flush"
 
 
