@@ -50,8 +50,8 @@ from numba import njit
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import speed  # noqa: E402  (the scenes and the run the end state comes from)
 
-from topopt_gran.solve import subnormals  # noqa: E402
 from topopt_gran.elements.hertz_sphere import _lin_add_force_2d  # noqa: E402
+from topopt_gran.solve import subnormals  # noqa: E402
 from topopt_gran.solve.compiled import fixed_infinite  # noqa: E402
 from topopt_gran.solve.integrators.explicit import _verlet_end_start  # noqa: E402
 

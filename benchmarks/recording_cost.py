@@ -52,9 +52,8 @@ from numba import njit
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import speed  # noqa: E402  (the scenes, the response and the timed forward run)
 
-from topopt_gran.solve import subnormals  # noqa: E402
 from topopt_gran.responses import kernels  # noqa: E402
-from topopt_gran.solve import recording  # noqa: E402
+from topopt_gran.solve import recording, subnormals  # noqa: E402
 from topopt_gran.solve.compiled import fixed_infinite, loop_factory  # noqa: E402
 from topopt_gran.solve.integrators import explicit  # noqa: E402
 from topopt_gran.solve.simulate import simulate  # noqa: E402

@@ -46,8 +46,8 @@ measures interleaved (the machine is shared: the minimum is the least disturbed 
 ratios come from the same run. Every loop runs with subnormal numbers flushed to zero, as a run
 steps (``topopt_gran/solve/subnormals.py``; the plain loop and the loops called here directly
 too, so that every ratio compares code, not arithmetic); ``TOPOPT_GRAN_SUBNORMALS=keep`` measures
-them all with gradual underflow (``benchmarks/subnormals.py`` compares the two). A quick run (``--sizes 20,50 --updates 1e7 --repeat 2``) takes
-about a minute; the default about five.
+them all with gradual underflow (``benchmarks/subnormals.py`` compares the two). A quick run
+(``--sizes 20,50 --updates 1e7 --repeat 2``) takes about a minute; the default about five.
 
     .venv/bin/python benchmarks/speed.py [--sizes 20,50,100,200] [--kinds none,all] [--updates 5e7]
         [--repeat 3] [--threads 2] [--no-gradient] [--no-newmark] [--no-cold]
@@ -69,8 +69,8 @@ from topopt_gran.adjoint.gradient import transient_gradient
 from topopt_gran.io.lammps import lammps_binary, run_lammps
 from topopt_gran.model import lattice
 from topopt_gran.responses.pnorm import NestedPNorm, ParticleEnergy, Target
-from topopt_gran.solve.assembly import System
 from topopt_gran.solve import subnormals
+from topopt_gran.solve.assembly import System
 from topopt_gran.solve.compiled import generated
 from topopt_gran.solve.integrators import explicit, explicit_threads, make_integrator
 from topopt_gran.solve.integrators.base import block_rows
