@@ -27,8 +27,15 @@ needs_two = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba
 TINY = np.finfo(float).tiny  # the smallest normal double, 2.2e-308
 SUB = 1e-310  # a subnormal double
 DT, STEPS = 5e-8, 800  # the wave crosses the 6 x 6 packing (tests/helpers.py)
-#: the most that flushing may move a value of the test run (m, m/s, m/s^2): a few smallest normals
+#: the most that flushing may move a value of the test run (m, m/s, m/s^2): far below any physical
+#: value, far above the smallest normal (2.2e-308) that flushed values come from
 ATOL = 1e-300
+
+
+@pytest.fixture(autouse=True)
+def _default_setting(monkeypatch):
+    """Each test starts from the default (``flush``), whatever the shell that runs the tests set."""
+    monkeypatch.delenv(subnormals.ENV, raising=False)
 
 
 def _flushes() -> bool:
