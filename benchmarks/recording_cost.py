@@ -16,7 +16,11 @@ a copy of it (``values_without``, a template compiled the same way) run three ti
 leaving out one part -- the targets' kinetic energies at the step's end, their elements'
 energies, the sharing of those out to the targets -- and the bare loop, all on the same start
 for the same steps: each part's cost is the loop's time minus the copy's, per step and as a
-share of the bare step.
+share of the bare step. ``skeleton`` is the copy with all three skipped against the bare loop:
+its parts are still compiled in, behind the switch ``skip``, and that alone costs the copy a few %
+(stop 33). ``compiled out`` is the loop against ``values_none``, the same loop with the three parts
+not written at all (within a few tenths of a % of the bare loop): the three parts as the loop pays
+them.
 
     .venv/bin/python benchmarks/recording_cost.py [--sizes 20,50,100,200] [--kinds none,all] [--repeat 5] [--parts]
         [--rows N]
@@ -83,6 +87,18 @@ def values_without(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mas
             energies(Ux, edatas, offsets, ebuf)  # noqa: F821
         if skip != 2 and skip != 3:
             _shared(r, pair_element, pair_item, pair_share, ebuf, S)
+        _verlet_end(r == S.shape[0] - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+    return S.shape[0]
+
+
+def values_none(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
+                pair_element, pair_item, pair_share, totals, S):
+    """``values_without`` with no part written at all (not skipped behind a switch): the loop alone."""
+    f = out.reshape(u.shape[0])
+    Ux = u.reshape(out.shape)
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(S.shape[0]):
+        force_without_energy(Ux, datas, out)  # noqa: F821
         _verlet_end(r == S.shape[0] - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
     return S.shape[0]
 
@@ -306,7 +322,8 @@ def parts(n: int, kind: str, repeat: int, updates: float) -> dict:
     without = loop_factory(values_without)(rc)
     loops = {"values": explicit.values_loop(rc),
              **{k: (lambda *args, skip=skip: without(*args, skip)) for k, skip in
-                {**VARIANTS, "skeleton": SKELETON}.items()}}
+                {**VARIANTS, "skeleton": SKELETON}.items()},
+             "none": loop_factory(values_none)(rc)}
     consts = explicit.verlet_constants(type("Verlet", (), {"beta": 0.0, "gamma": 0.5})(), system, speed.DT["verlet"])
     cs = system.compiled
     bare = explicit.bare_loop(cs)
@@ -334,12 +351,13 @@ def parts(n: int, kind: str, repeat: int, updates: float) -> dict:
     return {"scene": f"{n}x{n} {kind}", "items": plan.n_items, "elements": len(plan.loop_data[4]),
             "bare": 1e6 * best["bare"], "values": 1e6 * best["values"],
             **{k: 1e6 * (best["values"] - best[k]) for k in VARIANTS},
-            "all three": 1e6 * (best["values"] - best["skeleton"]), "skeleton": 1e6 * (best["skeleton"] - best["bare"])}
+            "all three": 1e6 * (best["values"] - best["skeleton"]), "skeleton": 1e6 * (best["skeleton"] - best["bare"]),
+            "compiled out": 1e6 * (best["values"] - best["none"])}
 
 
 def report_parts(rows) -> None:
     print("where the in-loop recording's time goes: us/step (share of the bare step)")
-    columns = [*VARIANTS, "all three", "skeleton"]
+    columns = [*VARIANTS, "all three", "skeleton", "compiled out"]
     print(f"{'scene':>13} {'items':>5} {'elements':>8} {'bare':>7} {'loop':>7} " + " ".join(f"{k:>15}" for k in columns))
     for r in rows:
         cells = " ".join(f"{r[k]:>6.3f} ({100 * r[k] / r['bare']:4.1f}%)" for k in columns)
