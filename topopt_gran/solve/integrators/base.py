@@ -111,6 +111,26 @@ def _blas_controller():
     return ThreadpoolController()
 
 
+@contextlib.contextmanager
+def blas_on_the_caller():
+    """BLAS on the calling thread alone while several threads of ours compute (a threaded run, the
+    adjoint's worker thread beside its sweep): limited to one thread, and OpenBLAS's idle workers
+    stopped first. After a threaded call those workers spin for about 0.1 s before they sleep, and
+    a limit does not stop them. A run on both cores that starts in that time shares them: a threaded
+    200 x 200 run right after a 400 x 400 product took nearly twice its time, and a gradient's sweep
+    10 % more (``benchmarks/blas_workers.py``). OpenBLAS's fork handler ``blas_thread_shutdown_``
+    ends the workers (numpy's and scipy's copies, pthreads builds); OpenBLAS starts them again at
+    its next threaded call, after the scope. No other thread of the process may be inside BLAS as
+    the scope begins."""
+    controller = _blas_controller()
+    with controller.limit(limits=1, user_api="blas"):
+        for lib in controller.lib_controllers:
+            stop = getattr(getattr(lib, "dynlib", None), "blas_thread_shutdown_", None)
+            if lib.internal_api == "openblas" and getattr(lib, "threading_layer", None) == "pthreads" and stop:
+                stop()
+        yield
+
+
 def check_threads(threads, name: str = "threads=") -> int:
     """``threads`` as a thread count this process can run (1 .. numba's ``NUMBA_NUM_THREADS``);
     ``name`` begins the messages (``--threads `` on the command line)."""
@@ -228,11 +248,12 @@ class Integrator:
         on several threads BLAS on one: the observers' and the response partials' small products run
         between the threaded blocks, and OpenBLAS's own threads would fight numba's OpenMP workers
         (still spinning after a region) for the cores (measured: the energy drift's product made a
-        threaded cube_dispersion step 2x the serial one; docs/solvers.md)."""
+        threaded cube_dispersion step 2x the serial one; docs/solvers.md); OpenBLAS's workers still
+        spinning from a call before the run are stopped (``blas_on_the_caller``)."""
         scope = contextlib.ExitStack()
         scope.enter_context(subnormals.flushed(self.threads))
         if self.threads > 1:
-            scope.enter_context(_blas_controller().limit(limits=1, user_api="blas"))
+            scope.enter_context(blas_on_the_caller())
         return scope
 
     def critical_dt(self, omega_max: float, damping_rate: float) -> float:

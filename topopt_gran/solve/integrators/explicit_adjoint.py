@@ -23,6 +23,7 @@ import numpy as np
 from numba import njit
 
 from topopt_gran.solve.compiled import loop_factory
+from topopt_gran.solve.integrators.base import blas_on_the_caller
 from topopt_gran.solve.integrators.sensitivity import Sensitivity
 
 
@@ -153,22 +154,23 @@ def _prefetched(history, response, share: float = 1.0):
             handoff.put(exc)
 
     worker = threading.Thread(target=produce, name="adjoint-prefetch", daemon=True)
-    worker.start()
-    try:
-        while (item := handoff.get()) is not None:
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-            history.release(item[0])
-    finally:
-        stop.set()
-        while worker.is_alive():  # unblock a producer waiting for a buffer or the handoff
-            try:
-                blk, _ = handoff.get(timeout=0.1)
-                history.release(blk)
-            except (queue.Empty, TypeError, ValueError, KeyError):
-                pass
-        worker.join()
+    with blas_on_the_caller():  # the worker and the sweep take both cores: no BLAS worker beside them
+        worker.start()
+        try:
+            while (item := handoff.get()) is not None:
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+                history.release(item[0])
+        finally:
+            stop.set()
+            while worker.is_alive():  # unblock a producer waiting for a buffer or the handoff
+                try:
+                    blk, _ = handoff.get(timeout=0.1)
+                    history.release(blk)
+                except (queue.Empty, TypeError, ValueError, KeyError):
+                    pass
+            worker.join()
 
 
 def explicit_newmark_adjoint(system, integ, history, response, dt, pipeline: bool | None = None) -> Sensitivity:
