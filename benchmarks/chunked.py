@@ -28,7 +28,6 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import speed  # noqa: E402  (the scenes)
 
-from topopt_gran.solve import subnormals  # noqa: E402
 from topopt_gran.solve.integrators import explicit, explicit_chunked, explicit_threads, make_integrator  # noqa: E402
 
 
@@ -84,5 +83,5 @@ def main():
 
 
 if __name__ == "__main__":
-    with subnormals.flushed(threads=2):  # the arithmetic of a run (``Integrator.run_scope``)
+    with make_integrator("verlet", threads=2).run_scope():  # a threaded run's arithmetic and BLAS
         main()

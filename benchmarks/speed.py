@@ -210,7 +210,7 @@ def partitioned_run(system, scene, steps: int, parts: int, threads: int) -> floa
     before = numba.get_num_threads()
     numba.set_num_threads(threads)
     try:
-        with subnormals.flushed(parts):
+        with integ.run_scope():  # a threaded run's: subnormals flushed, BLAS's spinning workers stopped
             t0 = time.perf_counter()
             run(u, v, a, ps.M, *consts, np.zeros((system.n, system.dim)), steps)
             return time.perf_counter() - t0

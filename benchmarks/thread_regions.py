@@ -18,7 +18,6 @@ import numpy as np
 from numba import prange
 
 from speed import DT, packing  # benchmarks/speed.py, beside this file
-from topopt_gran.solve import subnormals
 from topopt_gran.solve.assembly import System
 from topopt_gran.solve.compiled import loop_factory
 from topopt_gran.solve.integrators import explicit_threads, make_integrator
@@ -72,5 +71,5 @@ def main():
 
 
 if __name__ == "__main__":
-    with subnormals.flushed(threads=2):  # the arithmetic of a run (``Integrator.run_scope``)
+    with make_integrator("verlet", threads=2).run_scope():  # a threaded run's arithmetic and BLAS
         main()
