@@ -3,15 +3,19 @@
 After a threaded call, OpenBLAS's worker threads spin for about 0.1 s before they sleep. A limit to
 one thread (threadpoolctl, what a threaded run set before) does not stop them. A threaded run, or
 a gradient whose worker thread recomputes beside the sweep, that starts in that time shares both
-cores with them. ``integrators.base.blas_on_the_caller`` stops them as such a run begins. Timed here,
-each a minimum and a median over ``--repeat`` interleaved rounds:
+cores with them. ``integrators.base.blas_on_the_caller`` (``scope``) sets OpenBLAS's thread count
+to one, ends its workers, and on the way out gives back only the count. Against it: ``limit``,
+threadpoolctl's limit alone (what a threaded run did before; the gradient's sweep did nothing),
+and ``limit + stop``, the limit and the workers ended (this stop's first form: leaving, the limit
+starts the workers again, and the next run waits for them to end). Timed, each a minimum and a
+median over ``--repeat`` interleaved rounds:
 
 - the bare forward of the 200 x 200 packing with every site filled on 2 threads (``speed.forward``,
-  209 steps): alone, right after a 400 x 400 product (``A @ A``: OpenBLAS's threads), and the same
-  with the scope's stop left out (only the limit, as before);
+  209 steps), right after another such run (back to back) and right after a 400 x 400 product
+  (``A @ A``: OpenBLAS's threads);
 - the gradient of issue 18's reference case (``adjoint.py``: ``grad`` after ``f``, the checkpointed
-  history recomputed on the worker thread beside the sweep): alone, after ``f`` and a product, and
-  the same with the stop left out.
+  history recomputed on the worker thread beside the sweep), after ``f`` alone and after ``f`` and
+  a product.
 
     .venv/bin/python benchmarks/blas_workers.py [--repeat 7]
 """
@@ -36,15 +40,30 @@ PRODUCT = np.random.default_rng(0).random((400, 400))
 
 @contextlib.contextmanager
 def limit_only():
-    """The scope as it was before: BLAS limited to one thread, its spinning workers left alone."""
+    """A threaded run's scope before: BLAS limited to one thread, its spinning workers left alone."""
     with base._blas_controller().limit(limits=1, user_api="blas"):
         yield
 
 
 @contextlib.contextmanager
-def without_the_stop():
+def limit_and_stop():
+    """This stop's first form: the limit, and the workers ended (the limit starts them on the way out)."""
+    with limit_only():
+        for _, _, stop in base._openblas_pools():
+            stop()
+        yield
+
+
+SCOPES = {"scope": base.blas_on_the_caller, "limit": limit_only, "limit + stop": limit_and_stop}
+
+
+@contextlib.contextmanager
+def scoped(name: str, sweep_default=None):
+    """Runs with the scope ``name`` in place of ``blas_on_the_caller`` (the sweep's: ``sweep_default``
+    for ``limit``, as before this stop it entered none)."""
     kept = base.blas_on_the_caller, explicit_adjoint.blas_on_the_caller
-    base.blas_on_the_caller = explicit_adjoint.blas_on_the_caller = limit_only
+    base.blas_on_the_caller = SCOPES[name]
+    explicit_adjoint.blas_on_the_caller = sweep_default if (name == "limit" and sweep_default) else SCOPES[name]
     try:
         yield
     finally:
@@ -56,17 +75,19 @@ def threaded_jobs():
     system = speed.System(pk.scene)
     steps = max(20, int(5e7 / speed.n_contacts(system)))
 
-    def run(after_product: bool, stop: bool):
+    def run(scope: str, after_product: bool):
         def job():
-            if after_product:
-                PRODUCT @ PRODUCT
-            with contextlib.nullcontext() if stop else without_the_stop():
+            with scoped(scope):
+                if after_product:
+                    PRODUCT @ PRODUCT
+                else:
+                    speed.forward(system, pk.scene, steps, threads=2)  # the run before, back to back
                 return speed.forward(system, pk.scene, steps, threads=2)
         return job
 
-    run(False, True)()
-    return {"alone": run(False, True), "after a product": run(True, True),
-            "after a product, no stop": run(True, False)}
+    speed.forward(system, pk.scene, steps, threads=2)
+    return {f"{scope}, {case}": run(scope, case == "after a product")
+            for case in ("back to back", "after a product") for scope in SCOPES}
 
 
 def gradient_jobs():
@@ -76,21 +97,21 @@ def gradient_jobs():
     warm.grad(warm.x0)
     count = [0]
 
-    def run(after_product: bool, stop: bool):
+    def run(scope: str, after_product: bool):
         def job():
             count[0] += 1
             x = (0.98 - 0.002 * count[0]) * rp.x0  # a new design each time: nothing cached
-            rp.f(x)
-            if after_product:
-                PRODUCT @ PRODUCT
-            with contextlib.nullcontext() if stop else without_the_stop():
+            with scoped(scope, sweep_default=contextlib.nullcontext):
+                rp.f(x)
+                if after_product:
+                    PRODUCT @ PRODUCT
                 t0 = time.perf_counter()
                 rp.grad(x)
                 return time.perf_counter() - t0
         return job
 
-    return {"alone": run(False, True), "after a product": run(True, True),
-            "after a product, no stop": run(True, False)}
+    return {f"{scope}, {case}": run(scope, case == "after a product")
+            for case in ("after f", "after a product") for scope in ("scope", "limit")}
 
 
 def timed(jobs: dict, repeat: int) -> dict:
@@ -107,13 +128,14 @@ def main():
     args = ap.parse_args()
     print(f"a run on both cores after a threaded BLAS call; minimum and median of {args.repeat} rounds "
           f"({speed.cpu_model()}; load average {os.getloadavg()[0]:.2f})")
-    for title, jobs in (("200x200 all, bare forward on 2 threads, s", threaded_jobs()),
-                        ("reference gradient (grad after f, worker beside the sweep), s", gradient_jobs())):
+    for title, jobs, base_case in (("200x200 all, bare forward on 2 threads, s", threaded_jobs(), "scope, back to back"),
+                                   ("reference gradient (grad after f, worker beside the sweep), s", gradient_jobs(),
+                                    "scope, after f")):
         times = timed(jobs, args.repeat)
-        alone = min(times["alone"])
+        ref = min(times[base_case])
         print(title)
         for name, t in times.items():
-            print(f"  {name:26s} min {min(t):.4f}  median {np.median(t):.4f}  min / alone {min(t) / alone:.2f}")
+            print(f"  {name:32s} min {min(t):.4f}  median {np.median(t):.4f}  min / {base_case}'s {min(t) / ref:.2f}")
 
 
 if __name__ == "__main__":

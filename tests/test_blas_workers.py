@@ -46,10 +46,25 @@ def test_the_scope_stops_openblas_workers_limits_blas_to_one_thread_and_gives_bo
         a, product = _wake_openblas_workers()  # BLAS works in the scope, on the caller
         np.testing.assert_allclose(product, np.einsum("ij,jk->ik", a, a), rtol=1e-12)
         assert _os_threads() < awake  # one thread: no worker started again
+        inside = _os_threads()
     assert _openblas_threads() == before
-    a, product = _wake_openblas_workers()  # after the scope OpenBLAS starts its workers again
+    assert _os_threads() == inside  # leaving starts no worker: none spins after the scope
+    a, product = _wake_openblas_workers()  # the next threaded call starts them again
     np.testing.assert_allclose(product, np.einsum("ij,jk->ik", a, a), rtol=1e-12)
     assert _os_threads() >= awake
+
+
+@needs_workers
+def test_scopes_back_to_back_start_no_worker_between_them():
+    """Leaving gives the thread count back without starting OpenBLAS's workers (threadpoolctl's limit
+    would), so a second threaded run does not wait for workers to end."""
+    _wake_openblas_workers()
+    with base.blas_on_the_caller():
+        quiet = _os_threads()
+    for _ in range(3):
+        assert _os_threads() == quiet
+        with base.blas_on_the_caller():
+            assert _os_threads() == quiet
 
 
 def test_the_scope_is_harmless_with_no_worker_running():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import functools
 import math
 from dataclasses import dataclass
@@ -111,24 +112,49 @@ def _blas_controller():
     return ThreadpoolController()
 
 
+@functools.lru_cache(maxsize=1)
+def _openblas_pools() -> tuple:
+    """``(library, thread count, stop)`` of each loaded pthreads OpenBLAS (numpy's and scipy's
+    copies): its ``blas_cpu_number`` (what ``openblas_set_num_threads`` sets) and ``blas_thread_shutdown_`` (its
+    fork handler, which ends the worker threads; OpenBLAS starts them again at its next threaded
+    call). A library that does not export both is left to threadpoolctl's limit."""
+    pools = []
+    for lib in _blas_controller().lib_controllers:
+        if lib.internal_api != "openblas" or getattr(lib, "threading_layer", None) != "pthreads":
+            continue
+        try:
+            pools.append((lib, ctypes.c_int.in_dll(lib.dynlib, "blas_cpu_number"), lib.dynlib.blas_thread_shutdown_))
+        except (AttributeError, ValueError):
+            continue
+    return tuple(pools)
+
+
 @contextlib.contextmanager
 def blas_on_the_caller():
     """BLAS on the calling thread alone while several threads of ours compute (a threaded run, the
-    adjoint's worker thread beside its sweep): limited to one thread, and OpenBLAS's idle workers
-    stopped first. After a threaded call those workers spin for about 0.1 s before they sleep, and
-    a limit does not stop them. A run on both cores that starts in that time shares them: a threaded
+    adjoint's worker thread beside its sweep), and OpenBLAS's idle workers stopped. After a threaded
+    call those workers spin for about 0.1 s before they sleep, and a thread limit does not stop
+    them. A run on both cores that starts in that time shares the cores with them: a threaded
     200 x 200 run right after a 400 x 400 product took nearly twice its time, and a gradient's sweep
-    10 % more (``benchmarks/blas_workers.py``). OpenBLAS's fork handler ``blas_thread_shutdown_``
-    ends the workers (numpy's and scipy's copies, pthreads builds); OpenBLAS starts them again at
-    its next threaded call, after the scope. No other thread of the process may be inside BLAS as
-    the scope begins."""
-    controller = _blas_controller()
-    with controller.limit(limits=1, user_api="blas"):
-        for lib in controller.lib_controllers:
-            stop = getattr(getattr(lib, "dynlib", None), "blas_thread_shutdown_", None)
-            if lib.internal_api == "openblas" and getattr(lib, "threading_layer", None) == "pthreads" and stop:
-                stop()
-        yield
+    10 % more (``benchmarks/blas_workers.py``). OpenBLAS's thread count is set to one and its
+    workers ended; on the way out only the count is given back, so that no worker starts (and
+    spins) until BLAS runs threaded again: threadpoolctl's limit would start them at once, and the
+    next threaded run would wait for them to end (runs back to back then took 10-20 ms longer). Other BLAS
+    libraries get threadpoolctl's limit. No other thread of the process may be inside BLAS as the
+    scope begins."""
+    controller, pools = _blas_controller(), _openblas_pools()
+    mine = {id(lib) for lib, _, _ in pools}
+    others = {lib.prefix: 1 for lib in controller.lib_controllers if lib.user_api == "blas" and id(lib) not in mine}
+    kept = [count.value for _, count, _ in pools]
+    with controller.limit(limits=others) if others else contextlib.nullcontext():
+        for _, count, stop in pools:
+            count.value = 1  # first: no call in the scope starts the workers again
+            stop()
+        try:
+            yield
+        finally:
+            for (_, count, _), n in zip(pools, kept):
+                count.value = n
 
 
 def check_threads(threads, name: str = "threads=") -> int:
