@@ -12,8 +12,8 @@ contiguous vector instructions and no gather: per tile of 64 contacts, the force
 then one pass subtracts them from the ``j`` ends and one adds them to the ``i`` ends. The first
 pass is the end that comes first in the scalar order, so the run's sums are those of the loops'
 scalar kernel on the sorted contacts, bit for bit (checked on one force pass). Two forms: ``runs``
-adds every tile; ``skip`` leaves out a tile none of whose contacts is compressed (its forces are
-zeros; the scalar kernel's branch does the same per contact). The wall contacts stay a scalar
+adds every tile; ``skip`` leaves out the two passes of a tile none of whose contacts is compressed
+(its forces, computed, are zeros; the scalar kernel's branch skips them per contact). The wall contacts stay a scalar
 loop (few; two walls can share a corner particle). The dof pass is the loops'
 (``explicit._verlet_end_start``'s expressions) over the two halves of the state.
 
@@ -52,7 +52,7 @@ TILE = 64
 def _runs_force(u0, u1, runs, ex, ey, d0, A, f0, f1, skip_open):
     """The sphere contacts' forces added to ``(f0, f1)``, run by run (``runs``: first and end
     contact, first ``i``, first ``j``, unsigned), each tile vectorised; ``skip_open``: a tile
-    with no compressed contact adds nothing (its zeros are not added)."""
+    with no compressed contact is not added (its forces are zeros)."""
     bx = carray(_stack_doubles(64), (64,))
     by = carray(_stack_doubles(64), (64,))
     for r in range(runs.shape[0]):
@@ -231,7 +231,7 @@ def main():
               f"{r['skip us']:8.2f} {r['ours updates/s']:10.3g} {r['runs updates/s']:10.3g} "
               f"{r['skip updates/s']:10.3g} {r['ours us'] / r['runs us']:6.2f} {r['ours us'] / r['skip us']:6.2f} "
               f"{r['n runs']:5d} {r['mean run']:8.1f} {r['end difference']:8.1e} {str(r['same bits']):>9}")
-    print("runs: every tile's forces added; skip: a tile with no compressed contact skipped after its gaps; "
+    print("runs: every tile's forces added; skip: a tile with no compressed contact not added (its forces are zero); "
           "x: ours / theirs (> 1: faster than ours); same bits: one force pass of each against the scalar kernel "
           "on the sorted contacts; end diff: the largest difference of their end displacements from ours over "
           "the largest displacement")
