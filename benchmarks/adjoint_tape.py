@@ -44,7 +44,7 @@ from topopt_gran.elements.hertz_sphere import _lin_adjoint_acc_2d  # noqa: E402
 from topopt_gran.elements.hertz_wall import _wall_adjoint_acc_2d  # noqa: E402
 from topopt_gran.solve import subnormals  # noqa: E402
 from topopt_gran.solve.integrators import explicit, make_integrator  # noqa: E402
-from topopt_gran.solve.integrators.explicit import verlet_constants  # noqa: E402
+from topopt_gran.solve.integrators.explicit import _verlet_end, _verlet_predict, verlet_constants  # noqa: E402
 
 
 # --- the tape: the forces of the loops' 2-D kernels, each compressed contact written down ---------
@@ -93,24 +93,12 @@ def _taped_segment(u, v, a, M_inf, c_a, c_v0, c_v1, dt, steps, sphere, wall, tap
     wk, ws, wq, wptr = wtape
     nodes, e, d0, A = sphere
     wn, nn, wd, wA = wall
-    for i in range(n_dof):
-        u[i] = (u[i] + dt * v[i]) + c_a * a[i]
-        v[i] = v[i] + c_v0 * a[i]
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     ptr[0] = wptr[0] = 0
     for r in range(steps):
         ptr[r + 1] = _sphere_taped(U, nodes, e, d0, A, out, tk, ts, tq, ptr[r])
         wptr[r + 1] = _wall_taped(U, wn, nn, wd, wA, out, wk, ws, wq, wptr[r])
-        if r == steps - 1:
-            for i in range(n_dof):
-                a[i] = -f[i] / M_inf[i]
-                v[i] = v[i] + c_v1 * a[i]
-        else:
-            for i in range(np.uint64(n_dof)):
-                ai = -f[i] / M_inf[i]
-                vi = v[i] + c_v1 * ai
-                u[i] = (u[i] + dt * vi) + c_a * ai
-                v[i] = vi + c_v0 * ai
-                f[i] = 0.0
+        _verlet_end(r == steps - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
 
 
 # --- the sweep's kernels ---------------------------------------------------------------------------

@@ -43,7 +43,7 @@ from by_particle import _stack_doubles  # noqa: E402  (a stack tile that LLVM kn
 from topopt_gran.elements.hertz_sphere import _lin_add_force_2d  # noqa: E402
 from topopt_gran.solve import subnormals  # noqa: E402
 from topopt_gran.solve.integrators import make_integrator  # noqa: E402
-from topopt_gran.solve.integrators.explicit import verlet_constants  # noqa: E402
+from topopt_gran.solve.integrators.explicit import _verlet_end, _verlet_predict, verlet_constants  # noqa: E402
 
 TILE = 64
 
@@ -111,22 +111,10 @@ def _force(u, f, n, skip_open, runs, ex, ey, d0, A, wi, nx, ny, wd, wA):
 def _verlet(u, v, a, M_inf, c_a, c_v0, c_v1, dt, steps, n, skip_open, *data):
     """``explicit.verlet_bare``'s steps on the structure-of-arrays state (``u = [x..., y...]``)."""
     f = np.zeros_like(u)
-    for i in range(u.shape[0]):  # _verlet_predict
-        u[i] = (u[i] + dt * v[i]) + c_a * a[i]
-        v[i] = v[i] + c_v0 * a[i]
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(steps):
         _force(u, f, n, skip_open, *data)
-        if r == steps - 1:
-            for i in range(u.shape[0]):
-                a[i] = -f[i] / M_inf[i]
-                v[i] = v[i] + c_v1 * a[i]
-        else:
-            for i in range(np.uint64(u.shape[0])):
-                ai = -f[i] / M_inf[i]
-                vi = v[i] + c_v1 * ai
-                u[i] = (u[i] + dt * vi) + c_a * ai
-                v[i] = vi + c_v0 * ai
-                f[i] = 0.0
+        _verlet_end(r == steps - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
 
 
 def direction_runs(nodes: np.ndarray):

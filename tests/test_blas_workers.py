@@ -7,6 +7,7 @@ import contextlib
 import os
 import threading
 
+import numba
 import numpy as np
 import pytest
 from threadpoolctl import threadpool_info
@@ -24,8 +25,8 @@ def _os_threads() -> int:
     return len(os.listdir("/proc/self/task"))
 
 
-def _wake_openblas_workers() -> np.ndarray:
-    """A product large enough that OpenBLAS runs it on its threads (its workers then spin)."""
+def _wake_openblas_workers() -> tuple[np.ndarray, np.ndarray]:
+    """``(a, a @ a)``, a product large enough that OpenBLAS runs it on its threads (its workers then spin)."""
     a = np.random.default_rng(0).random((400, 400))
     return a, a @ a
 
@@ -89,6 +90,7 @@ def entered(monkeypatch):
     return count
 
 
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba sees one CPU: no threaded run")
 def test_a_threaded_run_enters_the_scope_and_a_serial_one_does_not(entered):
     with make_integrator("verlet").run_scope():
         pass
