@@ -219,7 +219,10 @@ def test_the_threaded_loops_are_cached_module_files(tmp_path, monkeypatch):
     source = files[0].read_text()
     assert "_jit = njit(parallel=True, error_model='numpy', cache=True)" in source
     assert "@_jit\ndef verlet_threads_bare(" in source and "@_serial\ndef part_end(" in source
-    assert "        part_end(t, U, out, bounds, u, v, a, M_inf, c_a, c_v0, c_v1, dt, more)" in source
+    # each part's work is a serial function of its own, called from the parallel loop
+    assert "@_serial\ndef part_0(" in source and "@_serial\ndef part_1(" in source
+    assert "    part_end(1, U, out, bounds, u, v, a, M_inf, c_a, c_v0, c_v1, dt, more)" in source
+    assert "            part_1(U, " in source
     if not os.environ.get("NUMBA_CACHE_DIR"):  # numba's index beside it
         assert list((tmp_path / "__pycache__").glob(f"{files[0].stem}.verlet_threads_bare-*.nbi"))
 

@@ -214,22 +214,46 @@ def _parts_source(kernels: "PartitionedKernels", then=None) -> str:
     thread ``t`` (``prange``) with its data ``datas[t][i]``; ``energies[t]``: part ``t``'s potential
     energy. The data arrays are unpacked by literal indices before the loop: a parallel loop takes
     arrays and scalars, not tuples of them. ``then``: a template ``part_end(t, U, out, *extra)``
-    that each thread runs right after its part (its own dofs, while they are in its cache)."""
+    that each thread runs right after its part (its own dofs, while they are in its cache); the
+    loop that passes it (the bare one) reads no energy, so its parts sum none (``energies`` is left
+    unwritten), as ``force_without_energy``. Each part's work is a serial function of its own
+    (``_part_functions``)."""
     extra = list(inspect.signature(then).parameters)[3:] if then is not None else []
-    lines = ["@_jit", f"def force_parts({', '.join(['U', 'datas', 'out', 'energies', *extra])}):"]
+    bodies = []
     for t, part in enumerate(kernels.arity):
-        for i, n in enumerate(part):
-            lines += [f"    d_{t}_{i}_{k} = datas[{t}][{i}][{k}]" for k in range(n)]
-    lines += [f"    for t in prange({len(kernels.parts)}):", "        total = 0.0"]
-    for t, part in enumerate(kernels.arity):
-        lines.append(f"        {'if' if t == 0 else 'elif'} t == {t}:")
-        for i, n in enumerate(part):
-            args = ", ".join(f"d_{t}_{i}_{k}" for k in range(n))
-            lines.append(f"            total += part_kernel_{t}_{i}(U, {args}, out)")
-    lines.append("        energies[t] = total")
-    if then is not None:
-        lines.append(f"        {then.__name__}({', '.join(['t', 'U', 'out', *extra])})")
-    return "\n".join(lines)
+        calls = [f"part_kernel_{t}_{i}(U, {', '.join(f'd_{t}_{i}_{k}' for k in range(n))}, out)"
+                 for i, n in enumerate(part)]
+        if then is None:
+            bodies.append(["total = 0.0", *(f"total += {c}" for c in calls), "return total"])
+        else:
+            bodies.append([*calls, f"{then.__name__}({', '.join([str(t), 'U', 'out', *extra])})", "return 0.0"])
+    params = [[f"d_{t}_{i}_{k}" for i, n in enumerate(part) for k in range(n)] for t, part in enumerate(kernels.arity)]
+    unpack = [f"    d_{t}_{i}_{k} = datas[{t}][{i}][{k}]" for t, part in enumerate(kernels.arity)
+              for i, n in enumerate(part) for k in range(n)]
+    store = "energies[t] = " if then is None else ""
+    return _part_functions("part", params, bodies, extra, store,
+                           f"force_parts({', '.join(['U', 'datas', 'out', 'energies', *extra])})", unpack)
+
+
+def _part_functions(name: str, params: list, bodies: list, extra: list, store: str, signature: str,
+                    unpack: list) -> str:
+    """Serial functions ``<name>_t(U, *params[t], out, *extra)`` with the lines ``bodies[t]``, and
+    the parallel ``signature`` that unpacks its arrays (``unpack``) and calls part ``t``'s on
+    thread ``t`` (``prange``), its result stored by ``store``. The parts' work is kept out of the
+    parallel loop's body: numba compiles that body into a function of its own, where the same
+    force pass and dof ranges ran 6-9 % slower than in a serial function (one thread, the same
+    bits; docs/solvers.md, "The parts' work in functions of their own")."""
+    out = []
+    for t, (mine, body) in enumerate(zip(params, bodies)):
+        out.append("\n".join(["@_serial", f"def {name}_{t}({', '.join(['U', *mine, 'out', *extra])}):",
+                              *(f"    {line}" for line in body)]))
+    lines = ["@_jit", f"def {signature}:", *unpack, f"    for t in prange({len(params)}):"]
+    for t, mine in enumerate(params):
+        lines += [f"        {'if' if t == 0 else 'elif'} t == {t}:",
+                  f"            {store}{name}_{t}({', '.join(['U', *mine, 'out', *extra])})"]
+    lines.append("    return 0.0")
+    out.append("\n".join(lines))
+    return "\n\n\n".join(out)
 
 
 #: ``force(U, datas, out)`` of a partitioned module, ``datas = (rest, parts, energies)``: the rest,
@@ -289,21 +313,22 @@ def _chunk_loops(t, sliced_groups, kernel, then_call: str, indent: str) -> list[
 def _parts_chunks_source(kernels: PartitionedChunkedKernels, then) -> str:
     """``force_parts_chunked(U, datas, offsets, ptrs, runss, out, *extra)``: thread ``t`` (``prange``)
     runs its part's chunks in order, each followed by ``then(q, U, out, ptrs[t], runss[t], *extra)``
-    (``_chunks_source``'s, on the part's own schedule); the arrays are unpacked before the loop,
-    as in ``_parts_source``. No energies."""
+    (``_chunks_source``'s, on the part's own schedule), in a serial function of its own
+    (``_part_functions``); the arrays are unpacked before the loop, as in ``_parts_source``. No
+    energies."""
     after = list(inspect.signature(then).parameters)[5:]
-    lines = ["@_jit", f"def force_parts_chunked({', '.join(['U', 'datas', 'offsets', 'ptrs', 'runss', 'out', *after])}):"]
+    params, bodies, unpack = [], [], []
     for t, part in enumerate(kernels.sliced):
-        lines += [f"    p_{t} = ptrs[{t}]", f"    r_{t} = runss[{t}]"]
-        lines += _unpack_chunks(t, part, f"datas[{t}]", f"offsets[{t}]", "    ")
-    lines.append(f"    for t in prange({len(kernels.parts)}):")
-    for t, part in enumerate(kernels.sliced):
-        lines.append(f"        {'if' if t == 0 else 'elif'} t == {t}:")
-        lines += _chunk_loops(t, part, lambda i, t=t: f"part_kernel_{t}_{i}",
-                              f"{then.__name__}({', '.join(['q', 'U', 'out', f'p_{t}', f'r_{t}', *after])})",
-                              "            ")
-    lines.append("    return 0.0")
-    return "\n".join(lines)
+        params.append([f"p_{t}", f"r_{t}", *(n for i, sliced in enumerate(part)
+                                             for n in (f"o_{t}_{i}", *(f"d_{t}_{i}_{k}" for k in range(len(sliced)))))])
+        unpack += [f"    p_{t} = ptrs[{t}]", f"    r_{t} = runss[{t}]",
+                   *_unpack_chunks(t, part, f"datas[{t}]", f"offsets[{t}]", "    ")]
+        loops = _chunk_loops(t, part, lambda i, t=t: f"part_kernel_{t}_{i}",
+                             f"{then.__name__}({', '.join(['q', 'U', 'out', f'p_{t}', f'r_{t}', *after])})", "")
+        bodies.append(loops)
+    return _part_functions("part_chunks", params, bodies, after, "",
+                           f"force_parts_chunked({', '.join(['U', 'datas', 'offsets', 'ptrs', 'runss', 'out', *after])})",
+                           unpack)
 
 
 def _body(kernels, templates: tuple) -> str:
