@@ -10,7 +10,9 @@ parts sum no energy. This script generates both forms for the same partitioned s
 one with the generators as they were, written out below) and times them on one and on two
 threads, interleaved with the serial loop a one-thread run uses (``explicit_chunked``'s, in chunks,
 on these sizes). Every form steps the same states bit for bit (checked). Minimum of
-``--rounds`` rounds, us per step:
+``--rounds`` rounds, us per step. Then the state's renumbering into the partition's order and
+back, which every threaded run pays once: numpy's fancy indexing (the form before stop 35) against
+``explicit_threads``' compiled, threaded copies, in ms:
 
     .venv/bin/python benchmarks/part_functions.py [--sizes 200] [--kinds none,all] [--steps 400] [--rounds 7]
 """
@@ -141,6 +143,32 @@ def measure(n: int, kind: str, steps: int, rounds: int) -> None:
         print(f"  {name:<14} {threads} thread{'s' if threads > 1 else ' '} {us:8.2f} us/step   serial loop / this {ref / us:5.3f}")
     for threads in (1, 2):
         print(f"  in the body / own functions on {threads}: {best['in the body', threads] / best['own functions', threads]:.3f}")
+    renumbering(ps, s, rounds)
+
+
+def renumbering(ps, s, rounds: int) -> None:
+    """Milliseconds of the state's copy into the partition's numbering and back, both ways."""
+    def with_numpy():
+        u, v, a = s.u[ps.dofs], s.v[ps.dofs], s.a[ps.dofs]
+        back = [np.empty_like(x) for x in (u, v, a)]
+        for x, y in zip(back, (u, v, a)):
+            x[ps.dofs] = y
+        return back
+
+    def compiled_copies():
+        renumbered = explicit_threads._renumbered(ps, s)
+        st = explicit_threads._state(ps, 0.0, *renumbered)
+        return st.u, st.v, st.a
+
+    best = {}
+    for _ in range(rounds):
+        for name, job in (("numpy", with_numpy), ("compiled", compiled_copies)):
+            t0 = time.perf_counter()
+            back = job()
+            best[name] = min(best.get(name, np.inf), (time.perf_counter() - t0) * 1e3)
+            assert all(np.array_equal(x, y) for x, y in zip(back, (s.u, s.v, s.a)))
+    print(f"  renumbering there and back, ms: numpy {best['numpy']:.3f}, compiled {best['compiled']:.3f} "
+          f"({numba.get_num_threads()} threads), numpy / compiled {best['numpy'] / best['compiled']:.2f}")
 
 
 def main():

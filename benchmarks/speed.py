@@ -38,7 +38,8 @@ the `dispersion` scene with every site on). Per scene, in one run:
   integrators/explicit_threads.py) against the default one-thread run: the speed-up (goal >= 1.7
   at 200 x 200 with 2); and ``scaling``, the same partitioned loop on N threads against itself
   on one (what the second core adds, without the vectorised dof pass the threaded loop also has);
-- the rate at each size relative to the smallest (goal >= 90 % at 200 x 200).
+- the rate at each size relative to the smallest (goal >= 90 % at 200 x 200), in contact updates/s
+  and in particle-steps/s, the unit issue 18 measured the rate's fall in (``RATES``).
 
 Then cold vs warm for the first transient in a new process (20 x 20, all sites; the subprocess
 jobs of ``benchmarks/cold_start.py``). Every time is the minimum over ``--repeat`` rounds of the
@@ -436,13 +437,21 @@ def _layer() -> str:
         return "none used"
 
 
+#: the rates the size goal is checked in: contact updates/s, and particle-steps/s, the unit issue 18
+#: measured the rate's fall in ("95 / 72 M particle-steps/s ... rate falls 25 % at 200 x 200").
+#: They differ by the walls' share: 840 contacts for 401 bodies on 20 x 20, 80,400 for 40,001 on
+#: 200 x 200 with no intruder, so a contact rate that holds per body reads 4 % lower at 200 x 200.
+RATES = (("updates/s", "contact updates/s"), ("particle-steps/s", "particle-steps/s"))
+
+
 def _rate_kept(rows):
     for kind in sorted({r["kind"] for r in rows}):
         mine = [r for r in rows if r["kind"] == kind]
         if len(mine) > 1:
             first = mine[0]
-            kept = ", ".join(f"{r['n']}x{r['n']} {r['updates/s'] / first['updates/s']:.0%}" for r in mine[1:])
-            print(f"rate ({kind}) relative to {first['n']}x{first['n']}: {kept}")
+            for key, unit in RATES:
+                kept = ", ".join(f"{r['n']}x{r['n']} {r[key] / first[key]:.0%}" for r in mine[1:])
+                print(f"rate ({kind}, {unit}) relative to {first['n']}x{first['n']}: {kept}")
 
 
 def _goals(rows, args):
@@ -463,8 +472,9 @@ def _goals(rows, args):
     for kind in sorted({r["kind"] for r in rows}):
         mine = [r for r in rows if r["kind"] == kind]
         if len(mine) > 1:
-            checks.append((f"rate at {mine[-1]['n']}x{mine[-1]['n']} >= 90 % of {mine[0]['n']}x{mine[0]['n']} "
-                           f"({kind})", mine[-1]["updates/s"] / mine[0]["updates/s"], GOALS["rate kept"], True))
+            checks += [(f"rate at {mine[-1]['n']}x{mine[-1]['n']} >= 90 % of {mine[0]['n']}x{mine[0]['n']} "
+                        f"({kind}, {unit})", mine[-1][key] / mine[0][key], GOALS["rate kept"], True)
+                       for key, unit in RATES]
     largest = max(r["n"] for r in rows)
     if all("threads" in r for r in rows):
         checks.append((f"{largest}x{largest} on {args.threads} threads >= 1.7x one core",

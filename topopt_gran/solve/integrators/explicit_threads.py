@@ -176,17 +176,41 @@ def _threaded(threads: int, run):
         numba.set_num_threads(before)
 
 
+@njit(parallel=True, cache=True)
+def _gathered(u, v, a, dofs):
+    """``u[dofs], v[dofs], a[dofs]``, new arrays, filled on numba's threads."""
+    n = dofs.shape[0]
+    U, V, A = np.empty(n), np.empty(n), np.empty(n)
+    for k in prange(n):
+        U[k] = u[dofs[k]]
+        V[k] = v[dofs[k]]
+        A[k] = a[dofs[k]]
+    return U, V, A
+
+
+@njit(parallel=True, cache=True)
+def _scattered(U, V, A, dofs):
+    """The arrays ``u, v, a`` with ``u[dofs] = U`` (and so on), new, filled on numba's threads
+    (``dofs`` is a permutation: no two threads write one place)."""
+    n = dofs.shape[0]
+    u, v, a = np.empty(n), np.empty(n), np.empty(n)
+    for k in prange(n):
+        u[dofs[k]] = U[k]
+        v[dofs[k]] = V[k]
+        a[dofs[k]] = A[k]
+    return u, v, a
+
+
 def _renumbered(ps, s: State):
-    """``s``'s ``u, v, a`` in the partition's numbering (copies the loops step in place)."""
-    return s.u[ps.dofs], s.v[ps.dofs], s.a[ps.dofs]
+    """``s``'s ``u, v, a`` in the partition's numbering (copies the loops step in place). Compiled
+    and threaded: numpy's fancy indexing there and back took 2.2 ms a run on 200 x 200 with every
+    site, 4 % of a 200-step threaded run (docs/solvers.md, "The parts' work in functions of their own")."""
+    return _gathered(s.u, s.v, s.a, ps.dofs)
 
 
 def _state(ps, t: float, u, v, a) -> State:
     """The state of renumbered ``u, v, a`` at time ``t``, in the system's numbering."""
-    back = [np.empty_like(x) for x in (u, v, a)]
-    for x, y in zip(back, (u, v, a)):
-        x[ps.dofs] = y
-    return State(t, *back)
+    return State(t, *_scattered(u, v, a, ps.dofs))
 
 
 def _run_rows(integ, system, s: State, dt: float, n: int, buffers, n0: int, call):
