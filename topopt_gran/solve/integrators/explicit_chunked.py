@@ -36,8 +36,9 @@ from topopt_gran.solve.integrators.explicit import (_bare, _ended_kinetic, _shar
 CHUNK = 4096
 #: elements a thread's part must exceed for the threaded loop to cut it into chunks: each thread's
 #: part is a slab whose state stays in its core's cache longer, and below this the chunks' dof
-#: ranges cost more than they save (``benchmarks/chunked.py --threads 2``: 0.90-0.96x at 100 x 100,
-#: 1.02x at 200 x 200 with no intruder, 40,200 a part; 1.11x with every site filled, 119,400)
+#: ranges cost more than they save (``benchmarks/chunked.py --threads 2``, stop 35, the parts' work in
+#: functions of their own: 0.83-0.97x at 100 x 100, 0.96x at 200 x 200 with no intruder, 40,200 a
+#: part; 1.02x with every site filled, 119,400; stop 32, before it: 0.90-0.96x, 1.02x and 1.11x)
 PART_CHUNKING = 16 * CHUNK
 
 

@@ -203,8 +203,8 @@ def _scattered(U, V, A, dofs):
 
 def _renumbered(ps, s: State):
     """``s``'s ``u, v, a`` in the partition's numbering (copies the loops step in place). Compiled
-    and threaded: numpy's fancy indexing there and back took 2.2 ms a run on 200 x 200 with every
-    site, 4 % of a 200-step threaded run (docs/solvers.md, "The parts' work in functions of their own")."""
+    and threaded: numpy's fancy indexing there and back took 2.3-2.7x as long, 1.1 ms on 200 x 200
+    with every site (``benchmarks/part_functions.py``)."""
     return _gathered(s.u, s.v, s.a, ps.dofs)
 
 
