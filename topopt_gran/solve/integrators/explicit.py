@@ -186,6 +186,15 @@ def verlet_block(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE
     return _finite_rows(U, V, n_rows)
 
 
+def bare_step(Ux, datas, out, last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt):
+    """A step of ``verlet_bare`` after its start: the force, then this step's end and, unless
+    ``last``, the next one's start. A function of its own, which the loop calls: written in the
+    loop's body, the same code ran 1.07-1.11x slower a step (the same bits; docs/solvers.md,
+    "Steps in functions of their own")."""
+    force_without_energy(Ux, datas, out)
+    _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+
+
 def verlet_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, n_steps):
     """``verlet_block``'s arithmetic for ``n_steps`` steps with nothing kept but the last state
     (no rows, no per-step check: NaN/inf persist, so the caller checks the end)."""
@@ -196,8 +205,7 @@ def verlet_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, n_steps):
         return
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_steps):
-        force(Ux, datas, out)
-        _verlet_end(r == n_steps - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+        bare_step(Ux, datas, out, r == n_steps - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
 
 
 def verlet_columns(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
@@ -270,43 +278,71 @@ def _total_kinetic(v, f, M, M_inf, c_v1):
     return 0.5 * total
 
 
+def record_row(r, Ux, v, f, M_inf, c_v1, dofs, mass, edatas, offsets, ebuf, pair_element, pair_item, pair_share, S):
+    """Row r of the values ``S`` of the responses recorded in the loop, at the step's end, before
+    its dofs are stepped: every item's kinetic energy plus its shares of its elements' energies
+    (``energies``, the subsets' element kernels), in the order ``ParticleEnergy.values_block`` adds
+    them. A function of its own, as ``values_step`` (``bare_step``'s reason)."""
+    _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S)
+    energies(Ux, edatas, offsets, ebuf)
+    _shared(r, pair_element, pair_item, pair_share, ebuf, S)
+    return 0
+
+
+def values_step(r, last, u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux, f, dofs, mass, edatas, offsets,
+                ebuf, pair_element, pair_item, pair_share, totals, S):
+    """A step of ``verlet_values`` after its start, with no total energy recorded: the force (its
+    energy sum left out), row r (``record_row``), then the dofs (``bare_step``'s end). A function
+    of its own, which the loop calls, as ``bare_step``; the total energy's code is in another
+    (``values_step_totals``): in the same function, even unused, it cost this step the gain."""
+    force_without_energy(Ux, datas, out)
+    record_row(r, Ux, v, f, M_inf, c_v1, dofs, mass, edatas, offsets, ebuf, pair_element, pair_item, pair_share, S)
+    _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+    return 0
+
+
+def values_step_totals(r, last, u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux, f, dofs, mass, edatas,
+                       offsets, ebuf, pair_element, pair_item, pair_share, totals, S):
+    """``values_step`` with the system's total energy (``_total_kinetic`` plus the force pass's
+    potential energy) written in each of the columns ``totals`` of row r."""
+    pe = force(Ux, datas, out)
+    record_row(r, Ux, v, f, M_inf, c_v1, dofs, mass, edatas, offsets, ebuf, pair_element, pair_item, pair_share, S)
+    energy = _total_kinetic(v, f, M, M_inf, c_v1) + pe
+    for c in range(totals.shape[0]):
+        S[r, totals[c]] = energy
+    _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+    return 0
+
+
 def verlet_values(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
                   pair_element, pair_item, pair_share, totals, S):
     """``verlet_columns`` writing, instead of columns, the values of the responses recorded in the
     loop (``topopt_gran.solve.recording``): row r of ``S`` holds every item's kinetic energy plus
-    its shares of its elements' energies (``energies``, the subsets' element kernels), in the
-    order ``ParticleEnergy.values_block`` adds them, and in each of the columns ``totals`` the
-    system's total energy (``_total_kinetic`` plus the force pass's potential energy). No
-    per-step check (the caller tests the last state, as for ``verlet_columns``)."""
+    its shares of its elements' energies (``record_row``), and in each of the columns ``totals``
+    the system's total energy (``values_step_totals``). No per-step check (the caller tests the
+    last state, as for ``verlet_columns``)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
     n_rows = S.shape[0]
     if n_rows == 0:
         return 0
-    with_totals = totals.shape[0] > 0
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
-    for r in range(n_rows):
-        pe = 0.0
-        if with_totals:
-            pe = force(Ux, datas, out)
-        else:  # no total energy recorded: the force pass's energy sum is left out
-            force_without_energy(Ux, datas, out)
-        _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S)
-        energies(Ux, edatas, offsets, ebuf)
-        _shared(r, pair_element, pair_item, pair_share, ebuf, S)
-        if with_totals:
-            energy = _total_kinetic(v, f, M, M_inf, c_v1) + pe
-            for c in range(totals.shape[0]):
-                S[r, totals[c]] = energy
-        _verlet_end(r == n_rows - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+    if totals.shape[0] > 0:
+        for r in range(n_rows):
+            values_step_totals(r, r == n_rows - 1, u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux, f, dofs,
+                               mass, edatas, offsets, ebuf, pair_element, pair_item, pair_share, totals, S)
+    else:
+        for r in range(n_rows):
+            values_step(r, r == n_rows - 1, u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux, f, dofs, mass,
+                        edatas, offsets, ebuf, pair_element, pair_item, pair_share, totals, S)
     return n_rows
 
 
 block_loop = loop_factory(verlet_block)
-bare_loop = loop_factory(verlet_bare)
+bare_loop = loop_factory(bare_step, verlet_bare)
 columns_loop = loop_factory(verlet_columns)
-values_loop = loop_factory(verlet_values)
+values_loop = loop_factory(record_row, values_step, values_step_totals, verlet_values)
 
 
 def new_block(n_rows: int, ndof: int) -> Block:
