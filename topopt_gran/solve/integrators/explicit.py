@@ -189,7 +189,7 @@ def verlet_block(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE
 def bare_step(Ux, datas, out, last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt):
     """A step of ``verlet_bare`` after its start: the force, then this step's end and, unless
     ``last``, the next one's start. A function of its own, which the loop calls: written in the
-    loop's body, the same code ran 1.07-1.11x slower a step (the same bits; docs/solvers.md,
+    loop's body, the same code ran 1.06-1.12x slower a step (the same bits; docs/solvers.md,
     "Steps in functions of their own")."""
     force_without_energy(Ux, datas, out)
     _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
@@ -286,11 +286,10 @@ def record_row(r, Ux, v, f, M_inf, c_v1, dofs, mass, edatas, offsets, ebuf, pair
     _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S)
     energies(Ux, edatas, offsets, ebuf)
     _shared(r, pair_element, pair_item, pair_share, ebuf, S)
-    return 0
 
 
-def values_step(r, last, u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux, f, dofs, mass, edatas, offsets,
-                ebuf, pair_element, pair_item, pair_share, totals, S):
+def values_step(r, last, u, v, a, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux, f, dofs, mass, edatas, offsets, ebuf,
+                pair_element, pair_item, pair_share, S):
     """A step of ``verlet_values`` after its start, with no total energy recorded: the force (its
     energy sum left out), row r (``record_row``), then the dofs (``bare_step``'s end). A function
     of its own, which the loop calls, as ``bare_step``; the total energy's code is in another
@@ -298,7 +297,6 @@ def values_step(r, last, u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux,
     force_without_energy(Ux, datas, out)
     record_row(r, Ux, v, f, M_inf, c_v1, dofs, mass, edatas, offsets, ebuf, pair_element, pair_item, pair_share, S)
     _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
-    return 0
 
 
 def values_step_totals(r, last, u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux, f, dofs, mass, edatas,
@@ -311,7 +309,6 @@ def values_step_totals(r, last, u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, o
     for c in range(totals.shape[0]):
         S[r, totals[c]] = energy
     _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
-    return 0
 
 
 def verlet_values(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
@@ -334,8 +331,8 @@ def verlet_values(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass
                                mass, edatas, offsets, ebuf, pair_element, pair_item, pair_share, totals, S)
     else:
         for r in range(n_rows):
-            values_step(r, r == n_rows - 1, u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux, f, dofs, mass,
-                        edatas, offsets, ebuf, pair_element, pair_item, pair_share, totals, S)
+            values_step(r, r == n_rows - 1, u, v, a, M_inf, c_a, c_v0, c_v1, dt, datas, out, Ux, f, dofs, mass, edatas,
+                        offsets, ebuf, pair_element, pair_item, pair_share, S)
     return n_rows
 
 
