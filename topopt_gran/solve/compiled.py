@@ -241,7 +241,7 @@ def _part_functions(name: str, params: list, bodies: list, extra: list, store: s
     the parallel ``signature`` that unpacks its arrays (``unpack``) and calls part ``t``'s on
     thread ``t`` (``prange``), its result stored by ``store``. The parts' work is kept out of the
     parallel loop's body: numba compiles that body into a function of its own, where the same
-    force pass and dof ranges ran 6-9 % slower than in a serial function (one thread, the same
+    force pass and dof ranges ran 6-12 % slower than in a serial function (one thread, the same
     bits; docs/solvers.md, "The parts' work in functions of their own")."""
     out = []
     for t, (mine, body) in enumerate(zip(params, bodies)):

@@ -189,7 +189,7 @@ def verlet_block(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, U, V, A, PE
 def bare_step(Ux, datas, out, last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt):
     """A step of ``verlet_bare`` after its start: the force, then this step's end and, unless
     ``last``, the next one's start. A function of its own, which the loop calls: written in the
-    loop's body, the same code ran 1.06-1.12x slower a step (the same bits; docs/solvers.md,
+    loop's body, the same code ran 1.06-1.14x slower a step (the same bits; docs/solvers.md,
     "Steps in functions of their own")."""
     force_without_energy(Ux, datas, out)
     _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
