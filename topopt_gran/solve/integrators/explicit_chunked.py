@@ -27,9 +27,8 @@ from numba import prange
 
 from topopt_gran.solve.compiled import chunk_parts, chunk_system, loop_factory
 from topopt_gran.solve.integrators import explicit, explicit_threads
-from topopt_gran.solve.integrators.explicit import (_bare, _ended_kinetic, _shared, _verlet_end_range,
-                                                     _verlet_predict, _verlet_predict_dof, step_block,
-                                                     verlet_constants)
+from topopt_gran.solve.integrators.explicit import (_bare, _verlet_end_range, _verlet_predict, _verlet_predict_dof,
+                                                     record_row, step_block, verlet_constants)
 
 #: elements a chunk (the fastest of 1024-16384 on 200 x 200 and 100 x 100, benchmarks/chunked.py);
 #: a scene with at most this many elements steps with the plain bare loop
@@ -100,15 +99,13 @@ def verlet_chunked_values(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, offsets
     for r in range(n_rows):
         more = r < n_rows - 1
         force_chunks(Ux, datas, offsets, out, ptr, runs, u, v, a, M_inf, c_a, c_v0, c_v1, dt, more)
-        _ended_kinetic(r, dofs, mass, v, f, M_inf, c_v1, S)
-        energies(Ux, edatas, eoffsets, ebuf)
-        _shared(r, pair_element, pair_item, pair_share, ebuf, S)
+        record_row(r, Ux, v, f, M_inf, c_v1, dofs, mass, edatas, eoffsets, ebuf, pair_element, pair_item, pair_share, S)
         chunk_end(read_last, Ux, out, ptr, runs, u, v, a, M_inf, c_a, c_v0, c_v1, dt, more)
     return n_rows
 
 
 chunked_loop = loop_factory(chunk_end, verlet_chunked_bare)
-values_loop = loop_factory(chunk_end, verlet_chunked_values)
+values_loop = loop_factory(chunk_end, record_row, verlet_chunked_values)
 threads_chunked_loop = loop_factory(chunk_end, verlet_threads_chunked_bare)
 
 
