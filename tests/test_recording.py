@@ -51,7 +51,7 @@ def _kept(observers):
     for o in observers:
         out.append(o.result())
         if isinstance(o, NestedPNorm):
-            out.append([np.vstack(s) for s in o._s])
+            out.append([o.kept_steps(k) for k in range(len(o.targets))])
     return out
 
 
@@ -217,10 +217,13 @@ def test_a_recording_run_that_blows_up_stops_at_the_column_runs_step_with_its_va
             with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
                 simulate(scene, 4e-2, "verlet", 2e-5, observers=observers, energy_drift=False, stability_check="off")
         messages.append(str(err.value))
-        kept.append([np.vstack(s) for s in observers[0]._s])
+        kept.append([observers[0].kept_steps(k) for k in range(len(observers[0].targets))])
     assert calls, "the first run recorded in the loop"
     assert messages[0] == messages[1] and "at step 1 " not in messages[0]
     assert _same_bits(kept[0], kept[1]) and len(kept[0][0]) > 1
+    from topopt_gran.errors import TopoptGranError
+    with pytest.raises(TopoptGranError, match=r"recorded \d+ of the run's \d+ states"):
+        observers[0].prepare_adjoint()  # its rows after the bad step were never written
 
 
 def test_a_forward_only_response_keeps_no_steps_and_refuses_a_sweep():

@@ -132,7 +132,17 @@ class NestedPNorm(Response):
         if self.ref is None:
             self.ref = self.targets[0].quantity.reference(system)
         self.dt, self.n_steps = dt, n_steps
-        self._s = [[] for _ in self.targets]  # s at every step, for the backward sweep (not if forward_only)
+        # s at every step n = 0 .. n_steps, for the backward sweep (no rows if forward_only), written
+        # in place: one array per target rather than a new one per record, which cost a 20 x 20
+        # `dispersion` run 2-3 % in first touches, and ``prepare_adjoint`` a copy of them all
+        rows = n_steps + 1 if self._keep_steps else 0
+        try:
+            self._s = [np.empty((rows, len(t.quantity))) for t in self.targets]
+        except MemoryError:
+            raise TopoptGranError(f"this response cannot keep the {rows} steps' values of its "
+                                  f"{sum(len(t.quantity) for t in self.targets)} items for an adjoint sweep: "
+                                  "shorten t_end, or call forward_only() on it if no gradient follows") from None
+        self._rows_kept = 0
         self.M = [np.zeros(len(t.quantity)) for t in self.targets]  # running max of s
         self.acc = [np.zeros(len(t.quantity)) for t in self.targets]  # sum w (s/M)^T
 
@@ -150,14 +160,20 @@ class NestedPNorm(Response):
             return (n > 0).astype(float)
         return np.where((n == 0) | (n == self.n_steps), 0.5 * self.dt, self.dt)
 
+    def kept_steps(self, k: int) -> np.ndarray:
+        """The scaled values ``s`` of target k kept so far for an adjoint sweep, one row per step from
+        step 0 (no rows after ``forward_only``)."""
+        return self._s[k][:self._rows_kept]
+
     def record(self, n: int, state):
         w = self.weight(n)
         for k, t in enumerate(self.targets):
             s = t.quantity.values(state) / self.ref
             if self._keep_steps:
-                self._s[k].append(s)
+                self._s[k][n] = s
             if w != 0.0:
                 self._accumulate(k, s, w)
+        self._rows_kept += 1
 
     def record_block(self, blk):
         """``record`` for every row of a block at once (same sums, in another order), the sums
@@ -171,15 +187,14 @@ class NestedPNorm(Response):
     def record_values(self, n0, t, values, block=None):
         w = self.weights(n0, n0 + len(t))
         for k, V in enumerate(values):
-            S = V / self.ref
-            if self._keep_steps:
-                self._s[k].append(S)
+            S = np.divide(V, self.ref, out=self._s[k][n0:n0 + len(t)] if self._keep_steps else None)
             if self._average:  # row by row: the same sums whatever the blocks
                 average_accumulate(S, w, self.acc[k])
             elif block is None or block >= len(t):
                 pnorm_accumulate(S, w, power_exponent(self.T), self.M[k], self.acc[k])
             else:  # the running maximum is factored out per block: keep to the blocks
                 pnorm_accumulate_blocks(S, w, power_exponent(self.T), self.M[k], self.acc[k], block)
+        self._rows_kept += len(t)
 
     def columns(self):
         """The dofs the targets' quantities read, or None if one of them needs whole states."""
@@ -233,10 +248,13 @@ class NestedPNorm(Response):
             raise TopoptGranError("this response was told its runs are forward only (forward_only()) and kept no "
                                   "per-step values for an adjoint sweep: differentiate a fresh response "
                                   "(transient_gradient or ForwardWithHistory)")
+        if self._rows_kept != self.n_steps + 1:
+            raise TopoptGranError(f"this response recorded {self._rows_kept} of the run's {self.n_steps + 1} states "
+                                  "(steps 0 .. n_steps); its adjoint needs every one: differentiate a run "
+                                  "that went to its end")
         self._w = self.weights(0, self.n_steps + 1)[:, None]
-        self._S, self._fac, self._qsafe = [], [], []
+        self._S, self._fac, self._qsafe = self._s, [], []  # (n_steps + 1, m) each
         for k, t in enumerate(self.targets):
-            self._S.append(np.vstack(self._s[k]))  # (n_steps + 1, m): single steps and blocks
             if self._average:
                 self._fac.append(np.ones(len(t.quantity)) / (len(t.quantity) * self._total_weight()))
                 self._qsafe.append(None)
