@@ -8,7 +8,7 @@ energy calls ``values_step_totals``, not timed here), templates compiled into th
 module. The arithmetic is the same, so are the states and values, bit for bit (checked here).
 The old forms are copied below as they were at 83fcfaa; each runs on the same system and start
 as the package's, interleaved over ``--rounds`` rounds, the minimum us a
-step printed. Scenes of more than ``explicit_chunked.CHUNK`` elements step in chunks. There the
+step printed. Scenes of more than ``explicit_chunked.CHUNKED_ABOVE`` elements (``CHUNK`` before stop 36) step in chunks. There the
 package's chunked values loop (``explicit_chunked.verlet_chunked_values``, its step in the loop's
 body) is timed against a copy with its step in a function of its own (``chunked_values_step``,
 written here: it was slower, so the package kept its form), beside the chunked bare loop, whose

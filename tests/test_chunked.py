@@ -95,6 +95,13 @@ def test_the_chunks_data_are_the_groups_data_in_order(name):
                 assert offsets[k, -1] == len(datas[k]) and (np.diff(offsets[k]) > 0).all()
 
 
+def _chunks_of(monkeypatch, elements: int) -> None:
+    """Chunks of ``elements`` for every scene of more than that (the test scenes are far below
+    ``CHUNKED_ABOVE``)."""
+    monkeypatch.setattr(explicit_chunked, "CHUNK", elements)
+    monkeypatch.setattr(explicit_chunked, "CHUNKED_ABOVE", elements)
+
+
 def test_a_large_scene_steps_in_chunks_and_a_small_one_does_not(monkeypatch):
     calls = []
     real = explicit_chunked.chunked_loop
@@ -103,7 +110,7 @@ def test_a_large_scene_steps_in_chunks_and_a_small_one_does_not(monkeypatch):
     n_elements = sum(len(bg.group) for bg in System(scene).groups)
     bare = simulate(scene, STEPS * DT, "verlet", DT, energy_drift=False).final_state
     assert calls == [], "a scene of one chunk steps with the plain loop"
-    monkeypatch.setattr(explicit_chunked, "CHUNK", n_elements // 4)
+    _chunks_of(monkeypatch, n_elements // 4)
     chunked = simulate(scene, STEPS * DT, "verlet", DT, energy_drift=False).final_state
     assert len(calls) >= 1 and calls[0].n_chunks >= 4
     python = simulate(scene, STEPS * DT, "verlet", DT, energy_drift=False,
@@ -145,7 +152,7 @@ def test_a_large_scene_on_threads_steps_each_part_in_chunks(monkeypatch):
     run = dict(integrator_options={"threads": 2}, energy_drift=False)
     plain = simulate(scene, STEPS * DT, "verlet", DT, **run).final_state
     assert calls == []
-    monkeypatch.setattr(explicit_chunked, "PART_CHUNKING", 16)
+    monkeypatch.setattr(explicit_chunked, "CHUNKED_ABOVE", 16)
     chunked = simulate(scene, STEPS * DT, "verlet", DT, **run).final_state
     assert len(calls) == 1
     for field in ("u", "v", "a"):
@@ -156,7 +163,7 @@ def test_a_chunked_run_that_blows_up_stops_at_the_plain_runs_step(monkeypatch):
     scene = filled_packing_2d()
     messages = []
     for chunk in (10**9, 16):
-        monkeypatch.setattr(explicit_chunked, "CHUNK", chunk)
+        _chunks_of(monkeypatch, chunk)
         with pytest.raises(InstabilityError, match="NaN/inf at step") as err:
             simulate(scene, 4e-2, "verlet", 2e-5, energy_drift=False, stability_check="off")
         messages.append(str(err.value))
@@ -241,7 +248,7 @@ def test_a_large_scene_records_in_chunks_unless_a_total_energy_is_recorded(monke
 
     plain = objective(energy_drift=False)
     assert calls == []
-    monkeypatch.setattr(explicit_chunked, "CHUNK", 16)
+    _chunks_of(monkeypatch, 16)
     cut = objective(energy_drift=False)
     assert len(calls) >= 1
     assert plain[0] == cut[0] and _same_bits(plain[1].u, cut[1].u)

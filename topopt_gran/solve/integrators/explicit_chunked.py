@@ -10,11 +10,11 @@ this step's end and the next one's start, ``explicit._verlet_end_start``) while 
 still in the cache. Every force is summed in the serial order and every dof's arithmetic is the
 serial loop's, so the states are the bare loop's bit for bit (tests/test_chunked.py).
 
-Used by ``advance_bare`` when a scene has more than :data:`CHUNK` elements: on smaller ones the
-extra dof ranges (one per row at least) cost more than the cache saves (docs/solvers.md, "The force
-pass in chunks"). On threads (``threads_advance_bare``) each thread's part of the partition
-(``explicit_threads``) is cut so, on its own particles, where a part has more than
-:data:`PART_CHUNKING` elements; the states are then the threaded loop's bit for bit. The
+Used by ``advance_bare`` when a scene has more than :data:`CHUNKED_ABOVE` elements: on smaller ones
+the extra dof ranges (one per row at least) cost more than the cache saves (docs/solvers.md, "The
+force pass in chunks", "When the chunks pay"). On threads (``threads_advance_bare``) each thread's
+part of the partition (``explicit_threads``) is cut so, on its own particles, where a part has more
+than :data:`CHUNKED_ABOVE` elements; the states are then the threaded loop's bit for bit. The
 responses recorded in the loop (``step_values``) step in chunks as well: the particles the
 recording reads are held back until it has read them.
 """
@@ -30,15 +30,18 @@ from topopt_gran.solve.integrators import explicit, explicit_threads
 from topopt_gran.solve.integrators.explicit import (_bare, _verlet_end_range, _verlet_predict, _verlet_predict_dof,
                                                      record_row, step_block, verlet_constants)
 
-#: elements a chunk (the fastest of 1024-16384 on 200 x 200 and 100 x 100, benchmarks/chunked.py);
-#: a scene with at most this many elements steps with the plain bare loop
+#: elements a chunk (the fastest of 1024-16384 on 200 x 200 and 100 x 100, benchmarks/chunked.py)
 CHUNK = 4096
-#: elements a thread's part must exceed for the threaded loop to cut it into chunks: each thread's
-#: part is a slab whose state stays in its core's cache longer, and below this the chunks' dof
-#: ranges cost more than they save (``benchmarks/chunked.py --threads 2``, stop 35, the parts' work in
-#: functions of their own: 0.83-0.97x at 100 x 100, 0.96x at 200 x 200 with no intruder, 40,200 a
-#: part; 1.02x with every site filled, 119,400; stop 32, before it: 0.90-0.96x, 1.02x and 1.11x)
-PART_CHUNKING = 16 * CHUNK
+#: elements a scene (on threads: a thread's part) must exceed to step in chunks; below, the chunks'
+#: dof ranges cost more than the cache saves. One thread, stop 36, against the plain loops with
+#: their steps in functions of their own: the plain bare loop 1.04-1.08x the chunked one on
+#: 50 x 50 and 100 x 100 with no intruder (5,100 and 20,200 elements), 0.985x on 100 x 100 with
+#: every site (59,404), 0.92-0.95x on 200 x 200 (80,400 and 238,804); the recording loop 1.01-1.10x
+#: up to 100 x 100, 0.975-0.994x on 200 x 200 (docs/solvers.md, "When the chunks pay"). Threads,
+#: each part a slab whose state stays in its core's cache longer (``benchmarks/chunked.py
+#: --threads 2``, stop 35: 0.83-0.97x at 100 x 100, 0.96x at 200 x 200 with no intruder, 40,200
+#: a part; 1.02x with every site, 119,400)
+CHUNKED_ABOVE = 16 * CHUNK
 
 
 # --- templates (``topopt_gran.solve.compiled.loop_factory``) ---------------------------------------
@@ -131,10 +134,9 @@ def chunked_parts(system, threads: int, chunk: int):
 
 
 def pays(system, threads: int = 1) -> bool:
-    """Whether a bare run of ``system`` steps in chunks: more elements than one chunk (``CHUNK``),
-    or on threads more than ``PART_CHUNKING`` a thread."""
-    elements = sum(len(bg.group) for bg in system.groups)
-    return elements > CHUNK if threads == 1 else elements / threads > PART_CHUNKING
+    """Whether a run of ``system`` on ``threads`` steps in chunks: more than ``CHUNKED_ABOVE``
+    elements a thread."""
+    return sum(len(bg.group) for bg in system.groups) / threads > CHUNKED_ABOVE
 
 
 def advance_bare(integ, system, s, dt: float, n: int, chunk: int | None = None):
