@@ -40,6 +40,7 @@ import adjoint as reference  # noqa: E402  (the reference case)
 import speed  # noqa: E402
 
 from topopt_gran.adjoint.gradient import ForwardWithHistory  # noqa: E402
+from topopt_gran.elements._hertz import kernel_nodes  # noqa: E402
 from topopt_gran.elements.hertz_sphere import _lin_adjoint_acc_2d  # noqa: E402
 from topopt_gran.elements.hertz_wall import _wall_adjoint_acc_2d  # noqa: E402
 from topopt_gran.solve import subnormals  # noqa: E402
@@ -161,7 +162,10 @@ class Case:
         by = {bg.etype.name: bg for bg in self.system.groups}
         if set(by) != {"hertz_sphere", "hertz_wall"} or self.system.dim != 2:
             raise SystemExit("adjoint_tape: the reference scene's 2-D spheres and walls only")
-        self.sphere = by["hertz_sphere"].etype.compiled(by["hertz_sphere"].group, by["hertz_sphere"].params, self.system.X).data
+        sphere = by["hertz_sphere"]  # the data of the kernels with delta0 (stop 34's, which the tape forms copy)
+        self.sphere = (kernel_nodes(sphere.group.nodes), np.ascontiguousarray(sphere.group.data["e"], dtype=float),
+                       np.ascontiguousarray(sphere.group.data["delta0"], dtype=float),
+                       np.ascontiguousarray(sphere.params[:, 0]))
         self.wall = by["hertz_wall"].etype.compiled(by["hertz_wall"].group, by["hertz_wall"].params, self.system.X).data
         self.tape, self.wtape = _tape(len(self.sphere[0]), self.k), _tape(len(self.wall[0]), self.k)
         self.consts = verlet_constants(self.integ, self.system, self.dt)

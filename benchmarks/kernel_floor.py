@@ -35,6 +35,14 @@ ones (``elements/hertz_wall.py``), on the wall contacts of `speed.py`'s 20 x 20 
 state 3000 steps after the impact: ns a contact from compiled code, the ratio, and whether the
 two give the same bits.
 
+``--overlaps``: the Hertz sphere's kernels for d = 2 with the initial overlaps ``delta0`` in their data
+(all zero) against the ``_touch`` kernels a group with no overlap is given (``hertz_sphere.compiled``:
+one array fewer to load a contact), force and adjoint, on `speed.py`'s packings at the state a run
+of its length ends in: ns a contact from compiled code, the ratio, and whether the two give the same
+bits (the forces and energy; the adjoint's products and design derivatives).
+
+    .venv/bin/python benchmarks/kernel_floor.py --overlaps [--repeat 5]
+
 Every figure is the minimum over ``--repeat`` rounds.
 """
 from __future__ import annotations
@@ -296,13 +304,63 @@ def walls(repeat: int) -> None:
                   f"{t_g / t_w:>6.2f}  {same}")
 
 
+def overlaps(repeat: int) -> None:
+    """``--overlaps``: the sphere kernels with ``delta0`` against the ``_touch`` ones (see the docstring)."""
+    from topopt_gran.elements import hertz_sphere as hs
+    from topopt_gran.elements._hertz import kernel_nodes
+
+    print("Hertz sphere kernels (d = 2) with the initial overlaps (all zero) against the _touch kernels "
+          "without them: ns a contact from compiled code at the state a speed.py run ends in (minimum of the rounds)")
+    print(f"{'scene':>12} {'kernel':>8} {'contacts':>8} {'delta0':>8} {'touch':>8} {'ratio':>6}  same bits")
+    for n, kind in ((20, "none"), (20, "all"), (50, "none"), (50, "all"), (200, "none"), (200, "all")):
+        pk = speed.packing(n, kind)
+        system = speed.System(pk.scene)
+        steps = max(20, int(5e7 / speed.n_contacts(system)))
+        u = speed._simulate(system, pk.scene, steps).final_state.u.reshape(system.n, 2)
+        lam = np.random.default_rng(0).standard_normal(u.shape)
+        bg = next(bg for bg in system.groups if bg.etype.name == "hertz_sphere")
+        touch = bg.etype.compiled(bg.group, bg.params, system.X)
+        if touch.force is not hs._touch_add_force_2d:
+            raise SystemExit(f"{n}x{n} {kind}: the scene has initial overlaps")
+        nodes, e, A = touch.data
+        with_d0 = (kernel_nodes(bg.group.nodes), e, np.ascontiguousarray(bg.group.data["delta0"], dtype=float), A)
+        n_el = len(bg.group)
+        calls = max(5, int(2e7 / n_el))
+
+        def force(kernel, data):
+            out = np.zeros_like(u)
+            pe = _repeat_force(kernel, u, data, out, 1)
+            return (lambda: timed(_repeat_force, kernel, u, data, out, calls)), (pe, out)
+
+        def adjoint(kernel, data):
+            out, g = np.zeros_like(u), np.zeros((n_el, 1))
+            _repeat_adjoint(kernel, u, data, lam, out, g, 1)
+            return (lambda: timed(_repeat_adjoint, kernel, u, data, lam, np.zeros_like(u), np.zeros((n_el, 1)),
+                                  calls)), (out, g)
+
+        for name, make, full, short in (("force", force, hs._lin_add_force_2d, hs._touch_add_force_2d),
+                                        ("adjoint", adjoint, hs._lin_adjoint_acc_2d, hs._touch_adjoint_acc_2d)):
+            (run_f, ref), (run_t, res) = make(full, with_d0), make(short, touch.data)
+            t_f = best(run_f, repeat) / (calls * n_el)
+            t_t = best(run_t, repeat) / (calls * n_el)
+            same = all(np.array_equal(np.asarray(a).view(np.int64), np.asarray(b).view(np.int64))
+                       for a, b in zip(ref, res))
+            print(f"{f'{n}x{n} {kind}':>12} {name:>8} {n_el:>8} {1e9 * t_f:>8.3f} {1e9 * t_t:>8.3f} "
+                  f"{t_f / t_t:>6.3f}  {same}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5, help="rounds; the minimum counts (default 5)")
     ap.add_argument("--walls", action="store_true", help="only the wall kernels, d = 2 against generic")
+    ap.add_argument("--overlaps", action="store_true", help="only the sphere kernels with delta0 against the "
+                                                             "_touch ones")
     args = ap.parse_args()
     if args.walls:
         walls(args.repeat)
+        return
+    if args.overlaps:
+        overlaps(args.repeat)
         return
     ghz = clock_ghz(args.repeat)
     scalar, vector = root_ns(args.repeat)

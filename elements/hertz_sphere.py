@@ -13,7 +13,8 @@ Static data per element: ``e`` (reference unit vector i -> j), ``delta0``.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import overload
 
 from topopt_gran.errors import InputError
 from topopt_gran.model.element import CompiledKernels, ElementType, register
@@ -23,19 +24,38 @@ from ._hertz import HertzContact, hertz_energy, hertz_force, hertz_stiffness, ke
 
 # ---------------------------------------------------------------------------
 # kernels: linearised geometry
+def with_overlap(delta0, k, x):
+    """``delta0[k] + x``: element k's compression from its initial overlap and ``x``, the first
+    term of its relative displacement; ``x`` alone where ``delta0`` is None. The compiled kernels
+    of a group whose initial overlaps are all zero (no precompression) are given None (the
+    ``_touch`` kernels): each contact then loads one array fewer, 1.03-1.4x a force or adjoint pass
+    (``benchmarks/kernel_floor.py --overlaps``). The results are the same bits: adding a zero
+    changes nothing but the sign of a zero sum, and a compression <= 0 gives no force. Defined
+    here, beside its callers: numba's cache of a kernel sees the edits of its own file only."""
+    return x if delta0 is None else delta0[k] + x
+
+
+@overload(with_overlap, inline="always")
+def _with_overlap(delta0, k, x):
+    if isinstance(delta0, types.NoneType):
+        return lambda delta0, k, x: x
+    return lambda delta0, k, x: delta0[k] + x
+
+
 @njit(cache=True, inline="always")
-def _gap(u, i, j, e, k, delta0_k):
-    """Compression of element k: ``delta0 + (u_i - u_j) . e_k``, summed in the order of c. Written
-    out for d = 2 and 3 (the same sums in the same order): a loop of unknown length per element
-    kept the generic kernels at a quarter (d = 2) to a half (d = 3) of this speed."""
+def _gap(u, i, j, e, k, delta0):
+    """Compression of element k: ``delta0[k] + (u_i - u_j) . e_k``, summed in the order of c
+    (``delta0`` None: no initial overlap, ``with_overlap``). Written out for d = 2 and 3 (the same
+    sums in the same order): a loop of unknown length per element kept the generic kernels at a
+    quarter (d = 2) to a half (d = 3) of this speed."""
     d = e.shape[1]
+    first = with_overlap(delta0, k, (u[i, 0] - u[j, 0]) * e[k, 0])
     if d == 2:
-        return (delta0_k + (u[i, 0] - u[j, 0]) * e[k, 0]) + (u[i, 1] - u[j, 1]) * e[k, 1]
+        return first + (u[i, 1] - u[j, 1]) * e[k, 1]
     if d == 3:
-        return (((delta0_k + (u[i, 0] - u[j, 0]) * e[k, 0]) + (u[i, 1] - u[j, 1]) * e[k, 1])
-                + (u[i, 2] - u[j, 2]) * e[k, 2])
-    s = delta0_k
-    for c in range(d):
+        return (first + (u[i, 1] - u[j, 1]) * e[k, 1]) + (u[i, 2] - u[j, 2]) * e[k, 2]
+    s = first
+    for c in range(1, d):
         s += (u[i, c] - u[j, c]) * e[k, c]
     return s
 
@@ -46,7 +66,7 @@ def _lin_delta(u, nodes, e, delta0):
     out = np.empty(n_el)
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = _gap(u, i, j, e, k, delta0[k])
+        s = _gap(u, i, j, e, k, delta0)
         out[k] = s
     return out
 
@@ -58,7 +78,7 @@ def _lin_add_force(u, nodes, e, delta0, A, out):
     energy = 0.0
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = _gap(u, i, j, e, k, delta0[k])
+        s = _gap(u, i, j, e, k, delta0)
         if s > 0.0:
             F = A[k] * s * np.sqrt(s)
             energy += 0.4 * F * s
@@ -75,7 +95,7 @@ def _lin_add_force_2d(u, nodes, e, delta0, A, out):
     for k in range(nodes.shape[0]):
         i, j = nodes[k, 0], nodes[k, 1]
         ex, ey = e[k, 0], e[k, 1]
-        s = delta0[k] + (u[i, 0] - u[j, 0]) * ex + (u[i, 1] - u[j, 1]) * ey
+        s = with_overlap(delta0, k, (u[i, 0] - u[j, 0]) * ex) + (u[i, 1] - u[j, 1]) * ey
         if s > 0.0:
             F = A[k] * s * np.sqrt(s)
             energy += 0.4 * F * s
@@ -93,7 +113,7 @@ def _lin_stiffness(u, nodes, e, delta0, A):
     K = np.zeros((n_el, 2 * d, 2 * d))
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = _gap(u, i, j, e, k, delta0[k])
+        s = _gap(u, i, j, e, k, delta0)
         kk = hertz_stiffness(A[k], s)
         if kk == 0.0:
             continue
@@ -112,7 +132,7 @@ def _lin_energies(u, nodes, e, delta0, A, out):
     """``out[k]``: element k's potential energy (the compiled kernels' ``energy``)."""
     for k in range(e.shape[0]):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = _gap(u, i, j, e, k, delta0[k])
+        s = _gap(u, i, j, e, k, delta0)
         out[k] = hertz_energy(A[k], s)
 
 
@@ -122,7 +142,7 @@ def _lin_energies_2d(u, nodes, e, delta0, A, out):
     (the energies a recording run computes every step; benchmarks/recording_cost.py --kernels)."""
     for k in range(nodes.shape[0]):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = (delta0[k] + (u[i, 0] - u[j, 0]) * e[k, 0]) + (u[i, 1] - u[j, 1]) * e[k, 1]
+        s = with_overlap(delta0, k, (u[i, 0] - u[j, 0]) * e[k, 0]) + (u[i, 1] - u[j, 1]) * e[k, 1]
         out[k] = hertz_energy(A[k], s)
 
 
@@ -132,7 +152,7 @@ def _lin_stiffness_product(u, nodes, e, delta0, A, w, out):
     n_el, d = e.shape
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = _gap(u, i, j, e, k, delta0[k])
+        s = _gap(u, i, j, e, k, delta0)
         if s <= 0.0:
             continue
         kk = hertz_stiffness(A[k], s)
@@ -152,7 +172,7 @@ def _lin_force_A_vjp(u, nodes, e, delta0, lam):
     out = np.zeros((n_el, 1))
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = _gap(u, i, j, e, k, delta0[k])
+        s = _gap(u, i, j, e, k, delta0)
         if s > 0.0:
             proj = 0.0
             for c in range(d):
@@ -167,7 +187,7 @@ def _lin_stiffness_product_2d(u, nodes, e, delta0, A, w, out):
     for k in range(nodes.shape[0]):
         i, j = nodes[k, 0], nodes[k, 1]
         ex, ey = e[k, 0], e[k, 1]
-        s = delta0[k] + (u[i, 0] - u[j, 0]) * ex + (u[i, 1] - u[j, 1]) * ey
+        s = with_overlap(delta0, k, (u[i, 0] - u[j, 0]) * ex) + (u[i, 1] - u[j, 1]) * ey
         if s > 0.0:
             proj = 1.5 * A[k] * np.sqrt(s) * ((w[i, 0] - w[j, 0]) * ex + (w[i, 1] - w[j, 1]) * ey)
             out[i, 0] += proj * ex
@@ -183,7 +203,7 @@ def _lin_energy_vjp(u, nodes, e, delta0, A, w, gu):
     gA = np.zeros((n_el, 1))
     for k in range(n_el):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = _gap(u, i, j, e, k, delta0[k])
+        s = _gap(u, i, j, e, k, delta0)
         if s > 0.0 and w[k] != 0.0:
             s32 = s * np.sqrt(s)
             F = w[k] * A[k] * s32
@@ -200,7 +220,7 @@ def _lin_adjoint_acc_2d(u, nodes, e, delta0, A, lam, out, g):
     for k in range(nodes.shape[0]):
         i, j = nodes[k, 0], nodes[k, 1]
         ex, ey = e[k, 0], e[k, 1]
-        s = delta0[k] + (u[i, 0] - u[j, 0]) * ex + (u[i, 1] - u[j, 1]) * ey
+        s = with_overlap(delta0, k, (u[i, 0] - u[j, 0]) * ex) + (u[i, 1] - u[j, 1]) * ey
         if s > 0.0:
             sq = np.sqrt(s)
             proj = (lam[i, 0] - lam[j, 0]) * ex + (lam[i, 1] - lam[j, 1]) * ey
@@ -218,7 +238,7 @@ def _lin_adjoint_acc(u, nodes, e, delta0, A, lam, out, g):
     d = e.shape[1]
     for k in range(nodes.shape[0]):
         i, j = nodes[k, 0], nodes[k, 1]
-        s = _gap(u, i, j, e, k, delta0[k])
+        s = _gap(u, i, j, e, k, delta0)
         if s > 0.0:
             sq = np.sqrt(s)
             proj = 0.0
@@ -229,6 +249,45 @@ def _lin_adjoint_acc(u, nodes, e, delta0, A, lam, out, g):
             for c in range(d):
                 out[i, c] += kp * e[k, c]
                 out[j, c] -= kp * e[k, c]
+
+
+# The compiled kernels of a group with no initial overlaps (all zero): the same kernels with
+# ``delta0`` None (``with_overlap``), compiled for it; their data leave the array out.
+@njit(cache=True)
+def _touch_add_force_2d(u, nodes, e, A, out):
+    return _lin_add_force_2d(u, nodes, e, None, A, out)
+
+
+@njit(cache=True)
+def _touch_add_force(u, nodes, e, A, out):
+    return _lin_add_force(u, nodes, e, None, A, out)
+
+
+@njit(cache=True)
+def _touch_adjoint_acc_2d(u, nodes, e, A, lam, out, g):
+    _lin_adjoint_acc_2d(u, nodes, e, None, A, lam, out, g)
+
+
+@njit(cache=True)
+def _touch_adjoint_acc(u, nodes, e, A, lam, out, g):
+    _lin_adjoint_acc(u, nodes, e, None, A, lam, out, g)
+
+
+@njit(cache=True)
+def _touch_energies_2d(u, nodes, e, A, out):
+    _lin_energies_2d(u, nodes, e, None, A, out)
+
+
+@njit(cache=True)
+def _touch_energies(u, nodes, e, A, out):
+    _lin_energies(u, nodes, e, None, A, out)
+
+
+#: the compiled kernels (force, adjoint, energy) by (d = 2, initial overlaps)
+_KERNELS = {(True, True): (_lin_add_force_2d, _lin_adjoint_acc_2d, _lin_energies_2d),
+            (True, False): (_touch_add_force_2d, _touch_adjoint_acc_2d, _touch_energies_2d),
+            (False, True): (_lin_add_force, _lin_adjoint_acc, _lin_energies),
+            (False, False): (_touch_add_force, _touch_adjoint_acc, _touch_energies)}
 
 
 @njit(cache=True)
@@ -316,11 +375,14 @@ class HertzSphere(HertzContact):
         kernel(u, group.nodes, group.data["e"], group.data["delta0"], params[:, 0], w, out)
 
     def compiled(self, group, params, X):
-        data = (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["e"], dtype=float),
-                np.ascontiguousarray(group.data["delta0"], dtype=float), np.ascontiguousarray(params[:, 0]))
-        if X.shape[1] == 2:
-            return CompiledKernels(_lin_add_force_2d, _lin_adjoint_acc_2d, data, _lin_energies_2d)
-        return CompiledKernels(_lin_add_force, _lin_adjoint_acc, data, _lin_energies)
+        """The kernels for d = 2 or any d; with no initial overlap in the group (every ``delta0``
+        zero) the ``_touch`` kernels, whose data leave ``delta0`` out (the same forces)."""
+        delta0 = np.ascontiguousarray(group.data["delta0"], dtype=float)
+        overlaps = bool(np.any(delta0))  # NaN counts as one (it stays in the arithmetic)
+        force, adjoint, energy = _KERNELS[X.shape[1] == 2, overlaps]
+        nodes, e, A = (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["e"], dtype=float),
+                       np.ascontiguousarray(params[:, 0]))
+        return CompiledKernels(force, adjoint, (nodes, e, delta0, A) if overlaps else (nodes, e, A), energy)
 
 
 # ---------------------------------------------------------------------------

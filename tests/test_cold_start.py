@@ -74,7 +74,7 @@ def test_the_loops_are_module_files_in_the_cache_directory(shared_cache, monkeyp
     origin = Path(_source_file(explicit.block_loop, sc))
     assert origin.parent == shared_cache and origin.name.startswith("loops_")
     source = origin.read_text()
-    assert "from topopt_gran.elements.hertz_sphere import _lin_add_force_2d as force_kernel_0" in source
+    assert "from topopt_gran.elements.hertz_sphere import _touch_add_force_2d as force_kernel_0" in source
     assert "_jit = njit(nogil=True, error_model='numpy', cache=True)" in source and "def verlet_block(" in source
     if not os.environ.get("NUMBA_CACHE_DIR"):  # numba's index beside it
         assert list((shared_cache / "__pycache__").glob(f"{origin.stem}.verlet_block-*.nbi"))

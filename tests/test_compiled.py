@@ -292,7 +292,7 @@ def test_kernels_that_break_the_contract_are_named_in_the_error(monkeypatch):
     with pytest.raises(ElementKernelError, match=r"wrong_arity.* do not fit the compiled-loop contract.*"
                                                  r"numba says: .*return None") as exc:
         _run(sc)
-    assert "hertz_sphere._lin_add_force_2d" in str(exc.value)  # every kernel of the scene is named
+    assert "hertz_sphere._touch_add_force_2d" in str(exc.value)  # every kernel of the scene is named (no overlaps)
 
 
 def _in_3d(scene):

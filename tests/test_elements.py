@@ -511,7 +511,11 @@ def test_the_hertz_gaps_written_out_per_dimension_sum_in_the_loops_order(d):
 
     @njit
     def gaps(u, nodes, e, delta0):
-        return np.array([_gap(u, nodes[k, 0], nodes[k, 1], e, k, delta0[k]) for k in range(len(delta0))])
+        return np.array([_gap(u, nodes[k, 0], nodes[k, 1], e, k, delta0) for k in range(len(nodes))])
+
+    @njit
+    def gaps_touching(u, nodes, e):  # no initial overlap (the ``_touch`` kernels' form)
+        return np.array([_gap(u, nodes[k, 0], nodes[k, 1], e, k, None) for k in range(len(nodes))])
 
     @njit
     def projections(u, nodes, n):
@@ -530,6 +534,7 @@ def test_the_hertz_gaps_written_out_per_dimension_sum_in_the_loops_order(d):
         proj = proj + u[nodes[:, 0], c] * e[:, c]
     assert np.array_equal(gaps(u, nodes, e, delta0), loop)
     assert np.array_equal(projections(u, nodes, e), proj)
+    assert np.array_equal(gaps_touching(u, nodes, e), gaps(u, nodes, e, np.zeros(n_el)))  # == : +0 and -0 alike
 
 
 def test_the_2d_wall_force_and_adjoint_kernels_are_the_generic_ones_bit_for_bit():
@@ -576,3 +581,79 @@ def test_the_2d_energy_kernels_are_the_generic_ones_bit_for_bit():
         written_out(u, nodes, e, delta0, A, out)
         assert 0.2 < np.mean(ref > 0) < 0.8  # both branches taken
         assert np.array_equal(out, ref)
+
+
+# ------------------------------------------------------------------ no initial overlap: the _touch kernels
+@pytest.mark.parametrize("scene_of", ["2-D", "3-D"])
+def test_a_group_with_no_initial_overlap_gets_the_touch_kernels_and_the_same_bits(scene_of):
+    """``HertzSphere.compiled`` hands a group whose ``delta0`` are all zero the ``_touch`` kernels,
+    which leave the array out of their data; they give the kernels' forces, energy, element
+    energies, adjoint products and design derivatives with zero overlaps bit for bit, on a state
+    where some contacts are compressed. A group with an overlap keeps the kernels with ``delta0``."""
+    from helpers import crystal_3d, filled_packing_2d
+
+    from topopt_gran.elements import hertz_sphere as hs
+    from topopt_gran.elements._hertz import kernel_nodes
+    from topopt_gran.solve.assembly import System
+
+    system = System(filled_packing_2d() if scene_of == "2-D" else crystal_3d())
+    bg = next(bg for bg in system.groups if bg.etype.name == "hertz_sphere")
+    touch = bg.etype.compiled(bg.group, bg.params, system.X)
+    d2 = system.dim == 2
+    assert touch.force is (hs._touch_add_force_2d if d2 else hs._touch_add_force) and len(touch.data) == 3
+    nodes, e, A = touch.data
+    zeros = (kernel_nodes(bg.group.nodes), e, np.zeros(len(bg.group)), A)
+    full = hs._KERNELS[d2, True]
+    rng = np.random.default_rng(5)
+    u = rng.standard_normal((system.n, system.dim)) * 1e-6  # about half the contacts compressed
+    lam = rng.standard_normal(u.shape)
+
+    def bits(x):
+        return np.asarray(x, dtype=float).view(np.int64)
+
+    def outputs(kernels, data):
+        force, adjoint, energy = kernels
+        out, g, adj, en = np.zeros_like(u), np.zeros((len(bg.group), 1)), np.zeros_like(u), np.zeros(len(bg.group))
+        pe = force(u, *data, out)
+        adjoint(u, *data, lam, adj, g)
+        energy(u, *data, en)
+        return [pe, out, adj, g, en]
+
+    got, ref = outputs((touch.force, touch.adjoint, touch.energy), touch.data), outputs(full, zeros)
+    assert 0.2 < np.mean(ref[4] > 0) < 0.8, "the state compresses some contacts, not all"
+    for a, b in zip(got, ref):
+        assert np.array_equal(bits(a), bits(b))
+    overlapping = bg.group.subset(np.arange(len(bg.group)))
+    overlapping.data["delta0"] = np.full(len(bg.group), 1e-9)
+    kept = bg.etype.compiled(overlapping, bg.params, system.X)
+    assert kept.force is full[0] and len(kept.data) == 4
+
+
+def test_a_run_with_the_touch_kernels_is_the_run_with_zero_overlaps_bit_for_bit(monkeypatch):
+    """The whole explicit run, bare and recording a response in the loop: the states and the
+    objective with the ``_touch`` kernels (the default here) and with the kernels given zero
+    ``delta0`` arrays are the same bits."""
+    from helpers import filled_packing_2d
+
+    from topopt_gran.elements import hertz_sphere as hs
+    from topopt_gran.elements._hertz import kernel_nodes
+    from topopt_gran.model.element import CompiledKernels
+
+    scene = filled_packing_2d()
+
+    def run():
+        resp = NestedPNorm([Target(ParticleEnergy([5, 11, 17]))], S=8, T=8)
+        out = simulate(scene, 2e-3, "verlet", 2e-6, observers=[resp], energy_drift=False)
+        bare = simulate(scene, 2e-3, "verlet", 2e-6, energy_drift=False)
+        return out.outputs[0]["objective"], out.final_state, bare.final_state
+
+    touch = run()
+    monkeypatch.setattr(hs.HertzSphere, "compiled", lambda self, group, params, X: CompiledKernels(
+        hs._lin_add_force_2d, hs._lin_adjoint_acc_2d,
+        (kernel_nodes(group.nodes), np.ascontiguousarray(group.data["e"], dtype=float), np.zeros(len(group)),
+         np.ascontiguousarray(params[:, 0])), hs._lin_energies_2d))
+    full = run()
+    assert touch[0] == full[0] > 0
+    for a, b in zip(touch[1:], full[1:]):
+        for field in ("u", "v", "a"):
+            assert np.array_equal(getattr(a, field).view(np.int64), getattr(b, field).view(np.int64))
