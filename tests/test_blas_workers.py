@@ -52,7 +52,9 @@ def test_the_scope_stops_openblas_workers_limits_blas_to_one_thread_and_gives_bo
     assert _os_threads() == inside  # leaving starts no worker: none spins after the scope
     a, product = _wake_openblas_workers()  # the next threaded call starts them again
     np.testing.assert_allclose(product, np.einsum("ij,jk->ik", a, a), rtol=1e-12)
-    assert _os_threads() >= awake
+    # more threads than inside the scope (not ">= awake": a thread of an earlier test that was
+    # ending when ``awake`` was counted made that flaky, 2 runs in 6 at stop 36)
+    assert _os_threads() > inside
 
 
 @needs_workers
