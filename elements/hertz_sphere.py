@@ -28,7 +28,7 @@ def with_overlap(delta0, k, x):
     """``delta0[k] + x``: element k's compression from its initial overlap and ``x``, the first
     term of its relative displacement; ``x`` alone where ``delta0`` is None. The compiled kernels
     of a group whose initial overlaps are all zero (no precompression) are given None (the
-    ``_touch`` kernels): each contact then loads one array fewer, 1.03-1.4x a force or adjoint pass
+    ``_touch`` kernels): each contact then loads one array fewer, 1.05-1.3x a force or adjoint pass
     (``benchmarks/kernel_floor.py --overlaps``). The results are the same bits: adding a zero
     changes nothing but the sign of a zero sum, and a compression <= 0 gives no force. Defined
     here, beside its callers: numba's cache of a kernel sees the edits of its own file only."""

@@ -34,13 +34,13 @@ from topopt_gran.solve.integrators.explicit import (_bare, _verlet_end_range, _v
 CHUNK = 4096
 #: elements a scene (on threads: a thread's part) must exceed to step in chunks; below, the chunks'
 #: dof ranges cost more than the cache saves. One thread, stop 36, against the plain loops with
-#: their steps in functions of their own: the plain bare loop 1.04-1.08x the chunked one on
-#: 50 x 50 and 100 x 100 with no intruder (5,100 and 20,200 elements), 0.985x on 100 x 100 with
-#: every site (59,404), 0.92-0.95x on 200 x 200 (80,400 and 238,804); the recording loop 1.01-1.10x
-#: up to 100 x 100, 0.975-0.994x on 200 x 200 (docs/solvers.md, "When the chunks pay"). Threads,
-#: each part a slab whose state stays in its core's cache longer (``benchmarks/chunked.py
-#: --threads 2``, stop 35: 0.83-0.97x at 100 x 100, 0.96x at 200 x 200 with no intruder, 40,200
-#: a part; 1.02x with every site, 119,400)
+#: their steps in functions of their own (``benchmarks/chunked.py --repeat 5`` and ``--values``,
+#: chunks of 4096 over the plain loop): 0.92-0.98x up to 100 x 100 with no intruder (bare and
+#: recording), 1.01x and 0.98x on 100 x 100 with every site (59,404 elements), 1.02-1.10x on
+#: 200 x 200 (80,400 and 238,804; docs/solvers.md, "When the chunks pay"). Threads, each part a
+#: slab whose state stays in its core's cache longer (``chunked.py --threads 2``, stop 35:
+#: 0.83-0.97x at 100 x 100, 0.96x at 200 x 200 with no intruder, 40,200 a part; 1.02x with every
+#: site, 119,400)
 CHUNKED_ABOVE = 16 * CHUNK
 
 
