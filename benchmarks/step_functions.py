@@ -12,7 +12,10 @@ step printed. Scenes of more than ``explicit_chunked.CHUNKED_ABOVE`` elements (`
 package's chunked values loop (``explicit_chunked.verlet_chunked_values``, its step in the loop's
 body) is timed against a copy with its step in a function of its own (``chunked_values_step``,
 written here: it was slower, so the package kept its form), beside the chunked bare loop, whose
-step is already one call (the generated ``force_chunks``):
+step is already one call (the generated ``force_chunks``). Since stop 36 the plain columns loop too
+(``explicit.verlet_columns``, which probes and a run by columns take; its step now ``columns_step``)
+against its old form, copied as it was at 674f0ae, keeping the recording's particles' columns;
+for it the end states are compared:
 
     .venv/bin/python benchmarks/step_functions.py [--sizes 20,50] [--kinds none,all] [--updates 5e7] [--rounds 11]
 """
@@ -29,8 +32,8 @@ from speed import DT, cpu_model, packing, response  # noqa: E402  (benchmarks/sp
 from topopt_gran.solve import compiled, recording, subnormals  # noqa: E402
 from topopt_gran.solve.assembly import System  # noqa: E402
 from topopt_gran.solve.integrators import explicit, explicit_chunked, make_integrator  # noqa: E402
-from topopt_gran.solve.integrators.explicit import (_ended_kinetic, _shared, _total_kinetic,  # noqa: E402
-                                                     _verlet_end, _verlet_predict, record_row)
+from topopt_gran.solve.integrators.explicit import (_ended_columns, _ended_kinetic, _shared,  # noqa: E402
+                                                     _total_kinetic, _verlet_end, _verlet_predict, record_row)
 
 
 # --- the loops as at 83fcfaa: a step's work in the loop's body ----------------------------------
@@ -44,6 +47,22 @@ def verlet_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, n_steps):
     for r in range(n_steps):
         force(Ux, datas, out)  # noqa: F821  (the generated module's)
         _verlet_end(r == n_steps - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+
+
+def verlet_columns(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
+    """``explicit.verlet_columns`` as it was to stop 35 (its step in the loop's body)."""
+    n_dof = u.shape[0]
+    f = out.reshape(n_dof)
+    Ux = u.reshape(out.shape)
+    n_rows = U.shape[0]
+    if n_rows == 0:
+        return 0
+    _verlet_predict(u, v, a, f, c_a, c_v0, dt)
+    for r in range(n_rows):
+        PE[r] = force(Ux, datas, out)  # noqa: F821
+        _ended_columns(r, cols, u, v, f, M_inf, c_v1, U, V, A)
+        _verlet_end(r == n_rows - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+    return n_rows
 
 
 def verlet_values(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass, edatas, offsets, ebuf,
@@ -98,7 +117,7 @@ def chunked_values_own(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, offsets, p
     return n_rows
 
 
-def chunked_loops(system, plan, consts):
+def chunked_loops(system, plan, consts, steps):
     """``{(loop, form): run(u, v, a, out, S, steps)}`` of a scene that steps in chunks."""
     import dataclasses
 
@@ -119,17 +138,24 @@ def chunked_loops(system, plan, consts):
             ("values", "in the body"): values(old), ("values", "own function"): values(new)}
 
 
-def plain_loops(system, plan, consts):
+def plain_loops(system, plan, consts, steps):
     """``{(loop, form): run(u, v, a, out, S, steps)}`` of a scene that steps with the plain loops."""
     cs, rc = system.compiled, plan.compiled(system)
     forms = {("bare", "in the body"): compiled._generate(cs.kernels, (verlet_bare,), None).verlet_bare,
              ("bare", "own function"): explicit.bare_loop(cs),
              ("values", "in the body"): compiled._generate(rc.kernels, (verlet_values,), None).verlet_values,
-             ("values", "own function"): explicit.values_loop(rc)}
+             ("values", "own function"): explicit.values_loop(rc),
+             ("columns", "in the body"): compiled._generate(cs.kernels, (verlet_columns,), None).verlet_columns,
+             ("columns", "own function"): explicit.columns_loop(cs)}
+    cols = np.ascontiguousarray(plan.reads[:, None] * system.dim + np.arange(system.dim)).ravel().astype(np.int64)
 
     def run(key, loop):
         if key[0] == "bare":
             return lambda u, v, a, out, S, n: loop(u, v, a, system.M, *consts, cs.datas, out, n)
+        if key[0] == "columns":  # the recording's particles' columns (what a run by columns keeps)
+            U, V, A = (np.empty((steps, len(cols))) for _ in range(3))
+            PE = np.empty(steps)
+            return lambda u, v, a, out, S, n: loop(u, v, a, system.M, *consts, cs.datas, out, cols, U, V, A, PE)
         return lambda u, v, a, out, S, n: loop(u, v, a, system.M, *consts, cs.datas, out, *plan.loop_data, S)
 
     return {key: run(key, loop) for key, loop in forms.items()}
@@ -148,7 +174,7 @@ def measure(n: int, kind: str, updates: float, rounds: int) -> None:
     plan = recording.plan(system, [obs])
     consts = explicit.verlet_constants(integ, system, dt)
     chunked = explicit_chunked.pays(system) and plan.reads is not None
-    loops = (chunked_loops if chunked else plain_loops)(system, plan, consts)
+    loops = (chunked_loops if chunked else plain_loops)(system, plan, consts, steps)
     S = {key: np.empty((steps, plan.n_items)) for key in loops}
 
     def run(key):
@@ -175,6 +201,9 @@ def measure(n: int, kind: str, updates: float, rounds: int) -> None:
     if ("bare", "in the body") in best:
         print(f"  bare: in the body / own function {bare_old / bare_new:.3f}")
     print(f"  values: in the body / own function {best['values', 'in the body'] / best['values', 'own function']:.3f}")
+    if ("columns", "in the body") in best:
+        print(f"  columns: in the body / own function "
+              f"{best['columns', 'in the body'] / best['columns', 'own function']:.3f}")
     print(f"  recording's cost over the bare loop: in the body {best['values', 'in the body'] / bare_old - 1:.1%}, "
           f"own functions {best['values', 'own function'] / bare_new - 1:.1%}")
 

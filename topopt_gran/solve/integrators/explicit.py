@@ -208,10 +208,20 @@ def verlet_bare(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, n_steps):
         bare_step(Ux, datas, out, r == n_steps - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
 
 
+def columns_step(r, last, cols, Ux, datas, out, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt, U, V, A):
+    """A step of ``verlet_columns`` after its start: the force, row r's columns, the dofs; its
+    energy returned. A function of its own, which the loop calls, as ``bare_step`` (written in the
+    loop's body: 1.08-1.12x slower a step, ``benchmarks/step_functions.py``)."""
+    pe = force(Ux, datas, out)
+    _ended_columns(r, cols, u, v, f, M_inf, c_v1, U, V, A)
+    _verlet_end(last, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+    return pe
+
+
 def verlet_columns(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, cols, U, V, A, PE):
     """``verlet_block`` keeping the columns ``cols`` of the rows only (and every row's energy);
     no per-step check, as ``verlet_bare``, and its one pass over the dofs per step: each row's
-    columns are taken first (``_ended_columns``)."""
+    columns are taken first (``_ended_columns``, in ``columns_step``)."""
     n_dof = u.shape[0]
     f = out.reshape(n_dof)
     Ux = u.reshape(out.shape)
@@ -220,9 +230,8 @@ def verlet_columns(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, cols, U, 
         return 0
     _verlet_predict(u, v, a, f, c_a, c_v0, dt)
     for r in range(n_rows):
-        PE[r] = force(Ux, datas, out)
-        _ended_columns(r, cols, u, v, f, M_inf, c_v1, U, V, A)
-        _verlet_end(r == n_rows - 1, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt)
+        PE[r] = columns_step(r, r == n_rows - 1, cols, Ux, datas, out, u, v, a, f, M_inf, c_a, c_v0, c_v1, dt,
+                             U, V, A)
     return n_rows
 
 
@@ -338,7 +347,7 @@ def verlet_values(u, v, a, M, M_inf, c_a, c_v0, c_v1, dt, datas, out, dofs, mass
 
 block_loop = loop_factory(verlet_block)
 bare_loop = loop_factory(bare_step, verlet_bare)
-columns_loop = loop_factory(verlet_columns)
+columns_loop = loop_factory(columns_step, verlet_columns)
 values_loop = loop_factory(record_row, values_step, values_step_totals, verlet_values)
 
 
