@@ -266,6 +266,25 @@ def _repeat_adjoint(kernel, u, data, lam, out, g, calls):
         kernel(u, *data, lam, out, g)
 
 
+def _kernel_jobs(u, lam, n_el: int, calls: int):
+    """``(force, adjoint)``: each ``make(kernel, data) -> (timed job, its results)``, a force or
+    adjoint kernel run ``calls`` times from compiled code at the state ``u`` (adjoint weights
+    ``lam``), its results from one call (the energy and forces; the products and design
+    derivatives) to compare bits."""
+    def force(kernel, data):
+        out = np.zeros_like(u)
+        pe = _repeat_force(kernel, u, data, out, 1)
+        return (lambda: timed(_repeat_force, kernel, u, data, out, calls)), (pe, out)
+
+    def adjoint(kernel, data):
+        out, g = np.zeros_like(u), np.zeros((n_el, 1))
+        _repeat_adjoint(kernel, u, data, lam, out, g, 1)
+        return (lambda: timed(_repeat_adjoint, kernel, u, data, lam, np.zeros_like(u), np.zeros((n_el, 1)),
+                              calls)), (out, g)
+
+    return force, adjoint
+
+
 def walls(repeat: int) -> None:
     """``--walls``: the wall kernels for d = 2 against the generic ones (see the docstring)."""
     from topopt_gran.elements.hertz_wall import (_wall_adjoint_acc, _wall_adjoint_acc_2d, _wall_add_force,
@@ -282,21 +301,10 @@ def walls(repeat: int) -> None:
         bg = next(bg for bg in system.groups if bg.etype.name == "hertz_wall")
         data = bg.etype.compiled(bg.group, bg.params, system.X).data
         n_el, calls = len(bg.group), 20000
-
-        def force(kernel):
-            out = np.zeros_like(u)
-            pe = _repeat_force(kernel, u, data, out, 1)
-            return (lambda: timed(_repeat_force, kernel, u, data, out, calls)), (pe, out)
-
-        def adjoint(kernel):
-            out, g = np.zeros_like(u), np.zeros((n_el, 1))
-            _repeat_adjoint(kernel, u, data, lam, out, g, 1)
-            return (lambda: timed(_repeat_adjoint, kernel, u, data, lam, np.zeros_like(u), np.zeros((n_el, 1)),
-                                  calls)), (out, g)
-
+        force, adjoint = _kernel_jobs(u, lam, n_el, calls)
         for name, make, generic, written in (("force", force, _wall_add_force, _wall_add_force_2d),
                                              ("adjoint", adjoint, _wall_adjoint_acc, _wall_adjoint_acc_2d)):
-            (run_g, ref), (run_w, res) = make(generic), make(written)
+            (run_g, ref), (run_w, res) = make(generic, data), make(written, data)
             t_g = best(run_g, repeat) / (calls * n_el)
             t_w = best(run_w, repeat) / (calls * n_el)
             same = all(np.array_equal(a, b) for a, b in zip(ref, res))
@@ -326,18 +334,7 @@ def overlaps(repeat: int) -> None:
         with_d0 = (kernel_nodes(bg.group.nodes), e, np.ascontiguousarray(bg.group.data["delta0"], dtype=float), A)
         n_el = len(bg.group)
         calls = max(5, int(2e7 / n_el))
-
-        def force(kernel, data):
-            out = np.zeros_like(u)
-            pe = _repeat_force(kernel, u, data, out, 1)
-            return (lambda: timed(_repeat_force, kernel, u, data, out, calls)), (pe, out)
-
-        def adjoint(kernel, data):
-            out, g = np.zeros_like(u), np.zeros((n_el, 1))
-            _repeat_adjoint(kernel, u, data, lam, out, g, 1)
-            return (lambda: timed(_repeat_adjoint, kernel, u, data, lam, np.zeros_like(u), np.zeros((n_el, 1)),
-                                  calls)), (out, g)
-
+        force, adjoint = _kernel_jobs(u, lam, n_el, calls)
         for name, make, full, short in (("force", force, hs._lin_add_force_2d, hs._touch_add_force_2d),
                                         ("adjoint", adjoint, hs._lin_adjoint_acc_2d, hs._touch_adjoint_acc_2d)):
             (run_f, ref), (run_t, res) = make(full, with_d0), make(short, touch.data)

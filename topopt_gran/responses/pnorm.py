@@ -134,7 +134,8 @@ class NestedPNorm(Response):
         self.dt, self.n_steps = dt, n_steps
         # s at every step n = 0 .. n_steps, for the backward sweep (no rows if forward_only), written
         # in place: one array per target rather than a new one per record, which cost a 20 x 20
-        # `dispersion` run 2-3 % in first touches, and ``prepare_adjoint`` a copy of them all
+        # `dispersion` run 2-3 % (``benchmarks/recording_cost.py``, docs/solvers.md), and
+        # ``prepare_adjoint`` a copy of them all
         rows = n_steps + 1 if self._keep_steps else 0
         try:
             self._s = [np.empty((rows, len(t.quantity))) for t in self.targets]
